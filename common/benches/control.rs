@@ -1,0 +1,90 @@
+//! Control benchmarks: one master step, one slave step (with the inverse-PI feedforward and
+//! P_est), and the simulator at the default rates (real-time factor = simulated / wall time).
+//! Run: `cargo bench -p teleop-common --bench control`.
+
+use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use teleop_common::config::Config;
+use teleop_common::controller::{
+    Compensator, FeedforwardModel, MasterController, MasterInputs, SlaveController, SlaveInputs,
+    SlaveReference,
+};
+use teleop_common::plant::Scenario;
+use teleop_common::sim::{self, SimOptions};
+
+fn bench(c: &mut Criterion) {
+    let cfg = Config::default();
+    let (model, linear) = sim::startup_model(&cfg).unwrap();
+
+    let mut master = MasterController::new(
+        cfg.master.device.clone(),
+        cfg.master.impedance.clone(),
+        cfg.teleop.kf,
+        cfg.master.control.velocity_filter_hz,
+    );
+    let mut k = 0u64;
+    c.bench_function("master_controller_step", |b| {
+        b.iter(|| {
+            k += 1;
+            let i = MasterInputs {
+                theta_rad: 1.0 + 1e-4 * (k % 100) as f64,
+                f_h_n: 0.3,
+                f_e_d_n: 0.002,
+                feedback: 1.0,
+            };
+            black_box(master.step(black_box(&i), 1e-3))
+        })
+    });
+
+    let st = &cfg.slave.stage;
+    let comp = Compensator::new(
+        FeedforwardModel::Pi(model.clone()),
+        st.voltage_min_v,
+        st.voltage_max_v,
+        0.0,
+    );
+    let mut slave = SlaveController::new(
+        cfg.slave.nominal.clone(),
+        cfg.slave.impedance.clone(),
+        &cfg.slave.control,
+        comp,
+    );
+    let mut n = 0u64;
+    c.bench_function("slave_controller_step_pi_feedforward", |b| {
+        b.iter(|| {
+            n += 1;
+            let x = 40e-6 + 10e-6 * ((n % 20_000) as f64 * 3.14e-4).sin();
+            let i = SlaveInputs {
+                x_m: x + 1e-8,
+                f_e_n: 0.001,
+                reference: SlaveReference {
+                    x_m: x,
+                    v_m_s: 1e-5,
+                    a_m_s2: 0.0,
+                },
+            };
+            black_box(slave.step(black_box(&i), 1e-4))
+        })
+    });
+
+    let mut g = c.benchmark_group("simulator");
+    g.sample_size(10);
+    for scenario in [Scenario::Contact, Scenario::FreeMotion] {
+        let name = format!("simulate_10s_{scenario:?}_1kHz_master_10kHz_slave");
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                let ff = sim::feedforward_for(&cfg, &model, &linear);
+                let opts = SimOptions {
+                    scenario,
+                    duration_s: 10.0,
+                    seed: 1,
+                    ..Default::default()
+                };
+                black_box(sim::run(&cfg, ff, &opts).unwrap().metrics)
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -1,0 +1,146 @@
+//! Master impedance control: the law that makes the device of eq (1) behave exactly like the
+//! desired impedance (24). Derived by solving (24) for θ̈ and substituting it into (1); unlike
+//! the paper's (25) it keeps the device's own stiffness term `+k_m θ` (NOTES §1.1):
+//!
+//! `u = (b − (j/J̄) b̄) θ̇ + (j/J̄ − 1) L F_h − (j/J̄)(k_f L F_e^d + k̄ θ) + k θ`
+
+use crate::config::{MasterDeviceParams, MasterImpedance};
+use crate::filters::Differentiator;
+
+#[derive(Debug, Clone)]
+pub struct MasterController {
+    device: MasterDeviceParams,
+    imp: MasterImpedance,
+    kf: f64,
+    velocity: Differentiator,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MasterInputs {
+    /// Encoder angle (rad).
+    pub theta_rad: f64,
+    /// Handle load cell (N).
+    pub f_h_n: f64,
+    /// Environment force from the slave, delayed by T2 (N, slave side, before scaling).
+    pub f_e_d_n: f64,
+    /// Force-feedback gain in [0, 1]: 1 engaged, fading to 0 when the slave stream is stale.
+    pub feedback: f64,
+}
+
+/// The torque and each term of the law (N·m), and the velocity estimate it used.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MasterOutput {
+    pub u_n_m: f64,
+    pub theta_dot_rad_s: f64,
+    pub damping_term: f64,
+    pub hand_term: f64,
+    pub feedback_term: f64,
+    pub stiffness_term: f64,
+    /// `k_f F_e^d` as actually reflected (after the fade), N.
+    pub reflected_force_n: f64,
+}
+
+impl MasterController {
+    pub fn new(
+        device: MasterDeviceParams,
+        imp: MasterImpedance,
+        kf: f64,
+        velocity_filter_hz: f64,
+    ) -> Self {
+        MasterController {
+            device,
+            imp,
+            kf,
+            velocity: Differentiator::new(velocity_filter_hz),
+        }
+    }
+
+    /// One control step. No allocation, no I/O.
+    #[inline]
+    pub fn step(&mut self, i: &MasterInputs, dt_s: f64) -> MasterOutput {
+        let theta_dot = self.velocity.update(i.theta_rad, dt_s);
+        self.law(i.theta_rad, theta_dot, i.f_h_n, i.f_e_d_n, i.feedback)
+    }
+
+    /// The law itself for given signals (used by `step` and by the substitution tests).
+    #[inline]
+    pub fn law(
+        &self,
+        theta: f64,
+        theta_dot: f64,
+        f_h: f64,
+        f_e_d: f64,
+        feedback: f64,
+    ) -> MasterOutput {
+        let d = &self.device;
+        let r = d.inertia_kg_m2 / self.imp.inertia_kg_m2; // j / J̄
+        let l = d.lever_arm_m;
+        let reflected = feedback.clamp(0.0, 1.0) * self.kf * f_e_d;
+        let damping_term =
+            (d.damping_n_m_s_per_rad - r * self.imp.damping_n_m_s_per_rad) * theta_dot;
+        let hand_term = (r - 1.0) * l * f_h;
+        let feedback_term = -r * l * reflected;
+        let stiffness_term = (d.stiffness_n_m_per_rad - r * self.imp.stiffness_n_m_per_rad) * theta;
+        MasterOutput {
+            u_n_m: damping_term + hand_term + feedback_term + stiffness_term,
+            theta_dot_rad_s: theta_dot,
+            damping_term,
+            hand_term,
+            feedback_term,
+            stiffness_term,
+            reflected_force_n: reflected,
+        }
+    }
+
+    pub fn kf(&self) -> f64 {
+        self.kf
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Substitution: with the law applied to eq (1), θ̈ equals the θ̈ of (24) for any state.
+    #[test]
+    fn closed_loop_equals_the_desired_impedance() {
+        let d = MasterDeviceParams::default();
+        let imp = MasterImpedance {
+            stiffness_n_m_per_rad: 0.3,
+            ..MasterImpedance::default()
+        };
+        let c = MasterController::new(d.clone(), imp.clone(), 100.0, 50.0);
+        for &(th, om, fh, fe) in &[
+            (0.1, -0.5, 2.0, 0.01),
+            (-1.2, 3.0, -0.5, 0.0),
+            (0.7, 0.0, 0.0, 0.03),
+        ] {
+            let u = c.law(th, om, fh, fe, 1.0).u_n_m;
+            let plant = (u + d.lever_arm_m * fh
+                - d.damping_n_m_s_per_rad * om
+                - d.stiffness_n_m_per_rad * th)
+                / d.inertia_kg_m2;
+            let desired = (d.lever_arm_m * (fh - 100.0 * fe)
+                - imp.damping_n_m_s_per_rad * om
+                - imp.stiffness_n_m_per_rad * th)
+                / imp.inertia_kg_m2;
+            assert!(
+                (plant - desired).abs() < 1e-9 * (1.0 + desired.abs()),
+                "{plant} vs {desired}"
+            );
+        }
+    }
+
+    /// The paper's (25), which drops `+k_m θ`, does not: it leaves `−(j/J̄)… k_m θ` behind.
+    #[test]
+    fn the_papers_law_misses_the_device_stiffness() {
+        let d = MasterDeviceParams::default();
+        let imp = MasterImpedance::default();
+        let c = MasterController::new(d.clone(), imp.clone(), 1.0, 50.0);
+        let th = 1.0;
+        let ours = c.law(th, 0.0, 0.0, 0.0, 1.0).u_n_m;
+        let r = d.inertia_kg_m2 / imp.inertia_kg_m2;
+        let papers = -r * imp.stiffness_n_m_per_rad * th;
+        assert!((ours - papers - d.stiffness_n_m_per_rad * th).abs() < 1e-12);
+    }
+}

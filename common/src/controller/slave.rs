@@ -1,0 +1,176 @@
+//! Slave sliding-mode-based impedance control with perturbation estimation (paper §5.2),
+//! derived from plant (6) and the desired impedance (26) rather than copied (NOTES §1.2–1.3):
+//!
+//! - desired acceleration: `ẍ_des = ẍ_ref − (b̄ ẋ̃ + k̄ x̃ + F_e)/m̄` (the desired `b̄, k̄`, not
+//!   the plant's `b_s, k_s` the paper writes in (27)/(36)), with `ẍ_ref = k_p θ̈_m^d` from (46);
+//! - perturbation estimate with the one-step-delayed input and the environment force:
+//!   `P_est = m ẍ + b ẋ + k x − k H_x(v(t−δ)) + F_e`, low-pass filtered (NOTES §6);
+//! - sliding variable `S = (1/m̄) ∫ I_e dt = ẋ̃ + (b̄ x̃ + ∫(k̄ x̃ + F_e) dt)/m̄` (m/s);
+//! - law (45): `k H_x(v) = m ẍ_des + b ẋ + k x + F_e − P_est − γ sat(S/φ) − λ S`, then
+//!   `v = H_x⁻¹(·/k)` through the hysteresis compensator.
+//!
+//! With this law, `m Ṡ = −γ sat(S/φ) − λ S − P̃`: inside the boundary layer the closed loop
+//! is the desired impedance up to the estimation error.
+
+use super::compensator::Compensator;
+use super::reference::SlaveReference;
+use crate::config::{SlaveControlParams, SlaveImpedance, SlaveNominal, Switching};
+use crate::filters::{Differentiator, LowPass};
+
+#[derive(Debug, Clone)]
+pub struct SlaveController {
+    nominal: SlaveNominal,
+    imp: SlaveImpedance,
+    gamma: f64,
+    lambda: f64,
+    phi: f64,
+    switching: Switching,
+    use_p_est: bool,
+    velocity: Differentiator,
+    acceleration: Differentiator,
+    p_est_filter: LowPass,
+    /// `∫ (k̄ x̃ + F_e) dt` (N·s).
+    integral: f64,
+    compensator: Compensator,
+    slew_limit_v_per_s: Option<f64>,
+}
+
+/// Measurements and reference for one step (SI).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SlaveInputs {
+    /// Strain-gauge position (m).
+    pub x_m: f64,
+    /// Environment load cell (N).
+    pub f_e_n: f64,
+    pub reference: SlaveReference,
+}
+
+/// The voltage and each term of the law, for recording and tests.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SlaveOutput {
+    pub voltage_v: f64,
+    /// Sliding variable `S` (m/s).
+    pub s_m_s: f64,
+    /// Filtered perturbation estimate (N).
+    pub p_est_n: f64,
+    /// Force demanded of the actuator, `k H_x(v)` before the inverse (N).
+    pub force_cmd_n: f64,
+    /// Switching term `γ sat(S/φ)` (N).
+    pub switching_n: f64,
+    pub xdot_m_s: f64,
+    pub xddot_m_s2: f64,
+    /// Position error `x̃ = x − x_ref` (m).
+    pub x_err_m: f64,
+}
+
+impl SlaveController {
+    pub fn new(
+        nominal: SlaveNominal,
+        imp: SlaveImpedance,
+        c: &SlaveControlParams,
+        compensator: Compensator,
+    ) -> SlaveController {
+        SlaveController {
+            nominal,
+            imp,
+            gamma: c.gamma_n,
+            lambda: c.lambda_n_s_per_m,
+            phi: c.boundary_layer_m_s,
+            switching: c.switching,
+            use_p_est: c.perturbation_estimation,
+            velocity: Differentiator::new(c.velocity_filter_hz),
+            acceleration: Differentiator::new(c.acceleration_filter_hz),
+            p_est_filter: LowPass::new(c.perturbation_filter_hz),
+            integral: 0.0,
+            compensator,
+            slew_limit_v_per_s: None,
+        }
+    }
+
+    /// Re-initialises the sliding surface so that `S = 0` for the present error: engaging, or
+    /// changing the reference source, then causes no jump in the command.
+    pub fn align_surface(&mut self, x_m: f64, reference: &SlaveReference) {
+        let x_err = x_m - reference.x_m;
+        let v_err = self.velocity.value() - reference.v_m_s;
+        self.integral = -self.imp.mass_kg * v_err - self.imp.damping_n_s_per_m * x_err;
+    }
+
+    /// Limits the voltage's rate of change (the safe state), or lifts the limit with `None`.
+    pub fn set_slew_limit(&mut self, limit_v_per_s: Option<f64>) {
+        self.slew_limit_v_per_s = limit_v_per_s;
+    }
+
+    pub fn last_voltage(&self) -> f64 {
+        self.compensator.last_voltage()
+    }
+
+    /// One control step. No allocation, no I/O.
+    #[inline]
+    pub fn step(&mut self, i: &SlaveInputs, dt_s: f64) -> SlaveOutput {
+        let (m, b, k) = (
+            self.nominal.mass_kg,
+            self.nominal.damping_n_s_per_m,
+            self.nominal.stiffness_n_per_m,
+        );
+        let (mb, bb, kb) = (
+            self.imp.mass_kg,
+            self.imp.damping_n_s_per_m,
+            self.imp.stiffness_n_per_m,
+        );
+        let x = i.x_m;
+        let xdot = self.velocity.update(x, dt_s);
+        let xddot = self.acceleration.update(xdot, dt_s);
+        let r = &i.reference;
+        let x_err = x - r.x_m;
+        let v_err = xdot - r.v_m_s;
+
+        // P_est with the force the model says the previous voltage produced: k H_x(v(t − δ)).
+        let f_prev = k * self.compensator.model_output_um() * 1e-6;
+        let p_raw = m * xddot + b * xdot + k * x - f_prev + i.f_e_n;
+        let p_est = if self.use_p_est {
+            self.p_est_filter.update(p_raw, dt_s)
+        } else {
+            0.0
+        };
+
+        self.integral += (kb * x_err + i.f_e_n) * dt_s;
+        let s = v_err + (bb * x_err + self.integral) / mb;
+        let switch = match self.switching {
+            Switching::Sat => (s / self.phi).clamp(-1.0, 1.0),
+            Switching::Sgn => {
+                if s > 0.0 {
+                    1.0
+                } else if s < 0.0 {
+                    -1.0
+                } else {
+                    0.0
+                }
+            }
+        };
+        let switching_n = self.gamma * switch;
+        let xddot_des = r.a_m_s2 - (bb * v_err + kb * x_err + i.f_e_n) / mb;
+        let force_cmd =
+            m * xddot_des + b * xdot + k * x + i.f_e_n - p_est - switching_n - self.lambda * s;
+
+        let prev_v = self.compensator.last_voltage();
+        let mut v = self.compensator.command(force_cmd / k * 1e6);
+        if let Some(rate) = self.slew_limit_v_per_s {
+            let dv = rate * dt_s;
+            let limited = v.clamp(prev_v - dv, prev_v + dv);
+            if limited != v {
+                // The compensator's model must follow the voltage really applied.
+                v = self.compensator.apply(limited);
+            }
+        }
+        SlaveOutput {
+            voltage_v: v,
+            s_m_s: s,
+            p_est_n: p_est,
+            force_cmd_n: force_cmd,
+            switching_n,
+            xdot_m_s: xdot,
+            xddot_m_s2: xddot,
+            x_err_m: x_err,
+        }
+    }
+}

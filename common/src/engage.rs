@@ -1,0 +1,275 @@
+//! Engage/disengage of the slave as an explicit state machine (waiting → aligning → engaged →
+//! safe), and the master's smooth fade of force feedback. Pure: time and stream freshness are
+//! inputs, so the simulator and the nodes run the same logic.
+
+use serde::{Deserialize, Serialize};
+
+/// The slave's teleoperation state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SlaveMode {
+    /// No master stream yet: hold the stage where it is.
+    Waiting,
+    /// Streams live: the setpoint moves at a limited speed toward the master's mapped position.
+    Aligning,
+    /// The slave follows the master.
+    Engaged,
+    /// A stream went stale: hold position with a slew-limited voltage until it comes back.
+    Safe,
+}
+
+impl SlaveMode {
+    pub fn code(self) -> u8 {
+        match self {
+            SlaveMode::Waiting => 0,
+            SlaveMode::Aligning => 1,
+            SlaveMode::Engaged => 2,
+            SlaveMode::Safe => 3,
+        }
+    }
+    pub fn from_code(c: u8) -> Option<SlaveMode> {
+        Some(match c {
+            0 => SlaveMode::Waiting,
+            1 => SlaveMode::Aligning,
+            2 => SlaveMode::Engaged,
+            3 => SlaveMode::Safe,
+            _ => return None,
+        })
+    }
+}
+
+/// Parameters of alignment and of the watchdog.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EngageParams {
+    /// Engage when setpoint and stage are within this of the master's mapped position (µm).
+    pub align_tolerance_um: f64,
+    /// Speed of the setpoint while aligning (µm/s).
+    pub align_speed_um_s: f64,
+    /// Stage range the master position must map into (µm).
+    pub range_min_um: f64,
+    pub range_max_um: f64,
+    /// A stream with no message for this long is stale (s, on the receiver's steady clock).
+    pub stale_timeout_s: f64,
+}
+
+impl Default for EngageParams {
+    fn default() -> Self {
+        EngageParams {
+            align_tolerance_um: 0.05,
+            align_speed_um_s: 20.0,
+            range_min_um: 2.0,
+            range_max_um: 98.0,
+            stale_timeout_s: 0.25,
+        }
+    }
+}
+
+impl EngageParams {
+    pub fn validate(&self) -> Result<(), String> {
+        for (k, v) in [
+            ("align_tolerance_um", self.align_tolerance_um),
+            ("align_speed_um_s", self.align_speed_um_s),
+            ("stale_timeout_s", self.stale_timeout_s),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("{k} = {v}: must be a positive number"));
+            }
+        }
+        if !(self.range_min_um.is_finite()
+            && self.range_max_um.is_finite()
+            && self.range_min_um < self.range_max_um)
+        {
+            return Err(format!(
+                "range_min_um = {} must be below range_max_um = {}",
+                self.range_min_um, self.range_max_um
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What the slave's state machine decided for this step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlaveDecision {
+    pub mode: SlaveMode,
+    /// The position to follow when not engaged (µm); the master's when engaged.
+    pub setpoint_um: f64,
+    /// The mode changed on this step (the controller re-aligns its sliding surface).
+    pub changed: bool,
+}
+
+#[derive(Debug, Clone)]
+pub struct SlaveEngage {
+    p: EngageParams,
+    mode: SlaveMode,
+    setpoint_um: f64,
+}
+
+impl SlaveEngage {
+    /// Starts waiting, holding the stage at `x_um`.
+    pub fn new(p: EngageParams, x_um: f64) -> SlaveEngage {
+        SlaveEngage {
+            p,
+            mode: SlaveMode::Waiting,
+            setpoint_um: x_um,
+        }
+    }
+
+    pub fn mode(&self) -> SlaveMode {
+        self.mode
+    }
+
+    /// One step. `streams_live`: both directions fresh; `target_um`: the master's position
+    /// mapped into the slave (if a master message was ever received); `x_um`: the stage.
+    pub fn step(
+        &mut self,
+        dt_s: f64,
+        streams_live: bool,
+        target_um: Option<f64>,
+        x_um: f64,
+    ) -> SlaveDecision {
+        let before = self.mode;
+        let p = &self.p;
+        match (self.mode, streams_live, target_um) {
+            (SlaveMode::Engaged, true, Some(t)) => self.setpoint_um = t,
+            (SlaveMode::Engaged, _, _) => {
+                // Stream lost: freeze where the stage is.
+                self.mode = SlaveMode::Safe;
+                self.setpoint_um = x_um;
+            }
+            (SlaveMode::Waiting | SlaveMode::Safe | SlaveMode::Aligning, true, Some(t)) => {
+                self.mode = SlaveMode::Aligning;
+                let goal = t.clamp(p.range_min_um, p.range_max_um);
+                let step = p.align_speed_um_s * dt_s;
+                self.setpoint_um += (goal - self.setpoint_um).clamp(-step, step);
+                let in_range = (p.range_min_um..=p.range_max_um).contains(&t);
+                if in_range
+                    && (self.setpoint_um - t).abs() <= p.align_tolerance_um
+                    && (x_um - t).abs() <= p.align_tolerance_um
+                {
+                    self.mode = SlaveMode::Engaged;
+                    self.setpoint_um = t;
+                }
+            }
+            (SlaveMode::Aligning, _, _) => {
+                self.mode = SlaveMode::Safe;
+                self.setpoint_um = x_um;
+            }
+            (SlaveMode::Waiting | SlaveMode::Safe, _, _) => {}
+        }
+        SlaveDecision {
+            mode: self.mode,
+            setpoint_um: self.setpoint_um,
+            changed: self.mode != before,
+        }
+    }
+}
+
+/// The master's force-feedback gain: ramps to 1 while the slave stream is fresh and the slave
+/// is engaged, back to 0 otherwise, over `fade_s` (no step in the reflected force).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ForceFade {
+    fade_s: f64,
+    gain: f64,
+}
+
+impl ForceFade {
+    pub fn new(fade_s: f64) -> ForceFade {
+        ForceFade { fade_s, gain: 0.0 }
+    }
+
+    #[inline]
+    pub fn step(&mut self, dt_s: f64, on: bool) -> f64 {
+        let rate = if self.fade_s > 0.0 {
+            dt_s / self.fade_s
+        } else {
+            1.0
+        };
+        let target = if on { 1.0 } else { 0.0 };
+        self.gain += (target - self.gain).clamp(-rate, rate);
+        self.gain
+    }
+
+    pub fn gain(&self) -> f64 {
+        self.gain
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn aligns_without_a_jump_then_engages() {
+        let mut e = SlaveEngage::new(EngageParams::default(), 0.0);
+        assert_eq!(e.step(1e-4, false, None, 0.0).mode, SlaveMode::Waiting);
+        let mut x = 0.0;
+        let mut prev = 0.0;
+        let mut engaged_at = None;
+        for k in 0..40_000 {
+            let d = e.step(1e-4, true, Some(20.0), x);
+            // Moves at the align speed; the engaging step closes at most the tolerance.
+            let limit = if d.mode == SlaveMode::Engaged {
+                0.05
+            } else {
+                20.0 * 1e-4
+            };
+            assert!(
+                (d.setpoint_um - prev).abs() <= limit + 1e-12,
+                "setpoint jumped"
+            );
+            prev = d.setpoint_um;
+            x = d.setpoint_um; // an ideal stage
+            if d.mode == SlaveMode::Engaged {
+                engaged_at = Some(k);
+                break;
+            }
+            assert_eq!(d.mode, SlaveMode::Aligning);
+        }
+        let k = engaged_at.expect("engages");
+        assert!((9_700..=10_100).contains(&k), "engaged after {k} steps");
+    }
+
+    #[test]
+    fn never_engages_on_a_target_outside_the_range() {
+        let mut e = SlaveEngage::new(EngageParams::default(), 50.0);
+        for _ in 0..100_000 {
+            let d = e.step(1e-4, true, Some(150.0), 50.0);
+            assert_ne!(d.mode, SlaveMode::Engaged);
+            assert!(d.setpoint_um <= 98.0);
+        }
+    }
+
+    #[test]
+    fn stale_stream_goes_safe_and_comes_back_through_aligning() {
+        let mut e = SlaveEngage::new(EngageParams::default(), 20.0);
+        e.step(1e-4, true, Some(20.0), 20.0);
+        assert_eq!(e.mode(), SlaveMode::Engaged);
+        let d = e.step(1e-4, false, Some(30.0), 21.0);
+        assert_eq!((d.mode, d.setpoint_um), (SlaveMode::Safe, 21.0));
+        assert_eq!(e.step(1e-4, false, Some(30.0), 21.0).mode, SlaveMode::Safe);
+        let d = e.step(1e-4, true, Some(30.0), 21.0);
+        assert_eq!(d.mode, SlaveMode::Aligning);
+        assert!(
+            (d.setpoint_um - 21.0).abs() < 0.01,
+            "no jump toward the new target"
+        );
+    }
+
+    #[test]
+    fn force_fade_is_smooth() {
+        let mut f = ForceFade::new(0.2);
+        let mut prev = 0.0;
+        for _ in 0..300 {
+            let g = f.step(1e-3, true);
+            assert!(g - prev <= 1e-3 / 0.2 + 1e-12);
+            prev = g;
+        }
+        assert_eq!(prev, 1.0);
+        for _ in 0..100 {
+            f.step(1e-3, false);
+        }
+        assert!((f.gain() - 0.5).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,383 @@
+//! The modified PI model (13) with input/output offsets, its analytical inverse (14)–(21),
+//! streaming (one sample, no allocation) and batch evaluation, and the JSON model file.
+//!
+//! Forward: `u = v − v_off`, `p = Σ w_h H_r[u]`, `q = p + b`, `z = Σ w_s S_d[q]`, `x = z + x_off`.
+//! Inverse: `z = x − x_off`, `q = Σ w'_s S_d'[z]`, `p = q − b`, `u = Σ w'_h H_r'[p]`, `v = u + v_off`.
+//! The play-output offset `b` places the dead-zone thresholds over the range of the play
+//! output (the one-sided dead-zones need `0 = d_0 < d_1 < …`).
+
+use serde::{Deserialize, Serialize};
+
+use super::operators::{DeadZoneSuperposition, PlaySuperposition, RawWeighted};
+use super::ModelError;
+
+/// The `format` key of a model file.
+pub const MODEL_FORMAT: &str = "teleop/modified-pi";
+/// The `version` key of a model file this code writes and reads.
+pub const MODEL_VERSION: u32 = 1;
+
+/// Physical units of the model's input and output (informational, carried in the file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Units {
+    pub input: String,
+    pub output: String,
+}
+
+impl Default for Units {
+    fn default() -> Self {
+        Units {
+            input: "V".into(),
+            output: "um".into(),
+        }
+    }
+}
+
+/// A validated modified Prandtl–Ishlinskii model. Construction checks invertibility.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModifiedPi {
+    play: PlaySuperposition,
+    dead_zone: DeadZoneSuperposition,
+    input_offset: f64,
+    play_offset: f64,
+    output_offset: f64,
+    units: Units,
+}
+
+/// The analytical inverse of a [`ModifiedPi`]: desired output in, input out.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InverseModel {
+    forward_play: PlaySuperposition,
+    play: PlaySuperposition,
+    dead_zone: DeadZoneSuperposition,
+    input_offset: f64,
+    play_offset: f64,
+    output_offset: f64,
+}
+
+impl ModifiedPi {
+    pub fn new(
+        play: PlaySuperposition,
+        dead_zone: DeadZoneSuperposition,
+        input_offset: f64,
+        play_offset: f64,
+        output_offset: f64,
+        units: Units,
+    ) -> Result<Self, ModelError> {
+        for (key, value) in [
+            ("input_offset", input_offset),
+            ("play_offset", play_offset),
+            ("output_offset", output_offset),
+        ] {
+            if !value.is_finite() {
+                return Err(ModelError::BadOffset { key, value });
+            }
+        }
+        Ok(ModifiedPi {
+            play,
+            dead_zone,
+            input_offset,
+            play_offset,
+            output_offset,
+            units,
+        })
+    }
+
+    pub fn play(&self) -> &PlaySuperposition {
+        &self.play
+    }
+    pub fn dead_zone(&self) -> &DeadZoneSuperposition {
+        &self.dead_zone
+    }
+    pub fn input_offset(&self) -> f64 {
+        self.input_offset
+    }
+    pub fn play_offset(&self) -> f64 {
+        self.play_offset
+    }
+    pub fn output_offset(&self) -> f64 {
+        self.output_offset
+    }
+    pub fn units(&self) -> &Units {
+        &self.units
+    }
+    /// Number of play operators (the size of a state vector).
+    pub fn n_play(&self) -> usize {
+        self.play.len()
+    }
+
+    /// Play states at rest at input `v` (eq 8 with every `y0` centred on the input).
+    pub fn rest_state(&self, v: f64) -> Vec<f64> {
+        self.play.rest_state(v - self.input_offset)
+    }
+
+    /// One streaming step: advances `state` with input `v` and returns the output. No allocation.
+    #[inline]
+    pub fn step(&self, state: &mut [f64], v: f64) -> f64 {
+        let p = self.play.step(state, v - self.input_offset);
+        self.dead_zone.eval(p + self.play_offset) + self.output_offset
+    }
+
+    /// The output for the current `state`, without advancing it.
+    pub fn output(&self, state: &[f64]) -> f64 {
+        self.dead_zone
+            .eval(self.play.output(state) + self.play_offset)
+            + self.output_offset
+    }
+
+    /// Batch form: the output for every input sample, advancing `state` through them.
+    pub fn predict(&self, inputs: &[f64], state: &mut [f64]) -> Vec<f64> {
+        inputs.iter().map(|&v| self.step(state, v)).collect()
+    }
+
+    /// The exact analytical inverse (Kuhnen's formulas, eqs 16–20).
+    pub fn inverse(&self) -> InverseModel {
+        InverseModel {
+            forward_play: self.play.clone(),
+            play: self.play.inverse(),
+            dead_zone: self.dead_zone.inverse(),
+            input_offset: self.input_offset,
+            play_offset: self.play_offset,
+            output_offset: self.output_offset,
+        }
+    }
+
+    /// Serializes the model, with the inverse's parameters and optional identification metadata.
+    pub fn to_json(&self, identification: Option<serde_json::Value>) -> String {
+        let inv = self.inverse();
+        let file = ModelFile {
+            format: MODEL_FORMAT.into(),
+            version: MODEL_VERSION,
+            units: self.units.clone(),
+            input_offset: self.input_offset,
+            play_offset: self.play_offset,
+            output_offset: self.output_offset,
+            play: self.play.clone(),
+            dead_zone: self.dead_zone.clone(),
+            inverse: Some(InverseFile {
+                play: inv.play.clone().into(),
+                dead_zone: inv.dead_zone.clone().into(),
+            }),
+            identification,
+        };
+        // Serializing plain numbers and strings into JSON cannot fail.
+        serde_json::to_string_pretty(&file).unwrap_or_default()
+    }
+
+    /// Parses and validates a model file. Errors name the key (and line) that is wrong.
+    pub fn from_json(text: &str) -> Result<Self, ModelFileError> {
+        let file: ModelFile = serde_json::from_str(text).map_err(ModelFileError::Json)?;
+        if file.format != MODEL_FORMAT {
+            return Err(ModelError::Format {
+                found: file.format,
+                expected: MODEL_FORMAT,
+            }
+            .into());
+        }
+        if file.version != MODEL_VERSION {
+            return Err(ModelFileError::Version(file.version));
+        }
+        let model = ModifiedPi::new(
+            file.play,
+            file.dead_zone,
+            file.input_offset,
+            file.play_offset,
+            file.output_offset,
+            file.units,
+        )?;
+        if let Some(inv) = file.inverse {
+            let computed = model.inverse();
+            check_same(
+                "play",
+                &inv.play,
+                computed.play.thresholds(),
+                computed.play.weights(),
+            )?;
+            check_same(
+                "dead_zone",
+                &inv.dead_zone,
+                computed.dead_zone.thresholds(),
+                computed.dead_zone.weights(),
+            )?;
+        }
+        Ok(model)
+    }
+}
+
+fn check_same(
+    what: &str,
+    file: &RawWeighted,
+    thresholds: &[f64],
+    weights: &[f64],
+) -> Result<(), ModelError> {
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * (1.0 + a.abs().max(b.abs()));
+    for (name, got, want) in [
+        ("thresholds", &file.thresholds, thresholds),
+        ("weights", &file.weights, weights),
+    ] {
+        if got.len() != want.len() {
+            return Err(ModelError::InverseMismatch {
+                key: format!("{what}.{name} (length)"),
+                file: got.len() as f64,
+                computed: want.len() as f64,
+            });
+        }
+        for (i, (&a, &b)) in got.iter().zip(want).enumerate() {
+            if !close(a, b) {
+                return Err(ModelError::InverseMismatch {
+                    key: format!("{what}.{name}[{i}]"),
+                    file: a,
+                    computed: b,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+impl InverseModel {
+    pub fn play(&self) -> &PlaySuperposition {
+        &self.play
+    }
+    pub fn dead_zone(&self) -> &DeadZoneSuperposition {
+        &self.dead_zone
+    }
+    pub fn n_play(&self) -> usize {
+        self.play.len()
+    }
+
+    /// Eq (21): inverse play states matching the forward model's play states `forward`.
+    pub fn state_from_forward(&self, forward: &[f64], out: &mut [f64]) {
+        self.forward_play.inverse_state(forward, out);
+    }
+
+    /// The reverse of [`Self::state_from_forward`]: forward states from inverse states.
+    pub fn forward_state_from_inverse(&self, inverse: &[f64], out: &mut [f64]) {
+        self.play.inverse_state(inverse, out);
+    }
+
+    /// One streaming step: desired output in, model input out. No allocation.
+    #[inline]
+    pub fn step(&self, state: &mut [f64], x_desired: f64) -> f64 {
+        let p = self.dead_zone.eval(x_desired - self.output_offset) - self.play_offset;
+        self.play.step(state, p) + self.input_offset
+    }
+
+    /// Batch form over a slice of desired outputs.
+    pub fn invert(&self, desired: &[f64], state: &mut [f64]) -> Vec<f64> {
+        desired.iter().map(|&x| self.step(state, x)).collect()
+    }
+}
+
+/// Why a model file could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelFileError {
+    #[error("{0}")]
+    Json(serde_json::Error),
+    #[error("{0}")]
+    Model(#[from] ModelError),
+    #[error("version is {0}, this build reads version {MODEL_VERSION}")]
+    Version(u32),
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ModelFile {
+    format: String,
+    version: u32,
+    units: Units,
+    input_offset: f64,
+    play_offset: f64,
+    output_offset: f64,
+    play: PlaySuperposition,
+    dead_zone: DeadZoneSuperposition,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    inverse: Option<InverseFile>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    identification: Option<serde_json::Value>,
+}
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct InverseFile {
+    play: RawWeighted,
+    dead_zone: RawWeighted,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model() -> ModifiedPi {
+        let play = PlaySuperposition::new(vec![0.0, 10.0, 20.0], vec![0.6, 0.3, 0.1]).unwrap();
+        let dz = DeadZoneSuperposition::new(vec![0.0, 30.0], vec![1.0, -0.4]).unwrap();
+        ModifiedPi::new(play, dz, 1.0, 2.0, 3.0, Units::default()).unwrap()
+    }
+
+    fn edit(f: impl Fn(&mut serde_json::Value)) -> String {
+        let mut v: serde_json::Value = serde_json::from_str(&model().to_json(None)).unwrap();
+        f(&mut v);
+        v.to_string()
+    }
+
+    fn load_err(text: &str) -> String {
+        ModifiedPi::from_json(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn json_round_trip_keeps_the_model() {
+        let m = model();
+        let back = ModifiedPi::from_json(&m.to_json(Some(serde_json::json!({"n": 3})))).unwrap();
+        assert_eq!(m, back);
+    }
+
+    #[test]
+    fn invertibility_violations_are_rejected_with_the_failing_condition() {
+        let e = load_err(&edit(|v| {
+            v["play"]["weights"] = serde_json::json!([0.6, -0.7, 0.1])
+        }));
+        assert!(
+            e.contains("play.weights: prefix sum of weights 0..=1"),
+            "{e}"
+        );
+        let e = load_err(&edit(|v| {
+            v["dead_zone"]["thresholds"] = serde_json::json!([0.0, -1.0])
+        }));
+        assert!(
+            e.contains("dead_zone.thresholds[1]") && e.contains("strictly increasing"),
+            "{e}"
+        );
+        let e = load_err(&edit(|v| {
+            v["play"]["thresholds"] = serde_json::json!([0.0, 10.0])
+        }));
+        assert!(e.contains("2 thresholds but 3 weights"), "{e}");
+        let e = load_err(&edit(|v| {
+            v["play"]["thresholds"] = serde_json::json!([1.0, 10.0, 20.0])
+        }));
+        assert!(e.contains("play.thresholds[0] is 1"), "{e}");
+        let e = load_err(&edit(|v| v["play"]["weights"] = serde_json::json!([])));
+        assert!(
+            e.contains("play: no operators") || e.contains("thresholds but"),
+            "{e}"
+        );
+        // Non-finite numbers: JSON has no NaN, and out-of-range literals are refused.
+        let text =
+            model()
+                .to_json(None)
+                .replacen("\"input_offset\": 1.0", "\"input_offset\": 1e999", 1);
+        assert!(ModifiedPi::from_json(&text).is_err());
+        let e = load_err(&edit(|v| {
+            v["inverse"]["play"]["weights"][1] = serde_json::json!(5.0)
+        }));
+        assert!(e.contains("inverse.play.weights[1]"), "{e}");
+        let e = load_err(&edit(|v| v["format"] = serde_json::json!("other")));
+        assert!(e.contains("format"), "{e}");
+        let e = load_err(&edit(|v| v["extra"] = serde_json::json!(1)));
+        assert!(e.contains("unknown field"), "{e}");
+    }
+
+    #[test]
+    fn json_errors_carry_the_line() {
+        let e = load_err("{\n  \"format\": \"teleop/modified-pi\",\n  \"version\": 1,\n  oops\n}");
+        assert!(e.contains("line 4"), "{e}");
+    }
+}

@@ -1,0 +1,71 @@
+//! Simulated environment of the paper's task: a cantilever on a rigid wall, touched by the
+//! stage's end effector (a unilateral spring–damper), measured by a load cell.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::config::EnvironmentParams;
+
+#[derive(Debug, Clone)]
+pub struct Cantilever {
+    contact_m: f64,
+    k: f64,
+    b: f64,
+    noise_n: f64,
+    rng: ChaCha8Rng,
+}
+
+impl Cantilever {
+    /// `None` for free motion: no contact anywhere.
+    pub fn new(p: &EnvironmentParams, enabled: bool, seed: u64) -> Cantilever {
+        Cantilever {
+            contact_m: if enabled {
+                p.contact_position_um * 1e-6
+            } else {
+                f64::INFINITY
+            },
+            k: p.stiffness_n_per_m,
+            b: p.damping_n_s_per_m,
+            noise_n: p.force_noise_n,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    /// Force the cantilever exerts on the end effector, pushing it back (≥ 0: it cannot pull).
+    #[inline]
+    pub fn force_n(&self, x_m: f64, v_m_s: f64) -> f64 {
+        let pen = x_m - self.contact_m;
+        if pen > 0.0 {
+            (self.k * pen + self.b * v_m_s).max(0.0)
+        } else {
+            0.0
+        }
+    }
+
+    /// A load-cell reading of the contact force.
+    pub fn measure_n(&mut self, x_m: f64, v_m_s: f64) -> f64 {
+        let n: f64 = StandardNormal.sample(&mut self.rng);
+        self.force_n(x_m, v_m_s) + self.noise_n * n
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn contact_is_unilateral() {
+        let p = EnvironmentParams::default();
+        let c = Cantilever::new(&p, true, 1);
+        assert_eq!(c.force_n(40e-6, 0.0), 0.0);
+        assert!((c.force_n(60e-6, 0.0) - p.stiffness_n_per_m * 10e-6).abs() < 1e-12);
+        assert_eq!(
+            c.force_n(50.1e-6, -1.0),
+            0.0,
+            "a receding contact cannot pull"
+        );
+        let free = Cantilever::new(&p, false, 1);
+        assert_eq!(free.force_n(1.0, 0.0), 0.0);
+    }
+}

@@ -1,0 +1,124 @@
+//! Simulated master device of eq (1): a 1-DOF DC motor with a handle at lever arm `L_m`,
+//! an incremental encoder (quantised angle) and a load cell measuring the handle force.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use super::piezo_stage::quantise;
+use crate::config::MasterDeviceParams;
+
+#[derive(Debug, Clone)]
+pub struct MasterDevice {
+    p: MasterDeviceParams,
+    theta_rad: f64,
+    omega_rad_s: f64,
+    torque_n_m: f64,
+    rng: ChaCha8Rng,
+}
+
+impl MasterDevice {
+    pub fn new(p: MasterDeviceParams, theta0_rad: f64, seed: u64) -> MasterDevice {
+        MasterDevice {
+            p,
+            theta_rad: theta0_rad,
+            omega_rad_s: 0.0,
+            torque_n_m: 0.0,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    pub fn params(&self) -> &MasterDeviceParams {
+        &self.p
+    }
+
+    /// Commands the motor torque (clamped to the motor's limit); returns the applied torque.
+    pub fn set_torque(&mut self, u_n_m: f64) -> f64 {
+        let lim = self.p.torque_limit_n_m;
+        self.torque_n_m = if u_n_m.is_finite() {
+            u_n_m.clamp(-lim, lim)
+        } else {
+            0.0
+        };
+        self.torque_n_m
+    }
+
+    /// Integrates eq (1) over `dt_s` (RK4, `substeps` steps) with the torque held and the
+    /// handle force `f_h(θ, θ̇)` from the operator.
+    pub fn advance(&mut self, dt_s: f64, substeps: usize, f_h: impl Fn(f64, f64) -> f64) {
+        let n = substeps.max(1);
+        let h = dt_s / n as f64;
+        let p = &self.p;
+        let u = self.torque_n_m;
+        let acc = |th: f64, om: f64| {
+            (u + p.lever_arm_m * f_h(th, om)
+                - p.damping_n_m_s_per_rad * om
+                - p.stiffness_n_m_per_rad * th)
+                / p.inertia_kg_m2
+        };
+        for _ in 0..n {
+            let (x, v) = (self.theta_rad, self.omega_rad_s);
+            let (k1x, k1v) = (v, acc(x, v));
+            let (k2x, k2v) = (v + 0.5 * h * k1v, acc(x + 0.5 * h * k1x, v + 0.5 * h * k1v));
+            let (k3x, k3v) = (v + 0.5 * h * k2v, acc(x + 0.5 * h * k2x, v + 0.5 * h * k2v));
+            let (k4x, k4v) = (v + h * k3v, acc(x + h * k3x, v + h * k3v));
+            self.theta_rad = x + h / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x);
+            self.omega_rad_s = v + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v);
+        }
+    }
+
+    pub fn angle_rad(&self) -> f64 {
+        self.theta_rad
+    }
+    pub fn velocity_rad_s(&self) -> f64 {
+        self.omega_rad_s
+    }
+
+    /// The encoder reading: the angle quantised to one count.
+    pub fn encoder_rad(&self) -> f64 {
+        quantise(
+            self.theta_rad,
+            std::f64::consts::TAU / self.p.encoder_counts_per_rev,
+        )
+    }
+
+    /// A load-cell reading of the true handle force.
+    pub fn measure_force_n(&mut self, f_h_n: f64) -> f64 {
+        let n: f64 = StandardNormal.sample(&mut self.rng);
+        f_h_n + self.p.force_noise_n * n
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn free_device_follows_eq_1_statically() {
+        // Static balance of (1): k θ = u + L F_h.
+        let p = MasterDeviceParams::default();
+        let mut d = MasterDevice::new(p.clone(), 0.0, 1);
+        d.set_torque(0.002);
+        for _ in 0..20_000 {
+            d.advance(1e-3, 2, |_, _| 0.01);
+        }
+        let want = (0.002 + p.lever_arm_m * 0.01) / p.stiffness_n_m_per_rad;
+        assert!(
+            (d.angle_rad() - want).abs() < 1e-6 * want.abs().max(1.0),
+            "{} vs {want}",
+            d.angle_rad()
+        );
+    }
+
+    #[test]
+    fn torque_is_limited_and_encoder_quantised() {
+        let mut d = MasterDevice::new(MasterDeviceParams::default(), 0.123456, 1);
+        assert_eq!(d.set_torque(1e9), 5.0);
+        assert_eq!(d.set_torque(f64::NAN), 0.0);
+        let count = std::f64::consts::TAU / MasterDeviceParams::default().encoder_counts_per_rev;
+        let e = d.encoder_rad();
+        assert!(
+            (e / count - (e / count).round()).abs() < 1e-6 && (e - 0.123456).abs() <= count / 2.0
+        );
+    }
+}

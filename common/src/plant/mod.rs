@@ -1,0 +1,15 @@
+//! Simulated hardware: the plants the controllers drive when no real rig is attached.
+
+pub mod environment;
+pub mod master_device;
+pub mod operator;
+pub mod piezo_stage;
+pub mod preisach;
+
+pub use environment::Cantilever;
+pub use master_device::MasterDevice;
+pub use operator::{Operator, Scenario};
+pub use piezo_stage::{
+    BoucWen, BoucWenParams, HysteresisFamily, PiezoStage, PiezoStageParams, StageHysteresis,
+};
+pub use preisach::{Preisach, PreisachParams};

@@ -1,0 +1,418 @@
+//! Simulated piezo nano-stage (a P-611.1S-like flexure stage on an E-500-like amplifier):
+//! the second-order dynamics of eq (6) driven by a hysteresis that is deliberately *not* a
+//! Prandtl–Ishlinskii model (NOTES §2: a Preisach model with a non-PI density by default, or an
+//! asymmetric Bouc–Wen loop), a strain-gauge sensor with noise and quantisation, and the
+//! amplifier's voltage clamp.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use super::preisach::{Preisach, PreisachParams};
+
+/// Which family the stage's true hysteresis comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum HysteresisFamily {
+    Preisach,
+    BoucWen,
+}
+
+/// Asymmetric Bouc–Wen parameters: `x = g·v − h`, `dh = α g dv − β |dv| h − γ dv |h|`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BoucWenParams {
+    /// Linear gain of the static voltage-to-displacement map.
+    pub gain_um_per_v: f64,
+    /// `α`: fraction of the gain that goes into the hysteretic state.
+    pub alpha: f64,
+    /// `β` (1/V): loop width.
+    pub beta_per_v: f64,
+    /// `γ` (1/V): loop asymmetry (γ ≠ 0 makes the branches unlike each other); |γ| < β.
+    pub gamma_per_v: f64,
+}
+
+impl Default for BoucWenParams {
+    fn default() -> Self {
+        BoucWenParams {
+            gain_um_per_v: 1.22,
+            alpha: 0.3,
+            beta_per_v: 0.02,
+            gamma_per_v: 0.01,
+        }
+    }
+}
+
+impl BoucWenParams {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.gain_um_per_v.is_finite() && self.gain_um_per_v > 0.0) {
+            return Err(format!(
+                "gain_um_per_v = {} must be positive",
+                self.gain_um_per_v
+            ));
+        }
+        if !(self.alpha.is_finite() && self.alpha >= 0.0) {
+            return Err(format!("alpha = {} must be non-negative", self.alpha));
+        }
+        if !(self.beta_per_v.is_finite() && self.beta_per_v > 0.0) {
+            return Err(format!("beta_per_v = {} must be positive", self.beta_per_v));
+        }
+        if !(self.gamma_per_v.is_finite() && self.gamma_per_v.abs() < self.beta_per_v) {
+            return Err(format!(
+                "gamma_per_v = {} must satisfy |γ| < β = {} for a bounded loop",
+                self.gamma_per_v, self.beta_per_v
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Physical parameters of the stage. SI units unless the name says otherwise.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PiezoStageParams {
+    /// Moving mass (stage platform + end effector).
+    pub mass_kg: f64,
+    /// Viscous damping of the flexure.
+    pub damping_n_s_per_m: f64,
+    /// Flexure stiffness (public figures: 0.2–0.3 N/µm).
+    pub stiffness_n_per_m: f64,
+    /// Family of the true hysteresis.
+    pub hysteresis: HysteresisFamily,
+    pub preisach: PreisachParams,
+    pub bouc_wen: BoucWenParams,
+    /// Amplifier output range; commands outside are clamped.
+    pub voltage_min_v: f64,
+    pub voltage_max_v: f64,
+    /// Strain-gauge noise (standard deviation).
+    pub sensor_noise_um: f64,
+    /// Strain-gauge quantisation step.
+    pub sensor_resolution_um: f64,
+    /// Integration sub-step of the dynamics (well below the resonance period).
+    pub substep_s: f64,
+}
+
+impl Default for PiezoStageParams {
+    fn default() -> Self {
+        PiezoStageParams {
+            mass_kg: 0.06,
+            damping_n_s_per_m: 37.0,
+            stiffness_n_per_m: 2.5e5,
+            hysteresis: HysteresisFamily::Preisach,
+            preisach: PreisachParams::default(),
+            bouc_wen: BoucWenParams::default(),
+            voltage_min_v: 0.0,
+            voltage_max_v: 100.0,
+            sensor_noise_um: 0.002,
+            sensor_resolution_um: 0.002,
+            substep_s: 2.5e-5,
+        }
+    }
+}
+
+impl PiezoStageParams {
+    /// Undamped natural frequency (Hz).
+    pub fn resonance_hz(&self) -> f64 {
+        (self.stiffness_n_per_m / self.mass_kg).sqrt() / std::f64::consts::TAU
+    }
+
+    /// Checks that the parameters describe a physical, integrable stage.
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("mass_kg", self.mass_kg),
+            ("stiffness_n_per_m", self.stiffness_n_per_m),
+            ("substep_s", self.substep_s),
+        ];
+        for (k, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("{k} = {v} must be a positive number"));
+            }
+        }
+        let non_negative = [
+            ("damping_n_s_per_m", self.damping_n_s_per_m),
+            ("sensor_noise_um", self.sensor_noise_um),
+            ("sensor_resolution_um", self.sensor_resolution_um),
+        ];
+        for (k, v) in non_negative {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("{k} = {v} must be a non-negative number"));
+            }
+        }
+        match self.hysteresis {
+            HysteresisFamily::Preisach => self
+                .preisach
+                .validate()
+                .map_err(|e| format!("preisach.{e}"))?,
+            HysteresisFamily::BoucWen => self
+                .bouc_wen
+                .validate()
+                .map_err(|e| format!("bouc_wen.{e}"))?,
+        }
+        if self.voltage_min_v >= self.voltage_max_v
+            || self.voltage_min_v.is_nan()
+            || self.voltage_max_v.is_nan()
+        {
+            return Err(format!(
+                "voltage_min_v = {} must be below voltage_max_v = {}",
+                self.voltage_min_v, self.voltage_max_v
+            ));
+        }
+        let period = 1.0 / self.resonance_hz();
+        if self.substep_s > period / 20.0 {
+            return Err(format!(
+                "substep_s = {} is too coarse for a resonance period of {:.2e} s (use ≤ period/20)",
+                self.substep_s, period
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The rate-independent hysteresis of the stage: `x = g·v − h` with the Bouc–Wen state
+/// `dh = α g dv − β |dv| h − γ dv |h|`, integrated along the voltage path.
+#[derive(Debug, Clone)]
+pub struct BoucWen {
+    gain: f64,
+    alpha: f64,
+    beta: f64,
+    gamma: f64,
+    v: f64,
+    h: f64,
+}
+
+impl BoucWen {
+    pub fn new(p: &BoucWenParams, v0: f64) -> BoucWen {
+        BoucWen {
+            gain: p.gain_um_per_v,
+            alpha: p.alpha,
+            beta: p.beta_per_v,
+            gamma: p.gamma_per_v,
+            v: v0,
+            h: 0.0,
+        }
+    }
+
+    /// Moves the voltage to `v` and returns the static displacement (µm).
+    pub fn update(&mut self, v: f64) -> f64 {
+        let dv_total = v - self.v;
+        if dv_total != 0.0 {
+            // Sub-steps of ≤ 0.25 V with RK2 keep the integration error far below the noise.
+            let steps = (dv_total.abs() / 0.25).ceil().max(1.0) as usize;
+            let dv = dv_total / steps as f64;
+            for _ in 0..steps {
+                let k1 = self.slope(self.h, dv);
+                let k2 = self.slope(self.h + 0.5 * dv * k1, dv);
+                self.h += dv * k2;
+            }
+            self.v = v;
+        }
+        self.displacement_um()
+    }
+
+    fn slope(&self, h: f64, dv: f64) -> f64 {
+        self.alpha * self.gain - self.beta * dv.signum() * h - self.gamma * h.abs()
+    }
+
+    pub fn displacement_um(&self) -> f64 {
+        self.gain * self.v - self.h
+    }
+}
+
+/// The stage's true hysteresis, of either family.
+#[derive(Debug, Clone)]
+pub enum StageHysteresis {
+    Preisach(Box<Preisach>),
+    BoucWen(BoucWen),
+}
+
+impl StageHysteresis {
+    /// A demagnetised hysteresis at rest at `v0` (the bottom of the range).
+    pub fn new(p: &PiezoStageParams, v0: f64) -> StageHysteresis {
+        match p.hysteresis {
+            HysteresisFamily::Preisach => StageHysteresis::Preisach(Box::new(Preisach::new(
+                &p.preisach,
+                p.voltage_min_v,
+                p.voltage_max_v,
+            ))),
+            HysteresisFamily::BoucWen => StageHysteresis::BoucWen(BoucWen::new(&p.bouc_wen, v0)),
+        }
+    }
+
+    /// Moves the voltage to `v` and returns the static displacement (µm).
+    pub fn update(&mut self, v: f64) -> f64 {
+        match self {
+            StageHysteresis::Preisach(p) => p.update(v),
+            StageHysteresis::BoucWen(b) => b.update(v),
+        }
+    }
+}
+
+/// The full stage: amplifier clamp → hysteresis → second-order dynamics → strain gauge.
+#[derive(Debug, Clone)]
+pub struct PiezoStage {
+    p: PiezoStageParams,
+    hysteresis: StageHysteresis,
+    /// Static hysteretic displacement for the current voltage (m).
+    x_static_m: f64,
+    x_m: f64,
+    v_m_s: f64,
+    voltage_v: f64,
+    rng: ChaCha8Rng,
+}
+
+impl PiezoStage {
+    /// A stage at rest at the bottom of its range, with a seeded sensor noise stream.
+    pub fn new(p: PiezoStageParams, seed: u64) -> PiezoStage {
+        let v0 = p.voltage_min_v;
+        let mut hysteresis = StageHysteresis::new(&p, v0);
+        let x0 = hysteresis.update(v0) * 1e-6;
+        PiezoStage {
+            p,
+            hysteresis,
+            x_static_m: x0,
+            x_m: x0,
+            v_m_s: 0.0,
+            voltage_v: v0,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+        }
+    }
+
+    pub fn params(&self) -> &PiezoStageParams {
+        &self.p
+    }
+
+    /// Applies a drive voltage (clamped to the amplifier range); returns the applied voltage.
+    pub fn set_voltage(&mut self, v: f64) -> f64 {
+        let v = if v.is_nan() { self.voltage_v } else { v };
+        let v = v.clamp(self.p.voltage_min_v, self.p.voltage_max_v);
+        self.voltage_v = v;
+        self.x_static_m = self.hysteresis.update(v) * 1e-6;
+        v
+    }
+
+    /// Integrates the dynamics over `dt_s` with the voltage held, under an external force
+    /// `force_n(x_m, v_m_s)` pushing against the stage (the environment's reaction, `F_e`).
+    pub fn advance(&mut self, dt_s: f64, force_n: impl Fn(f64, f64) -> f64) {
+        let steps = (dt_s / self.p.substep_s).ceil().max(1.0) as usize;
+        let h = dt_s / steps as f64;
+        let (m, b, k) = (
+            self.p.mass_kg,
+            self.p.damping_n_s_per_m,
+            self.p.stiffness_n_per_m,
+        );
+        let drive = k * self.x_static_m;
+        let acc = |x: f64, v: f64| (drive - b * v - k * x - force_n(x, v)) / m;
+        for _ in 0..steps {
+            let (x, v) = (self.x_m, self.v_m_s);
+            let (k1x, k1v) = (v, acc(x, v));
+            let (k2x, k2v) = (v + 0.5 * h * k1v, acc(x + 0.5 * h * k1x, v + 0.5 * h * k1v));
+            let (k3x, k3v) = (v + 0.5 * h * k2v, acc(x + 0.5 * h * k2x, v + 0.5 * h * k2v));
+            let (k4x, k4v) = (v + h * k3v, acc(x + h * k3x, v + h * k3v));
+            self.x_m = x + h / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x);
+            self.v_m_s = v + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v);
+        }
+    }
+
+    /// True position (m) and velocity (m/s).
+    pub fn position_m(&self) -> f64 {
+        self.x_m
+    }
+    pub fn velocity_m_s(&self) -> f64 {
+        self.v_m_s
+    }
+    pub fn voltage_v(&self) -> f64 {
+        self.voltage_v
+    }
+    /// The static (quasi-steady) displacement for the present voltage, µm.
+    pub fn static_displacement_um(&self) -> f64 {
+        self.x_static_m * 1e6
+    }
+
+    /// A strain-gauge reading (µm): true position plus noise, quantised.
+    pub fn measure_um(&mut self) -> f64 {
+        let noise: f64 = StandardNormal.sample(&mut self.rng);
+        let x = self.x_m * 1e6 + self.p.sensor_noise_um * noise;
+        quantise(x, self.p.sensor_resolution_um)
+    }
+}
+
+/// Rounds to the nearest multiple of `step` (no-op for `step = 0`).
+pub fn quantise(x: f64, step: f64) -> f64 {
+    // `+ 0.0` turns a negative zero into a positive one, so records never print "-0".
+    if step > 0.0 {
+        (x / step).round() * step + 0.0
+    } else {
+        x + 0.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::signals::sawtooth;
+
+    #[test]
+    fn default_stage_is_valid_and_resonates_at_a_few_hundred_hz() {
+        let p = PiezoStageParams::default();
+        p.validate().unwrap();
+        let f = p.resonance_hz();
+        assert!((200.0..500.0).contains(&f), "{f}");
+    }
+
+    #[test]
+    fn travel_is_about_100_um_and_the_loop_is_10_to_15_percent_wide() {
+        let p = PiezoStageParams::default();
+        let mut bw = StageHysteresis::new(&p, 0.0);
+        // Two periods of the identification sawtooth, sampled finely; compare the branches of
+        // the second period at equal voltages.
+        let (mut up, mut down) = (vec![], vec![]);
+        for k in 0..4000 {
+            let t = k as f64 * 1e-3;
+            let v = sawtooth(t, 0.5, 0.0, 100.0);
+            let x = bw.update(v);
+            if t >= 2.0 {
+                if t < 3.0 {
+                    up.push((v, x))
+                } else {
+                    down.push((v, x))
+                }
+            }
+        }
+        let travel = up.last().unwrap().1 - up[0].1;
+        assert!((90.0..115.0).contains(&travel), "travel {travel}");
+        let at = |branch: &[(f64, f64)], v: f64| {
+            branch
+                .iter()
+                .min_by(|a, b| (a.0 - v).abs().total_cmp(&(b.0 - v).abs()))
+                .unwrap()
+                .1
+        };
+        let width = (5..95)
+            .map(|v| (at(&down, v as f64) - at(&up, v as f64)).abs())
+            .fold(0.0, f64::max);
+        let pct = 100.0 * width / travel;
+        eprintln!("loop width {pct:.2} % of travel {travel:.1} um");
+        assert!((10.0..=15.0).contains(&pct), "loop width {pct} %");
+    }
+
+    #[test]
+    fn clamps_voltage_to_the_amplifier_range() {
+        let mut s = PiezoStage::new(PiezoStageParams::default(), 1);
+        assert_eq!(s.set_voltage(150.0), 100.0);
+        assert_eq!(s.set_voltage(-5.0), 0.0);
+        assert_eq!(s.set_voltage(f64::NAN), 0.0);
+    }
+
+    #[test]
+    fn settles_to_the_static_displacement() {
+        let mut s = PiezoStage::new(PiezoStageParams::default(), 1);
+        s.set_voltage(50.0);
+        // 0.1 s is ~30 decay time constants of the lightly damped resonance.
+        for _ in 0..1000 {
+            s.advance(1e-4, |_, _| 0.0);
+        }
+        let err = (s.position_m() * 1e6 - s.static_displacement_um()).abs();
+        assert!(err < 1e-3, "{err}");
+    }
+}

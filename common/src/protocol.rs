@@ -1,0 +1,346 @@
+//! The wire protocol between master and slave (eq 22): one message per direction, serde +
+//! bincode 2 (pinned; 3.0.0 is a non-compiling tombstone) behind this one codec, in a fixed-size
+//! little-endian layout that `PROTOCOL.md` documents byte by byte for non-Rust peers.
+//!
+//! Every message carries the protocol version, its kind, a sequence number, the sender's
+//! steady-clock timestamp, and the echo of the last timestamp it received from the peer with
+//! the time it held it, so each side measures the round trip without synchronised clocks:
+//! `rtt = now − echo_ns − echo_hold_ns` on the receiver's own clock.
+
+use bincode::config::{Configuration, Fixint, LittleEndian, NoLimit};
+use serde::{Deserialize, Serialize};
+
+/// The protocol version this build speaks.
+pub const PROTOCOL_VERSION: u16 = 1;
+/// `kind` of a master → slave message.
+pub const KIND_MASTER_TO_SLAVE: u8 = 1;
+/// `kind` of a slave → master message.
+pub const KIND_SLAVE_TO_MASTER: u8 = 2;
+
+/// Encoded size of a [`MasterToSlave`] (bytes).
+pub const MASTER_TO_SLAVE_LEN: usize = 2 + 1 + 4 * 8 + 4 * 8 + 1;
+/// Encoded size of a [`SlaveToMaster`] (bytes).
+pub const SLAVE_TO_MASTER_LEN: usize = 2 + 1 + 4 * 8 + 3 * 8 + 1;
+
+const CONFIG: Configuration<LittleEndian, Fixint, NoLimit> = bincode::config::standard()
+    .with_little_endian()
+    .with_fixed_int_encoding();
+
+/// Timing fields every message starts with (after version and kind).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct Stamp {
+    /// Per-sender sequence number, starting at 1.
+    pub seq: u64,
+    /// Sender's steady clock when sending (ns since the sender started).
+    pub sent_ns: u64,
+    /// The `sent_ns` of the newest message received from the peer (0: none yet).
+    pub echo_ns: u64,
+    /// How long the sender held that message before this send (ns).
+    pub echo_hold_ns: u64,
+}
+
+/// Bit 0 of [`MasterToSlave::flags`]: the master is receiving the slave's stream.
+pub const FLAG_SLAVE_STREAM_LIVE: u8 = 1;
+
+/// Master → slave: `θ_m, θ̇_m, F_h` and the echoed `F_e^d` (so the slave has `F_e^dd`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct MasterToSlave {
+    pub version: u16,
+    pub kind: u8,
+    pub stamp: Stamp,
+    pub theta_rad: f64,
+    pub theta_dot_rad_s: f64,
+    pub f_h_n: f64,
+    pub f_e_d_echo_n: f64,
+    pub flags: u8,
+}
+
+/// Slave → master: `x_s, ẋ_s, F_e` and the slave's mode (`engage::SlaveMode` code).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct SlaveToMaster {
+    pub version: u16,
+    pub kind: u8,
+    pub stamp: Stamp,
+    pub x_s_um: f64,
+    pub xdot_s_um_s: f64,
+    pub f_e_n: f64,
+    pub mode: u8,
+}
+
+/// Why a received message was rejected (each is counted by the receiver, never acted on).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum DecodeError {
+    #[error("message is {got} bytes, expected {expected}")]
+    Length { got: usize, expected: usize },
+    #[error("protocol version {0}, this build speaks {PROTOCOL_VERSION}")]
+    Version(u16),
+    #[error("message kind {got}, expected {expected}")]
+    Kind { got: u8, expected: u8 },
+    #[error("malformed message")]
+    Malformed,
+    #[error("a field is not a finite number")]
+    NonFinite,
+}
+
+impl MasterToSlave {
+    pub fn new(stamp: Stamp) -> MasterToSlave {
+        MasterToSlave {
+            version: PROTOCOL_VERSION,
+            kind: KIND_MASTER_TO_SLAVE,
+            stamp,
+            ..Default::default()
+        }
+    }
+    pub fn slave_stream_live(&self) -> bool {
+        self.flags & FLAG_SLAVE_STREAM_LIVE != 0
+    }
+}
+
+impl SlaveToMaster {
+    pub fn new(stamp: Stamp) -> SlaveToMaster {
+        SlaveToMaster {
+            version: PROTOCOL_VERSION,
+            kind: KIND_SLAVE_TO_MASTER,
+            stamp,
+            ..Default::default()
+        }
+    }
+}
+
+/// A message of this protocol: one encode/decode entry point, versioned, size-checked.
+pub trait Message: Sized + Serialize + for<'de> Deserialize<'de> {
+    const LEN: usize;
+    const KIND: u8;
+    fn header(&self) -> (u16, u8);
+    fn finite(&self) -> bool;
+
+    /// Encodes into `buf` (exactly `LEN` bytes are written). No allocation.
+    fn encode_into(&self, buf: &mut [u8]) -> usize {
+        // A fixed-layout struct of plain numbers always fits in `LEN` bytes.
+        bincode::serde::encode_into_slice(self, buf, CONFIG).unwrap_or(0)
+    }
+
+    fn encode(&self) -> Vec<u8> {
+        let mut v = vec![0u8; Self::LEN];
+        let n = self.encode_into(&mut v);
+        v.truncate(n);
+        v
+    }
+
+    /// Decodes one message, rejecting wrong length (including trailing bytes), version, kind
+    /// and non-finite numbers.
+    fn decode(bytes: &[u8]) -> Result<Self, DecodeError> {
+        if bytes.len() != Self::LEN {
+            return Err(DecodeError::Length {
+                got: bytes.len(),
+                expected: Self::LEN,
+            });
+        }
+        // Check the version before the body, so a newer peer gets the right error.
+        let version = u16::from_le_bytes([bytes[0], bytes[1]]);
+        if version != PROTOCOL_VERSION {
+            return Err(DecodeError::Version(version));
+        }
+        if bytes[2] != Self::KIND {
+            return Err(DecodeError::Kind {
+                got: bytes[2],
+                expected: Self::KIND,
+            });
+        }
+        let (msg, used): (Self, usize) =
+            bincode::serde::decode_from_slice(bytes, CONFIG).map_err(|_| DecodeError::Malformed)?;
+        if used != bytes.len() {
+            return Err(DecodeError::Malformed);
+        }
+        if !msg.finite() {
+            return Err(DecodeError::NonFinite);
+        }
+        Ok(msg)
+    }
+}
+
+impl Message for MasterToSlave {
+    const LEN: usize = MASTER_TO_SLAVE_LEN;
+    const KIND: u8 = KIND_MASTER_TO_SLAVE;
+    fn header(&self) -> (u16, u8) {
+        (self.version, self.kind)
+    }
+    fn finite(&self) -> bool {
+        [
+            self.theta_rad,
+            self.theta_dot_rad_s,
+            self.f_h_n,
+            self.f_e_d_echo_n,
+        ]
+        .iter()
+        .all(|v| v.is_finite())
+    }
+}
+
+impl Message for SlaveToMaster {
+    const LEN: usize = SLAVE_TO_MASTER_LEN;
+    const KIND: u8 = KIND_SLAVE_TO_MASTER;
+    fn header(&self) -> (u16, u8) {
+        (self.version, self.kind)
+    }
+    fn finite(&self) -> bool {
+        [self.x_s_um, self.xdot_s_um_s, self.f_e_n]
+            .iter()
+            .all(|v| v.is_finite())
+    }
+}
+
+/// Receiver-side sequencing: accepts only messages newer than the last accepted one, so a
+/// stale, duplicated or reordered message is dropped, never replayed.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Sequencer {
+    last: u64,
+}
+
+/// A sequence number this far below the last accepted one means the peer restarted.
+const RESTART_GAP: u64 = 100_000;
+
+impl Sequencer {
+    pub fn accept(&mut self, seq: u64) -> bool {
+        if seq > self.last || seq + RESTART_GAP < self.last {
+            self.last = seq;
+            true
+        } else {
+            false
+        }
+    }
+    /// A peer that restarted begins again at 1: allow it after a reset.
+    pub fn reset(&mut self) {
+        self.last = 0;
+    }
+}
+
+/// Round trip from an echoed stamp, on the receiver's clock (`None` before the first echo).
+pub fn round_trip_ns(now_ns: u64, stamp: &Stamp) -> Option<u64> {
+    (stamp.echo_ns != 0).then(|| {
+        now_ns
+            .saturating_sub(stamp.echo_ns)
+            .saturating_sub(stamp.echo_hold_ns)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn m2s() -> MasterToSlave {
+        MasterToSlave {
+            theta_rad: 0.625,
+            theta_dot_rad_s: -1.5,
+            f_h_n: 0.25,
+            f_e_d_echo_n: 0.002,
+            flags: FLAG_SLAVE_STREAM_LIVE,
+            ..MasterToSlave::new(Stamp {
+                seq: 7,
+                sent_ns: 1_000,
+                echo_ns: 900,
+                echo_hold_ns: 50,
+            })
+        }
+    }
+
+    #[test]
+    fn layout_is_fixed_little_endian_as_documented() {
+        let m = m2s();
+        let b = m.encode();
+        assert_eq!(b.len(), MASTER_TO_SLAVE_LEN);
+        assert_eq!(&b[0..2], &1u16.to_le_bytes());
+        assert_eq!(b[2], KIND_MASTER_TO_SLAVE);
+        assert_eq!(&b[3..11], &7u64.to_le_bytes());
+        assert_eq!(&b[11..19], &1000u64.to_le_bytes());
+        assert_eq!(&b[19..27], &900u64.to_le_bytes());
+        assert_eq!(&b[27..35], &50u64.to_le_bytes());
+        assert_eq!(&b[35..43], &0.625f64.to_le_bytes());
+        assert_eq!(&b[59..67], &0.002f64.to_le_bytes());
+        assert_eq!(b[67], FLAG_SLAVE_STREAM_LIVE);
+        let s = SlaveToMaster {
+            x_s_um: 12.5,
+            mode: 2,
+            ..SlaveToMaster::new(Stamp::default())
+        };
+        let b = s.encode();
+        assert_eq!(b.len(), SLAVE_TO_MASTER_LEN);
+        assert_eq!(&b[35..43], &12.5f64.to_le_bytes());
+        assert_eq!(b[59], 2);
+    }
+
+    #[test]
+    fn malformed_input_is_rejected() {
+        let b = m2s().encode();
+        assert!(matches!(
+            MasterToSlave::decode(&b[..10]),
+            Err(DecodeError::Length { .. })
+        ));
+        let mut long = b.clone();
+        long.push(0);
+        assert!(matches!(
+            MasterToSlave::decode(&long),
+            Err(DecodeError::Length { .. })
+        ));
+        let mut v = b.clone();
+        v[0] = 2;
+        assert_eq!(MasterToSlave::decode(&v), Err(DecodeError::Version(2)));
+        assert!(matches!(
+            SlaveToMaster::decode(&b),
+            Err(DecodeError::Length { .. })
+        ));
+        let mut k = b.clone();
+        k[2] = 9;
+        assert!(matches!(
+            MasterToSlave::decode(&k),
+            Err(DecodeError::Kind { .. })
+        ));
+        let mut nan = b.clone();
+        nan[35..43].copy_from_slice(&f64::NAN.to_le_bytes());
+        assert_eq!(MasterToSlave::decode(&nan), Err(DecodeError::NonFinite));
+    }
+
+    #[test]
+    fn sequencer_drops_stale_and_duplicates() {
+        let mut s = Sequencer::default();
+        assert!(s.accept(1) && s.accept(3));
+        assert!(!s.accept(3) && !s.accept(2));
+        assert!(s.accept(4));
+        assert!(s.accept(200_000));
+        assert!(s.accept(1), "a peer that restarted is followed again");
+        assert!(!s.accept(1));
+    }
+
+    #[test]
+    fn round_trip_subtracts_the_hold() {
+        let st = Stamp {
+            seq: 1,
+            sent_ns: 5,
+            echo_ns: 1_000,
+            echo_hold_ns: 200,
+        };
+        assert_eq!(round_trip_ns(2_000, &st), Some(800));
+        assert_eq!(round_trip_ns(2_000, &Stamp::default()), None);
+    }
+
+    proptest! {
+        #[test]
+        fn round_trip_codec(seq in 1u64.., t in any::<u64>(), e in any::<u64>(), h in any::<u64>(),
+                            a in -1e9f64..1e9, b in -1e9f64..1e9, c in -1e3f64..1e3, flags in any::<u8>()) {
+            let m = MasterToSlave {
+                theta_rad: a, theta_dot_rad_s: b, f_h_n: c, f_e_d_echo_n: -c, flags,
+                ..MasterToSlave::new(Stamp { seq, sent_ns: t, echo_ns: e, echo_hold_ns: h })
+            };
+            prop_assert_eq!(MasterToSlave::decode(&m.encode()).unwrap(), m);
+            let s = SlaveToMaster { x_s_um: a, xdot_s_um_s: b, f_e_n: c, mode: flags, ..SlaveToMaster::new(m.stamp) };
+            prop_assert_eq!(SlaveToMaster::decode(&s.encode()).unwrap(), s);
+        }
+
+        #[test]
+        fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..100)) {
+            let _ = MasterToSlave::decode(&bytes);
+            let _ = SlaveToMaster::decode(&bytes);
+        }
+    }
+}

@@ -1,0 +1,255 @@
+//! The deterministic teleoperation simulator: operator, master device and controller at the
+//! master rate, piezo stage, environment and slave controller at the slave rate, and the
+//! delays of eq (22) between them. One process, seeded, faster than real time.
+
+use std::time::Instant;
+
+use crate::config::Config;
+use crate::controller::{Compensator, FeedforwardModel};
+use crate::delay::DelayLine;
+use crate::driver::{MasterDriver, SimMaster, SimSlave, SlaveDriver, SlaveSensors};
+use crate::hysteresis::{identify, IdentifyError, IdentifyOptions, LinearModel, ModifiedPi};
+use crate::metrics::{self, Metrics, StabilityLimits};
+use crate::plant::Scenario;
+use crate::protocol::{MasterToSlave, SlaveToMaster, Stamp};
+use crate::recording::{MasterRecord, SlaveRecord};
+use crate::records::identification_record;
+use crate::teleop::{MasterSide, SlaveSide};
+
+/// What to simulate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimOptions {
+    pub scenario: Scenario,
+    pub duration_s: f64,
+    pub seed: u64,
+    /// When the run counts as unstable.
+    pub limits: StabilityLimits,
+}
+
+impl Default for SimOptions {
+    fn default() -> Self {
+        SimOptions {
+            scenario: Scenario::Contact,
+            duration_s: 60.0,
+            seed: 1,
+            limits: StabilityLimits::default(),
+        }
+    }
+}
+
+/// The recording, the metrics computed from it, and the speed of the run.
+#[derive(Debug, Clone)]
+pub struct SimOutput {
+    pub slave: Vec<SlaveRecord>,
+    pub master: Vec<MasterRecord>,
+    pub metrics: Metrics,
+    pub wall_s: f64,
+    /// Simulated time over wall time.
+    pub realtime_factor: f64,
+    /// Simulated time in all (alignment + task), s.
+    pub simulated_s: f64,
+}
+
+/// The hysteresis model a slave starts with when no model file is given: identified, as the
+/// paper does, from the simulated stage's sawtooth record.
+pub fn startup_model(cfg: &Config) -> Result<(ModifiedPi, LinearModel), IdentifyError> {
+    let id = &cfg.identification;
+    let rec = identification_record(&cfg.slave.stage, id.record_s, id.seed);
+    let opts = IdentifyOptions {
+        n_play: id.n_play,
+        n_dead_zone: id.n_dead_zone,
+        ..IdentifyOptions::default()
+    };
+    let model = identify(&rec.voltage_v, &rec.displacement_um, opts)?.model;
+    let lin = LinearModel::fit(&rec.voltage_v, &rec.displacement_um)
+        .ok_or(IdentifyError::Constant { what: "input" })?;
+    Ok((model, lin))
+}
+
+/// The model the slave's feedforward uses under this configuration (PI, or the linear
+/// ablation when `slave.control.feedforward = false`).
+pub fn feedforward_for(cfg: &Config, model: &ModifiedPi, linear: &LinearModel) -> FeedforwardModel {
+    if cfg.slave.control.feedforward {
+        FeedforwardModel::Pi(model.clone())
+    } else {
+        FeedforwardModel::Linear(*linear)
+    }
+}
+
+/// Checks what the simulator needs beyond `Config::validate`.
+pub fn check(cfg: &Config, opts: &SimOptions) -> Result<(), String> {
+    cfg.validate()?;
+    let ratio = cfg.slave.control.rate_hz / cfg.master.control.rate_hz;
+    if (ratio - ratio.round()).abs() > 1e-9 {
+        return Err(format!(
+            "slave.control.rate_hz / master.control.rate_hz = {ratio} must be an integer in the simulator"
+        ));
+    }
+    if !(opts.duration_s.is_finite() && opts.duration_s > 0.0 && opts.duration_s <= 1e5) {
+        return Err(format!(
+            "duration {} s: must be positive and at most 100000 s",
+            opts.duration_s
+        ));
+    }
+    Ok(())
+}
+
+/// Runs one simulation: the operator starts its task `operator.start_delay_s` after the master
+/// first sees the slave engaged, and the run ends when the task has lasted `duration_s` (or,
+/// if the slave never engages, after `duration_s` plus a minute).
+pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimOutput, String> {
+    check(cfg, opts)?;
+    let started = Instant::now();
+    let dt = 1.0 / cfg.slave.control.rate_hz;
+    let ratio = (cfg.slave.control.rate_hz / cfg.master.control.rate_hz).round() as usize;
+    let dt_m = dt * ratio as f64;
+    let contact = opts.scenario == Scenario::Contact;
+    let wall_um = contact.then_some(cfg.environment.contact_position_um);
+    let rtt_s = cfg.teleop.t1_s + cfg.teleop.t2_s;
+
+    // Independent noise streams per sensor, all from the one seed.
+    let seed = |k: u64| {
+        opts.seed
+            .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .wrapping_add(k)
+    };
+    let mut master_hw = SimMaster::new(cfg, opts.scenario, seed(1));
+    let mut slave_hw = SimSlave::new(cfg, contact, seed(2));
+    let st = &cfg.slave.stage;
+    let compensator = Compensator::new(ff, st.voltage_min_v, st.voltage_max_v, st.voltage_min_v);
+    let x0_um = slave_hw.stage().position_m() * 1e6;
+    let mut slave = SlaveSide::new(cfg, compensator, x0_um, dt_m);
+    let mut master = MasterSide::new(cfg);
+    let mut to_slave: DelayLine<MasterToSlave> =
+        DelayLine::new(cfg.teleop.t1_s, cfg.master.control.rate_hz);
+    let mut to_master: DelayLine<SlaveToMaster> =
+        DelayLine::new(cfg.teleop.t2_s, cfg.master.control.rate_hz);
+
+    let cap_ticks = ((opts.duration_s + 60.0 + rtt_s) / dt).round() as usize;
+    let expected_rows = ((opts.duration_s + 10.0) / dt_m) as usize;
+    let mut slave_rec = Vec::with_capacity(expected_rows);
+    let mut master_rec = Vec::with_capacity(expected_rows);
+    let mut slave_sensors = SlaveSensors {
+        x_um: x0_um,
+        f_e_n: 0.0,
+    };
+    let mut pending_master: Option<MasterRecord> = None;
+    let mut k = 0usize;
+    while k < cap_ticks {
+        let t = k as f64 * dt;
+        let master_tick = k.is_multiple_of(ratio);
+        if master_tick {
+            if let Some(m) = to_master.receive(t) {
+                master.on_slave(&m);
+            }
+            let sensors = master_hw.read(dt_m).map_err(|e| e.to_string())?;
+            let tick = master.step(dt_m, &sensors, true);
+            master_hw.write(tick.out.u_n_m).map_err(|e| e.to_string())?;
+            master_hw.set_engaged(tick.engaged);
+            let mut msg = MasterToSlave::new(Stamp::default());
+            master.fill(&sensors, true, &mut msg);
+            to_slave.send(t, msg);
+            let op = master_hw.operator().unwrap_or_default();
+            if op.started && op.task_s >= opts.duration_s {
+                break;
+            }
+            pending_master = Some(MasterRecord {
+                t_s: t,
+                feedback: tick.feedback,
+                f_h_n: sensors.f_h_n,
+                reflected_n: tick.out.reflected_force_n,
+                f_e_d_n: tick.f_e_d_n,
+                x_s_d_um: tick.x_s_d_um,
+                slave_mode: tick.slave_mode.code(),
+                theta_rad: sensors.theta_rad,
+                x_master_um: op.master_um,
+                x_intended_um: op.intended_um,
+                task_s: op.task_s,
+                u_n_m: tick.out.u_n_m,
+                rtt_s,
+                misses: 0,
+            });
+        }
+
+        if let Some(m) = to_slave.receive(t) {
+            slave.on_master(&m);
+        }
+        if k > 0 {
+            slave_sensors = slave_hw.read(dt).map_err(|e| e.to_string())?;
+        }
+        let live = slave.has_master();
+        let tick = slave.step(dt, &slave_sensors, live);
+        let applied = slave_hw
+            .write(tick.out.voltage_v)
+            .map_err(|e| e.to_string())?;
+        slave.applied(applied);
+        if master_tick {
+            let mut msg = SlaveToMaster::new(Stamp::default());
+            slave.fill(&slave_sensors, &mut msg);
+            to_master.send(t, msg);
+            slave_rec.push(SlaveRecord {
+                t_s: t,
+                mode: tick.mode.code(),
+                x_ref_um: tick.reference.x_m * 1e6,
+                x_s_um: slave_sensors.x_um,
+                f_e_n: slave_sensors.f_e_n,
+                voltage_v: applied,
+                voltage_tv_v: slave.voltage_tv_v(),
+                s_m_s: tick.out.s_m_s,
+                p_est_n: tick.out.p_est_n,
+                rtt_s,
+                misses: 0,
+            });
+            if let Some(m) = pending_master.take() {
+                master_rec.push(m);
+            }
+        }
+        k += 1;
+    }
+    let simulated_s = k as f64 * dt;
+    let wall_s = started.elapsed().as_secs_f64();
+    let metrics = metrics_of(&slave_rec, &master_rec, wall_um, opts.limits);
+    Ok(SimOutput {
+        slave: slave_rec,
+        master: master_rec,
+        metrics,
+        wall_s,
+        realtime_factor: simulated_s / wall_s.max(1e-9),
+        simulated_s,
+    })
+}
+
+/// The metrics of a pair of recordings (the simulator's, or the nodes' read back from CSV).
+pub fn metrics_of(
+    slave: &[SlaveRecord],
+    master: &[MasterRecord],
+    wall_um: Option<f64>,
+    limits: StabilityLimits,
+) -> Metrics {
+    let s: Vec<_> = slave.iter().map(SlaveRecord::sample).collect();
+    let m: Vec<_> = master.iter().map(|r| r.sample(wall_um)).collect();
+    metrics::compute(&s, &m, wall_um, limits)
+}
+
+/// The combined CSV of a simulation: slave and master columns side by side, one row per
+/// master period (`m_` marks the master's columns).
+pub fn combined_csv(out: &SimOutput) -> String {
+    let mut text = String::with_capacity(out.slave.len() * 300);
+    text.push_str(SlaveRecord::HEADER);
+    for name in MasterRecord::HEADER.split(',') {
+        text.push_str(",m_");
+        text.push_str(name);
+    }
+    text.push('\n');
+    let (mut a, mut b) = (String::new(), String::new());
+    for (s, m) in out.slave.iter().zip(&out.master) {
+        a.clear();
+        b.clear();
+        s.write_csv(&mut a);
+        m.write_csv(&mut b);
+        text.push_str(a.trim_end());
+        text.push(',');
+        text.push_str(&b);
+    }
+    text
+}

@@ -1,0 +1,253 @@
+//! One side of the teleoperator per struct — everything a master or slave does each control
+//! period, between the hardware (sensors in, command out) and the link (messages in and out).
+//! The simulator and the real-time nodes drive exactly these, so they compute the same thing.
+
+use crate::config::{Config, MasterImpedance};
+use crate::controller::{
+    master_acceleration_rad_s2, Compensator, MasterController, MasterInputs, MasterOutput,
+    ReferenceHold, SlaveController, SlaveInputs, SlaveOutput, SlaveReference,
+};
+use crate::driver::{MasterSensors, SlaveSensors};
+use crate::engage::{ForceFade, SlaveEngage, SlaveMode};
+use crate::protocol::{MasterToSlave, SlaveToMaster, FLAG_SLAVE_STREAM_LIVE};
+
+/// The slave's per-period work: reference from the newest master message (first-order hold),
+/// engage state machine, SMBIC law, and the running total variation of the voltage.
+#[derive(Debug, Clone)]
+pub struct SlaveSide {
+    kp_um: f64,
+    offset_um: f64,
+    lever_m: f64,
+    kf: f64,
+    master_imp: MasterImpedance,
+    safe_slew_v_per_s: f64,
+    controller: SlaveController,
+    engage: SlaveEngage,
+    hold: ReferenceHold,
+    has_master: bool,
+    prev_setpoint_um: f64,
+    voltage_tv_v: f64,
+    prev_voltage_v: f64,
+    last_out: SlaveOutput,
+    last_mode: SlaveMode,
+}
+
+/// What one slave period decided.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlaveTick {
+    pub mode: SlaveMode,
+    pub reference: SlaveReference,
+    pub out: SlaveOutput,
+    /// The mode changed on this period.
+    pub changed: bool,
+}
+
+impl SlaveSide {
+    /// `compensator` holds the slave's hysteresis model; `x0_um` is where the stage rests.
+    pub fn new(
+        cfg: &Config,
+        compensator: Compensator,
+        x0_um: f64,
+        exchange_period_s: f64,
+    ) -> SlaveSide {
+        let v0 = compensator.last_voltage();
+        SlaveSide {
+            kp_um: cfg.teleop.kp_um_per_rad,
+            offset_um: cfg.teleop.slave_offset_um,
+            lever_m: cfg.master.device.lever_arm_m,
+            kf: cfg.teleop.kf,
+            master_imp: cfg.master.impedance.clone(),
+            safe_slew_v_per_s: cfg.slave.control.safe_slew_v_per_s,
+            controller: SlaveController::new(
+                cfg.slave.nominal.clone(),
+                cfg.slave.impedance.clone(),
+                &cfg.slave.control,
+                compensator,
+            ),
+            engage: SlaveEngage::new(cfg.engage.clone(), x0_um),
+            hold: ReferenceHold::new(2.0 * exchange_period_s),
+            has_master: false,
+            prev_setpoint_um: x0_um,
+            voltage_tv_v: 0.0,
+            prev_voltage_v: v0,
+            last_out: SlaveOutput::default(),
+            last_mode: SlaveMode::Waiting,
+        }
+    }
+
+    /// A new (accepted) master message: `θ_m^d, θ̇_m^d, F_h^d` and the echoed `F_e^dd` define the
+    /// reference, with `θ̈_m^d` from the desired master dynamics as (46) does.
+    pub fn on_master(&mut self, m: &MasterToSlave) {
+        let a = master_acceleration_rad_s2(
+            &self.master_imp,
+            self.lever_m,
+            self.kf,
+            m.theta_rad,
+            m.theta_dot_rad_s,
+            m.f_h_n,
+            m.f_e_d_echo_n,
+        );
+        let kp = self.kp_um * 1e-6;
+        self.hold.set(SlaveReference {
+            x_m: (self.kp_um * m.theta_rad + self.offset_um) * 1e-6,
+            v_m_s: kp * m.theta_dot_rad_s,
+            a_m_s2: kp * a,
+        });
+        self.has_master = true;
+    }
+
+    /// Whether any master message has arrived.
+    pub fn has_master(&self) -> bool {
+        self.has_master
+    }
+
+    /// One period: `streams_live` is true while both directions are fresh.
+    #[inline]
+    pub fn step(&mut self, dt_s: f64, s: &SlaveSensors, streams_live: bool) -> SlaveTick {
+        let master_ref = self.hold.advance(dt_s);
+        let target = self.has_master.then_some(master_ref.x_m * 1e6);
+        let d = self.engage.step(dt_s, streams_live, target, s.x_um);
+        let reference = if d.mode == SlaveMode::Engaged {
+            master_ref
+        } else {
+            SlaveReference {
+                x_m: d.setpoint_um * 1e-6,
+                v_m_s: (d.setpoint_um - self.prev_setpoint_um) * 1e-6 / dt_s,
+                a_m_s2: 0.0,
+            }
+        };
+        self.prev_setpoint_um = d.setpoint_um;
+        if d.changed {
+            self.controller.align_surface(s.x_um * 1e-6, &reference);
+            self.controller
+                .set_slew_limit((d.mode == SlaveMode::Safe).then_some(self.safe_slew_v_per_s));
+        }
+        let out = self.controller.step(
+            &SlaveInputs {
+                x_m: s.x_um * 1e-6,
+                f_e_n: s.f_e_n,
+                reference,
+            },
+            dt_s,
+        );
+        self.last_out = out;
+        self.last_mode = d.mode;
+        SlaveTick {
+            mode: d.mode,
+            reference,
+            out,
+            changed: d.changed,
+        }
+    }
+
+    /// Records the voltage the hardware really applied (the running total variation counts it).
+    pub fn applied(&mut self, v: f64) {
+        self.voltage_tv_v += (v - self.prev_voltage_v).abs();
+        self.prev_voltage_v = v;
+    }
+
+    pub fn voltage_tv_v(&self) -> f64 {
+        self.voltage_tv_v
+    }
+
+    pub fn mode(&self) -> SlaveMode {
+        self.last_mode
+    }
+
+    /// Fills the outgoing slave → master message (the stamp is the link's business).
+    pub fn fill(&self, s: &SlaveSensors, msg: &mut SlaveToMaster) {
+        msg.x_s_um = s.x_um;
+        msg.xdot_s_um_s = self.last_out.xdot_m_s * 1e6;
+        msg.f_e_n = s.f_e_n;
+        msg.mode = self.last_mode.code();
+    }
+}
+
+/// The master's per-period work: impedance law with the reflected force faded in and out with
+/// the slave's engagement and stream freshness.
+#[derive(Debug, Clone)]
+pub struct MasterSide {
+    controller: MasterController,
+    fade: ForceFade,
+    f_e_d_n: f64,
+    x_s_d_um: f64,
+    slave_mode: SlaveMode,
+    has_slave: bool,
+    last: MasterOutput,
+}
+
+/// What one master period decided.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MasterTick {
+    pub out: MasterOutput,
+    pub feedback: f64,
+    /// The slave reports engaged in its newest message and its stream is fresh.
+    pub engaged: bool,
+    pub f_e_d_n: f64,
+    pub x_s_d_um: f64,
+    pub slave_mode: SlaveMode,
+}
+
+impl MasterSide {
+    pub fn new(cfg: &Config) -> MasterSide {
+        MasterSide {
+            controller: MasterController::new(
+                cfg.master.device.clone(),
+                cfg.master.impedance.clone(),
+                cfg.teleop.kf,
+                cfg.master.control.velocity_filter_hz,
+            ),
+            fade: ForceFade::new(cfg.master.control.force_fade_s),
+            f_e_d_n: 0.0,
+            x_s_d_um: 0.0,
+            slave_mode: SlaveMode::Waiting,
+            has_slave: false,
+            last: MasterOutput::default(),
+        }
+    }
+
+    /// A new (accepted) slave message: `F_e^d` and the slave's state.
+    pub fn on_slave(&mut self, m: &SlaveToMaster) {
+        self.f_e_d_n = m.f_e_n;
+        self.x_s_d_um = m.x_s_um;
+        self.slave_mode = SlaveMode::from_code(m.mode).unwrap_or(SlaveMode::Safe);
+        self.has_slave = true;
+    }
+
+    #[inline]
+    pub fn step(&mut self, dt_s: f64, s: &MasterSensors, slave_stream_live: bool) -> MasterTick {
+        let engaged = slave_stream_live && self.has_slave && self.slave_mode == SlaveMode::Engaged;
+        let feedback = self.fade.step(dt_s, engaged);
+        let out = self.controller.step(
+            &MasterInputs {
+                theta_rad: s.theta_rad,
+                f_h_n: s.f_h_n,
+                f_e_d_n: self.f_e_d_n,
+                feedback,
+            },
+            dt_s,
+        );
+        self.last = out;
+        MasterTick {
+            out,
+            feedback,
+            engaged,
+            f_e_d_n: self.f_e_d_n,
+            x_s_d_um: self.x_s_d_um,
+            slave_mode: self.slave_mode,
+        }
+    }
+
+    /// Fills the outgoing master → slave message (the stamp is the link's business).
+    pub fn fill(&self, s: &MasterSensors, slave_stream_live: bool, msg: &mut MasterToSlave) {
+        msg.theta_rad = s.theta_rad;
+        msg.theta_dot_rad_s = self.last.theta_dot_rad_s;
+        msg.f_h_n = s.f_h_n;
+        msg.f_e_d_echo_n = self.f_e_d_n;
+        msg.flags = if slave_stream_live {
+            FLAG_SLAVE_STREAM_LIVE
+        } else {
+            0
+        };
+    }
+}

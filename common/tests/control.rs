@@ -1,0 +1,336 @@
+//! The control core against the paper's claims: closed loops that match their desired
+//! impedances, free-motion accuracy against each ablation, delayed contact that stays stable
+//! and reflects the force, and Llewellyn's verdict agreeing with simulation.
+
+use teleop_common::config::{Config, MasterDeviceParams, MasterImpedance, Switching};
+use teleop_common::controller::{
+    Compensator, FeedforwardModel, MasterController, MasterInputs, SlaveController, SlaveInputs,
+    SlaveReference,
+};
+use teleop_common::hysteresis::{DeadZoneSuperposition, ModifiedPi, PlaySuperposition, Units};
+use teleop_common::metrics::Metrics;
+use teleop_common::plant::Scenario;
+use teleop_common::sim::{self, SimOptions, SimOutput};
+use teleop_common::stability::{analyze, TwoPort};
+
+/// Master device + law, integrated finely, against the desired impedance (24) driven by the
+/// same hand force and reflected force: the two trajectories coincide.
+#[test]
+fn master_closed_loop_matches_the_desired_impedance() {
+    let device = MasterDeviceParams {
+        encoder_counts_per_rev: 1e12,
+        ..MasterDeviceParams::default()
+    };
+    let imp = MasterImpedance {
+        stiffness_n_m_per_rad: 0.5,
+        ..MasterImpedance::default()
+    };
+    let kf = 100.0;
+    let mut ctrl = MasterController::new(device.clone(), imp.clone(), kf, 1e6);
+    let dt = 1e-5;
+    let (mut th, mut om) = (0.0f64, 0.0f64); // plant (1) under the law
+    let (mut th_d, mut om_d) = (0.0f64, 0.0f64); // desired (24)
+    let l = device.lever_arm_m;
+    let mut worst: f64 = 0.0;
+    let mut peak: f64 = 0.0;
+    for k in 0..200_000 {
+        let t = k as f64 * dt;
+        let f_h = 2.0 * (3.0 * t).sin() + if t > 0.5 { 1.0 } else { 0.0 };
+        let f_e = 0.005 * (1.3 * t).sin().max(0.0);
+        // The law sees the true velocity here, so the test checks the algebra, not the filter.
+        let u = ctrl.law(th, om, f_h, f_e, 1.0).u_n_m;
+        let _ = ctrl.step(
+            &MasterInputs {
+                theta_rad: th,
+                f_h_n: f_h,
+                f_e_d_n: f_e,
+                feedback: 1.0,
+            },
+            dt,
+        );
+        let acc =
+            (u + l * f_h - device.damping_n_m_s_per_rad * om - device.stiffness_n_m_per_rad * th)
+                / device.inertia_kg_m2;
+        let acc_d = (l * (f_h - kf * f_e)
+            - imp.damping_n_m_s_per_rad * om_d
+            - imp.stiffness_n_m_per_rad * th_d)
+            / imp.inertia_kg_m2;
+        om += acc * dt;
+        th += om * dt;
+        om_d += acc_d * dt;
+        th_d += om_d * dt;
+        worst = worst.max((th - th_d).abs());
+        peak = peak.max(th_d.abs());
+    }
+    assert!(
+        worst < 1e-6 * peak.max(1.0),
+        "master deviates from (24) by {worst} rad (peak {peak})"
+    );
+}
+
+/// A PI model without dead-zones: its exact inverse makes the stage's hysteresis the model's
+/// own, so this is the nominal plant the derivation assumes.
+fn nominal_hysteresis() -> ModifiedPi {
+    let play =
+        PlaySuperposition::new(vec![0.0, 5.0, 10.0, 20.0], vec![0.6, 0.2, 0.15, 0.1]).unwrap();
+    let dz = DeadZoneSuperposition::new(vec![0.0], vec![1.0]).unwrap();
+    ModifiedPi::new(play, dz, 0.0, 0.0, 0.0, Units::default()).unwrap()
+}
+
+/// Slave law on its nominal plant (6) with the model's own hysteresis and no noise: the
+/// position error follows the desired impedance (26) driven by the same environment force, and
+/// the sliding variable stays inside its boundary layer.
+#[test]
+fn slave_closed_loop_matches_the_desired_impedance_inside_the_boundary_layer() {
+    let cfg = Config::default();
+    let nominal = cfg.slave.nominal.clone();
+    let imp = cfg.slave.impedance.clone();
+    let control = cfg.slave.control.clone();
+    let model = nominal_hysteresis();
+    let comp = Compensator::new(FeedforwardModel::Pi(model.clone()), -1e3, 1e3, 40.0);
+    let mut ctrl = SlaveController::new(nominal.clone(), imp.clone(), &control, comp);
+    let (m, b, k) = (
+        nominal.mass_kg,
+        nominal.damping_n_s_per_m,
+        nominal.stiffness_n_per_m,
+    );
+    let dt = 1.0 / control.rate_hz;
+    let mut fwd = model.rest_state(40.0);
+    let x0 = model.step(&mut fwd, 40.0) * 1e-6;
+    let (mut x, mut v) = (x0, 0.0f64);
+    // The desired impedance's own error state, integrated alongside.
+    let (mut e_d, mut de_d) = (0.0f64, 0.0f64);
+    let (mut worst_dev, mut peak_err, mut worst_s): (f64, f64, f64) = (0.0, 0.0, 0.0);
+    let sub = 20;
+    let steps = (3.0 / dt) as usize;
+    let reference = |t: f64| {
+        let w = std::f64::consts::TAU * 0.5;
+        SlaveReference {
+            x_m: x0 + 10e-6 * (w * t).sin(),
+            v_m_s: 10e-6 * w * (w * t).cos(),
+            a_m_s2: -10e-6 * w * w * (w * t).sin(),
+        }
+    };
+    ctrl.align_surface(x, &reference(0.0));
+    for n in 0..steps {
+        let t = n as f64 * dt;
+        // A smooth push of up to 5 mN from the environment.
+        let f_e = 0.005 * (0.5 - 0.5 * (std::f64::consts::TAU * 0.7 * t).cos());
+        let r = reference(t);
+        let out = ctrl.step(
+            &SlaveInputs {
+                x_m: x,
+                f_e_n: f_e,
+                reference: r,
+            },
+            dt,
+        );
+        let drive = k * model.step(&mut fwd, out.voltage_v) * 1e-6;
+        let h = dt / sub as f64;
+        for _ in 0..sub {
+            let acc = (drive - b * v - k * x - f_e) / m;
+            v += acc * h;
+            x += v * h;
+            let acc_d =
+                (-f_e - imp.damping_n_s_per_m * de_d - imp.stiffness_n_per_m * e_d) / imp.mass_kg;
+            de_d += acc_d * h;
+            e_d += de_d * h;
+        }
+        let err = x - reference(t + dt).x_m;
+        if t > 0.2 {
+            worst_dev = worst_dev.max((err - e_d).abs());
+            worst_s = worst_s.max(out.s_m_s.abs());
+        }
+        peak_err = peak_err.max(e_d.abs());
+    }
+    assert!(
+        peak_err > 5e-6,
+        "the test force must produce a real impedance response ({peak_err})"
+    );
+    assert!(
+        worst_dev < 0.05 * peak_err,
+        "position error deviates from the desired impedance by {:.3} um (peak {:.3} um)",
+        worst_dev * 1e6,
+        peak_err * 1e6
+    );
+    assert!(
+        worst_s < control.boundary_layer_m_s,
+        "|S| reached {worst_s} > φ = {}",
+        control.boundary_layer_m_s
+    );
+}
+
+fn run(cfg: &Config, scenario: Scenario, duration_s: f64) -> SimOutput {
+    let (model, linear) = sim::startup_model(cfg).unwrap();
+    let ff = sim::feedforward_for(cfg, &model, &linear);
+    sim::run(
+        cfg,
+        ff,
+        &SimOptions {
+            scenario,
+            duration_s,
+            seed: 1,
+            ..Default::default()
+        },
+    )
+    .unwrap()
+}
+
+fn no_delay() -> Config {
+    let mut cfg = Config::default();
+    cfg.teleop.t1_s = 0.0;
+    cfg.teleop.t2_s = 0.0;
+    cfg
+}
+
+#[test]
+fn free_motion_is_accurate_and_beats_every_ablation() {
+    let travel_um = 100.0;
+    let full = run(&no_delay(), Scenario::FreeMotion, 30.0).metrics;
+    assert!(full.stable, "{full:?}");
+    assert!(
+        full.position_rmse_um < 0.01 * travel_um,
+        "RMSE {} um",
+        full.position_rmse_um
+    );
+    let ablate = |f: &dyn Fn(&mut Config)| -> Metrics {
+        let mut cfg = no_delay();
+        f(&mut cfg);
+        run(&cfg, Scenario::FreeMotion, 30.0).metrics
+    };
+    let no_ff = ablate(&|c| c.slave.control.feedforward = false);
+    let no_pest = ablate(&|c| c.slave.control.perturbation_estimation = false);
+    let sgn = ablate(&|c| c.slave.control.switching = Switching::Sgn);
+    eprintln!(
+        "free motion RMSE: full {:.4} um, no feedforward {:.4}, no P_est {:.4}, sgn {:.4}; chattering full {:.0} V/s, sgn {:.0} V/s",
+        full.position_rmse_um, no_ff.position_rmse_um, no_pest.position_rmse_um, sgn.position_rmse_um,
+        full.chattering_v_per_s, sgn.chattering_v_per_s
+    );
+    for (name, m) in [
+        ("without feedforward", &no_ff),
+        ("without P_est", &no_pest),
+        ("with sgn", &sgn),
+    ] {
+        assert!(
+            full.position_rmse_um < m.position_rmse_um,
+            "full scheme is not better than {name}"
+        );
+    }
+    assert!(
+        sgn.chattering_v_per_s > 5.0 * full.chattering_v_per_s,
+        "sgn must chatter"
+    );
+}
+
+/// Means of F_h and of k_f F_e^d over the second half of each contact hold, with the standard
+/// error of the F_h mean (from 0.25 s block means: the load-cell noise, amplified by J̄/j and
+/// low-passed by the hand, is correlated over a few hundred milliseconds).
+fn hold_forces(out: &SimOutput, cfg: &Config) -> Vec<(f64, f64, f64)> {
+    let wall = cfg.environment.contact_position_um;
+    let mut res = vec![];
+    let rows = &out.master;
+    let mut start = 0;
+    for i in 1..=rows.len() {
+        if i == rows.len() || rows[i].x_intended_um != rows[start].x_intended_um {
+            let seg = &rows[start..i];
+            let long = seg.len() > 1000
+                && seg[seg.len() - 1].t_s - seg[0].t_s >= 0.9 * cfg.operator.hold_s;
+            if long && seg.iter().all(|r| r.x_s_d_um > wall && r.feedback >= 1.0) {
+                let tail = &seg[seg.len() / 2..];
+                let n = tail.len() as f64;
+                let mean_h = tail.iter().map(|r| r.f_h_n).sum::<f64>() / n;
+                let blocks: Vec<f64> = tail
+                    .chunks(250)
+                    .filter(|c| c.len() == 250)
+                    .map(|c| c.iter().map(|r| r.f_h_n).sum::<f64>() / 250.0)
+                    .collect();
+                let nb = blocks.len() as f64;
+                let var =
+                    blocks.iter().map(|b| (b - mean_h).powi(2)).sum::<f64>() / (nb - 1.0).max(1.0);
+                res.push((
+                    mean_h,
+                    tail.iter().map(|r| r.reflected_n).sum::<f64>() / n,
+                    (var / nb).sqrt(),
+                ));
+            }
+            start = i;
+        }
+    }
+    res
+}
+
+#[test]
+fn delayed_contact_is_stable_and_reflects_the_scaled_force() {
+    for kf in [1.0, 100.0] {
+        let mut cfg = Config::default();
+        cfg.teleop.t1_s = 0.8;
+        cfg.teleop.t2_s = 0.7;
+        cfg.teleop.kf = kf;
+        let out = run(&cfg, Scenario::Contact, 60.0);
+        let m = &out.metrics;
+        assert!(m.stable, "kf = {kf}: {m:?}");
+        let holds = hold_forces(&out, &cfg);
+        assert!(
+            holds.len() >= 3,
+            "kf = {kf}: only {} contact holds",
+            holds.len()
+        );
+        for (f_h, reflected, se) in holds {
+            assert!(reflected > 0.0, "kf = {kf}: no force reflected in contact");
+            // At rest the master's impedance (k̄m = 0) leaves F_h = k_f F_e^d: within 10 %,
+            // plus three standard errors of the measured mean.
+            assert!(
+                (f_h - reflected).abs() < 0.1 * reflected + 3.0 * se,
+                "kf = {kf}: hand force {f_h} N (± {se}) vs reflected {reflected} N"
+            );
+            assert!(
+                se < 0.5 * reflected.max(2e-3),
+                "kf = {kf}: the hold is too noisy to judge (± {se} N)"
+            );
+        }
+    }
+}
+
+#[test]
+fn llewellyn_verdict_agrees_with_simulation() {
+    let mut rejected_and_unstable = 0;
+    for &(kf, bm) in &[
+        (1.0, 0.7),
+        (100.0, 0.7),
+        (100.0, 0.3),
+        (1e4, 0.02),
+        (3e4, 0.02),
+        (3e4, 0.7),
+    ] {
+        for &t in &[0.0, 1.5] {
+            let mut cfg = Config::default();
+            cfg.teleop.kf = kf;
+            cfg.master.impedance.damping_n_m_s_per_rad = bm;
+            cfg.teleop.t1_s = t * 0.8 / 1.5;
+            cfg.teleop.t2_s = t * 0.7 / 1.5;
+            let verdict = analyze(
+                &TwoPort::from_config(&cfg),
+                1e-3,
+                cfg.omega_max_rad_s(),
+                500,
+            )
+            .absolutely_stable;
+            let m = run(&cfg, Scenario::Contact, 40.0).metrics;
+            eprintln!(
+                "kf {kf}, b̄m {bm}, T1+T2 {t}: analyzer {verdict}, simulation stable {} ({:?})",
+                m.stable, m.unstable_reason
+            );
+            assert!(
+                !verdict || m.stable,
+                "analyzer says stable but the simulation is not: kf {kf}, b̄m {bm}, T {t}"
+            );
+            if !verdict && !m.stable {
+                rejected_and_unstable += 1;
+            }
+        }
+    }
+    assert!(
+        rejected_and_unstable >= 1,
+        "no rejected set went unstable in simulation"
+    );
+}

@@ -1,0 +1,194 @@
+//! One-way latency of a state message between two processes on loopback, without netem: the
+//! teleop link (control loop → ring → publisher thread → Zenoh → subscriber → inbox → loop)
+//! next to a plain Zenoh publisher/subscriber pair (put from the timer loop, echo from the
+//! callback), in the same run, alternating blocks. One-way = round trip / 2, with the echoing
+//! side's hold time subtracted (the link's stamps do that; the plain pair echoes at once).
+//!
+//! Run: `cargo run --release -p teleop-link --example latency -- [SECONDS_PER_BLOCK] [BLOCKS]`
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use teleop_common::config::LinkParams;
+use teleop_common::protocol::{MasterToSlave, SlaveToMaster};
+use teleop_link::rt::{monotonic_ns, setup_thread, LoopTimer};
+use teleop_link::stamp::Stamper;
+use teleop_link::zenoh_link::{zenoh_config, Link, LinkSpec, Role};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::Wait;
+
+fn spec(role: Role, port: u16) -> LinkSpec {
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let params = LinkParams {
+        pair: "latency".into(),
+        ..LinkParams::default()
+    };
+    match role {
+        Role::Slave => LinkSpec {
+            role,
+            params,
+            listen: vec![ep],
+            connect: vec![],
+        },
+        Role::Master => LinkSpec {
+            role,
+            params,
+            listen: vec![],
+            connect: vec![ep],
+        },
+    }
+}
+
+fn percentile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((q * v.len() as f64) as usize).min(v.len() - 1)]
+}
+
+/// The echoing process: both a link slave and a plain Zenoh echo.
+fn child(port: u16) {
+    setup_thread(1, 0);
+    let mut link: Link<SlaveToMaster, MasterToSlave> =
+        Link::open(&spec(Role::Slave, port)).expect("link");
+    // The plain pair shares the session configuration but uses its own keys.
+    let session = zenoh::open(zenoh_config(&spec(Role::Slave, port + 1)).unwrap())
+        .wait()
+        .unwrap();
+    let pong = session
+        .declare_publisher("bench/pong")
+        .priority(Priority::RealTime)
+        .express(true)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .unwrap();
+    let _sub = session
+        .declare_subscriber("bench/ping")
+        .callback(move |s| {
+            let _ = pong.put(s.payload().to_bytes().to_vec()).wait();
+        })
+        .wait()
+        .unwrap();
+    println!("CHILD READY");
+    let mut timer = LoopTimer::new(1e-4, 20);
+    let mut stamper = Stamper::default();
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(3600) {
+        timer.wait();
+        if let Some(r) = link.receive() {
+            stamper.received(&r.msg.stamp, r.rx_ns);
+            if r.msg.theta_rad < 0.0 {
+                break;
+            }
+            link.send(SlaveToMaster::new(stamper.next(monotonic_ns())));
+        }
+    }
+    link.close();
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    if args.get(1).map(String::as_str) == Some("child") {
+        child(args[2].parse().unwrap());
+        return;
+    }
+    let secs: f64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(5.0);
+    let blocks: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(3);
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let mut kid = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["child", &port.to_string()])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    {
+        use std::io::BufRead;
+        let out = kid.stdout.take().unwrap();
+        let mut lines = std::io::BufReader::new(out).lines();
+        while let Some(Ok(l)) = lines.next() {
+            if l == "CHILD READY" {
+                break;
+            }
+        }
+    }
+    setup_thread(1, 0);
+    let mut link: Link<MasterToSlave, SlaveToMaster> =
+        Link::open(&spec(Role::Master, port)).expect("link");
+    let session = zenoh::open(zenoh_config(&spec(Role::Master, port + 1)).unwrap())
+        .wait()
+        .unwrap();
+    let ping = session
+        .declare_publisher("bench/ping")
+        .priority(Priority::RealTime)
+        .express(true)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .unwrap();
+    let plain: Arc<Mutex<Vec<f64>>> = Arc::new(Mutex::new(vec![]));
+    let plain2 = Arc::clone(&plain);
+    let _sub = session
+        .declare_subscriber("bench/pong")
+        .callback(move |s| {
+            let b = s.payload().to_bytes();
+            if b.len() == 8 {
+                let sent = u64::from_le_bytes(b[..8].try_into().unwrap());
+                plain2
+                    .lock()
+                    .unwrap()
+                    .push((monotonic_ns() - sent) as f64 / 2e3);
+            }
+        })
+        .wait()
+        .unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    let mut ours = vec![];
+    let mut stamper = Stamper::default();
+    let ticks = (secs * 1000.0) as usize;
+    for b in 0..2 * blocks {
+        let use_link = b % 2 == 1;
+        let mut timer = LoopTimer::new(1e-3, 20);
+        for k in 0..ticks + 200 {
+            timer.wait();
+            let now = monotonic_ns();
+            if use_link {
+                if let Some(r) = link.receive() {
+                    stamper.received(&r.msg.stamp, r.rx_ns);
+                    if k > 200 {
+                        if let Some(rtt) = stamper.rtt_ns() {
+                            ours.push(rtt as f64 / 2e3);
+                        }
+                    }
+                }
+                let mut m = MasterToSlave::new(stamper.next(now));
+                m.theta_rad = 1.0;
+                link.send(m);
+            } else if k > 200 {
+                let _ = ping.put(now.to_le_bytes().to_vec()).wait();
+            }
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let mut stop = MasterToSlave::new(stamper.next(monotonic_ns()));
+    stop.theta_rad = -1.0;
+    link.send(stop);
+    std::thread::sleep(Duration::from_millis(200));
+    link.close();
+    let _ = kid.wait();
+    let mut plain = plain.lock().unwrap().clone();
+    println!(
+        "one-way latency on loopback, two processes, TCP, 1 kHz, {blocks} alternating blocks of {secs} s each:"
+    );
+    println!(
+        "  plain zenoh pub/sub (put from the loop, echo in the callback): n {}  p50 {:.1} us  p99 {:.1} us",
+        plain.len(),
+        percentile(&mut plain, 0.5),
+        percentile(&mut plain, 0.99)
+    );
+    println!(
+        "  teleop link (loop → ring → publisher thread → zenoh → inbox → loop): n {}  p50 {:.1} us  p99 {:.1} us",
+        ours.len(),
+        percentile(&mut ours, 0.5),
+        percentile(&mut ours, 0.99)
+    );
+}

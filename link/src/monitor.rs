@@ -1,0 +1,107 @@
+//! Live delay and stability: every interval, the node's measured round trip and the Llewellyn
+//! margin of its running gains at that delay (`teleop stability` evaluated in the background),
+//! with a warning when the delay exceeds the largest one the gains pass for.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use teleop_common::stability::{analyze, TwoPort};
+
+/// The shared value the control loop updates (round trip in ns; 0: not measured yet).
+#[derive(Clone, Default)]
+pub struct RttCell(Arc<AtomicU64>);
+
+impl RttCell {
+    #[inline]
+    pub fn set(&self, rtt_ns: u64) {
+        self.0.store(rtt_ns, Ordering::Relaxed);
+    }
+    pub fn get_s(&self) -> Option<f64> {
+        let v = self.0.load(Ordering::Relaxed);
+        (v > 0).then_some(v as f64 * 1e-9)
+    }
+}
+
+pub struct Monitor {
+    stop: Arc<AtomicBool>,
+    handle: Option<JoinHandle<()>>,
+}
+
+/// The Llewellyn verdict at a given total delay (the split between T1 and T2 does not change η).
+pub fn margin_at(
+    params: &TwoPort,
+    rtt_s: f64,
+    band: (f64, f64),
+    per_decade: usize,
+) -> (bool, Option<f64>) {
+    let mut p = *params;
+    p.t1 = rtt_s / 2.0;
+    p.t2 = rtt_s / 2.0;
+    let a = analyze(&p, band.0, band.1, per_decade);
+    (a.absolutely_stable, a.margin)
+}
+
+impl Monitor {
+    /// Starts logging every `interval` for node `name`.
+    pub fn start(
+        name: &'static str,
+        params: TwoPort,
+        band: (f64, f64),
+        rtt: RttCell,
+        interval: Duration,
+    ) -> Monitor {
+        let configured = analyze(&params, band.0, band.1, 500);
+        let max_delay = configured.max_total_delay_s;
+        tracing::info!(
+            "{name}: gains pass Llewellyn's criterion for a total delay up to {} (configured T1+T2 = {} s, margin {})",
+            max_delay.map_or("any".to_string(), |t| format!("{t:.3} s")),
+            params.t1 + params.t2,
+            configured.margin.map_or("unbounded".to_string(), |m| format!("{m:.3}"))
+        );
+        let stop = Arc::new(AtomicBool::new(false));
+        let stop2 = Arc::clone(&stop);
+        let handle = std::thread::Builder::new()
+            .name(format!("{name}-monitor"))
+            .spawn(move || {
+                let mut warned = false;
+                while !stop2.load(Ordering::Relaxed) {
+                    std::thread::park_timeout(interval);
+                    if stop2.load(Ordering::Relaxed) {
+                        break;
+                    }
+                    let Some(rtt_s) = rtt.get_s() else {
+                        tracing::info!("{name}: round trip not measured yet (no echo from the peer)");
+                        continue;
+                    };
+                    let (ok, margin) = margin_at(&params, rtt_s, band, 200);
+                    tracing::info!(
+                        "{name}: measured round trip {:.4} s; Llewellyn at this delay: {} (margin {})",
+                        rtt_s,
+                        if ok { "absolutely stable" } else { "POTENTIALLY UNSTABLE" },
+                        margin.map_or("unbounded".to_string(), |m| format!("{m:.3}"))
+                    );
+                    let over = max_delay.is_some_and(|t| rtt_s > t);
+                    if over && !warned {
+                        tracing::warn!(
+                            "{name}: measured round trip {:.4} s exceeds the largest total delay these gains pass for ({:.4} s)",
+                            rtt_s,
+                            max_delay.unwrap_or(f64::INFINITY)
+                        );
+                    }
+                    warned = over;
+                }
+            })
+            .ok();
+        Monitor { stop, handle }
+    }
+
+    pub fn stop(mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            h.thread().unpark();
+            let _ = h.join();
+        }
+    }
+}

@@ -1,0 +1,182 @@
+//! What every node binary does around its loop: the shared command-line flags, loading and
+//! overriding the configuration, the machine-readable start-up and summary lines, and the
+//! mapping of failures to exit codes (2: bad input, 1: a run that failed).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Args;
+use serde::Serialize;
+use teleop_common::config::Config;
+
+/// Flags both nodes take.
+#[derive(Debug, Clone, Args)]
+pub struct NodeArgs {
+    /// Configuration file (TOML, the same as the simulator's); flags override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; replaces the config's list).
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// Zenoh endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; replaces the config's list).
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// Name of the master–slave pair (key expressions teleop/<pair>/…).
+    #[arg(long)]
+    pub pair: Option<String>,
+    /// Zenoh JSON5 configuration file passed through (mode, TLS, authentication, …).
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// Record this node's signals to a CSV file (flushed every second, completed on exit).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Stop after this many seconds (the master: of the operator's task; default: until
+    /// SIGINT/SIGTERM).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Force scale kf (overrides the config).
+    #[arg(long)]
+    pub kf: Option<f64>,
+    /// Expected delays T1,T2 in seconds, for the Llewellyn check of the running gains.
+    #[arg(long)]
+    pub delay: Option<String>,
+    /// Seed of the simulated hardware's noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// A node failure with its exit code.
+#[derive(Debug)]
+pub struct NodeError {
+    pub message: String,
+    pub code: u8,
+}
+
+impl NodeError {
+    pub fn bad_input(m: impl std::fmt::Display) -> NodeError {
+        NodeError {
+            message: m.to_string(),
+            code: 2,
+        }
+    }
+    pub fn failure(m: impl std::fmt::Display) -> NodeError {
+        NodeError {
+            message: m.to_string(),
+            code: 1,
+        }
+    }
+}
+
+impl NodeArgs {
+    /// The configuration with these flags applied, validated.
+    pub fn config(&self) -> Result<Config, NodeError> {
+        let mut cfg = match &self.config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .map_err(|e| NodeError::bad_input(format!("{}: {e}", p.display())))?;
+                Config::from_toml(&text)
+                    .map_err(|e| NodeError::bad_input(format!("{}: {e}", p.display())))?
+            }
+            None => Config::default(),
+        };
+        if let Some(pair) = &self.pair {
+            cfg.link.pair = pair.clone();
+        }
+        if let Some(z) = &self.zenoh_config {
+            if !z.is_file() {
+                return Err(NodeError::bad_input(format!(
+                    "--zenoh-config {}: no such file",
+                    z.display()
+                )));
+            }
+            cfg.link.zenoh_config = z.display().to_string();
+        }
+        if let Some(kf) = self.kf {
+            cfg.teleop.kf = kf;
+        }
+        if let Some(d) = &self.delay {
+            let (t1, t2) =
+                parse_delay(d).map_err(|e| NodeError::bad_input(format!("--delay {d}: {e}")))?;
+            cfg.teleop.t1_s = t1;
+            cfg.teleop.t2_s = t2;
+        }
+        if let Some(d) = self.duration {
+            if !(d.is_finite() && d > 0.0) {
+                return Err(NodeError::bad_input(format!(
+                    "--duration {d}: must be a positive number of seconds"
+                )));
+            }
+        }
+        for e in self.listen.iter().chain(&self.connect) {
+            teleop_common::config::check_endpoint(e)
+                .map_err(|m| NodeError::bad_input(format!("endpoint {m}")))?;
+        }
+        cfg.validate().map_err(NodeError::bad_input)?;
+        Ok(cfg)
+    }
+
+    /// The flag's list if given, else the config's.
+    pub fn endpoints(flag: &[String], config: &[String]) -> Vec<String> {
+        if flag.is_empty() {
+            config.to_vec()
+        } else {
+            flag.to_vec()
+        }
+    }
+}
+
+/// `T1,T2` or one value for both (seconds).
+pub fn parse_delay(s: &str) -> Result<(f64, f64), String> {
+    let vals: Result<Vec<f64>, _> = s.split(',').map(|p| p.trim().parse::<f64>()).collect();
+    let vals = vals.map_err(|_| "expected T1,T2 in seconds".to_string())?;
+    let ok = |v: f64| v.is_finite() && (0.0..=60.0).contains(&v);
+    match vals.as_slice() {
+        [a, b] if ok(*a) && ok(*b) => Ok((*a, *b)),
+        [a] if ok(*a) => Ok((*a, *a)),
+        _ => Err("expected T1,T2 in seconds, each within 0…60".into()),
+    }
+}
+
+/// Prints `<ROLE> <WORD> <json>` on stdout and flushes: the lines launchers parse.
+pub fn announce(role: &str, word: &str, value: &impl Serialize) {
+    use std::io::Write;
+    let json = serde_json::to_string(value).unwrap_or_default();
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{} {word} {json}", role.to_uppercase());
+    let _ = out.flush();
+}
+
+/// Runs a node's body and turns its error into a one-line message and an exit code.
+pub fn exit_with(role: &str, result: Result<(), NodeError>) -> ExitCode {
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("{role}-node: error: {}", e.message);
+            ExitCode::from(e.code)
+        }
+    }
+}
+
+/// Parses the command line like `teleop` does: `--help`/`--version` printed, any other
+/// argument error reported as one line with exit code 2.
+pub fn parse_args<T: clap::Parser>(role: &str) -> Result<T, ExitCode> {
+    use clap::error::ErrorKind;
+    T::try_parse().map_err(|e| match e.kind() {
+        ErrorKind::DisplayHelp | ErrorKind::DisplayVersion => {
+            let _ = e.print();
+            ExitCode::SUCCESS
+        }
+        _ => {
+            let text = e.render().to_string();
+            let msg: Vec<&str> = text
+                .lines()
+                .take_while(|l| !l.starts_with("Usage:"))
+                .map(str::trim)
+                .filter(|l| !l.is_empty() && !l.starts_with("tip:") && !l.starts_with("For more"))
+                .collect();
+            let msg = msg.join(" ");
+            eprintln!("{role}-node: {msg} (see --help)");
+            ExitCode::from(2)
+        }
+    })
+}

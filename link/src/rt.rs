@@ -1,0 +1,236 @@
+//! The periodic real-time loop: absolute deadlines on the steady clock, sleep until shortly
+//! before each and spin the rest (with the thread's timer slack lowered), optional SCHED_FIFO,
+//! and a lateness histogram. A late tick is counted as a deadline miss and still run: the plant
+//! and the controller advance in lockstep, nothing is skipped.
+
+use serde::Serialize;
+
+/// Nanoseconds on CLOCK_MONOTONIC (the steady clock `clock_nanosleep` sleeps against).
+#[inline]
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec into the valid, exclusively borrowed `ts`.
+    #[allow(unsafe_code)]
+    unsafe {
+        libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts);
+    }
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Sleeps until the absolute monotonic time `t_ns`.
+fn sleep_until(t_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (t_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (t_ns % 1_000_000_000) as libc::c_long,
+    };
+    // SAFETY: `ts` is a valid timespec; a null remainder pointer is allowed with TIMER_ABSTIME.
+    // An interrupted sleep (EINTR) just returns early; the spin below covers the rest.
+    #[allow(unsafe_code)]
+    unsafe {
+        libc::clock_nanosleep(
+            libc::CLOCK_MONOTONIC,
+            libc::TIMER_ABSTIME,
+            &ts,
+            std::ptr::null_mut(),
+        );
+    }
+}
+
+/// What the calling thread was granted.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq, Eq)]
+pub struct ThreadSetup {
+    pub timer_slack_ns: Option<u64>,
+    pub sched_fifo_priority: Option<i32>,
+}
+
+/// Lowers the thread's timer slack and, if `rt_priority > 0`, asks for SCHED_FIFO. Refusals
+/// (no privilege) are reported in the result, not errors: the loop still runs, just later.
+pub fn setup_thread(timer_slack_ns: u64, rt_priority: i32) -> ThreadSetup {
+    #[allow(unsafe_code)]
+    // SAFETY: prctl(PR_SET_TIMERSLACK) takes a plain integer and affects only this thread.
+    let slack_ok = unsafe {
+        libc::prctl(
+            libc::PR_SET_TIMERSLACK,
+            timer_slack_ns.max(1) as libc::c_ulong,
+            0,
+            0,
+            0,
+        )
+    } == 0;
+    let fifo = if rt_priority > 0 {
+        let param = libc::sched_param {
+            sched_priority: rt_priority,
+        };
+        #[allow(unsafe_code)]
+        // SAFETY: `param` is a valid sched_param; pid 0 is the calling thread.
+        let ok = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0;
+        ok.then_some(rt_priority)
+    } else {
+        None
+    };
+    ThreadSetup {
+        timer_slack_ns: slack_ok.then_some(timer_slack_ns.max(1)),
+        sched_fifo_priority: fifo,
+    }
+}
+
+/// Lateness of ticks against their deadlines: a 1 µs histogram up to 20 ms, misses, maximum.
+#[derive(Debug, Clone)]
+pub struct Lateness {
+    hist: Vec<u64>,
+    pub ticks: u64,
+    pub misses: u64,
+    pub max_ns: u64,
+}
+
+const HIST_US: usize = 20_000;
+
+impl Default for Lateness {
+    fn default() -> Self {
+        Lateness {
+            hist: vec![0; HIST_US + 1],
+            ticks: 0,
+            misses: 0,
+            max_ns: 0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct LatenessSummary {
+    pub ticks: u64,
+    pub deadline_misses: u64,
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub p999_us: f64,
+    pub max_us: f64,
+}
+
+impl Lateness {
+    #[inline]
+    pub fn add(&mut self, late_ns: u64, period_ns: u64) {
+        self.ticks += 1;
+        if late_ns > period_ns {
+            self.misses += 1;
+        }
+        self.max_ns = self.max_ns.max(late_ns);
+        let us = ((late_ns / 1000) as usize).min(HIST_US);
+        self.hist[us] += 1;
+    }
+
+    /// The `q`-quantile in µs (bin resolution 1 µs; everything ≥ 20 ms lands in the last bin).
+    pub fn quantile_us(&self, q: f64) -> f64 {
+        if self.ticks == 0 {
+            return 0.0;
+        }
+        let target = (q * self.ticks as f64).ceil().max(1.0) as u64;
+        let mut acc = 0;
+        for (us, &n) in self.hist.iter().enumerate() {
+            acc += n;
+            if acc >= target {
+                return us as f64;
+            }
+        }
+        HIST_US as f64
+    }
+
+    pub fn summary(&self) -> LatenessSummary {
+        LatenessSummary {
+            ticks: self.ticks,
+            deadline_misses: self.misses,
+            p50_us: self.quantile_us(0.5),
+            p99_us: self.quantile_us(0.99),
+            p999_us: self.quantile_us(0.999),
+            max_us: self.max_ns as f64 / 1000.0,
+        }
+    }
+}
+
+/// Fixed-rate loop timer on absolute deadlines.
+pub struct LoopTimer {
+    period_ns: u64,
+    spin_ns: u64,
+    next_ns: u64,
+    pub lateness: Lateness,
+}
+
+/// One tick: its index and how late it started.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Tick {
+    pub index: u64,
+    pub late_ns: u64,
+    pub deadline_ns: u64,
+}
+
+impl LoopTimer {
+    pub fn new(period_s: f64, spin_us: u64) -> LoopTimer {
+        let period_ns = (period_s * 1e9).round().max(1.0) as u64;
+        LoopTimer {
+            period_ns,
+            spin_ns: spin_us * 1000,
+            next_ns: monotonic_ns() + period_ns,
+            lateness: Lateness::default(),
+        }
+    }
+
+    pub fn period_ns(&self) -> u64 {
+        self.period_ns
+    }
+
+    /// Waits for the next deadline (returns at once when already late) and accounts for it.
+    #[inline]
+    pub fn wait(&mut self) -> Tick {
+        let deadline = self.next_ns;
+        let now = monotonic_ns();
+        if now + self.spin_ns < deadline {
+            sleep_until(deadline - self.spin_ns);
+        }
+        let mut now = monotonic_ns();
+        while now < deadline {
+            std::hint::spin_loop();
+            now = monotonic_ns();
+        }
+        let late = now - deadline;
+        self.lateness.add(late, self.period_ns);
+        self.next_ns += self.period_ns;
+        Tick {
+            index: self.lateness.ticks - 1,
+            late_ns: late,
+            deadline_ns: deadline,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_and_misses() {
+        let mut l = Lateness::default();
+        for us in 0..100u64 {
+            l.add(us * 1000, 50_000);
+        }
+        assert_eq!(l.misses, 49);
+        assert_eq!(l.quantile_us(0.5), 49.0);
+        assert_eq!(l.quantile_us(0.99), 98.0);
+        assert_eq!(l.summary().max_us, 99.0);
+    }
+
+    #[test]
+    fn timer_keeps_the_rate_on_average() {
+        setup_thread(1, 0);
+        let mut t = LoopTimer::new(1e-3, 50);
+        let start = monotonic_ns();
+        for _ in 0..50 {
+            t.wait();
+        }
+        let elapsed_ms = (monotonic_ns() - start) as f64 / 1e6;
+        // 50 ticks of 1 ms: never early; late only by scheduling noise.
+        assert!(elapsed_ms >= 49.0, "{elapsed_ms}");
+        assert_eq!(t.lateness.ticks, 50);
+    }
+}

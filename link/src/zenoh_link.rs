@@ -1,0 +1,299 @@
+//! The Zenoh link of one node: a peer session whose only path is the configured endpoints
+//! (no multicast scouting, no gossip), a publisher for this node's state stream (RealTime
+//! priority, express, congestion control Drop) fed from the control loop through a lock-free
+//! ring, a subscriber that decodes the peer's stream into an inbox, and liveliness tokens for
+//! presence. The control loop never calls Zenoh itself.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use serde::Serialize;
+use teleop_common::config::LinkParams;
+use teleop_common::protocol::Message;
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::sample::SampleKind;
+use zenoh::{Config, Wait};
+
+use crate::inbox::{inbox, InboxReader, Received, RxCounts};
+use crate::rt::monotonic_ns;
+
+/// Which end of the pair a node is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    Master,
+    Slave,
+}
+
+impl Role {
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Master => "master",
+            Role::Slave => "slave",
+        }
+    }
+    pub fn peer(self) -> Role {
+        match self {
+            Role::Master => Role::Slave,
+            Role::Slave => Role::Master,
+        }
+    }
+    /// The key this role publishes its state on.
+    pub fn stream_leaf(self) -> &'static str {
+        match self {
+            Role::Master => "master_to_slave",
+            Role::Slave => "slave_to_master",
+        }
+    }
+}
+
+/// Where and how a node connects.
+#[derive(Debug, Clone)]
+pub struct LinkSpec {
+    pub role: Role,
+    pub params: LinkParams,
+    pub listen: Vec<String>,
+    pub connect: Vec<String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    #[error("zenoh configuration key {key}: {reason}")]
+    Config { key: String, reason: String },
+    #[error("zenoh configuration file {path}: {reason}")]
+    ConfigFile { path: String, reason: String },
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    #[error("could not start the publisher thread: {0}")]
+    Thread(std::io::Error),
+}
+
+fn json_list(v: &[String]) -> String {
+    serde_json::to_string(v).unwrap_or_else(|_| "[]".into())
+}
+
+/// The Zenoh configuration of a node: the JSON5 file if any, then this node's endpoints, and
+/// scouting off unless the file turned it on, so the configured path is the only path.
+pub fn zenoh_config(spec: &LinkSpec) -> Result<Config, LinkError> {
+    let p = &spec.params;
+    let mut c = if p.zenoh_config.is_empty() {
+        Config::default()
+    } else {
+        Config::from_file(&p.zenoh_config).map_err(|e| LinkError::ConfigFile {
+            path: p.zenoh_config.clone(),
+            reason: e.to_string(),
+        })?
+    };
+    let unset = |c: &Config, key: &str| c.get_json(key).map(|v| v == "null").unwrap_or(true);
+    let set = |c: &mut Config, key: &str, value: String| {
+        c.insert_json5(key, &value).map_err(|e| LinkError::Config {
+            key: key.to_string(),
+            reason: e.to_string(),
+        })
+    };
+    if unset(&c, "mode") {
+        set(&mut c, "mode", "\"peer\"".into())?;
+    }
+    set(&mut c, "listen/endpoints", json_list(&spec.listen))?;
+    set(&mut c, "connect/endpoints", json_list(&spec.connect))?;
+    for key in ["scouting/multicast/enabled", "scouting/gossip/enabled"] {
+        if unset(&c, key) {
+            set(&mut c, key, "false".into())?;
+        }
+    }
+    for key in [
+        "transport/unicast/open_timeout",
+        "transport/unicast/accept_timeout",
+    ] {
+        if unset(&c, key) {
+            set(&mut c, key, p.open_timeout_ms.to_string())?;
+        }
+    }
+    if unset(&c, "connect/retry") {
+        set(
+            &mut c,
+            "connect/retry",
+            "{ period_init_ms: 200, period_max_ms: 1000, period_increase_factor: 2 }".into(),
+        )?;
+    }
+    Ok(c)
+}
+
+/// Publisher-side counts.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct TxCounts {
+    pub sent: u64,
+    pub put_errors: u64,
+    /// Messages the control loop could not queue (ring full: the publisher fell behind).
+    pub queue_full: u64,
+}
+
+/// An open link: send this node's messages, receive the peer's.
+pub struct Link<Out: Message + Copy + Send + 'static, In: Message + Copy + Send + Default + 'static>
+{
+    session: zenoh::Session,
+    outbox: rtrb::Producer<Out>,
+    publisher: Option<JoinHandle<()>>,
+    publisher_thread: std::thread::Thread,
+    inbox: InboxReader<In>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+    _token: zenoh::liveliness::LivelinessToken,
+    _presence: zenoh::pubsub::Subscriber<()>,
+    peer_alive: Arc<AtomicBool>,
+    stop: Arc<AtomicBool>,
+    sent: Arc<AtomicU64>,
+    put_errors: Arc<AtomicU64>,
+    queue_full: u64,
+}
+
+impl<Out, In> Link<Out, In>
+where
+    Out: Message + Copy + Send + 'static,
+    In: Message + Copy + Send + Default + 'static,
+{
+    /// Opens the session and declares everything. Connection attempts continue in the
+    /// background (the peer may start later); messages flow once the link is up.
+    pub fn open(spec: &LinkSpec) -> Result<Link<Out, In>, LinkError> {
+        let config = zenoh_config(spec)?;
+        let z = |e: zenoh::Error| LinkError::Zenoh(e.to_string());
+        let session = zenoh::open(config).wait().map_err(z)?;
+        let p = &spec.params;
+        let role = spec.role;
+
+        let (writer, reader) = inbox::<In>();
+        let subscriber = session
+            .declare_subscriber(p.key(role.peer().stream_leaf()))
+            .callback(move |sample| {
+                let rx = monotonic_ns();
+                let bytes = sample.payload().to_bytes();
+                // Rejections are counted in the inbox; the loop never sees them.
+                let _ = writer.deliver(&bytes, rx);
+            })
+            .wait()
+            .map_err(z)?;
+
+        let token = session
+            .liveliness()
+            .declare_token(p.key(&format!("alive/{}", role.name())))
+            .wait()
+            .map_err(z)?;
+        let peer_alive = Arc::new(AtomicBool::new(false));
+        let alive = Arc::clone(&peer_alive);
+        let peer_name = role.peer().name();
+        let presence = session
+            .liveliness()
+            .declare_subscriber(p.key(&format!("alive/{}", peer_name)))
+            .history(true)
+            .callback(move |sample| {
+                let up = sample.kind() == SampleKind::Put;
+                if alive.swap(up, Ordering::Relaxed) != up {
+                    if up {
+                        tracing::info!("{peer_name} node is present");
+                    } else {
+                        tracing::warn!("{peer_name} node is gone (liveliness token withdrawn)");
+                    }
+                }
+            })
+            .wait()
+            .map_err(z)?;
+
+        let publisher = session
+            .declare_publisher(p.key(role.stream_leaf()))
+            .priority(Priority::RealTime)
+            .express(true)
+            .congestion_control(CongestionControl::Drop)
+            .wait()
+            .map_err(z)?;
+        let (outbox, mut queue) = rtrb::RingBuffer::<Out>::new(4096);
+        let stop = Arc::new(AtomicBool::new(false));
+        let sent = Arc::new(AtomicU64::new(0));
+        let put_errors = Arc::new(AtomicU64::new(0));
+        let (stop2, sent2, errors2) = (
+            Arc::clone(&stop),
+            Arc::clone(&sent),
+            Arc::clone(&put_errors),
+        );
+        let handle = std::thread::Builder::new()
+            .name(format!("{}-publisher", role.name()))
+            .spawn(move || loop {
+                let mut any = false;
+                while let Ok(msg) = queue.pop() {
+                    any = true;
+                    match publisher.put(msg.encode()).wait() {
+                        Ok(()) => sent2.fetch_add(1, Ordering::Relaxed),
+                        Err(_) => errors2.fetch_add(1, Ordering::Relaxed),
+                    };
+                }
+                if stop2.load(Ordering::Acquire) && queue.is_empty() {
+                    let _ = publisher.undeclare().wait();
+                    break;
+                }
+                if !any {
+                    // Woken by the control loop's unpark; the timeout only bounds a lost wake-up.
+                    std::thread::park_timeout(Duration::from_millis(2));
+                }
+            })
+            .map_err(LinkError::Thread)?;
+        let publisher_thread = handle.thread().clone();
+        Ok(Link {
+            session,
+            outbox,
+            publisher: Some(handle),
+            publisher_thread,
+            inbox: reader,
+            _subscriber: subscriber,
+            _token: token,
+            _presence: presence,
+            peer_alive,
+            stop,
+            sent,
+            put_errors,
+            queue_full: 0,
+        })
+    }
+
+    /// Queues a message for the publisher thread. Never blocks, never allocates.
+    #[inline]
+    pub fn send(&mut self, msg: Out) {
+        if self.outbox.push(msg).is_err() {
+            self.queue_full += 1;
+        }
+        self.publisher_thread.unpark();
+    }
+
+    /// The newest message from the peer since the last call.
+    #[inline]
+    pub fn receive(&mut self) -> Option<Received<In>> {
+        self.inbox.take()
+    }
+
+    /// Whether the peer's liveliness token is present.
+    pub fn peer_alive(&self) -> bool {
+        self.peer_alive.load(Ordering::Relaxed)
+    }
+
+    pub fn rx_counts(&self) -> RxCounts {
+        self.inbox.counts()
+    }
+
+    pub fn tx_counts(&self) -> TxCounts {
+        TxCounts {
+            sent: self.sent.load(Ordering::Relaxed),
+            put_errors: self.put_errors.load(Ordering::Relaxed),
+            queue_full: self.queue_full,
+        }
+    }
+
+    /// Sends what is queued, undeclares and closes the session.
+    pub fn close(mut self) -> (RxCounts, TxCounts) {
+        self.stop.store(true, Ordering::Release);
+        self.publisher_thread.unpark();
+        if let Some(h) = self.publisher.take() {
+            let _ = h.join();
+        }
+        let counts = (self.rx_counts(), self.tx_counts());
+        let _ = self.session.close().wait();
+        counts
+    }
+}

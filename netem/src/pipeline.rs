@@ -1,0 +1,655 @@
+//! Pure, deterministic impairment pipeline (no sockets, no clock).
+//!
+//! Given the settings, its own seeded RNG, the arrival time and the size of a
+//! packet (UDP datagram) or chunk (one TCP read), it decides: drop (and why),
+//! deliver at time T, or deliver twice at T1 and T2. The socket code only
+//! executes these decisions, so every statistical property is unit-tested here.
+//!
+//! Per packet, in order:
+//! 1. datagrams only: blackhole → drop; random loss; Gilbert–Elliott loss
+//!    (decided by the state the packet arrives in, then the state transitions);
+//! 2. rate limit: a bottleneck link of `rate_kbit` with a FIFO of `queue_bytes`;
+//!    the packet leaves it after its serialization time (datagrams that do not
+//!    fit are dropped; streams use [`Pipeline::backpressure_wait`] instead);
+//! 3. delay + jitter (optionally AR(1)-correlated), clamped at >= 0;
+//! 4. datagrams: `reorder` → skip the delay; `duplicate` → a second copy with
+//!    an independent jitter sample; streams: release = max(previous release, T)
+//!    so bytes are never reordered.
+//!
+//! A fixed number of random draws is consumed per packet whatever the
+//! settings, so changing one knob does not reshuffle the others' decisions.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::settings::{DirSettings, JitterDist};
+use crate::timing::Nanos;
+
+/// Byte stream (TCP chunks) or datagrams (UDP).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    Stream,
+    Datagram,
+}
+
+/// Why a datagram was dropped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DropCause {
+    /// Random or Gilbert–Elliott loss.
+    Loss,
+    /// Partition switch.
+    Blackhole,
+    /// Rate limiter queue full.
+    Queue,
+}
+
+/// What to do with one packet.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Decision {
+    Drop(DropCause),
+    /// Send once at `at`; `reordered` = it skipped a non-zero delay.
+    Deliver {
+        at: Nanos,
+        reordered: bool,
+    },
+    /// Send at `at` and a copy at `dup_at`.
+    Duplicate {
+        at: Nanos,
+        dup_at: Nanos,
+        reordered: bool,
+    },
+}
+
+/// Pareto shape: 3 gives a finite variance and a long right tail.
+const PARETO_ALPHA: f64 = 3.0;
+/// Cap on standardized jitter samples so a Pareto draw cannot stall a link for hours.
+const MAX_Z: f64 = 30.0;
+
+/// The per-direction impairment state machine.
+#[derive(Debug, Clone)]
+pub struct Pipeline {
+    mode: Mode,
+    rng: ChaCha8Rng,
+    ge_bad: bool,
+    /// AR(1) state of the standardized jitter.
+    jitter_z: f64,
+    /// Stream mode: release time of the previous chunk.
+    last_release: Nanos,
+    /// Rate limiter: when the bottleneck finishes its current backlog.
+    link_free_at: Nanos,
+}
+
+/// The fixed set of uniform draws made for every packet.
+struct Draws {
+    loss: f64,
+    ge_loss: f64,
+    ge_trans: f64,
+    dup: f64,
+    reorder: f64,
+    jitter: [f64; 3],
+    dup_jitter: [f64; 3],
+}
+
+impl Pipeline {
+    /// A pipeline whose RNG is ChaCha8 seeded with `seed` on stream `stream`
+    /// (use [`stream_id`] so each link, connection and direction differs).
+    pub fn new(mode: Mode, seed: u64, stream: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(stream);
+        Self {
+            mode,
+            rng,
+            ge_bad: false,
+            jitter_z: 0.0,
+            last_release: 0,
+            link_free_at: 0,
+        }
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    /// Whether the Gilbert–Elliott chain is in the bad state.
+    pub fn ge_bad(&self) -> bool {
+        self.ge_bad
+    }
+
+    fn draws(&mut self) -> Draws {
+        let mut u = || self.rng.gen::<f64>();
+        Draws {
+            loss: u(),
+            ge_loss: u(),
+            ge_trans: u(),
+            dup: u(),
+            reorder: u(),
+            jitter: [u(), u(), u()],
+            dup_jitter: [u(), u(), u()],
+        }
+    }
+
+    /// Decides the fate of a packet of `size` bytes arriving at `arrival`.
+    pub fn decide(&mut self, s: &DirSettings, arrival: Nanos, size: usize) -> Decision {
+        let d = self.draws();
+        let e = standardized(s.jitter_dist, d.jitter);
+        let rho = s.jitter_correlation;
+        self.jitter_z = rho * self.jitter_z + (1.0 - rho * rho).sqrt() * e;
+        let delay = delay_ns(s, self.jitter_z);
+
+        let dgram = self.mode == Mode::Datagram;
+        if dgram {
+            // Advance the Gilbert–Elliott chain for every datagram (even a
+            // blackholed one) so its state does not depend on other knobs.
+            let p_loss = if self.ge_bad {
+                s.ge_loss_bad
+            } else {
+                s.ge_loss_good
+            };
+            let ge_lost = d.ge_loss < p_loss;
+            self.ge_bad = if self.ge_bad {
+                d.ge_trans >= s.ge_r
+            } else {
+                d.ge_trans < s.ge_p
+            };
+            if s.blackhole {
+                return Decision::Drop(DropCause::Blackhole);
+            }
+            if d.loss < s.loss || ge_lost {
+                return Decision::Drop(DropCause::Loss);
+            }
+        }
+
+        let mut base = arrival;
+        if s.rate_kbit > 0.0 {
+            let bytes_per_ns = s.rate_kbit * 1000.0 / 8.0 / 1e9;
+            let start = self.link_free_at.max(arrival);
+            let backlog = (start - arrival) as f64 * bytes_per_ns;
+            if dgram && backlog + size as f64 > s.queue_bytes as f64 {
+                return Decision::Drop(DropCause::Queue);
+            }
+            self.link_free_at = start + (size as f64 / bytes_per_ns).round() as Nanos;
+            base = self.link_free_at;
+        }
+
+        let mut at = base + delay;
+        let mut reordered = false;
+        match self.mode {
+            Mode::Datagram => {
+                if d.reorder < s.reorder && delay > 0 {
+                    at = base;
+                    reordered = true;
+                }
+                if d.dup < s.duplicate {
+                    let z2 = standardized(s.jitter_dist, d.dup_jitter);
+                    let dup_at = base + delay_ns(s, z2);
+                    return Decision::Duplicate {
+                        at,
+                        dup_at,
+                        reordered,
+                    };
+                }
+            }
+            Mode::Stream => {
+                at = at.max(self.last_release);
+                self.last_release = at;
+            }
+        }
+        Decision::Deliver { at, reordered }
+    }
+
+    /// Stream mode back-pressure: how long the reader should wait at `now`
+    /// before reading more, so the rate queue stays within `queue_bytes`.
+    pub fn backpressure_wait(&self, s: &DirSettings, now: Nanos) -> Nanos {
+        if s.rate_kbit <= 0.0 {
+            return 0;
+        }
+        let bytes_per_ns = s.rate_kbit * 1000.0 / 8.0 / 1e9;
+        let allowed = (s.queue_bytes as f64 / bytes_per_ns) as Nanos;
+        self.link_free_at
+            .saturating_sub(now)
+            .saturating_sub(allowed)
+    }
+}
+
+/// RNG stream id for (link index, connection/session index, direction).
+pub fn stream_id(link: usize, conn: u64, up: bool) -> u64 {
+    ((link as u64) << 48) ^ (conn << 1) ^ u64::from(!up)
+}
+
+/// Delay in ns for a standardized jitter value `z`.
+fn delay_ns(s: &DirSettings, z: f64) -> Nanos {
+    // Uniform: ±jitter has std jitter/√3, so scale the standardized sample back.
+    let scale = match s.jitter_dist {
+        JitterDist::Uniform => s.jitter_ms / 3f64.sqrt(),
+        _ => s.jitter_ms,
+    };
+    let ms = s.delay_ms + scale * z;
+    if ms > 0.0 {
+        (ms * 1e6).round() as Nanos
+    } else {
+        0
+    }
+}
+
+/// A sample with mean 0 and standard deviation 1 from three uniforms in [0, 1).
+fn standardized(dist: JitterDist, u: [f64; 3]) -> f64 {
+    let normal = || {
+        // Box–Muller; 1-u is in (0, 1] so ln is finite.
+        (-2.0 * (1.0 - u[0]).ln()).sqrt() * (2.0 * std::f64::consts::PI * u[1]).cos()
+    };
+    let pareto = |v: f64| {
+        let a = PARETO_ALPHA;
+        let x = (1.0 - v).powf(-1.0 / a);
+        let mean = a / (a - 1.0);
+        let std = (a / ((a - 1.0).powi(2) * (a - 2.0))).sqrt();
+        (x - mean) / std
+    };
+    let z = match dist {
+        JitterDist::Uniform => (2.0 * u[0] - 1.0) * 3f64.sqrt(),
+        JitterDist::Normal => normal(),
+        JitterDist::Pareto => pareto(u[2]),
+        JitterDist::Paretonormal => {
+            (0.25 * normal() + 0.75 * pareto(u[2])) / (0.25f64.powi(2) + 0.75f64.powi(2)).sqrt()
+        }
+    };
+    z.clamp(-MAX_Z, MAX_Z)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: Nanos = 1_000_000;
+
+    fn dir() -> DirSettings {
+        DirSettings::default()
+    }
+
+    fn run(p: &mut Pipeline, s: &DirSettings, n: usize, gap: Nanos, size: usize) -> Vec<Decision> {
+        (0..n)
+            .map(|i| p.decide(s, i as Nanos * gap, size))
+            .collect()
+    }
+
+    fn delays(p: &mut Pipeline, s: &DirSettings, n: usize) -> Vec<f64> {
+        (0..n)
+            .map(|i| {
+                let t = i as Nanos * MS;
+                match p.decide(s, t, 100) {
+                    Decision::Deliver { at, .. } => (at - t) as f64 / 1e6,
+                    other => panic!("unexpected {other:?}"),
+                }
+            })
+            .collect()
+    }
+
+    fn mean_std(v: &[f64]) -> (f64, f64) {
+        let n = v.len() as f64;
+        let m = v.iter().sum::<f64>() / n;
+        let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0);
+        (m, var.sqrt())
+    }
+
+    fn is_loss(d: &Decision) -> bool {
+        matches!(d, Decision::Drop(DropCause::Loss))
+    }
+
+    #[test]
+    fn zero_settings_deliver_at_arrival() {
+        let mut p = Pipeline::new(Mode::Datagram, 1, 0);
+        for d in run(&mut p, &dir(), 1000, 1000, 64).iter().enumerate() {
+            assert_eq!(
+                *d.1,
+                Decision::Deliver {
+                    at: d.0 as Nanos * 1000,
+                    reordered: false
+                }
+            );
+        }
+    }
+
+    #[test]
+    fn loss_rate_within_binomial_bounds_over_seed_sweep() {
+        let s = DirSettings { loss: 0.1, ..dir() };
+        let n = 10_000usize;
+        let sigma = (n as f64 * 0.1 * 0.9).sqrt();
+        let mut total = 0usize;
+        for seed in 0..20 {
+            let mut p = Pipeline::new(Mode::Datagram, seed, 0);
+            let lost = run(&mut p, &s, n, MS, 64)
+                .iter()
+                .filter(|d| is_loss(d))
+                .count();
+            // 4.5 sigma per seed: false alarm odds ~1e-5 per seed.
+            assert!(
+                (lost as f64 - 1000.0).abs() < 4.5 * sigma,
+                "seed {seed}: {lost} lost of {n}"
+            );
+            total += lost;
+        }
+        let tsigma = (20.0 * n as f64 * 0.1 * 0.9).sqrt();
+        assert!(
+            (total as f64 - 20_000.0).abs() < 4.0 * tsigma,
+            "total {total}"
+        );
+    }
+
+    /// Loss outcomes and the mean length of runs of consecutive losses.
+    fn loss_stats(ds: &[Decision]) -> (f64, f64) {
+        let lost = ds.iter().filter(|d| is_loss(d)).count();
+        let (mut bursts, mut run) = (0usize, false);
+        for d in ds {
+            let l = is_loss(d);
+            if l && !run {
+                bursts += 1;
+            }
+            run = l;
+        }
+        (
+            lost as f64 / ds.len() as f64,
+            lost as f64 / bursts.max(1) as f64,
+        )
+    }
+
+    #[test]
+    fn gilbert_elliott_matches_stationary_rate_and_is_bursty() {
+        // Simple Gilbert: all lost in bad, none in good.
+        let (p, r) = (0.05, 0.25);
+        let s = DirSettings {
+            ge_p: p,
+            ge_r: r,
+            ..dir()
+        };
+        let mut pl = Pipeline::new(Mode::Datagram, 7, 0);
+        let ds = run(&mut pl, &s, 200_000, MS, 64);
+        let (rate, burst) = loss_stats(&ds);
+        let expect = p / (p + r);
+        assert!((rate - expect).abs() < 0.01, "rate {rate} vs {expect}");
+        assert!(
+            (burst - 1.0 / r).abs() < 0.3,
+            "burst {burst} vs {}",
+            1.0 / r
+        );
+        // Bernoulli at the same rate would have bursts of 1/(1-rate) ≈ 1.2.
+        let b = DirSettings {
+            loss: expect,
+            ..dir()
+        };
+        let mut pb = Pipeline::new(Mode::Datagram, 7, 0);
+        let (_, bburst) = loss_stats(&run(&mut pb, &b, 200_000, MS, 64));
+        assert!(bburst < 1.4 && burst > 2.5 * bburst, "{burst} vs {bburst}");
+
+        // Full model: loss 1-k in good, 1-h in bad.
+        let (p, r, lb, lg) = (0.02, 0.2, 0.8, 0.01);
+        let s = DirSettings {
+            ge_p: p,
+            ge_r: r,
+            ge_loss_bad: lb,
+            ge_loss_good: lg,
+            ..dir()
+        };
+        let mut pl = Pipeline::new(Mode::Datagram, 9, 0);
+        let (rate, _) = loss_stats(&run(&mut pl, &s, 300_000, MS, 64));
+        let pib = p / (p + r);
+        let expect = (1.0 - pib) * lg + pib * lb;
+        assert!((rate - expect).abs() < 0.006, "rate {rate} vs {expect}");
+    }
+
+    #[test]
+    fn normal_and_uniform_jitter_have_configured_moments() {
+        let s = DirSettings {
+            delay_ms: 10.0,
+            jitter_ms: 2.0,
+            jitter_dist: JitterDist::Normal,
+            ..dir()
+        };
+        let v = delays(&mut Pipeline::new(Mode::Datagram, 3, 0), &s, 50_000);
+        let (m, sd) = mean_std(&v);
+        assert!((m - 10.0).abs() < 0.05, "mean {m}");
+        assert!((sd - 2.0).abs() < 0.05, "std {sd}");
+
+        let s = DirSettings {
+            jitter_dist: JitterDist::Uniform,
+            ..s
+        };
+        let v = delays(&mut Pipeline::new(Mode::Datagram, 3, 0), &s, 50_000);
+        let (m, sd) = mean_std(&v);
+        assert!((m - 10.0).abs() < 0.05, "mean {m}");
+        assert!((sd - 2.0 / 3f64.sqrt()).abs() < 0.03, "std {sd}");
+        let (lo, hi) = v
+            .iter()
+            .fold((f64::MAX, f64::MIN), |a, &x| (a.0.min(x), a.1.max(x)));
+        assert!(lo >= 8.0 - 1e-6 && hi <= 12.0 + 1e-6 && lo < 8.05 && hi > 11.95);
+    }
+
+    #[test]
+    fn pareto_jitter_has_configured_mean_and_right_tail() {
+        for dist in [JitterDist::Pareto, JitterDist::Paretonormal] {
+            let s = DirSettings {
+                delay_ms: 20.0,
+                jitter_ms: 2.0,
+                jitter_dist: dist,
+                ..dir()
+            };
+            let mut v = delays(&mut Pipeline::new(Mode::Datagram, 5, 0), &s, 100_000);
+            let (m, sd) = mean_std(&v);
+            assert!((m - 20.0).abs() < 0.1, "{dist:?} mean {m}");
+            assert!((sd - 2.0).abs() < 0.3, "{dist:?} std {sd}");
+            v.sort_by(f64::total_cmp);
+            let q = |p: f64| v[(p * (v.len() - 1) as f64) as usize];
+            // Right-skewed: the upper tail is longer than the lower one.
+            assert!(q(0.999) - q(0.5) > 2.0 * (q(0.5) - q(0.001)), "{dist:?}");
+        }
+    }
+
+    #[test]
+    fn correlated_jitter_keeps_std_and_has_lag1_autocorrelation() {
+        let s = DirSettings {
+            delay_ms: 10.0,
+            jitter_ms: 1.0,
+            jitter_dist: JitterDist::Normal,
+            jitter_correlation: 0.8,
+            ..dir()
+        };
+        let v = delays(&mut Pipeline::new(Mode::Datagram, 11, 0), &s, 100_000);
+        let (m, sd) = mean_std(&v);
+        assert!(
+            (m - 10.0).abs() < 0.05 && (sd - 1.0).abs() < 0.05,
+            "{m} {sd}"
+        );
+        let c = v.windows(2).map(|w| (w[0] - m) * (w[1] - m)).sum::<f64>()
+            / ((v.len() - 1) as f64 * sd * sd);
+        assert!((c - 0.8).abs() < 0.02, "lag-1 autocorrelation {c}");
+    }
+
+    #[test]
+    fn stream_schedule_preserves_order_and_ignores_datagram_knobs() {
+        let s = DirSettings {
+            delay_ms: 5.0,
+            jitter_ms: 3.0,
+            loss: 0.5,
+            duplicate: 0.5,
+            reorder: 0.5,
+            ge_p: 0.5,
+            ..dir()
+        };
+        let mut p = Pipeline::new(Mode::Stream, 2, 0);
+        let mut prev = 0;
+        let mut held = 0;
+        for i in 0..20_000u64 {
+            let t = i * 100_000;
+            match p.decide(&s, t, 1000) {
+                Decision::Deliver { at, reordered } => {
+                    assert!(at >= prev, "chunk {i} released before its predecessor");
+                    assert!(at >= t + 2 * MS && at <= t + 8 * MS && !reordered);
+                    if i > 0 && at == prev {
+                        held += 1; // held back behind an earlier, later-jittered chunk
+                    }
+                    prev = at;
+                }
+                other => panic!("stream got {other:?}"),
+            }
+        }
+        assert!(held > 0, "ordering constraint never bound");
+    }
+
+    #[test]
+    fn rate_limit_datagram_throughput_queue_and_drops() {
+        // 8000 kbit/s = 1 MB/s; offer 2 MB/s of 1000-byte datagrams.
+        let s = DirSettings {
+            rate_kbit: 8000.0,
+            queue_bytes: 10_000,
+            ..dir()
+        };
+        let mut p = Pipeline::new(Mode::Datagram, 1, 0);
+        let ds = run(&mut p, &s, 20_000, 500_000, 1000);
+        let ats: Vec<Nanos> = ds
+            .iter()
+            .filter_map(|d| match d {
+                Decision::Deliver { at, .. } => Some(*at),
+                _ => None,
+            })
+            .collect();
+        let drops = ds
+            .iter()
+            .filter(|d| matches!(d, Decision::Drop(DropCause::Queue)))
+            .count();
+        let secs = (ats[ats.len() - 1] - ats[0]) as f64 / 1e9;
+        let thr = (ats.len() - 1) as f64 * 1000.0 / secs;
+        assert!((thr - 1e6).abs() < 0.01e6, "throughput {thr} B/s");
+        assert!((drops as f64 - 10_000.0).abs() < 100.0, "drops {drops}");
+        // Queueing delay is bounded by queue_bytes / rate = 10 ms (+1 serialization).
+        for (i, d) in ds.iter().enumerate() {
+            if let Decision::Deliver { at, .. } = d {
+                assert!(at - i as Nanos * 500_000 <= 11 * MS);
+            }
+        }
+        // A lone packet pays exactly its serialization time.
+        let mut p = Pipeline::new(Mode::Datagram, 1, 0);
+        assert_eq!(
+            p.decide(&s, 0, 1000),
+            Decision::Deliver {
+                at: MS,
+                reordered: false
+            }
+        );
+    }
+
+    #[test]
+    fn rate_limit_stream_backpressure_achieves_rate_without_drops() {
+        let s = DirSettings {
+            rate_kbit: 4000.0, // 500 kB/s
+            queue_bytes: 20_000,
+            ..dir()
+        };
+        let mut p = Pipeline::new(Mode::Stream, 1, 0);
+        let mut now: Nanos = 0;
+        let mut last = 0;
+        let n = 5_000;
+        for _ in 0..n {
+            now += p.backpressure_wait(&s, now); // a greedy reader that obeys
+            match p.decide(&s, now, 1000) {
+                Decision::Deliver { at, .. } => last = at,
+                other => panic!("{other:?}"),
+            }
+            assert!(p.backpressure_wait(&s, now) <= 2 * MS);
+        }
+        let thr = n as f64 * 1000.0 / (last as f64 / 1e9);
+        assert!((thr - 5e5).abs() < 0.01 * 5e5, "throughput {thr}");
+    }
+
+    #[test]
+    fn duplication_and_reorder_rates() {
+        let s = DirSettings {
+            delay_ms: 10.0,
+            duplicate: 0.2,
+            reorder: 0.3,
+            ..dir()
+        };
+        let n = 20_000;
+        let mut p = Pipeline::new(Mode::Datagram, 4, 0);
+        let (mut dup, mut reo) = (0usize, 0usize);
+        for i in 0..n {
+            let t = i as Nanos * MS;
+            match p.decide(&s, t, 64) {
+                Decision::Duplicate {
+                    at,
+                    dup_at,
+                    reordered,
+                } => {
+                    dup += 1;
+                    reo += usize::from(reordered);
+                    assert_eq!(dup_at, t + 10 * MS);
+                    assert!(at == t || at == t + 10 * MS);
+                }
+                Decision::Deliver { at, reordered } => {
+                    reo += usize::from(reordered);
+                    assert_eq!(at, if reordered { t } else { t + 10 * MS });
+                }
+                Decision::Drop(c) => panic!("{c:?}"),
+            }
+        }
+        let bound = |p: f64| 4.5 * (n as f64 * p * (1.0 - p)).sqrt();
+        assert!(
+            (dup as f64 - 0.2 * n as f64).abs() < bound(0.2),
+            "dup {dup}"
+        );
+        assert!(
+            (reo as f64 - 0.3 * n as f64).abs() < bound(0.3),
+            "reorder {reo}"
+        );
+    }
+
+    #[test]
+    fn blackhole_drops_datagrams_but_not_stream_decisions() {
+        let s = DirSettings {
+            blackhole: true,
+            ..dir()
+        };
+        let mut p = Pipeline::new(Mode::Datagram, 1, 0);
+        assert!(run(&mut p, &s, 100, MS, 10)
+            .iter()
+            .all(|d| *d == Decision::Drop(DropCause::Blackhole)));
+        // TCP partitions are enforced by the proxy holding data, not by dropping.
+        let mut p = Pipeline::new(Mode::Stream, 1, 0);
+        assert!(matches!(p.decide(&s, 0, 10), Decision::Deliver { .. }));
+    }
+
+    #[test]
+    fn same_seed_same_decisions_different_seed_differs() {
+        let s = DirSettings {
+            delay_ms: 5.0,
+            jitter_ms: 2.0,
+            loss: 0.1,
+            duplicate: 0.05,
+            reorder: 0.05,
+            ge_p: 0.01,
+            ge_r: 0.3,
+            ..dir()
+        };
+        let go = |seed, stream| {
+            run(
+                &mut Pipeline::new(Mode::Datagram, seed, stream),
+                &s,
+                5000,
+                MS,
+                64,
+            )
+        };
+        assert_eq!(go(42, 0), go(42, 0));
+        assert_ne!(go(42, 0), go(43, 0));
+        assert_ne!(go(42, 0), go(42, 1));
+    }
+
+    #[test]
+    fn stream_ids_are_distinct() {
+        let mut ids = std::collections::HashSet::new();
+        for link in 0..4 {
+            for conn in 0..100 {
+                for up in [true, false] {
+                    assert!(ids.insert(stream_id(link, conn, up)));
+                }
+            }
+        }
+    }
+}

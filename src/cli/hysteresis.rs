@@ -1,0 +1,447 @@
+//! `teleop generate`, `teleop identify` and `teleop hysteresis …`: records of the simulated
+//! stage, identification of the modified PI model, prediction, inversion, and the evaluation
+//! report that README/BENCHMARKS quote.
+
+use std::path::{Path, PathBuf};
+
+use clap::{Args, Subcommand, ValueEnum};
+use serde_json::json;
+use teleop_common::hysteresis::evaluation::evaluate_on_stage;
+use teleop_common::hysteresis::identify::Identified;
+use teleop_common::hysteresis::{identify, FitReport, IdentifyOptions, LinearModel, ModifiedPi};
+use teleop_common::plant::{HysteresisFamily, PiezoStageParams};
+use teleop_common::records::{
+    identification_record, replay_voltage, validation_record, StageRecord,
+};
+use teleop_common::table::{ColumnRef, Table};
+
+use super::io::{column, print_json, read_table, read_text, write_atomic, CliError, CliResult};
+
+#[derive(Debug, Subcommand)]
+pub enum GenerateCmd {
+    /// The paper's identification record: 100 V peak-to-peak sawtooth at 0.5 Hz on the
+    /// simulated stage, from rest. Columns t (s), voltage (V), displacement (µm), 1 kHz.
+    Sawtooth(GenerateArgs),
+    /// A held-out record: decaying two-tone input with minor loops, from rest.
+    Multisine(GenerateArgs),
+    /// Replays a voltage column on the simulated stage (e.g. the output of `hysteresis invert`).
+    Drive(DriveArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct GenerateArgs {
+    /// Output CSV file (written whole or not at all).
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Duration of the record (s).
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    /// Seed of the sensor noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub stage: StageArgs,
+}
+
+#[derive(Debug, Args)]
+pub struct DriveArgs {
+    /// Input table with a time column and a voltage column.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Output CSV file: t, voltage, displacement.
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Voltage column (name, or 1-based index for files without a header).
+    #[arg(long, default_value = "voltage")]
+    pub input_col: ColumnRef,
+    /// Time column (s).
+    #[arg(long, default_value = "t")]
+    pub time_col: ColumnRef,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub stage: StageArgs,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Family {
+    Preisach,
+    BoucWen,
+}
+
+#[derive(Debug, Args)]
+pub struct StageArgs {
+    /// Family of the simulated stage's true hysteresis (never the PI model being identified).
+    #[arg(long, value_enum, default_value_t = Family::Preisach)]
+    pub family: Family,
+    /// Configuration file whose [slave.stage] table sets the stage parameters.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+impl StageArgs {
+    pub fn params(&self) -> CliResult<PiezoStageParams> {
+        let mut p = match &self.config {
+            Some(path) => super::config::load(path)?.slave.stage,
+            None => PiezoStageParams::default(),
+        };
+        p.hysteresis = match self.family {
+            Family::Preisach => HysteresisFamily::Preisach,
+            Family::BoucWen => HysteresisFamily::BoucWen,
+        };
+        p.validate()
+            .map_err(|e| CliError::bad_input(format!("stage parameters: {e}")))?;
+        Ok(p)
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct IdentifyArgs {
+    /// Input record: CSV with a header, or whitespace-separated numbers without one.
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Model file to write (JSON).
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Number of play operators.
+    #[arg(long, default_value_t = 25)]
+    pub n: usize,
+    /// Number of dead-zone operators.
+    #[arg(long, default_value_t = 15)]
+    pub m: usize,
+    /// Drive voltage column (name, or 1-based index).
+    #[arg(long, default_value = "voltage")]
+    pub input_col: ColumnRef,
+    /// Measured displacement column (name, or 1-based index).
+    #[arg(long, default_value = "displacement")]
+    pub output_col: ColumnRef,
+    /// Print one JSON object with the figures instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum HysteresisCmd {
+    /// Predicts the displacement for a voltage column; writes the input's columns plus `predicted`.
+    Predict(PredictArgs),
+    /// Inverts the model: desired displacement in, the input's columns plus `voltage` out.
+    Invert(InvertArgs),
+    /// Evaluates identification and feedforward on the simulated stage (the README figures).
+    Report(ReportArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct PredictArgs {
+    #[arg(long)]
+    pub model: PathBuf,
+    #[arg(long)]
+    pub input: PathBuf,
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Voltage column (name, or 1-based index).
+    #[arg(long, default_value = "voltage")]
+    pub input_col: ColumnRef,
+    /// Measured displacement column to compare against, when the file has one.
+    #[arg(long, default_value = "displacement")]
+    pub measured_col: ColumnRef,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct InvertArgs {
+    #[arg(long)]
+    pub model: PathBuf,
+    #[arg(long)]
+    pub input: PathBuf,
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Desired displacement column (name, or 1-based index).
+    #[arg(long, default_value = "displacement")]
+    pub input_col: ColumnRef,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ReportArgs {
+    /// Seed of the records' sensor noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Length of the identification record (s).
+    #[arg(long, default_value_t = 10.0)]
+    pub train_seconds: f64,
+    /// Length of the held-out record (s).
+    #[arg(long, default_value_t = 20.0)]
+    pub test_seconds: f64,
+    #[command(flatten)]
+    pub stage: StageArgs,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn record_table(rec: &StageRecord) -> Table {
+    Table {
+        names: vec!["t".into(), "voltage".into(), "displacement".into()],
+        columns: vec![
+            rec.t_s.clone(),
+            rec.voltage_v.clone(),
+            rec.displacement_um.clone(),
+        ],
+        has_header: true,
+    }
+}
+
+fn positive_seconds(s: Option<f64>, default: f64) -> CliResult<f64> {
+    let s = s.unwrap_or(default);
+    if !(s.is_finite() && s > 0.0 && s <= 1e5) {
+        return Err(CliError::bad_input(format!(
+            "--seconds {s}: must be a positive number of seconds up to 100000"
+        )));
+    }
+    Ok(s)
+}
+
+pub fn generate(cmd: &GenerateCmd) -> CliResult {
+    let (rec, output) = match cmd {
+        GenerateCmd::Sawtooth(a) => (
+            identification_record(
+                &a.stage.params()?,
+                positive_seconds(a.seconds, 10.0)?,
+                a.seed,
+            ),
+            &a.output,
+        ),
+        GenerateCmd::Multisine(a) => (
+            validation_record(
+                &a.stage.params()?,
+                positive_seconds(a.seconds, 20.0)?,
+                a.seed,
+            ),
+            &a.output,
+        ),
+        GenerateCmd::Drive(a) => {
+            let table = read_table(&a.input)?;
+            let t = column(&table, &a.time_col, &a.input)?;
+            let v = column(&table, &a.input_col, &a.input)?;
+            if let Some(k) = t.windows(2).position(|w| w[1] <= w[0]) {
+                return Err(CliError::bad_input(format!(
+                    "{}: time column is not increasing at data row {}",
+                    a.input.display(),
+                    k + 2
+                )));
+            }
+            (replay_voltage(&a.stage.params()?, t, v, a.seed), &a.output)
+        }
+    };
+    write_atomic(output, record_table(&rec).to_csv().as_bytes())?;
+    eprintln!(
+        "wrote {} samples ({:.1} s) to {}",
+        rec.t_s.len(),
+        rec.t_s.last().copied().unwrap_or(0.0),
+        output.display()
+    );
+    Ok(())
+}
+
+fn fit_json(f: &FitReport) -> serde_json::Value {
+    json!({
+        "samples": f.samples, "rms": f.rms, "max": f.max, "range": f.range,
+        "rms_pct": f.rms_pct, "max_pct": f.max_pct,
+    })
+}
+
+fn fit_text(f: &FitReport, unit: &str) -> String {
+    format!(
+        "RMS {:.3} {unit} ({:.2} % of range), max {:.3} {unit} ({:.2} %)",
+        f.rms, f.rms_pct, f.max, f.max_pct
+    )
+}
+
+/// Identifies from two columns, mapping the library's errors to bad-input errors on `path`.
+pub fn identify_columns(
+    v: &[f64],
+    x: &[f64],
+    n: usize,
+    m: usize,
+    path: &Path,
+) -> CliResult<Identified> {
+    let opts = IdentifyOptions {
+        n_play: n,
+        n_dead_zone: m,
+        ..IdentifyOptions::default()
+    };
+    identify(v, x, opts).map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))
+}
+
+pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
+    let table = read_table(&a.input)?;
+    let v = column(&table, &a.input_col, &a.input)?;
+    let x = column(&table, &a.output_col, &a.input)?;
+    let id = identify_columns(v, x, a.n, a.m, &a.input)?;
+    let lin = LinearModel::fit(v, x);
+    let lin_fit = lin.map(|l| {
+        let pred: Vec<f64> = v.iter().map(|&vv| l.predict(vv)).collect();
+        FitReport::new(x, &pred, None)
+    });
+    let meta = json!({
+        "source": a.input.display().to_string(),
+        "input_col": a.input_col.to_string(), "output_col": a.output_col.to_string(),
+        "n": a.n, "m": a.m, "fit": fit_json(&id.fit),
+    });
+    write_atomic(&a.output, id.model.to_json(Some(meta)).as_bytes())?;
+    if a.json {
+        print_json(&json!({
+            "model": a.output.display().to_string(), "n": a.n, "m": a.m,
+            "samples": id.fit.samples, "rms": id.fit.rms, "max": id.fit.max,
+            "range": id.fit.range, "rms_pct": id.fit.rms_pct, "max_pct": id.fit.max_pct,
+            "linear": lin_fit.as_ref().map(fit_json),
+        }));
+    } else {
+        println!(
+            "identified a modified PI model (n = {}, m = {}) from {} samples of {}",
+            a.n,
+            a.m,
+            id.fit.samples,
+            a.input.display()
+        );
+        println!("  fit on the record:  {}", fit_text(&id.fit, "um"));
+        if let Some(l) = &lin_fit {
+            println!("  linear model, same: {}", fit_text(l, "um"));
+        }
+        println!("  wrote {}", a.output.display());
+    }
+    Ok(())
+}
+
+/// Loads and validates a model file; errors name the file and the failing key or line.
+pub fn load_model(path: &Path) -> CliResult<ModifiedPi> {
+    let text = read_text(path)?;
+    ModifiedPi::from_json(&text)
+        .map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))
+}
+
+pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
+    match cmd {
+        HysteresisCmd::Predict(a) => {
+            let model = load_model(&a.model)?;
+            let table = read_table(&a.input)?;
+            let v = column(&table, &a.input_col, &a.input)?;
+            let pred = model.predict(v, &mut model.rest_state(v[0]));
+            let measured = table.column(&a.measured_col).ok();
+            let fit = measured.map(|x| FitReport::new(x, &pred, None));
+            let out = table.clone().with_column("predicted", pred);
+            write_atomic(&a.output, out.to_csv().as_bytes())?;
+            if a.json {
+                let mut j = json!({"samples": v.len(), "output": a.output.display().to_string()});
+                if let Some(f) = &fit {
+                    j = json!({"samples": f.samples, "rms": f.rms, "max": f.max, "range": f.range,
+                        "rms_pct": f.rms_pct, "max_pct": f.max_pct,
+                        "output": a.output.display().to_string()});
+                }
+                print_json(&j);
+            } else {
+                println!("predicted {} samples into {}", v.len(), a.output.display());
+                if let Some(f) = &fit {
+                    println!("  against column {}: {}", a.measured_col, fit_text(f, "um"));
+                }
+            }
+            Ok(())
+        }
+        HysteresisCmd::Invert(a) => {
+            let model = load_model(&a.model)?;
+            let table = read_table(&a.input)?;
+            let x = column(&table, &a.input_col, &a.input)?;
+            let inverse = model.inverse();
+            // The stage is taken at rest at the bottom of the model's input range, the
+            // demagnetised state the identification record starts from.
+            let rest = model.rest_state(model.input_offset());
+            let mut state = vec![0.0; inverse.n_play()];
+            inverse.state_from_forward(&rest, &mut state);
+            let volts = inverse.invert(x, &mut state);
+            if table.names.iter().any(|n| n == "voltage") {
+                eprintln!(
+                    "note: {} already has a voltage column; the output replaces it",
+                    a.input.display()
+                );
+            }
+            let (lo, hi) = volts
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
+                    (l.min(v), h.max(v))
+                });
+            let out = table.clone().with_column("voltage", volts);
+            write_atomic(&a.output, out.to_csv().as_bytes())?;
+            if a.json {
+                print_json(
+                    &json!({"samples": x.len(), "voltage_min": lo, "voltage_max": hi,
+                    "output": a.output.display().to_string()}),
+                );
+            } else {
+                println!(
+                    "inverted {} samples into {} (voltage {:.2} … {:.2} V)",
+                    x.len(),
+                    a.output.display(),
+                    lo,
+                    hi
+                );
+            }
+            Ok(())
+        }
+        HysteresisCmd::Report(a) => report(a),
+    }
+}
+
+/// The evaluation of identification and feedforward on the simulated stage, each figure next
+/// to the same figure for a linear (no-hysteresis) model fitted to the same record.
+pub fn report(a: &ReportArgs) -> CliResult {
+    let params = a.stage.params()?;
+    let train_s = positive_seconds(Some(a.train_seconds), 10.0)?;
+    let test_s = positive_seconds(Some(a.test_seconds), 20.0)?;
+    let t0 = std::time::Instant::now();
+    let ev = evaluate_on_stage(&params, a.seed, train_s, test_s, IdentifyOptions::default())
+        .map_err(|e| CliError::failure(format!("identification: {e}")))?;
+    let elapsed_s = t0.elapsed().as_secs_f64();
+    if a.json {
+        let mut j = serde_json::to_value(&ev).unwrap_or_default();
+        j["family"] = json!(format!("{:?}", a.stage.family));
+        j["seed"] = json!(a.seed);
+        print_json(&j);
+        return Ok(());
+    }
+    println!(
+        "simulated stage ({:?} hysteresis), travel {:.1} um: identified on {:.0} s of the 0.5 Hz sawtooth, tested on a {:.0} s held-out multisine ({:.2} s)",
+        a.stage.family, ev.travel_um, train_s, test_s, elapsed_s
+    );
+    println!("  % of travel                           modified PI          linear");
+    let row = |name: &str, pi: &FitReport, lin: &FitReport| {
+        println!(
+            "  {name:<36} RMS {:5.2}  max {:5.2}   RMS {:5.2}  max {:5.2}",
+            pi.rms_pct, pi.max_pct, lin.rms_pct, lin.max_pct
+        )
+    };
+    row(
+        "fit on the training record",
+        &ev.training_fit,
+        &ev.open_loop_linear,
+    );
+    row(
+        "model on the held-out record",
+        &ev.held_out_pi,
+        &ev.held_out_linear,
+    );
+    row(
+        "feedforward on the held-out record",
+        &ev.feedforward_pi,
+        &ev.feedforward_linear,
+    );
+    println!(
+        "  open-loop hysteresis (max |x - best linear fit|): {:.2} % of travel",
+        ev.open_loop_linear.max_pct
+    );
+    println!(
+        "  feedforward max error, linear / PI: {:.1}x",
+        ev.feedforward_max_ratio
+    );
+    Ok(())
+}

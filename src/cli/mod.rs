@@ -1,0 +1,8 @@
+//! The `teleop` command line: one module per group of subcommands.
+
+pub mod config;
+pub mod demo;
+pub mod hysteresis;
+pub mod io;
+pub mod sim;
+pub mod stability;

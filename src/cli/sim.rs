@@ -1,0 +1,380 @@
+//! `teleop sim`: the deterministic one-process teleoperation simulation, its metrics, the
+//! recording and the paper's figures.
+
+use std::path::{Path, PathBuf};
+
+use clap::{Args, ValueEnum};
+use serde_json::json;
+use teleop_common::config::{Config, Switching};
+use teleop_common::hysteresis::{LinearModel, ModifiedPi};
+use teleop_common::metrics::Metrics;
+use teleop_common::plant::{PiezoStageParams, Scenario};
+use teleop_common::recording::{MasterRecord, SlaveRecord};
+use teleop_common::records::replay_voltage;
+use teleop_common::signals::sawtooth;
+use teleop_common::sim::{self, SimOptions};
+
+use super::config::load_or_default;
+use super::hysteresis::load_model;
+use super::io::{print_json, write_atomic, CliError, CliResult};
+use crate::plot::{thin, write_png, Panel, Series, BLUE_, GREEN_, ORANGE_, RED_};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ScenarioArg {
+    /// Multi-frequency motion, no contact.
+    FreeMotion,
+    /// The paper's task: home → wall → push → hold → home, repeated.
+    Contact,
+}
+
+impl From<ScenarioArg> for Scenario {
+    fn from(s: ScenarioArg) -> Scenario {
+        match s {
+            ScenarioArg::FreeMotion => Scenario::FreeMotion,
+            ScenarioArg::Contact => Scenario::Contact,
+        }
+    }
+}
+
+/// Flags shared by `sim` and `demo`: what to run and which parameters to override.
+#[derive(Debug, Args, Clone)]
+pub struct RunArgs {
+    /// Configuration file (TOML); flags override its values.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long, value_enum, default_value_t = ScenarioArg::Contact)]
+    pub scenario: ScenarioArg,
+    /// Delays T1,T2 in seconds (master → slave, slave → master); default from the config.
+    #[arg(long, value_parser = parse_delay)]
+    pub delay: Option<(f64, f64)>,
+    /// Force scale kf; default from the config.
+    #[arg(long)]
+    pub kf: Option<f64>,
+    /// Simulated time (s).
+    #[arg(long, default_value_t = 60.0)]
+    pub duration: f64,
+    /// Seed of every noise source.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Hysteresis model file for the slave's feedforward (default: identified at start-up
+    /// from the simulated stage's sawtooth record, as in the paper).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Ablation: a linear inverse instead of the inverse PI feedforward.
+    #[arg(long)]
+    pub no_feedforward: bool,
+    /// Ablation: no perturbation estimation.
+    #[arg(long)]
+    pub no_perturbation_estimation: bool,
+    /// Switching function of the sliding-mode term (sgn is the chattering ablation).
+    #[arg(long, value_enum)]
+    pub switching: Option<SwitchingArg>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SwitchingArg {
+    Sat,
+    Sgn,
+}
+
+#[derive(Debug, Args)]
+pub struct SimArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// Write the recording (one row per master tick) to this CSV file.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Write the figures (positions, forces, control signal, hysteresis) to this PNG file.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn parse_delay(s: &str) -> Result<(f64, f64), String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let parse = |p: &str| -> Result<f64, String> {
+        let v: f64 = p
+            .parse()
+            .map_err(|_| format!("{p:?} is not a number of seconds"))?;
+        if v.is_finite() && (0.0..=60.0).contains(&v) {
+            Ok(v)
+        } else {
+            Err(format!("{p}: delays must be within 0…60 s"))
+        }
+    };
+    match parts.as_slice() {
+        [a, b] => Ok((parse(a)?, parse(b)?)),
+        [a] => {
+            let v = parse(a)?;
+            Ok((v, v))
+        }
+        _ => Err("expected T1,T2 in seconds, e.g. 0.8,0.7".into()),
+    }
+}
+
+impl RunArgs {
+    /// The configuration with this run's overrides applied and validated.
+    pub fn config(&self) -> CliResult<Config> {
+        let mut cfg = load_or_default(self.config.as_deref())?;
+        if let Some((t1, t2)) = self.delay {
+            cfg.teleop.t1_s = t1;
+            cfg.teleop.t2_s = t2;
+        }
+        if let Some(kf) = self.kf {
+            cfg.teleop.kf = kf;
+        }
+        if self.no_feedforward {
+            cfg.slave.control.feedforward = false;
+        }
+        if self.no_perturbation_estimation {
+            cfg.slave.control.perturbation_estimation = false;
+        }
+        if let Some(s) = self.switching {
+            cfg.slave.control.switching = match s {
+                SwitchingArg::Sat => Switching::Sat,
+                SwitchingArg::Sgn => Switching::Sgn,
+            };
+        }
+        cfg.validate().map_err(CliError::bad_input)?;
+        Ok(cfg)
+    }
+
+    /// The slave's hysteresis model (file or start-up identification) and the linear model
+    /// of the same identification record (used by the no-feedforward ablation).
+    pub fn models(&self, cfg: &Config) -> CliResult<(ModifiedPi, LinearModel)> {
+        let (identified, linear) = sim::startup_model(cfg)
+            .map_err(|e| CliError::failure(format!("start-up identification: {e}")))?;
+        let model = match &self.model {
+            Some(p) => load_model(p)?,
+            None => identified,
+        };
+        Ok((model, linear))
+    }
+
+    pub fn options(&self) -> CliResult<SimOptions> {
+        if !(self.duration.is_finite() && self.duration > 0.0 && self.duration <= 1e5) {
+            return Err(CliError::bad_input(format!(
+                "--duration {}: must be a positive number of seconds up to 100000",
+                self.duration
+            )));
+        }
+        Ok(SimOptions {
+            scenario: self.scenario.into(),
+            duration_s: self.duration,
+            seed: self.seed,
+            ..SimOptions::default()
+        })
+    }
+}
+
+pub fn sim_cmd(a: &SimArgs) -> CliResult {
+    let cfg = a.run.config()?;
+    let opts = a.run.options()?;
+    let (model, linear) = a.run.models(&cfg)?;
+    let ff = sim::feedforward_for(&cfg, &model, &linear);
+    let out = sim::run(&cfg, ff, &opts).map_err(CliError::bad_input)?;
+    if let Some(path) = &a.record {
+        write_atomic(path, sim::combined_csv(&out).as_bytes())?;
+    }
+    if let Some(path) = &a.plot {
+        let loops = hysteresis_loops(&cfg.slave.stage, &model, &linear, a.run.seed);
+        plot_run(path, &out.slave, &out.master, &loops, &title(&cfg, &opts))?;
+    }
+    if a.json {
+        let mut j = json!({
+            "scenario": format!("{:?}", opts.scenario), "duration_s": opts.duration_s,
+            "seed": opts.seed, "t1_s": cfg.teleop.t1_s, "t2_s": cfg.teleop.t2_s, "kf": cfg.teleop.kf,
+            "realtime_factor": out.realtime_factor, "wall_s": out.wall_s, "simulated_s": out.simulated_s,
+        });
+        merge(&mut j, &out.metrics);
+        print_json(&j);
+    } else {
+        println!("{}", title(&cfg, &opts));
+        print_metrics(&out.metrics);
+        println!(
+            "  realtime factor: {:.0}x ({:.1} s simulated in {:.2} s)",
+            out.realtime_factor, out.simulated_s, out.wall_s
+        );
+        for (what, p) in [("recording", &a.record), ("figures", &a.plot)] {
+            if let Some(p) = p {
+                println!("  {what}: {}", p.display());
+            }
+        }
+    }
+    Ok(())
+}
+
+pub fn title(cfg: &Config, opts: &SimOptions) -> String {
+    format!(
+        "{:?}, T1 = {} s, T2 = {} s, kf = {}, {} s, seed {}",
+        opts.scenario, cfg.teleop.t1_s, cfg.teleop.t2_s, cfg.teleop.kf, opts.duration_s, opts.seed
+    )
+}
+
+/// Adds the metrics' fields to a JSON object.
+pub fn merge(j: &mut serde_json::Value, m: &Metrics) {
+    if let (Some(obj), Ok(serde_json::Value::Object(mm))) =
+        (j.as_object_mut(), serde_json::to_value(m))
+    {
+        obj.extend(mm);
+    }
+}
+
+pub fn print_metrics(m: &Metrics) {
+    let opt = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.4} {unit}"));
+    println!(
+        "  position error (x_s vs kp·θm^d): RMSE {:.4} um, max {:.4} um",
+        m.position_rmse_um, m.position_max_error_um
+    );
+    println!(
+        "    free motion: RMSE {}, max {}; in contact: RMSE {}, max {}",
+        opt(m.position_rmse_free_um, "um"),
+        opt(m.position_max_error_free_um, "um"),
+        opt(m.position_rmse_contact_um, "um"),
+        opt(m.position_max_error_contact_um, "um")
+    );
+    println!(
+        "  force error (F_h vs kf·F_e^d): RMSE {:.4} N; in contact {} (reflected force RMS there {})",
+        m.force_rmse_n,
+        opt(m.force_rmse_contact_n, "N"),
+        opt(m.reflected_force_rms_contact_n, "N")
+    );
+    println!(
+        "  slave control signal: max {:.2} V, chattering (total variation) {:.1} V/s",
+        m.max_voltage_v, m.chattering_v_per_s
+    );
+    println!(
+        "  stable: {}{}; engaged for {:.2} s",
+        m.stable,
+        m.unstable_reason
+            .as_ref()
+            .map(|r| format!(" ({r})"))
+            .unwrap_or_default(),
+        m.engaged_s
+    );
+}
+
+/// Displacement against the desired displacement for a triangle between 10 % and 90 % of the
+/// range, driven open loop through a linear inverse (the hysteresis as it is) and through the
+/// PI inverse (after compensation): Figs 4(c) and 5 in one panel.
+pub struct Loops {
+    pub uncompensated: Vec<(f64, f64)>,
+    pub compensated: Vec<(f64, f64)>,
+}
+
+pub fn hysteresis_loops(
+    stage: &PiezoStageParams,
+    model: &ModifiedPi,
+    linear: &LinearModel,
+    seed: u64,
+) -> Loops {
+    let t: Vec<f64> = (0..6001).map(|k| k as f64 * 1e-3).collect();
+    // 10 % … 90 % of the linear model's travel over the amplifier range.
+    let (lo, hi) = (
+        linear.predict(stage.voltage_min_v),
+        linear.predict(stage.voltage_max_v),
+    );
+    let (lo, hi) = (lo.max(0.0), hi);
+    let desired: Vec<f64> = t
+        .iter()
+        .map(|&s| sawtooth(s, 0.5, lo + 0.1 * (hi - lo), lo + 0.9 * (hi - lo)))
+        .collect();
+    let v_lin: Vec<f64> = desired.iter().map(|&x| linear.invert(x)).collect();
+    let inverse = model.inverse();
+    let mut state = vec![0.0; inverse.n_play()];
+    inverse.state_from_forward(&model.rest_state(model.input_offset()), &mut state);
+    let v_pi = inverse.invert(&desired, &mut state);
+    let run = |v: &[f64]| -> Vec<(f64, f64)> {
+        let rec = replay_voltage(stage, &t, v, seed);
+        desired
+            .iter()
+            .copied()
+            .zip(rec.displacement_um)
+            .skip(2000)
+            .collect()
+    };
+    Loops {
+        uncompensated: run(&v_lin),
+        compensated: run(&v_pi),
+    }
+}
+
+pub fn plot_run(
+    path: &Path,
+    slave: &[SlaveRecord],
+    master: &[MasterRecord],
+    loops: &Loops,
+    title: &str,
+) -> CliResult {
+    let sp =
+        |f: &dyn Fn(&SlaveRecord) -> f64| thin(slave.iter().map(|r| (r.t_s, f(r))).collect(), 4000);
+    let mp = |f: &dyn Fn(&MasterRecord) -> f64| {
+        thin(master.iter().map(|r| (r.t_s, f(r))).collect(), 4000)
+    };
+    let positions = format!("Master/slave positions: {title}");
+    let panels = [
+        Panel {
+            title: &positions,
+            x_label: "t (s)",
+            y_label: "position (um)",
+            series: vec![
+                Series {
+                    label: "kp·θm^d (slave reference)",
+                    color: BLUE_,
+                    points: sp(&|r| r.x_ref_um),
+                },
+                Series {
+                    label: "x_s (slave)",
+                    color: ORANGE_,
+                    points: sp(&|r| r.x_s_um),
+                },
+            ],
+        },
+        Panel {
+            title: "Master/slave forces at the handle",
+            x_label: "t (s)",
+            y_label: "force (N)",
+            series: vec![
+                Series {
+                    label: "F_h (operator)",
+                    color: BLUE_,
+                    points: mp(&|r| r.f_h_n),
+                },
+                Series {
+                    label: "kf·F_e^d (reflected)",
+                    color: RED_,
+                    points: mp(&|r| r.reflected_n),
+                },
+            ],
+        },
+        Panel {
+            title: "Slave control signal",
+            x_label: "t (s)",
+            y_label: "drive voltage (V)",
+            series: vec![Series {
+                label: "v (SMBIC)",
+                color: GREEN_,
+                points: sp(&|r| r.voltage_v),
+            }],
+        },
+        Panel {
+            title: "Hysteresis without / with inverse-PI compensation",
+            x_label: "desired displacement (um)",
+            y_label: "displacement (um)",
+            series: vec![
+                Series {
+                    label: "linear inverse (uncompensated)",
+                    color: RED_,
+                    points: loops.uncompensated.clone(),
+                },
+                Series {
+                    label: "inverse PI (compensated)",
+                    color: BLUE_,
+                    points: loops.compensated.clone(),
+                },
+            ],
+        },
+    ];
+    write_png(path, &panels, 2, 1600, 1000)
+}

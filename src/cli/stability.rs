@@ -1,0 +1,200 @@
+//! `teleop stability`: Llewellyn's absolute-stability analysis of the configured gains (or of
+//! any values given as flags), and the design helper for the master damping.
+
+use std::path::PathBuf;
+
+use clap::Args;
+use serde_json::json;
+use teleop_common::stability::{analyze, min_master_damping, Analysis, TwoPort};
+
+use super::config::load_or_default;
+use super::io::{print_json, CliError, CliResult};
+
+#[derive(Debug, Args)]
+pub struct StabilityArgs {
+    /// Configuration file (TOML); flags override its values.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Desired master inertia J̄m (kg·m²).
+    #[arg(long, allow_negative_numbers = true)]
+    pub jm: Option<f64>,
+    /// Desired master damping b̄m (N·m·s/rad).
+    #[arg(long, allow_negative_numbers = true)]
+    pub bm: Option<f64>,
+    /// Desired master stiffness k̄m (N·m/rad).
+    #[arg(long, allow_negative_numbers = true)]
+    pub km: Option<f64>,
+    /// Master lever arm Lm (m).
+    #[arg(long, allow_negative_numbers = true)]
+    pub lm: Option<f64>,
+    /// Desired slave mass m̄s (kg).
+    #[arg(long, allow_negative_numbers = true)]
+    pub ms: Option<f64>,
+    /// Desired slave damping b̄s (N·s/m).
+    #[arg(long, allow_negative_numbers = true)]
+    pub bs: Option<f64>,
+    /// Desired slave stiffness k̄s (N/m).
+    #[arg(long, allow_negative_numbers = true)]
+    pub ks: Option<f64>,
+    /// Position scale kp (µm/rad; the paper's 180° = 100 µm is 31.83).
+    #[arg(long, allow_negative_numbers = true)]
+    pub kp: Option<f64>,
+    /// Force scale kf.
+    #[arg(long, allow_negative_numbers = true)]
+    pub kf: Option<f64>,
+    /// Master → slave delay T1 (s).
+    #[arg(long, allow_negative_numbers = true)]
+    pub t1: Option<f64>,
+    /// Slave → master delay T2 (s).
+    #[arg(long, allow_negative_numbers = true)]
+    pub t2: Option<f64>,
+    /// Lower end of the band (rad/s).
+    #[arg(long)]
+    pub omega_min: Option<f64>,
+    /// Upper end of the band (rad/s); default: the slave loop's Nyquist frequency π·rate.
+    #[arg(long)]
+    pub omega_max: Option<f64>,
+    /// Also report the smallest master damping b̄m that passes at this delay and kf.
+    #[arg(long)]
+    pub design: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn stability(a: &StabilityArgs) -> CliResult {
+    let cfg = load_or_default(a.config.as_deref())?;
+    let mut p = TwoPort::from_config(&cfg);
+    let set = |slot: &mut f64, v: Option<f64>| {
+        if let Some(v) = v {
+            *slot = v;
+        }
+    };
+    set(&mut p.jm, a.jm);
+    set(&mut p.bm, a.bm);
+    set(&mut p.km, a.km);
+    set(&mut p.lm, a.lm);
+    set(&mut p.ms, a.ms);
+    set(&mut p.bs, a.bs);
+    set(&mut p.ks, a.ks);
+    set(&mut p.kf, a.kf);
+    set(&mut p.t1, a.t1);
+    set(&mut p.t2, a.t2);
+    if let Some(kp_um) = a.kp {
+        p.kp = kp_um * 1e-6;
+    }
+    p.validate().map_err(CliError::bad_input)?;
+    let w_lo = a.omega_min.unwrap_or(cfg.analysis.omega_min_rad_s);
+    let w_hi = a.omega_max.unwrap_or_else(|| cfg.omega_max_rad_s());
+    if !(w_lo.is_finite() && w_lo > 0.0 && w_hi.is_finite() && w_hi > w_lo) {
+        return Err(CliError::bad_input(format!(
+            "--omega-min {w_lo} / --omega-max {w_hi}: need 0 < omega-min < omega-max"
+        )));
+    }
+    let per_decade = cfg.analysis.points_per_decade;
+    let an = analyze(&p, w_lo, w_hi, per_decade);
+    let design = a
+        .design
+        .then(|| min_master_damping(&p, w_lo, w_hi, per_decade));
+    if a.json {
+        let mut j = serde_json::to_value(&an).unwrap_or_default();
+        j["min_master_damping_n_m_s_per_rad"] = json!(design);
+        print_json(&j);
+    } else {
+        print_text(&an, design);
+    }
+    Ok(())
+}
+
+fn print_text(an: &Analysis, design: Option<f64>) {
+    let p = &an.params;
+    println!(
+        "two-port: J̄m {} kg·m², b̄m {} N·m·s/rad, k̄m {} N·m/rad, Lm {} m | m̄s {} kg, b̄s {} N·s/m, k̄s {} N/m | kp {:.4} um/rad, kf {} | T1 {} s, T2 {} s",
+        p.jm, p.bm, p.km, p.lm, p.ms, p.bs, p.ks, p.kp * 1e6, p.kf, p.t1, p.t2
+    );
+    println!(
+        "band checked: {:.3e} … {:.3e} rad/s ({} points)",
+        an.omega_min_rad_s, an.omega_max_rad_s, an.grid_points
+    );
+    let yes = |b: bool| if b { "holds" } else { "FAILS" };
+    println!(
+        "  condition 1 (no right half-plane poles of h11, h22): {}",
+        yes(an.poles.no_rhp_poles)
+    );
+    println!(
+        "  condition 2 (imaginary-axis poles simple, positive residues): {}",
+        yes(an.poles.imaginary_poles_ok)
+    );
+    for n in &an.poles.notes {
+        println!("    {n}");
+    }
+    println!(
+        "  condition 3: Re h11 ≥ 0 and Re h22 ≥ 0: {} (min {:.3e}, {:.3e})",
+        yes(an.min_re_h11 >= 0.0 && an.min_re_h22 >= 0.0),
+        an.min_re_h11,
+        an.min_re_h22
+    );
+    println!(
+        "               η(ω) ≥ 1: {} (η_min = {:.4} at ω = {:.4e} rad/s)",
+        yes(an.eta_min >= 1.0),
+        an.eta_min,
+        an.omega_at_eta_min
+    );
+    if !an.eta_bands_rad_s.is_empty() && an.eta_min < 1.0 {
+        let bands: Vec<String> = an
+            .eta_bands_rad_s
+            .iter()
+            .take(8)
+            .map(|(a, b)| format!("[{a:.3e}, {b:.3e}]"))
+            .collect();
+        let more = an.eta_bands_rad_s.len().saturating_sub(8);
+        println!(
+            "    η ≥ 1 holds on {}{}",
+            bands.join(" "),
+            if more > 0 {
+                format!(" and {more} more bands")
+            } else {
+                String::new()
+            }
+        );
+    }
+    println!(
+        "verdict: {}",
+        if an.absolutely_stable {
+            "ABSOLUTELY STABLE on the band checked"
+        } else {
+            "POTENTIALLY UNSTABLE"
+        }
+    );
+    if let Some(m) = an.margin {
+        println!("margin: the coupling terms are {m:.3}x what η ≥ 1 needs at this delay (≥ 1 passes; = b̄m / smallest passing b̄m)");
+    }
+    match an.max_total_delay_s {
+        Some(t) => println!("largest total delay T1+T2 these gains pass for: {t:.4} s"),
+        None => println!("largest total delay T1+T2 these gains pass for: unbounded"),
+    }
+    let q = &an.quartic;
+    println!(
+        "paper's quartic test (57)-(62): A {:.4e}, B {:.4e}, C {:.4e}; B < 0 {}, B²−4AC > 0 {} → {}",
+        q.a,
+        q.b,
+        q.c,
+        yes(q.b_negative),
+        yes(q.discriminant_positive),
+        if q.passes { "passes" } else { "fails" }
+    );
+    if let Some((lo, hi)) = q.band_rad_s {
+        println!("  its inequality Aω⁴+Bω²+C ≤ 0 holds only for ω in [{lo:.4e}, {hi:.4e}] rad/s");
+    }
+    if let Some(d) = &an.disagreement {
+        println!("note: {d}");
+    }
+    if let Some(b) = design {
+        println!(
+            "design: the smallest master damping b̄m that passes at T1+T2 = {} s, kf = {} is {:.4} N·m·s/rad (now {})",
+            p.t1 + p.t2,
+            p.kf,
+            b,
+            p.bm
+        );
+    }
+}

@@ -1,0 +1,60 @@
+//! `teleop`: the umbrella command line of the piezo micro-teleoperation stack.
+
+mod cli;
+mod plot;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use cli::hysteresis::{GenerateCmd, HysteresisCmd, IdentifyArgs};
+
+/// Delayed bilateral micro-teleoperation of a piezo nano-stage: hysteresis identification,
+/// control, stability analysis, simulation and the distributed master/slave system.
+#[derive(Debug, Parser)]
+#[command(name = "teleop", version, about, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Generate open-loop records of the simulated piezo stage (CSV: t, voltage, displacement).
+    #[command(subcommand)]
+    Generate(GenerateCmd),
+    /// Identify a modified Prandtl–Ishlinskii model from a voltage/displacement record.
+    Identify(IdentifyArgs),
+    /// Use an identified model: predict, invert, or evaluate on the simulated stage.
+    #[command(subcommand)]
+    Hysteresis(HysteresisCmd),
+    /// Llewellyn absolute-stability analysis of the delayed two-port (and the design helper).
+    Stability(cli::stability::StabilityArgs),
+    /// Deterministic one-process simulation of the delayed teleoperator, with metrics and plots.
+    Sim(cli::sim::SimArgs),
+    /// The loopback demo: slave-node, netem and master-node as separate processes over real
+    /// sockets, with the delays injected by netem; metrics from the recordings.
+    Demo(cli::demo::DemoArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => return cli::io::exit_on_clap_error(e),
+    };
+    let result = match &cli.command {
+        Command::Generate(c) => cli::hysteresis::generate(c),
+        Command::Identify(a) => cli::hysteresis::identify_cmd(a),
+        Command::Hysteresis(c) => cli::hysteresis::hysteresis(c),
+        Command::Stability(a) => cli::stability::stability(a),
+        Command::Sim(a) => cli::sim::sim_cmd(a),
+        Command::Demo(a) => cli::demo::demo_cmd(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("teleop: error: {}", e.message);
+            ExitCode::from(e.code)
+        }
+    }
+}

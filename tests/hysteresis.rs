@@ -1,0 +1,290 @@
+//! `teleop generate | identify | hysteresis`: the documented pipeline, the CSV contract, and
+//! bad input (exit code 2, one line, nothing half-written).
+
+use std::fs;
+
+use crate::util::{bad_input, json, ok, teleop};
+
+#[test]
+fn generate_identify_predict_invert_drive_pipeline() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(&teleop(
+        d,
+        &[
+            "generate",
+            "sawtooth",
+            "--output",
+            "saw.csv",
+            "--seconds",
+            "6",
+        ],
+    ));
+    let csv = fs::read_to_string(d.join("saw.csv")).unwrap();
+    assert!(csv.starts_with("t,voltage,displacement\n"));
+    assert_eq!(csv.lines().count(), 6002);
+    ok(&teleop(
+        d,
+        &[
+            "generate",
+            "multisine",
+            "--output",
+            "ms.csv",
+            "--seconds",
+            "10",
+            "--seed",
+            "5",
+        ],
+    ));
+
+    let id = json(&teleop(
+        d,
+        &[
+            "identify",
+            "--input",
+            "saw.csv",
+            "--output",
+            "model.json",
+            "--json",
+        ],
+    ));
+    assert_eq!(id["samples"], 6001);
+    assert!(id["rms_pct"].as_f64().unwrap() < 1.0, "{id}");
+    assert!(id["linear"]["max_pct"].as_f64().unwrap() > 10.0, "{id}");
+    let model: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(d.join("model.json")).unwrap()).unwrap();
+    assert_eq!(model["play"]["weights"].as_array().unwrap().len(), 25);
+    assert_eq!(model["dead_zone"]["weights"].as_array().unwrap().len(), 15);
+    assert!(model["inverse"]["play"]["weights"].is_array());
+
+    let p = json(&teleop(
+        d,
+        &[
+            "hysteresis",
+            "predict",
+            "--model",
+            "model.json",
+            "--input",
+            "ms.csv",
+            "--output",
+            "pred.csv",
+            "--json",
+        ],
+    ));
+    assert_eq!(p["samples"], 10001);
+    assert!(p["max_pct"].as_f64().unwrap() < 5.0, "{p}");
+    assert!(fs::read_to_string(d.join("pred.csv"))
+        .unwrap()
+        .starts_with("t,voltage,displacement,predicted\n"));
+
+    let inv = json(&teleop(
+        d,
+        &[
+            "hysteresis",
+            "invert",
+            "--model",
+            "model.json",
+            "--input",
+            "ms.csv",
+            "--output",
+            "inv.csv",
+            "--json",
+        ],
+    ));
+    assert_eq!(inv["samples"], 10001);
+    ok(&teleop(
+        d,
+        &[
+            "generate",
+            "drive",
+            "--input",
+            "inv.csv",
+            "--output",
+            "drive.csv",
+        ],
+    ));
+    // Desired displacement (ms.csv) against what the stage did under the inverted voltage.
+    let desired =
+        teleop_common::table::Table::parse(&fs::read_to_string(d.join("ms.csv")).unwrap()).unwrap();
+    let got = teleop_common::table::Table::parse(&fs::read_to_string(d.join("drive.csv")).unwrap())
+        .unwrap();
+    let col = "displacement".parse().unwrap();
+    let (a, b) = (desired.column(&col).unwrap(), got.column(&col).unwrap());
+    let worst = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 5.0, "feedforward worst error {worst} um");
+}
+
+#[test]
+fn whitespace_files_use_one_based_column_indices() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    ok(&teleop(
+        d,
+        &[
+            "generate",
+            "sawtooth",
+            "--output",
+            "saw.csv",
+            "--seconds",
+            "4",
+        ],
+    ));
+    let csv = fs::read_to_string(d.join("saw.csv")).unwrap();
+    let dat: String = csv
+        .lines()
+        .skip(1)
+        .map(|l| {
+            format!(
+                "{}\t0\t{}\n",
+                l.split(',').nth(1).unwrap(),
+                l.split(',').nth(2).unwrap()
+            )
+        })
+        .collect();
+    fs::write(d.join("rec.dat"), dat).unwrap();
+    let id = json(&teleop(
+        d,
+        &[
+            "identify",
+            "--input",
+            "rec.dat",
+            "--input-col",
+            "1",
+            "--output-col",
+            "3",
+            "--output",
+            "m.json",
+            "--json",
+            "--n",
+            "10",
+            "--m",
+            "5",
+        ],
+    ));
+    assert_eq!(id["n"], 10);
+    assert!(id["rms_pct"].as_f64().unwrap() < 2.0);
+}
+
+#[test]
+fn bad_input_is_one_line_exit_2_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    fs::write(
+        d.join("good.csv"),
+        "t,voltage,displacement\n0,0,0\n0.1,1,1\n",
+    )
+    .unwrap();
+    fs::write(
+        d.join("nan.csv"),
+        "t,voltage,displacement\n0,0,0\n0.1,NaN,1\n",
+    )
+    .unwrap();
+    fs::write(
+        d.join("text.csv"),
+        "t,voltage,displacement\n0,0,0\n0.1,abc,1\n",
+    )
+    .unwrap();
+    let out = |args: &[&str]| teleop(d, args);
+    bad_input(
+        &out(&["identify", "--input", "missing.csv", "--output", "m.json"]),
+        "missing.csv",
+    );
+    bad_input(
+        &out(&[
+            "identify",
+            "--input",
+            "good.csv",
+            "--output",
+            "m.json",
+            "--output-col",
+            "x",
+        ]),
+        "no column named \"x\"",
+    );
+    bad_input(
+        &out(&["identify", "--input", "text.csv", "--output", "m.json"]),
+        "line 3, column 2 (voltage)",
+    );
+    bad_input(
+        &out(&["identify", "--input", "nan.csv", "--output", "m.json"]),
+        "not finite",
+    );
+    bad_input(
+        &out(&["identify", "--input", "good.csv", "--output", "m.json"]),
+        "too few to fit 40 weights",
+    );
+    assert!(!d.join("m.json").exists());
+
+    // A model that violates the invertibility condition is refused on load.
+    ok(&out(&[
+        "generate",
+        "sawtooth",
+        "--output",
+        "saw.csv",
+        "--seconds",
+        "3",
+    ]));
+    ok(&out(&[
+        "identify", "--input", "saw.csv", "--output", "m.json",
+    ]));
+    let mut model: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(d.join("m.json")).unwrap()).unwrap();
+    model["play"]["weights"][0] = serde_json::json!(-1.0);
+    fs::write(d.join("bad.json"), model.to_string()).unwrap();
+    fs::write(d.join("pred.csv"), "keep me").unwrap();
+    bad_input(
+        &out(&[
+            "hysteresis",
+            "predict",
+            "--model",
+            "bad.json",
+            "--input",
+            "saw.csv",
+            "--output",
+            "pred.csv",
+        ]),
+        "prefix sum",
+    );
+    assert_eq!(
+        fs::read_to_string(d.join("pred.csv")).unwrap(),
+        "keep me",
+        "an existing output must survive a failed run"
+    );
+    bad_input(
+        &out(&[
+            "hysteresis",
+            "invert",
+            "--model",
+            "saw.csv",
+            "--input",
+            "saw.csv",
+            "--output",
+            "v.csv",
+        ]),
+        "saw.csv",
+    );
+    bad_input(
+        &out(&["generate", "sawtooth", "--output", "x.csv", "--seconds=-1"]),
+        "--seconds",
+    );
+    bad_input(
+        &out(&[
+            "generate",
+            "sawtooth",
+            "--output",
+            "x.csv",
+            "--seconds",
+            "abc",
+        ]),
+        "--seconds",
+    );
+    bad_input(&out(&["identify", "--input", "saw.csv"]), "--output");
+    bad_input(
+        &out(&["generate", "sawtooth", "--output", "/nonexistent-dir/x.csv"]),
+        "nonexistent-dir",
+    );
+}

@@ -1,0 +1,120 @@
+//! `teleop stability` and `teleop sim` as a user runs them: the shipped defaults pass the
+//! analyzer at the paper's delay for kf = 1 and 100, flags override the config, the simulator is
+//! deterministic and writes its recording and figures, and bad values are refused.
+
+use std::fs;
+
+use crate::util::{bad_input, json, ok, teleop};
+
+#[test]
+fn shipped_gains_pass_llewellyn_at_the_papers_delay_for_kf_1_and_100() {
+    let dir = tempfile::tempdir().unwrap();
+    for kf in ["1", "100"] {
+        let j = json(&teleop(
+            dir.path(),
+            &[
+                "stability",
+                "--t1",
+                "0.8",
+                "--t2",
+                "0.7",
+                "--kf",
+                kf,
+                "--json",
+                "--design",
+            ],
+        ));
+        assert_eq!(j["absolutely_stable"], true, "kf {kf}: {j}");
+        assert!(j["eta_min"].as_f64().unwrap() >= 1.0);
+        assert!(j["max_total_delay_s"].as_f64().unwrap() > 1.5, "{j}");
+        let need = j["min_master_damping_n_m_s_per_rad"].as_f64().unwrap();
+        assert!(need < j["params"]["bm"].as_f64().unwrap());
+        // The band checked reaches the slave loop's Nyquist frequency.
+        assert!((j["omega_max_rad_s"].as_f64().unwrap() - std::f64::consts::PI * 1e4).abs() < 1e-6);
+        assert!(j["quartic"]["passes"].is_boolean());
+    }
+    // NOTES §1.7 reference set: 0.36 fails, and the text says where.
+    let j = json(&teleop(
+        dir.path(),
+        &[
+            "stability",
+            "--ms",
+            "0.05",
+            "--bs",
+            "500",
+            "--ks",
+            "1000",
+            "--bm",
+            "0.36",
+            "--omega-max",
+            "2e4",
+            "--json",
+        ],
+    ));
+    assert_eq!(j["absolutely_stable"], false);
+    let text = ok(&teleop(dir.path(), &["stability", "--bm", "0.2"]));
+    assert!(
+        text.contains("POTENTIALLY UNSTABLE") && text.contains("largest total delay"),
+        "{text}"
+    );
+    bad_input(&teleop(dir.path(), &["stability", "--lm", "0"]), "--lm");
+    bad_input(
+        &teleop(
+            dir.path(),
+            &["stability", "--omega-min", "10", "--omega-max", "1"],
+        ),
+        "omega",
+    );
+    fs::write(dir.path().join("bad.toml"), "[teleop]\nkf = \"a lot\"\n").unwrap();
+    bad_input(
+        &teleop(dir.path(), &["stability", "--config", "bad.toml"]),
+        "bad.toml",
+    );
+}
+
+#[test]
+fn sim_is_deterministic_and_writes_recording_and_figures() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let args = [
+        "sim",
+        "--scenario",
+        "free-motion",
+        "--delay",
+        "0,0",
+        "--duration",
+        "8",
+        "--json",
+        "--record",
+        "rec.csv",
+    ];
+    let a = json(&teleop(d, &args));
+    let b = json(&teleop(d, &args));
+    for k in [
+        "position_rmse_um",
+        "force_rmse_n",
+        "chattering_v_per_s",
+        "max_voltage_v",
+    ] {
+        assert_eq!(a[k], b[k], "{k} differs between identical runs");
+    }
+    assert_eq!(a["stable"], true);
+    assert!(a["position_rmse_um"].as_f64().unwrap() < 1.0);
+    assert!(a["realtime_factor"].as_f64().unwrap() > 1.0);
+    let rec = fs::read_to_string(d.join("rec.csv")).unwrap();
+    assert!(rec.starts_with("t_s,mode,x_ref_um,x_s_um"));
+    assert!(rec.lines().count() > 8000);
+    let out = teleop(d, &["sim", "--duration", "4", "--plot", "fig.png"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    if err.contains("no TrueType font") {
+        eprintln!("SKIP figure check: {}", err.trim());
+    } else {
+        ok(&out);
+        let png = fs::read(d.join("fig.png")).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        assert!(png.len() > 20_000);
+    }
+    bad_input(&teleop(d, &["sim", "--duration", "0"]), "--duration");
+    bad_input(&teleop(d, &["sim", "--delay", "1,2,3"]), "--delay");
+    bad_input(&teleop(d, &["sim", "--model", "nope.json"]), "nope.json");
+}
