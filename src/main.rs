@@ -35,6 +35,9 @@ enum Command {
     /// The loopback demo: slave-node, netem and master-node as separate processes over real
     /// sockets, with the delays injected by netem; metrics from the recordings.
     Demo(cli::demo::DemoArgs),
+    /// External plants for the nodes' `udp` driver (hardware-in-the-loop reference rig).
+    #[command(subcommand)]
+    Plant(cli::plant::PlantCmd),
 }
 
 fn main() -> ExitCode {
@@ -49,6 +52,7 @@ fn main() -> ExitCode {
         Command::Stability(a) => cli::stability::stability(a),
         Command::Sim(a) => cli::sim::sim_cmd(a),
         Command::Demo(a) => cli::demo::demo_cmd(a),
+        Command::Plant(c) => cli::plant::plant_cmd(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -26,12 +26,30 @@ pub struct Config {
 }
 
 /// Master side: the device of eq (1), its desired impedance (24) and its loop.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MasterConfig {
     pub device: MasterDeviceParams,
     pub impedance: MasterImpedance,
     pub control: MasterControlParams,
+    pub driver: DriverParams,
+}
+
+impl Default for MasterConfig {
+    fn default() -> Self {
+        MasterConfig {
+            device: MasterDeviceParams::default(),
+            impedance: MasterImpedance::default(),
+            control: MasterControlParams::default(),
+            // The master's period is 1 ms: a rig on another port, with a longer answer budget.
+            driver: DriverParams {
+                peer: "127.0.0.1:9101".into(),
+                reply_budget_us: 600,
+                max_missed_periods: 20,
+                ..DriverParams::default()
+            },
+        }
+    }
 }
 
 /// The 1-DOF DC-motor master of eq (1): `j θ̈ + b θ̇ + k θ = u + L F_h`.
@@ -116,6 +134,67 @@ pub struct SlaveConfig {
     pub nominal: SlaveNominal,
     pub impedance: SlaveImpedance,
     pub control: SlaveControlParams,
+    pub driver: DriverParams,
+}
+
+/// Which hardware driver a node uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DriverKind {
+    /// The built-in simulated plant, in lockstep with the node's loop.
+    Sim,
+    /// An external rig or plant process over UDP (PROTOCOL.md, "Hardware-in-the-loop").
+    Udp,
+}
+
+/// A node's hardware driver and, for `udp`, how it reaches the rig.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DriverParams {
+    pub kind: DriverKind,
+    /// The rig's address (`udp`).
+    pub peer: String,
+    /// Local address the driver binds (`udp`).
+    pub bind: String,
+    /// How long, inside each control period, the node waits for the rig's answer (µs).
+    pub reply_budget_us: u64,
+    /// For how many periods without an answer the last good reading is reused before the node
+    /// goes to its safe state.
+    pub max_missed_periods: u32,
+}
+
+impl Default for DriverParams {
+    fn default() -> Self {
+        DriverParams {
+            kind: DriverKind::Sim,
+            peer: "127.0.0.1:9100".into(),
+            bind: "0.0.0.0:0".into(),
+            reply_budget_us: 60,
+            max_missed_periods: 100,
+        }
+    }
+}
+
+impl DriverParams {
+    /// `period_s`: the node's control period, which the reply budget must fit in.
+    pub fn validate(&self, key: &str, period_s: f64) -> Result<(), String> {
+        for (k, v) in [("peer", &self.peer), ("bind", &self.bind)] {
+            if v.parse::<std::net::SocketAddr>().is_err() {
+                return Err(format!("{key}.{k} = {v:?}: expected IP:PORT"));
+            }
+        }
+        if self.reply_budget_us == 0 || self.reply_budget_us as f64 * 1e-6 >= period_s {
+            return Err(format!(
+                "{key}.reply_budget_us = {}: must be positive and shorter than the control period ({:.0} us)",
+                self.reply_budget_us,
+                period_s * 1e6
+            ));
+        }
+        if self.max_missed_periods == 0 {
+            return Err(format!("{key}.max_missed_periods must be at least 1"));
+        }
+        Ok(())
+    }
 }
 
 /// The controller's nominal model of the stage (eq 6): what it believes `m_s, b_s, k_s` are.
@@ -129,9 +208,12 @@ pub struct SlaveNominal {
 
 impl Default for SlaveNominal {
     fn default() -> Self {
-        // Deliberately off the simulated stage by 10–20 %: P_est has to absorb the difference.
+        // Off the simulated stage (0.06 kg, 37 N·s/m, 2.5e5 N/m): P_est absorbs the difference.
+        // The mass is taken at half the true one on purpose: the perturbation estimate closes a
+        // time-delay-control loop whose gain is m̂/m, and with the one period of sensor age the
+        // udp driver adds, m̂/m ≈ 0.8 limit-cycles while 0.5 keeps a wide margin.
         SlaveNominal {
-            mass_kg: 0.05,
+            mass_kg: 0.03,
             damping_n_s_per_m: 30.0,
             stiffness_n_per_m: 2.2e5,
         }
@@ -612,6 +694,9 @@ impl Config {
         s.stage.validate().map_err(|e| format!("slave.stage.{e}"))?;
         self.engage.validate().map_err(|e| format!("engage.{e}"))?;
         self.link.validate()?;
+        s.driver.validate("slave.driver", 1.0 / s.control.rate_hz)?;
+        m.driver
+            .validate("master.driver", 1.0 / m.control.rate_hz)?;
         let div = s.control.rate_hz / self.link.exchange_rate_hz;
         if div < 1.0 - 1e-9 || (div - div.round()).abs() > 1e-9 {
             return Err(format!(

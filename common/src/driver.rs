@@ -49,6 +49,10 @@ pub trait MasterDriver: Send {
         None
     }
     fn name(&self) -> &'static str;
+    /// Driver-specific counters for the node's summary.
+    fn stats(&self) -> Option<serde_json::Value> {
+        None
+    }
 }
 
 pub trait SlaveDriver: Send {
@@ -57,6 +61,10 @@ pub trait SlaveDriver: Send {
     /// (after the amplifier's clamp).
     fn write(&mut self, voltage_v: f64) -> Result<f64, DriverError>;
     fn name(&self) -> &'static str;
+    /// Driver-specific counters for the node's summary.
+    fn stats(&self) -> Option<serde_json::Value> {
+        None
+    }
 }
 
 /// The simulated operator's state, in slave micrometres.
@@ -78,7 +86,8 @@ pub struct SimMaster {
     kp_um: f64,
     offset_um: f64,
     start_delay_s: f64,
-    substeps: usize,
+    /// Integration sub-step of the device (s): fixed, whatever the period asked for.
+    substep_s: f64,
     engaged_at: Option<f64>,
     t_s: f64,
     intended: (f64, f64),
@@ -102,7 +111,7 @@ impl SimMaster {
             kp_um,
             offset_um,
             start_delay_s: cfg.operator.start_delay_s,
-            substeps: 10,
+            substep_s: 1e-4,
             engaged_at: None,
             t_s: 0.0,
             intended: (theta0, 0.0),
@@ -129,7 +138,8 @@ impl MasterDriver for SimMaster {
     fn read(&mut self, period_s: f64) -> Result<MasterSensors, DriverError> {
         let intended = self.intended;
         let (op, lever) = (&self.operator, self.lever_m);
-        self.device.advance(period_s, self.substeps, |th, om| {
+        let substeps = (period_s / self.substep_s).ceil().max(1.0) as usize;
+        self.device.advance(period_s, substeps, |th, om| {
             op.hand_force_n(lever, intended, th, om)
         });
         self.t_s += period_s;

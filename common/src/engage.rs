@@ -120,6 +120,13 @@ impl SlaveEngage {
         self.mode
     }
 
+    /// The hardware stopped answering: safe state, holding `x_um`; leaving it goes through
+    /// aligning as after a stale stream.
+    pub fn force_safe(&mut self, x_um: f64) {
+        self.mode = SlaveMode::Safe;
+        self.setpoint_um = x_um;
+    }
+
     /// One step. `streams_live`: both directions fresh; `target_um`: the master's position
     /// mapped into the slave (if a master message was ever received); `x_um`: the stage.
     pub fn step(

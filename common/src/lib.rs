@@ -25,6 +25,7 @@ pub mod plant;
 pub mod protocol;
 pub mod recording;
 pub mod records;
+pub mod rig;
 pub mod signals;
 pub mod sim;
 pub mod stability;

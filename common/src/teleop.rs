@@ -140,6 +140,23 @@ impl SlaveSide {
         }
     }
 
+    /// The rig stopped answering: no reading to control with, so the last voltage is held
+    /// (constant, hence within range and slew-limited) and the mode is Safe. Returns the voltage.
+    pub fn hold_for_hardware_loss(&mut self, last_x_um: f64) -> f64 {
+        if self.last_mode != SlaveMode::Safe {
+            self.engage.force_safe(last_x_um);
+            self.prev_setpoint_um = last_x_um;
+            self.controller.set_slew_limit(Some(self.safe_slew_v_per_s));
+            self.last_mode = SlaveMode::Safe;
+        }
+        self.controller.last_voltage()
+    }
+
+    /// Readings are back: restart the estimators at the new reading; the next step re-aligns.
+    pub fn resume_after_hardware_loss(&mut self, s: &SlaveSensors) {
+        self.controller.reset_estimators(s.x_um * 1e-6);
+    }
+
     /// Records the voltage the hardware really applied (the running total variation counts it).
     pub fn applied(&mut self, v: f64) {
         self.voltage_tv_v += (v - self.prev_voltage_v).abs();
@@ -236,6 +253,11 @@ impl MasterSide {
             x_s_d_um: self.x_s_d_um,
             slave_mode: self.slave_mode,
         }
+    }
+
+    /// The device's readings are back after a loss: restart the velocity estimate.
+    pub fn resume_after_hardware_loss(&mut self, s: &MasterSensors) {
+        self.controller.reset_estimators(s.theta_rad);
     }
 
     /// Fills the outgoing master → slave message (the stamp is the link's business).

@@ -149,29 +149,52 @@ impl Lateness {
     }
 }
 
+/// What a loop does after waking up later than its next deadline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Overrun {
+    /// Run every tick, back to back until the schedule is caught up: right when the plant
+    /// advances in lockstep with the ticks (the `sim` drivers), where skipping would lose time.
+    CatchUp,
+    /// Run one tick now, covering the elapsed periods, and re-anchor the schedule: right for
+    /// hardware that runs on its own clock, where a burst of ticks with the nominal period would
+    /// feed the controller readings microseconds apart. The missed deadlines are counted.
+    Skip,
+}
+
 /// Fixed-rate loop timer on absolute deadlines.
 pub struct LoopTimer {
     period_ns: u64,
     spin_ns: u64,
     next_ns: u64,
+    overrun: Overrun,
+    /// Deadlines passed over in `Skip` mode.
+    pub skipped: u64,
     pub lateness: Lateness,
 }
 
-/// One tick: its index and how late it started.
+/// One tick: its index, how late it started, and how many periods it covers (1, or more
+/// after a skip).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Tick {
     pub index: u64,
     pub late_ns: u64,
     pub deadline_ns: u64,
+    pub periods: u64,
 }
 
 impl LoopTimer {
     pub fn new(period_s: f64, spin_us: u64) -> LoopTimer {
+        Self::with_overrun(period_s, spin_us, Overrun::CatchUp)
+    }
+
+    pub fn with_overrun(period_s: f64, spin_us: u64, overrun: Overrun) -> LoopTimer {
         let period_ns = (period_s * 1e9).round().max(1.0) as u64;
         LoopTimer {
             period_ns,
             spin_ns: spin_us * 1000,
             next_ns: monotonic_ns() + period_ns,
+            overrun,
+            skipped: 0,
             lateness: Lateness::default(),
         }
     }
@@ -195,11 +218,19 @@ impl LoopTimer {
         }
         let late = now - deadline;
         self.lateness.add(late, self.period_ns);
+        let mut periods = 1;
         self.next_ns += self.period_ns;
+        if self.overrun == Overrun::Skip && self.next_ns <= now {
+            let behind = (now - self.next_ns) / self.period_ns + 1;
+            self.skipped += behind;
+            periods += behind;
+            self.next_ns += behind * self.period_ns;
+        }
         Tick {
             index: self.lateness.ticks - 1,
             late_ns: late,
             deadline_ns: deadline,
+            periods,
         }
     }
 }
@@ -218,6 +249,18 @@ mod tests {
         assert_eq!(l.quantile_us(0.5), 49.0);
         assert_eq!(l.quantile_us(0.99), 98.0);
         assert_eq!(l.summary().max_us, 99.0);
+    }
+
+    #[test]
+    fn skip_mode_re_anchors_and_counts() {
+        let mut t = LoopTimer::with_overrun(1e-3, 0, Overrun::Skip);
+        t.wait();
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        let tick = t.wait();
+        assert!(tick.periods >= 4, "{tick:?}");
+        assert_eq!(t.skipped, tick.periods - 1);
+        let next = t.wait();
+        assert!(next.late_ns < 1_000_000 && next.periods == 1, "{next:?}");
     }
 
     #[test]

@@ -23,7 +23,10 @@ use teleop_link::inbox::RxCounts;
 use teleop_link::monitor::{Monitor, RttCell};
 use teleop_link::node::{announce, exit_with, parse_args, NodeArgs, NodeError};
 use teleop_link::recorder::{self, RecordSink, RecordingSummary};
-use teleop_link::rt::{monotonic_ns, setup_thread, LatenessSummary, LoopTimer, ThreadSetup};
+use teleop_link::rig::UdpMasterDriver;
+use teleop_link::rt::{
+    monotonic_ns, setup_thread, LatenessSummary, LoopTimer, Overrun, ThreadSetup,
+};
 use teleop_link::shutdown::Shutdown;
 use teleop_link::stamp::Stamper;
 use teleop_link::zenoh_link::{Link, LinkSpec, Role, TxCounts};
@@ -34,9 +37,12 @@ use teleop_link::zenoh_link::{Link, LinkSpec, Role, TxCounts};
 pub struct MasterArgs {
     #[command(flatten)]
     pub node: NodeArgs,
-    /// Hardware driver.
-    #[arg(long, value_enum, default_value_t = DriverKind::Sim)]
-    pub driver: DriverKind,
+    /// Hardware driver (default: `master.driver.kind` of the config, itself `sim` by default).
+    #[arg(long, value_enum)]
+    pub driver: Option<DriverKind>,
+    /// The rig's UDP address IP:PORT (`udp` driver; default `master.driver.peer`).
+    #[arg(long)]
+    pub rig: Option<String>,
     /// The simulated operator's task (sim driver).
     #[arg(long, value_enum, default_value_t = ScenarioArg::Contact)]
     pub scenario: ScenarioArg,
@@ -46,6 +52,8 @@ pub struct MasterArgs {
 pub enum DriverKind {
     /// The built-in simulated device and operator, in lockstep with the loop.
     Sim,
+    /// An external rig or plant process over UDP (`teleop plant serve --role master`).
+    Udp,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -69,6 +77,10 @@ pub struct MasterSummary {
     pub engaged_after_s: Option<f64>,
     pub task_s: f64,
     pub last_rtt_s: Option<f64>,
+    pub hardware_losses: u64,
+    pub skipped_periods: u64,
+    pub missed_readings: u64,
+    pub driver_stats: Option<serde_json::Value>,
     pub recording: Option<RecordingSummary>,
 }
 
@@ -82,19 +94,50 @@ pub fn main() -> ExitCode {
 }
 
 fn run_cli(args: &MasterArgs) -> Result<(), NodeError> {
-    let cfg = args.node.config()?;
+    let mut cfg = args.node.config()?;
+    if let Some(r) = &args.rig {
+        cfg.master.driver.peer = r.clone();
+    }
+    if let Some(d) = args.driver {
+        cfg.master.driver.kind = match d {
+            DriverKind::Sim => teleop_common::config::DriverKind::Sim,
+            DriverKind::Udp => teleop_common::config::DriverKind::Udp,
+        };
+    }
+    cfg.validate().map_err(NodeError::bad_input)?;
     let shutdown =
         Shutdown::install().map_err(|e| NodeError::failure(format!("signal handlers: {e}")))?;
     let scenario = match args.scenario {
         ScenarioArg::FreeMotion => Scenario::FreeMotion,
         ScenarioArg::Contact => Scenario::Contact,
     };
-    let driver: Box<dyn MasterDriver> = match args.driver {
-        DriverKind::Sim => Box::new(SimMaster::new(
-            &cfg,
-            scenario,
-            args.node.seed.wrapping_mul(7919).wrapping_add(1),
-        )),
+    let dt = 1.0 / cfg.master.control.rate_hz;
+    let (driver, first): (Box<dyn MasterDriver>, MasterSensors) = match cfg.master.driver.kind {
+        teleop_common::config::DriverKind::Sim => {
+            let mut d = SimMaster::new(
+                &cfg,
+                scenario,
+                args.node.seed.wrapping_mul(7919).wrapping_add(1),
+            );
+            let first = d
+                .read(dt)
+                .map_err(|e| NodeError::failure(format!("driver: {e}")))?;
+            (Box::new(d), first)
+        }
+        teleop_common::config::DriverKind::Udp => {
+            let mut d = UdpMasterDriver::open(
+                &cfg.master.driver,
+                dt,
+                cfg.teleop.kp_um_per_rad,
+                cfg.teleop.slave_offset_um,
+            )
+            .map_err(|e| NodeError::bad_input(format!("udp driver: {e}")))?;
+            tracing::info!("waiting for the rig at {}", cfg.master.driver.peer);
+            let first = d
+                .probe(1000)
+                .map_err(|e| NodeError::failure(format!("udp driver: {e}")))?;
+            (Box::new(d), first)
+        }
     };
     let spec = LinkSpec {
         role: Role::Master,
@@ -106,6 +149,7 @@ fn run_cli(args: &MasterArgs) -> Result<(), NodeError> {
         &cfg,
         &spec,
         driver,
+        first,
         args.node.record.as_deref(),
         args.node.duration,
         &shutdown,
@@ -120,6 +164,7 @@ pub fn run(
     cfg: &Config,
     spec: &LinkSpec,
     mut driver: Box<dyn MasterDriver>,
+    first: MasterSensors,
     record: Option<&std::path::Path>,
     duration_s: Option<f64>,
     shutdown: &Shutdown,
@@ -154,21 +199,28 @@ pub fn run(
     let timeout_ns = (cfg.engage.stale_timeout_s * 1e9) as u64;
     let mut side = MasterSide::new(cfg);
     let link_params = cfg.link.clone();
+    let cfg2_max_missed = cfg.master.driver.max_missed_periods as u64;
     let shutdown2 = shutdown.clone();
     let start_ns = monotonic_ns();
     let handle = std::thread::Builder::new()
         .name("master-control".into())
         .spawn(move || {
             let thread = setup_thread(link_params.timer_slack_ns, link_params.rt_priority);
-            let mut timer = LoopTimer::new(dt, link_params.spin_us);
+            let overrun = if driver.name() == "sim" { Overrun::CatchUp } else { Overrun::Skip };
+            let mut timer = LoopTimer::with_overrun(dt, link_params.spin_us, overrun);
             let mut seq = Sequencer::default();
             let mut stamper = Stamper::default();
             let (mut accepted, mut out_of_order) = (0u64, 0u64);
             let mut last_rx_ns: Option<u64> = None;
             let mut engaged_after_s = None;
-            let mut sensors = MasterSensors::default();
+            // Start from the first real reading, with the velocity estimate at rest there.
+            let mut sensors = first;
+            side.resume_after_hardware_loss(&first);
             let mut failure: Option<String> = None;
             let mut task_s = 0.0;
+            let max_missed = cfg2_max_missed;
+            let (mut missed, mut missed_total, mut hardware_losses) = (0u64, 0u64, 0u64);
+            let mut hw_lost = false;
             loop {
                 if shutdown2.requested() {
                     break;
@@ -179,7 +231,8 @@ pub fn run(
                 if duration_s.is_some_and(|d| started && task_s >= d) {
                     break;
                 }
-                let _tick = timer.wait();
+                let tick = timer.wait();
+                let step_dt = dt * tick.periods as f64;
                 let now = monotonic_ns();
                 if let Some(r) = link.receive() {
                     if seq.accept(r.msg.stamp.seq) {
@@ -195,15 +248,45 @@ pub fn run(
                     }
                 }
                 let slave_live = last_rx_ns.is_some_and(|t| now.saturating_sub(t) < timeout_ns);
-                match driver.read(dt) {
-                    Ok(s) => sensors = s,
-                    Err(DriverError::Missed(_)) => {}
+                match driver.read(step_dt) {
+                    Ok(s) => {
+                        sensors = s;
+                        if hw_lost {
+                            hw_lost = false;
+                            side.resume_after_hardware_loss(&s);
+                            tracing::info!("the device answers again after {missed} periods");
+                        } else if missed > 0 || tick.periods > 1 {
+                            // A fresh reading after a gap: restart the velocity estimate there.
+                            side.resume_after_hardware_loss(&s);
+                        }
+                        missed = 0;
+                    }
+                    Err(DriverError::Missed(_)) => {
+                        missed += 1;
+                        missed_total += 1;
+                        if missed > max_missed && !hw_lost {
+                            hw_lost = true;
+                            hardware_losses += 1;
+                            tracing::warn!(
+                                "the device has not answered for {missed} periods: safe state (no torque, nothing published)"
+                            );
+                        }
+                    }
                     Err(DriverError::Failed(e)) => {
                         failure = Some(e);
                         break;
                     }
                 }
-                let t = side.step(dt, &sensors, slave_live);
+                if hw_lost {
+                    // No reading: no torque, and no state for the slave (its watchdog sees a
+                    // stale stream and goes safe); keep asking the device.
+                    if let Err(e) = driver.write(0.0) {
+                        failure = Some(e.to_string());
+                        break;
+                    }
+                    continue;
+                }
+                let t = side.step(step_dt, &sensors, slave_live);
                 if let Err(e) = driver.write(t.out.u_n_m) {
                     failure = Some(e.to_string());
                     break;
@@ -250,6 +333,10 @@ pub fn run(
                 engaged_after_s,
                 task_s,
                 last_rtt_s: stamper.rtt_ns().map(|n| n as f64 * 1e-9),
+                hardware_losses,
+                skipped_periods: timer.skipped,
+                missed_readings: missed_total,
+                driver_stats: driver.stats(),
                 recording: None,
             };
             (summary, failure, sink)

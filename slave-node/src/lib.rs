@@ -26,7 +26,10 @@ use teleop_link::inbox::RxCounts;
 use teleop_link::monitor::{Monitor, RttCell};
 use teleop_link::node::{announce, exit_with, parse_args, NodeArgs, NodeError};
 use teleop_link::recorder::{self, RecordSink, RecordingSummary};
-use teleop_link::rt::{monotonic_ns, setup_thread, LatenessSummary, LoopTimer, ThreadSetup};
+use teleop_link::rig::UdpSlaveDriver;
+use teleop_link::rt::{
+    monotonic_ns, setup_thread, LatenessSummary, LoopTimer, Overrun, ThreadSetup,
+};
 use teleop_link::shutdown::Shutdown;
 use teleop_link::stamp::Stamper;
 use teleop_link::zenoh_link::{Link, LinkSpec, Role, TxCounts};
@@ -37,9 +40,12 @@ use teleop_link::zenoh_link::{Link, LinkSpec, Role, TxCounts};
 pub struct SlaveArgs {
     #[command(flatten)]
     pub node: NodeArgs,
-    /// Hardware driver.
-    #[arg(long, value_enum, default_value_t = DriverKind::Sim)]
-    pub driver: DriverKind,
+    /// Hardware driver (default: `slave.driver.kind` of the config, itself `sim` by default).
+    #[arg(long, value_enum)]
+    pub driver: Option<DriverKind>,
+    /// The rig's UDP address IP:PORT (`udp` driver; default `slave.driver.peer`).
+    #[arg(long)]
+    pub rig: Option<String>,
     /// The simulated environment (sim driver): the cantilever of the contact task, or none.
     #[arg(long, value_enum, default_value_t = ScenarioArg::Contact)]
     pub scenario: ScenarioArg,
@@ -53,6 +59,8 @@ pub struct SlaveArgs {
 pub enum DriverKind {
     /// The built-in simulated stage and environment, in lockstep with the loop.
     Sim,
+    /// An external rig or plant process over UDP (`teleop plant serve --role slave`).
+    Udp,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -75,6 +83,13 @@ pub struct SlaveSummary {
     pub out_of_order: u64,
     pub engaged_s: f64,
     pub safe_entries: u64,
+    /// Times the hardware stopped answering for longer than `max_missed_periods`.
+    pub hardware_losses: u64,
+    /// Deadlines passed over after late wake-ups (`udp` driver; the `sim` driver catches up).
+    pub skipped_periods: u64,
+    /// Periods without a reading (the last good one was reused, or the node was safe).
+    pub missed_readings: u64,
+    pub driver_stats: Option<serde_json::Value>,
     pub last_rtt_s: Option<f64>,
     pub recording: Option<RecordingSummary>,
 }
@@ -89,7 +104,17 @@ pub fn main() -> ExitCode {
 }
 
 fn run_cli(args: &SlaveArgs) -> Result<(), NodeError> {
-    let cfg = args.node.config()?;
+    let mut cfg = args.node.config()?;
+    if let Some(r) = &args.rig {
+        cfg.slave.driver.peer = r.clone();
+    }
+    if let Some(d) = args.driver {
+        cfg.slave.driver.kind = match d {
+            DriverKind::Sim => teleop_common::config::DriverKind::Sim,
+            DriverKind::Udp => teleop_common::config::DriverKind::Udp,
+        };
+    }
+    cfg.validate().map_err(NodeError::bad_input)?;
     let model = match &args.model {
         Some(p) => {
             let text = std::fs::read_to_string(p)
@@ -108,12 +133,36 @@ fn run_cli(args: &SlaveArgs) -> Result<(), NodeError> {
     };
     let shutdown =
         Shutdown::install().map_err(|e| NodeError::failure(format!("signal handlers: {e}")))?;
-    let driver: Box<dyn SlaveDriver> = match args.driver {
-        DriverKind::Sim => Box::new(SimSlave::new(
-            &cfg,
-            args.scenario == ScenarioArg::Contact,
-            args.node.seed.wrapping_mul(7919).wrapping_add(2),
-        )),
+    let dt = 1.0 / cfg.slave.control.rate_hz;
+    let st = &cfg.slave.stage;
+    let (driver, first, v0): (Box<dyn SlaveDriver>, SlaveSensors, f64) = match cfg.slave.driver.kind
+    {
+        teleop_common::config::DriverKind::Sim => {
+            let mut d = SimSlave::new(
+                &cfg,
+                args.scenario == ScenarioArg::Contact,
+                args.node.seed.wrapping_mul(7919).wrapping_add(2),
+            );
+            let first = d
+                .read(dt)
+                .map_err(|e| NodeError::failure(format!("driver: {e}")))?;
+            (Box::new(d), first, st.voltage_min_v)
+        }
+        teleop_common::config::DriverKind::Udp => {
+            let mut d =
+                UdpSlaveDriver::open(&cfg.slave.driver, (st.voltage_min_v, st.voltage_max_v), dt)
+                    .map_err(|e| NodeError::bad_input(format!("udp driver: {e}")))?;
+            tracing::info!("waiting for the rig at {}", cfg.slave.driver.peer);
+            let (first, v0) = d
+                .probe(1000)
+                .map_err(|e| NodeError::failure(format!("udp driver: {e}")))?;
+            tracing::info!(
+                "rig answers: stage at {:.3} um, amplifier at {:.2} V",
+                first.x_um,
+                v0
+            );
+            (Box::new(d), first, v0)
+        }
     };
     let spec = LinkSpec {
         role: Role::Slave,
@@ -121,11 +170,12 @@ fn run_cli(args: &SlaveArgs) -> Result<(), NodeError> {
         listen: NodeArgs::endpoints(&args.node.listen, &cfg.link.slave_listen),
         connect: NodeArgs::endpoints(&args.node.connect, &cfg.link.slave_connect),
     };
+    let hw = Hardware { driver, first, v0 };
     let summary = run(
         &cfg,
         &spec,
         FeedforwardModel::Pi(model),
-        driver,
+        hw,
         args.node.record.as_deref(),
         args.node.duration,
         &shutdown,
@@ -134,12 +184,28 @@ fn run_cli(args: &SlaveArgs) -> Result<(), NodeError> {
     Ok(())
 }
 
+/// Lockstep plants catch up after a late tick; hardware on its own clock skips (see `Overrun`).
+fn overrun_for(driver: &str) -> Overrun {
+    if driver == "sim" {
+        Overrun::CatchUp
+    } else {
+        Overrun::Skip
+    }
+}
+
+/// The stage's hardware, opened, with its first reading and the voltage it rests at.
+pub struct Hardware {
+    pub driver: Box<dyn SlaveDriver>,
+    pub first: SlaveSensors,
+    pub v0: f64,
+}
+
 /// Runs the slave until `shutdown` (or `duration_s` of wall time).
 pub fn run(
     cfg: &Config,
     spec: &LinkSpec,
     ff: FeedforwardModel,
-    mut driver: Box<dyn SlaveDriver>,
+    hw: Hardware,
     record: Option<&std::path::Path>,
     duration_s: Option<f64>,
     shutdown: &Shutdown,
@@ -149,7 +215,7 @@ pub fn run(
     announce(
         "slave",
         "READY",
-        &serde_json::json!({"listen": spec.listen, "connect": spec.connect, "pair": cfg.link.pair, "driver": driver.name()}),
+        &serde_json::json!({"listen": spec.listen, "connect": spec.connect, "pair": cfg.link.pair, "driver": hw.driver.name()}),
     );
     let (mut sink, recorder) = match record {
         Some(p) => {
@@ -173,11 +239,15 @@ pub fn run(
     let dt = 1.0 / rate;
     let div = (rate / cfg.link.exchange_rate_hz).round().max(1.0) as u64;
     let st = &cfg.slave.stage;
-    let compensator = Compensator::new(ff, st.voltage_min_v, st.voltage_max_v, st.voltage_min_v);
-    let first = driver
-        .read(dt)
-        .map_err(|e| NodeError::failure(format!("driver: {e}")))?;
+    let Hardware {
+        mut driver,
+        first,
+        v0,
+    } = hw;
+    let overrun = overrun_for(driver.name());
+    let compensator = Compensator::new(ff, st.voltage_min_v, st.voltage_max_v, v0);
     let mut side = SlaveSide::new(cfg, compensator, first.x_um, div as f64 * dt);
+    let max_missed = cfg.slave.driver.max_missed_periods as u64;
     let timeout_ns = (cfg.engage.stale_timeout_s * 1e9) as u64;
     let end_ns = duration_s.map(|d| monotonic_ns() + (d * 1e9) as u64);
 
@@ -189,7 +259,7 @@ pub fn run(
             .name("slave-control".into())
             .spawn_scoped(scope, move || {
                 let thread = setup_thread(link_params.timer_slack_ns, link_params.rt_priority);
-                let mut timer = LoopTimer::new(dt, link_params.spin_us);
+                let mut timer = LoopTimer::with_overrun(dt, link_params.spin_us, overrun);
                 let mut seq = Sequencer::default();
                 let mut stamper = Stamper::default();
                 let (mut accepted, mut out_of_order, mut safe_entries) = (0u64, 0u64, 0u64);
@@ -197,6 +267,8 @@ pub fn run(
                 let mut master_sees_us = false;
                 let mut engaged_ticks = 0u64;
                 let mut sensors: SlaveSensors = first;
+                let (mut missed, mut missed_total, mut hardware_losses) = (0u64, 0u64, 0u64);
+                let mut hw_lost = false;
                 let t0 = monotonic_ns();
                 let mut failure: Option<String> = None;
                 loop {
@@ -204,6 +276,8 @@ pub fn run(
                         break;
                     }
                     let tick = timer.wait();
+                    // After a skip (hardware on its own clock) this tick covers several periods.
+                    let step_dt = dt * tick.periods as f64;
                     let now = monotonic_ns();
                     if let Some(r) = link.receive() {
                         if seq.accept(r.msg.stamp.seq) {
@@ -222,15 +296,71 @@ pub fn run(
                     let master_fresh =
                         last_rx_ns.is_some_and(|t| now.saturating_sub(t) < timeout_ns);
                     let live = master_fresh && master_sees_us;
-                    match driver.read(dt) {
-                        Ok(s) => sensors = s,
-                        Err(DriverError::Missed(_)) => {}
+                    match driver.read(step_dt) {
+                        Ok(s) => {
+                            sensors = s;
+                            if hw_lost {
+                                hw_lost = false;
+                                side.resume_after_hardware_loss(&s);
+                                tracing::info!("the rig answers again after {missed} periods; re-aligning");
+                            } else if missed > 0 || tick.periods > 1 {
+                                // A fresh reading after a gap: differentiating across it would
+                                // invent a velocity spike (and P_est would chase it).
+                                side.resume_after_hardware_loss(&s);
+                            }
+                            missed = 0;
+                        }
+                        Err(DriverError::Missed(_)) => {
+                            missed += 1;
+                            missed_total += 1;
+                            if missed > max_missed && !hw_lost {
+                                hw_lost = true;
+                                hardware_losses += 1;
+                                safe_entries += 1;
+                                tracing::warn!(
+                                    "the rig has not answered for {missed} periods ({:.1} ms): safe state, voltage held",
+                                    missed as f64 * dt * 1e3
+                                );
+                            }
+                        }
                         Err(DriverError::Failed(e)) => {
                             failure = Some(e);
                             break;
                         }
                     }
-                    let t = side.step(dt, &sensors, live);
+                    if hw_lost {
+                        // No reading to control with: hold the voltage, keep asking the rig.
+                        let v = side.hold_for_hardware_loss(sensors.x_um);
+                        let applied = match driver.write(v) {
+                            Ok(a) => a,
+                            Err(e) => {
+                                failure = Some(e.to_string());
+                                break;
+                            }
+                        };
+                        side.applied(applied);
+                        if tick.index.is_multiple_of(div) {
+                            let mut msg = SlaveToMaster::new(stamper.next(now));
+                            side.fill(&sensors, &mut msg);
+                            link.send(msg);
+                            sink.push(SlaveRecord {
+                                t_s: (now - t0) as f64 * 1e-9,
+                                mode: SlaveMode::Safe.code(),
+                                x_ref_um: sensors.x_um,
+                                x_s_um: sensors.x_um,
+                                f_e_n: sensors.f_e_n,
+                                voltage_v: applied,
+                                voltage_tv_v: side.voltage_tv_v(),
+                                s_m_s: 0.0,
+                                p_est_n: 0.0,
+                                rtt_s: stamper.rtt_ns().map_or(f64::NAN, |n| n as f64 * 1e-9),
+                                misses: timer.lateness.misses,
+                            });
+                        }
+                        continue;
+                    }
+                    let t = side.step(step_dt, &sensors, live);
+
                     if t.changed && t.mode == SlaveMode::Safe {
                         safe_entries += 1;
                     }
@@ -276,6 +406,10 @@ pub fn run(
                     out_of_order,
                     engaged_s: engaged_ticks as f64 * dt,
                     safe_entries,
+                    hardware_losses,
+                    skipped_periods: timer.skipped,
+                    missed_readings: missed_total,
+                    driver_stats: driver.stats(),
                     last_rtt_s: stamper.rtt_ns().map(|n| n as f64 * 1e-9),
                     recording: None,
                 };

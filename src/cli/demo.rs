@@ -26,8 +26,20 @@ pub enum Transport {
     Udp,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DriverArg {
+    /// Each node drives its built-in simulated plant in lockstep.
+    Sim,
+    /// Each node drives an external plant process over UDP (`teleop plant serve`): five
+    /// processes in all.
+    Udp,
+}
+
 #[derive(Debug, Args)]
 pub struct DemoArgs {
+    /// The nodes' hardware driver.
+    #[arg(long, value_enum, default_value_t = DriverArg::Sim)]
+    pub driver: DriverArg,
     #[command(flatten)]
     pub run: RunArgs,
     /// Zenoh link between the nodes (both through netem).
@@ -259,6 +271,58 @@ pub fn run_demo(a: &DemoArgs) -> CliResult<Value> {
     let seed = opts.seed.to_string();
     let mut children = Children(vec![]);
 
+    // 0. With the udp driver, the two plants run as their own processes first.
+    let mut rigs: Vec<(String, String)> = vec![];
+    if a.driver == DriverArg::Udp {
+        let teleop_bin = std::env::current_exe().map_err(|e| CliError::failure(e.to_string()))?;
+        for role in ["slave", "master"] {
+            let args: Vec<String> = vec![
+                "plant".into(),
+                "serve".into(),
+                "--role".into(),
+                role.into(),
+                "--listen".into(),
+                "127.0.0.1:0".into(),
+                "--config".into(),
+                cfg_path.display().to_string(),
+                "--scenario".into(),
+                scenario.into(),
+                "--seed".into(),
+                seed.clone(),
+            ];
+            let log = out.join(format!("plant-{role}.log"));
+            let mut p = spawn(&teleop_bin, &args, &log)?;
+            let lines = line_reader(
+                p.stdout
+                    .take()
+                    .ok_or_else(|| CliError::failure("plant stdout"))?,
+            );
+            children.0.push((format!("plant-{role}"), p));
+            let ready = wait_for(
+                &lines,
+                "PLANT READY ",
+                Duration::from_secs(20),
+                "teleop plant serve",
+                &log,
+            )?;
+            let addr = ready["listen"].as_str().unwrap_or_default().to_string();
+            rigs.push((role.to_string(), addr));
+        }
+    }
+    let rig_args = |role: &str| -> Vec<String> {
+        rigs.iter()
+            .find(|(r, _)| r == role)
+            .map(|(_, a)| {
+                vec![
+                    "--driver".to_string(),
+                    "udp".to_string(),
+                    "--rig".to_string(),
+                    a.clone(),
+                ]
+            })
+            .unwrap_or_default()
+    };
+
     // 1. The slave listens on loopback.
     let slave_port = free_port(a.transport)?;
     let slave_ep = format!("{proto}/127.0.0.1:{slave_port}");
@@ -277,6 +341,7 @@ pub fn run_demo(a: &DemoArgs) -> CliResult<Value> {
     if let Some(m) = &a.run.model {
         slave_args.extend(["--model".into(), m.display().to_string()]);
     }
+    slave_args.extend(rig_args("slave"));
     let slave_log = out.join("slave.log");
     let mut slave = spawn(&slave_bin, &slave_args, &slave_log)?;
     let slave_lines = line_reader(
@@ -336,7 +401,7 @@ pub fn run_demo(a: &DemoArgs) -> CliResult<Value> {
     let control = ready["control"].as_str().unwrap_or_default().to_string();
 
     // 3. The master connects to netem only.
-    let master_args: Vec<String> = vec![
+    let mut master_args: Vec<String> = vec![
         "--config".into(),
         cfg_path.display().to_string(),
         "--connect".into(),
@@ -350,6 +415,7 @@ pub fn run_demo(a: &DemoArgs) -> CliResult<Value> {
         "--seed".into(),
         seed.clone(),
     ];
+    master_args.extend(rig_args("master"));
     let master_log = out.join("master.log");
     let mut master = spawn(&master_bin, &master_args, &master_log)?;
     let master_lines = line_reader(
@@ -421,6 +487,8 @@ pub fn run_demo(a: &DemoArgs) -> CliResult<Value> {
     children.stop("slave", Duration::from_secs(10));
     let slave_summary = drain_summary(&slave_lines, "SLAVE SUMMARY ");
     children.stop("netem", Duration::from_secs(5));
+    children.stop("plant-slave", Duration::from_secs(5));
+    children.stop("plant-master", Duration::from_secs(5));
     if !master_status.success() {
         return Err(CliError::failure(format!(
             "master-node failed ({master_status}); see {}",
@@ -449,8 +517,15 @@ pub fn run_demo(a: &DemoArgs) -> CliResult<Value> {
         .map_err(CliError::bad_input)?;
     let loops = hysteresis_loops(&cfg.slave.stage, &model, &linear, opts.seed);
     let title = format!(
-        "demo over {proto} through netem, T1 = {} s, T2 = {} s, kf = {}",
-        cfg.teleop.t1_s, cfg.teleop.t2_s, cfg.teleop.kf
+        "demo over {proto} through netem{}, T1 = {} s, T2 = {} s, kf = {}",
+        if a.driver == DriverArg::Udp {
+            ", plants over UDP"
+        } else {
+            ""
+        },
+        cfg.teleop.t1_s,
+        cfg.teleop.t2_s,
+        cfg.teleop.kf
     );
     let plot = out.join("demo.png");
     let plot_result = plot_run(&plot, &slave_rec, &master_rec, &loops, &title);
@@ -459,6 +534,7 @@ pub fn run_demo(a: &DemoArgs) -> CliResult<Value> {
         "run_folder": out.display().to_string(), "transport": proto, "scenario": scenario,
         "t1_s": cfg.teleop.t1_s, "t2_s": cfg.teleop.t2_s, "kf": cfg.teleop.kf, "duration_s": opts.duration_s,
         "loss": a.loss, "injected_round_trip_s": cfg.teleop.t1_s + cfg.teleop.t2_s,
+        "driver": match a.driver { DriverArg::Sim => "sim", DriverArg::Udp => "udp" },
         "measured_round_trip_s": rtt_median_s,
         "master": master_summary, "slave": slave_summary, "netem": netem_stats,
     });

@@ -4,5 +4,6 @@ pub mod config;
 pub mod demo;
 pub mod hysteresis;
 pub mod io;
+pub mod plant;
 pub mod sim;
 pub mod stability;

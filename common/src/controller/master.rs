@@ -92,6 +92,11 @@ impl MasterController {
         }
     }
 
+    /// Restarts the velocity estimate at `theta_rad` (after the encoder was lost).
+    pub fn reset_estimators(&mut self, theta_rad: f64) {
+        self.velocity.reset(theta_rad, 0.0);
+    }
+
     pub fn kf(&self) -> f64 {
         self.kf
     }

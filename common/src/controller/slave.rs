@@ -95,6 +95,13 @@ impl SlaveController {
         self.integral = -self.imp.mass_kg * v_err - self.imp.damping_n_s_per_m * x_err;
     }
 
+    /// Restarts the velocity and acceleration estimates at `x_m` (after the sensor was lost:
+    /// differentiating across the gap would invent a velocity).
+    pub fn reset_estimators(&mut self, x_m: f64) {
+        self.velocity.reset(x_m, 0.0);
+        self.acceleration.reset(0.0, 0.0);
+    }
+
     /// Limits the voltage's rate of change (the safe state), or lifts the limit with `None`.
     pub fn set_slew_limit(&mut self, limit_v_per_s: Option<f64>) {
         self.slew_limit_v_per_s = limit_v_per_s;

@@ -1,0 +1,165 @@
+//! The reference external plant behind `teleop plant serve`: the built-in plant models as a
+//! UDP rig. Each command packet first advances the plant over the wall-clock time since the
+//! previous one (under the previous command: the amplifier holds its output), then measures,
+//! answers, and applies the new command. The plant thus evolves on this process's own clock,
+//! as a real rig does, whatever the node's timing.
+
+use std::net::{SocketAddr, UdpSocket};
+use std::time::Duration;
+
+use serde::Serialize;
+use teleop_common::config::Config;
+use teleop_common::driver::{MasterDriver, SimMaster, SimSlave, SlaveDriver};
+use teleop_common::plant::Scenario;
+use teleop_common::rig::{
+    self, MasterCommand, RigDecodeError, SlaveCommand, FLAG_ENGAGED, FLAG_HAS_OPERATOR, FLAG_PROBE,
+};
+
+use crate::rt::monotonic_ns;
+use crate::shutdown::Shutdown;
+
+/// Which plant to serve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PlantRole {
+    /// The piezo stage, with the cantilever when `contact`.
+    Slave { contact: bool },
+    /// The master device with the simulated operator performing `scenario`.
+    Master { scenario: Scenario },
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct PlantCounts {
+    pub commands: u64,
+    pub probes: u64,
+    pub replies: u64,
+    pub rejected_length: u64,
+    pub rejected_version: u64,
+    pub rejected_kind: u64,
+    pub rejected_non_finite: u64,
+    /// Longest gap between two commands (s): how long the plant ran on a held command.
+    pub longest_gap_s: f64,
+}
+
+impl PlantCounts {
+    fn reject(&mut self, e: RigDecodeError) {
+        match e {
+            RigDecodeError::Length { .. } => self.rejected_length += 1,
+            RigDecodeError::Version(_) => self.rejected_version += 1,
+            RigDecodeError::Kind { .. } => self.rejected_kind += 1,
+            RigDecodeError::NonFinite => self.rejected_non_finite += 1,
+        }
+    }
+}
+
+enum Plant {
+    Slave(Box<SimSlave>),
+    Master(Box<SimMaster>),
+}
+
+/// Serves until `shutdown`; the plant's integration step is the configuration's.
+pub fn serve(
+    socket: &UdpSocket,
+    cfg: &Config,
+    role: PlantRole,
+    seed: u64,
+    shutdown: &Shutdown,
+) -> std::io::Result<PlantCounts> {
+    let mut plant = match role {
+        PlantRole::Slave { contact } => Plant::Slave(Box::new(SimSlave::new(cfg, contact, seed))),
+        PlantRole::Master { scenario } => {
+            Plant::Master(Box::new(SimMaster::new(cfg, scenario, seed)))
+        }
+    };
+    socket.set_read_timeout(Some(Duration::from_millis(100)))?;
+    let mut counts = PlantCounts::default();
+    let mut buf = [0u8; 256];
+    let mut last_ns: Option<u64> = None;
+    while !shutdown.requested() {
+        let (n, from): (usize, SocketAddr) = match socket.recv_from(&mut buf) {
+            Ok(r) => r,
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock
+                        | std::io::ErrorKind::TimedOut
+                        | std::io::ErrorKind::Interrupted
+                ) =>
+            {
+                continue
+            }
+            Err(e) => return Err(e),
+        };
+        let now = monotonic_ns();
+        // The plant ran on the held command since the last packet; at most 10 s is integrated.
+        let elapsed = last_ns.map_or(0.0, |t| (now - t) as f64 * 1e-9).min(10.0);
+        let bytes = &buf[..n];
+        let reply: Option<Vec<u8>> = match &mut plant {
+            Plant::Slave(p) => match SlaveCommand::decode(bytes) {
+                Ok(cmd) => {
+                    counts.commands += 1;
+                    last_ns = Some(now);
+                    let s = p.read(elapsed).unwrap_or_default();
+                    let applied = if cmd.flags & FLAG_PROBE != 0 {
+                        counts.probes += 1;
+                        p.stage().voltage_v()
+                    } else {
+                        p.write(cmd.voltage_v).unwrap_or(cmd.voltage_v)
+                    };
+                    let mut out = [0u8; rig::SLAVE_SENSORS_LEN];
+                    rig::SlaveSensors {
+                        flags: 0,
+                        seq: cmd.seq,
+                        rig_time_ns: now,
+                        x_um: s.x_um,
+                        f_e_n: s.f_e_n,
+                        applied_v: applied,
+                    }
+                    .encode(&mut out);
+                    Some(out.to_vec())
+                }
+                Err(e) => {
+                    counts.reject(e);
+                    None
+                }
+            },
+            Plant::Master(p) => match MasterCommand::decode(bytes) {
+                Ok(cmd) => {
+                    counts.commands += 1;
+                    last_ns = Some(now);
+                    let s = p.read(elapsed).unwrap_or_default();
+                    if cmd.flags & FLAG_PROBE != 0 {
+                        counts.probes += 1;
+                    } else {
+                        let _ = p.write(cmd.u_n_m);
+                        p.set_engaged(cmd.flags & FLAG_ENGAGED != 0);
+                    }
+                    let op = p.operator().unwrap_or_default();
+                    let mut out = [0u8; rig::MASTER_SENSORS_LEN];
+                    rig::MasterSensors {
+                        flags: FLAG_HAS_OPERATOR,
+                        seq: cmd.seq,
+                        rig_time_ns: now,
+                        theta_rad: s.theta_rad,
+                        theta_dot_rad_s: f64::NAN,
+                        f_h_n: s.f_h_n,
+                        intended_um: op.intended_um,
+                        task_s: if op.started { op.task_s } else { 0.0 },
+                    }
+                    .encode(&mut out);
+                    Some(out.to_vec())
+                }
+                Err(e) => {
+                    counts.reject(e);
+                    None
+                }
+            },
+        };
+        if let Some(r) = reply {
+            counts.longest_gap_s = counts.longest_gap_s.max(elapsed);
+            if socket.send_to(&r, from).is_ok() {
+                counts.replies += 1;
+            }
+        }
+    }
+    Ok(counts)
+}

@@ -1,0 +1,437 @@
+//! The `udp` hardware drivers: each control period the node sends one command packet to the
+//! rig and waits, up to a budget inside the period, for the sensor reply that echoes its
+//! sequence number. Late, missing, malformed, wrong-version, duplicated and stale replies are
+//! counted and never used; the node decides what a missing reading means (reuse the last one
+//! for a few periods, then the safe state).
+
+use std::net::{SocketAddr, UdpSocket};
+use std::time::Duration;
+
+use serde::Serialize;
+use teleop_common::config::DriverParams;
+use teleop_common::driver::{DriverError, MasterDriver, MasterSensors, SlaveDriver, SlaveSensors};
+use teleop_common::rig::{
+    self, MasterCommand, RigDecodeError, SlaveCommand, FLAG_ENGAGED, FLAG_HAS_OPERATOR, FLAG_PROBE,
+};
+
+use crate::rt::{monotonic_ns, Lateness};
+
+/// Counts of the exchange with the rig, and the round-trip histogram.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RigCounts {
+    pub commands: u64,
+    pub replies: u64,
+    /// No answer within the budget.
+    pub missing: u64,
+    /// Answers that came after their budget (they carry an older sequence number).
+    pub late: u64,
+    pub duplicates: u64,
+    pub bad_length: u64,
+    pub bad_version: u64,
+    pub bad_kind: u64,
+    pub non_finite: u64,
+    pub wrong_sender: u64,
+    pub send_errors: u64,
+    pub rtt_p50_us: f64,
+    pub rtt_p99_us: f64,
+}
+
+struct Exchange {
+    socket: UdpSocket,
+    peer: SocketAddr,
+    budget: Duration,
+    seq: u64,
+    last_seq_answered: u64,
+    counts: RigCounts,
+    rtt: Lateness,
+    buf: [u8; 128],
+}
+
+impl Exchange {
+    fn open(p: &DriverParams) -> Result<Exchange, DriverError> {
+        let peer: SocketAddr = p
+            .peer
+            .parse()
+            .map_err(|_| DriverError::Failed(format!("rig address {:?} is not IP:PORT", p.peer)))?;
+        let socket = UdpSocket::bind(&p.bind)
+            .map_err(|e| DriverError::Failed(format!("cannot bind {}: {e}", p.bind)))?;
+        socket
+            .set_nonblocking(true)
+            .map_err(|e| DriverError::Failed(format!("socket: {e}")))?;
+        Ok(Exchange {
+            socket,
+            peer,
+            budget: Duration::from_micros(p.reply_budget_us),
+            seq: 0,
+            last_seq_answered: 0,
+            counts: RigCounts::default(),
+            rtt: Lateness::default(),
+            buf: [0; 128],
+        })
+    }
+
+    /// Sends one command and waits for its answer until the budget is used up.
+    fn round_trip<T>(
+        &mut self,
+        packet: &[u8],
+        decode: impl Fn(&[u8]) -> Result<(u64, T), RigDecodeError>,
+    ) -> Option<T> {
+        let sent = monotonic_ns();
+        self.counts.commands += 1;
+        if self.socket.send_to(packet, self.peer).is_err() {
+            self.counts.send_errors += 1;
+        }
+        let deadline = sent + self.budget.as_nanos() as u64;
+        loop {
+            let now = monotonic_ns();
+            if now >= deadline {
+                self.counts.missing += 1;
+                return None;
+            }
+            // A socket read timeout has jiffy (ms) resolution: wait with ppoll instead.
+            if !wait_readable(&self.socket, deadline - now) {
+                continue;
+            }
+            let (n, from) = match self.socket.recv_from(&mut self.buf) {
+                Ok(r) => r,
+                Err(_) => continue, // spurious wake-up, or ICMP refusal from an absent rig
+            };
+            if from != self.peer {
+                self.counts.wrong_sender += 1;
+                continue;
+            }
+            match decode(&self.buf[..n]) {
+                Ok((seq, value)) if seq == self.seq => {
+                    if seq == self.last_seq_answered {
+                        self.counts.duplicates += 1;
+                        continue;
+                    }
+                    self.last_seq_answered = seq;
+                    self.counts.replies += 1;
+                    self.rtt.add(monotonic_ns() - sent, u64::MAX);
+                    return Some(value);
+                }
+                Ok((seq, _)) if seq < self.seq && seq == self.last_seq_answered => {
+                    self.counts.duplicates += 1
+                }
+                Ok((seq, _)) if seq < self.seq => self.counts.late += 1,
+                Ok(_) => self.counts.late += 1, // a sequence number from the future: not ours
+                Err(RigDecodeError::Length { .. }) => self.counts.bad_length += 1,
+                Err(RigDecodeError::Version(_)) => self.counts.bad_version += 1,
+                Err(RigDecodeError::Kind { .. }) => self.counts.bad_kind += 1,
+                Err(RigDecodeError::NonFinite) => self.counts.non_finite += 1,
+            }
+        }
+    }
+
+    fn counts(&self) -> RigCounts {
+        RigCounts {
+            rtt_p50_us: self.rtt.quantile_us(0.5),
+            rtt_p99_us: self.rtt.quantile_us(0.99),
+            ..self.counts.clone()
+        }
+    }
+}
+
+/// Waits until `socket` is readable or `timeout_ns` has passed (nanosecond resolution).
+fn wait_readable(socket: &UdpSocket, timeout_ns: u64) -> bool {
+    use std::os::fd::AsRawFd;
+    let mut fd = libc::pollfd {
+        fd: socket.as_raw_fd(),
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    let ts = libc::timespec {
+        tv_sec: (timeout_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (timeout_ns % 1_000_000_000) as libc::c_long,
+    };
+    // SAFETY: one valid pollfd and a valid timespec; a null signal mask means "unchanged".
+    #[allow(unsafe_code)]
+    let r = unsafe { libc::ppoll(&mut fd, 1, &ts, std::ptr::null()) };
+    r > 0 && fd.revents & libc::POLLIN != 0
+}
+
+/// The slave's `udp` driver.
+pub struct UdpSlaveDriver {
+    x: Exchange,
+    pending: Option<SlaveSensors>,
+    v_range: (f64, f64),
+    period_s: f64,
+}
+
+impl UdpSlaveDriver {
+    /// `v_range`: the amplifier range the node assumes when the rig does not report a voltage.
+    pub fn open(
+        p: &DriverParams,
+        v_range: (f64, f64),
+        period_s: f64,
+    ) -> Result<UdpSlaveDriver, DriverError> {
+        Ok(UdpSlaveDriver {
+            x: Exchange::open(p)?,
+            pending: None,
+            v_range,
+            period_s,
+        })
+    }
+
+    /// Asks the rig for its state without driving it; returns the sensors and the voltage the
+    /// amplifier applies now.
+    pub fn probe(&mut self, attempts: u32) -> Result<(SlaveSensors, f64), DriverError> {
+        for _ in 0..attempts {
+            if let Some(r) = self.exchange(0.0, FLAG_PROBE) {
+                return Ok((
+                    SlaveSensors {
+                        x_um: r.x_um,
+                        f_e_n: r.f_e_n,
+                    },
+                    r.applied_v,
+                ));
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        Err(DriverError::Failed(format!(
+            "the rig at {} does not answer",
+            self.x.peer
+        )))
+    }
+
+    fn exchange(&mut self, voltage_v: f64, flags: u8) -> Option<rig::SlaveSensors> {
+        self.x.seq += 1;
+        let cmd = SlaveCommand {
+            flags,
+            seq: self.x.seq,
+            node_time_ns: monotonic_ns(),
+            voltage_v,
+            period_s: self.period_s,
+        };
+        let mut b = [0u8; rig::SLAVE_COMMAND_LEN];
+        cmd.encode(&mut b);
+        self.x.round_trip(&b, |bytes| {
+            rig::SlaveSensors::decode(bytes).map(|s| (s.seq, s))
+        })
+    }
+
+    pub fn counts(&self) -> RigCounts {
+        self.x.counts()
+    }
+}
+
+impl SlaveDriver for UdpSlaveDriver {
+    fn read(&mut self, _period_s: f64) -> Result<SlaveSensors, DriverError> {
+        self.pending.take().ok_or_else(|| {
+            DriverError::Missed(format!(
+                "no answer to command {} within the budget",
+                self.x.seq
+            ))
+        })
+    }
+
+    fn write(&mut self, voltage_v: f64) -> Result<f64, DriverError> {
+        let v = voltage_v.clamp(self.v_range.0, self.v_range.1);
+        let reply = self.exchange(v, 0);
+        self.pending = reply.map(|r| SlaveSensors {
+            x_um: r.x_um,
+            f_e_n: r.f_e_n,
+        });
+        Ok(reply.map_or(v, |r| r.applied_v))
+    }
+
+    fn name(&self) -> &'static str {
+        "udp"
+    }
+
+    fn stats(&self) -> Option<serde_json::Value> {
+        serde_json::to_value(self.counts()).ok()
+    }
+}
+
+/// The master's `udp` driver.
+pub struct UdpMasterDriver {
+    x: Exchange,
+    pending: Option<MasterSensors>,
+    engaged: bool,
+    period_s: f64,
+    operator: Option<teleop_common::driver::OperatorState>,
+    kp_um: f64,
+    offset_um: f64,
+}
+
+impl UdpMasterDriver {
+    pub fn open(
+        p: &DriverParams,
+        period_s: f64,
+        kp_um: f64,
+        offset_um: f64,
+    ) -> Result<UdpMasterDriver, DriverError> {
+        Ok(UdpMasterDriver {
+            x: Exchange::open(p)?,
+            pending: None,
+            engaged: false,
+            period_s,
+            operator: None,
+            kp_um,
+            offset_um,
+        })
+    }
+
+    /// Waits until the rig answers a probe.
+    pub fn probe(&mut self, attempts: u32) -> Result<MasterSensors, DriverError> {
+        for _ in 0..attempts {
+            if let Some(s) = self.exchange(0.0, FLAG_PROBE) {
+                return Ok(s);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        Err(DriverError::Failed(format!(
+            "the rig at {} does not answer",
+            self.x.peer
+        )))
+    }
+
+    fn exchange(&mut self, u_n_m: f64, extra: u8) -> Option<MasterSensors> {
+        self.x.seq += 1;
+        let flags = extra | if self.engaged { FLAG_ENGAGED } else { 0 };
+        let cmd = MasterCommand {
+            flags,
+            seq: self.x.seq,
+            node_time_ns: monotonic_ns(),
+            u_n_m,
+            period_s: self.period_s,
+        };
+        let mut b = [0u8; rig::MASTER_COMMAND_LEN];
+        cmd.encode(&mut b);
+        let reply = self.x.round_trip(&b, |bytes| {
+            rig::MasterSensors::decode(bytes).map(|s| (s.seq, s))
+        })?;
+        self.operator =
+            (reply.flags & FLAG_HAS_OPERATOR != 0).then(|| teleop_common::driver::OperatorState {
+                intended_um: reply.intended_um,
+                master_um: self.kp_um * reply.theta_rad + self.offset_um,
+                task_s: reply.task_s.max(0.0),
+                started: reply.task_s > 0.0,
+            });
+        Some(MasterSensors {
+            theta_rad: reply.theta_rad,
+            f_h_n: reply.f_h_n,
+        })
+    }
+
+    pub fn counts(&self) -> RigCounts {
+        self.x.counts()
+    }
+}
+
+impl MasterDriver for UdpMasterDriver {
+    fn read(&mut self, _period_s: f64) -> Result<MasterSensors, DriverError> {
+        self.pending.take().ok_or_else(|| {
+            DriverError::Missed(format!(
+                "no answer to command {} within the budget",
+                self.x.seq
+            ))
+        })
+    }
+
+    fn write(&mut self, u_n_m: f64) -> Result<(), DriverError> {
+        self.pending = self.exchange(u_n_m, 0);
+        Ok(())
+    }
+
+    fn set_engaged(&mut self, engaged: bool) {
+        self.engaged = engaged;
+    }
+
+    fn operator(&self) -> Option<teleop_common::driver::OperatorState> {
+        self.operator
+    }
+
+    fn name(&self) -> &'static str {
+        "udp"
+    }
+
+    fn stats(&self) -> Option<serde_json::Value> {
+        serde_json::to_value(self.counts()).ok()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A fake rig that answers command `k` according to `script(k)`.
+    fn fake_rig(
+        script: fn(u64, &rig::SlaveSensors) -> Vec<Vec<u8>>,
+    ) -> (String, std::thread::JoinHandle<()>) {
+        let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let addr = sock.local_addr().unwrap().to_string();
+        let h = std::thread::spawn(move || {
+            sock.set_read_timeout(Some(Duration::from_millis(500)))
+                .unwrap();
+            let mut buf = [0u8; 128];
+            while let Ok((n, from)) = sock.recv_from(&mut buf) {
+                let Ok(cmd) = SlaveCommand::decode(&buf[..n]) else {
+                    continue;
+                };
+                let good = rig::SlaveSensors {
+                    seq: cmd.seq,
+                    x_um: cmd.seq as f64,
+                    applied_v: cmd.voltage_v,
+                    ..Default::default()
+                };
+                for p in script(cmd.seq, &good) {
+                    let _ = sock.send_to(&p, from);
+                }
+            }
+        });
+        (addr, h)
+    }
+
+    fn enc(s: &rig::SlaveSensors) -> Vec<u8> {
+        let mut b = [0u8; rig::SLAVE_SENSORS_LEN];
+        s.encode(&mut b);
+        b.to_vec()
+    }
+
+    #[test]
+    fn bad_late_and_duplicate_replies_are_counted_and_never_used() {
+        let (addr, h) = fake_rig(|seq, good| match seq {
+            // 1: a good answer, then the same answer again (a duplicate).
+            1 => vec![enc(good), enc(good)],
+            // 2: wrong version, wrong length, NaN, then nothing: missing.
+            2 => {
+                let mut v = enc(good);
+                v[0] = 9;
+                let mut nan = enc(good);
+                nan[20..28].copy_from_slice(&f64::NAN.to_le_bytes());
+                vec![v, enc(good)[..30].to_vec(), nan]
+            }
+            // 3: the answer to an older command, then the right one.
+            3 => vec![enc(&rig::SlaveSensors { seq: 1, ..*good }), enc(good)],
+            _ => vec![enc(good)],
+        });
+        let params = DriverParams {
+            peer: addr,
+            bind: "127.0.0.1:0".into(),
+            reply_budget_us: 20_000,
+            ..DriverParams::default()
+        };
+        let mut d = UdpSlaveDriver::open(&params, (0.0, 100.0), 1e-4).unwrap();
+        assert_eq!(d.write(10.0).unwrap(), 10.0);
+        assert_eq!(d.read(1e-4).unwrap().x_um, 1.0);
+        d.write(20.0).unwrap();
+        assert!(
+            matches!(d.read(1e-4), Err(DriverError::Missed(_))),
+            "no valid answer to command 2"
+        );
+        d.write(30.0).unwrap();
+        assert_eq!(d.read(1e-4).unwrap().x_um, 3.0);
+        let c = d.counts();
+        assert_eq!((c.commands, c.replies, c.missing), (3, 2, 1));
+        assert_eq!((c.bad_version, c.bad_length, c.non_finite), (1, 1, 1));
+        // The duplicate of 1 arrived while waiting for 2, the stale 1 while waiting for 3.
+        assert_eq!(c.duplicates + c.late, 2, "{c:?}");
+        // Out of range commands are clamped before they leave.
+        assert_eq!(d.write(500.0).unwrap(), 100.0);
+        drop(d);
+        h.join().unwrap();
+    }
+}

@@ -1,0 +1,93 @@
+//! `teleop plant serve`: the built-in plant models as an external UDP rig for the nodes' `udp`
+//! driver — the reference end of the hardware-in-the-loop protocol, and the template for a
+//! bridge to a real rig (see also `examples/rig_toy.py`).
+
+use std::net::UdpSocket;
+use std::path::PathBuf;
+
+use clap::{Args, Subcommand, ValueEnum};
+use serde_json::json;
+use teleop_common::plant::Scenario;
+use teleop_link::plant_server::{serve, PlantRole};
+use teleop_link::shutdown::Shutdown;
+
+use super::config::load_or_default;
+use super::io::{CliError, CliResult};
+use super::sim::ScenarioArg;
+
+#[derive(Debug, Subcommand)]
+pub enum PlantCmd {
+    /// Serve a simulated plant over UDP until SIGINT/SIGTERM.
+    Serve(ServeArgs),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RoleArg {
+    /// The piezo stage (and the cantilever, in the contact scenario).
+    Slave,
+    /// The master device with the simulated operator's hand.
+    Master,
+}
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    #[arg(long, value_enum)]
+    pub role: RoleArg,
+    /// UDP address to listen on, IP:PORT (port 0: any free port; the READY line says which).
+    #[arg(long)]
+    pub listen: String,
+    /// Configuration file whose plant parameters to use.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The scenario (slave: whether the cantilever is there; master: the operator's task).
+    #[arg(long, value_enum, default_value_t = ScenarioArg::Contact)]
+    pub scenario: ScenarioArg,
+    /// Seed of the sensor noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
+    let PlantCmd::Serve(a) = cmd;
+    let cfg = load_or_default(a.config.as_deref())?;
+    let socket = UdpSocket::bind(&a.listen)
+        .map_err(|e| CliError::bad_input(format!("--listen {}: {e}", a.listen)))?;
+    let addr = socket
+        .local_addr()
+        .map_err(|e| CliError::failure(e.to_string()))?;
+    let scenario: Scenario = a.scenario.into();
+    let role = match a.role {
+        RoleArg::Slave => PlantRole::Slave {
+            contact: scenario == Scenario::Contact,
+        },
+        RoleArg::Master => PlantRole::Master { scenario },
+    };
+    // The plant answers within the node's budget only if it is scheduled promptly: same
+    // thread setup as the nodes' loops (timer slack, and SCHED_FIFO if the config asks).
+    let setup = teleop_link::rt::setup_thread(cfg.link.timer_slack_ns, cfg.link.rt_priority);
+    if cfg.link.rt_priority > 0 && setup.sched_fifo_priority.is_none() {
+        eprintln!(
+            "teleop plant serve: SCHED_FIFO priority {} refused; running unprivileged",
+            cfg.link.rt_priority
+        );
+    }
+    let shutdown =
+        Shutdown::install().map_err(|e| CliError::failure(format!("signal handlers: {e}")))?;
+    let name = match a.role {
+        RoleArg::Slave => "slave",
+        RoleArg::Master => "master",
+    };
+    println!(
+        "PLANT READY {}",
+        json!({"role": name, "listen": addr.to_string()})
+    );
+    use std::io::Write;
+    let _ = std::io::stdout().flush();
+    let counts = serve(&socket, &cfg, role, a.seed, &shutdown)
+        .map_err(|e| CliError::failure(format!("plant server: {e}")))?;
+    println!(
+        "PLANT SUMMARY {}",
+        serde_json::to_string(&counts).unwrap_or_default()
+    );
+    Ok(())
+}

@@ -1,0 +1,370 @@
+//! Hardware in the loop over UDP: the nodes' `udp` drivers against `teleop plant serve` (the
+//! reference external plant) and against the dependency-free Python rig of `examples/`, a rig
+//! that stops answering mid-run, and the five-process demo against the `sim` driver.
+//!
+//! Tolerance of udp against sim (stated once): position RMSE within 30 % + 0.05 µm, force RMSE
+//! within 15 % + 0.02 N, both stable. The udp path adds one period of sensor age and the
+//! plant's own clock, so its figures differ more than the sim driver's do from the simulator.
+
+use std::path::Path;
+use std::time::Duration;
+
+use serde_json::Value;
+use teleop_common::engage::SlaveMode;
+use teleop_common::recording::parse_slave;
+
+use crate::util::{bin, free_tcp_port, heavy, json, teleop, Proc};
+
+fn s(v: &str) -> String {
+    v.to_string()
+}
+
+fn close(got: f64, want: f64, rel: f64, abs: f64) -> bool {
+    (got - want).abs() <= rel * want.abs() + abs
+}
+
+fn demo(dir: &Path, name: &str, driver: &str) -> Value {
+    let out = std::env::var("TELEOP_KEEP_RUNS")
+        .map(|d| format!("{d}/{name}"))
+        .unwrap_or_else(|_| dir.join(name).display().to_string());
+    json(&teleop(
+        dir,
+        &[
+            "demo",
+            "--json",
+            "--driver",
+            driver,
+            "--delay",
+            "0.1,0.1",
+            "--duration",
+            "15",
+            "--out",
+            &out,
+        ],
+    ))
+}
+
+#[test]
+fn udp_driver_against_plant_servers_matches_the_sim_driver() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let sim = demo(dir.path(), "sim", "sim");
+    let udp = demo(dir.path(), "udp", "udp");
+    assert_eq!(
+        sim["stable"], true,
+        "sim driver: {}",
+        sim["unstable_reason"]
+    );
+    assert_eq!(
+        udp["stable"], true,
+        "udp driver: {}",
+        udp["unstable_reason"]
+    );
+    let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    for (k, rel, abs) in [
+        ("position_rmse_um", 0.30, 0.05),
+        ("position_rmse_free_um", 0.30, 0.05),
+        ("position_rmse_contact_um", 0.30, 0.05),
+        ("force_rmse_n", 0.15, 0.02),
+    ] {
+        assert!(
+            close(f(&udp, k), f(&sim, k), rel, abs),
+            "{k}: udp {} vs sim {}",
+            udp[k],
+            sim[k]
+        );
+    }
+    // Both plants really ran as separate processes behind the drivers. (On a busy 2-core
+    // machine a tenth of the slave's replies miss their 60 µs budget; the node reuses the
+    // previous reading then, which is what the tolerance above absorbs.)
+    for side in ["master", "slave"] {
+        let d = &udp[side]["driver_stats"];
+        let (cmds, replies) = (
+            d["commands"].as_f64().unwrap(),
+            d["replies"].as_f64().unwrap(),
+        );
+        assert!(
+            replies > 0.5 * cmds,
+            "{side}: {replies} replies to {cmds} commands"
+        );
+        for k in [
+            "bad_length",
+            "bad_version",
+            "bad_kind",
+            "non_finite",
+            "wrong_sender",
+        ] {
+            assert_eq!(d[k], 0, "{side} driver rejected packets: {d}");
+        }
+    }
+}
+
+/// The slave's plant process is frozen (SIGSTOP) for half a second mid-run: the node reuses
+/// the last reading for `max_missed_periods`, then holds its voltage in the safe state; when
+/// the plant answers again (SIGCONT) it re-aligns and engages without a jump.
+#[test]
+fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let plant = |role: &str| {
+        let p = Proc::start(
+            d,
+            &format!("plant-{role}"),
+            &[],
+            &bin("teleop"),
+            &[
+                s("plant"),
+                s("serve"),
+                s("--role"),
+                s(role),
+                s("--listen"),
+                s("127.0.0.1:0"),
+                s("--scenario"),
+                s("free-motion"),
+            ],
+        );
+        let addr = p.wait_line("PLANT READY ", Duration::from_secs(20))["listen"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        (p, addr)
+    };
+    let (slave_plant, slave_rig) = plant("slave");
+    let (_master_plant, master_rig) = plant("master");
+    let port = free_tcp_port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let mut slave = Proc::start(
+        d,
+        "slave",
+        &[],
+        &bin("slave-node"),
+        &[
+            s("--driver"),
+            s("udp"),
+            s("--rig"),
+            slave_rig,
+            s("--listen"),
+            ep.clone(),
+            s("--record"),
+            s("slave.csv"),
+            s("--delay"),
+            s("0,0"),
+            s("--scenario"),
+            s("free-motion"),
+        ],
+    );
+    slave.wait_line("SLAVE READY ", Duration::from_secs(60));
+    let mut master = Proc::start(
+        d,
+        "master",
+        &[],
+        &bin("master-node"),
+        &[
+            s("--driver"),
+            s("udp"),
+            s("--rig"),
+            master_rig,
+            s("--connect"),
+            ep,
+            s("--duration"),
+            s("10"),
+            s("--delay"),
+            s("0,0"),
+            s("--scenario"),
+            s("free-motion"),
+        ],
+    );
+    // Freeze the stage's rig once the slave has been engaged for a while.
+    let engaged = (0..600).any(|_| {
+        std::thread::sleep(Duration::from_millis(100));
+        std::fs::read_to_string(d.join("slave.csv"))
+            .ok()
+            .and_then(|t| parse_slave(&t).ok())
+            .is_some_and(|rows| {
+                rows.iter()
+                    .filter(|r| r.mode == SlaveMode::Engaged.code())
+                    .count()
+                    > 3000
+            })
+    });
+    assert!(engaged, "the slave never engaged");
+    let pid = slave_plant.child.id().to_string();
+    assert!(std::process::Command::new("kill")
+        .args(["-STOP", &pid])
+        .status()
+        .unwrap()
+        .success());
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(std::process::Command::new("kill")
+        .args(["-CONT", &pid])
+        .status()
+        .unwrap()
+        .success());
+    assert!(master.wait(Duration::from_secs(120)).success());
+    slave.stop();
+    let summary = slave.wait_line("SLAVE SUMMARY ", Duration::from_secs(5));
+    assert!(
+        summary["hardware_losses"].as_u64().unwrap() >= 1,
+        "{summary}"
+    );
+
+    // The node went safe after exactly `max_missed_periods` (100) periods without an answer.
+    let log = std::fs::read_to_string(d.join("slave.log")).unwrap();
+    assert!(log.contains("has not answered for 101 periods"), "{log}");
+    assert!(log.contains("answers again"), "{log}");
+
+    let rows = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
+    let (engaged, safe, aligning) = (
+        SlaveMode::Engaged.code(),
+        SlaveMode::Safe.code(),
+        SlaveMode::Aligning.code(),
+    );
+    let changes: Vec<(f64, u8)> = rows
+        .windows(2)
+        .filter(|w| w[0].mode != w[1].mode)
+        .map(|w| ((w[1].t_s * 1000.0).round() / 1000.0, w[1].mode))
+        .collect();
+    eprintln!("slave mode changes (t, mode): {changes:?}");
+    // The outage is the longest stretch of safe rows (a busy machine may add short ones).
+    let mut best = (0, 0);
+    let mut i = 0;
+    while i < rows.len() {
+        if rows[i].mode == safe {
+            let j = (i..rows.len())
+                .find(|&j| rows[j].mode != safe)
+                .unwrap_or(rows.len());
+            if j - i > best.1 - best.0 {
+                best = (i, j);
+            }
+            i = j;
+        } else {
+            i += 1;
+        }
+    }
+    let first_safe = best.0;
+    assert!(first_safe > 0, "never safe");
+    let back = rows[first_safe..]
+        .iter()
+        .position(|r| r.mode == engaged)
+        .expect("never re-engaged")
+        + first_safe;
+    assert!(
+        rows[first_safe..back].iter().any(|r| r.mode == aligning),
+        "re-engaged without aligning"
+    );
+    let held: Vec<_> = rows[first_safe..back]
+        .iter()
+        .take_while(|r| r.mode == safe)
+        .collect();
+    assert!(
+        held.len() >= 300,
+        "safe for only {} rows of a 500 ms outage",
+        held.len()
+    );
+    for w in held.windows(2) {
+        assert!(
+            (w[1].voltage_v - w[0].voltage_v).abs() <= 0.2 + 1e-9,
+            "voltage not slew-limited while safe"
+        );
+        assert!((0.0..=100.0).contains(&w[1].voltage_v));
+    }
+    for w in rows[back.saturating_sub(20)..(back + 50).min(rows.len())].windows(2) {
+        assert!(
+            (w[1].voltage_v - w[0].voltage_v).abs() < 1.0,
+            "voltage jumped at re-engagement"
+        );
+    }
+}
+
+#[test]
+fn python_rig_example_drives_the_slave_node() {
+    let _g = heavy();
+    if std::process::Command::new("python3")
+        .arg("--version")
+        .output()
+        .map(|o| !o.status.success())
+        .unwrap_or(true)
+    {
+        eprintln!("SKIP python_rig_example_drives_the_slave_node: python3 is not installed");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/rig_toy.py");
+    let mut rig = Proc::start(
+        d,
+        "rig",
+        &[],
+        Path::new("python3"),
+        &[
+            script.display().to_string(),
+            s("--listen"),
+            s("127.0.0.1:0"),
+        ],
+    );
+    let addr = rig.wait_line("RIG READY ", Duration::from_secs(20))["listen"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let mut slave = Proc::start(
+        d,
+        "slave",
+        &[],
+        &bin("slave-node"),
+        &[
+            s("--driver"),
+            s("udp"),
+            s("--rig"),
+            addr,
+            s("--listen"),
+            format!("tcp/127.0.0.1:{}", free_tcp_port()),
+            s("--duration"),
+            s("3"),
+        ],
+    );
+    assert!(
+        slave.wait(Duration::from_secs(60)).success(),
+        "slave-node failed with the Python rig"
+    );
+    let summary = slave.wait_line("SLAVE SUMMARY ", Duration::from_secs(5));
+    rig.stop();
+    let rig_summary = rig.wait_line("RIG SUMMARY ", Duration::from_secs(5));
+    let d = &summary["driver_stats"];
+    let (cmds, replies) = (
+        d["commands"].as_f64().unwrap(),
+        d["replies"].as_f64().unwrap(),
+    );
+    assert!(cmds > 10_000.0 && replies > 0.8 * cmds, "{d}");
+    assert_eq!(rig_summary["rejected"], 0, "{rig_summary}");
+    assert!(
+        rig_summary["probes"].as_u64().unwrap() >= 1,
+        "the node probes before driving"
+    );
+}
+
+#[test]
+fn plant_serve_rejects_bad_flags() {
+    let dir = tempfile::tempdir().unwrap();
+    crate::util::bad_input(
+        &teleop(
+            dir.path(),
+            &["plant", "serve", "--role", "slave", "--listen", "nonsense"],
+        ),
+        "--listen",
+    );
+    crate::util::bad_input(
+        &teleop(
+            dir.path(),
+            &[
+                "plant",
+                "serve",
+                "--role",
+                "cook",
+                "--listen",
+                "127.0.0.1:0",
+            ],
+        ),
+        "--role",
+    );
+}
