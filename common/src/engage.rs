@@ -51,6 +51,10 @@ pub struct EngageParams {
     pub range_max_um: f64,
     /// A stream with no message for this long is stale (s, on the receiver's steady clock).
     pub stale_timeout_s: f64,
+    /// Both streams must have been live this long before the slave starts aligning (s). After a
+    /// partition heals, a TCP link first delivers the messages it held: this lets that burst
+    /// of old positions pass before the slave picks its target.
+    pub settle_s: f64,
 }
 
 impl Default for EngageParams {
@@ -61,6 +65,7 @@ impl Default for EngageParams {
             range_min_um: 2.0,
             range_max_um: 98.0,
             stale_timeout_s: 0.25,
+            settle_s: 0.5,
         }
     }
 }
@@ -75,6 +80,12 @@ impl EngageParams {
             if !(v.is_finite() && v > 0.0) {
                 return Err(format!("{k} = {v}: must be a positive number"));
             }
+        }
+        if !(self.settle_s.is_finite() && self.settle_s >= 0.0) {
+            return Err(format!(
+                "settle_s = {}: must be a non-negative number",
+                self.settle_s
+            ));
         }
         if !(self.range_min_um.is_finite()
             && self.range_max_um.is_finite()
@@ -104,6 +115,8 @@ pub struct SlaveEngage {
     p: EngageParams,
     mode: SlaveMode,
     setpoint_um: f64,
+    /// How long both streams have been live without a break (s).
+    live_s: f64,
 }
 
 impl SlaveEngage {
@@ -113,6 +126,7 @@ impl SlaveEngage {
             p,
             mode: SlaveMode::Waiting,
             setpoint_um: x_um,
+            live_s: 0.0,
         }
     }
 
@@ -137,6 +151,12 @@ impl SlaveEngage {
         x_um: f64,
     ) -> SlaveDecision {
         let before = self.mode;
+        self.live_s = if streams_live {
+            self.live_s + dt_s
+        } else {
+            0.0
+        };
+        let settled = self.live_s >= self.p.settle_s;
         let p = &self.p;
         match (self.mode, streams_live, target_um) {
             (SlaveMode::Engaged, true, Some(t)) => self.setpoint_um = t,
@@ -145,6 +165,7 @@ impl SlaveEngage {
                 self.mode = SlaveMode::Safe;
                 self.setpoint_um = x_um;
             }
+            (SlaveMode::Waiting | SlaveMode::Safe, true, Some(_)) if !settled => {}
             (SlaveMode::Waiting | SlaveMode::Safe | SlaveMode::Aligning, true, Some(t)) => {
                 self.mode = SlaveMode::Aligning;
                 let goal = t.clamp(p.range_min_um, p.range_max_um);
@@ -232,10 +253,11 @@ mod tests {
                 engaged_at = Some(k);
                 break;
             }
-            assert_eq!(d.mode, SlaveMode::Aligning);
+            assert!(matches!(d.mode, SlaveMode::Aligning | SlaveMode::Waiting));
         }
         let k = engaged_at.expect("engages");
-        assert!((9_700..=10_100).contains(&k), "engaged after {k} steps");
+        // 0.5 s of settling, then 20 µm at 20 µm/s.
+        assert!((14_700..=15_100).contains(&k), "engaged after {k} steps");
     }
 
     #[test]
@@ -250,7 +272,13 @@ mod tests {
 
     #[test]
     fn stale_stream_goes_safe_and_comes_back_through_aligning() {
-        let mut e = SlaveEngage::new(EngageParams::default(), 20.0);
+        let mut e = SlaveEngage::new(
+            EngageParams {
+                settle_s: 0.0,
+                ..EngageParams::default()
+            },
+            20.0,
+        );
         e.step(1e-4, true, Some(20.0), 20.0);
         assert_eq!(e.mode(), SlaveMode::Engaged);
         let d = e.step(1e-4, false, Some(30.0), 21.0);
@@ -262,6 +290,22 @@ mod tests {
             (d.setpoint_um - 21.0).abs() < 0.01,
             "no jump toward the new target"
         );
+    }
+
+    #[test]
+    fn leaves_safe_only_after_the_streams_settle() {
+        let mut e = SlaveEngage::new(EngageParams::default(), 20.0);
+        e.force_safe(20.0);
+        // A burst of live ticks shorter than settle_s, then a gap: still safe.
+        for _ in 0..1000 {
+            assert_eq!(e.step(1e-4, true, Some(20.0), 20.0).mode, SlaveMode::Safe);
+        }
+        e.step(1e-4, false, Some(20.0), 20.0);
+        for _ in 0..4990 {
+            assert_eq!(e.step(1e-4, true, Some(20.0), 20.0).mode, SlaveMode::Safe);
+        }
+        // 0.5 s after the gap (give or take the sum's rounding) it aligns.
+        assert!((0..20).any(|_| e.step(1e-4, true, Some(20.0), 20.0).mode != SlaveMode::Safe));
     }
 
     #[test]

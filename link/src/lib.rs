@@ -5,12 +5,17 @@
 //!
 //! Map: [`zenoh_link`] (session, publisher thread, subscriber into an [`inbox`]), [`stamp`]
 //! (round-trip bookkeeping), [`rt`] (loop timer, thread setup, lateness histogram),
-//! [`recorder`], [`monitor`] (live delay and Llewellyn margin), [`shutdown`], [`logging`].
+//! [`recorder`], [`monitor`] (live delay and Llewellyn margin), [`shutdown`], [`logging`],
+//! [`peer`] (the peer's stream as a loop sees it), [`hardware`] (the missing-reading policy),
+//! [`node`] (flags, start-up and summary lines, the loop report), [`rig`] (`udp` drivers) and
+//! [`plant_server`] (the reference rig).
 
+pub mod hardware;
 pub mod inbox;
 pub mod logging;
 pub mod monitor;
 pub mod node;
+pub mod peer;
 pub mod plant_server;
 pub mod recorder;
 pub mod rig;

@@ -180,3 +180,46 @@ pub fn parse_args<T: clap::Parser>(role: &str) -> Result<T, ExitCode> {
         }
     })
 }
+
+/// What both nodes report about their loop, link and hardware (flattened into the summaries).
+#[derive(Debug, Clone, Serialize)]
+pub struct LoopReport {
+    pub driver: &'static str,
+    pub rate_hz: f64,
+    pub thread: crate::rt::ThreadSetup,
+    pub loop_timing: crate::rt::LatenessSummary,
+    /// Deadlines passed over after late wake-ups (`udp` drivers; `sim` drivers catch up).
+    pub skipped_periods: u64,
+    pub rx: crate::inbox::RxCounts,
+    pub tx: crate::zenoh_link::TxCounts,
+    /// Accepted peer messages, and those dropped as stale or out of order.
+    pub accepted: u64,
+    pub out_of_order: u64,
+    /// Times the hardware stopped answering past `max_missed_periods`, and periods without a
+    /// reading in all.
+    pub hardware_losses: u64,
+    pub missed_readings: u64,
+    pub driver_stats: Option<serde_json::Value>,
+    pub last_rtt_s: Option<f64>,
+    pub recording: Option<crate::recorder::RecordingSummary>,
+}
+
+/// A recorder for `path`, or a sink that records nothing.
+pub fn open_recorder<R: crate::recorder::Row>(
+    path: Option<&std::path::Path>,
+) -> Result<
+    (
+        crate::recorder::RecordSink<R>,
+        Option<crate::recorder::Recorder>,
+    ),
+    NodeError,
+> {
+    match path {
+        Some(p) => {
+            let (s, r) = crate::recorder::start::<R>(p, 1 << 16)
+                .map_err(|e| NodeError::bad_input(format!("{}: {e}", p.display())))?;
+            Ok((s, Some(r)))
+        }
+        None => Ok((crate::recorder::RecordSink::none(), None)),
+    }
+}

@@ -13,23 +13,22 @@ use std::time::Duration;
 use clap::{Parser, ValueEnum};
 use serde::Serialize;
 use teleop_common::config::Config;
-use teleop_common::driver::{DriverError, MasterDriver, MasterSensors, SimMaster};
+use teleop_common::driver::{MasterDriver, MasterSensors, SimMaster};
 use teleop_common::plant::Scenario;
-use teleop_common::protocol::{MasterToSlave, Sequencer, SlaveToMaster};
+use teleop_common::protocol::{MasterToSlave, SlaveToMaster};
 use teleop_common::recording::MasterRecord;
 use teleop_common::stability::TwoPort;
 use teleop_common::teleop::MasterSide;
-use teleop_link::inbox::RxCounts;
+use teleop_link::hardware::{Reading, ReadingGuard};
 use teleop_link::monitor::{Monitor, RttCell};
-use teleop_link::node::{announce, exit_with, parse_args, NodeArgs, NodeError};
-use teleop_link::recorder::{self, RecordSink, RecordingSummary};
-use teleop_link::rig::UdpMasterDriver;
-use teleop_link::rt::{
-    monotonic_ns, setup_thread, LatenessSummary, LoopTimer, Overrun, ThreadSetup,
+use teleop_link::node::{
+    announce, exit_with, open_recorder, parse_args, LoopReport, NodeArgs, NodeError,
 };
+use teleop_link::peer::PeerStream;
+use teleop_link::rig::UdpMasterDriver;
+use teleop_link::rt::{monotonic_ns, setup_thread, LoopTimer, Overrun};
 use teleop_link::shutdown::Shutdown;
-use teleop_link::stamp::Stamper;
-use teleop_link::zenoh_link::{Link, LinkSpec, Role, TxCounts};
+use teleop_link::zenoh_link::{Link, LinkSpec, Role};
 
 /// Master node of the piezo micro-teleoperation system.
 #[derive(Debug, Parser)]
@@ -65,23 +64,11 @@ pub enum ScenarioArg {
 /// What a run did, printed as `MASTER SUMMARY {json}` at exit.
 #[derive(Debug, Clone, Serialize)]
 pub struct MasterSummary {
-    pub driver: &'static str,
-    pub rate_hz: f64,
-    pub thread: ThreadSetup,
-    pub loop_timing: LatenessSummary,
-    pub rx: RxCounts,
-    pub tx: TxCounts,
-    pub accepted: u64,
-    pub out_of_order: u64,
+    #[serde(flatten)]
+    pub report: LoopReport,
     /// Time from start until the slave reported engaged (s).
     pub engaged_after_s: Option<f64>,
     pub task_s: f64,
-    pub last_rtt_s: Option<f64>,
-    pub hardware_losses: u64,
-    pub skipped_periods: u64,
-    pub missed_readings: u64,
-    pub driver_stats: Option<serde_json::Value>,
-    pub recording: Option<RecordingSummary>,
 }
 
 pub fn main() -> ExitCode {
@@ -176,14 +163,7 @@ pub fn run(
         "READY",
         &serde_json::json!({"listen": spec.listen, "connect": spec.connect, "pair": cfg.link.pair, "driver": driver.name()}),
     );
-    let (mut sink, recorder) = match record {
-        Some(p) => {
-            let (s, r) = recorder::start::<MasterRecord>(p, 1 << 16)
-                .map_err(|e| NodeError::bad_input(format!("{}: {e}", p.display())))?;
-            (s, Some(r))
-        }
-        None => (RecordSink::none(), None),
-    };
+    let (mut sink, recorder) = open_recorder::<MasterRecord>(record)?;
     let rtt = RttCell::default();
     let band = (cfg.analysis.omega_min_rad_s, cfg.omega_max_rad_s());
     let monitor = Monitor::start(
@@ -198,33 +178,25 @@ pub fn run(
     let dt = 1.0 / rate;
     let timeout_ns = (cfg.engage.stale_timeout_s * 1e9) as u64;
     let mut side = MasterSide::new(cfg);
+    let mut guard = ReadingGuard::new(cfg.master.driver.max_missed_periods);
     let link_params = cfg.link.clone();
-    let cfg2_max_missed = cfg.master.driver.max_missed_periods as u64;
     let shutdown2 = shutdown.clone();
     let start_ns = monotonic_ns();
     let handle = std::thread::Builder::new()
         .name("master-control".into())
         .spawn(move || {
             let thread = setup_thread(link_params.timer_slack_ns, link_params.rt_priority);
+            // Lockstep plants catch up after a late tick; hardware on its own clock skips.
             let overrun = if driver.name() == "sim" { Overrun::CatchUp } else { Overrun::Skip };
             let mut timer = LoopTimer::with_overrun(dt, link_params.spin_us, overrun);
-            let mut seq = Sequencer::default();
-            let mut stamper = Stamper::default();
-            let (mut accepted, mut out_of_order) = (0u64, 0u64);
-            let mut last_rx_ns: Option<u64> = None;
+            let mut peer = PeerStream::new(rtt);
             let mut engaged_after_s = None;
             // Start from the first real reading, with the velocity estimate at rest there.
             let mut sensors = first;
             side.resume_after_hardware_loss(&first);
             let mut failure: Option<String> = None;
             let mut task_s = 0.0;
-            let max_missed = cfg2_max_missed;
-            let (mut missed, mut missed_total, mut hardware_losses) = (0u64, 0u64, 0u64);
-            let mut hw_lost = false;
-            loop {
-                if shutdown2.requested() {
-                    break;
-                }
+            while !shutdown2.requested() {
                 let op = driver.operator();
                 task_s = op.map_or((monotonic_ns() - start_ns) as f64 * 1e-9, |o| o.task_s);
                 let started = op.is_none_or(|o| o.started);
@@ -234,57 +206,38 @@ pub fn run(
                 let tick = timer.wait();
                 let step_dt = dt * tick.periods as f64;
                 let now = monotonic_ns();
-                if let Some(r) = link.receive() {
-                    if seq.accept(r.msg.stamp.seq) {
-                        accepted += 1;
-                        side.on_slave(&r.msg);
-                        stamper.received(&r.msg.stamp, r.rx_ns);
-                        last_rx_ns = Some(r.rx_ns);
-                        if let Some(ns) = stamper.rtt_ns() {
-                            rtt.set(ns);
-                        }
-                    } else {
-                        out_of_order += 1;
-                    }
+                if let Some(m) = peer.poll(&mut link) {
+                    side.on_slave(&m);
                 }
-                let slave_live = last_rx_ns.is_some_and(|t| now.saturating_sub(t) < timeout_ns);
-                match driver.read(step_dt) {
-                    Ok(s) => {
-                        sensors = s;
-                        if hw_lost {
-                            hw_lost = false;
-                            side.resume_after_hardware_loss(&s);
-                            tracing::info!("the device answers again after {missed} periods");
-                        } else if missed > 0 || tick.periods > 1 {
-                            // A fresh reading after a gap: restart the velocity estimate there.
-                            side.resume_after_hardware_loss(&s);
-                        }
-                        missed = 0;
-                    }
-                    Err(DriverError::Missed(_)) => {
-                        missed += 1;
-                        missed_total += 1;
-                        if missed > max_missed && !hw_lost {
-                            hw_lost = true;
-                            hardware_losses += 1;
+                let slave_live = peer.fresh(now, timeout_ns);
+                match guard.judge(driver.read(step_dt), tick.periods, &mut sensors) {
+                    Ok(Reading::Lost { now: first_period }) => {
+                        if first_period {
                             tracing::warn!(
-                                "the device has not answered for {missed} periods: safe state (no torque, nothing published)"
+                                "the device has not answered for {} periods: safe state (no torque, nothing published)",
+                                guard.missed()
                             );
                         }
+                        // No reading: no torque, and no state for the slave (its watchdog sees
+                        // a stale stream and goes safe); keep asking the device.
+                        if let Err(e) = driver.write(0.0) {
+                            failure = Some(e.to_string());
+                            break;
+                        }
+                        continue;
                     }
-                    Err(DriverError::Failed(e)) => {
+                    Ok(Reading::Fresh { after_gap: true, recovered }) => {
+                        // Restart the velocity estimate at the new reading.
+                        side.resume_after_hardware_loss(&sensors);
+                        if recovered {
+                            tracing::info!("the device answers again");
+                        }
+                    }
+                    Ok(_) => {}
+                    Err(e) => {
                         failure = Some(e);
                         break;
                     }
-                }
-                if hw_lost {
-                    // No reading: no torque, and no state for the slave (its watchdog sees a
-                    // stale stream and goes safe); keep asking the device.
-                    if let Err(e) = driver.write(0.0) {
-                        failure = Some(e.to_string());
-                        break;
-                    }
-                    continue;
                 }
                 let t = side.step(step_dt, &sensors, slave_live);
                 if let Err(e) = driver.write(t.out.u_n_m) {
@@ -293,13 +246,11 @@ pub fn run(
                 }
                 driver.set_engaged(t.engaged);
                 if t.engaged && engaged_after_s.is_none() {
-                    engaged_after_s = Some((now - start_ns) as f64 * 1e-9);
-                    tracing::info!(
-                        "slave engaged after {:.2} s; operator starts the task",
-                        (now - start_ns) as f64 * 1e-9
-                    );
+                    let after = (now - start_ns) as f64 * 1e-9;
+                    engaged_after_s = Some(after);
+                    tracing::info!("slave engaged after {after:.2} s; operator starts the task");
                 }
-                let mut msg = MasterToSlave::new(stamper.next(now));
+                let mut msg = MasterToSlave::new(peer.stamp(now));
                 side.fill(&sensors, slave_live, &mut msg);
                 link.send(msg);
                 let op = driver.operator().unwrap_or_default();
@@ -316,30 +267,28 @@ pub fn run(
                     x_intended_um: op.intended_um,
                     task_s: op.task_s,
                     u_n_m: t.out.u_n_m,
-                    rtt_s: stamper.rtt_ns().map_or(f64::NAN, |n| n as f64 * 1e-9),
+                    rtt_s: peer.rtt_s(),
                     misses: timer.lateness.misses,
                 });
             }
             let (rx, tx) = link.close();
-            let summary = MasterSummary {
+            let report = LoopReport {
                 driver: driver.name(),
                 rate_hz: rate,
                 thread,
                 loop_timing: timer.lateness.summary(),
+                skipped_periods: timer.skipped,
                 rx,
                 tx,
-                accepted,
-                out_of_order,
-                engaged_after_s,
-                task_s,
-                last_rtt_s: stamper.rtt_ns().map(|n| n as f64 * 1e-9),
-                hardware_losses,
-                skipped_periods: timer.skipped,
-                missed_readings: missed_total,
+                accepted: peer.accepted,
+                out_of_order: peer.out_of_order,
+                hardware_losses: guard.losses,
+                missed_readings: guard.missed_total,
                 driver_stats: driver.stats(),
+                last_rtt_s: Some(peer.rtt_s()).filter(|r| r.is_finite()),
                 recording: None,
             };
-            (summary, failure, sink)
+            (MasterSummary { report, engaged_after_s, task_s }, failure, sink)
         })
         .map_err(|e| NodeError::failure(format!("control thread: {e}")))?;
     let joined = handle
@@ -349,7 +298,7 @@ pub fn run(
     let (mut summary, failure, sink) = joined?;
     drop(sink);
     if let Some(r) = recorder {
-        summary.recording = Some(
+        summary.report.recording = Some(
             r.finish()
                 .map_err(|e| NodeError::failure(format!("recording: {e}")))?,
         );

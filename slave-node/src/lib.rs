@@ -14,25 +14,24 @@ use clap::{Parser, ValueEnum};
 use serde::Serialize;
 use teleop_common::config::Config;
 use teleop_common::controller::{Compensator, FeedforwardModel};
-use teleop_common::driver::{DriverError, SimSlave, SlaveDriver, SlaveSensors};
+use teleop_common::driver::{SimSlave, SlaveDriver, SlaveSensors};
 use teleop_common::engage::SlaveMode;
 use teleop_common::hysteresis::ModifiedPi;
-use teleop_common::protocol::{MasterToSlave, Sequencer, SlaveToMaster};
+use teleop_common::protocol::{MasterToSlave, SlaveToMaster};
 use teleop_common::recording::SlaveRecord;
 use teleop_common::sim;
 use teleop_common::stability::TwoPort;
 use teleop_common::teleop::SlaveSide;
-use teleop_link::inbox::RxCounts;
+use teleop_link::hardware::{Reading, ReadingGuard};
 use teleop_link::monitor::{Monitor, RttCell};
-use teleop_link::node::{announce, exit_with, parse_args, NodeArgs, NodeError};
-use teleop_link::recorder::{self, RecordSink, RecordingSummary};
-use teleop_link::rig::UdpSlaveDriver;
-use teleop_link::rt::{
-    monotonic_ns, setup_thread, LatenessSummary, LoopTimer, Overrun, ThreadSetup,
+use teleop_link::node::{
+    announce, exit_with, open_recorder, parse_args, LoopReport, NodeArgs, NodeError,
 };
+use teleop_link::peer::PeerStream;
+use teleop_link::rig::UdpSlaveDriver;
+use teleop_link::rt::{monotonic_ns, setup_thread, LoopTimer, Overrun};
 use teleop_link::shutdown::Shutdown;
-use teleop_link::stamp::Stamper;
-use teleop_link::zenoh_link::{Link, LinkSpec, Role, TxCounts};
+use teleop_link::zenoh_link::{Link, LinkSpec, Role};
 
 /// Slave node of the piezo micro-teleoperation system.
 #[derive(Debug, Parser)]
@@ -72,26 +71,10 @@ pub enum ScenarioArg {
 /// What a run did, printed as `SLAVE SUMMARY {json}` at exit.
 #[derive(Debug, Clone, Serialize)]
 pub struct SlaveSummary {
-    pub driver: &'static str,
-    pub rate_hz: f64,
-    pub thread: ThreadSetup,
-    pub loop_timing: LatenessSummary,
-    pub rx: RxCounts,
-    pub tx: TxCounts,
-    /// Accepted master messages, and those dropped as stale or out of order.
-    pub accepted: u64,
-    pub out_of_order: u64,
+    #[serde(flatten)]
+    pub report: LoopReport,
     pub engaged_s: f64,
     pub safe_entries: u64,
-    /// Times the hardware stopped answering for longer than `max_missed_periods`.
-    pub hardware_losses: u64,
-    /// Deadlines passed over after late wake-ups (`udp` driver; the `sim` driver catches up).
-    pub skipped_periods: u64,
-    /// Periods without a reading (the last good one was reused, or the node was safe).
-    pub missed_readings: u64,
-    pub driver_stats: Option<serde_json::Value>,
-    pub last_rtt_s: Option<f64>,
-    pub recording: Option<RecordingSummary>,
 }
 
 pub fn main() -> ExitCode {
@@ -217,14 +200,7 @@ pub fn run(
         "READY",
         &serde_json::json!({"listen": spec.listen, "connect": spec.connect, "pair": cfg.link.pair, "driver": hw.driver.name()}),
     );
-    let (mut sink, recorder) = match record {
-        Some(p) => {
-            let (s, r) = recorder::start::<SlaveRecord>(p, 1 << 16)
-                .map_err(|e| NodeError::bad_input(format!("{}: {e}", p.display())))?;
-            (s, Some(r))
-        }
-        None => (RecordSink::none(), None),
-    };
+    let (mut sink, recorder) = open_recorder::<SlaveRecord>(record)?;
     let rtt = RttCell::default();
     let band = (cfg.analysis.omega_min_rad_s, cfg.omega_max_rad_s());
     let monitor = Monitor::start(
@@ -247,183 +223,134 @@ pub fn run(
     let overrun = overrun_for(driver.name());
     let compensator = Compensator::new(ff, st.voltage_min_v, st.voltage_max_v, v0);
     let mut side = SlaveSide::new(cfg, compensator, first.x_um, div as f64 * dt);
-    let max_missed = cfg.slave.driver.max_missed_periods as u64;
+    let mut guard = ReadingGuard::new(cfg.slave.driver.max_missed_periods);
     let timeout_ns = (cfg.engage.stale_timeout_s * 1e9) as u64;
     let end_ns = duration_s.map(|d| monotonic_ns() + (d * 1e9) as u64);
 
     // The loop runs on its own thread with the timer slack lowered (and SCHED_FIFO if asked).
     let link_params = cfg.link.clone();
     let shutdown2 = shutdown.clone();
-    let result = std::thread::scope(|scope| {
-        let h = std::thread::Builder::new()
-            .name("slave-control".into())
-            .spawn_scoped(scope, move || {
-                let thread = setup_thread(link_params.timer_slack_ns, link_params.rt_priority);
-                let mut timer = LoopTimer::with_overrun(dt, link_params.spin_us, overrun);
-                let mut seq = Sequencer::default();
-                let mut stamper = Stamper::default();
-                let (mut accepted, mut out_of_order, mut safe_entries) = (0u64, 0u64, 0u64);
-                let mut last_rx_ns: Option<u64> = None;
-                let mut master_sees_us = false;
-                let mut engaged_ticks = 0u64;
-                let mut sensors: SlaveSensors = first;
-                let (mut missed, mut missed_total, mut hardware_losses) = (0u64, 0u64, 0u64);
-                let mut hw_lost = false;
-                let t0 = monotonic_ns();
-                let mut failure: Option<String> = None;
-                loop {
-                    if shutdown2.requested() || end_ns.is_some_and(|e| monotonic_ns() >= e) {
+    let handle = std::thread::Builder::new()
+        .name("slave-control".into())
+        .spawn(move || {
+            let thread = setup_thread(link_params.timer_slack_ns, link_params.rt_priority);
+            let mut timer = LoopTimer::with_overrun(dt, link_params.spin_us, overrun);
+            let mut peer = PeerStream::new(rtt);
+            let mut master_sees_us = false;
+            let (mut safe_entries, mut engaged_ticks) = (0u64, 0u64);
+            let mut sensors: SlaveSensors = first;
+            let t0 = monotonic_ns();
+            let mut failure: Option<String> = None;
+            while !(shutdown2.requested() || end_ns.is_some_and(|e| monotonic_ns() >= e)) {
+                let tick = timer.wait();
+                // After a skip (hardware on its own clock) this tick covers several periods.
+                let step_dt = dt * tick.periods as f64;
+                let now = monotonic_ns();
+                if let Some(m) = peer.poll(&mut link) {
+                    side.on_master(&m);
+                    master_sees_us = m.slave_stream_live();
+                }
+                let live = peer.fresh(now, timeout_ns) && master_sees_us;
+                let reading = match guard.judge(driver.read(step_dt), tick.periods, &mut sensors) {
+                    Ok(r) => r,
+                    Err(e) => {
+                        failure = Some(e);
                         break;
                     }
-                    let tick = timer.wait();
-                    // After a skip (hardware on its own clock) this tick covers several periods.
-                    let step_dt = dt * tick.periods as f64;
-                    let now = monotonic_ns();
-                    if let Some(r) = link.receive() {
-                        if seq.accept(r.msg.stamp.seq) {
-                            accepted += 1;
-                            side.on_master(&r.msg);
-                            stamper.received(&r.msg.stamp, r.rx_ns);
-                            last_rx_ns = Some(r.rx_ns);
-                            master_sees_us = r.msg.slave_stream_live();
-                            if let Some(ns) = stamper.rtt_ns() {
-                                rtt.set(ns);
-                            }
-                        } else {
-                            out_of_order += 1;
-                        }
-                    }
-                    let master_fresh =
-                        last_rx_ns.is_some_and(|t| now.saturating_sub(t) < timeout_ns);
-                    let live = master_fresh && master_sees_us;
-                    match driver.read(step_dt) {
-                        Ok(s) => {
-                            sensors = s;
-                            if hw_lost {
-                                hw_lost = false;
-                                side.resume_after_hardware_loss(&s);
-                                tracing::info!("the rig answers again after {missed} periods; re-aligning");
-                            } else if missed > 0 || tick.periods > 1 {
-                                // A fresh reading after a gap: differentiating across it would
-                                // invent a velocity spike (and P_est would chase it).
-                                side.resume_after_hardware_loss(&s);
-                            }
-                            missed = 0;
-                        }
-                        Err(DriverError::Missed(_)) => {
-                            missed += 1;
-                            missed_total += 1;
-                            if missed > max_missed && !hw_lost {
-                                hw_lost = true;
-                                hardware_losses += 1;
-                                safe_entries += 1;
-                                tracing::warn!(
-                                    "the rig has not answered for {missed} periods ({:.1} ms): safe state, voltage held",
-                                    missed as f64 * dt * 1e3
-                                );
-                            }
-                        }
-                        Err(DriverError::Failed(e)) => {
-                            failure = Some(e);
-                            break;
-                        }
-                    }
-                    if hw_lost {
-                        // No reading to control with: hold the voltage, keep asking the rig.
-                        let v = side.hold_for_hardware_loss(sensors.x_um);
-                        let applied = match driver.write(v) {
-                            Ok(a) => a,
-                            Err(e) => {
-                                failure = Some(e.to_string());
-                                break;
-                            }
-                        };
-                        side.applied(applied);
-                        if tick.index.is_multiple_of(div) {
-                            let mut msg = SlaveToMaster::new(stamper.next(now));
-                            side.fill(&sensors, &mut msg);
-                            link.send(msg);
-                            sink.push(SlaveRecord {
-                                t_s: (now - t0) as f64 * 1e-9,
-                                mode: SlaveMode::Safe.code(),
-                                x_ref_um: sensors.x_um,
-                                x_s_um: sensors.x_um,
-                                f_e_n: sensors.f_e_n,
-                                voltage_v: applied,
-                                voltage_tv_v: side.voltage_tv_v(),
-                                s_m_s: 0.0,
-                                p_est_n: 0.0,
-                                rtt_s: stamper.rtt_ns().map_or(f64::NAN, |n| n as f64 * 1e-9),
-                                misses: timer.lateness.misses,
-                            });
-                        }
-                        continue;
-                    }
-                    let t = side.step(step_dt, &sensors, live);
-
-                    if t.changed && t.mode == SlaveMode::Safe {
-                        safe_entries += 1;
-                    }
-                    if t.mode == SlaveMode::Engaged {
-                        engaged_ticks += 1;
-                    }
-                    let applied = match driver.write(t.out.voltage_v) {
-                        Ok(v) => v,
-                        Err(e) => {
-                            failure = Some(e.to_string());
-                            break;
-                        }
-                    };
-                    side.applied(applied);
-                    if tick.index.is_multiple_of(div) {
-                        let mut msg = SlaveToMaster::new(stamper.next(now));
-                        side.fill(&sensors, &mut msg);
-                        link.send(msg);
-                        sink.push(SlaveRecord {
-                            t_s: (now - t0) as f64 * 1e-9,
-                            mode: t.mode.code(),
-                            x_ref_um: t.reference.x_m * 1e6,
-                            x_s_um: sensors.x_um,
-                            f_e_n: sensors.f_e_n,
-                            voltage_v: applied,
-                            voltage_tv_v: side.voltage_tv_v(),
-                            s_m_s: t.out.s_m_s,
-                            p_est_n: t.out.p_est_n,
-                            rtt_s: stamper.rtt_ns().map_or(f64::NAN, |n| n as f64 * 1e-9),
-                            misses: timer.lateness.misses,
-                        });
-                    }
-                }
-                let (rx, tx) = link.close();
-                let summary = SlaveSummary {
-                    driver: driver.name(),
-                    rate_hz: rate,
-                    thread,
-                    loop_timing: timer.lateness.summary(),
-                    rx,
-                    tx,
-                    accepted,
-                    out_of_order,
-                    engaged_s: engaged_ticks as f64 * dt,
-                    safe_entries,
-                    hardware_losses,
-                    skipped_periods: timer.skipped,
-                    missed_readings: missed_total,
-                    driver_stats: driver.stats(),
-                    last_rtt_s: stamper.rtt_ns().map(|n| n as f64 * 1e-9),
-                    recording: None,
                 };
-                (summary, failure, sink)
-            })
-            .map_err(|e| NodeError::failure(format!("control thread: {e}")))?;
-        h.join()
-            .map_err(|_| NodeError::failure("the control thread panicked"))
-    });
+                // What to apply this period, and the row to record.
+                let (voltage, mode, x_ref_um, s_m_s, p_est_n) = match reading {
+                    Reading::Lost { now: first_period } => {
+                        if first_period {
+                            safe_entries += 1;
+                            tracing::warn!(
+                                "the rig has not answered for {} periods ({:.1} ms): safe state, voltage held",
+                                guard.missed(),
+                                guard.missed() as f64 * dt * 1e3
+                            );
+                        }
+                        // No reading to control with: hold the voltage, keep asking the rig.
+                        (side.hold_for_hardware_loss(sensors.x_um), SlaveMode::Safe, sensors.x_um, 0.0, 0.0)
+                    }
+                    other => {
+                        if let Reading::Fresh { after_gap: true, recovered } = other {
+                            // Differentiating across a gap would invent a velocity spike (and
+                            // P_est would chase it): restart the estimators at the new reading.
+                            side.resume_after_hardware_loss(&sensors);
+                            if recovered {
+                                tracing::info!("the rig answers again; re-aligning");
+                            }
+                        }
+                        let t = side.step(step_dt, &sensors, live);
+                        if t.changed && t.mode == SlaveMode::Safe {
+                            safe_entries += 1;
+                        }
+                        if t.mode == SlaveMode::Engaged {
+                            engaged_ticks += 1;
+                        }
+                        (t.out.voltage_v, t.mode, t.reference.x_m * 1e6, t.out.s_m_s, t.out.p_est_n)
+                    }
+                };
+                let applied = match driver.write(voltage) {
+                    Ok(v) => v,
+                    Err(e) => {
+                        failure = Some(e.to_string());
+                        break;
+                    }
+                };
+                side.applied(applied);
+                if tick.index.is_multiple_of(div) {
+                    let mut msg = SlaveToMaster::new(peer.stamp(now));
+                    side.fill(&sensors, &mut msg);
+                    link.send(msg);
+                    sink.push(SlaveRecord {
+                        t_s: (now - t0) as f64 * 1e-9,
+                        mode: mode.code(),
+                        x_ref_um,
+                        x_s_um: sensors.x_um,
+                        f_e_n: sensors.f_e_n,
+                        voltage_v: applied,
+                        voltage_tv_v: side.voltage_tv_v(),
+                        s_m_s,
+                        p_est_n,
+                        rtt_s: peer.rtt_s(),
+                        misses: timer.lateness.misses,
+                    });
+                }
+            }
+            let (rx, tx) = link.close();
+            let report = LoopReport {
+                driver: driver.name(),
+                rate_hz: rate,
+                thread,
+                loop_timing: timer.lateness.summary(),
+                skipped_periods: timer.skipped,
+                rx,
+                tx,
+                accepted: peer.accepted,
+                out_of_order: peer.out_of_order,
+                hardware_losses: guard.losses,
+                missed_readings: guard.missed_total,
+                driver_stats: driver.stats(),
+                last_rtt_s: Some(peer.rtt_s()).filter(|r| r.is_finite()),
+                recording: None,
+            };
+            let summary = SlaveSummary {
+                report,
+                engaged_s: engaged_ticks as f64 * dt,
+                safe_entries,
+            };
+            (summary, failure, sink)
+        })
+        .map_err(|e| NodeError::failure(format!("control thread: {e}")))?;
+    let joined = handle
+        .join()
+        .map_err(|_| NodeError::failure("the control thread panicked"));
     monitor.stop();
-    let (mut summary, failure, sink) = result?;
+    let (mut summary, failure, sink) = joined?;
     drop(sink);
     if let Some(r) = recorder {
-        summary.recording = Some(
+        summary.report.recording = Some(
             r.finish()
                 .map_err(|e| NodeError::failure(format!("recording: {e}")))?,
         );

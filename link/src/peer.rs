@@ -1,0 +1,89 @@
+//! The peer's state stream as a control loop sees it: the newest accepted message (stale,
+//! duplicated and reordered ones are dropped, never replayed), round-trip stamps for the
+//! messages sent back, and freshness judged on the receiver's steady clock.
+
+use teleop_common::protocol::{Message, Sequencer, Stamp};
+
+use crate::monitor::RttCell;
+use crate::stamp::Stamper;
+use crate::zenoh_link::Link;
+
+pub struct PeerStream {
+    seq: Sequencer,
+    stamper: Stamper,
+    last_rx_ns: Option<u64>,
+    rtt: RttCell,
+    pub accepted: u64,
+    pub out_of_order: u64,
+}
+
+impl PeerStream {
+    /// `rtt`: where the measured round trip is published for the monitor.
+    pub fn new(rtt: RttCell) -> PeerStream {
+        PeerStream {
+            seq: Sequencer::default(),
+            stamper: Stamper::default(),
+            last_rx_ns: None,
+            rtt,
+            accepted: 0,
+            out_of_order: 0,
+        }
+    }
+
+    /// The newest message from the peer, if one newer than the last accepted arrived.
+    #[inline]
+    pub fn poll<Out, In>(&mut self, link: &mut Link<Out, In>) -> Option<In>
+    where
+        Out: Message + Copy + Send + 'static,
+        In: Message + Copy + Send + Default + 'static + HasStamp,
+    {
+        let r = link.receive()?;
+        let stamp = r.msg.stamp();
+        if !self.seq.accept(stamp.seq) {
+            self.out_of_order += 1;
+            return None;
+        }
+        self.accepted += 1;
+        self.stamper.received(&stamp, r.rx_ns);
+        self.last_rx_ns = Some(r.rx_ns);
+        if let Some(ns) = self.stamper.rtt_ns() {
+            self.rtt.set(ns);
+        }
+        Some(r.msg)
+    }
+
+    /// An accepted message arrived less than `timeout_ns` ago.
+    #[inline]
+    pub fn fresh(&self, now_ns: u64, timeout_ns: u64) -> bool {
+        self.last_rx_ns
+            .is_some_and(|t| now_ns.saturating_sub(t) < timeout_ns)
+    }
+
+    /// The stamp of a message sent now.
+    #[inline]
+    pub fn stamp(&mut self, now_ns: u64) -> Stamp {
+        self.stamper.next(now_ns)
+    }
+
+    /// The newest round trip (s), NaN before the first echo.
+    pub fn rtt_s(&self) -> f64 {
+        self.stamper.rtt_ns().map_or(f64::NAN, |n| n as f64 * 1e-9)
+    }
+}
+
+/// Messages that carry a [`Stamp`].
+pub trait HasStamp {
+    fn stamp(&self) -> Stamp;
+}
+
+impl HasStamp for teleop_common::protocol::MasterToSlave {
+    fn stamp(&self) -> Stamp {
+        self.stamp
+    }
+}
+
+impl HasStamp for teleop_common::protocol::SlaveToMaster {
+    fn stamp(&self) -> Stamp {
+        self.stamp
+    }
+}
