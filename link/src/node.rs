@@ -5,9 +5,10 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::Args;
+use clap::{Args, ValueEnum};
 use serde::Serialize;
-use teleop_common::config::Config;
+use teleop_common::config::{Config, DriverKind, DriverParams};
+use teleop_common::plant::Scenario;
 
 /// Flags both nodes take.
 #[derive(Debug, Clone, Args)]
@@ -43,6 +44,69 @@ pub struct NodeArgs {
     /// Seed of the simulated hardware's noise.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+}
+
+/// Which hardware a node drives: the flags both nodes take after [`NodeArgs`].
+#[derive(Debug, Clone, Args)]
+pub struct HardwareArgs {
+    /// Hardware driver (default: the config's `<role>.driver.kind`, itself `sim` by default).
+    #[arg(long, value_enum)]
+    pub driver: Option<DriverArg>,
+    /// The rig's UDP address IP:PORT (`udp` driver; default: the config's `<role>.driver.peer`).
+    #[arg(long)]
+    pub rig: Option<String>,
+    /// The simulated task (sim driver): the operator's motion on the master, the cantilever
+    /// or its absence on the slave.
+    #[arg(long, value_enum, default_value_t = ScenarioArg::Contact)]
+    pub scenario: ScenarioArg,
+}
+
+impl HardwareArgs {
+    /// Applies `--driver` and `--rig` to this node's driver section of the config.
+    pub fn apply(&self, driver: &mut DriverParams) {
+        if let Some(r) = &self.rig {
+            driver.peer = r.clone();
+        }
+        if let Some(d) = self.driver {
+            driver.kind = d.into();
+        }
+    }
+}
+
+/// `--driver` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DriverArg {
+    /// The built-in simulated plant, in lockstep with the loop.
+    Sim,
+    /// An external rig or plant process over UDP (`teleop plant serve`).
+    Udp,
+}
+
+impl From<DriverArg> for DriverKind {
+    fn from(d: DriverArg) -> DriverKind {
+        match d {
+            DriverArg::Sim => DriverKind::Sim,
+            DriverArg::Udp => DriverKind::Udp,
+        }
+    }
+}
+
+/// `--scenario` values (the simulator, the nodes and the plant server share them).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ScenarioArg {
+    /// Multi-frequency motion, no contact.
+    FreeMotion,
+    /// The paper's task: home → wall → push → hold → home, repeated.
+    Contact,
+}
+
+impl From<ScenarioArg> for Scenario {
+    fn from(s: ScenarioArg) -> Scenario {
+        match s {
+            ScenarioArg::FreeMotion => Scenario::FreeMotion,
+            ScenarioArg::Contact => Scenario::Contact,
+        }
+    }
 }
 
 /// A node failure with its exit code.
@@ -144,6 +208,17 @@ pub fn announce(role: &str, word: &str, value: &impl Serialize) {
     let mut out = std::io::stdout().lock();
     let _ = writeln!(out, "{} {word} {json}", role.to_uppercase());
     let _ = out.flush();
+}
+
+/// A node binary's `main`: parse the flags (help, version and errors as `teleop` does), set up
+/// logging, run `body`, and map its result to the exit code.
+pub fn node_main<T: clap::Parser>(role: &str, body: fn(&T) -> Result<(), NodeError>) -> ExitCode {
+    let args: T = match parse_args(role) {
+        Ok(a) => a,
+        Err(code) => return code,
+    };
+    crate::logging::init();
+    exit_with(role, body(&args))
 }
 
 /// Runs a node's body and turns its error into a one-line message and an exit code.

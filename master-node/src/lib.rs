@@ -10,7 +10,7 @@
 use std::process::ExitCode;
 use std::time::Duration;
 
-use clap::{Parser, ValueEnum};
+use clap::Parser;
 use serde::Serialize;
 use teleop_common::config::Config;
 use teleop_common::driver::{MasterDriver, MasterSensors, SimMaster};
@@ -22,7 +22,7 @@ use teleop_common::teleop::MasterSide;
 use teleop_link::hardware::{Reading, ReadingGuard};
 use teleop_link::monitor::{Monitor, RttCell};
 use teleop_link::node::{
-    announce, exit_with, open_recorder, parse_args, LoopReport, NodeArgs, NodeError,
+    announce, node_main, open_recorder, HardwareArgs, LoopReport, NodeArgs, NodeError,
 };
 use teleop_link::peer::PeerStream;
 use teleop_link::rig::UdpMasterDriver;
@@ -36,29 +36,8 @@ use teleop_link::zenoh_link::{Link, LinkSpec, Role};
 pub struct MasterArgs {
     #[command(flatten)]
     pub node: NodeArgs,
-    /// Hardware driver (default: `master.driver.kind` of the config, itself `sim` by default).
-    #[arg(long, value_enum)]
-    pub driver: Option<DriverKind>,
-    /// The rig's UDP address IP:PORT (`udp` driver; default `master.driver.peer`).
-    #[arg(long)]
-    pub rig: Option<String>,
-    /// The simulated operator's task (sim driver).
-    #[arg(long, value_enum, default_value_t = ScenarioArg::Contact)]
-    pub scenario: ScenarioArg,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum DriverKind {
-    /// The built-in simulated device and operator, in lockstep with the loop.
-    Sim,
-    /// An external rig or plant process over UDP (`teleop plant serve --role master`).
-    Udp,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum ScenarioArg {
-    FreeMotion,
-    Contact,
+    #[command(flatten)]
+    pub hardware: HardwareArgs,
 }
 
 /// What a run did, printed as `MASTER SUMMARY {json}` at exit.
@@ -72,32 +51,16 @@ pub struct MasterSummary {
 }
 
 pub fn main() -> ExitCode {
-    let args: MasterArgs = match parse_args("master") {
-        Ok(a) => a,
-        Err(code) => return code,
-    };
-    teleop_link::logging::init();
-    exit_with("master", run_cli(&args))
+    node_main("master", run_cli)
 }
 
 fn run_cli(args: &MasterArgs) -> Result<(), NodeError> {
     let mut cfg = args.node.config()?;
-    if let Some(r) = &args.rig {
-        cfg.master.driver.peer = r.clone();
-    }
-    if let Some(d) = args.driver {
-        cfg.master.driver.kind = match d {
-            DriverKind::Sim => teleop_common::config::DriverKind::Sim,
-            DriverKind::Udp => teleop_common::config::DriverKind::Udp,
-        };
-    }
+    args.hardware.apply(&mut cfg.master.driver);
     cfg.validate().map_err(NodeError::bad_input)?;
     let shutdown =
         Shutdown::install().map_err(|e| NodeError::failure(format!("signal handlers: {e}")))?;
-    let scenario = match args.scenario {
-        ScenarioArg::FreeMotion => Scenario::FreeMotion,
-        ScenarioArg::Contact => Scenario::Contact,
-    };
+    let scenario = Scenario::from(args.hardware.scenario);
     let dt = 1.0 / cfg.master.control.rate_hz;
     let (driver, first): (Box<dyn MasterDriver>, MasterSensors) = match cfg.master.driver.kind {
         teleop_common::config::DriverKind::Sim => {

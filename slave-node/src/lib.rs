@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
-use clap::{Parser, ValueEnum};
+use clap::Parser;
 use serde::Serialize;
 use teleop_common::config::Config;
 use teleop_common::controller::{Compensator, FeedforwardModel};
@@ -25,7 +25,7 @@ use teleop_common::teleop::SlaveSide;
 use teleop_link::hardware::{Reading, ReadingGuard};
 use teleop_link::monitor::{Monitor, RttCell};
 use teleop_link::node::{
-    announce, exit_with, open_recorder, parse_args, LoopReport, NodeArgs, NodeError,
+    announce, node_main, open_recorder, HardwareArgs, LoopReport, NodeArgs, NodeError, ScenarioArg,
 };
 use teleop_link::peer::PeerStream;
 use teleop_link::rig::UdpSlaveDriver;
@@ -39,33 +39,12 @@ use teleop_link::zenoh_link::{Link, LinkSpec, Role};
 pub struct SlaveArgs {
     #[command(flatten)]
     pub node: NodeArgs,
-    /// Hardware driver (default: `slave.driver.kind` of the config, itself `sim` by default).
-    #[arg(long, value_enum)]
-    pub driver: Option<DriverKind>,
-    /// The rig's UDP address IP:PORT (`udp` driver; default `slave.driver.peer`).
-    #[arg(long)]
-    pub rig: Option<String>,
-    /// The simulated environment (sim driver): the cantilever of the contact task, or none.
-    #[arg(long, value_enum, default_value_t = ScenarioArg::Contact)]
-    pub scenario: ScenarioArg,
+    #[command(flatten)]
+    pub hardware: HardwareArgs,
     /// Hysteresis model for the feedforward (default: identified at start-up from the
     /// simulated stage's sawtooth record).
     #[arg(long)]
     pub model: Option<PathBuf>,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum DriverKind {
-    /// The built-in simulated stage and environment, in lockstep with the loop.
-    Sim,
-    /// An external rig or plant process over UDP (`teleop plant serve --role slave`).
-    Udp,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum ScenarioArg {
-    FreeMotion,
-    Contact,
 }
 
 /// What a run did, printed as `SLAVE SUMMARY {json}` at exit.
@@ -78,25 +57,12 @@ pub struct SlaveSummary {
 }
 
 pub fn main() -> ExitCode {
-    let args: SlaveArgs = match parse_args("slave") {
-        Ok(a) => a,
-        Err(code) => return code,
-    };
-    teleop_link::logging::init();
-    exit_with("slave", run_cli(&args))
+    node_main("slave", run_cli)
 }
 
 fn run_cli(args: &SlaveArgs) -> Result<(), NodeError> {
     let mut cfg = args.node.config()?;
-    if let Some(r) = &args.rig {
-        cfg.slave.driver.peer = r.clone();
-    }
-    if let Some(d) = args.driver {
-        cfg.slave.driver.kind = match d {
-            DriverKind::Sim => teleop_common::config::DriverKind::Sim,
-            DriverKind::Udp => teleop_common::config::DriverKind::Udp,
-        };
-    }
+    args.hardware.apply(&mut cfg.slave.driver);
     cfg.validate().map_err(NodeError::bad_input)?;
     let model = match &args.model {
         Some(p) => {
@@ -123,7 +89,7 @@ fn run_cli(args: &SlaveArgs) -> Result<(), NodeError> {
         teleop_common::config::DriverKind::Sim => {
             let mut d = SimSlave::new(
                 &cfg,
-                args.scenario == ScenarioArg::Contact,
+                args.hardware.scenario == ScenarioArg::Contact,
                 args.node.seed.wrapping_mul(7919).wrapping_add(2),
             );
             let first = d

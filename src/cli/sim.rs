@@ -8,7 +8,7 @@ use serde_json::json;
 use teleop_common::config::{Config, Switching};
 use teleop_common::hysteresis::{LinearModel, ModifiedPi};
 use teleop_common::metrics::Metrics;
-use teleop_common::plant::{PiezoStageParams, Scenario};
+use teleop_common::plant::PiezoStageParams;
 use teleop_common::recording::{MasterRecord, SlaveRecord};
 use teleop_common::records::replay_voltage;
 use teleop_common::signals::sawtooth;
@@ -19,22 +19,7 @@ use super::hysteresis::load_model;
 use super::io::{print_json, write_atomic, CliError, CliResult};
 use crate::plot::{thin, write_png, Panel, Series, BLUE_, GREEN_, ORANGE_, RED_};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum ScenarioArg {
-    /// Multi-frequency motion, no contact.
-    FreeMotion,
-    /// The paper's task: home → wall → push → hold → home, repeated.
-    Contact,
-}
-
-impl From<ScenarioArg> for Scenario {
-    fn from(s: ScenarioArg) -> Scenario {
-        match s {
-            ScenarioArg::FreeMotion => Scenario::FreeMotion,
-            ScenarioArg::Contact => Scenario::Contact,
-        }
-    }
-}
+pub use teleop_link::node::ScenarioArg;
 
 /// Flags shared by `sim` and `demo`: what to run and which parameters to override.
 #[derive(Debug, Args, Clone)]
