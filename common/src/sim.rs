@@ -24,6 +24,9 @@ pub struct SimOptions {
     pub seed: u64,
     /// When the run counts as unstable.
     pub limits: StabilityLimits,
+    /// Periods by which the slave controller's sensor reading lags the stage: 0 for the `sim`
+    /// driver, 1 for what the `udp` driver adds (the rig's answer to period k is used in k + 1).
+    pub sensor_age_periods: usize,
 }
 
 impl Default for SimOptions {
@@ -33,6 +36,7 @@ impl Default for SimOptions {
             duration_s: 60.0,
             seed: 1,
             limits: StabilityLimits::default(),
+            sensor_age_periods: 0,
         }
     }
 }
@@ -134,6 +138,9 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
         f_e_n: 0.0,
     };
     let mut pending_master: Option<MasterRecord> = None;
+    // Readings not yet seen by the controller (sensor age), oldest first.
+    let mut aged: std::collections::VecDeque<SlaveSensors> =
+        std::collections::VecDeque::with_capacity(opts.sensor_age_periods + 1);
     let mut k = 0usize;
     while k < cap_ticks {
         let t = k as f64 * dt;
@@ -175,7 +182,11 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
             slave.on_master(&m);
         }
         if k > 0 {
-            slave_sensors = slave_hw.read(dt).map_err(|e| e.to_string())?;
+            let fresh = slave_hw.read(dt).map_err(|e| e.to_string())?;
+            aged.push_back(fresh);
+            if aged.len() > opts.sensor_age_periods {
+                slave_sensors = aged.pop_front().unwrap_or(fresh);
+            }
         }
         let live = slave.has_master();
         let tick = slave.step(dt, &slave_sensors, live);

@@ -222,6 +222,43 @@ fn free_motion_is_accurate_and_beats_every_ablation() {
     );
 }
 
+/// The `udp` driver's extra period of sensor age: with the default nominal mass (half the
+/// true one) the slave stays accurate and chattering-free; with a nominal mass close to the
+/// true one the perturbation estimate's time-delay-control loop limit-cycles. This is why the
+/// default is 0.03 kg (config.rs, README "Hardware in the loop").
+#[test]
+fn one_period_of_sensor_age_needs_the_reduced_nominal_mass() {
+    let aged = |mass_kg: f64| -> Metrics {
+        let mut cfg = no_delay();
+        cfg.slave.nominal.mass_kg = mass_kg;
+        let (model, linear) = sim::startup_model(&cfg).unwrap();
+        let ff = sim::feedforward_for(&cfg, &model, &linear);
+        let opts = SimOptions {
+            scenario: Scenario::FreeMotion,
+            duration_s: 30.0,
+            sensor_age_periods: 1,
+            ..Default::default()
+        };
+        sim::run(&cfg, ff, &opts).unwrap().metrics
+    };
+    let fresh = run(&no_delay(), Scenario::FreeMotion, 30.0).metrics;
+    let default = aged(Config::default().slave.nominal.mass_kg);
+    let near_true = aged(0.05);
+    eprintln!(
+        "sensor age 1: RMSE {:.4} um / chattering {:.0} V/s at the default nominal mass, {:.4} um / {:.0} V/s at 0.05 kg (no age: {:.4} um / {:.0} V/s)",
+        default.position_rmse_um, default.chattering_v_per_s,
+        near_true.position_rmse_um, near_true.chattering_v_per_s,
+        fresh.position_rmse_um, fresh.chattering_v_per_s
+    );
+    assert!(default.stable, "{default:?}");
+    assert!(default.position_rmse_um < 1.2 * fresh.position_rmse_um);
+    assert!(default.chattering_v_per_s < 1.5 * fresh.chattering_v_per_s);
+    assert!(
+        near_true.chattering_v_per_s > 10.0 * default.chattering_v_per_s,
+        "a nominal mass near the true one should limit-cycle with one period of sensor age"
+    );
+}
+
 /// Means of F_h and of k_f F_e^d over the second half of each contact hold, with the standard
 /// error of the F_h mean (from 0.25 s block means: the load-cell noise, amplified by J̄/j and
 /// low-passed by the hand, is correlated over a few hundred milliseconds).

@@ -72,6 +72,10 @@ pub struct SimArgs {
     /// Write the figures (positions, forces, control signal, hysteresis) to this PNG file.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Periods by which the slave controller's sensor reading lags the stage (0…100): 1 models
+    /// what a node's `udp` hardware driver adds.
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u16).range(0..=100))]
+    pub sensor_age_periods: u16,
     #[arg(long)]
     pub json: bool,
 }
@@ -155,7 +159,8 @@ impl RunArgs {
 
 pub fn sim_cmd(a: &SimArgs) -> CliResult {
     let cfg = a.run.config()?;
-    let opts = a.run.options()?;
+    let mut opts = a.run.options()?;
+    opts.sensor_age_periods = usize::from(a.sensor_age_periods);
     let (model, linear) = a.run.models(&cfg)?;
     let ff = sim::feedforward_for(&cfg, &model, &linear);
     let out = sim::run(&cfg, ff, &opts).map_err(CliError::bad_input)?;
@@ -171,6 +176,7 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
             "scenario": format!("{:?}", opts.scenario), "duration_s": opts.duration_s,
             "seed": opts.seed, "t1_s": cfg.teleop.t1_s, "t2_s": cfg.teleop.t2_s, "kf": cfg.teleop.kf,
             "realtime_factor": out.realtime_factor, "wall_s": out.wall_s, "simulated_s": out.simulated_s,
+            "sensor_age_periods": opts.sensor_age_periods,
         });
         merge(&mut j, &out.metrics);
         print_json(&j);
@@ -191,8 +197,12 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
 }
 
 pub fn title(cfg: &Config, opts: &SimOptions) -> String {
+    let age = match opts.sensor_age_periods {
+        0 => String::new(),
+        n => format!(", sensor age {n} periods"),
+    };
     format!(
-        "{:?}, T1 = {} s, T2 = {} s, kf = {}, {} s, seed {}",
+        "{:?}, T1 = {} s, T2 = {} s, kf = {}, {} s, seed {}{age}",
         opts.scenario, cfg.teleop.t1_s, cfg.teleop.t2_s, cfg.teleop.kf, opts.duration_s, opts.seed
     )
 }
