@@ -105,17 +105,46 @@ impl Receiver {
 /// Maps a kernel CLOCK_REALTIME stamp to our monotonic clock via the current
 /// lag (realtime now − stamp); the lag is µs–ms, so clock slewing is
 /// irrelevant. Implausible lags (clock steps) fall back to "now".
+///
+/// The realtime clock is read *before* the monotonic one, so a preemption
+/// between the two reads can only make the lag look shorter and the arrival
+/// later: a packet may leave late, never before its configured delay. (Read
+/// the other way round, a 230 µs preemption on a loaded 2-core machine once
+/// released a 5 ms-delayed packet 230 µs early.) The pair is re-read when a
+/// preemption shows up as a gap between two realtime reads.
 fn arrival(clock: &Clock, kernel_ns: Option<i128>) -> Nanos {
-    let now = clock.now();
-    let (Some(k), Ok(real)) = (kernel_ns, SystemTime::now().duration_since(UNIX_EPOCH)) else {
-        return now;
+    let Some(k) = kernel_ns else {
+        return clock.now();
     };
-    let lag = real.as_nanos() as i128 - k;
+    let mut best: Option<(i128, Nanos)> = None;
+    for _ in 0..3 {
+        let (Some(r1), now, Some(r2)) = (realtime_ns(), clock.now(), realtime_ns()) else {
+            return clock.now();
+        };
+        best = Some((r1, now));
+        if r2 - r1 <= MAX_READ_GAP_NS {
+            break;
+        }
+    }
+    let Some((real, now)) = best else {
+        return clock.now();
+    };
+    let lag = real - k;
     if (0..1_000_000_000).contains(&lag) {
         now.saturating_sub(lag as Nanos)
     } else {
         now
     }
+}
+
+/// Two back-to-back clock reads further apart than this were preempted.
+const MAX_READ_GAP_NS: i128 = 20_000;
+
+fn realtime_ns() -> Option<i128> {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .ok()
+        .map(|d| d.as_nanos() as i128)
 }
 
 #[cfg(all(test, target_os = "linux"))]
@@ -141,5 +170,18 @@ mod tests {
         assert_eq!(r.from, Some(b.local_addr().unwrap()));
         // Stamped at arrival (~send time), not 30 ms later at read time.
         assert!(r.arrival < sent + 10_000_000, "arrival not from the kernel");
+    }
+
+    #[test]
+    fn mapped_arrival_is_never_before_the_stamp() {
+        // A stamp taken "now" on the realtime clock maps to no earlier than the monotonic
+        // time read just before it, however the reads inside are scheduled.
+        let clock = Clock::new();
+        for _ in 0..10_000 {
+            let before = clock.now();
+            let k = realtime_ns().unwrap();
+            let a = arrival(&clock, Some(k));
+            assert!(a >= before, "mapped {} ns before the stamp", before - a);
+        }
     }
 }
