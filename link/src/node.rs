@@ -279,6 +279,42 @@ pub struct LoopReport {
     pub recording: Option<crate::recorder::RecordingSummary>,
 }
 
+/// The hardware side of a finished loop, for [`LoopReport::gather`].
+pub struct DriverReport {
+    pub name: &'static str,
+    pub stats: Option<serde_json::Value>,
+}
+
+impl LoopReport {
+    /// Collects the report from the loop's parts once it has stopped.
+    pub fn gather(
+        driver: DriverReport,
+        rate_hz: f64,
+        thread: crate::rt::ThreadSetup,
+        timer: &crate::rt::LoopTimer,
+        (rx, tx): (crate::inbox::RxCounts, crate::zenoh_link::TxCounts),
+        peer: &crate::peer::PeerStream,
+        guard: &crate::hardware::ReadingGuard,
+    ) -> LoopReport {
+        LoopReport {
+            driver: driver.name,
+            rate_hz,
+            thread,
+            loop_timing: timer.lateness.summary(),
+            skipped_periods: timer.skipped,
+            rx,
+            tx,
+            accepted: peer.accepted,
+            out_of_order: peer.out_of_order,
+            hardware_losses: guard.losses,
+            missed_readings: guard.missed_total,
+            driver_stats: driver.stats,
+            last_rtt_s: Some(peer.rtt_s()).filter(|r| r.is_finite()),
+            recording: None,
+        }
+    }
+}
+
 /// A recorder for `path`, or a sink that records nothing.
 pub fn open_recorder<R: crate::recorder::Row>(
     path: Option<&std::path::Path>,

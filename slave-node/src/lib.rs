@@ -25,7 +25,8 @@ use teleop_common::teleop::SlaveSide;
 use teleop_link::hardware::{Reading, ReadingGuard};
 use teleop_link::monitor::{Monitor, RttCell};
 use teleop_link::node::{
-    announce, node_main, open_recorder, HardwareArgs, LoopReport, NodeArgs, NodeError, ScenarioArg,
+    announce, node_main, open_recorder, DriverReport, HardwareArgs, LoopReport, NodeArgs,
+    NodeError, ScenarioArg,
 };
 use teleop_link::peer::PeerStream;
 use teleop_link::rig::UdpSlaveDriver;
@@ -284,23 +285,19 @@ pub fn run(
                     });
                 }
             }
-            let (rx, tx) = link.close();
-            let report = LoopReport {
-                driver: driver.name(),
-                rate_hz: rate,
-                thread,
-                loop_timing: timer.lateness.summary(),
-                skipped_periods: timer.skipped,
-                rx,
-                tx,
-                accepted: peer.accepted,
-                out_of_order: peer.out_of_order,
-                hardware_losses: guard.losses,
-                missed_readings: guard.missed_total,
-                driver_stats: driver.stats(),
-                last_rtt_s: Some(peer.rtt_s()).filter(|r| r.is_finite()),
-                recording: None,
+            let driver_report = DriverReport {
+                name: driver.name(),
+                stats: driver.stats(),
             };
+            let report = LoopReport::gather(
+                driver_report,
+                rate,
+                thread,
+                &timer,
+                link.close(),
+                &peer,
+                &guard,
+            );
             let summary = SlaveSummary {
                 report,
                 engaged_s: engaged_ticks as f64 * dt,
