@@ -13,10 +13,24 @@ use serde_json::Value;
 use teleop_common::engage::SlaveMode;
 use teleop_common::recording::parse_slave;
 
-use crate::util::{bin, free_tcp_port, heavy, json, teleop, Proc};
+use crate::util::{assert_none_rejected, bin, free_tcp_port, heavy, json, teleop, Proc};
 
 fn s(v: &str) -> String {
     v.to_string()
+}
+
+/// slave-node driving the rig at `rig` through its udp driver, listening on zenoh endpoint `ep`.
+fn udp_slave(dir: &Path, rig: String, ep: &str, extra: &[&str]) -> Proc {
+    let mut args = vec![
+        s("--driver"),
+        s("udp"),
+        s("--rig"),
+        rig,
+        s("--listen"),
+        s(ep),
+    ];
+    args.extend(extra.iter().map(|a| s(a)));
+    Proc::start(dir, "slave", &[], &bin("slave-node"), &args)
 }
 
 fn close(got: f64, want: f64, rel: f64, abs: f64) -> bool {
@@ -87,15 +101,14 @@ fn udp_driver_against_plant_servers_matches_the_sim_driver() {
             replies > 0.5 * cmds,
             "{side}: {replies} replies to {cmds} commands"
         );
-        for k in [
+        let keys = [
             "bad_length",
             "bad_version",
             "bad_kind",
             "non_finite",
             "wrong_sender",
-        ] {
-            assert_eq!(d[k], 0, "{side} driver rejected packets: {d}");
-        }
+        ];
+        assert_none_rejected(d, &keys, &format!("{side}'s driver"));
     }
 }
 
@@ -134,24 +147,17 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
     let (_master_plant, master_rig) = plant("master");
     let port = free_tcp_port();
     let ep = format!("tcp/127.0.0.1:{port}");
-    let mut slave = Proc::start(
+    let mut slave = udp_slave(
         d,
-        "slave",
-        &[],
-        &bin("slave-node"),
+        slave_rig,
+        &ep,
         &[
-            s("--driver"),
-            s("udp"),
-            s("--rig"),
-            slave_rig,
-            s("--listen"),
-            ep.clone(),
-            s("--record"),
-            s("slave.csv"),
-            s("--delay"),
-            s("0,0"),
-            s("--scenario"),
-            s("free-motion"),
+            "--record",
+            "slave.csv",
+            "--delay",
+            "0,0",
+            "--scenario",
+            "free-motion",
         ],
     );
     slave.wait_line("SLAVE READY ", Duration::from_secs(60));
@@ -307,22 +313,8 @@ fn python_rig_example_drives_the_slave_node() {
         .as_str()
         .unwrap()
         .to_string();
-    let mut slave = Proc::start(
-        d,
-        "slave",
-        &[],
-        &bin("slave-node"),
-        &[
-            s("--driver"),
-            s("udp"),
-            s("--rig"),
-            addr,
-            s("--listen"),
-            format!("tcp/127.0.0.1:{}", free_tcp_port()),
-            s("--duration"),
-            s("3"),
-        ],
-    );
+    let ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
+    let mut slave = udp_slave(d, addr, &ep, &["--duration", "3"]);
     assert!(
         slave.wait(Duration::from_secs(60)).success(),
         "slave-node failed with the Python rig"

@@ -11,7 +11,7 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use crate::util::{heavy, json, teleop};
+use crate::util::{assert_none_rejected, heavy, json, teleop};
 
 fn close(got: f64, want: f64, rel: f64, abs: f64) -> bool {
     (got - want).abs() <= rel * want.abs() + abs
@@ -65,15 +65,14 @@ fn demo_matches_sim(dir: &Path, extra: &[&str], t_total: f64) -> Value {
             rx["received"].as_u64().unwrap_or(0) > 1000,
             "{side} received too little: {rx}"
         );
-        for k in [
+        let keys = [
             "bad_length",
             "bad_version",
             "bad_kind",
             "malformed",
             "non_finite",
-        ] {
-            assert_eq!(rx[k], 0, "{side} rejected messages: {rx}");
-        }
+        ];
+        assert_none_rejected(rx, &keys, &format!("{side}'s link"));
     }
     j
 }

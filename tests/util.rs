@@ -183,3 +183,11 @@ pub fn free_tcp_port() -> u16 {
         .unwrap()
         .port()
 }
+
+/// Asserts that each counter in `keys` of the JSON object `counts` is zero: `what` names
+/// whose counters these are in the failure message.
+pub fn assert_none_rejected(counts: &serde_json::Value, keys: &[&str], what: &str) {
+    for k in keys {
+        assert_eq!(counts[*k], 0, "{what} rejected {k}: {counts}");
+    }
+}
