@@ -41,9 +41,9 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    let cli = match Cli::try_parse() {
+    let cli: Cli = match teleop_common::exit::parse_args("teleop", std::env::args_os()) {
         Ok(cli) => cli,
-        Err(e) => return cli::io::exit_on_clap_error(e),
+        Err(code) => return ExitCode::from(code),
     };
     let result = match &cli.command {
         Command::Generate(c) => cli::hysteresis::generate(c),
@@ -54,11 +54,5 @@ fn main() -> ExitCode {
         Command::Demo(a) => cli::demo::demo_cmd(a),
         Command::Plant(c) => cli::plant::plant_cmd(c),
     };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("teleop: error: {}", e.message);
-            ExitCode::from(e.code)
-        }
-    }
+    ExitCode::from(teleop_common::exit::report("teleop", result))
 }

@@ -8,7 +8,7 @@ use std::sync::OnceLock;
 
 use plotters::prelude::*;
 
-use crate::cli::io::{CliError, CliResult};
+use teleop_common::exit::{CliError, CliResult};
 
 /// One line of a panel: legend, colour, points.
 pub struct Series<'a> {

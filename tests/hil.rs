@@ -13,14 +13,14 @@ use serde_json::Value;
 use teleop_common::engage::SlaveMode;
 use teleop_common::recording::parse_slave;
 
-use crate::util::{assert_none_rejected, bin, free_tcp_port, heavy, json, teleop, Proc};
+use crate::util::{assert_none_rejected, bin, free_tcp_port, heavy, json, start, teleop, Process};
 
 fn s(v: &str) -> String {
     v.to_string()
 }
 
 /// slave-node driving the rig at `rig` through its udp driver, listening on zenoh endpoint `ep`.
-fn udp_slave(dir: &Path, rig: String, ep: &str, extra: &[&str]) -> Proc {
+fn udp_slave(dir: &Path, rig: String, ep: &str, extra: &[&str]) -> Process {
     let mut args = vec![
         s("--driver"),
         s("udp"),
@@ -30,7 +30,7 @@ fn udp_slave(dir: &Path, rig: String, ep: &str, extra: &[&str]) -> Proc {
         s(ep),
     ];
     args.extend(extra.iter().map(|a| s(a)));
-    Proc::start(dir, "slave", &[], &bin("slave-node"), &args)
+    start(dir, "slave", &[], &bin("slave-node"), &args)
 }
 
 fn close(got: f64, want: f64, rel: f64, abs: f64) -> bool {
@@ -121,7 +121,7 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let plant = |role: &str| {
-        let p = Proc::start(
+        let p = start(
             d,
             &format!("plant-{role}"),
             &[],
@@ -137,7 +137,9 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
                 s("free-motion"),
             ],
         );
-        let addr = p.wait_line("PLANT READY ", Duration::from_secs(20))["listen"]
+        let addr = p
+            .wait_line("PLANT READY ", Duration::from_secs(20))
+            .unwrap()["listen"]
             .as_str()
             .unwrap()
             .to_string();
@@ -160,8 +162,10 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
             "free-motion",
         ],
     );
-    slave.wait_line("SLAVE READY ", Duration::from_secs(60));
-    let mut master = Proc::start(
+    slave
+        .wait_line("SLAVE READY ", Duration::from_secs(60))
+        .unwrap();
+    let mut master = start(
         d,
         "master",
         &[],
@@ -195,7 +199,7 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
             })
     });
     assert!(engaged, "the slave never engaged");
-    let pid = slave_plant.child.id().to_string();
+    let pid = slave_plant.id().to_string();
     assert!(std::process::Command::new("kill")
         .args(["-STOP", &pid])
         .status()
@@ -207,9 +211,14 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
         .status()
         .unwrap()
         .success());
-    assert!(master.wait(Duration::from_secs(120)).success());
-    slave.stop();
-    let summary = slave.wait_line("SLAVE SUMMARY ", Duration::from_secs(5));
+    assert!(master
+        .wait(Duration::from_secs(120))
+        .expect("exits in time")
+        .success());
+    slave.stop(Duration::from_secs(15));
+    let summary = slave
+        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
+        .unwrap();
     assert!(
         summary["hardware_losses"].as_u64().unwrap() >= 1,
         "{summary}"
@@ -298,7 +307,7 @@ fn python_rig_example_drives_the_slave_node() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/rig_toy.py");
-    let mut rig = Proc::start(
+    let mut rig = start(
         d,
         "rig",
         &[],
@@ -309,19 +318,28 @@ fn python_rig_example_drives_the_slave_node() {
             s("127.0.0.1:0"),
         ],
     );
-    let addr = rig.wait_line("RIG READY ", Duration::from_secs(20))["listen"]
+    let addr = rig
+        .wait_line("RIG READY ", Duration::from_secs(20))
+        .unwrap()["listen"]
         .as_str()
         .unwrap()
         .to_string();
     let ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
     let mut slave = udp_slave(d, addr, &ep, &["--duration", "3"]);
     assert!(
-        slave.wait(Duration::from_secs(60)).success(),
+        slave
+            .wait(Duration::from_secs(60))
+            .expect("exits in time")
+            .success(),
         "slave-node failed with the Python rig"
     );
-    let summary = slave.wait_line("SLAVE SUMMARY ", Duration::from_secs(5));
-    rig.stop();
-    let rig_summary = rig.wait_line("RIG SUMMARY ", Duration::from_secs(5));
+    let summary = slave
+        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    rig.stop(Duration::from_secs(15));
+    let rig_summary = rig
+        .wait_line("RIG SUMMARY ", Duration::from_secs(5))
+        .unwrap();
     let d = &summary["driver_stats"];
     let (cmds, replies) = (
         d["commands"].as_f64().unwrap(),

@@ -137,7 +137,7 @@ use std::time::Duration;
 use teleop_common::engage::SlaveMode;
 use teleop_common::recording::{parse_master, parse_slave};
 
-use crate::util::{bin, free_tcp_port, Proc};
+use crate::util::{bin, free_tcp_port, start};
 
 fn s(v: &str) -> String {
     v.to_string()
@@ -153,7 +153,7 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
     let d = dir.path();
     let port = free_tcp_port();
     let slave_ep = format!("tcp/127.0.0.1:{port}");
-    let slave = Proc::start(
+    let slave = start(
         d,
         "slave",
         &[],
@@ -167,8 +167,10 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
             s("0.05,0.05"),
         ],
     );
-    slave.wait_line("SLAVE READY ", Duration::from_secs(60));
-    let netem = Proc::start(
+    slave
+        .wait_line("SLAVE READY ", Duration::from_secs(60))
+        .unwrap();
+    let netem = start(
         d,
         "netem",
         &[],
@@ -182,10 +184,12 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
             s("50"),
         ],
     );
-    let ready = netem.wait_line("NETEM READY ", Duration::from_secs(20));
+    let ready = netem
+        .wait_line("NETEM READY ", Duration::from_secs(20))
+        .unwrap();
     let control = ready["control"].as_str().unwrap().to_string();
     let listen = ready["links"][0]["listen"].as_str().unwrap().to_string();
-    let mut master = Proc::start(
+    let mut master = start(
         d,
         "master",
         &[],
@@ -226,9 +230,12 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
     ctl("blackhole=true");
     std::thread::sleep(Duration::from_millis(1500));
     ctl("blackhole=false");
-    assert!(master.wait(Duration::from_secs(120)).success());
+    assert!(master
+        .wait(Duration::from_secs(120))
+        .expect("exits in time")
+        .success());
     let mut slave = slave;
-    slave.stop();
+    slave.stop(Duration::from_secs(15));
 
     let rows = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
     let modes: Vec<u8> = rows.iter().map(|r| r.mode).collect();
@@ -358,7 +365,7 @@ fn master_and_slave_on_two_network_namespaces() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let slave_ep = format!("tcp/{ip_s}:7447");
-    let mut slave = Proc::start(
+    let mut slave = start(
         d,
         "slave",
         &["ip", "netns", "exec", &ns_s],
@@ -374,8 +381,10 @@ fn master_and_slave_on_two_network_namespaces() {
             s("free-motion"),
         ],
     );
-    slave.wait_line("SLAVE READY ", Duration::from_secs(60));
-    let netem = Proc::start(
+    slave
+        .wait_line("SLAVE READY ", Duration::from_secs(60))
+        .unwrap();
+    let netem = start(
         d,
         "netem",
         &["ip", "netns", "exec", &ns_m],
@@ -389,11 +398,13 @@ fn master_and_slave_on_two_network_namespaces() {
             s("100"),
         ],
     );
-    let listen = netem.wait_line("NETEM READY ", Duration::from_secs(20))["links"][0]["listen"]
+    let listen = netem
+        .wait_line("NETEM READY ", Duration::from_secs(20))
+        .unwrap()["links"][0]["listen"]
         .as_str()
         .unwrap()
         .to_string();
-    let mut master = Proc::start(
+    let mut master = start(
         d,
         "master",
         &["ip", "netns", "exec", &ns_m],
@@ -412,11 +423,16 @@ fn master_and_slave_on_two_network_namespaces() {
         ],
     );
     assert!(
-        master.wait(Duration::from_secs(120)).success(),
+        master
+            .wait(Duration::from_secs(120))
+            .expect("exits in time")
+            .success(),
         "master failed"
     );
-    let summary = master.wait_line("MASTER SUMMARY ", Duration::from_secs(5));
-    slave.stop();
+    let summary = master
+        .wait_line("MASTER SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    slave.stop(Duration::from_secs(15));
     let rtt = summary["last_rtt_s"].as_f64().unwrap();
     assert!(
         (rtt - 0.2).abs() < 0.03,

@@ -1,7 +1,9 @@
 //! Integration tests that run the real binaries as separate processes (`CARGO_BIN_EXE_*`).
 
+mod architecture;
 mod hil;
 mod hysteresis;
+mod netem;
 mod nodes;
 mod sim;
 mod util;

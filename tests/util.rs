@@ -71,117 +71,29 @@ pub fn bin(name: &str) -> PathBuf {
     }
 }
 
-/// A process started by a test: stdout lines on a channel, stderr to a log file, SIGTERM
-/// (then SIGKILL) when dropped.
-pub struct Proc {
-    pub name: String,
-    pub child: std::process::Child,
-    pub lines: std::sync::mpsc::Receiver<String>,
-}
+pub use teleop_link::launch::Process;
 
-impl Proc {
-    /// Starts `program args…` (optionally wrapped, e.g. `ip netns exec NS`), logging stderr to
-    /// `dir/<name>.log`.
-    pub fn start(
-        dir: &Path,
-        name: &str,
-        wrapper: &[&str],
-        program: &Path,
-        args: &[String],
-    ) -> Proc {
-        use std::io::BufRead;
-        let log = std::fs::File::create(dir.join(format!("{name}.log"))).unwrap();
-        let mut cmd = if wrapper.is_empty() {
-            Command::new(program)
-        } else {
-            let mut c = Command::new(wrapper[0]);
-            c.args(&wrapper[1..]).arg(program);
-            c
-        };
-        let mut child = cmd
-            .args(args)
-            .current_dir(dir)
-            .stdin(std::process::Stdio::null())
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::from(log))
-            .spawn()
-            .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
-        let stdout = child.stdout.take().unwrap();
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            for line in std::io::BufReader::new(stdout)
-                .lines()
-                .map_while(Result::ok)
-            {
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        Proc {
-            name: name.into(),
-            child,
-            lines: rx,
-        }
-    }
-
-    /// The JSON after the first stdout line starting with `prefix`.
-    pub fn wait_line(&self, prefix: &str, timeout: std::time::Duration) -> serde_json::Value {
-        let deadline = std::time::Instant::now() + timeout;
-        loop {
-            let left = deadline.saturating_duration_since(std::time::Instant::now());
-            let line = self
-                .lines
-                .recv_timeout(left)
-                .unwrap_or_else(|_| panic!("{} printed no {prefix:?} line", self.name));
-            if let Some(rest) = line.strip_prefix(prefix) {
-                return serde_json::from_str(rest.trim()).unwrap();
-            }
-        }
-    }
-
-    /// Waits for exit (panics after `timeout`).
-    pub fn wait(&mut self, timeout: std::time::Duration) -> std::process::ExitStatus {
-        let deadline = std::time::Instant::now() + timeout;
-        loop {
-            if let Some(s) = self.child.try_wait().unwrap() {
-                return s;
-            }
-            assert!(
-                std::time::Instant::now() < deadline,
-                "{} did not exit",
-                self.name
-            );
-            std::thread::sleep(std::time::Duration::from_millis(50));
-        }
-    }
-
-    /// SIGTERM, then waits.
-    pub fn stop(&mut self) -> std::process::ExitStatus {
-        let _ = Command::new("kill")
-            .arg("-TERM")
-            .arg(self.child.id().to_string())
-            .status();
-        self.wait(std::time::Duration::from_secs(15))
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-    }
+/// Starts `program args…` in `dir` (optionally under `wrapper`, e.g. `ip netns exec NS`),
+/// through the launcher `teleop demo` uses: stdout lines read on a thread, stderr to
+/// `dir/<name>.log`, SIGTERM then SIGKILL when dropped.
+pub fn start<S: AsRef<str>>(
+    dir: &Path,
+    name: &str,
+    wrapper: &[&str],
+    program: &Path,
+    args: &[S],
+) -> Process {
+    teleop_link::launch::Launch::new(program)
+        .args(args.iter().map(|a| a.as_ref()))
+        .wrapper(wrapper.iter().copied())
+        .dir(dir)
+        .start(name, dir.join(format!("{name}.log")))
+        .unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// A free loopback TCP port.
 pub fn free_tcp_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    teleop_link::launch::free_port(false).unwrap()
 }
 
 /// Asserts that each counter in `keys` of the JSON object `counts` is zero: `what` names

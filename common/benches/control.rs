@@ -10,13 +10,14 @@ use teleop_common::controller::{
 };
 use teleop_common::plant::Scenario;
 use teleop_common::sim::{self, SimOptions};
+use teleop_common::stage_identification::startup_model;
 
 fn bench(c: &mut Criterion) {
     let cfg = Config::default();
-    let (model, linear) = sim::startup_model(&cfg).unwrap();
+    let (model, linear) = startup_model(&cfg.slave.stage, &cfg.identification).unwrap();
 
     let mut master = MasterController::new(
-        cfg.master.device.clone(),
+        cfg.master_model(),
         cfg.master.impedance.clone(),
         cfg.teleop.kf,
         cfg.master.control.velocity_filter_hz,
@@ -72,7 +73,7 @@ fn bench(c: &mut Criterion) {
         let name = format!("simulate_10s_{scenario:?}_1kHz_master_10kHz_slave");
         g.bench_function(name, |b| {
             b.iter(|| {
-                let ff = sim::feedforward_for(&cfg, &model, &linear);
+                let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
                 let opts = SimOptions {
                     scenario,
                     duration_s: 10.0,

@@ -4,7 +4,7 @@
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use teleop_common::hysteresis::{identify, IdentifyOptions};
 use teleop_common::plant::PiezoStageParams;
-use teleop_common::records::identification_record;
+use teleop_common::stage_records::identification_record;
 
 fn bench(c: &mut Criterion) {
     let params = PiezoStageParams::default();

@@ -1,14 +1,26 @@
-//! The one configuration of the system: plants, environment, operator, desired impedances,
-//! gains, scaling, delays, rates and noise. Loaded from TOML (`config/teleop.toml` is the
-//! documented default, and a test checks that it equals `Config::default()`); every table and
-//! key is optional and falls back to the default. Unknown keys are errors, so a typo is caught.
+//! The one configuration of the system, composed of the parts' own parameter sections: each
+//! part (plant, controller, engage, driver, stability, identification) owns its parameter
+//! struct and its `validate`; this module only places them in the file's sections, checks what
+//! spans sections, and hands each part the parameters it uses. Loaded from TOML
+//! (`config/teleop.toml` is the documented default, and a test checks that it equals
+//! `Config::default()`); every table and key is optional and falls back to the default.
+//! Unknown keys are errors, so a typo is caught.
 //!
 //! Units: SI (m, kg, N, s, rad) unless a key's suffix says otherwise (`_um`, `_hz`, `_v`).
 
 use serde::{Deserialize, Serialize};
 
+use crate::checks::{self, in_section};
+use crate::controller::{
+    MasterControlParams, MasterImpedance, MasterModel, SlaveControlParams, SlaveImpedance,
+    SlaveNominal,
+};
+use crate::driver::{DriverParams, SimMasterParams, SimSlaveParams};
 use crate::engage::EngageParams;
-use crate::plant::PiezoStageParams;
+use crate::plant::{EnvironmentParams, MasterDeviceParams, OperatorParams, PiezoStageParams};
+use crate::side::{MasterSideParams, SlaveSideParams};
+use crate::stability::{AnalysisParams, TwoPort};
+use crate::stage_identification::IdentificationParams;
 
 /// The whole configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -25,7 +37,8 @@ pub struct Config {
     pub analysis: AnalysisParams,
 }
 
-/// Master side: the device of eq (1), its desired impedance (24) and its loop.
+/// Master side: the (simulated) device of eq (1), its desired impedance (24), its loop and its
+/// hardware driver.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MasterConfig {
@@ -52,81 +65,8 @@ impl Default for MasterConfig {
     }
 }
 
-/// The 1-DOF DC-motor master of eq (1): `j θ̈ + b θ̇ + k θ = u + L F_h`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct MasterDeviceParams {
-    /// Rotor + handle inertia `j_m` (kg·m²).
-    pub inertia_kg_m2: f64,
-    /// Viscous friction `b_m` (N·m·s/rad).
-    pub damping_n_m_s_per_rad: f64,
-    /// Return-spring stiffness `k_m` (N·m/rad).
-    pub stiffness_n_m_per_rad: f64,
-    /// Lever arm `L_m` between the handle force and the shaft (m).
-    pub lever_arm_m: f64,
-    /// Encoder counts per revolution (after quadrature).
-    pub encoder_counts_per_rev: f64,
-    /// Handle load-cell noise, standard deviation (N).
-    pub force_noise_n: f64,
-    /// Motor torque limit (N·m).
-    pub torque_limit_n_m: f64,
-}
-
-impl Default for MasterDeviceParams {
-    fn default() -> Self {
-        MasterDeviceParams {
-            inertia_kg_m2: 2.0e-4,
-            damping_n_m_s_per_rad: 1.0e-3,
-            stiffness_n_m_per_rad: 0.01,
-            lever_arm_m: 0.1,
-            encoder_counts_per_rev: 1048576.0,
-            force_noise_n: 0.002,
-            torque_limit_n_m: 5.0,
-        }
-    }
-}
-
-/// Desired master impedance (24): `J̄ θ̈ + b̄ θ̇ + k̄ θ = L (F_h − k_f F_e^d)`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct MasterImpedance {
-    pub inertia_kg_m2: f64,
-    pub damping_n_m_s_per_rad: f64,
-    pub stiffness_n_m_per_rad: f64,
-}
-
-impl Default for MasterImpedance {
-    fn default() -> Self {
-        MasterImpedance {
-            inertia_kg_m2: 0.002,
-            damping_n_m_s_per_rad: 0.7,
-            stiffness_n_m_per_rad: 0.0,
-        }
-    }
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct MasterControlParams {
-    /// Control loop rate (Hz).
-    pub rate_hz: f64,
-    /// Cut-off of the encoder velocity filter (Hz).
-    pub velocity_filter_hz: f64,
-    /// Time over which force feedback fades out when the slave stream goes stale (s).
-    pub force_fade_s: f64,
-}
-
-impl Default for MasterControlParams {
-    fn default() -> Self {
-        MasterControlParams {
-            rate_hz: 1000.0,
-            velocity_filter_hz: 200.0,
-            force_fade_s: 0.2,
-        }
-    }
-}
-
-/// Slave side: the stage, the controller's nominal model, desired impedance and gains.
+/// Slave side: the (simulated) stage, the controller's nominal model, desired impedance,
+/// gains and hardware driver.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct SlaveConfig {
@@ -135,227 +75,6 @@ pub struct SlaveConfig {
     pub impedance: SlaveImpedance,
     pub control: SlaveControlParams,
     pub driver: DriverParams,
-}
-
-/// Which hardware driver a node uses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum DriverKind {
-    /// The built-in simulated plant, in lockstep with the node's loop.
-    Sim,
-    /// An external rig or plant process over UDP (PROTOCOL.md, "Hardware-in-the-loop").
-    Udp,
-}
-
-/// A node's hardware driver and, for `udp`, how it reaches the rig.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct DriverParams {
-    pub kind: DriverKind,
-    /// The rig's address (`udp`).
-    pub peer: String,
-    /// Local address the driver binds (`udp`).
-    pub bind: String,
-    /// How long, inside each control period, the node waits for the rig's answer (µs).
-    pub reply_budget_us: u64,
-    /// For how many periods without an answer the last good reading is reused before the node
-    /// goes to its safe state.
-    pub max_missed_periods: u32,
-}
-
-impl Default for DriverParams {
-    fn default() -> Self {
-        DriverParams {
-            kind: DriverKind::Sim,
-            peer: "127.0.0.1:9100".into(),
-            bind: "0.0.0.0:0".into(),
-            reply_budget_us: 60,
-            max_missed_periods: 100,
-        }
-    }
-}
-
-impl DriverParams {
-    /// `period_s`: the node's control period, which the reply budget must fit in.
-    pub fn validate(&self, key: &str, period_s: f64) -> Result<(), String> {
-        for (k, v) in [("peer", &self.peer), ("bind", &self.bind)] {
-            if v.parse::<std::net::SocketAddr>().is_err() {
-                return Err(format!("{key}.{k} = {v:?}: expected IP:PORT"));
-            }
-        }
-        if self.reply_budget_us == 0 || self.reply_budget_us as f64 * 1e-6 >= period_s {
-            return Err(format!(
-                "{key}.reply_budget_us = {}: must be positive and shorter than the control period ({:.0} us)",
-                self.reply_budget_us,
-                period_s * 1e6
-            ));
-        }
-        if self.max_missed_periods == 0 {
-            return Err(format!("{key}.max_missed_periods must be at least 1"));
-        }
-        Ok(())
-    }
-}
-
-/// The controller's nominal model of the stage (eq 6): what it believes `m_s, b_s, k_s` are.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct SlaveNominal {
-    pub mass_kg: f64,
-    pub damping_n_s_per_m: f64,
-    pub stiffness_n_per_m: f64,
-}
-
-impl Default for SlaveNominal {
-    fn default() -> Self {
-        // Off the simulated stage (0.06 kg, 37 N·s/m, 2.5e5 N/m): P_est absorbs the difference.
-        // The mass is taken at half the true one on purpose: the perturbation estimate closes a
-        // time-delay-control loop whose gain is m̂/m, and with the one period of sensor age the
-        // udp driver adds, m̂/m ≈ 0.8 limit-cycles while 0.5 keeps a wide margin.
-        SlaveNominal {
-            mass_kg: 0.03,
-            damping_n_s_per_m: 30.0,
-            stiffness_n_per_m: 2.2e5,
-        }
-    }
-}
-
-/// Desired slave impedance (26): `m̄ ẍ̃ + b̄ ẋ̃ + k̄ x̃ = −F_e`, `x̃ = x_s − k_p θ_m^d`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct SlaveImpedance {
-    pub mass_kg: f64,
-    pub damping_n_s_per_m: f64,
-    pub stiffness_n_per_m: f64,
-}
-
-impl Default for SlaveImpedance {
-    fn default() -> Self {
-        SlaveImpedance {
-            mass_kg: 0.005,
-            damping_n_s_per_m: 15.0,
-            stiffness_n_per_m: 200.0,
-        }
-    }
-}
-
-/// How the sliding-mode term switches.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Switching {
-    /// Boundary layer `sat(S/φ)` (chattering-free, eq 45).
-    Sat,
-    /// The discontinuous `sgn(S)` of eq (37) (chatters; kept for the ablation).
-    Sgn,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct SlaveControlParams {
-    /// Control loop rate (Hz). Below ~5 kHz the loop cannot hold the stage (NOTES §6).
-    pub rate_hz: f64,
-    /// Switching gain `γ` (N).
-    pub gamma_n: f64,
-    /// Sliding-surface gain `λ` (N·s/m).
-    pub lambda_n_s_per_m: f64,
-    /// Boundary-layer thickness `φ` (m/s; `S` has units of velocity).
-    pub boundary_layer_m_s: f64,
-    pub switching: Switching,
-    /// Cut-off of the low-pass on the perturbation estimate (Hz).
-    pub perturbation_filter_hz: f64,
-    /// Cut-off of the velocity estimate from the strain gauge (Hz).
-    pub velocity_filter_hz: f64,
-    /// Cut-off of the acceleration estimate (Hz).
-    pub acceleration_filter_hz: f64,
-    /// Use the inverse-PI feedforward (off: a linear inverse `x/gain`; ablation).
-    pub feedforward: bool,
-    /// Use the perturbation estimate `P_est` (off: ablation).
-    pub perturbation_estimation: bool,
-    /// Voltage slew limit in the safe state (V/s).
-    pub safe_slew_v_per_s: f64,
-}
-
-impl Default for SlaveControlParams {
-    fn default() -> Self {
-        SlaveControlParams {
-            rate_hz: 10_000.0,
-            gamma_n: 0.05,
-            lambda_n_s_per_m: 10.0,
-            boundary_layer_m_s: 0.002,
-            switching: Switching::Sat,
-            perturbation_filter_hz: 300.0,
-            velocity_filter_hz: 1000.0,
-            acceleration_filter_hz: 500.0,
-            feedforward: true,
-            perturbation_estimation: true,
-            safe_slew_v_per_s: 200.0,
-        }
-    }
-}
-
-/// The paper's cantilever on a rigid wall: a unilateral spring–damper, measured by a load cell.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct EnvironmentParams {
-    /// Stage position where contact begins (µm).
-    pub contact_position_um: f64,
-    /// Cantilever stiffness (N/m; "low stiffness" next to the 0.25 N/µm stage).
-    pub stiffness_n_per_m: f64,
-    pub damping_n_s_per_m: f64,
-    /// Load-cell noise, standard deviation (N).
-    pub force_noise_n: f64,
-}
-
-impl Default for EnvironmentParams {
-    fn default() -> Self {
-        EnvironmentParams {
-            contact_position_um: 50.0,
-            stiffness_n_per_m: 300.0,
-            damping_n_s_per_m: 0.05,
-            force_noise_n: 1.0e-4,
-        }
-    }
-}
-
-/// The simulated operator: a passive hand impedance pulling the handle toward an intended
-/// trajectory.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct OperatorParams {
-    /// Hand stiffness at the handle (N/m).
-    pub stiffness_n_per_m: f64,
-    /// Hand damping at the handle (N·s/m).
-    pub damping_n_s_per_m: f64,
-    /// Intended slave position at home (µm, through the scaling).
-    pub home_um: f64,
-    /// How far past the wall the operator intends to push in the contact task (µm).
-    pub push_um: f64,
-    /// Duration of one move of the contact task (s).
-    pub move_s: f64,
-    /// Hold time in contact (s).
-    pub hold_s: f64,
-    /// Rest time at home between repetitions (s).
-    pub rest_s: f64,
-    /// Amplitude of the free-motion reference (µm, peak, around home + amplitude).
-    pub free_amplitude_um: f64,
-    /// The operator holds home this long before starting the task (s), so the slave can align.
-    pub start_delay_s: f64,
-}
-
-impl Default for OperatorParams {
-    fn default() -> Self {
-        OperatorParams {
-            stiffness_n_per_m: 400.0,
-            damping_n_s_per_m: 20.0,
-            home_um: 20.0,
-            push_um: 20.0,
-            move_s: 4.0,
-            hold_s: 3.0,
-            rest_s: 1.0,
-            free_amplitude_um: 20.0,
-            start_delay_s: 3.0,
-        }
-    }
 }
 
 /// Scaling and delays of eqs (22)–(23).
@@ -383,6 +102,14 @@ impl Default for TeleopParams {
             t2_s: 0.7,
             slave_offset_um: 0.0,
         }
+    }
+}
+
+impl TeleopParams {
+    pub fn validate(&self) -> Result<(), String> {
+        checks::positive(&[("kp_um_per_rad", self.kp_um_per_rad)])?;
+        checks::non_negative(&[("kf", self.kf), ("t1_s", self.t1_s), ("t2_s", self.t2_s)])?;
+        checks::finite(&[("slave_offset_um", self.slave_offset_um)])
     }
 }
 
@@ -441,13 +168,13 @@ impl LinkParams {
                     .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c));
             if !ok {
                 return Err(format!(
-                    "link.{k} = {v:?}: use letters, digits, '-', '_' or '.' (it becomes a key expression chunk)"
+                    "{k} = {v:?}: use letters, digits, '-', '_' or '.' (it becomes a key expression chunk)"
                 ));
             }
         }
         if !(self.exchange_rate_hz.is_finite() && self.exchange_rate_hz > 0.0) {
             return Err(format!(
-                "link.exchange_rate_hz = {}: must be positive",
+                "exchange_rate_hz = {}: must be positive",
                 self.exchange_rate_hz
             ));
         }
@@ -458,17 +185,14 @@ impl LinkParams {
             ("slave_connect", &self.slave_connect),
         ] {
             for e in list {
-                check_endpoint(e).map_err(|m| format!("link.{k}: {m}"))?;
+                check_endpoint(e).map_err(|m| format!("{k}: {m}"))?;
             }
         }
         if self.spin_us > 10_000 {
-            return Err(format!("link.spin_us = {}: at most 10000", self.spin_us));
+            return Err(format!("spin_us = {}: at most 10000", self.spin_us));
         }
         if !(0..=99).contains(&self.rt_priority) {
-            return Err(format!(
-                "link.rt_priority = {}: 0 (off) … 99",
-                self.rt_priority
-            ));
+            return Err(format!("rt_priority = {}: 0 (off) … 99", self.rt_priority));
         }
         Ok(())
     }
@@ -499,50 +223,6 @@ pub fn check_endpoint(e: &str) -> Result<(), String> {
     Ok(())
 }
 
-/// How the slave obtains its hysteresis model at start-up when no model file is given.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct IdentificationParams {
-    pub n_play: usize,
-    pub n_dead_zone: usize,
-    /// Length of the identification sawtooth record (s).
-    pub record_s: f64,
-    pub seed: u64,
-}
-
-impl Default for IdentificationParams {
-    fn default() -> Self {
-        IdentificationParams {
-            n_play: 25,
-            n_dead_zone: 15,
-            record_s: 10.0,
-            seed: 1,
-        }
-    }
-}
-
-/// Frequency band of the Llewellyn analysis.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct AnalysisParams {
-    /// Lower end of the band (rad/s).
-    pub omega_min_rad_s: f64,
-    /// Upper end (rad/s); 0 means the Nyquist frequency of the slave loop, π·rate.
-    pub omega_max_rad_s: f64,
-    /// Grid points per decade.
-    pub points_per_decade: usize,
-}
-
-impl Default for AnalysisParams {
-    fn default() -> Self {
-        AnalysisParams {
-            omega_min_rad_s: 1e-3,
-            omega_max_rad_s: 0.0,
-            points_per_decade: 2000,
-        }
-    }
-}
-
 impl Config {
     /// Parses a TOML configuration. Errors carry the TOML parser's line and key.
     pub fn from_toml(text: &str) -> Result<Config, String> {
@@ -551,152 +231,25 @@ impl Config {
         Ok(cfg)
     }
 
-    /// Checks values a parser cannot: signs, ranges, consistency.
+    /// Checks each section through its part's own `validate`, then what spans sections.
     pub fn validate(&self) -> Result<(), String> {
-        let m = &self.master;
-        let s = &self.slave;
-        let positive = [
-            ("master.device.inertia_kg_m2", m.device.inertia_kg_m2),
-            ("master.device.lever_arm_m", m.device.lever_arm_m),
-            (
-                "master.device.encoder_counts_per_rev",
-                m.device.encoder_counts_per_rev,
-            ),
-            ("master.device.torque_limit_n_m", m.device.torque_limit_n_m),
-            ("master.impedance.inertia_kg_m2", m.impedance.inertia_kg_m2),
-            ("master.control.rate_hz", m.control.rate_hz),
-            (
-                "master.control.velocity_filter_hz",
-                m.control.velocity_filter_hz,
-            ),
-            ("slave.nominal.mass_kg", s.nominal.mass_kg),
-            (
-                "slave.nominal.stiffness_n_per_m",
-                s.nominal.stiffness_n_per_m,
-            ),
-            ("slave.impedance.mass_kg", s.impedance.mass_kg),
-            ("slave.control.rate_hz", s.control.rate_hz),
-            (
-                "slave.control.boundary_layer_m_s",
-                s.control.boundary_layer_m_s,
-            ),
-            (
-                "slave.control.perturbation_filter_hz",
-                s.control.perturbation_filter_hz,
-            ),
-            (
-                "slave.control.velocity_filter_hz",
-                s.control.velocity_filter_hz,
-            ),
-            (
-                "slave.control.acceleration_filter_hz",
-                s.control.acceleration_filter_hz,
-            ),
-            (
-                "slave.control.safe_slew_v_per_s",
-                s.control.safe_slew_v_per_s,
-            ),
-            ("teleop.kp_um_per_rad", self.teleop.kp_um_per_rad),
-            ("identification.record_s", self.identification.record_s),
-            ("analysis.omega_min_rad_s", self.analysis.omega_min_rad_s),
-        ];
-        for (k, v) in positive {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("{k} = {v}: must be a positive number"));
-            }
-        }
-        let non_negative = [
-            (
-                "master.device.damping_n_m_s_per_rad",
-                m.device.damping_n_m_s_per_rad,
-            ),
-            (
-                "master.device.stiffness_n_m_per_rad",
-                m.device.stiffness_n_m_per_rad,
-            ),
-            ("master.device.force_noise_n", m.device.force_noise_n),
-            (
-                "master.impedance.damping_n_m_s_per_rad",
-                m.impedance.damping_n_m_s_per_rad,
-            ),
-            (
-                "master.impedance.stiffness_n_m_per_rad",
-                m.impedance.stiffness_n_m_per_rad,
-            ),
-            ("master.control.force_fade_s", m.control.force_fade_s),
-            (
-                "slave.nominal.damping_n_s_per_m",
-                s.nominal.damping_n_s_per_m,
-            ),
-            (
-                "slave.impedance.damping_n_s_per_m",
-                s.impedance.damping_n_s_per_m,
-            ),
-            (
-                "slave.impedance.stiffness_n_per_m",
-                s.impedance.stiffness_n_per_m,
-            ),
-            ("slave.control.gamma_n", s.control.gamma_n),
-            ("slave.control.lambda_n_s_per_m", s.control.lambda_n_s_per_m),
-            (
-                "environment.stiffness_n_per_m",
-                self.environment.stiffness_n_per_m,
-            ),
-            (
-                "environment.damping_n_s_per_m",
-                self.environment.damping_n_s_per_m,
-            ),
-            ("environment.force_noise_n", self.environment.force_noise_n),
-            (
-                "operator.stiffness_n_per_m",
-                self.operator.stiffness_n_per_m,
-            ),
-            (
-                "operator.damping_n_s_per_m",
-                self.operator.damping_n_s_per_m,
-            ),
-            ("operator.push_um", self.operator.push_um),
-            ("operator.hold_s", self.operator.hold_s),
-            ("operator.rest_s", self.operator.rest_s),
-            (
-                "operator.free_amplitude_um",
-                self.operator.free_amplitude_um,
-            ),
-            ("operator.start_delay_s", self.operator.start_delay_s),
-            ("teleop.kf", self.teleop.kf),
-            ("teleop.t1_s", self.teleop.t1_s),
-            ("teleop.t2_s", self.teleop.t2_s),
-            ("analysis.omega_max_rad_s", self.analysis.omega_max_rad_s),
-        ];
-        for (k, v) in non_negative {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("{k} = {v}: must be a non-negative number"));
-            }
-        }
-        for (k, v) in [
-            (
-                "environment.contact_position_um",
-                self.environment.contact_position_um,
-            ),
-            ("operator.home_um", self.operator.home_um),
-            ("teleop.slave_offset_um", self.teleop.slave_offset_um),
-        ] {
-            if !v.is_finite() {
-                return Err(format!("{k} = {v}: must be a finite number"));
-            }
-        }
-        if !(self.operator.move_s.is_finite() && self.operator.move_s > 0.0) {
-            return Err(format!(
-                "operator.move_s = {}: must be positive",
-                self.operator.move_s
-            ));
-        }
-        s.stage.validate().map_err(|e| format!("slave.stage.{e}"))?;
-        self.engage.validate().map_err(|e| format!("engage.{e}"))?;
-        self.link.validate()?;
-        s.driver.validate("slave.driver", 1.0 / s.control.rate_hz)?;
-        m.driver
-            .validate("master.driver", 1.0 / m.control.rate_hz)?;
+        let (m, s) = (&self.master, &self.slave);
+        in_section("master.device", m.device.validate())?;
+        in_section("master.impedance", m.impedance.validate())?;
+        in_section("master.control", m.control.validate())?;
+        in_section("slave.stage", s.stage.validate())?;
+        in_section("slave.nominal", s.nominal.validate())?;
+        in_section("slave.impedance", s.impedance.validate())?;
+        in_section("slave.control", s.control.validate())?;
+        in_section("environment", self.environment.validate())?;
+        in_section("operator", self.operator.validate())?;
+        in_section("teleop", self.teleop.validate())?;
+        in_section("engage", self.engage.validate())?;
+        in_section("link", self.link.validate())?;
+        in_section("identification", self.identification.validate())?;
+        in_section("analysis", self.analysis.validate())?;
+        in_section("slave.driver", s.driver.validate(1.0 / s.control.rate_hz))?;
+        in_section("master.driver", m.driver.validate(1.0 / m.control.rate_hz))?;
         let div = s.control.rate_hz / self.link.exchange_rate_hz;
         if div < 1.0 - 1e-9 || (div - div.round()).abs() > 1e-9 {
             return Err(format!(
@@ -710,12 +263,6 @@ impl Config {
                 s.control.rate_hz, m.control.rate_hz
             ));
         }
-        if self.identification.n_play == 0 || self.identification.n_dead_zone == 0 {
-            return Err("identification.n_play and n_dead_zone must be at least 1".into());
-        }
-        if self.analysis.points_per_decade < 10 {
-            return Err("analysis.points_per_decade must be at least 10".into());
-        }
         Ok(())
     }
 
@@ -724,12 +271,82 @@ impl Config {
         self.teleop.kp_um_per_rad * 1e-6
     }
 
-    /// The top of the Llewellyn band: configured, or the slave loop's Nyquist frequency.
-    pub fn omega_max_rad_s(&self) -> f64 {
-        if self.analysis.omega_max_rad_s > 0.0 {
-            self.analysis.omega_max_rad_s
-        } else {
-            std::f64::consts::PI * self.slave.control.rate_hz
+    /// The band of the Llewellyn analysis (rad/s): up to the slave loop's Nyquist frequency
+    /// unless configured.
+    pub fn analysis_band(&self) -> (f64, f64) {
+        self.analysis.band(self.slave.control.rate_hz)
+    }
+
+    /// The delayed two-port of the configured desired impedances, scaling and delays.
+    pub fn two_port(&self) -> TwoPort {
+        let (mi, si) = (&self.master.impedance, &self.slave.impedance);
+        TwoPort {
+            jm: mi.inertia_kg_m2,
+            bm: mi.damping_n_m_s_per_rad,
+            km: mi.stiffness_n_m_per_rad,
+            lm: self.master.device.lever_arm_m,
+            ms: si.mass_kg,
+            bs: si.damping_n_s_per_m,
+            ks: si.stiffness_n_per_m,
+            kp: self.kp_m_per_rad(),
+            kf: self.teleop.kf,
+            t1: self.teleop.t1_s,
+            t2: self.teleop.t2_s,
+        }
+    }
+
+    /// The master controller's model of its device: today the simulated device's own
+    /// parameters (the controller renders the desired impedance exactly on that device).
+    pub fn master_model(&self) -> MasterModel {
+        let d = &self.master.device;
+        MasterModel {
+            inertia_kg_m2: d.inertia_kg_m2,
+            damping_n_m_s_per_rad: d.damping_n_m_s_per_rad,
+            stiffness_n_m_per_rad: d.stiffness_n_m_per_rad,
+            lever_arm_m: d.lever_arm_m,
+        }
+    }
+
+    pub fn master_side(&self) -> MasterSideParams {
+        MasterSideParams {
+            model: self.master_model(),
+            impedance: self.master.impedance.clone(),
+            kf: self.teleop.kf,
+            velocity_filter_hz: self.master.control.velocity_filter_hz,
+            force_fade_s: self.master.control.force_fade_s,
+        }
+    }
+
+    pub fn slave_side(&self) -> SlaveSideParams {
+        SlaveSideParams {
+            nominal: self.slave.nominal.clone(),
+            impedance: self.slave.impedance.clone(),
+            control: self.slave.control.clone(),
+            engage: self.engage.clone(),
+            kp_um_per_rad: self.teleop.kp_um_per_rad,
+            slave_offset_um: self.teleop.slave_offset_um,
+            kf: self.teleop.kf,
+            master_impedance: self.master.impedance.clone(),
+            master_lever_arm_m: self.master.device.lever_arm_m,
+        }
+    }
+
+    /// The simulated master hardware (device, operator, task).
+    pub fn sim_master(&self) -> SimMasterParams {
+        SimMasterParams {
+            device: self.master.device.clone(),
+            operator: self.operator.clone(),
+            contact_position_um: self.environment.contact_position_um,
+            kp_um_per_rad: self.teleop.kp_um_per_rad,
+            slave_offset_um: self.teleop.slave_offset_um,
+        }
+    }
+
+    /// The simulated slave hardware (stage, environment).
+    pub fn sim_slave(&self) -> SimSlaveParams {
+        SimSlaveParams {
+            stage: self.slave.stage.clone(),
+            environment: self.environment.clone(),
         }
     }
 }

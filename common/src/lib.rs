@@ -2,32 +2,45 @@
 //! micro-teleoperation. Everything here is pure and deterministic (no clocks, no sockets), so
 //! the same code runs in the simulator and in the real-time nodes.
 //!
-//! Map: [`hysteresis`] (modified Prandtl–Ishlinskii model, inverse, identification),
-//! [`plant`] (simulated stage, master device, environment, operator), [`signals`] and
-//! [`records`] (test inputs and open-loop records), [`table`] (numeric tables in text form),
-//! [`nnls`] (constrained least squares), [`config`] (the one TOML configuration),
-//! [`controller`] (master impedance and slave SMBIC laws), [`engage`] (engage state machine),
-//! [`teleop`] (one side's per-period work), [`driver`] (hardware interface, simulated drivers),
-//! [`protocol`] (wire messages), [`stability`] (Llewellyn analysis), [`sim`] (simulator),
-//! [`metrics`] and [`recording`].
+//! Map, lowest layer first (a module imports only those above it in this list; see
+//! ARCHITECTURE.md):
+//!
+//! - pure building blocks: [`checks`] (parameter range checks), [`filters`], [`nnls`]
+//!   (constrained least squares), [`signals`] (test inputs), [`table`] (numeric tables in text
+//!   form), [`histogram`] (quantiles), [`delay`] (delay lines);
+//! - the parts, each owning its parameters: [`hysteresis`] (modified Prandtl–Ishlinskii model,
+//!   inverse, identification), [`controller`] (master impedance and slave SMBIC laws),
+//!   [`engage`] (engage state machine, force fade), [`stability`] (Llewellyn analysis),
+//!   [`plant`] (simulated stage, master device, environment, operator);
+//! - the wire: [`protocol`] (master ↔ slave messages), [`hil_packet`] (node ↔ rig packets);
+//! - one side's period: [`driver`] (hardware traits; the `sim` drivers), [`side`] (what a
+//!   master or slave does each period, between driver and link);
+//! - composition: [`config`] (the one TOML file, made of the parts' sections),
+//!   [`stage_records`] and [`stage_identification`] (the simulated stage's open-loop records
+//!   and the model identified on them), [`recording`] and [`metrics`] (run recordings and their
+//!   figures), [`sim`] (the simulator), [`exit`] (how every binary reports an error).
 #![forbid(unsafe_code)]
 
+pub mod checks;
 pub mod config;
 pub mod controller;
 pub mod delay;
 pub mod driver;
 pub mod engage;
+pub mod exit;
 pub mod filters;
+pub mod hil_packet;
+pub mod histogram;
 pub mod hysteresis;
 pub mod metrics;
 pub mod nnls;
 pub mod plant;
 pub mod protocol;
 pub mod recording;
-pub mod records;
-pub mod rig;
+pub mod side;
 pub mod signals;
 pub mod sim;
 pub mod stability;
+pub mod stage_identification;
+pub mod stage_records;
 pub mod table;
-pub mod teleop;

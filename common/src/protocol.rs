@@ -111,6 +111,9 @@ impl SlaveToMaster {
 pub trait Message: Sized + Serialize + for<'de> Deserialize<'de> {
     const LEN: usize;
     const KIND: u8;
+    /// A message of this kind, at this version, with `stamp` and every other field zero.
+    fn stamped(stamp: Stamp) -> Self;
+    fn stamp(&self) -> Stamp;
     fn header(&self) -> (u16, u8);
     fn finite(&self) -> bool;
 
@@ -162,6 +165,12 @@ pub trait Message: Sized + Serialize + for<'de> Deserialize<'de> {
 impl Message for MasterToSlave {
     const LEN: usize = MASTER_TO_SLAVE_LEN;
     const KIND: u8 = KIND_MASTER_TO_SLAVE;
+    fn stamped(stamp: Stamp) -> Self {
+        MasterToSlave::new(stamp)
+    }
+    fn stamp(&self) -> Stamp {
+        self.stamp
+    }
     fn header(&self) -> (u16, u8) {
         (self.version, self.kind)
     }
@@ -180,6 +189,12 @@ impl Message for MasterToSlave {
 impl Message for SlaveToMaster {
     const LEN: usize = SLAVE_TO_MASTER_LEN;
     const KIND: u8 = KIND_SLAVE_TO_MASTER;
+    fn stamped(stamp: Stamp) -> Self {
+        SlaveToMaster::new(stamp)
+    }
+    fn stamp(&self) -> Stamp {
+        self.stamp
+    }
     fn header(&self) -> (u16, u8) {
         (self.version, self.kind)
     }

@@ -1,14 +1,16 @@
-//! The recorded signals of each side, one row per exchange period, as CSV: written by the
-//! simulator and by the nodes, read back by `teleop demo` to compute the metrics.
+//! The recorded signals of each side, one row per exchange period, as CSV through the `csv`
+//! crate and serde: the header is the field names, every number is written so that it reads
+//! back to the same value, and a value not measured yet (a round trip before the first echo)
+//! is `NaN` in the file and NaN when read. Written by the simulator and by the nodes, read back
+//! by `teleop demo` and the tests to compute the metrics.
 
-use std::fmt::Write as _;
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 use crate::engage::SlaveMode;
 use crate::metrics::{MasterSample, SlaveSample};
-use crate::table::{ColumnRef, Table, TableError};
 
 /// One slave-side row.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct SlaveRecord {
     pub t_s: f64,
     pub mode: u8,
@@ -26,7 +28,7 @@ pub struct SlaveRecord {
 }
 
 /// One master-side row.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct MasterRecord {
     pub t_s: f64,
     pub feedback: f64,
@@ -45,27 +47,6 @@ pub struct MasterRecord {
 }
 
 impl SlaveRecord {
-    pub const HEADER: &'static str =
-        "t_s,mode,x_ref_um,x_s_um,f_e_n,voltage_v,voltage_tv_v,s_m_s,p_est_n,rtt_s,misses";
-
-    pub fn write_csv(&self, out: &mut String) {
-        let _ = writeln!(
-            out,
-            "{:.6},{},{},{},{},{},{},{},{},{},{}",
-            self.t_s,
-            self.mode,
-            self.x_ref_um,
-            self.x_s_um,
-            self.f_e_n,
-            self.voltage_v,
-            self.voltage_tv_v,
-            self.s_m_s,
-            self.p_est_n,
-            self.rtt_s,
-            self.misses
-        );
-    }
-
     pub fn sample(&self) -> SlaveSample {
         SlaveSample {
             t_s: self.t_s,
@@ -80,29 +61,6 @@ impl SlaveRecord {
 }
 
 impl MasterRecord {
-    pub const HEADER: &'static str = "t_s,feedback,f_h_n,reflected_n,f_e_d_n,x_s_d_um,slave_mode,theta_rad,x_master_um,x_intended_um,task_s,u_n_m,rtt_s,misses";
-
-    pub fn write_csv(&self, out: &mut String) {
-        let _ = writeln!(
-            out,
-            "{:.6},{},{},{},{},{},{},{},{},{},{:.6},{},{},{}",
-            self.t_s,
-            self.feedback,
-            self.f_h_n,
-            self.reflected_n,
-            self.f_e_d_n,
-            self.x_s_d_um,
-            self.slave_mode,
-            self.theta_rad,
-            self.x_master_um,
-            self.x_intended_um,
-            self.task_s,
-            self.u_n_m,
-            self.rtt_s,
-            self.misses
-        );
-    }
-
     /// `wall_um`: contact position when the scenario has contact.
     pub fn sample(&self, wall_um: Option<f64>) -> MasterSample {
         MasterSample {
@@ -117,96 +75,95 @@ impl MasterRecord {
     }
 }
 
-fn col<'a>(t: &'a Table, name: &str) -> Result<&'a [f64], TableError> {
-    t.column(&ColumnRef::Name(name.to_string()))
-}
+/// Why a recording could not be read: the `csv` crate's message, which names the record,
+/// line and field.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct RecordingError(String);
 
-/// Parses a slave recording (CSV with the header of [`SlaveRecord::HEADER`]).
-pub fn parse_slave(text: &str) -> Result<Vec<SlaveRecord>, TableError> {
-    let t = Table::parse(&nan_safe(text))?;
-    let c: Vec<&[f64]> = SlaveRecord::HEADER
-        .split(',')
-        .map(|n| col(&t, n))
-        .collect::<Result<_, _>>()?;
-    Ok((0..t.rows())
-        .map(|i| SlaveRecord {
-            t_s: c[0][i],
-            mode: c[1][i] as u8,
-            x_ref_um: c[2][i],
-            x_s_um: c[3][i],
-            f_e_n: c[4][i],
-            voltage_v: c[5][i],
-            voltage_tv_v: c[6][i],
-            s_m_s: c[7][i],
-            p_est_n: c[8][i],
-            rtt_s: denan(c[9][i]),
-            misses: c[10][i] as u64,
-        })
-        .collect())
-}
-
-/// Parses a master recording (CSV with the header of [`MasterRecord::HEADER`]).
-pub fn parse_master(text: &str) -> Result<Vec<MasterRecord>, TableError> {
-    let t = Table::parse(&nan_safe(text))?;
-    let c: Vec<&[f64]> = MasterRecord::HEADER
-        .split(',')
-        .map(|n| col(&t, n))
-        .collect::<Result<_, _>>()?;
-    Ok((0..t.rows())
-        .map(|i| MasterRecord {
-            t_s: c[0][i],
-            feedback: c[1][i],
-            f_h_n: c[2][i],
-            reflected_n: c[3][i],
-            f_e_d_n: c[4][i],
-            x_s_d_um: c[5][i],
-            slave_mode: c[6][i] as u8,
-            theta_rad: c[7][i],
-            x_master_um: c[8][i],
-            x_intended_um: c[9][i],
-            task_s: c[10][i],
-            u_n_m: c[11][i],
-            rtt_s: denan(c[12][i]),
-            misses: c[13][i] as u64,
-        })
-        .collect())
-}
-
-/// Recordings write a missing round trip as `NaN`; tables only hold finite numbers, so it is
-/// read as −1 and mapped back.
-fn nan_safe(text: &str) -> String {
-    text.replace("NaN", "-1")
-}
-
-fn denan(v: f64) -> f64 {
-    if v < 0.0 {
-        f64::NAN
-    } else {
-        v
+impl From<csv::Error> for RecordingError {
+    fn from(e: csv::Error) -> RecordingError {
+        RecordingError(e.to_string())
     }
+}
+
+/// The header line of a recording of `R` rows: its field names, comma-separated.
+pub fn header<R: Serialize + Default>() -> String {
+    let mut w = csv::WriterBuilder::new()
+        .has_headers(true)
+        .from_writer(Vec::new());
+    // A row of plain numbers always serialises.
+    let _ = w.serialize(R::default());
+    let bytes = w.into_inner().unwrap_or_default();
+    let text = String::from_utf8_lossy(&bytes);
+    text.lines().next().unwrap_or_default().to_string()
+}
+
+/// A CSV writer for rows without a header (write [`header`] first).
+pub fn row_writer<W: std::io::Write>(out: W) -> csv::Writer<W> {
+    csv::WriterBuilder::new()
+        .has_headers(false)
+        .from_writer(out)
+}
+
+/// Parses a recording (CSV with a header naming the fields of `R`, in any order).
+pub fn parse<R: DeserializeOwned>(text: &str) -> Result<Vec<R>, RecordingError> {
+    let mut r = csv::Reader::from_reader(text.as_bytes());
+    let rows = r.deserialize().collect::<Result<Vec<R>, _>>()?;
+    Ok(rows)
+}
+
+/// Parses a slave recording.
+pub fn parse_slave(text: &str) -> Result<Vec<SlaveRecord>, RecordingError> {
+    parse(text)
+}
+
+/// Parses a master recording.
+pub fn parse_master(text: &str) -> Result<Vec<MasterRecord>, RecordingError> {
+    parse(text)
+}
+
+/// The last complete row of a recording that is still being written (the final line may be
+/// cut mid-number, so it is not trusted).
+pub fn last_complete_row<R: DeserializeOwned>(text: &str) -> Option<R> {
+    let header = text.lines().next()?;
+    let complete = text.rfind('\n').map(|i| &text[..i])?;
+    let last = complete.lines().skip(1).last()?;
+    parse::<R>(&format!("{header}\n{last}\n")).ok()?.pop()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    fn csv_of<R: Serialize + Default>(rows: &[R]) -> String {
+        let mut w = row_writer(Vec::new());
+        for r in rows {
+            w.serialize(r).unwrap();
+        }
+        let body = String::from_utf8(w.into_inner().unwrap()).unwrap();
+        format!("{}\n{body}", header::<R>())
+    }
+
     #[test]
-    fn records_round_trip_through_csv() {
+    fn records_round_trip_through_csv_with_nan_kept_per_column() {
         let s = SlaveRecord {
             t_s: 1.25,
             mode: 2,
             x_ref_um: 20.5,
             x_s_um: 20.25,
             voltage_tv_v: 3.0,
+            p_est_n: -1.0,
             rtt_s: f64::NAN,
             misses: 4,
             ..Default::default()
         };
-        let mut text = format!("{}\n", SlaveRecord::HEADER);
-        s.write_csv(&mut text);
+        let text = csv_of(&[s]);
+        assert!(text.starts_with("t_s,mode,x_ref_um,x_s_um,"), "{text}");
         let back = parse_slave(&text).unwrap();
         assert_eq!(back.len(), 1);
-        assert!(back[0].rtt_s.is_nan());
+        assert!(back[0].rtt_s.is_nan(), "NaN stays NaN");
+        assert_eq!(back[0].p_est_n, -1.0, "a real -1 stays -1");
         assert_eq!(
             (back[0].mode, back[0].misses, back[0].x_s_um),
             (2, 4, 20.25)
@@ -216,12 +173,23 @@ mod tests {
             feedback: 1.0,
             rtt_s: 1.5,
             x_s_d_um: 55.0,
+            f_h_n: 0.1 + 0.2,
             ..Default::default()
         };
-        let mut text = format!("{}\n", MasterRecord::HEADER);
-        m.write_csv(&mut text);
-        let back = parse_master(&text).unwrap();
-        assert_eq!(back[0].rtt_s, 1.5);
+        let back = parse_master(&csv_of(&[m])).unwrap();
+        assert_eq!(back[0], m, "every number reads back exactly");
         assert!(back[0].sample(Some(50.0)).in_contact);
+    }
+
+    #[test]
+    fn bad_rows_are_named_and_cut_rows_are_not_trusted() {
+        let mut text = csv_of(&[SlaveRecord::default(), SlaveRecord::default()]);
+        assert_eq!(parse_slave(&text).unwrap().len(), 2);
+        text.push_str("1.5,2,x");
+        let e = parse_slave(&text).unwrap_err().to_string();
+        assert!(e.contains("record 3") || e.contains("line: 4"), "{e}");
+        let last: SlaveRecord = last_complete_row(&text).unwrap();
+        assert_eq!(last, SlaveRecord::default());
+        assert!(last_complete_row::<SlaveRecord>("t_s,mode\n").is_none());
     }
 }

@@ -7,14 +7,12 @@ use std::time::Instant;
 use crate::config::Config;
 use crate::controller::{Compensator, FeedforwardModel};
 use crate::delay::DelayLine;
-use crate::driver::{MasterDriver, SimMaster, SimSlave, SlaveDriver, SlaveSensors};
-use crate::hysteresis::{identify, IdentifyError, IdentifyOptions, LinearModel, ModifiedPi};
+use crate::driver::{Hardware, MasterDriver, SimMaster, SimSlave, SlaveDriver, SlaveSensors};
 use crate::metrics::{self, Metrics, StabilityLimits};
 use crate::plant::Scenario;
 use crate::protocol::{MasterToSlave, SlaveToMaster, Stamp};
-use crate::recording::{MasterRecord, SlaveRecord};
-use crate::records::identification_record;
-use crate::teleop::{MasterSide, SlaveSide};
+use crate::recording::{self, MasterRecord, SlaveRecord};
+use crate::side::{MasterSide, SlaveSide};
 
 /// What to simulate.
 #[derive(Debug, Clone, PartialEq)]
@@ -54,32 +52,6 @@ pub struct SimOutput {
     pub simulated_s: f64,
 }
 
-/// The hysteresis model a slave starts with when no model file is given: identified, as the
-/// paper does, from the simulated stage's sawtooth record.
-pub fn startup_model(cfg: &Config) -> Result<(ModifiedPi, LinearModel), IdentifyError> {
-    let id = &cfg.identification;
-    let rec = identification_record(&cfg.slave.stage, id.record_s, id.seed);
-    let opts = IdentifyOptions {
-        n_play: id.n_play,
-        n_dead_zone: id.n_dead_zone,
-        ..IdentifyOptions::default()
-    };
-    let model = identify(&rec.voltage_v, &rec.displacement_um, opts)?.model;
-    let lin = LinearModel::fit(&rec.voltage_v, &rec.displacement_um)
-        .ok_or(IdentifyError::Constant { what: "input" })?;
-    Ok((model, lin))
-}
-
-/// The model the slave's feedforward uses under this configuration (PI, or the linear
-/// ablation when `slave.control.feedforward = false`).
-pub fn feedforward_for(cfg: &Config, model: &ModifiedPi, linear: &LinearModel) -> FeedforwardModel {
-    if cfg.slave.control.feedforward {
-        FeedforwardModel::Pi(model.clone())
-    } else {
-        FeedforwardModel::Linear(*linear)
-    }
-}
-
 /// Checks what the simulator needs beyond `Config::validate`.
 pub fn check(cfg: &Config, opts: &SimOptions) -> Result<(), String> {
     cfg.validate()?;
@@ -117,13 +89,13 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
             .wrapping_mul(0x9E37_79B9_7F4A_7C15)
             .wrapping_add(k)
     };
-    let mut master_hw = SimMaster::new(cfg, opts.scenario, seed(1));
-    let mut slave_hw = SimSlave::new(cfg, contact, seed(2));
+    let mut master_hw = SimMaster::new(&cfg.sim_master(), opts.scenario, seed(1));
+    let mut slave_hw = SimSlave::new(&cfg.sim_slave(), contact, seed(2));
     let st = &cfg.slave.stage;
     let compensator = Compensator::new(ff, st.voltage_min_v, st.voltage_max_v, st.voltage_min_v);
     let x0_um = slave_hw.stage().position_m() * 1e6;
-    let mut slave = SlaveSide::new(cfg, compensator, x0_um, dt_m);
-    let mut master = MasterSide::new(cfg);
+    let mut slave = SlaveSide::new(&cfg.slave_side(), compensator, x0_um, dt_m);
+    let mut master = MasterSide::new(&cfg.master_side());
     let mut to_slave: DelayLine<MasterToSlave> =
         DelayLine::new(cfg.teleop.t1_s, cfg.master.control.rate_hz);
     let mut to_master: DelayLine<SlaveToMaster> =
@@ -160,22 +132,7 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
             if op.started && op.task_s >= opts.duration_s {
                 break;
             }
-            pending_master = Some(MasterRecord {
-                t_s: t,
-                feedback: tick.feedback,
-                f_h_n: sensors.f_h_n,
-                reflected_n: tick.out.reflected_force_n,
-                f_e_d_n: tick.f_e_d_n,
-                x_s_d_um: tick.x_s_d_um,
-                slave_mode: tick.slave_mode.code(),
-                theta_rad: sensors.theta_rad,
-                x_master_um: op.master_um,
-                x_intended_um: op.intended_um,
-                task_s: op.task_s,
-                u_n_m: tick.out.u_n_m,
-                rtt_s,
-                misses: 0,
-            });
+            pending_master = Some(tick.record(t, &sensors, &op, rtt_s, 0));
         }
 
         if let Some(m) = to_slave.receive(t) {
@@ -198,19 +155,7 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
             let mut msg = SlaveToMaster::new(Stamp::default());
             slave.fill(&slave_sensors, &mut msg);
             to_master.send(t, msg);
-            slave_rec.push(SlaveRecord {
-                t_s: t,
-                mode: tick.mode.code(),
-                x_ref_um: tick.reference.x_m * 1e6,
-                x_s_um: slave_sensors.x_um,
-                f_e_n: slave_sensors.f_e_n,
-                voltage_v: applied,
-                voltage_tv_v: slave.voltage_tv_v(),
-                s_m_s: tick.out.s_m_s,
-                p_est_n: tick.out.p_est_n,
-                rtt_s,
-                misses: 0,
-            });
+            slave_rec.push(tick.record(t, &slave_sensors, applied, slave.voltage_tv_v(), rtt_s, 0));
             if let Some(m) = pending_master.take() {
                 master_rec.push(m);
             }
@@ -245,22 +190,22 @@ pub fn metrics_of(
 /// The combined CSV of a simulation: slave and master columns side by side, one row per
 /// master period (`m_` marks the master's columns).
 pub fn combined_csv(out: &SimOutput) -> String {
-    let mut text = String::with_capacity(out.slave.len() * 300);
-    text.push_str(SlaveRecord::HEADER);
-    for name in MasterRecord::HEADER.split(',') {
-        text.push_str(",m_");
-        text.push_str(name);
+    let master_names: Vec<String> = recording::header::<MasterRecord>()
+        .split(',')
+        .map(|n| format!("m_{n}"))
+        .collect();
+    let mut text = format!(
+        "{},{}\n",
+        recording::header::<SlaveRecord>(),
+        master_names.join(",")
+    );
+    let mut w = recording::row_writer(Vec::with_capacity(out.slave.len() * 300));
+    for row in out.slave.iter().zip(&out.master) {
+        // Rows of plain numbers always serialise.
+        let _ = w.serialize(row);
     }
-    text.push('\n');
-    let (mut a, mut b) = (String::new(), String::new());
-    for (s, m) in out.slave.iter().zip(&out.master) {
-        a.clear();
-        b.clear();
-        s.write_csv(&mut a);
-        m.write_csv(&mut b);
-        text.push_str(a.trim_end());
-        text.push(',');
-        text.push_str(&b);
-    }
+    text.push_str(&String::from_utf8_lossy(
+        &w.into_inner().unwrap_or_default(),
+    ));
     text
 }

@@ -11,7 +11,54 @@
 //! sign error, NOTES §1.4).
 
 use nalgebra::Complex;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+
+/// Frequency band and grid of the analysis.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AnalysisParams {
+    /// Lower end of the band (rad/s).
+    pub omega_min_rad_s: f64,
+    /// Upper end (rad/s); 0 means the Nyquist frequency of the slave loop, π·rate.
+    pub omega_max_rad_s: f64,
+    /// Grid points per decade.
+    pub points_per_decade: usize,
+}
+
+impl Default for AnalysisParams {
+    fn default() -> Self {
+        AnalysisParams {
+            omega_min_rad_s: 1e-3,
+            omega_max_rad_s: 0.0,
+            points_per_decade: 2000,
+        }
+    }
+}
+
+impl AnalysisParams {
+    pub fn validate(&self) -> Result<(), String> {
+        crate::checks::positive(&[("omega_min_rad_s", self.omega_min_rad_s)])?;
+        crate::checks::non_negative(&[("omega_max_rad_s", self.omega_max_rad_s)])?;
+        if self.points_per_decade < 10 {
+            return Err(format!(
+                "points_per_decade = {}: must be at least 10",
+                self.points_per_decade
+            ));
+        }
+        Ok(())
+    }
+
+    /// The band `(ω_min, ω_max)` in rad/s: the top is configured, or the Nyquist frequency of
+    /// a loop at `loop_rate_hz` (the slave's: a sampled loop cannot be excited above it).
+    pub fn band(&self, loop_rate_hz: f64) -> (f64, f64) {
+        let hi = if self.omega_max_rad_s > 0.0 {
+            self.omega_max_rad_s
+        } else {
+            std::f64::consts::PI * loop_rate_hz
+        };
+        (self.omega_min_rad_s, hi)
+    }
+}
 
 /// The two-port's parameters (desired impedances, scaling, delays), SI.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -35,22 +82,6 @@ pub struct TwoPort {
 }
 
 impl TwoPort {
-    pub fn from_config(c: &crate::config::Config) -> TwoPort {
-        TwoPort {
-            jm: c.master.impedance.inertia_kg_m2,
-            bm: c.master.impedance.damping_n_m_s_per_rad,
-            km: c.master.impedance.stiffness_n_m_per_rad,
-            lm: c.master.device.lever_arm_m,
-            ms: c.slave.impedance.mass_kg,
-            bs: c.slave.impedance.damping_n_s_per_m,
-            ks: c.slave.impedance.stiffness_n_per_m,
-            kp: c.kp_m_per_rad(),
-            kf: c.teleop.kf,
-            t1: c.teleop.t1_s,
-            t2: c.teleop.t2_s,
-        }
-    }
-
     pub fn validate(&self) -> Result<(), String> {
         let all = [
             ("jm", self.jm),

@@ -2,16 +2,17 @@
 //! impedances, free-motion accuracy against each ablation, delayed contact that stays stable
 //! and reflects the force, and Llewellyn's verdict agreeing with simulation.
 
-use teleop_common::config::{Config, MasterDeviceParams, MasterImpedance, Switching};
+use teleop_common::config::Config;
 use teleop_common::controller::{
-    Compensator, FeedforwardModel, MasterController, MasterInputs, SlaveController, SlaveInputs,
-    SlaveReference,
+    Compensator, FeedforwardModel, MasterController, MasterImpedance, MasterInputs,
+    SlaveController, SlaveInputs, SlaveReference, Switching,
 };
 use teleop_common::hysteresis::{DeadZoneSuperposition, ModifiedPi, PlaySuperposition, Units};
 use teleop_common::metrics::Metrics;
-use teleop_common::plant::Scenario;
+use teleop_common::plant::{MasterDeviceParams, Scenario};
 use teleop_common::sim::{self, SimOptions, SimOutput};
-use teleop_common::stability::{analyze, TwoPort};
+use teleop_common::stability::analyze;
+use teleop_common::stage_identification::startup_model;
 
 /// Master device + law, integrated finely, against the desired impedance (24) driven by the
 /// same hand force and reflected force: the two trajectories coincide.
@@ -26,7 +27,10 @@ fn master_closed_loop_matches_the_desired_impedance() {
         ..MasterImpedance::default()
     };
     let kf = 100.0;
-    let mut ctrl = MasterController::new(device.clone(), imp.clone(), kf, 1e6);
+    // The controller's model is the device itself (the configuration's default composition).
+    let model = Config::default().master_model();
+    assert_eq!(model.inertia_kg_m2, device.inertia_kg_m2);
+    let mut ctrl = MasterController::new(model, imp.clone(), kf, 1e6);
     let dt = 1e-5;
     let (mut th, mut om) = (0.0f64, 0.0f64); // plant (1) under the law
     let (mut th_d, mut om_d) = (0.0f64, 0.0f64); // desired (24)
@@ -161,8 +165,8 @@ fn slave_closed_loop_matches_the_desired_impedance_inside_the_boundary_layer() {
 }
 
 fn run(cfg: &Config, scenario: Scenario, duration_s: f64) -> SimOutput {
-    let (model, linear) = sim::startup_model(cfg).unwrap();
-    let ff = sim::feedforward_for(cfg, &model, &linear);
+    let (model, linear) = startup_model(&cfg.slave.stage, &cfg.identification).unwrap();
+    let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
     sim::run(
         cfg,
         ff,
@@ -225,14 +229,14 @@ fn free_motion_is_accurate_and_beats_every_ablation() {
 /// The `udp` driver's extra period of sensor age: with the default nominal mass (half the
 /// true one) the slave stays accurate and chattering-free; with a nominal mass close to the
 /// true one the perturbation estimate's time-delay-control loop limit-cycles. This is why the
-/// default is 0.03 kg (config.rs, README "Hardware in the loop").
+/// default is 0.03 kg (controller/slave.rs, README "Hardware in the loop").
 #[test]
 fn one_period_of_sensor_age_needs_the_reduced_nominal_mass() {
     let aged = |mass_kg: f64| -> Metrics {
         let mut cfg = no_delay();
         cfg.slave.nominal.mass_kg = mass_kg;
-        let (model, linear) = sim::startup_model(&cfg).unwrap();
-        let ff = sim::feedforward_for(&cfg, &model, &linear);
+        let (model, linear) = startup_model(&cfg.slave.stage, &cfg.identification).unwrap();
+        let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
         let opts = SimOptions {
             scenario: Scenario::FreeMotion,
             duration_s: 30.0,
@@ -345,13 +349,8 @@ fn llewellyn_verdict_agrees_with_simulation() {
             cfg.master.impedance.damping_n_m_s_per_rad = bm;
             cfg.teleop.t1_s = t * 0.8 / 1.5;
             cfg.teleop.t2_s = t * 0.7 / 1.5;
-            let verdict = analyze(
-                &TwoPort::from_config(&cfg),
-                1e-3,
-                cfg.omega_max_rad_s(),
-                500,
-            )
-            .absolutely_stable;
+            let verdict =
+                analyze(&cfg.two_port(), 1e-3, cfg.analysis_band().1, 500).absolutely_stable;
             let m = run(&cfg, Scenario::Contact, 40.0).metrics;
             eprintln!(
                 "kf {kf}, b̄m {bm}, T1+T2 {t}: analyzer {verdict}, simulation stable {} ({:?})",

@@ -3,9 +3,10 @@
 
 use std::path::PathBuf;
 
-use teleop_common::hysteresis::evaluation::{evaluate_on_stage, evaluate_split};
+use teleop_common::hysteresis::evaluation::evaluate_split;
 use teleop_common::hysteresis::IdentifyOptions;
 use teleop_common::plant::PiezoStageParams;
+use teleop_common::stage_identification::evaluate_on_stage;
 use teleop_common::table::{ColumnRef, Table};
 
 #[test]

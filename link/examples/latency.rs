@@ -10,6 +10,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use teleop_common::config::LinkParams;
+use teleop_common::histogram::quantile;
 use teleop_common::protocol::{MasterToSlave, SlaveToMaster};
 use teleop_link::rt::{monotonic_ns, setup_thread, LoopTimer};
 use teleop_link::stamp::Stamper;
@@ -39,9 +40,8 @@ fn spec(role: Role, port: u16) -> LinkSpec {
     }
 }
 
-fn percentile(v: &mut [f64], q: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[((q * v.len() as f64) as usize).min(v.len() - 1)]
+fn percentile(v: &[f64], q: f64) -> f64 {
+    quantile(v.iter().copied(), q).unwrap_or(f64::NAN)
 }
 
 /// The echoing process: both a link slave and a plain Zenoh echo.
@@ -175,20 +175,20 @@ fn main() {
     std::thread::sleep(Duration::from_millis(200));
     link.close();
     let _ = kid.wait();
-    let mut plain = plain.lock().unwrap().clone();
+    let plain = plain.lock().unwrap().clone();
     println!(
         "one-way latency on loopback, two processes, TCP, 1 kHz, {blocks} alternating blocks of {secs} s each:"
     );
     println!(
         "  plain zenoh pub/sub (put from the loop, echo in the callback): n {}  p50 {:.1} us  p99 {:.1} us",
         plain.len(),
-        percentile(&mut plain, 0.5),
-        percentile(&mut plain, 0.99)
+        percentile(&plain, 0.5),
+        percentile(&plain, 0.99)
     );
     println!(
         "  teleop link (loop → ring → publisher thread → zenoh → inbox → loop): n {}  p50 {:.1} us  p99 {:.1} us",
         ours.len(),
-        percentile(&mut ours, 0.5),
-        percentile(&mut ours, 0.99)
+        percentile(&ours, 0.5),
+        percentile(&ours, 0.99)
     );
 }

@@ -26,7 +26,7 @@ fn main() {
         }
         std::hint::black_box(x);
     }
-    let s = t.lateness.summary();
+    let s = t.summary();
     println!(
         "teleop LoopTimer period {period_us} us spin {spin_us} us (timer slack {:?} ns): lateness p50 {:.1} p99 {:.1} p99.9 {:.1} max {:.1} us, misses {}/{}",
         setup.timer_slack_ns, s.p50_us, s.p99_us, s.p999_us, s.max_us, s.deadline_misses, s.ticks

@@ -7,12 +7,13 @@
 use std::net::UdpSocket;
 use std::time::Duration;
 
-use teleop_common::config::{Config, DriverParams};
-use teleop_common::driver::SlaveDriver;
+use teleop_common::config::Config;
+use teleop_common::driver::{DriverParams, Hardware, SlaveDriver};
+use teleop_common::histogram::Histogram;
 use teleop_link::plant_server::{serve, PlantRole};
-use teleop_link::rig::UdpSlaveDriver;
-use teleop_link::rt::{monotonic_ns, setup_thread, Lateness, LoopTimer};
+use teleop_link::rt::{monotonic_ns, setup_thread, LoopTimer};
 use teleop_link::shutdown::Shutdown;
+use teleop_link::udp_driver::UdpSlaveDriver;
 
 fn main() {
     let a: Vec<u64> = std::env::args()
@@ -46,13 +47,11 @@ fn main() {
     let stop_rig = stop.clone();
     std::thread::spawn(move || {
         setup_thread(1, 0);
-        let _ = serve(
-            &rig,
-            &Config::default(),
-            PlantRole::Slave { contact: true },
-            1,
-            &stop_rig,
-        );
+        let role = PlantRole::Slave {
+            params: Config::default().sim_slave(),
+            contact: true,
+        };
+        let _ = serve(&rig, &role, 1, &stop_rig);
     });
 
     setup_thread(1, 0);
@@ -67,7 +66,7 @@ fn main() {
     };
     let mut driver = UdpSlaveDriver::open(&params, (0.0, 100.0), 1e-4).unwrap();
     driver.probe(100).unwrap();
-    let mut raw_rtt = Lateness::default();
+    let mut raw_rtt = Histogram::new(20_000);
     let (mut raw_lost, mut raw_sent) = (0u64, 0u64);
     for b in 0..2 * blocks {
         let mut t = LoopTimer::new(1e-4, 20);
@@ -80,7 +79,7 @@ fn main() {
                 let mut buf = [0u8; 64];
                 match raw.recv_from(&mut buf) {
                     Ok((8, _)) if u64::from_le_bytes(buf[..8].try_into().unwrap()) == sent => {
-                        raw_rtt.add(monotonic_ns() - sent, u64::MAX)
+                        raw_rtt.add_ns(monotonic_ns() - sent)
                     }
                     _ => raw_lost += 1,
                 }
@@ -97,7 +96,7 @@ fn main() {
     );
     println!(
         "  raw echo (bare request/response):            n {}  p50 {:.0} us  p99 {:.0} us  (lost {raw_lost} of {raw_sent})",
-        raw_rtt.ticks,
+        raw_rtt.count(),
         raw_rtt.quantile_us(0.5),
         raw_rtt.quantile_us(0.99)
     );

@@ -35,7 +35,7 @@ impl PeerStream {
     pub fn poll<Out, In>(&mut self, link: &mut Link<Out, In>) -> Option<In>
     where
         Out: Message + Copy + Send + 'static,
-        In: Message + Copy + Send + Default + 'static + HasStamp,
+        In: Message + Copy + Send + Default + 'static,
     {
         let r = link.receive()?;
         let stamp = r.msg.stamp();
@@ -68,22 +68,5 @@ impl PeerStream {
     /// The newest round trip (s), NaN before the first echo.
     pub fn rtt_s(&self) -> f64 {
         self.stamper.rtt_ns().map_or(f64::NAN, |n| n as f64 * 1e-9)
-    }
-}
-
-/// Messages that carry a [`Stamp`].
-pub trait HasStamp {
-    fn stamp(&self) -> Stamp;
-}
-
-impl HasStamp for teleop_common::protocol::MasterToSlave {
-    fn stamp(&self) -> Stamp {
-        self.stamp
-    }
-}
-
-impl HasStamp for teleop_common::protocol::SlaveToMaster {
-    fn stamp(&self) -> Stamp {
-        self.stamp
     }
 }

@@ -8,23 +8,31 @@ use std::net::{SocketAddr, UdpSocket};
 use std::time::Duration;
 
 use serde::Serialize;
-use teleop_common::config::Config;
-use teleop_common::driver::{MasterDriver, SimMaster, SimSlave, SlaveDriver};
-use teleop_common::plant::Scenario;
-use teleop_common::rig::{
-    self, MasterCommand, RigDecodeError, SlaveCommand, FLAG_ENGAGED, FLAG_HAS_OPERATOR, FLAG_PROBE,
+use teleop_common::driver::{
+    Hardware, MasterDriver, SimMaster, SimMasterParams, SimSlave, SimSlaveParams, SlaveDriver,
 };
+use teleop_common::hil_packet::{
+    self, MasterCommandPacket, PacketError, SlaveCommandPacket, FLAG_ENGAGED, FLAG_HAS_OPERATOR,
+    FLAG_PROBE,
+};
+use teleop_common::plant::Scenario;
 
 use crate::rt::monotonic_ns;
 use crate::shutdown::Shutdown;
 
-/// Which plant to serve.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Which plant to serve, and what it is made of.
+#[derive(Debug, Clone, PartialEq)]
 pub enum PlantRole {
     /// The piezo stage, with the cantilever when `contact`.
-    Slave { contact: bool },
+    Slave {
+        params: SimSlaveParams,
+        contact: bool,
+    },
     /// The master device with the simulated operator performing `scenario`.
-    Master { scenario: Scenario },
+    Master {
+        params: SimMasterParams,
+        scenario: Scenario,
+    },
 }
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -41,12 +49,12 @@ pub struct PlantCounts {
 }
 
 impl PlantCounts {
-    fn reject(&mut self, e: RigDecodeError) {
+    fn reject(&mut self, e: PacketError) {
         match e {
-            RigDecodeError::Length { .. } => self.rejected_length += 1,
-            RigDecodeError::Version(_) => self.rejected_version += 1,
-            RigDecodeError::Kind { .. } => self.rejected_kind += 1,
-            RigDecodeError::NonFinite => self.rejected_non_finite += 1,
+            PacketError::Length { .. } => self.rejected_length += 1,
+            PacketError::Version(_) => self.rejected_version += 1,
+            PacketError::Kind { .. } => self.rejected_kind += 1,
+            PacketError::NonFinite => self.rejected_non_finite += 1,
         }
     }
 }
@@ -56,18 +64,19 @@ enum Plant {
     Master(Box<SimMaster>),
 }
 
-/// Serves until `shutdown`; the plant's integration step is the configuration's.
+/// Serves until `shutdown`; the plant's integration step is its parameters'.
 pub fn serve(
     socket: &UdpSocket,
-    cfg: &Config,
-    role: PlantRole,
+    role: &PlantRole,
     seed: u64,
     shutdown: &Shutdown,
 ) -> std::io::Result<PlantCounts> {
     let mut plant = match role {
-        PlantRole::Slave { contact } => Plant::Slave(Box::new(SimSlave::new(cfg, contact, seed))),
-        PlantRole::Master { scenario } => {
-            Plant::Master(Box::new(SimMaster::new(cfg, scenario, seed)))
+        PlantRole::Slave { params, contact } => {
+            Plant::Slave(Box::new(SimSlave::new(params, *contact, seed)))
+        }
+        PlantRole::Master { params, scenario } => {
+            Plant::Master(Box::new(SimMaster::new(params, *scenario, seed)))
         }
     };
     socket.set_read_timeout(Some(Duration::from_millis(100)))?;
@@ -94,7 +103,7 @@ pub fn serve(
         let elapsed = last_ns.map_or(0.0, |t| (now - t) as f64 * 1e-9).min(10.0);
         let bytes = &buf[..n];
         let reply: Option<Vec<u8>> = match &mut plant {
-            Plant::Slave(p) => match SlaveCommand::decode(bytes) {
+            Plant::Slave(p) => match SlaveCommandPacket::decode(bytes) {
                 Ok(cmd) => {
                     counts.commands += 1;
                     last_ns = Some(now);
@@ -105,8 +114,8 @@ pub fn serve(
                     } else {
                         p.write(cmd.voltage_v).unwrap_or(cmd.voltage_v)
                     };
-                    let mut out = [0u8; rig::SLAVE_SENSORS_LEN];
-                    rig::SlaveSensors {
+                    let mut out = [0u8; hil_packet::SLAVE_SENSORS_LEN];
+                    hil_packet::SlaveSensorPacket {
                         flags: 0,
                         seq: cmd.seq,
                         rig_time_ns: now,
@@ -122,7 +131,7 @@ pub fn serve(
                     None
                 }
             },
-            Plant::Master(p) => match MasterCommand::decode(bytes) {
+            Plant::Master(p) => match MasterCommandPacket::decode(bytes) {
                 Ok(cmd) => {
                     counts.commands += 1;
                     last_ns = Some(now);
@@ -134,8 +143,8 @@ pub fn serve(
                         p.set_engaged(cmd.flags & FLAG_ENGAGED != 0);
                     }
                     let op = p.operator().unwrap_or_default();
-                    let mut out = [0u8; rig::MASTER_SENSORS_LEN];
-                    rig::MasterSensors {
+                    let mut out = [0u8; hil_packet::MASTER_SENSORS_LEN];
+                    hil_packet::MasterSensorPacket {
                         flags: FLAG_HAS_OPERATOR,
                         seq: cmd.seq,
                         rig_time_ns: now,

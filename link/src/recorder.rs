@@ -1,6 +1,7 @@
 //! Recording off the control loop: the loop pushes fixed-size rows into a lock-free ring, a
-//! writer thread formats them as CSV. The file is flushed every second and completed (flushed
-//! and synced) when the recorder stops, so a recording survives SIGINT/SIGTERM whole.
+//! writer thread writes them as CSV (`teleop_common::recording`: serde through the `csv`
+//! crate). The file is flushed every second and completed (flushed and synced) when the
+//! recorder stops, so a recording survives SIGINT/SIGTERM whole.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -10,25 +11,13 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// A row a recorder can write.
-pub trait Row: Copy + Send + 'static {
-    const HEADER: &'static str;
-    fn write_csv(&self, out: &mut String);
-}
+use serde::Serialize;
+use teleop_common::recording;
 
-impl Row for teleop_common::recording::SlaveRecord {
-    const HEADER: &'static str = teleop_common::recording::SlaveRecord::HEADER;
-    fn write_csv(&self, out: &mut String) {
-        teleop_common::recording::SlaveRecord::write_csv(self, out)
-    }
-}
+/// A row a recorder can write: plain numbers, serialised by field name.
+pub trait Row: Copy + Send + Serialize + Default + 'static {}
 
-impl Row for teleop_common::recording::MasterRecord {
-    const HEADER: &'static str = teleop_common::recording::MasterRecord::HEADER;
-    fn write_csv(&self, out: &mut String) {
-        teleop_common::recording::MasterRecord::write_csv(self, out)
-    }
-}
+impl<R: Copy + Send + Serialize + Default + 'static> Row for R {}
 
 /// The loop's end: pushing never blocks; a full ring drops the row and counts it.
 pub struct RecordSink<R: Row> {
@@ -73,18 +62,16 @@ pub fn start<R: Row>(path: &Path, capacity: usize) -> std::io::Result<(RecordSin
     let handle = std::thread::Builder::new()
         .name("recorder".into())
         .spawn(move || {
-            let mut w = BufWriter::with_capacity(1 << 20, file);
-            writeln!(w, "{}", R::HEADER)?;
-            let mut line = String::with_capacity(512);
+            let mut out = BufWriter::with_capacity(1 << 20, file);
+            writeln!(out, "{}", recording::header::<R>())?;
+            let mut w = recording::row_writer(out);
             let mut rows = 0u64;
             let mut last_flush = Instant::now();
             loop {
                 let stopping = stop2.load(Ordering::Acquire);
                 let mut any = false;
                 while let Ok(row) = consumer.pop() {
-                    line.clear();
-                    row.write_csv(&mut line);
-                    w.write_all(line.as_bytes())?;
+                    w.serialize(row).map_err(std::io::Error::other)?;
                     rows += 1;
                     any = true;
                 }
@@ -100,7 +87,12 @@ pub fn start<R: Row>(path: &Path, capacity: usize) -> std::io::Result<(RecordSin
                 }
             }
             w.flush()?;
-            w.get_ref().sync_all()?;
+            let file = w
+                .into_inner()
+                .map_err(|e| std::io::Error::other(e.to_string()))?
+                .into_inner()
+                .map_err(|e| e.into_error())?;
+            file.sync_all()?;
             Ok(rows)
         })?;
     Ok((

@@ -1,9 +1,11 @@
 //! The periodic real-time loop: absolute deadlines on the steady clock, sleep until shortly
 //! before each and spin the rest (with the thread's timer slack lowered), optional SCHED_FIFO,
-//! and a lateness histogram. A late tick is counted as a deadline miss and still run: the plant
-//! and the controller advance in lockstep, nothing is skipped.
+//! and a lateness histogram. What a late tick does depends on the driver's timing: in lockstep
+//! every tick runs (catch up); on hardware with its own clock the missed periods are skipped.
 
 use serde::Serialize;
+use teleop_common::driver::DriverTiming;
+use teleop_common::histogram::Histogram;
 
 /// Nanoseconds on CLOCK_MONOTONIC (the steady clock `clock_nanosleep` sleeps against).
 #[inline]
@@ -77,28 +79,8 @@ pub fn setup_thread(timer_slack_ns: u64, rt_priority: i32) -> ThreadSetup {
     }
 }
 
-/// Lateness of ticks against their deadlines: a 1 µs histogram up to 20 ms, misses, maximum.
-#[derive(Debug, Clone)]
-pub struct Lateness {
-    hist: Vec<u64>,
-    pub ticks: u64,
-    pub misses: u64,
-    pub max_ns: u64,
-}
-
-const HIST_US: usize = 20_000;
-
-impl Default for Lateness {
-    fn default() -> Self {
-        Lateness {
-            hist: vec![0; HIST_US + 1],
-            ticks: 0,
-            misses: 0,
-            max_ns: 0,
-        }
-    }
-}
-
+/// The loop's timing figures for a node's summary: ticks, deadline misses (ticks that started
+/// more than a period late) and lateness quantiles.
 #[derive(Debug, Clone, Copy, Serialize, PartialEq)]
 pub struct LatenessSummary {
     pub ticks: u64,
@@ -107,46 +89,6 @@ pub struct LatenessSummary {
     pub p99_us: f64,
     pub p999_us: f64,
     pub max_us: f64,
-}
-
-impl Lateness {
-    #[inline]
-    pub fn add(&mut self, late_ns: u64, period_ns: u64) {
-        self.ticks += 1;
-        if late_ns > period_ns {
-            self.misses += 1;
-        }
-        self.max_ns = self.max_ns.max(late_ns);
-        let us = ((late_ns / 1000) as usize).min(HIST_US);
-        self.hist[us] += 1;
-    }
-
-    /// The `q`-quantile in µs (bin resolution 1 µs; everything ≥ 20 ms lands in the last bin).
-    pub fn quantile_us(&self, q: f64) -> f64 {
-        if self.ticks == 0 {
-            return 0.0;
-        }
-        let target = (q * self.ticks as f64).ceil().max(1.0) as u64;
-        let mut acc = 0;
-        for (us, &n) in self.hist.iter().enumerate() {
-            acc += n;
-            if acc >= target {
-                return us as f64;
-            }
-        }
-        HIST_US as f64
-    }
-
-    pub fn summary(&self) -> LatenessSummary {
-        LatenessSummary {
-            ticks: self.ticks,
-            deadline_misses: self.misses,
-            p50_us: self.quantile_us(0.5),
-            p99_us: self.quantile_us(0.99),
-            p999_us: self.quantile_us(0.999),
-            max_us: self.max_ns as f64 / 1000.0,
-        }
-    }
 }
 
 /// What a loop does after waking up later than its next deadline.
@@ -161,6 +103,19 @@ pub enum Overrun {
     Skip,
 }
 
+impl Overrun {
+    /// Lockstep plants catch up after a late tick; hardware on its own clock skips.
+    pub fn for_driver(timing: DriverTiming) -> Overrun {
+        match timing {
+            DriverTiming::Lockstep => Overrun::CatchUp,
+            DriverTiming::OwnClock => Overrun::Skip,
+        }
+    }
+}
+
+/// Longest lateness the histogram resolves (µs); later ticks land in its last bin.
+const LATENESS_CEILING_US: usize = 20_000;
+
 /// Fixed-rate loop timer on absolute deadlines.
 pub struct LoopTimer {
     period_ns: u64,
@@ -169,7 +124,9 @@ pub struct LoopTimer {
     overrun: Overrun,
     /// Deadlines passed over in `Skip` mode.
     pub skipped: u64,
-    pub lateness: Lateness,
+    /// Ticks that started more than a period late.
+    pub misses: u64,
+    pub lateness: Histogram,
 }
 
 /// One tick: its index, how late it started, and how many periods it covers (1, or more
@@ -195,7 +152,20 @@ impl LoopTimer {
             next_ns: monotonic_ns() + period_ns,
             overrun,
             skipped: 0,
-            lateness: Lateness::default(),
+            misses: 0,
+            lateness: Histogram::new(LATENESS_CEILING_US),
+        }
+    }
+
+    pub fn summary(&self) -> LatenessSummary {
+        let q = self.lateness.quantiles();
+        LatenessSummary {
+            ticks: q.count,
+            deadline_misses: self.misses,
+            p50_us: q.p50_us,
+            p99_us: q.p99_us,
+            p999_us: q.p999_us,
+            max_us: q.max_us,
         }
     }
 
@@ -217,7 +187,10 @@ impl LoopTimer {
             now = monotonic_ns();
         }
         let late = now - deadline;
-        self.lateness.add(late, self.period_ns);
+        self.lateness.add_ns(late);
+        if late > self.period_ns {
+            self.misses += 1;
+        }
         let mut periods = 1;
         self.next_ns += self.period_ns;
         if self.overrun == Overrun::Skip && self.next_ns <= now {
@@ -227,7 +200,7 @@ impl LoopTimer {
             self.next_ns += behind * self.period_ns;
         }
         Tick {
-            index: self.lateness.ticks - 1,
+            index: self.lateness.count() - 1,
             late_ns: late,
             deadline_ns: deadline,
             periods,
@@ -238,18 +211,6 @@ impl LoopTimer {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn quantiles_and_misses() {
-        let mut l = Lateness::default();
-        for us in 0..100u64 {
-            l.add(us * 1000, 50_000);
-        }
-        assert_eq!(l.misses, 49);
-        assert_eq!(l.quantile_us(0.5), 49.0);
-        assert_eq!(l.quantile_us(0.99), 98.0);
-        assert_eq!(l.summary().max_us, 99.0);
-    }
 
     #[test]
     fn skip_mode_re_anchors_and_counts() {
@@ -274,6 +235,6 @@ mod tests {
         let elapsed_ms = (monotonic_ns() - start) as f64 / 1e6;
         // 50 ticks of 1 ms: never early; late only by scheduling noise.
         assert!(elapsed_ms >= 49.0, "{elapsed_ms}");
-        assert_eq!(t.lateness.ticks, 50);
+        assert_eq!(t.summary().ticks, 50);
     }
 }

@@ -1,34 +1,32 @@
 //! Master node: the haptic device's driver and the impedance controller from `teleop-common`
 //! on a fixed-rate real-time loop (1 kHz by default), exchanging state with the slave over
-//! Zenoh. With the `sim` driver the device is the simulated DC motor with the simulated
-//! operator's hand on it, who starts the task once the teleoperator is engaged.
+//! Zenoh, in the frame every node shares (`teleop_link::harness`). With the `sim` driver the
+//! device is the simulated DC motor with the simulated operator's hand on it, who starts the
+//! task once the teleoperator is engaged.
 //!
-//! Each tick: take the newest slave message (stale or out-of-order ones are dropped), judge the
-//! slave stream's freshness on the steady clock (stale: force feedback fades out), read the
-//! device, run `MasterSide`, write the torque, publish the master's state and record a row.
+//! Each tick: take the slave's newest message, read the device, run `MasterSide` (force
+//! feedback fades out while the slave stream is stale), write the torque, publish the
+//! master's state and record a row.
 
 use std::process::ExitCode;
-use std::time::Duration;
 
 use clap::Parser;
 use serde::Serialize;
 use teleop_common::config::Config;
-use teleop_common::driver::{MasterDriver, MasterSensors, SimMaster};
+use teleop_common::driver::{
+    DriverKind, DriverTiming, Hardware, MasterDriver, MasterSensors, SimMaster,
+};
+use teleop_common::exit::{CliError, CliResult};
 use teleop_common::plant::Scenario;
 use teleop_common::protocol::{MasterToSlave, SlaveToMaster};
 use teleop_common::recording::MasterRecord;
-use teleop_common::stability::TwoPort;
-use teleop_common::teleop::MasterSide;
-use teleop_link::hardware::{Reading, ReadingGuard};
-use teleop_link::monitor::{Monitor, RttCell};
-use teleop_link::node::{
-    announce, node_main, open_recorder, DriverReport, HardwareArgs, LoopReport, NodeArgs, NodeError,
-};
-use teleop_link::peer::PeerStream;
-use teleop_link::rig::UdpMasterDriver;
-use teleop_link::rt::{monotonic_ns, setup_thread, LoopTimer, Overrun};
+use teleop_common::side::MasterSide;
+use teleop_link::harness::{self, Flow, Frame, LoopReport, NodeBody, Tick};
+use teleop_link::node::{node_main, HardwareArgs, NodeArgs};
+use teleop_link::reading_guard::{GuardedDriver, HardwareReport, Reading};
 use teleop_link::shutdown::Shutdown;
-use teleop_link::zenoh_link::{Link, LinkSpec, Role};
+use teleop_link::udp_driver::UdpMasterDriver;
+use teleop_link::zenoh_link::{LinkSpec, Role};
 
 /// Master node of the piezo micro-teleoperation system.
 #[derive(Debug, Parser)]
@@ -54,38 +52,35 @@ pub fn main() -> ExitCode {
     node_main("master", run_cli)
 }
 
-fn run_cli(args: &MasterArgs) -> Result<(), NodeError> {
+fn run_cli(args: &MasterArgs) -> CliResult {
     let mut cfg = args.node.config()?;
     args.hardware.apply(&mut cfg.master.driver);
-    cfg.validate().map_err(NodeError::bad_input)?;
+    cfg.validate().map_err(CliError::bad_input)?;
     let shutdown =
-        Shutdown::install().map_err(|e| NodeError::failure(format!("signal handlers: {e}")))?;
-    let scenario = Scenario::from(args.hardware.scenario);
+        Shutdown::install().map_err(|e| CliError::failure(format!("signal handlers: {e}")))?;
     let dt = 1.0 / cfg.master.control.rate_hz;
     let (driver, first): (Box<dyn MasterDriver>, MasterSensors) = match cfg.master.driver.kind {
-        teleop_common::config::DriverKind::Sim => {
-            let mut d = SimMaster::new(
-                &cfg,
-                scenario,
-                args.node.seed.wrapping_mul(7919).wrapping_add(1),
-            );
+        DriverKind::Sim => {
+            let seed = args.node.seed.wrapping_mul(7919).wrapping_add(1);
+            let scenario = Scenario::from(args.hardware.scenario);
+            let mut d = SimMaster::new(&cfg.sim_master(), scenario, seed);
             let first = d
                 .read(dt)
-                .map_err(|e| NodeError::failure(format!("driver: {e}")))?;
+                .map_err(|e| CliError::failure(format!("driver: {e}")))?;
             (Box::new(d), first)
         }
-        teleop_common::config::DriverKind::Udp => {
+        DriverKind::Udp => {
             let mut d = UdpMasterDriver::open(
                 &cfg.master.driver,
                 dt,
                 cfg.teleop.kp_um_per_rad,
                 cfg.teleop.slave_offset_um,
             )
-            .map_err(|e| NodeError::bad_input(format!("udp driver: {e}")))?;
+            .map_err(|e| CliError::bad_input(format!("udp driver: {e}")))?;
             tracing::info!("waiting for the rig at {}", cfg.master.driver.peer);
             let first = d
                 .probe(1000)
-                .map_err(|e| NodeError::failure(format!("udp driver: {e}")))?;
+                .map_err(|e| CliError::failure(format!("udp driver: {e}")))?;
             (Box::new(d), first)
         }
     };
@@ -95,176 +90,147 @@ fn run_cli(args: &MasterArgs) -> Result<(), NodeError> {
         listen: NodeArgs::endpoints(&args.node.listen, &cfg.link.master_listen),
         connect: NodeArgs::endpoints(&args.node.connect, &cfg.link.master_connect),
     };
-    let summary = run(
+    run(
         &cfg,
-        &spec,
+        spec,
         driver,
         first,
         args.node.record.as_deref(),
         args.node.duration,
         &shutdown,
-    )?;
-    announce("master", "SUMMARY", &summary);
-    Ok(())
+    )
+    .map(|_| ())
 }
 
 /// Runs the master until `shutdown`, or until the operator's task has lasted `duration_s`
 /// (simulated operator), or `duration_s` of wall time (a driver without an operator).
 pub fn run(
     cfg: &Config,
-    spec: &LinkSpec,
-    mut driver: Box<dyn MasterDriver>,
+    link: LinkSpec,
+    driver: Box<dyn MasterDriver>,
     first: MasterSensors,
     record: Option<&std::path::Path>,
     duration_s: Option<f64>,
     shutdown: &Shutdown,
-) -> Result<MasterSummary, NodeError> {
-    let mut link: Link<MasterToSlave, SlaveToMaster> =
-        Link::open(spec).map_err(|e| NodeError::failure(format!("zenoh link: {e}")))?;
-    announce(
-        "master",
-        "READY",
-        &serde_json::json!({"listen": spec.listen, "connect": spec.connect, "pair": cfg.link.pair, "driver": driver.name()}),
-    );
-    let (mut sink, recorder) = open_recorder::<MasterRecord>(record)?;
-    let rtt = RttCell::default();
-    let band = (cfg.analysis.omega_min_rad_s, cfg.omega_max_rad_s());
-    let monitor = Monitor::start(
-        "master",
-        TwoPort::from_config(cfg),
-        band,
-        rtt.clone(),
-        Duration::from_secs(2),
-    );
+) -> CliResult<MasterSummary> {
+    let frame = Frame {
+        link,
+        rate_hz: cfg.master.control.rate_hz,
+        stale_timeout_s: cfg.engage.stale_timeout_s,
+        two_port: cfg.two_port(),
+        band: cfg.analysis_band(),
+        record,
+        // The body ends the run itself: on the operator's task time when there is one.
+        duration_s: None,
+    };
+    let mut side = MasterSide::new(&cfg.master_side());
+    // Start from the first real reading, with the velocity estimate at rest there.
+    side.resume_after_hardware_loss(&first);
+    let body = MasterBody {
+        side,
+        hw: GuardedDriver::new(driver, first, cfg.master.driver.max_missed_periods),
+        duration_s,
+        engaged_after_s: None,
+        task_s: 0.0,
+    };
+    harness::run(&frame, body, shutdown)
+}
 
-    let rate = cfg.master.control.rate_hz;
-    let dt = 1.0 / rate;
-    let timeout_ns = (cfg.engage.stale_timeout_s * 1e9) as u64;
-    let mut side = MasterSide::new(cfg);
-    let mut guard = ReadingGuard::new(cfg.master.driver.max_missed_periods);
-    let link_params = cfg.link.clone();
-    let shutdown2 = shutdown.clone();
-    let start_ns = monotonic_ns();
-    let handle = std::thread::Builder::new()
-        .name("master-control".into())
-        .spawn(move || {
-            let thread = setup_thread(link_params.timer_slack_ns, link_params.rt_priority);
-            // Lockstep plants catch up after a late tick; hardware on its own clock skips.
-            let overrun = if driver.name() == "sim" { Overrun::CatchUp } else { Overrun::Skip };
-            let mut timer = LoopTimer::with_overrun(dt, link_params.spin_us, overrun);
-            let mut peer = PeerStream::new(rtt);
-            let mut engaged_after_s = None;
-            // Start from the first real reading, with the velocity estimate at rest there.
-            let mut sensors = first;
-            side.resume_after_hardware_loss(&first);
-            let mut failure: Option<String> = None;
-            let mut task_s = 0.0;
-            while !shutdown2.requested() {
-                let op = driver.operator();
-                task_s = op.map_or((monotonic_ns() - start_ns) as f64 * 1e-9, |o| o.task_s);
-                let started = op.is_none_or(|o| o.started);
-                if duration_s.is_some_and(|d| started && task_s >= d) {
-                    break;
+/// The master's tick and what it keeps between ticks.
+struct MasterBody {
+    side: MasterSide,
+    hw: GuardedDriver<dyn MasterDriver>,
+    duration_s: Option<f64>,
+    engaged_after_s: Option<f64>,
+    task_s: f64,
+}
+
+impl MasterBody {
+    /// Reads, controls, writes, publishes and records one period.
+    fn control(
+        &mut self,
+        t: &mut Tick<'_, MasterToSlave, SlaveToMaster, MasterRecord>,
+    ) -> Result<(), String> {
+        if let Some(m) = &t.peer {
+            self.side.on_slave(m);
+        }
+        let slave_live = t.peer_fresh;
+        match self.hw.read(t.dt_s, t.periods)? {
+            Reading::Lost { now: first_period } => {
+                if first_period {
+                    tracing::warn!(
+                        "the device has not answered for {} periods: safe state (no torque, nothing published)",
+                        self.hw.missed()
+                    );
                 }
-                let tick = timer.wait();
-                let step_dt = dt * tick.periods as f64;
-                let now = monotonic_ns();
-                if let Some(m) = peer.poll(&mut link) {
-                    side.on_slave(&m);
-                }
-                let slave_live = peer.fresh(now, timeout_ns);
-                match guard.judge(driver.read(step_dt), tick.periods, &mut sensors) {
-                    Ok(Reading::Lost { now: first_period }) => {
-                        if first_period {
-                            tracing::warn!(
-                                "the device has not answered for {} periods: safe state (no torque, nothing published)",
-                                guard.missed()
-                            );
-                        }
-                        // No reading: no torque, and no state for the slave (its watchdog sees
-                        // a stale stream and goes safe); keep asking the device.
-                        if let Err(e) = driver.write(0.0) {
-                            failure = Some(e.to_string());
-                            break;
-                        }
-                        continue;
-                    }
-                    Ok(Reading::Fresh { after_gap: true, recovered }) => {
-                        // Restart the velocity estimate at the new reading.
-                        side.resume_after_hardware_loss(&sensors);
-                        if recovered {
-                            tracing::info!("the device answers again");
-                        }
-                    }
-                    Ok(_) => {}
-                    Err(e) => {
-                        failure = Some(e);
-                        break;
-                    }
-                }
-                let t = side.step(step_dt, &sensors, slave_live);
-                if let Err(e) = driver.write(t.out.u_n_m) {
-                    failure = Some(e.to_string());
-                    break;
-                }
-                driver.set_engaged(t.engaged);
-                if t.engaged && engaged_after_s.is_none() {
-                    let after = (now - start_ns) as f64 * 1e-9;
-                    engaged_after_s = Some(after);
-                    tracing::info!("slave engaged after {after:.2} s; operator starts the task");
-                }
-                let mut msg = MasterToSlave::new(peer.stamp(now));
-                side.fill(&sensors, slave_live, &mut msg);
-                link.send(msg);
-                let op = driver.operator().unwrap_or_default();
-                sink.push(MasterRecord {
-                    t_s: (now - start_ns) as f64 * 1e-9,
-                    feedback: t.feedback,
-                    f_h_n: sensors.f_h_n,
-                    reflected_n: t.out.reflected_force_n,
-                    f_e_d_n: t.f_e_d_n,
-                    x_s_d_um: t.x_s_d_um,
-                    slave_mode: t.slave_mode.code(),
-                    theta_rad: sensors.theta_rad,
-                    x_master_um: op.master_um,
-                    x_intended_um: op.intended_um,
-                    task_s: op.task_s,
-                    u_n_m: t.out.u_n_m,
-                    rtt_s: peer.rtt_s(),
-                    misses: timer.lateness.misses,
-                });
+                // No reading: no torque, and no state for the slave (its watchdog sees a stale
+                // stream and goes safe); keep asking the device.
+                return self.hw.driver.write(0.0).map_err(|e| e.to_string());
             }
-            let driver_report = DriverReport {
-                name: driver.name(),
-                stats: driver.stats(),
-            };
-            let report = LoopReport::gather(
-                driver_report,
-                rate,
-                thread,
-                &timer,
-                link.close(),
-                &peer,
-                &guard,
+            Reading::Fresh {
+                after_gap: true,
+                recovered,
+            } => {
+                // Restart the velocity estimate at the new reading.
+                self.side.resume_after_hardware_loss(&self.hw.last());
+                if recovered {
+                    tracing::info!("the device answers again");
+                }
+            }
+            _ => {}
+        }
+        let sensors = self.hw.last();
+        let tick = self.side.step(t.dt_s, &sensors, slave_live);
+        let driver = &mut self.hw.driver;
+        driver.write(tick.out.u_n_m).map_err(|e| e.to_string())?;
+        driver.set_engaged(tick.engaged);
+        if tick.engaged && self.engaged_after_s.is_none() {
+            self.engaged_after_s = Some(t.t_s);
+            tracing::info!(
+                "slave engaged after {:.2} s; operator starts the task",
+                t.t_s
             );
-            (MasterSummary { report, engaged_after_s, task_s }, failure, sink)
-        })
-        .map_err(|e| NodeError::failure(format!("control thread: {e}")))?;
-    let joined = handle
-        .join()
-        .map_err(|_| NodeError::failure("the control thread panicked"));
-    monitor.stop();
-    let (mut summary, failure, sink) = joined?;
-    drop(sink);
-    if let Some(r) = recorder {
-        summary.report.recording = Some(
-            r.finish()
-                .map_err(|e| NodeError::failure(format!("recording: {e}")))?,
-        );
+        }
+        let side = &self.side;
+        t.publish(|msg| side.fill(&sensors, slave_live, msg));
+        let op = driver.operator().unwrap_or_default();
+        t.record(tick.record(t.t_s, &sensors, &op, t.rtt_s(), t.misses()));
+        Ok(())
     }
-    if let Some(f) = failure {
-        announce("master", "SUMMARY", &summary);
-        return Err(NodeError::failure(format!("hardware: {f}")));
+}
+
+impl NodeBody for MasterBody {
+    type Out = MasterToSlave;
+    type In = SlaveToMaster;
+    type Row = MasterRecord;
+    type Summary = MasterSummary;
+
+    fn driver(&self) -> (&'static str, DriverTiming) {
+        self.hw.identity()
     }
-    Ok(summary)
+
+    fn tick(
+        &mut self,
+        t: &mut Tick<'_, MasterToSlave, SlaveToMaster, MasterRecord>,
+    ) -> Result<Flow, String> {
+        self.control(t)?;
+        // The task's time with a simulated operator; the node's own without one.
+        let op = self.hw.driver.operator();
+        self.task_s = op.map_or(t.t_s, |o| o.task_s);
+        let started = op.is_none_or(|o| o.started);
+        let done = self.duration_s.is_some_and(|d| started && self.task_s >= d);
+        Ok(if done { Flow::Stop } else { Flow::Continue })
+    }
+
+    fn hardware(&self) -> HardwareReport {
+        self.hw.report()
+    }
+
+    fn finish(self, report: LoopReport) -> MasterSummary {
+        MasterSummary {
+            report,
+            engaged_after_s: self.engaged_after_s,
+            task_s: self.task_s,
+        }
+    }
 }

@@ -43,6 +43,7 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(5.0);
     // SAFETY: sysconf only reads a system constant.
+    #[allow(unsafe_code)]
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
     println!("| delay each way ms | spin µs | netem CPU % of one core | replies |");
     println!("|---|---|---|---|");

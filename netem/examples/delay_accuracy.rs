@@ -18,15 +18,12 @@ use std::time::Duration;
 use netem::timing::{self, Clock, Nanos};
 use netem::{Config, LinkSpec};
 use serde_json::json;
+use teleop_common::histogram::quantile;
 
 const MSG: usize = 64;
 
-fn pct(v: &mut [f64], p: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * p).round() as usize]
+fn pct(v: &[f64], p: f64) -> f64 {
+    quantile(v.iter().copied(), p).unwrap_or(f64::NAN)
 }
 
 fn encode(seq: u64, t: Nanos) -> [u8; MSG] {
@@ -194,8 +191,8 @@ fn main() {
             };
             let lost = n as usize - lat.len();
             let lat_w: Vec<f64> = lat.drain(warmup.min(lat.len())..).collect();
-            let mut l = lat_w.clone();
-            let mut err: Vec<f64> = lat_w.iter().map(|x| (x - delay * 1e3).abs()).collect();
+            let l = lat_w.clone();
+            let err: Vec<f64> = lat_w.iter().map(|x| (x - delay * 1e3).abs()).collect();
             let st = &proxy.stats().links[link].up;
             let netem_cols = if path == "direct" {
                 ("-".to_string(), "-".to_string())
@@ -207,10 +204,10 @@ fn main() {
             };
             println!(
                 "| {proto} | {path} | {delay} | {:.0} | {:.0} | {:.0} | {:.0} | {} | {} | {lost} |",
-                pct(&mut l, 0.5),
-                pct(&mut l, 0.99),
-                pct(&mut err, 0.5),
-                pct(&mut err, 0.99),
+                pct(&l, 0.5),
+                pct(&l, 0.99),
+                pct(&err, 0.5),
+                pct(&err, 0.99),
                 netem_cols.0,
                 netem_cols.1,
             );

@@ -11,6 +11,7 @@ use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand};
 use serde_json::{json, Value};
+use teleop_common::exit::{self, CliError, CliResult};
 
 use crate::control::{Client, ClientError};
 use crate::endpoint::{LinkSpec, Proto};
@@ -158,29 +159,15 @@ where
     I: IntoIterator<Item = T>,
     T: Into<OsString> + Clone,
 {
-    let cli = match Cli::try_parse_from(args) {
+    let cli: Cli = match exit::parse_args("netem", args) {
         Ok(c) => c,
-        Err(e) => {
-            if e.use_stderr() {
-                // One line: clap's first line names the flag and value.
-                let text = e.to_string();
-                let line = text.lines().next().unwrap_or("invalid arguments");
-                eprintln!("netem: {line}");
-            } else {
-                let _ = e.print();
-            }
-            return e.exit_code().clamp(0, 255) as u8;
-        }
+        Err(code) => return code,
     };
-    match cli.cmd {
+    let result = match cli.cmd {
         Some(Cmd::Ctl(c)) => ctl(c),
         None => run(cli.run),
-    }
-}
-
-fn usage_error(msg: impl std::fmt::Display) -> u8 {
-    eprintln!("netem: error: {msg}");
-    2
+    };
+    exit::report("netem", result)
 }
 
 /// Builds the proxy config from the run flags (errors name the flag/key).
@@ -273,21 +260,15 @@ fn init_logging() {
         .try_init();
 }
 
-fn run(a: RunArgs) -> u8 {
+fn run(a: RunArgs) -> CliResult {
     init_logging();
-    let config = match build_config(&a) {
-        Ok(c) => c,
-        Err(e) => return usage_error(e),
-    };
+    let config = build_config(&a).map_err(CliError::bad_input)?;
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         // A second signal while shutting down exits at once.
         let r = signal_hook::flag::register_conditional_shutdown(sig, 130, stop.clone())
             .and_then(|_| signal_hook::flag::register(sig, stop.clone()));
-        if let Err(e) = r {
-            eprintln!("netem: error: cannot install signal handler: {e}");
-            return 1;
-        }
+        r.map_err(|e| CliError::failure(format!("cannot install signal handler: {e}")))?;
     }
     let r = crate::run(config, &stop, |ready| {
         let mut out = std::io::stdout().lock();
@@ -301,13 +282,10 @@ fn run(a: RunArgs) -> u8 {
                 "netem: final stats {}",
                 serde_json::to_string(&stats).unwrap_or_default()
             );
-            0
+            Ok(())
         }
-        Err(StartError::Settings(e)) => usage_error(e),
-        Err(StartError::Io(e)) => {
-            eprintln!("netem: error: {e}");
-            1
-        }
+        Err(StartError::Settings(e)) => Err(CliError::bad_input(e)),
+        Err(StartError::Io(e)) => Err(CliError::failure(e)),
     }
 }
 
@@ -315,7 +293,7 @@ fn print_json(v: &Value) {
     println!("{}", serde_json::to_string_pretty(v).unwrap_or_default());
 }
 
-fn ctl(c: CtlArgs) -> u8 {
+fn ctl(c: CtlArgs) -> CliResult {
     let client = Client::new(&c.control);
     let r = match c.action {
         CtlAction::Get => client.request("GET", "/settings", None),
@@ -325,10 +303,8 @@ fn ctl(c: CtlArgs) -> u8 {
         CtlAction::Set { assignments } => {
             let mut patch = json!({});
             for s in &assignments {
-                match settings::parse_assignment(s) {
-                    Ok(p) => settings::merge(&mut patch, &p),
-                    Err(e) => return usage_error(e),
-                }
+                let p = settings::parse_assignment(s).map_err(CliError::bad_input)?;
+                settings::merge(&mut patch, &p);
             }
             client.request("PATCH", "/settings", Some(&patch))
         }
@@ -341,13 +317,10 @@ fn ctl(c: CtlArgs) -> u8 {
                 }
             }
             print_json(v.get("settings").unwrap_or(&v));
-            0
+            Ok(())
         }
-        Err(ClientError::Rejected { msg, .. }) => usage_error(msg),
-        Err(e) => {
-            eprintln!("netem: error: {e}");
-            1
-        }
+        Err(ClientError::Rejected { msg, .. }) => Err(CliError::bad_input(msg)),
+        Err(e) => Err(CliError::failure(e)),
     }
 }
 

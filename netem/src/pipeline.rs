@@ -436,7 +436,7 @@ mod tests {
             assert!((m - 20.0).abs() < 0.1, "{dist:?} mean {m}");
             assert!((sd - 2.0).abs() < 0.3, "{dist:?} std {sd}");
             v.sort_by(f64::total_cmp);
-            let q = |p: f64| v[(p * (v.len() - 1) as f64) as usize];
+            let q = |p: f64| teleop_common::histogram::quantile_sorted(&v, p).unwrap();
             // Right-skewed: the upper tail is longer than the lower one.
             assert!(q(0.999) - q(0.5) > 2.0 * (q(0.5) - q(0.001)), "{dist:?}");
         }

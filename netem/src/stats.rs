@@ -4,6 +4,7 @@ use std::sync::atomic::{AtomicI64, AtomicU64, Ordering::Relaxed};
 use std::sync::Mutex;
 
 use serde::{Deserialize, Serialize};
+use teleop_common::histogram::rank;
 
 use crate::pipeline::DropCause;
 use crate::timing::Nanos;
@@ -46,7 +47,8 @@ impl Percentiles {
         }
         let mut s = v.to_vec();
         s.sort_unstable();
-        let q = |p: f64| s[((s.len() - 1) as f64 * p).round() as usize] as f64 / 1e3;
+        // The project's one quantile rule (nearest rank).
+        let q = |p: f64| s[rank(s.len(), p)] as f64 / 1e3;
         Self {
             samples: s.len(),
             mean: s.iter().map(|&x| x as f64).sum::<f64>() / s.len() as f64 / 1e3,

@@ -48,6 +48,7 @@ pub fn set_thread_timer_slack_min() -> bool {
     {
         // SAFETY: PR_SET_TIMERSLACK takes one integer argument by value and
         // only changes a scalar attribute of the calling thread.
+        #[allow(unsafe_code)]
         let rc = unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) };
         rc == 0
     }
@@ -69,6 +70,7 @@ pub fn set_thread_realtime(prio: i32) -> std::io::Result<()> {
         };
         // SAFETY: pthread_self() is always valid for the calling thread and
         // `param` outlives the call.
+        #[allow(unsafe_code)]
         let rc =
             unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
         if rc == 0 {

@@ -98,9 +98,8 @@ fn proxy(proto: &str, upstream: SocketAddr, settings: Value, control: bool) -> N
     netem::start(cfg).unwrap()
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+fn median(v: Vec<f64>) -> f64 {
+    teleop_common::histogram::median(v).expect("samples")
 }
 
 /// Round trips of a 16-byte message over an open TCP connection, ms.

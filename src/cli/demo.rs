@@ -1,23 +1,33 @@
 //! `teleop demo`: the whole system on one host as separate OS processes — slave-node, netem
-//! and master-node over real loopback sockets — with progress while it runs, a clean stop, and
-//! the same metrics as `teleop sim` computed from the nodes' recordings (next to the simulator's
-//! figures for the same scenario and delays), plus the measured round trip.
+//! and master-node over real loopback sockets (and, with `--driver udp`, the two plants as
+//! their own processes) — with progress while it runs, a clean stop, and the same metrics as
+//! `teleop sim` computed from the nodes' recordings, next to the simulator's figures for the
+//! same scenario and delays, plus the measured round trip.
+//!
+//! The run is a sequence of named steps: [`Plan::new`] (check the flags, write the run
+//! folder's config), [`launch`], [`wait_engaged`], [`run`], [`stop`], [`evaluate`],
+//! [`compare`] and [`report`]. Processes are started and stopped by `teleop_link::launch`,
+//! the launcher the integration tests use too.
 
-use std::io::{BufRead, BufReader};
-use std::net::{TcpListener, UdpSocket};
 use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdout, Command, Stdio};
-use std::sync::mpsc;
+use std::process::ExitStatus;
 use std::time::{Duration, Instant};
 
 use clap::{Args, ValueEnum};
 use serde_json::{json, Value};
-use teleop_common::metrics::StabilityLimits;
+use teleop_common::config::Config;
+use teleop_common::controller::FeedforwardModel;
+use teleop_common::engage::SlaveMode;
+use teleop_common::exit::{CliError, CliResult};
+use teleop_common::histogram::median;
+use teleop_common::metrics::{Metrics, StabilityLimits};
 use teleop_common::plant::Scenario;
-use teleop_common::recording::{parse_master, parse_slave, MasterRecord, SlaveRecord};
-use teleop_common::sim;
+use teleop_common::recording::{last_complete_row, parse_master, parse_slave};
+use teleop_common::recording::{MasterRecord, SlaveRecord};
+use teleop_common::sim::{self, SimOptions, SimOutput};
+use teleop_link::launch::{free_port, Launch, Process};
 
-use super::io::{print_json, write_atomic, CliError, CliResult};
+use super::io::{print_json, write_atomic};
 use super::sim::{hysteresis_loops, merge, plot_run, print_metrics, RunArgs};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -27,7 +37,7 @@ pub enum Transport {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum DriverArg {
+pub enum DemoDriver {
     /// Each node drives its built-in simulated plant in lockstep.
     Sim,
     /// Each node drives an external plant process over UDP (`teleop plant serve`): five
@@ -38,8 +48,8 @@ pub enum DriverArg {
 #[derive(Debug, Args)]
 pub struct DemoArgs {
     /// The nodes' hardware driver.
-    #[arg(long, value_enum, default_value_t = DriverArg::Sim)]
-    pub driver: DriverArg,
+    #[arg(long, value_enum, default_value_t = DemoDriver::Sim)]
+    pub driver: DemoDriver,
     #[command(flatten)]
     pub run: RunArgs,
     /// Zenoh link between the nodes (both through netem).
@@ -58,52 +68,128 @@ pub struct DemoArgs {
     pub json: bool,
 }
 
-/// Child processes that are stopped (SIGTERM, then SIGKILL) however the demo ends.
-struct Children(Vec<(String, Child)>);
-
-impl Children {
-    fn stop(&mut self, name: &str, grace: Duration) -> Option<std::process::ExitStatus> {
-        let i = self.0.iter().position(|(n, _)| n == name)?;
-        let (_, mut child) = self.0.remove(i);
-        terminate(&mut child, grace)
+pub fn demo_cmd(a: &DemoArgs) -> CliResult {
+    let j = run_demo(a)?;
+    if a.json {
+        print_json(&j);
     }
+    Ok(())
 }
 
-impl Drop for Children {
-    fn drop(&mut self) {
-        for (_, child) in &mut self.0 {
-            terminate(child, Duration::from_secs(3));
+/// Runs the demo; returns the JSON report (metrics of the recordings, the simulator's, the
+/// measured round trip, the nodes' and netem's summaries).
+pub fn run_demo(a: &DemoArgs) -> CliResult<Value> {
+    let plan = Plan::new(a)?;
+    let mut system = launch(&plan)?;
+    wait_engaged(&plan, &mut system)?;
+    let status = run(&plan, &mut system)?;
+    let summaries = stop(system, status)?;
+    let measured = evaluate(&plan)?;
+    let simulated = compare(&plan)?;
+    Ok(report(&plan, &summaries, &measured, &simulated))
+}
+
+/// Step 1: what will run, checked before anything starts.
+pub struct Plan<'a> {
+    args: &'a DemoArgs,
+    cfg: Config,
+    opts: SimOptions,
+    out: PathBuf,
+    cfg_path: PathBuf,
+    proto: &'static str,
+    scenario: &'static str,
+    bins: Binaries,
+    /// The master must have finished the task by then.
+    deadline: Instant,
+}
+
+struct Binaries {
+    teleop: PathBuf,
+    slave: PathBuf,
+    master: PathBuf,
+    netem: PathBuf,
+}
+
+impl<'a> Plan<'a> {
+    pub fn new(a: &'a DemoArgs) -> CliResult<Plan<'a>> {
+        let cfg = a.run.config()?;
+        let opts = a.run.options()?;
+        if let Some(l) = a.loss {
+            if !(0.0..=1.0).contains(&l) {
+                return Err(CliError::bad_input(format!(
+                    "--loss {l}: a probability within [0, 1]"
+                )));
+            }
+            if a.transport == Transport::Tcp {
+                return Err(CliError::bad_input(
+                    "--loss applies to UDP only (TCP is a reliable byte stream); add --transport udp",
+                ));
+            }
+        }
+        let out = a.out.clone().unwrap_or_else(|| {
+            let secs = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0);
+            PathBuf::from(format!("runs/demo-{secs}"))
+        });
+        std::fs::create_dir_all(&out)
+            .map_err(|e| CliError::bad_input(format!("{}: {e}", out.display())))?;
+        let cfg_path = out.join("config.toml");
+        let cfg_text =
+            toml::to_string(&cfg).map_err(|e| CliError::failure(format!("config: {e}")))?;
+        write_atomic(&cfg_path, cfg_text.as_bytes())?;
+        let bins = Binaries {
+            teleop: std::env::current_exe().map_err(|e| CliError::failure(e.to_string()))?,
+            slave: bin_path("slave-node")?,
+            master: bin_path("master-node")?,
+            netem: bin_path("netem")?,
+        };
+        let rtt = cfg.teleop.t1_s + cfg.teleop.t2_s;
+        let deadline =
+            Instant::now() + Duration::from_secs_f64(opts.duration_s + 120.0 + 4.0 * rtt);
+        Ok(Plan {
+            args: a,
+            proto: match a.transport {
+                Transport::Tcp => "tcp",
+                Transport::Udp => "udp",
+            },
+            scenario: match opts.scenario {
+                Scenario::FreeMotion => "free-motion",
+                Scenario::Contact => "contact",
+            },
+            cfg,
+            opts,
+            out,
+            cfg_path,
+            bins,
+            deadline,
+        })
+    }
+
+    /// A progress line: on stdout, or on stderr when stdout carries the JSON.
+    fn say(&self, m: String) {
+        if self.args.json {
+            eprintln!("{m}");
+        } else {
+            println!("{m}");
         }
     }
-}
 
-fn terminate(child: &mut Child, grace: Duration) -> Option<std::process::ExitStatus> {
-    if let Ok(Some(s)) = child.try_wait() {
-        return Some(s);
+    fn seed(&self) -> String {
+        self.opts.seed.to_string()
     }
-    send_sigterm(child.id());
-    let t0 = Instant::now();
-    while t0.elapsed() < grace {
-        if let Ok(Some(s)) = child.try_wait() {
-            return Some(s);
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let _ = child.kill();
-    child.wait().ok()
-}
 
-fn send_sigterm(pid: u32) {
-    #[allow(unsafe_code)]
-    // SAFETY: kill(2) with a pid of our own child and a valid signal number has no memory effects.
-    unsafe {
-        libc::kill(pid as libc::pid_t, libc::SIGTERM);
+    fn start(&self, name: &str, program: &Path, args: Vec<String>) -> CliResult<Process> {
+        Launch::new(program)
+            .args(args)
+            .start(name, self.out.join(format!("{name}.log")))
     }
 }
 
 /// Where the node binaries are: next to this executable (cargo puts them together), or
 /// `TELEOP_BIN_DIR`.
-pub fn bin_path(name: &str) -> CliResult<PathBuf> {
+fn bin_path(name: &str) -> CliResult<PathBuf> {
     let dir = match std::env::var_os("TELEOP_BIN_DIR") {
         Some(d) => PathBuf::from(d),
         None => std::env::current_exe()
@@ -122,161 +208,39 @@ pub fn bin_path(name: &str) -> CliResult<PathBuf> {
     }
 }
 
-/// A free loopback port for `transport` (bound, read back, released).
-pub fn free_port(transport: Transport) -> CliResult<u16> {
-    let port = match transport {
-        Transport::Tcp => TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()),
-        Transport::Udp => UdpSocket::bind("127.0.0.1:0").and_then(|s| s.local_addr()),
+/// The running processes, stopped (SIGTERM, then SIGKILL) however the demo ends.
+pub struct System {
+    /// In start order: the plants (udp driver), slave, netem, master.
+    procs: Vec<Process>,
+    netem_control: String,
+}
+
+impl System {
+    fn get(&mut self, name: &str) -> CliResult<&mut Process> {
+        self.procs
+            .iter_mut()
+            .find(|p| p.name == name)
+            .ok_or_else(|| CliError::failure(format!("no process {name}")))
     }
-    .map_err(|e| CliError::failure(format!("no free port: {e}")))?
-    .port();
-    Ok(port)
-}
 
-/// Lines of a child's stdout, read on a thread so waiting never blocks on the pipe.
-fn line_reader(stdout: ChildStdout) -> mpsc::Receiver<String> {
-    let (tx, rx) = mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if tx.send(line).is_err() {
-                break;
-            }
-        }
-    });
-    rx
-}
-
-/// Waits for a line starting with `prefix` and returns the JSON after it.
-fn wait_for(
-    rx: &mpsc::Receiver<String>,
-    prefix: &str,
-    timeout: Duration,
-    who: &str,
-    log: &Path,
-) -> CliResult<Value> {
-    let deadline = Instant::now() + timeout;
-    loop {
-        let left = deadline.saturating_duration_since(Instant::now());
-        match rx.recv_timeout(left) {
-            Ok(line) => {
-                if let Some(rest) = line.strip_prefix(prefix) {
-                    return serde_json::from_str(rest.trim()).map_err(|e| {
-                        CliError::failure(format!("{who}: bad {prefix:?} line ({e}): {line}"))
-                    });
-                }
-            }
-            Err(_) => {
-                return Err(CliError::failure(format!(
-                    "{who} did not report {:?} within {:.0} s (see {})",
-                    prefix.trim(),
-                    timeout.as_secs_f64(),
-                    log.display()
-                )))
-            }
-        }
+    fn take(&mut self, name: &str) -> Option<Process> {
+        let i = self.procs.iter().position(|p| p.name == name)?;
+        Some(self.procs.remove(i))
     }
 }
 
-fn spawn(bin: &Path, args: &[String], log: &Path) -> CliResult<Child> {
-    let err = std::fs::File::create(log)
-        .map_err(|e| CliError::failure(format!("{}: {e}", log.display())))?;
-    Command::new(bin)
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::from(err))
-        .spawn()
-        .map_err(|e| CliError::failure(format!("cannot start {}: {e}", bin.display())))
-}
-
-/// The last complete line of a CSV that is being written.
-fn last_row(path: &Path) -> Option<MasterRecord> {
-    let text = std::fs::read_to_string(path).ok()?;
-    let mut lines = text.lines();
-    let header = lines.next()?;
-    let body: Vec<&str> = text.lines().skip(1).collect();
-    let last = body.iter().rev().nth(1).or(body.last())?;
-    parse_master(&format!("{header}\n{last}\n"))
-        .ok()?
-        .into_iter()
-        .next()
-}
-
-fn median(mut v: Vec<f64>) -> Option<f64> {
-    v.retain(|x| x.is_finite());
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    Some(v[v.len() / 2])
-}
-
-pub fn demo_cmd(a: &DemoArgs) -> CliResult {
-    let j = run_demo(a)?;
-    if a.json {
-        print_json(&j);
-    }
-    Ok(())
-}
-
-/// Runs the demo; returns the JSON report (metrics of the recordings, the simulator's, the
-/// measured round trip, the nodes' and netem's summaries).
-pub fn run_demo(a: &DemoArgs) -> CliResult<Value> {
-    let cfg = a.run.config()?;
-    let opts = a.run.options()?;
-    if let Some(l) = a.loss {
-        if !(0.0..=1.0).contains(&l) {
-            return Err(CliError::bad_input(format!(
-                "--loss {l}: a probability within [0, 1]"
-            )));
-        }
-        if a.transport == Transport::Tcp {
-            return Err(CliError::bad_input(
-                "--loss applies to UDP only (TCP is a reliable byte stream); add --transport udp",
-            ));
-        }
-    }
-    let out = a.out.clone().unwrap_or_else(|| {
-        let secs = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_secs())
-            .unwrap_or(0);
-        PathBuf::from(format!("runs/demo-{secs}"))
-    });
-    std::fs::create_dir_all(&out)
-        .map_err(|e| CliError::bad_input(format!("{}: {e}", out.display())))?;
-    let cfg_path = out.join("config.toml");
-    let cfg_text = toml::to_string(&cfg).map_err(|e| CliError::failure(format!("config: {e}")))?;
-    write_atomic(&cfg_path, cfg_text.as_bytes())?;
-    let say = |m: String| {
-        if !a.json {
-            println!("{m}");
-        } else {
-            eprintln!("{m}");
-        }
+/// Step 2: the plants (with `--driver udp`), the slave, netem between them, and the master,
+/// each waited for until it announces READY.
+pub fn launch(plan: &Plan) -> CliResult<System> {
+    let cfg_path = plan.cfg_path.display().to_string();
+    let mut system = System {
+        procs: vec![],
+        netem_control: String::new(),
     };
-    let (slave_bin, master_bin, netem_bin) = (
-        bin_path("slave-node")?,
-        bin_path("master-node")?,
-        bin_path("netem")?,
-    );
-    let proto = match a.transport {
-        Transport::Tcp => "tcp",
-        Transport::Udp => "udp",
-    };
-    let scenario = match opts.scenario {
-        Scenario::FreeMotion => "free-motion",
-        Scenario::Contact => "contact",
-    };
-    let seed = opts.seed.to_string();
-    let mut children = Children(vec![]);
-
-    // 0. With the udp driver, the two plants run as their own processes first.
     let mut rigs: Vec<(String, String)> = vec![];
-    if a.driver == DriverArg::Udp {
-        let teleop_bin = std::env::current_exe().map_err(|e| CliError::failure(e.to_string()))?;
+    if plan.args.driver == DemoDriver::Udp {
         for role in ["slave", "master"] {
-            let args: Vec<String> = vec![
+            let args = vec![
                 "plant".into(),
                 "serve".into(),
                 "--role".into(),
@@ -284,327 +248,381 @@ pub fn run_demo(a: &DemoArgs) -> CliResult<Value> {
                 "--listen".into(),
                 "127.0.0.1:0".into(),
                 "--config".into(),
-                cfg_path.display().to_string(),
+                cfg_path.clone(),
                 "--scenario".into(),
-                scenario.into(),
+                plan.scenario.into(),
                 "--seed".into(),
-                seed.clone(),
+                plan.seed(),
             ];
-            let log = out.join(format!("plant-{role}.log"));
-            let mut p = spawn(&teleop_bin, &args, &log)?;
-            let lines = line_reader(
-                p.stdout
-                    .take()
-                    .ok_or_else(|| CliError::failure("plant stdout"))?,
-            );
-            children.0.push((format!("plant-{role}"), p));
-            let ready = wait_for(
-                &lines,
-                "PLANT READY ",
-                Duration::from_secs(20),
-                "teleop plant serve",
-                &log,
-            )?;
-            let addr = ready["listen"].as_str().unwrap_or_default().to_string();
-            rigs.push((role.to_string(), addr));
+            let p = plan.start(&format!("plant-{role}"), &plan.bins.teleop, args)?;
+            let ready = p.wait_line("PLANT READY ", Duration::from_secs(20))?;
+            rigs.push((
+                role.to_string(),
+                ready["listen"].as_str().unwrap_or_default().to_string(),
+            ));
+            system.procs.push(p);
         }
     }
-    let rig_args = |role: &str| -> Vec<String> {
+    let rig = |role: &str| -> Vec<String> {
         rigs.iter()
             .find(|(r, _)| r == role)
-            .map(|(_, a)| {
-                vec![
-                    "--driver".to_string(),
-                    "udp".to_string(),
-                    "--rig".to_string(),
-                    a.clone(),
-                ]
-            })
+            .map(|(_, a)| vec!["--driver".into(), "udp".into(), "--rig".into(), a.clone()])
             .unwrap_or_default()
     };
+    let common = |record: &str| -> Vec<String> {
+        vec![
+            "--config".into(),
+            cfg_path.clone(),
+            "--record".into(),
+            plan.out.join(record).display().to_string(),
+            "--scenario".into(),
+            plan.scenario.into(),
+            "--seed".into(),
+            plan.seed(),
+        ]
+    };
 
-    // 1. The slave listens on loopback.
-    let slave_port = free_port(a.transport)?;
-    let slave_ep = format!("{proto}/127.0.0.1:{slave_port}");
-    let mut slave_args: Vec<String> = vec![
-        "--config".into(),
-        cfg_path.display().to_string(),
-        "--listen".into(),
-        slave_ep.clone(),
-        "--record".into(),
-        out.join("slave.csv").display().to_string(),
-        "--scenario".into(),
-        scenario.into(),
-        "--seed".into(),
-        seed.clone(),
-    ];
-    if let Some(m) = &a.run.model {
-        slave_args.extend(["--model".into(), m.display().to_string()]);
-    }
-    slave_args.extend(rig_args("slave"));
-    let slave_log = out.join("slave.log");
-    let mut slave = spawn(&slave_bin, &slave_args, &slave_log)?;
-    let slave_lines = line_reader(
-        slave
-            .stdout
-            .take()
-            .ok_or_else(|| CliError::failure("slave stdout"))?,
+    // The slave listens on loopback.
+    let slave_ep = format!(
+        "{}/127.0.0.1:{}",
+        plan.proto,
+        free_port(plan.args.transport == Transport::Udp)?
     );
-    children.0.push(("slave".into(), slave));
-    wait_for(
-        &slave_lines,
-        "SLAVE READY ",
-        Duration::from_secs(60),
-        "slave-node",
-        &slave_log,
-    )?;
+    let mut args = common("slave.csv");
+    args.extend(["--listen".into(), slave_ep.clone()]);
+    if let Some(m) = &plan.args.run.model {
+        args.extend(["--model".into(), m.display().to_string()]);
+    }
+    args.extend(rig("slave"));
+    let slave = plan.start("slave", &plan.bins.slave, args)?;
+    slave.wait_line("SLAVE READY ", Duration::from_secs(60))?;
+    system.procs.push(slave);
 
-    // 2. netem between them: up = master → slave (T1), down = slave → master (T2).
-    let mut netem_args: Vec<String> = vec![
+    // netem between them: up = master → slave (T1), down = slave → master (T2).
+    let t = &plan.cfg.teleop;
+    let mut args: Vec<String> = vec![
         "--link".into(),
-        format!("{proto}/127.0.0.1:0={slave_ep}"),
+        format!("{}/127.0.0.1:0={slave_ep}", plan.proto),
         "--control".into(),
         "127.0.0.1:0".into(),
         "--up-delay-ms".into(),
-        format!("{}", cfg.teleop.t1_s * 1e3),
+        format!("{}", t.t1_s * 1e3),
         "--down-delay-ms".into(),
-        format!("{}", cfg.teleop.t2_s * 1e3),
+        format!("{}", t.t2_s * 1e3),
         "--seed".into(),
-        seed.clone(),
+        plan.seed(),
     ];
-    if let Some(l) = a.loss {
-        netem_args.extend(["--set".into(), format!("loss={l}")]);
+    if let Some(l) = plan.args.loss {
+        args.extend(["--set".into(), format!("loss={l}")]);
     }
-    for s in &a.netem_set {
-        netem_args.extend(["--set".into(), s.clone()]);
+    for s in &plan.args.netem_set {
+        args.extend(["--set".into(), s.clone()]);
     }
-    let netem_log = out.join("netem.log");
-    let mut netem = spawn(&netem_bin, &netem_args, &netem_log)?;
-    let netem_lines = line_reader(
-        netem
-            .stdout
-            .take()
-            .ok_or_else(|| CliError::failure("netem stdout"))?,
-    );
-    children.0.push(("netem".into(), netem));
-    let ready = wait_for(
-        &netem_lines,
-        "NETEM READY ",
-        Duration::from_secs(20),
-        "netem",
-        &netem_log,
-    )?;
+    let netem = plan.start("netem", &plan.bins.netem, args)?;
+    let ready = netem.wait_line("NETEM READY ", Duration::from_secs(20))?;
+    system.procs.push(netem);
     let netem_ep = ready["links"][0]["listen"]
         .as_str()
         .ok_or_else(|| CliError::failure(format!("netem READY line without a link: {ready}")))?
         .to_string();
-    let control = ready["control"].as_str().unwrap_or_default().to_string();
+    system.netem_control = ready["control"].as_str().unwrap_or_default().to_string();
 
-    // 3. The master connects to netem only.
-    let mut master_args: Vec<String> = vec![
-        "--config".into(),
-        cfg_path.display().to_string(),
+    // The master connects to netem only.
+    let mut args = common("master.csv");
+    args.extend([
         "--connect".into(),
         netem_ep.clone(),
-        "--record".into(),
-        out.join("master.csv").display().to_string(),
         "--duration".into(),
-        format!("{}", opts.duration_s),
-        "--scenario".into(),
-        scenario.into(),
-        "--seed".into(),
-        seed.clone(),
-    ];
-    master_args.extend(rig_args("master"));
-    let master_log = out.join("master.log");
-    let mut master = spawn(&master_bin, &master_args, &master_log)?;
-    let master_lines = line_reader(
-        master
-            .stdout
-            .take()
-            .ok_or_else(|| CliError::failure("master stdout"))?,
-    );
-    say(format!(
+        format!("{}", plan.opts.duration_s),
+    ]);
+    args.extend(rig("master"));
+    system
+        .procs
+        .push(plan.start("master", &plan.bins.master, args)?);
+    plan.say(format!(
         "demo: slave-node on {slave_ep}, netem {netem_ep} → {slave_ep} (T1 = {} s, T2 = {} s{}), master-node → {netem_ep}; run folder {}",
-        cfg.teleop.t1_s,
-        cfg.teleop.t2_s,
-        a.loss.map(|l| format!(", loss {:.1} %", l * 100.0)).unwrap_or_default(),
-        out.display()
+        t.t1_s,
+        t.t2_s,
+        plan.args.loss.map(|l| format!(", loss {:.1} %", l * 100.0)).unwrap_or_default(),
+        plan.out.display()
     ));
+    Ok(system)
+}
 
-    // 4. Progress until the master has run the task for the duration.
-    let limit = Duration::from_secs_f64(
-        opts.duration_s + 120.0 + 4.0 * (cfg.teleop.t1_s + cfg.teleop.t2_s),
-    );
-    let started = Instant::now();
-    let mut last_progress = Instant::now();
-    let master_status = loop {
-        if let Ok(Some(status)) = master.try_wait() {
-            break status;
-        }
-        if started.elapsed() > limit {
-            let _ = terminate(&mut master, Duration::from_secs(3));
-            return Err(CliError::failure(format!(
-                "master-node did not finish within {:.0} s (see {})",
-                limit.as_secs_f64(),
-                master_log.display()
-            )));
-        }
-        if last_progress.elapsed() > Duration::from_secs(3) {
-            last_progress = Instant::now();
-            let status = match last_row(&out.join("master.csv")) {
-                Some(r) if r.task_s > 0.0 => format!(
-                    "task {:.0}/{:.0} s, slave {}, round trip {}",
-                    r.task_s,
-                    opts.duration_s,
-                    mode_name(r.slave_mode),
-                    if r.rtt_s.is_finite() {
-                        format!("{:.3} s", r.rtt_s)
-                    } else {
-                        "-".into()
-                    }
-                ),
-                Some(r) => format!(
-                    "waiting for the slave to engage (slave {}, round trip {})",
-                    mode_name(r.slave_mode),
-                    if r.rtt_s.is_finite() {
-                        format!("{:.3} s", r.rtt_s)
-                    } else {
-                        "not measured yet".into()
-                    }
-                ),
-                None => "connecting".into(),
-            };
-            say(format!(
-                "demo: {:5.1} s  {status}",
-                started.elapsed().as_secs_f64()
-            ));
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    let master_summary = drain_summary(&master_lines, "MASTER SUMMARY ");
-    let netem_stats = netem_stats(&netem_bin, &control);
-    children.stop("slave", Duration::from_secs(10));
-    let slave_summary = drain_summary(&slave_lines, "SLAVE SUMMARY ");
-    children.stop("netem", Duration::from_secs(5));
-    children.stop("plant-slave", Duration::from_secs(5));
-    children.stop("plant-master", Duration::from_secs(5));
-    if !master_status.success() {
-        return Err(CliError::failure(format!(
-            "master-node failed ({master_status}); see {}",
-            master_log.display()
-        )));
+/// The master's newest complete recorded row.
+fn master_row(plan: &Plan) -> Option<MasterRecord> {
+    let text = std::fs::read_to_string(plan.out.join("master.csv")).ok()?;
+    last_complete_row(&text)
+}
+
+fn rtt_text(r: &MasterRecord, none: &str) -> String {
+    if r.rtt_s.is_finite() {
+        format!("{:.3} s", r.rtt_s)
+    } else {
+        none.into()
     }
-
-    // 5. Metrics from the recordings, and the simulator on the same scenario and delays.
-    let read = |p: PathBuf| {
-        std::fs::read_to_string(&p).map_err(|e| CliError::failure(format!("{}: {e}", p.display())))
-    };
-    let slave_rec: Vec<SlaveRecord> = parse_slave(&read(out.join("slave.csv"))?)
-        .map_err(|e| CliError::failure(format!("slave.csv: {e}")))?;
-    let master_rec: Vec<MasterRecord> = parse_master(&read(out.join("master.csv"))?)
-        .map_err(|e| CliError::failure(format!("master.csv: {e}")))?;
-    let wall = (opts.scenario == Scenario::Contact).then_some(cfg.environment.contact_position_um);
-    let metrics = sim::metrics_of(&slave_rec, &master_rec, wall, StabilityLimits::default());
-    let engaged_rtt: Vec<f64> = master_rec
-        .iter()
-        .filter(|r| r.feedback >= 1.0)
-        .map(|r| r.rtt_s)
-        .collect();
-    let rtt_median_s = median(engaged_rtt);
-    let (model, linear) = a.run.models(&cfg)?;
-    let sim_out = sim::run(&cfg, sim::feedforward_for(&cfg, &model, &linear), &opts)
-        .map_err(CliError::bad_input)?;
-    let loops = hysteresis_loops(&cfg.slave.stage, &model, &linear, opts.seed);
-    let title = format!(
-        "demo over {proto} through netem{}, T1 = {} s, T2 = {} s, kf = {}",
-        if a.driver == DriverArg::Udp {
-            ", plants over UDP"
-        } else {
-            ""
-        },
-        cfg.teleop.t1_s,
-        cfg.teleop.t2_s,
-        cfg.teleop.kf
-    );
-    let plot = out.join("demo.png");
-    let plot_result = plot_run(&plot, &slave_rec, &master_rec, &loops, &title);
-
-    let mut j = json!({
-        "run_folder": out.display().to_string(), "transport": proto, "scenario": scenario,
-        "t1_s": cfg.teleop.t1_s, "t2_s": cfg.teleop.t2_s, "kf": cfg.teleop.kf, "duration_s": opts.duration_s,
-        "loss": a.loss, "injected_round_trip_s": cfg.teleop.t1_s + cfg.teleop.t2_s,
-        "driver": match a.driver { DriverArg::Sim => "sim", DriverArg::Udp => "udp" },
-        "measured_round_trip_s": rtt_median_s,
-        "master": master_summary, "slave": slave_summary, "netem": netem_stats,
-    });
-    merge(&mut j, &metrics);
-    let mut sj = json!({});
-    merge(&mut sj, &sim_out.metrics);
-    j["sim"] = sj;
-    if !a.json {
-        println!("{title}, {} s task (from the recordings):", opts.duration_s);
-        print_metrics(&metrics);
-        println!(
-            "  round trip measured by the master: {} (injected T1+T2 = {:.3} s)",
-            rtt_median_s.map_or("-".into(), |r| format!("{r:.4} s median")),
-            cfg.teleop.t1_s + cfg.teleop.t2_s
-        );
-        let lat = |s: &Value, who: &str| {
-            let t = &s["loop_timing"];
-            if t.is_object() {
-                println!(
-                    "  {who} loop: {} ticks, lateness p50 {} us, p99 {} us, deadline misses {}",
-                    t["ticks"], t["p50_us"], t["p99_us"], t["deadline_misses"]
-                );
-            }
-        };
-        lat(&j["master"], "master");
-        lat(&j["slave"], "slave");
-        println!("the simulator on the same scenario and delays (teleop sim):");
-        print_metrics(&sim_out.metrics);
-        match &plot_result {
-            Ok(()) => println!("recordings, logs and figures: {} (demo.png)", out.display()),
-            Err(e) => println!(
-                "recordings and logs: {} (no figure: {})",
-                out.display(),
-                e.message
-            ),
-        }
-    }
-    Ok(j)
 }
 
 fn mode_name(code: u8) -> &'static str {
-    match code {
-        0 => "waiting",
-        1 => "aligning",
-        2 => "engaged",
-        3 => "safe",
-        _ => "?",
+    match SlaveMode::from_code(code) {
+        Some(SlaveMode::Waiting) => "waiting",
+        Some(SlaveMode::Aligning) => "aligning",
+        Some(SlaveMode::Engaged) => "engaged",
+        Some(SlaveMode::Safe) => "safe",
+        None => "?",
     }
 }
 
-/// The summary line a node prints at exit (waits briefly for it).
-fn drain_summary(rx: &mpsc::Receiver<String>, prefix: &str) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while let Ok(line) = rx.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
-        if let Some(rest) = line.strip_prefix(prefix) {
-            return serde_json::from_str(rest.trim()).unwrap_or(Value::Null);
+/// Polls the master every 100 ms, printing `progress` every 3 s, until `done` says so or the
+/// master exits (`Some(status)`); past the plan's deadline the master is stopped and it is an
+/// error.
+fn watch(
+    plan: &Plan,
+    system: &mut System,
+    done: impl Fn(Option<&MasterRecord>) -> bool,
+    progress: impl Fn(Option<&MasterRecord>) -> String,
+) -> CliResult<Option<ExitStatus>> {
+    let started = Instant::now();
+    let mut last_progress = Instant::now();
+    loop {
+        let master = system.get("master")?;
+        if let Some(status) = master.try_wait() {
+            return Ok(Some(status));
+        }
+        if Instant::now() > plan.deadline {
+            master.stop(Duration::from_secs(3));
+            return Err(CliError::failure(format!(
+                "master-node did not finish in time (see {})",
+                master.log().display()
+            )));
+        }
+        let row = master_row(plan);
+        if done(row.as_ref()) {
+            return Ok(None);
+        }
+        if last_progress.elapsed() > Duration::from_secs(3) {
+            last_progress = Instant::now();
+            plan.say(format!(
+                "demo: {:5.1} s  {}",
+                started.elapsed().as_secs_f64(),
+                progress(row.as_ref())
+            ));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// Step 3: until the master sees the slave engaged (or exits early).
+pub fn wait_engaged(plan: &Plan, system: &mut System) -> CliResult {
+    let engaged = SlaveMode::Engaged.code();
+    watch(
+        plan,
+        system,
+        |r| r.is_some_and(|r| r.slave_mode == engaged),
+        |r| match r {
+            Some(r) => format!(
+                "waiting for the slave to engage (slave {}, round trip {})",
+                mode_name(r.slave_mode),
+                rtt_text(r, "not measured yet")
+            ),
+            None => "connecting".into(),
+        },
+    )?;
+    Ok(())
+}
+
+/// Step 4: progress until the master has run the task for the duration and exited.
+pub fn run(plan: &Plan, system: &mut System) -> CliResult<ExitStatus> {
+    let d = plan.opts.duration_s;
+    let status = watch(
+        plan,
+        system,
+        |_| false,
+        |r| match r {
+            Some(r) => format!(
+                "task {:.0}/{d:.0} s, slave {}, round trip {}",
+                r.task_s,
+                mode_name(r.slave_mode),
+                rtt_text(r, "-")
+            ),
+            None => "connecting".into(),
+        },
+    )?;
+    // `watch` with a `done` that is never true returns only when the master exited.
+    status.ok_or_else(|| CliError::failure("master-node still running"))
+}
+
+/// What the processes reported on the way out.
+pub struct Summaries {
+    master: Value,
+    slave: Value,
+    netem: Value,
+}
+
+/// Step 5: the master's summary, netem's statistics, then the others stopped in order (each
+/// prints its summary on SIGTERM). A failed master is an error, after everything stopped.
+pub fn stop(mut system: System, master_status: ExitStatus) -> CliResult<Summaries> {
+    let line = |p: &Process, prefix: &str| {
+        p.wait_line(prefix, Duration::from_secs(10))
+            .unwrap_or(Value::Null)
+    };
+    let master = system
+        .take("master")
+        .ok_or_else(|| CliError::failure("no master"))?;
+    let master_summary = line(&master, "MASTER SUMMARY ");
+    let netem_stats = netem_stats(&system);
+    let mut slave = system.take("slave");
+    if let Some(s) = slave.as_mut() {
+        s.stop(Duration::from_secs(10));
+    }
+    let slave_summary = slave.map_or(Value::Null, |s| line(&s, "SLAVE SUMMARY "));
+    for name in ["netem", "plant-slave", "plant-master"] {
+        if let Some(mut p) = system.take(name) {
+            p.stop(Duration::from_secs(5));
         }
     }
-    Value::Null
+    if !master_status.success() {
+        return Err(CliError::failure(format!(
+            "master-node failed ({master_status}); see {}",
+            master.log().display()
+        )));
+    }
+    Ok(Summaries {
+        master: master_summary,
+        slave: slave_summary,
+        netem: netem_stats,
+    })
 }
 
 /// netem's statistics through its control API (`netem ctl … stats`).
-fn netem_stats(bin: &Path, control: &str) -> Value {
-    if control.is_empty() {
+fn netem_stats(system: &System) -> Value {
+    if system.netem_control.is_empty() {
         return Value::Null;
     }
-    Command::new(bin)
-        .args(["ctl", "--control", control, "stats"])
+    let Ok(bin) = bin_path("netem") else {
+        return Value::Null;
+    };
+    std::process::Command::new(bin)
+        .args(["ctl", "--control", &system.netem_control, "stats"])
         .output()
         .ok()
         .and_then(|o| serde_json::from_slice(&o.stdout).ok())
         .unwrap_or(Value::Null)
+}
+
+/// The recordings and what they measure.
+pub struct Measured {
+    slave: Vec<SlaveRecord>,
+    master: Vec<MasterRecord>,
+    metrics: Metrics,
+    rtt_median_s: Option<f64>,
+}
+
+/// Step 6: the metrics of the nodes' recordings, and the round trip the master measured while
+/// force feedback was on.
+pub fn evaluate(plan: &Plan) -> CliResult<Measured> {
+    let read = |name: &str| {
+        let p = plan.out.join(name);
+        std::fs::read_to_string(&p).map_err(|e| CliError::failure(format!("{}: {e}", p.display())))
+    };
+    let slave = parse_slave(&read("slave.csv")?)
+        .map_err(|e| CliError::failure(format!("slave.csv: {e}")))?;
+    let master = parse_master(&read("master.csv")?)
+        .map_err(|e| CliError::failure(format!("master.csv: {e}")))?;
+    let wall = (plan.opts.scenario == Scenario::Contact)
+        .then_some(plan.cfg.environment.contact_position_um);
+    let metrics = sim::metrics_of(&slave, &master, wall, StabilityLimits::default());
+    let rtt_median_s = median(master.iter().filter(|r| r.feedback >= 1.0).map(|r| r.rtt_s));
+    Ok(Measured {
+        slave,
+        master,
+        metrics,
+        rtt_median_s,
+    })
+}
+
+/// The simulator's run on the same scenario and delays, and the hysteresis loops of the
+/// model the slave used.
+pub struct Simulated {
+    out: SimOutput,
+    loops: super::sim::Loops,
+}
+
+/// Step 7: `teleop sim` on the same configuration.
+pub fn compare(plan: &Plan) -> CliResult<Simulated> {
+    let cfg = &plan.cfg;
+    let (model, linear) = plan.args.run.models(cfg)?;
+    let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
+    let out = sim::run(cfg, ff, &plan.opts).map_err(CliError::bad_input)?;
+    let loops = hysteresis_loops(&cfg.slave.stage, &model, &linear, plan.opts.seed);
+    Ok(Simulated { out, loops })
+}
+
+/// Step 8: the figure, the JSON report and (without `--json`) the printed comparison.
+pub fn report(plan: &Plan, s: &Summaries, m: &Measured, sim: &Simulated) -> Value {
+    let t = &plan.cfg.teleop;
+    let title = format!(
+        "demo over {} through netem{}, T1 = {} s, T2 = {} s, kf = {}",
+        plan.proto,
+        if plan.args.driver == DemoDriver::Udp {
+            ", plants over UDP"
+        } else {
+            ""
+        },
+        t.t1_s,
+        t.t2_s,
+        t.kf
+    );
+    let figure = plan.out.join("demo.png");
+    let plotted = plot_run(&figure, &m.slave, &m.master, &sim.loops, &title);
+    let mut j = json!({
+        "run_folder": plan.out.display().to_string(), "transport": plan.proto,
+        "scenario": plan.scenario, "t1_s": t.t1_s, "t2_s": t.t2_s, "kf": t.kf,
+        "duration_s": plan.opts.duration_s, "loss": plan.args.loss,
+        "injected_round_trip_s": t.t1_s + t.t2_s,
+        "driver": match plan.args.driver { DemoDriver::Sim => "sim", DemoDriver::Udp => "udp" },
+        "measured_round_trip_s": m.rtt_median_s,
+        "master": s.master, "slave": s.slave, "netem": s.netem,
+    });
+    merge(&mut j, &m.metrics);
+    let mut sj = json!({});
+    merge(&mut sj, &sim.out.metrics);
+    j["sim"] = sj;
+    if plan.args.json {
+        return j;
+    }
+    println!(
+        "{title}, {} s task (from the recordings):",
+        plan.opts.duration_s
+    );
+    print_metrics(&m.metrics);
+    println!(
+        "  round trip measured by the master: {} (injected T1+T2 = {:.3} s)",
+        m.rtt_median_s
+            .map_or("-".into(), |r| format!("{r:.4} s median")),
+        t.t1_s + t.t2_s
+    );
+    for (who, summary) in [("master", &s.master), ("slave", &s.slave)] {
+        let l = &summary["loop_timing"];
+        if l.is_object() {
+            println!(
+                "  {who} loop: {} ticks, lateness p50 {} us, p99 {} us, deadline misses {}",
+                l["ticks"], l["p50_us"], l["p99_us"], l["deadline_misses"]
+            );
+        }
+    }
+    println!("the simulator on the same scenario and delays (teleop sim):");
+    print_metrics(&sim.out.metrics);
+    match &plotted {
+        Ok(()) => println!(
+            "recordings, logs and figures: {} (demo.png)",
+            plan.out.display()
+        ),
+        Err(e) => println!(
+            "recordings and logs: {} (no figure: {})",
+            plan.out.display(),
+            e.message
+        ),
+    }
+    j
 }

@@ -6,16 +6,19 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::json;
-use teleop_common::hysteresis::evaluation::evaluate_on_stage;
 use teleop_common::hysteresis::identify::Identified;
 use teleop_common::hysteresis::{identify, FitReport, IdentifyOptions, LinearModel, ModifiedPi};
 use teleop_common::plant::{HysteresisFamily, PiezoStageParams};
-use teleop_common::records::{
+use teleop_common::stage_identification::evaluate_on_stage;
+use teleop_common::stage_records::{
     identification_record, replay_voltage, validation_record, StageRecord,
 };
 use teleop_common::table::{ColumnRef, Table};
 
-use super::io::{column, print_json, read_table, read_text, write_atomic, CliError, CliResult};
+use teleop_common::exit::{CliError, CliResult};
+use teleop_link::node::load_config;
+
+use super::io::{column, print_json, read_table, read_text, write_atomic};
 
 #[derive(Debug, Subcommand)]
 pub enum GenerateCmd {
@@ -82,7 +85,7 @@ pub struct StageArgs {
 impl StageArgs {
     pub fn params(&self) -> CliResult<PiezoStageParams> {
         let mut p = match &self.config {
-            Some(path) => super::config::load(path)?.slave.stage,
+            Some(path) => load_config(Some(path))?.slave.stage,
             None => PiezoStageParams::default(),
         };
         p.hysteresis = match self.family {

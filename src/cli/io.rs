@@ -1,40 +1,11 @@
-//! File input/output for the command line: tables in, atomic writes out, and the error type
-//! that maps bad input to exit code 2.
+//! File input/output for the command line: tables in, atomic writes out (errors name the
+//! file and are bad input, exit code 2).
 
-use std::fmt::Display;
 use std::io::Write;
 use std::path::Path;
 
+use teleop_common::exit::{CliError, CliResult};
 use teleop_common::table::{ColumnRef, Table};
-
-/// A command-line failure: a one-line message and the process exit code.
-#[derive(Debug)]
-pub struct CliError {
-    pub message: String,
-    pub code: u8,
-}
-
-/// Exit code for bad input (files, values, flags).
-pub const EXIT_BAD_INPUT: u8 = 2;
-/// Exit code for a run that started but failed (a node crashed, a socket broke, …).
-pub const EXIT_FAILURE: u8 = 1;
-
-impl CliError {
-    pub fn bad_input(message: impl Display) -> CliError {
-        CliError {
-            message: message.to_string(),
-            code: EXIT_BAD_INPUT,
-        }
-    }
-    pub fn failure(message: impl Display) -> CliError {
-        CliError {
-            message: message.to_string(),
-            code: EXIT_FAILURE,
-        }
-    }
-}
-
-pub type CliResult<T = ()> = Result<T, CliError>;
 
 /// Reads a whole text file, naming it in the error.
 pub fn read_text(path: &Path) -> CliResult<String> {
@@ -73,39 +44,4 @@ pub fn write_atomic(path: &Path, contents: &[u8]) -> CliResult {
 /// Prints one JSON object on stdout.
 pub fn print_json(value: &serde_json::Value) {
     println!("{}", serde_json::to_string(value).unwrap_or_default());
-}
-
-/// Prints `--help`/`--version` as clap renders them; any other argument error as one line
-/// (clap's own first line, without the usage block) with exit code 2.
-pub fn exit_on_clap_error(e: clap::Error) -> std::process::ExitCode {
-    use clap::error::ErrorKind;
-    match e.kind() {
-        ErrorKind::DisplayHelp
-        | ErrorKind::DisplayVersion
-        | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => {
-            let _ = e.print();
-            if e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
-                std::process::ExitCode::from(EXIT_BAD_INPUT)
-            } else {
-                std::process::ExitCode::SUCCESS
-            }
-        }
-        _ => {
-            let text = e.render().to_string();
-            let message: Vec<&str> = text
-                .lines()
-                .take_while(|l| !l.starts_with("Usage:"))
-                .map(str::trim)
-                .filter(|l| {
-                    !l.is_empty()
-                        && !l.starts_with("tip:")
-                        && !l.starts_with("For more information")
-                })
-                .collect();
-            let message = message.join(" ");
-            let message = message.strip_prefix("error: ").unwrap_or(&message);
-            eprintln!("teleop: error: {message} (see --help)");
-            std::process::ExitCode::from(EXIT_BAD_INPUT)
-        }
-    }
 }

@@ -1,6 +1,5 @@
 //! The `teleop` command line: one module per group of subcommands.
 
-pub mod config;
 pub mod demo;
 pub mod hysteresis;
 pub mod io;

@@ -11,9 +11,8 @@ use teleop_common::plant::Scenario;
 use teleop_link::plant_server::{serve, PlantRole};
 use teleop_link::shutdown::Shutdown;
 
-use super::config::load_or_default;
-use super::io::{CliError, CliResult};
-use super::sim::ScenarioArg;
+use teleop_common::exit::{CliError, CliResult};
+use teleop_link::node::{announce, load_config, ScenarioArg};
 
 #[derive(Debug, Subcommand)]
 pub enum PlantCmd {
@@ -49,7 +48,7 @@ pub struct ServeArgs {
 
 pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
     let PlantCmd::Serve(a) = cmd;
-    let cfg = load_or_default(a.config.as_deref())?;
+    let cfg = load_config(a.config.as_deref())?;
     let socket = UdpSocket::bind(&a.listen)
         .map_err(|e| CliError::bad_input(format!("--listen {}: {e}", a.listen)))?;
     let addr = socket
@@ -58,9 +57,13 @@ pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
     let scenario: Scenario = a.scenario.into();
     let role = match a.role {
         RoleArg::Slave => PlantRole::Slave {
+            params: cfg.sim_slave(),
             contact: scenario == Scenario::Contact,
         },
-        RoleArg::Master => PlantRole::Master { scenario },
+        RoleArg::Master => PlantRole::Master {
+            params: cfg.sim_master(),
+            scenario,
+        },
     };
     // The plant answers within the node's budget only if it is scheduled promptly: same
     // thread setup as the nodes' loops (timer slack, and SCHED_FIFO if the config asks).
@@ -77,17 +80,13 @@ pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
         RoleArg::Slave => "slave",
         RoleArg::Master => "master",
     };
-    println!(
-        "PLANT READY {}",
-        json!({"role": name, "listen": addr.to_string()})
+    announce(
+        "plant",
+        "READY",
+        &json!({"role": name, "listen": addr.to_string()}),
     );
-    use std::io::Write;
-    let _ = std::io::stdout().flush();
-    let counts = serve(&socket, &cfg, role, a.seed, &shutdown)
+    let counts = serve(&socket, &role, a.seed, &shutdown)
         .map_err(|e| CliError::failure(format!("plant server: {e}")))?;
-    println!(
-        "PLANT SUMMARY {}",
-        serde_json::to_string(&counts).unwrap_or_default()
-    );
+    announce("plant", "SUMMARY", &counts);
     Ok(())
 }

@@ -5,18 +5,22 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, ValueEnum};
 use serde_json::json;
-use teleop_common::config::{Config, Switching};
+use teleop_common::config::Config;
+use teleop_common::controller::{FeedforwardModel, Switching};
+use teleop_common::exit::{CliError, CliResult};
 use teleop_common::hysteresis::{LinearModel, ModifiedPi};
 use teleop_common::metrics::Metrics;
 use teleop_common::plant::PiezoStageParams;
 use teleop_common::recording::{MasterRecord, SlaveRecord};
-use teleop_common::records::replay_voltage;
 use teleop_common::signals::sawtooth;
 use teleop_common::sim::{self, SimOptions};
+use teleop_common::stage_identification::startup_model;
+use teleop_common::stage_records::replay_voltage;
 
-use super::config::load_or_default;
+use teleop_link::node::{load_config, parse_delay};
+
 use super::hysteresis::load_model;
-use super::io::{print_json, write_atomic, CliError, CliResult};
+use super::io::{print_json, write_atomic};
 use crate::plot::{thin, write_png, Panel, Series, BLUE_, GREEN_, ORANGE_, RED_};
 
 pub use teleop_link::node::ScenarioArg;
@@ -80,32 +84,10 @@ pub struct SimArgs {
     pub json: bool,
 }
 
-pub fn parse_delay(s: &str) -> Result<(f64, f64), String> {
-    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
-    let parse = |p: &str| -> Result<f64, String> {
-        let v: f64 = p
-            .parse()
-            .map_err(|_| format!("{p:?} is not a number of seconds"))?;
-        if v.is_finite() && (0.0..=60.0).contains(&v) {
-            Ok(v)
-        } else {
-            Err(format!("{p}: delays must be within 0…60 s"))
-        }
-    };
-    match parts.as_slice() {
-        [a, b] => Ok((parse(a)?, parse(b)?)),
-        [a] => {
-            let v = parse(a)?;
-            Ok((v, v))
-        }
-        _ => Err("expected T1,T2 in seconds, e.g. 0.8,0.7".into()),
-    }
-}
-
 impl RunArgs {
     /// The configuration with this run's overrides applied and validated.
     pub fn config(&self) -> CliResult<Config> {
-        let mut cfg = load_or_default(self.config.as_deref())?;
+        let mut cfg = load_config(self.config.as_deref())?;
         if let Some((t1, t2)) = self.delay {
             cfg.teleop.t1_s = t1;
             cfg.teleop.t2_s = t2;
@@ -132,7 +114,7 @@ impl RunArgs {
     /// The slave's hysteresis model (file or start-up identification) and the linear model
     /// of the same identification record (used by the no-feedforward ablation).
     pub fn models(&self, cfg: &Config) -> CliResult<(ModifiedPi, LinearModel)> {
-        let (identified, linear) = sim::startup_model(cfg)
+        let (identified, linear) = startup_model(&cfg.slave.stage, &cfg.identification)
             .map_err(|e| CliError::failure(format!("start-up identification: {e}")))?;
         let model = match &self.model {
             Some(p) => load_model(p)?,
@@ -162,7 +144,7 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
     let mut opts = a.run.options()?;
     opts.sensor_age_periods = usize::from(a.sensor_age_periods);
     let (model, linear) = a.run.models(&cfg)?;
-    let ff = sim::feedforward_for(&cfg, &model, &linear);
+    let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
     let out = sim::run(&cfg, ff, &opts).map_err(CliError::bad_input)?;
     if let Some(path) = &a.record {
         write_atomic(path, sim::combined_csv(&out).as_bytes())?;

@@ -5,10 +5,12 @@ use std::path::PathBuf;
 
 use clap::Args;
 use serde_json::json;
-use teleop_common::stability::{analyze, min_master_damping, Analysis, TwoPort};
+use teleop_common::stability::{analyze, min_master_damping, Analysis};
 
-use super::config::load_or_default;
-use super::io::{print_json, CliError, CliResult};
+use teleop_common::exit::{CliError, CliResult};
+use teleop_link::node::load_config;
+
+use super::io::print_json;
 
 #[derive(Debug, Args)]
 pub struct StabilityArgs {
@@ -62,8 +64,8 @@ pub struct StabilityArgs {
 }
 
 pub fn stability(a: &StabilityArgs) -> CliResult {
-    let cfg = load_or_default(a.config.as_deref())?;
-    let mut p = TwoPort::from_config(&cfg);
+    let cfg = load_config(a.config.as_deref())?;
+    let mut p = cfg.two_port();
     let set = |slot: &mut f64, v: Option<f64>| {
         if let Some(v) = v {
             *slot = v;
@@ -83,8 +85,9 @@ pub fn stability(a: &StabilityArgs) -> CliResult {
         p.kp = kp_um * 1e-6;
     }
     p.validate().map_err(CliError::bad_input)?;
-    let w_lo = a.omega_min.unwrap_or(cfg.analysis.omega_min_rad_s);
-    let w_hi = a.omega_max.unwrap_or_else(|| cfg.omega_max_rad_s());
+    let (band_lo, band_hi) = cfg.analysis_band();
+    let w_lo = a.omega_min.unwrap_or(band_lo);
+    let w_hi = a.omega_max.unwrap_or(band_hi);
     if !(w_lo.is_finite() && w_lo > 0.0 && w_hi.is_finite() && w_hi > w_lo) {
         return Err(CliError::bad_input(format!(
             "--omega-min {w_lo} / --omega-max {w_hi}: need 0 < omega-min < omega-max"

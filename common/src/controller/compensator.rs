@@ -13,6 +13,17 @@ pub enum FeedforwardModel {
     Linear(LinearModel),
 }
 
+impl FeedforwardModel {
+    /// The PI model (the paper's scheme), or the linear ablation when `use_pi` is false.
+    pub fn select(use_pi: bool, model: &ModifiedPi, linear: &LinearModel) -> FeedforwardModel {
+        if use_pi {
+            FeedforwardModel::Pi(model.clone())
+        } else {
+            FeedforwardModel::Linear(*linear)
+        }
+    }
+}
+
 /// Streaming inverse with preallocated states.
 #[derive(Debug, Clone)]
 pub struct Compensator {

@@ -4,12 +4,88 @@
 //!
 //! `u = (b − (j/J̄) b̄) θ̇ + (j/J̄ − 1) L F_h − (j/J̄)(k_f L F_e^d + k̄ θ) + k θ`
 
-use crate::config::{MasterDeviceParams, MasterImpedance};
+use serde::{Deserialize, Serialize};
+
+use crate::checks;
 use crate::filters::Differentiator;
+
+/// What the controller believes the device of eq (1) is: `ĵ θ̈ + b̂ θ̇ + k̂ θ = u + L F_h`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MasterModel {
+    /// Rotor + handle inertia (kg·m²).
+    pub inertia_kg_m2: f64,
+    /// Viscous friction (N·m·s/rad).
+    pub damping_n_m_s_per_rad: f64,
+    /// Return-spring stiffness (N·m/rad).
+    pub stiffness_n_m_per_rad: f64,
+    /// Lever arm between the handle force and the shaft (m).
+    pub lever_arm_m: f64,
+}
+
+/// Desired master impedance (24): `J̄ θ̈ + b̄ θ̇ + k̄ θ = L (F_h − k_f F_e^d)`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MasterImpedance {
+    pub inertia_kg_m2: f64,
+    pub damping_n_m_s_per_rad: f64,
+    pub stiffness_n_m_per_rad: f64,
+}
+
+impl Default for MasterImpedance {
+    fn default() -> Self {
+        MasterImpedance {
+            inertia_kg_m2: 0.002,
+            damping_n_m_s_per_rad: 0.7,
+            stiffness_n_m_per_rad: 0.0,
+        }
+    }
+}
+
+impl MasterImpedance {
+    pub fn validate(&self) -> Result<(), String> {
+        checks::positive(&[("inertia_kg_m2", self.inertia_kg_m2)])?;
+        checks::non_negative(&[
+            ("damping_n_m_s_per_rad", self.damping_n_m_s_per_rad),
+            ("stiffness_n_m_per_rad", self.stiffness_n_m_per_rad),
+        ])
+    }
+}
+
+/// The master's loop: its rate, the velocity estimate and the force-feedback fade.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MasterControlParams {
+    /// Control loop rate (Hz).
+    pub rate_hz: f64,
+    /// Cut-off of the encoder velocity filter (Hz).
+    pub velocity_filter_hz: f64,
+    /// Time over which force feedback fades out when the slave stream goes stale (s).
+    pub force_fade_s: f64,
+}
+
+impl Default for MasterControlParams {
+    fn default() -> Self {
+        MasterControlParams {
+            rate_hz: 1000.0,
+            velocity_filter_hz: 200.0,
+            force_fade_s: 0.2,
+        }
+    }
+}
+
+impl MasterControlParams {
+    pub fn validate(&self) -> Result<(), String> {
+        checks::positive(&[
+            ("rate_hz", self.rate_hz),
+            ("velocity_filter_hz", self.velocity_filter_hz),
+        ])?;
+        checks::non_negative(&[("force_fade_s", self.force_fade_s)])
+    }
+}
 
 #[derive(Debug, Clone)]
 pub struct MasterController {
-    device: MasterDeviceParams,
+    device: MasterModel,
     imp: MasterImpedance,
     kf: f64,
     velocity: Differentiator,
@@ -42,7 +118,7 @@ pub struct MasterOutput {
 
 impl MasterController {
     pub fn new(
-        device: MasterDeviceParams,
+        device: MasterModel,
         imp: MasterImpedance,
         kf: f64,
         velocity_filter_hz: f64,
@@ -72,7 +148,7 @@ impl MasterController {
         f_e_d: f64,
         feedback: f64,
     ) -> MasterOutput {
-        let d = &self.device;
+        let d = self.device;
         let r = d.inertia_kg_m2 / self.imp.inertia_kg_m2; // j / J̄
         let l = d.lever_arm_m;
         let reflected = feedback.clamp(0.0, 1.0) * self.kf * f_e_d;
@@ -106,15 +182,25 @@ impl MasterController {
 mod tests {
     use super::*;
 
+    /// A device like the simulated one (its parameters live with the plant).
+    fn device() -> MasterModel {
+        MasterModel {
+            inertia_kg_m2: 2.0e-4,
+            damping_n_m_s_per_rad: 1.0e-3,
+            stiffness_n_m_per_rad: 0.01,
+            lever_arm_m: 0.1,
+        }
+    }
+
     /// Substitution: with the law applied to eq (1), θ̈ equals the θ̈ of (24) for any state.
     #[test]
     fn closed_loop_equals_the_desired_impedance() {
-        let d = MasterDeviceParams::default();
+        let d = device();
         let imp = MasterImpedance {
             stiffness_n_m_per_rad: 0.3,
             ..MasterImpedance::default()
         };
-        let c = MasterController::new(d.clone(), imp.clone(), 100.0, 50.0);
+        let c = MasterController::new(d, imp.clone(), 100.0, 50.0);
         for &(th, om, fh, fe) in &[
             (0.1, -0.5, 2.0, 0.01),
             (-1.2, 3.0, -0.5, 0.0),
@@ -139,9 +225,9 @@ mod tests {
     /// The paper's (25), which drops `+k_m θ`, does not: it leaves `−(j/J̄)… k_m θ` behind.
     #[test]
     fn the_papers_law_misses_the_device_stiffness() {
-        let d = MasterDeviceParams::default();
+        let d = device();
         let imp = MasterImpedance::default();
-        let c = MasterController::new(d.clone(), imp.clone(), 1.0, 50.0);
+        let c = MasterController::new(d, imp.clone(), 1.0, 50.0);
         let th = 1.0;
         let ours = c.law(th, 0.0, 0.0, 0.0, 1.0).u_n_m;
         let r = d.inertia_kg_m2 / imp.inertia_kg_m2;

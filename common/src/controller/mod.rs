@@ -8,6 +8,11 @@ pub mod reference;
 pub mod slave;
 
 pub use compensator::{Compensator, FeedforwardModel};
-pub use master::{MasterController, MasterInputs, MasterOutput};
+pub use master::{
+    MasterControlParams, MasterController, MasterImpedance, MasterInputs, MasterModel, MasterOutput,
+};
 pub use reference::{master_acceleration_rad_s2, ReferenceHold, SlaveReference};
-pub use slave::{SlaveController, SlaveInputs, SlaveOutput};
+pub use slave::{
+    SlaveControlParams, SlaveController, SlaveImpedance, SlaveInputs, SlaveNominal, SlaveOutput,
+    Switching,
+};

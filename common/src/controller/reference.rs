@@ -1,7 +1,7 @@
 //! The slave's reference from the delayed master signals (eqs 22–23, 46): position, rate and
 //! acceleration, with a first-order hold between network updates.
 
-use crate::config::MasterImpedance;
+use super::master::MasterImpedance;
 
 /// Position, velocity and acceleration the slave should follow (SI).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

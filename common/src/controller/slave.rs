@@ -12,10 +12,146 @@
 //! With this law, `m Ṡ = −γ sat(S/φ) − λ S − P̃`: inside the boundary layer the closed loop
 //! is the desired impedance up to the estimation error.
 
+use serde::{Deserialize, Serialize};
+
 use super::compensator::Compensator;
 use super::reference::SlaveReference;
-use crate::config::{SlaveControlParams, SlaveImpedance, SlaveNominal, Switching};
+use crate::checks;
 use crate::filters::{Differentiator, LowPass};
+
+/// The controller's nominal model of the stage (eq 6): what it believes `m_s, b_s, k_s` are.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SlaveNominal {
+    pub mass_kg: f64,
+    pub damping_n_s_per_m: f64,
+    pub stiffness_n_per_m: f64,
+}
+
+impl Default for SlaveNominal {
+    fn default() -> Self {
+        // Off the simulated stage (0.06 kg, 37 N·s/m, 2.5e5 N/m): P_est absorbs the difference.
+        // The mass is taken at half the true one on purpose: the perturbation estimate closes a
+        // time-delay-control loop whose gain is m̂/m, and with the one period of sensor age the
+        // udp driver adds, m̂/m ≈ 0.8 limit-cycles while 0.5 keeps a wide margin.
+        SlaveNominal {
+            mass_kg: 0.03,
+            damping_n_s_per_m: 30.0,
+            stiffness_n_per_m: 2.2e5,
+        }
+    }
+}
+
+impl SlaveNominal {
+    pub fn validate(&self) -> Result<(), String> {
+        checks::positive(&[
+            ("mass_kg", self.mass_kg),
+            ("stiffness_n_per_m", self.stiffness_n_per_m),
+        ])?;
+        checks::non_negative(&[("damping_n_s_per_m", self.damping_n_s_per_m)])
+    }
+}
+
+/// Desired slave impedance (26): `m̄ ẍ̃ + b̄ ẋ̃ + k̄ x̃ = −F_e`, `x̃ = x_s − k_p θ_m^d`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SlaveImpedance {
+    pub mass_kg: f64,
+    pub damping_n_s_per_m: f64,
+    pub stiffness_n_per_m: f64,
+}
+
+impl Default for SlaveImpedance {
+    fn default() -> Self {
+        SlaveImpedance {
+            mass_kg: 0.005,
+            damping_n_s_per_m: 15.0,
+            stiffness_n_per_m: 200.0,
+        }
+    }
+}
+
+impl SlaveImpedance {
+    pub fn validate(&self) -> Result<(), String> {
+        checks::positive(&[("mass_kg", self.mass_kg)])?;
+        checks::non_negative(&[
+            ("damping_n_s_per_m", self.damping_n_s_per_m),
+            ("stiffness_n_per_m", self.stiffness_n_per_m),
+        ])
+    }
+}
+
+/// How the sliding-mode term switches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Switching {
+    /// Boundary layer `sat(S/φ)` (chattering-free, eq 45).
+    Sat,
+    /// The discontinuous `sgn(S)` of eq (37) (chatters; kept for the ablation).
+    Sgn,
+}
+
+/// Gains, filters and switches of the slave law, and its loop rate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SlaveControlParams {
+    /// Control loop rate (Hz). Below ~5 kHz the loop cannot hold the stage (NOTES §6).
+    pub rate_hz: f64,
+    /// Switching gain `γ` (N).
+    pub gamma_n: f64,
+    /// Sliding-surface gain `λ` (N·s/m).
+    pub lambda_n_s_per_m: f64,
+    /// Boundary-layer thickness `φ` (m/s; `S` has units of velocity).
+    pub boundary_layer_m_s: f64,
+    pub switching: Switching,
+    /// Cut-off of the low-pass on the perturbation estimate (Hz).
+    pub perturbation_filter_hz: f64,
+    /// Cut-off of the velocity estimate from the strain gauge (Hz).
+    pub velocity_filter_hz: f64,
+    /// Cut-off of the acceleration estimate (Hz).
+    pub acceleration_filter_hz: f64,
+    /// Use the inverse-PI feedforward (off: a linear inverse `x/gain`; ablation).
+    pub feedforward: bool,
+    /// Use the perturbation estimate `P_est` (off: ablation).
+    pub perturbation_estimation: bool,
+    /// Voltage slew limit in the safe state (V/s).
+    pub safe_slew_v_per_s: f64,
+}
+
+impl Default for SlaveControlParams {
+    fn default() -> Self {
+        SlaveControlParams {
+            rate_hz: 10_000.0,
+            gamma_n: 0.05,
+            lambda_n_s_per_m: 10.0,
+            boundary_layer_m_s: 0.002,
+            switching: Switching::Sat,
+            perturbation_filter_hz: 300.0,
+            velocity_filter_hz: 1000.0,
+            acceleration_filter_hz: 500.0,
+            feedforward: true,
+            perturbation_estimation: true,
+            safe_slew_v_per_s: 200.0,
+        }
+    }
+}
+
+impl SlaveControlParams {
+    pub fn validate(&self) -> Result<(), String> {
+        checks::positive(&[
+            ("rate_hz", self.rate_hz),
+            ("boundary_layer_m_s", self.boundary_layer_m_s),
+            ("perturbation_filter_hz", self.perturbation_filter_hz),
+            ("velocity_filter_hz", self.velocity_filter_hz),
+            ("acceleration_filter_hz", self.acceleration_filter_hz),
+            ("safe_slew_v_per_s", self.safe_slew_v_per_s),
+        ])?;
+        checks::non_negative(&[
+            ("gamma_n", self.gamma_n),
+            ("lambda_n_s_per_m", self.lambda_n_s_per_m),
+        ])
+    }
+}
 
 #[derive(Debug, Clone)]
 pub struct SlaveController {

@@ -4,7 +4,8 @@
 //! Map: [`operators`] holds the play and dead-zone operators and their superpositions;
 //! [`model`] the offset-carrying forward and inverse models, their streaming state and the
 //! JSON model file; [`identify`] the least-squares fit with invertibility constraints;
-//! [`evaluation`] the held-out figures (simulated stage, real records).
+//! [`evaluation`] the held-out figures on a real record (the simulated stage's are in
+//! `stage_identification`, outside this module: hysteresis knows no plant).
 
 pub mod evaluation;
 pub mod identify;

@@ -4,8 +4,44 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
 
-use crate::config::EnvironmentParams;
+use crate::checks;
+
+/// The paper's cantilever on a rigid wall: a unilateral spring–damper, measured by a load cell.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnvironmentParams {
+    /// Stage position where contact begins (µm).
+    pub contact_position_um: f64,
+    /// Cantilever stiffness (N/m; "low stiffness" next to the 0.25 N/µm stage).
+    pub stiffness_n_per_m: f64,
+    pub damping_n_s_per_m: f64,
+    /// Load-cell noise, standard deviation (N).
+    pub force_noise_n: f64,
+}
+
+impl Default for EnvironmentParams {
+    fn default() -> Self {
+        EnvironmentParams {
+            contact_position_um: 50.0,
+            stiffness_n_per_m: 300.0,
+            damping_n_s_per_m: 0.05,
+            force_noise_n: 1.0e-4,
+        }
+    }
+}
+
+impl EnvironmentParams {
+    pub fn validate(&self) -> Result<(), String> {
+        checks::non_negative(&[
+            ("stiffness_n_per_m", self.stiffness_n_per_m),
+            ("damping_n_s_per_m", self.damping_n_s_per_m),
+            ("force_noise_n", self.force_noise_n),
+        ])?;
+        checks::finite(&[("contact_position_um", self.contact_position_um)])
+    }
+}
 
 #[derive(Debug, Clone)]
 pub struct Cantilever {

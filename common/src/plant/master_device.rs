@@ -5,8 +5,60 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
+use serde::{Deserialize, Serialize};
+
 use super::piezo_stage::quantise;
-use crate::config::MasterDeviceParams;
+use crate::checks;
+
+/// The 1-DOF DC-motor master of eq (1): `j θ̈ + b θ̇ + k θ = u + L F_h`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MasterDeviceParams {
+    /// Rotor + handle inertia `j_m` (kg·m²).
+    pub inertia_kg_m2: f64,
+    /// Viscous friction `b_m` (N·m·s/rad).
+    pub damping_n_m_s_per_rad: f64,
+    /// Return-spring stiffness `k_m` (N·m/rad).
+    pub stiffness_n_m_per_rad: f64,
+    /// Lever arm `L_m` between the handle force and the shaft (m).
+    pub lever_arm_m: f64,
+    /// Encoder counts per revolution (after quadrature).
+    pub encoder_counts_per_rev: f64,
+    /// Handle load-cell noise, standard deviation (N).
+    pub force_noise_n: f64,
+    /// Motor torque limit (N·m).
+    pub torque_limit_n_m: f64,
+}
+
+impl Default for MasterDeviceParams {
+    fn default() -> Self {
+        MasterDeviceParams {
+            inertia_kg_m2: 2.0e-4,
+            damping_n_m_s_per_rad: 1.0e-3,
+            stiffness_n_m_per_rad: 0.01,
+            lever_arm_m: 0.1,
+            encoder_counts_per_rev: 1048576.0,
+            force_noise_n: 0.002,
+            torque_limit_n_m: 5.0,
+        }
+    }
+}
+
+impl MasterDeviceParams {
+    pub fn validate(&self) -> Result<(), String> {
+        checks::positive(&[
+            ("inertia_kg_m2", self.inertia_kg_m2),
+            ("lever_arm_m", self.lever_arm_m),
+            ("encoder_counts_per_rev", self.encoder_counts_per_rev),
+            ("torque_limit_n_m", self.torque_limit_n_m),
+        ])?;
+        checks::non_negative(&[
+            ("damping_n_m_s_per_rad", self.damping_n_m_s_per_rad),
+            ("stiffness_n_m_per_rad", self.stiffness_n_m_per_rad),
+            ("force_noise_n", self.force_noise_n),
+        ])
+    }
+}
 
 #[derive(Debug, Clone)]
 pub struct MasterDevice {

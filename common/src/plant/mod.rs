@@ -6,9 +6,9 @@ pub mod operator;
 pub mod piezo_stage;
 pub mod preisach;
 
-pub use environment::Cantilever;
-pub use master_device::MasterDevice;
-pub use operator::{Operator, Scenario};
+pub use environment::{Cantilever, EnvironmentParams};
+pub use master_device::{MasterDevice, MasterDeviceParams};
+pub use operator::{Operator, OperatorParams, Scenario};
 pub use piezo_stage::{
     BoucWen, BoucWenParams, HysteresisFamily, PiezoStage, PiezoStageParams, StageHysteresis,
 };

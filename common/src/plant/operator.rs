@@ -3,7 +3,66 @@
 
 use std::f64::consts::TAU;
 
-use crate::config::OperatorParams;
+use serde::{Deserialize, Serialize};
+
+use crate::checks;
+
+/// The simulated operator: a passive hand impedance pulling the handle toward an intended
+/// trajectory.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OperatorParams {
+    /// Hand stiffness at the handle (N/m).
+    pub stiffness_n_per_m: f64,
+    /// Hand damping at the handle (N·s/m).
+    pub damping_n_s_per_m: f64,
+    /// Intended slave position at home (µm, through the scaling).
+    pub home_um: f64,
+    /// How far past the wall the operator intends to push in the contact task (µm).
+    pub push_um: f64,
+    /// Duration of one move of the contact task (s).
+    pub move_s: f64,
+    /// Hold time in contact (s).
+    pub hold_s: f64,
+    /// Rest time at home between repetitions (s).
+    pub rest_s: f64,
+    /// Amplitude of the free-motion reference (µm, peak, around home + amplitude).
+    pub free_amplitude_um: f64,
+    /// The operator holds home this long before starting the task (s), so the slave can align.
+    pub start_delay_s: f64,
+}
+
+impl Default for OperatorParams {
+    fn default() -> Self {
+        OperatorParams {
+            stiffness_n_per_m: 400.0,
+            damping_n_s_per_m: 20.0,
+            home_um: 20.0,
+            push_um: 20.0,
+            move_s: 4.0,
+            hold_s: 3.0,
+            rest_s: 1.0,
+            free_amplitude_um: 20.0,
+            start_delay_s: 3.0,
+        }
+    }
+}
+
+impl OperatorParams {
+    pub fn validate(&self) -> Result<(), String> {
+        checks::non_negative(&[
+            ("stiffness_n_per_m", self.stiffness_n_per_m),
+            ("damping_n_s_per_m", self.damping_n_s_per_m),
+            ("push_um", self.push_um),
+            ("hold_s", self.hold_s),
+            ("rest_s", self.rest_s),
+            ("free_amplitude_um", self.free_amplitude_um),
+            ("start_delay_s", self.start_delay_s),
+        ])?;
+        checks::finite(&[("home_um", self.home_um)])?;
+        checks::positive(&[("move_s", self.move_s)])
+    }
+}
 
 /// Which task the operator performs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

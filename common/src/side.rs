@@ -2,14 +2,41 @@
 //! period, between the hardware (sensors in, command out) and the link (messages in and out).
 //! The simulator and the real-time nodes drive exactly these, so they compute the same thing.
 
-use crate::config::{Config, MasterImpedance};
 use crate::controller::{
-    master_acceleration_rad_s2, Compensator, MasterController, MasterInputs, MasterOutput,
-    ReferenceHold, SlaveController, SlaveInputs, SlaveOutput, SlaveReference,
+    master_acceleration_rad_s2, Compensator, MasterController, MasterImpedance, MasterInputs,
+    MasterModel, MasterOutput, ReferenceHold, SlaveControlParams, SlaveController, SlaveImpedance,
+    SlaveInputs, SlaveNominal, SlaveOutput, SlaveReference,
 };
-use crate::driver::{MasterSensors, SlaveSensors};
-use crate::engage::{ForceFade, SlaveEngage, SlaveMode};
+use crate::driver::{MasterSensors, OperatorState, SlaveSensors};
+use crate::engage::{EngageParams, ForceFade, SlaveEngage, SlaveMode};
 use crate::protocol::{MasterToSlave, SlaveToMaster, FLAG_SLAVE_STREAM_LIVE};
+use crate::recording::{MasterRecord, SlaveRecord};
+
+/// Everything the slave side computes with: its law, the engage state machine, the scaling,
+/// and the master's desired impedance (the slave rebuilds `θ̈_m^d` from it, eq 46).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SlaveSideParams {
+    pub nominal: SlaveNominal,
+    pub impedance: SlaveImpedance,
+    pub control: SlaveControlParams,
+    pub engage: EngageParams,
+    pub kp_um_per_rad: f64,
+    pub slave_offset_um: f64,
+    pub kf: f64,
+    pub master_impedance: MasterImpedance,
+    pub master_lever_arm_m: f64,
+}
+
+/// Everything the master side computes with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MasterSideParams {
+    /// The controller's model of the device.
+    pub model: MasterModel,
+    pub impedance: MasterImpedance,
+    pub kf: f64,
+    pub velocity_filter_hz: f64,
+    pub force_fade_s: f64,
+}
 
 /// The slave's per-period work: reference from the newest master message (first-order hold),
 /// engage state machine, SMBIC law, and the running total variation of the voltage.
@@ -42,29 +69,57 @@ pub struct SlaveTick {
     pub changed: bool,
 }
 
+impl SlaveTick {
+    /// The recording's row for this period: `applied_v` is what the hardware really applied,
+    /// `voltage_tv_v` the running total variation, `t_s` the node's (or simulator's) time.
+    pub fn record(
+        &self,
+        t_s: f64,
+        s: &SlaveSensors,
+        applied_v: f64,
+        voltage_tv_v: f64,
+        rtt_s: f64,
+        misses: u64,
+    ) -> SlaveRecord {
+        SlaveRecord {
+            t_s,
+            mode: self.mode.code(),
+            x_ref_um: self.reference.x_m * 1e6,
+            x_s_um: s.x_um,
+            f_e_n: s.f_e_n,
+            voltage_v: applied_v,
+            voltage_tv_v,
+            s_m_s: self.out.s_m_s,
+            p_est_n: self.out.p_est_n,
+            rtt_s,
+            misses,
+        }
+    }
+}
+
 impl SlaveSide {
     /// `compensator` holds the slave's hysteresis model; `x0_um` is where the stage rests.
     pub fn new(
-        cfg: &Config,
+        p: &SlaveSideParams,
         compensator: Compensator,
         x0_um: f64,
         exchange_period_s: f64,
     ) -> SlaveSide {
         let v0 = compensator.last_voltage();
         SlaveSide {
-            kp_um: cfg.teleop.kp_um_per_rad,
-            offset_um: cfg.teleop.slave_offset_um,
-            lever_m: cfg.master.device.lever_arm_m,
-            kf: cfg.teleop.kf,
-            master_imp: cfg.master.impedance.clone(),
-            safe_slew_v_per_s: cfg.slave.control.safe_slew_v_per_s,
+            kp_um: p.kp_um_per_rad,
+            offset_um: p.slave_offset_um,
+            lever_m: p.master_lever_arm_m,
+            kf: p.kf,
+            master_imp: p.master_impedance.clone(),
+            safe_slew_v_per_s: p.control.safe_slew_v_per_s,
             controller: SlaveController::new(
-                cfg.slave.nominal.clone(),
-                cfg.slave.impedance.clone(),
-                &cfg.slave.control,
+                p.nominal.clone(),
+                p.impedance.clone(),
+                &p.control,
                 compensator,
             ),
-            engage: SlaveEngage::new(cfg.engage.clone(), x0_um),
+            engage: SlaveEngage::new(p.engage.clone(), x0_um),
             hold: ReferenceHold::new(2.0 * exchange_period_s),
             has_master: false,
             prev_setpoint_um: x0_um,
@@ -141,15 +196,28 @@ impl SlaveSide {
     }
 
     /// The rig stopped answering: no reading to control with, so the last voltage is held
-    /// (constant, hence within range and slew-limited) and the mode is Safe. Returns the voltage.
-    pub fn hold_for_hardware_loss(&mut self, last_x_um: f64) -> f64 {
-        if self.last_mode != SlaveMode::Safe {
+    /// (constant, hence within range and slew-limited) and the mode is Safe, holding the last
+    /// position read. The tick's output carries only the held voltage.
+    pub fn hold_for_hardware_loss(&mut self, last_x_um: f64) -> SlaveTick {
+        let changed = self.last_mode != SlaveMode::Safe;
+        if changed {
             self.engage.force_safe(last_x_um);
             self.prev_setpoint_um = last_x_um;
             self.controller.set_slew_limit(Some(self.safe_slew_v_per_s));
             self.last_mode = SlaveMode::Safe;
         }
-        self.controller.last_voltage()
+        SlaveTick {
+            mode: SlaveMode::Safe,
+            reference: SlaveReference {
+                x_m: last_x_um * 1e-6,
+                ..SlaveReference::default()
+            },
+            out: SlaveOutput {
+                voltage_v: self.controller.last_voltage(),
+                ..SlaveOutput::default()
+            },
+            changed,
+        }
     }
 
     /// Readings are back: restart the estimators at the new reading; the next step re-aligns.
@@ -205,16 +273,45 @@ pub struct MasterTick {
     pub slave_mode: SlaveMode,
 }
 
+impl MasterTick {
+    /// The recording's row for this period; `op` is the (simulated) operator's state.
+    pub fn record(
+        &self,
+        t_s: f64,
+        s: &MasterSensors,
+        op: &OperatorState,
+        rtt_s: f64,
+        misses: u64,
+    ) -> MasterRecord {
+        MasterRecord {
+            t_s,
+            feedback: self.feedback,
+            f_h_n: s.f_h_n,
+            reflected_n: self.out.reflected_force_n,
+            f_e_d_n: self.f_e_d_n,
+            x_s_d_um: self.x_s_d_um,
+            slave_mode: self.slave_mode.code(),
+            theta_rad: s.theta_rad,
+            x_master_um: op.master_um,
+            x_intended_um: op.intended_um,
+            task_s: op.task_s,
+            u_n_m: self.out.u_n_m,
+            rtt_s,
+            misses,
+        }
+    }
+}
+
 impl MasterSide {
-    pub fn new(cfg: &Config) -> MasterSide {
+    pub fn new(p: &MasterSideParams) -> MasterSide {
         MasterSide {
             controller: MasterController::new(
-                cfg.master.device.clone(),
-                cfg.master.impedance.clone(),
-                cfg.teleop.kf,
-                cfg.master.control.velocity_filter_hz,
+                p.model,
+                p.impedance.clone(),
+                p.kf,
+                p.velocity_filter_hz,
             ),
-            fade: ForceFade::new(cfg.master.control.force_fade_s),
+            fade: ForceFade::new(p.force_fade_s),
             f_e_d_n: 0.0,
             x_s_d_um: 0.0,
             slave_mode: SlaveMode::Waiting,

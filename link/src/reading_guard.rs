@@ -1,9 +1,9 @@
 //! What a node does with a period's hardware reading: a fresh one is used (and, after a gap,
 //! the estimators restart there); a missing one is replaced by the last good reading for at
 //! most `max_missed_periods`; past that the hardware counts as lost and the node goes safe
-//! until readings resume. One policy, shared by both nodes.
+//! until readings resume. One policy, shared by both nodes through [`GuardedDriver`].
 
-use teleop_common::driver::DriverError;
+use teleop_common::driver::{DriverError, DriverTiming, Hardware};
 
 /// The verdict on one period's reading.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -75,6 +75,69 @@ impl ReadingGuard {
     pub fn missed(&self) -> u64 {
         self.missed
     }
+}
+
+/// A node's driver with the missing-reading policy around it: the last good reading, the
+/// verdict on each period's, and the hardware's part of the node's report.
+pub struct GuardedDriver<D: ?Sized + Hardware> {
+    pub driver: Box<D>,
+    guard: ReadingGuard,
+    last: D::Sensors,
+}
+
+impl<D: ?Sized + Hardware> GuardedDriver<D> {
+    /// `first`: the reading the driver gave when it was opened.
+    pub fn new(driver: Box<D>, first: D::Sensors, max_missed_periods: u32) -> GuardedDriver<D> {
+        GuardedDriver {
+            driver,
+            guard: ReadingGuard::new(max_missed_periods),
+            last: first,
+        }
+    }
+
+    /// Reads the period (`periods` control periods of `dt_s` in all) and judges it; [`last`]
+    /// then holds the reading to control with. A failed driver is an error (the node stops).
+    ///
+    /// [`last`]: GuardedDriver::last
+    #[inline]
+    pub fn read(&mut self, dt_s: f64, periods: u64) -> Result<Reading, String> {
+        let r = self.driver.read(dt_s);
+        self.guard.judge(r, periods, &mut self.last)
+    }
+
+    /// The reading to control with: this period's, or the last good one.
+    #[inline]
+    pub fn last(&self) -> D::Sensors {
+        self.last
+    }
+
+    /// Consecutive periods without a reading so far.
+    pub fn missed(&self) -> u64 {
+        self.guard.missed()
+    }
+
+    pub fn identity(&self) -> (&'static str, DriverTiming) {
+        (self.driver.name(), self.driver.timing())
+    }
+
+    pub fn report(&self) -> HardwareReport {
+        HardwareReport {
+            driver: self.driver.name(),
+            stats: self.driver.stats(),
+            losses: self.guard.losses,
+            missed_readings: self.guard.missed_total,
+        }
+    }
+}
+
+/// The hardware's side of a finished run.
+pub struct HardwareReport {
+    pub driver: &'static str,
+    pub stats: Option<serde_json::Value>,
+    /// Times the hardware stopped answering past `max_missed_periods`, and periods without a
+    /// reading in all.
+    pub losses: u64,
+    pub missed_readings: u64,
 }
 
 #[cfg(test)]

@@ -5,7 +5,7 @@
 //! lists every byte, so LabVIEW, Simulink or C can implement the rig side.
 
 /// Version of the rig packets.
-pub const RIG_VERSION: u16 = 1;
+pub const HIL_VERSION: u16 = 1;
 pub const KIND_SLAVE_COMMAND: u8 = 0x11;
 pub const KIND_SLAVE_SENSORS: u8 = 0x12;
 pub const KIND_MASTER_COMMAND: u8 = 0x21;
@@ -27,10 +27,10 @@ pub const FLAG_HAS_OPERATOR: u8 = 2;
 
 /// Why a packet was rejected.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
-pub enum RigDecodeError {
+pub enum PacketError {
     #[error("packet is {got} bytes, expected {expected}")]
     Length { got: usize, expected: usize },
-    #[error("packet version {0}, this build speaks {RIG_VERSION}")]
+    #[error("packet version {0}, this build speaks {HIL_VERSION}")]
     Version(u16),
     #[error("packet kind {got:#04x}, expected {expected:#04x}")]
     Kind { got: u8, expected: u8 },
@@ -40,7 +40,7 @@ pub enum RigDecodeError {
 
 /// Node → rig, slave: the drive voltage for the coming period.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct SlaveCommand {
+pub struct SlaveCommandPacket {
     pub flags: u8,
     pub seq: u64,
     pub node_time_ns: u64,
@@ -50,7 +50,7 @@ pub struct SlaveCommand {
 
 /// Rig → node, slave: stage position and contact force when the command arrived.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct SlaveSensors {
+pub struct SlaveSensorPacket {
     pub flags: u8,
     /// The sequence number of the command this answers.
     pub seq: u64,
@@ -63,7 +63,7 @@ pub struct SlaveSensors {
 
 /// Node → rig, master: the motor torque for the coming period.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct MasterCommand {
+pub struct MasterCommandPacket {
     pub flags: u8,
     pub seq: u64,
     pub node_time_ns: u64,
@@ -73,7 +73,7 @@ pub struct MasterCommand {
 
 /// Rig → node, master: angle, (velocity), handle force, and a simulated operator's state.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct MasterSensors {
+pub struct MasterSensorPacket {
     pub flags: u8,
     pub seq: u64,
     pub rig_time_ns: u64,
@@ -123,19 +123,19 @@ impl R<'_> {
 }
 
 /// Checks length, version and kind; returns a reader positioned after the 4-byte header.
-fn open(bytes: &[u8], len: usize, kind: u8) -> Result<(R<'_>, u8), RigDecodeError> {
+fn open(bytes: &[u8], len: usize, kind: u8) -> Result<(R<'_>, u8), PacketError> {
     if bytes.len() != len {
-        return Err(RigDecodeError::Length {
+        return Err(PacketError::Length {
             got: bytes.len(),
             expected: len,
         });
     }
     let version = u16::from_le_bytes([bytes[0], bytes[1]]);
-    if version != RIG_VERSION {
-        return Err(RigDecodeError::Version(version));
+    if version != HIL_VERSION {
+        return Err(PacketError::Version(version));
     }
     if bytes[2] != kind {
-        return Err(RigDecodeError::Kind {
+        return Err(PacketError::Kind {
             got: bytes[2],
             expected: kind,
         });
@@ -145,13 +145,13 @@ fn open(bytes: &[u8], len: usize, kind: u8) -> Result<(R<'_>, u8), RigDecodeErro
 
 fn header(buf: &mut [u8], kind: u8, flags: u8) -> W<'_> {
     let mut w = W { b: buf, at: 0 };
-    w.u16(RIG_VERSION);
+    w.u16(HIL_VERSION);
     w.u8(kind);
     w.u8(flags);
     w
 }
 
-impl SlaveCommand {
+impl SlaveCommandPacket {
     pub fn encode(&self, buf: &mut [u8; SLAVE_COMMAND_LEN]) {
         let mut w = header(buf, KIND_SLAVE_COMMAND, self.flags);
         w.u64(self.seq);
@@ -159,9 +159,9 @@ impl SlaveCommand {
         w.f64(self.voltage_v);
         w.f64(self.period_s);
     }
-    pub fn decode(b: &[u8]) -> Result<SlaveCommand, RigDecodeError> {
+    pub fn decode(b: &[u8]) -> Result<SlaveCommandPacket, PacketError> {
         let (mut r, flags) = open(b, SLAVE_COMMAND_LEN, KIND_SLAVE_COMMAND)?;
-        let c = SlaveCommand {
+        let c = SlaveCommandPacket {
             flags,
             seq: r.u64(),
             node_time_ns: r.u64(),
@@ -169,13 +169,13 @@ impl SlaveCommand {
             period_s: r.f64(),
         };
         if !(c.voltage_v.is_finite() && c.period_s.is_finite()) {
-            return Err(RigDecodeError::NonFinite);
+            return Err(PacketError::NonFinite);
         }
         Ok(c)
     }
 }
 
-impl SlaveSensors {
+impl SlaveSensorPacket {
     pub fn encode(&self, buf: &mut [u8; SLAVE_SENSORS_LEN]) {
         let mut w = header(buf, KIND_SLAVE_SENSORS, self.flags);
         w.u64(self.seq);
@@ -184,9 +184,9 @@ impl SlaveSensors {
         w.f64(self.f_e_n);
         w.f64(self.applied_v);
     }
-    pub fn decode(b: &[u8]) -> Result<SlaveSensors, RigDecodeError> {
+    pub fn decode(b: &[u8]) -> Result<SlaveSensorPacket, PacketError> {
         let (mut r, flags) = open(b, SLAVE_SENSORS_LEN, KIND_SLAVE_SENSORS)?;
-        let s = SlaveSensors {
+        let s = SlaveSensorPacket {
             flags,
             seq: r.u64(),
             rig_time_ns: r.u64(),
@@ -195,13 +195,13 @@ impl SlaveSensors {
             applied_v: r.f64(),
         };
         if ![s.x_um, s.f_e_n, s.applied_v].iter().all(|v| v.is_finite()) {
-            return Err(RigDecodeError::NonFinite);
+            return Err(PacketError::NonFinite);
         }
         Ok(s)
     }
 }
 
-impl MasterCommand {
+impl MasterCommandPacket {
     pub fn encode(&self, buf: &mut [u8; MASTER_COMMAND_LEN]) {
         let mut w = header(buf, KIND_MASTER_COMMAND, self.flags);
         w.u64(self.seq);
@@ -209,9 +209,9 @@ impl MasterCommand {
         w.f64(self.u_n_m);
         w.f64(self.period_s);
     }
-    pub fn decode(b: &[u8]) -> Result<MasterCommand, RigDecodeError> {
+    pub fn decode(b: &[u8]) -> Result<MasterCommandPacket, PacketError> {
         let (mut r, flags) = open(b, MASTER_COMMAND_LEN, KIND_MASTER_COMMAND)?;
-        let c = MasterCommand {
+        let c = MasterCommandPacket {
             flags,
             seq: r.u64(),
             node_time_ns: r.u64(),
@@ -219,13 +219,13 @@ impl MasterCommand {
             period_s: r.f64(),
         };
         if !(c.u_n_m.is_finite() && c.period_s.is_finite()) {
-            return Err(RigDecodeError::NonFinite);
+            return Err(PacketError::NonFinite);
         }
         Ok(c)
     }
 }
 
-impl MasterSensors {
+impl MasterSensorPacket {
     pub fn encode(&self, buf: &mut [u8; MASTER_SENSORS_LEN]) {
         let mut w = header(buf, KIND_MASTER_SENSORS, self.flags);
         w.u64(self.seq);
@@ -236,9 +236,9 @@ impl MasterSensors {
         w.f64(self.intended_um);
         w.f64(self.task_s);
     }
-    pub fn decode(b: &[u8]) -> Result<MasterSensors, RigDecodeError> {
+    pub fn decode(b: &[u8]) -> Result<MasterSensorPacket, PacketError> {
         let (mut r, flags) = open(b, MASTER_SENSORS_LEN, KIND_MASTER_SENSORS)?;
-        let s = MasterSensors {
+        let s = MasterSensorPacket {
             flags,
             seq: r.u64(),
             rig_time_ns: r.u64(),
@@ -253,7 +253,7 @@ impl MasterSensors {
         let operator_ok =
             s.flags & FLAG_HAS_OPERATOR == 0 || (s.intended_um.is_finite() && s.task_s.is_finite());
         if !(s.theta_rad.is_finite() && s.f_h_n.is_finite() && velocity_ok && operator_ok) {
-            return Err(RigDecodeError::NonFinite);
+            return Err(PacketError::NonFinite);
         }
         Ok(s)
     }
@@ -267,7 +267,7 @@ mod tests {
     #[test]
     fn layouts_match_the_documented_offsets() {
         let mut b = [0u8; SLAVE_COMMAND_LEN];
-        SlaveCommand {
+        SlaveCommandPacket {
             flags: 1,
             seq: 5,
             node_time_ns: 7,
@@ -281,7 +281,7 @@ mod tests {
         assert_eq!(&b[20..28], &42.5f64.to_le_bytes());
         assert_eq!(&b[28..36], &1e-4f64.to_le_bytes());
         let mut s = [0u8; MASTER_SENSORS_LEN];
-        MasterSensors {
+        MasterSensorPacket {
             seq: 9,
             theta_rad: 0.5,
             task_s: 3.0,
@@ -296,62 +296,62 @@ mod tests {
     #[test]
     fn bad_packets_are_rejected() {
         let mut b = [0u8; SLAVE_SENSORS_LEN];
-        SlaveSensors {
+        SlaveSensorPacket {
             seq: 1,
             x_um: 1.0,
             ..Default::default()
         }
         .encode(&mut b);
-        assert!(SlaveSensors::decode(&b).is_ok());
+        assert!(SlaveSensorPacket::decode(&b).is_ok());
         assert!(matches!(
-            SlaveSensors::decode(&b[..40]),
-            Err(RigDecodeError::Length { .. })
+            SlaveSensorPacket::decode(&b[..40]),
+            Err(PacketError::Length { .. })
         ));
         let mut v = b;
         v[0] = 7;
-        assert_eq!(SlaveSensors::decode(&v), Err(RigDecodeError::Version(7)));
+        assert_eq!(SlaveSensorPacket::decode(&v), Err(PacketError::Version(7)));
         let mut k = b;
         k[2] = KIND_MASTER_SENSORS;
         assert!(matches!(
-            SlaveSensors::decode(&k),
-            Err(RigDecodeError::Kind { .. })
+            SlaveSensorPacket::decode(&k),
+            Err(PacketError::Kind { .. })
         ));
         let mut n = b;
         n[20..28].copy_from_slice(&f64::NAN.to_le_bytes());
-        assert_eq!(SlaveSensors::decode(&n), Err(RigDecodeError::NonFinite));
+        assert_eq!(SlaveSensorPacket::decode(&n), Err(PacketError::NonFinite));
         // A master reply without velocity may leave it NaN.
         let mut m = [0u8; MASTER_SENSORS_LEN];
-        MasterSensors {
+        MasterSensorPacket {
             theta_dot_rad_s: f64::NAN,
             intended_um: f64::NAN,
             task_s: f64::NAN,
             ..Default::default()
         }
         .encode(&mut m);
-        assert!(MasterSensors::decode(&m).is_ok());
+        assert!(MasterSensorPacket::decode(&m).is_ok());
         m[3] = FLAG_HAS_VELOCITY;
-        assert_eq!(MasterSensors::decode(&m), Err(RigDecodeError::NonFinite));
+        assert_eq!(MasterSensorPacket::decode(&m), Err(PacketError::NonFinite));
     }
 
     proptest! {
         #[test]
         fn round_trips(seq in any::<u64>(), t in any::<u64>(), a in -1e6f64..1e6, b in -1e6f64..1e6, c in -1e6f64..1e6) {
             let mut buf = [0u8; SLAVE_SENSORS_LEN];
-            let s = SlaveSensors { flags: 0, seq, rig_time_ns: t, x_um: a, f_e_n: b, applied_v: c };
+            let s = SlaveSensorPacket { flags: 0, seq, rig_time_ns: t, x_um: a, f_e_n: b, applied_v: c };
             s.encode(&mut buf);
-            prop_assert_eq!(SlaveSensors::decode(&buf).unwrap(), s);
+            prop_assert_eq!(SlaveSensorPacket::decode(&buf).unwrap(), s);
             let mut buf = [0u8; MASTER_COMMAND_LEN];
-            let m = MasterCommand { flags: 1, seq, node_time_ns: t, u_n_m: a, period_s: b };
+            let m = MasterCommandPacket { flags: 1, seq, node_time_ns: t, u_n_m: a, period_s: b };
             m.encode(&mut buf);
-            prop_assert_eq!(MasterCommand::decode(&buf).unwrap(), m);
+            prop_assert_eq!(MasterCommandPacket::decode(&buf).unwrap(), m);
         }
 
         #[test]
         fn junk_never_panics(bytes in prop::collection::vec(any::<u8>(), 0..80)) {
-            let _ = SlaveCommand::decode(&bytes);
-            let _ = SlaveSensors::decode(&bytes);
-            let _ = MasterCommand::decode(&bytes);
-            let _ = MasterSensors::decode(&bytes);
+            let _ = SlaveCommandPacket::decode(&bytes);
+            let _ = SlaveSensorPacket::decode(&bytes);
+            let _ = MasterCommandPacket::decode(&bytes);
+            let _ = MasterSensorPacket::decode(&bytes);
         }
     }
 }

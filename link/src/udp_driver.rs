@@ -8,13 +8,17 @@ use std::net::{SocketAddr, UdpSocket};
 use std::time::Duration;
 
 use serde::Serialize;
-use teleop_common::config::DriverParams;
-use teleop_common::driver::{DriverError, MasterDriver, MasterSensors, SlaveDriver, SlaveSensors};
-use teleop_common::rig::{
-    self, MasterCommand, RigDecodeError, SlaveCommand, FLAG_ENGAGED, FLAG_HAS_OPERATOR, FLAG_PROBE,
+use teleop_common::driver::{
+    DriverError, DriverParams, DriverTiming, Hardware, MasterDriver, MasterSensors, OperatorState,
+    SlaveDriver, SlaveSensors,
 };
+use teleop_common::hil_packet::{
+    self, MasterCommandPacket, PacketError, SlaveCommandPacket, FLAG_ENGAGED, FLAG_HAS_OPERATOR,
+    FLAG_PROBE,
+};
+use teleop_common::histogram::Histogram;
 
-use crate::rt::{monotonic_ns, Lateness};
+use crate::rt::monotonic_ns;
 
 /// Counts of the exchange with the rig, and the round-trip histogram.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -43,7 +47,7 @@ struct Exchange {
     seq: u64,
     last_seq_answered: u64,
     counts: RigCounts,
-    rtt: Lateness,
+    rtt: Histogram,
     buf: [u8; 128],
 }
 
@@ -65,7 +69,7 @@ impl Exchange {
             seq: 0,
             last_seq_answered: 0,
             counts: RigCounts::default(),
-            rtt: Lateness::default(),
+            rtt: Histogram::new(20_000),
             buf: [0; 128],
         })
     }
@@ -74,7 +78,7 @@ impl Exchange {
     fn round_trip<T>(
         &mut self,
         packet: &[u8],
-        decode: impl Fn(&[u8]) -> Result<(u64, T), RigDecodeError>,
+        decode: impl Fn(&[u8]) -> Result<(u64, T), PacketError>,
     ) -> Option<T> {
         let sent = monotonic_ns();
         self.counts.commands += 1;
@@ -108,7 +112,7 @@ impl Exchange {
                     }
                     self.last_seq_answered = seq;
                     self.counts.replies += 1;
-                    self.rtt.add(monotonic_ns() - sent, u64::MAX);
+                    self.rtt.add_ns(monotonic_ns() - sent);
                     return Some(value);
                 }
                 Ok((seq, _)) if seq < self.seq && seq == self.last_seq_answered => {
@@ -116,12 +120,22 @@ impl Exchange {
                 }
                 Ok((seq, _)) if seq < self.seq => self.counts.late += 1,
                 Ok(_) => self.counts.late += 1, // a sequence number from the future: not ours
-                Err(RigDecodeError::Length { .. }) => self.counts.bad_length += 1,
-                Err(RigDecodeError::Version(_)) => self.counts.bad_version += 1,
-                Err(RigDecodeError::Kind { .. }) => self.counts.bad_kind += 1,
-                Err(RigDecodeError::NonFinite) => self.counts.non_finite += 1,
+                Err(PacketError::Length { .. }) => self.counts.bad_length += 1,
+                Err(PacketError::Version(_)) => self.counts.bad_version += 1,
+                Err(PacketError::Kind { .. }) => self.counts.bad_kind += 1,
+                Err(PacketError::NonFinite) => self.counts.non_finite += 1,
             }
         }
+    }
+
+    /// The reading the last command's reply carried, once.
+    fn reply<T>(&self, pending: &mut Option<T>) -> Result<T, DriverError> {
+        pending.take().ok_or_else(|| {
+            DriverError::Missed(format!(
+                "no answer to command {} within the budget",
+                self.seq
+            ))
+        })
     }
 
     fn counts(&self) -> RigCounts {
@@ -195,19 +209,19 @@ impl UdpSlaveDriver {
         )))
     }
 
-    fn exchange(&mut self, voltage_v: f64, flags: u8) -> Option<rig::SlaveSensors> {
+    fn exchange(&mut self, voltage_v: f64, flags: u8) -> Option<hil_packet::SlaveSensorPacket> {
         self.x.seq += 1;
-        let cmd = SlaveCommand {
+        let cmd = SlaveCommandPacket {
             flags,
             seq: self.x.seq,
             node_time_ns: monotonic_ns(),
             voltage_v,
             period_s: self.period_s,
         };
-        let mut b = [0u8; rig::SLAVE_COMMAND_LEN];
+        let mut b = [0u8; hil_packet::SLAVE_COMMAND_LEN];
         cmd.encode(&mut b);
         self.x.round_trip(&b, |bytes| {
-            rig::SlaveSensors::decode(bytes).map(|s| (s.seq, s))
+            hil_packet::SlaveSensorPacket::decode(bytes).map(|s| (s.seq, s))
         })
     }
 
@@ -216,16 +230,27 @@ impl UdpSlaveDriver {
     }
 }
 
-impl SlaveDriver for UdpSlaveDriver {
+impl Hardware for UdpSlaveDriver {
+    type Sensors = SlaveSensors;
+
     fn read(&mut self, _period_s: f64) -> Result<SlaveSensors, DriverError> {
-        self.pending.take().ok_or_else(|| {
-            DriverError::Missed(format!(
-                "no answer to command {} within the budget",
-                self.x.seq
-            ))
-        })
+        self.x.reply(&mut self.pending)
     }
 
+    fn name(&self) -> &'static str {
+        "udp"
+    }
+
+    fn timing(&self) -> DriverTiming {
+        DriverTiming::OwnClock
+    }
+
+    fn stats(&self) -> Option<serde_json::Value> {
+        serde_json::to_value(self.counts()).ok()
+    }
+}
+
+impl SlaveDriver for UdpSlaveDriver {
     fn write(&mut self, voltage_v: f64) -> Result<f64, DriverError> {
         let v = voltage_v.clamp(self.v_range.0, self.v_range.1);
         let reply = self.exchange(v, 0);
@@ -235,14 +260,6 @@ impl SlaveDriver for UdpSlaveDriver {
         });
         Ok(reply.map_or(v, |r| r.applied_v))
     }
-
-    fn name(&self) -> &'static str {
-        "udp"
-    }
-
-    fn stats(&self) -> Option<serde_json::Value> {
-        serde_json::to_value(self.counts()).ok()
-    }
 }
 
 /// The master's `udp` driver.
@@ -251,7 +268,7 @@ pub struct UdpMasterDriver {
     pending: Option<MasterSensors>,
     engaged: bool,
     period_s: f64,
-    operator: Option<teleop_common::driver::OperatorState>,
+    operator: Option<OperatorState>,
     kp_um: f64,
     offset_um: f64,
 }
@@ -291,25 +308,24 @@ impl UdpMasterDriver {
     fn exchange(&mut self, u_n_m: f64, extra: u8) -> Option<MasterSensors> {
         self.x.seq += 1;
         let flags = extra | if self.engaged { FLAG_ENGAGED } else { 0 };
-        let cmd = MasterCommand {
+        let cmd = MasterCommandPacket {
             flags,
             seq: self.x.seq,
             node_time_ns: monotonic_ns(),
             u_n_m,
             period_s: self.period_s,
         };
-        let mut b = [0u8; rig::MASTER_COMMAND_LEN];
+        let mut b = [0u8; hil_packet::MASTER_COMMAND_LEN];
         cmd.encode(&mut b);
         let reply = self.x.round_trip(&b, |bytes| {
-            rig::MasterSensors::decode(bytes).map(|s| (s.seq, s))
+            hil_packet::MasterSensorPacket::decode(bytes).map(|s| (s.seq, s))
         })?;
-        self.operator =
-            (reply.flags & FLAG_HAS_OPERATOR != 0).then(|| teleop_common::driver::OperatorState {
-                intended_um: reply.intended_um,
-                master_um: self.kp_um * reply.theta_rad + self.offset_um,
-                task_s: reply.task_s.max(0.0),
-                started: reply.task_s > 0.0,
-            });
+        self.operator = (reply.flags & FLAG_HAS_OPERATOR != 0).then(|| OperatorState {
+            intended_um: reply.intended_um,
+            master_um: self.kp_um * reply.theta_rad + self.offset_um,
+            task_s: reply.task_s.max(0.0),
+            started: reply.task_s > 0.0,
+        });
         Some(MasterSensors {
             theta_rad: reply.theta_rad,
             f_h_n: reply.f_h_n,
@@ -321,16 +337,27 @@ impl UdpMasterDriver {
     }
 }
 
-impl MasterDriver for UdpMasterDriver {
+impl Hardware for UdpMasterDriver {
+    type Sensors = MasterSensors;
+
     fn read(&mut self, _period_s: f64) -> Result<MasterSensors, DriverError> {
-        self.pending.take().ok_or_else(|| {
-            DriverError::Missed(format!(
-                "no answer to command {} within the budget",
-                self.x.seq
-            ))
-        })
+        self.x.reply(&mut self.pending)
     }
 
+    fn name(&self) -> &'static str {
+        "udp"
+    }
+
+    fn timing(&self) -> DriverTiming {
+        DriverTiming::OwnClock
+    }
+
+    fn stats(&self) -> Option<serde_json::Value> {
+        serde_json::to_value(self.counts()).ok()
+    }
+}
+
+impl MasterDriver for UdpMasterDriver {
     fn write(&mut self, u_n_m: f64) -> Result<(), DriverError> {
         self.pending = self.exchange(u_n_m, 0);
         Ok(())
@@ -340,16 +367,8 @@ impl MasterDriver for UdpMasterDriver {
         self.engaged = engaged;
     }
 
-    fn operator(&self) -> Option<teleop_common::driver::OperatorState> {
+    fn operator(&self) -> Option<OperatorState> {
         self.operator
-    }
-
-    fn name(&self) -> &'static str {
-        "udp"
-    }
-
-    fn stats(&self) -> Option<serde_json::Value> {
-        serde_json::to_value(self.counts()).ok()
     }
 }
 
@@ -359,7 +378,7 @@ mod tests {
 
     /// A fake rig that answers command `k` according to `script(k)`.
     fn fake_rig(
-        script: fn(u64, &rig::SlaveSensors) -> Vec<Vec<u8>>,
+        script: fn(u64, &hil_packet::SlaveSensorPacket) -> Vec<Vec<u8>>,
     ) -> (String, std::thread::JoinHandle<()>) {
         let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
         let addr = sock.local_addr().unwrap().to_string();
@@ -368,10 +387,10 @@ mod tests {
                 .unwrap();
             let mut buf = [0u8; 128];
             while let Ok((n, from)) = sock.recv_from(&mut buf) {
-                let Ok(cmd) = SlaveCommand::decode(&buf[..n]) else {
+                let Ok(cmd) = SlaveCommandPacket::decode(&buf[..n]) else {
                     continue;
                 };
-                let good = rig::SlaveSensors {
+                let good = hil_packet::SlaveSensorPacket {
                     seq: cmd.seq,
                     x_um: cmd.seq as f64,
                     applied_v: cmd.voltage_v,
@@ -385,8 +404,8 @@ mod tests {
         (addr, h)
     }
 
-    fn enc(s: &rig::SlaveSensors) -> Vec<u8> {
-        let mut b = [0u8; rig::SLAVE_SENSORS_LEN];
+    fn enc(s: &hil_packet::SlaveSensorPacket) -> Vec<u8> {
+        let mut b = [0u8; hil_packet::SLAVE_SENSORS_LEN];
         s.encode(&mut b);
         b.to_vec()
     }
@@ -405,7 +424,10 @@ mod tests {
                 vec![v, enc(good)[..30].to_vec(), nan]
             }
             // 3: the answer to an older command, then the right one.
-            3 => vec![enc(&rig::SlaveSensors { seq: 1, ..*good }), enc(good)],
+            3 => vec![
+                enc(&hil_packet::SlaveSensorPacket { seq: 1, ..*good }),
+                enc(good),
+            ],
             _ => vec![enc(good)],
         });
         let params = DriverParams {

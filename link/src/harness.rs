@@ -1,0 +1,263 @@
+//! The one frame both nodes run in: open the Zenoh link, print the READY line, start the
+//! recorder and the live monitor, run the control loop on its own real-time thread, and on the
+//! way out close the link, complete the recording and print the SUMMARY line. A node supplies
+//! only what differs, its [`NodeBody`]: what one control period does, and its summary.
+//!
+//! Each period the frame waits for the deadline, takes the peer's newest accepted message
+//! (stale, duplicated and reordered ones are dropped) and judges the stream's freshness on the
+//! steady clock, then calls the body's `tick` with a [`Tick`] to publish and record through.
+//! What a late wake-up does is a property of the body's driver ([`DriverTiming`]).
+
+use std::path::Path;
+use std::time::Duration;
+
+use serde::Serialize;
+use teleop_common::driver::DriverTiming;
+use teleop_common::exit::{CliError, CliResult};
+use teleop_common::protocol::Message;
+use teleop_common::stability::TwoPort;
+
+use crate::inbox::RxCounts;
+use crate::monitor::{Monitor, RttCell};
+use crate::node::announce;
+use crate::peer::PeerStream;
+use crate::reading_guard::HardwareReport;
+use crate::recorder::{self, RecordSink, RecordingSummary, Row};
+use crate::rt::{monotonic_ns, setup_thread, LatenessSummary, LoopTimer, Overrun, ThreadSetup};
+use crate::shutdown::Shutdown;
+use crate::zenoh_link::{Link, LinkSpec, TxCounts};
+
+/// What a node does each control period, between its hardware and the link.
+pub trait NodeBody: Send + 'static {
+    /// The message this node publishes.
+    type Out: Message + Copy + Send + 'static;
+    /// The message it receives from its peer.
+    type In: Message + Copy + Send + Default + 'static;
+    /// One row of its recording.
+    type Row: Row;
+    /// Its summary, made from the loop's report by [`NodeBody::finish`].
+    type Summary: Serialize + Send + 'static;
+
+    /// The hardware driver's name (for the READY line) and how it keeps time.
+    fn driver(&self) -> (&'static str, DriverTiming);
+    /// One control period. `Ok(Flow::Stop)` ends the run normally, `Err` as a hardware failure.
+    fn tick(&mut self, t: &mut Tick<'_, Self::Out, Self::In, Self::Row>) -> Result<Flow, String>;
+    /// The hardware's part of the report, once the loop has stopped.
+    fn hardware(&self) -> HardwareReport;
+    fn finish(self, report: LoopReport) -> Self::Summary;
+}
+
+/// Whether the loop goes on after a tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flow {
+    Continue,
+    Stop,
+}
+
+/// One control period as the body sees it.
+pub struct Tick<'a, Out, In, R>
+where
+    Out: Message + Copy + Send + 'static,
+    In: Message + Copy + Send + Default + 'static,
+    R: Row,
+{
+    /// Control periods this tick covers: 1, or more after a skip (hardware on its own clock).
+    pub periods: u64,
+    /// Their length in all (s).
+    pub dt_s: f64,
+    /// Ticks before this one.
+    pub index: u64,
+    pub now_ns: u64,
+    /// Time since the loop started (s).
+    pub t_s: f64,
+    /// The peer's newest message, when one newer than the last accepted arrived.
+    pub peer: Option<In>,
+    /// An accepted message from the peer arrived less than the stale timeout ago.
+    pub peer_fresh: bool,
+    stream: &'a mut PeerStream,
+    link: &'a mut Link<Out, In>,
+    sink: &'a mut RecordSink<R>,
+    misses: u64,
+}
+
+impl<Out, In, R> Tick<'_, Out, In, R>
+where
+    Out: Message + Copy + Send + 'static,
+    In: Message + Copy + Send + Default + 'static,
+    R: Row,
+{
+    /// Publishes this node's state: a message stamped now, filled by `fill`.
+    #[inline]
+    pub fn publish(&mut self, fill: impl FnOnce(&mut Out)) {
+        let mut msg = Out::stamped(self.stream.stamp(self.now_ns));
+        fill(&mut msg);
+        self.link.send(msg);
+    }
+
+    /// Records one row (dropped and counted if the recorder falls behind; never blocks).
+    #[inline]
+    pub fn record(&mut self, row: R) {
+        self.sink.push(row);
+    }
+
+    /// The newest round trip (s), NaN before the first echo.
+    pub fn rtt_s(&self) -> f64 {
+        self.stream.rtt_s()
+    }
+
+    /// Deadline misses of the loop so far.
+    pub fn misses(&self) -> u64 {
+        self.misses
+    }
+}
+
+/// What both nodes report about their loop, link and hardware (flattened into the summaries).
+#[derive(Debug, Clone, Serialize)]
+pub struct LoopReport {
+    pub driver: &'static str,
+    pub rate_hz: f64,
+    pub thread: ThreadSetup,
+    pub loop_timing: LatenessSummary,
+    /// Deadlines passed over after late wake-ups (`udp` drivers; `sim` drivers catch up).
+    pub skipped_periods: u64,
+    pub rx: RxCounts,
+    pub tx: TxCounts,
+    /// Accepted peer messages, and those dropped as stale or out of order.
+    pub accepted: u64,
+    pub out_of_order: u64,
+    pub hardware_losses: u64,
+    pub missed_readings: u64,
+    pub driver_stats: Option<serde_json::Value>,
+    pub last_rtt_s: Option<f64>,
+    pub recording: Option<RecordingSummary>,
+}
+
+/// Where a node runs and what its frame needs besides the body.
+pub struct Frame<'a> {
+    pub link: LinkSpec,
+    pub rate_hz: f64,
+    /// A peer stream with no accepted message for this long is stale (s).
+    pub stale_timeout_s: f64,
+    /// The running gains, for the live Llewellyn monitor, and its band (rad/s).
+    pub two_port: TwoPort,
+    pub band: (f64, f64),
+    pub record: Option<&'a Path>,
+    /// Stop after this much wall time (s).
+    pub duration_s: Option<f64>,
+}
+
+/// Runs `body` in the frame until `shutdown`, the body stops, or the duration ends, and prints
+/// the READY and SUMMARY lines. Returns the summary; a hardware failure is an error (after the
+/// recording is completed and the summary printed).
+pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResult<B::Summary> {
+    let role = frame.link.role.name();
+    let mut link: Link<B::Out, B::In> =
+        Link::open(&frame.link).map_err(|e| CliError::failure(format!("zenoh link: {e}")))?;
+    let (driver, timing) = body.driver();
+    announce(
+        role,
+        "READY",
+        &serde_json::json!({"listen": frame.link.listen, "connect": frame.link.connect,
+            "pair": frame.link.params.pair, "driver": driver}),
+    );
+    let (mut sink, recorder) = match frame.record {
+        Some(p) => {
+            let (s, r) = recorder::start::<B::Row>(p, 1 << 16)
+                .map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))?;
+            (s, Some(r))
+        }
+        None => (RecordSink::none(), None),
+    };
+    let rtt = RttCell::default();
+    let monitor = Monitor::start(
+        role,
+        frame.two_port,
+        frame.band,
+        rtt.clone(),
+        Duration::from_secs(2),
+    );
+
+    let rate = frame.rate_hz;
+    let dt = 1.0 / rate;
+    let timeout_ns = (frame.stale_timeout_s * 1e9) as u64;
+    let end_ns = frame.duration_s.map(|d| monotonic_ns() + (d * 1e9) as u64);
+    let lp = frame.link.params.clone();
+    let stop = shutdown.clone();
+    let handle = std::thread::Builder::new()
+        .name(format!("{role}-control"))
+        .spawn(move || {
+            let mut body = body;
+            let thread = setup_thread(lp.timer_slack_ns, lp.rt_priority);
+            let mut timer = LoopTimer::with_overrun(dt, lp.spin_us, Overrun::for_driver(timing));
+            let mut stream = PeerStream::new(rtt);
+            let mut failure = None;
+            let t0 = monotonic_ns();
+            while !(stop.requested() || end_ns.is_some_and(|e| monotonic_ns() >= e)) {
+                let tick = timer.wait();
+                let now_ns = monotonic_ns();
+                let peer = stream.poll(&mut link);
+                let mut t = Tick {
+                    periods: tick.periods,
+                    dt_s: dt * tick.periods as f64,
+                    index: tick.index,
+                    now_ns,
+                    t_s: (now_ns - t0) as f64 * 1e-9,
+                    peer,
+                    peer_fresh: stream.fresh(now_ns, timeout_ns),
+                    stream: &mut stream,
+                    link: &mut link,
+                    sink: &mut sink,
+                    misses: timer.misses,
+                };
+                match body.tick(&mut t) {
+                    Ok(Flow::Continue) => {}
+                    Ok(Flow::Stop) => break,
+                    Err(e) => {
+                        failure = Some(e);
+                        break;
+                    }
+                }
+            }
+            // The loop's end of the ring goes, so the writer drains what is queued and stops.
+            drop(sink);
+            let hw = body.hardware();
+            let (rx, tx) = link.close();
+            let report = LoopReport {
+                driver: hw.driver,
+                rate_hz: rate,
+                thread,
+                loop_timing: timer.summary(),
+                skipped_periods: timer.skipped,
+                rx,
+                tx,
+                accepted: stream.accepted,
+                out_of_order: stream.out_of_order,
+                hardware_losses: hw.losses,
+                missed_readings: hw.missed_readings,
+                driver_stats: hw.stats,
+                last_rtt_s: Some(stream.rtt_s()).filter(|r| r.is_finite()),
+                recording: None,
+            };
+            (report, body, failure)
+        })
+        .map_err(|e| CliError::failure(format!("control thread: {e}")))?;
+    let joined = handle
+        .join()
+        .map_err(|_| CliError::failure("the control thread panicked"));
+    monitor.stop();
+    let (mut report, body, failure) = joined?;
+    let mut finished = Ok(());
+    if let Some(r) = recorder {
+        match r.finish() {
+            Ok(s) => report.recording = Some(s),
+            Err(e) => finished = Err(CliError::failure(format!("recording: {e}"))),
+        }
+    }
+    let summary = body.finish(report);
+    announce(role, "SUMMARY", &summary);
+    finished?;
+    match failure {
+        Some(f) => Err(CliError::failure(format!("hardware: {f}"))),
+        None => Ok(summary),
+    }
+}
