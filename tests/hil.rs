@@ -81,6 +81,12 @@ fn udp_driver_against_plant_servers_matches_the_sim_driver() {
         ("position_rmse_contact_um", 0.30, 0.05),
         ("force_rmse_n", 0.15, 0.02),
     ] {
+        eprintln!(
+            "{k}: udp {} vs sim {} ({:+.2} %)",
+            udp[k],
+            sim[k],
+            100.0 * (f(&udp, k) / f(&sim, k) - 1.0)
+        );
         assert!(
             close(f(&udp, k), f(&sim, k), rel, abs),
             "{k}: udp {} vs sim {}",
@@ -215,7 +221,8 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
         .wait(Duration::from_secs(120))
         .expect("exits in time")
         .success());
-    slave.stop(Duration::from_secs(15));
+    let status = slave.stop(Duration::from_secs(15)).expect("slave exits");
+    assert!(status.success(), "slave-node after SIGTERM: {status}");
     let summary = slave
         .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
         .unwrap();
@@ -301,7 +308,11 @@ fn python_rig_example_drives_the_slave_node() {
         .map(|o| !o.status.success())
         .unwrap_or(true)
     {
-        eprintln!("SKIP python_rig_example_drives_the_slave_node: python3 is not installed");
+        crate::prerequisite::skip(
+            "python",
+            "python_rig_example_drives_the_slave_node",
+            "python3 is not installed",
+        );
         return;
     }
     let dir = tempfile::tempdir().unwrap();
@@ -336,7 +347,8 @@ fn python_rig_example_drives_the_slave_node() {
     let summary = slave
         .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
         .unwrap();
-    rig.stop(Duration::from_secs(15));
+    let status = rig.stop(Duration::from_secs(15)).expect("the rig exits");
+    assert!(status.success(), "rig_toy.py after SIGTERM: {status}");
     let rig_summary = rig
         .wait_line("RIG SUMMARY ", Duration::from_secs(5))
         .unwrap();

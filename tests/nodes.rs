@@ -46,12 +46,26 @@ fn demo_matches_sim(dir: &Path, extra: &[&str], t_total: f64) -> Value {
         if s[k].is_null() {
             continue;
         }
+        eprintln!(
+            "{k}: demo {} vs sim {} ({:+.2} %)",
+            j[k],
+            s[k],
+            100.0 * (f(&j, k) / f(s, k) - 1.0)
+        );
         assert!(
             close(f(&j, k), f(s, k), rel, abs),
             "{k}: demo {} vs sim {}",
             j[k],
             s[k]
         );
+    }
+    // Every process stopped through its normal path, and the recordings are whole.
+    for (who, code) in j["exit_codes"].as_object().expect("exit codes") {
+        assert_eq!(code, 0, "{who} exited with {code}");
+    }
+    for (side, file) in [("master", "master.csv"), ("slave", "slave.csv")] {
+        let text = std::fs::read_to_string(out.join(file)).unwrap();
+        assert_recording_complete(&j[side], text.lines().count() - 1);
     }
     let rtt = f(&j, "measured_round_trip_s");
     assert!(
@@ -218,7 +232,9 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
             String::from_utf8_lossy(&out.stderr)
         );
     };
-    // Wait until the operator has started (engaged + start delay), then cut the link for 1.5 s.
+    // Wait until the operator has started (engaged + start delay), then cut the link for 1.5 s,
+    // noting the host's monotonic clock around each change (the nodes' recordings count from
+    // their own `clock_origin_ns` on the same clock).
     let engaged = (0..600).any(|_| {
         std::thread::sleep(Duration::from_millis(100));
         std::fs::read_to_string(d.join("master.csv"))
@@ -227,17 +243,36 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
             .is_some_and(|rows| rows.last().is_some_and(|r| r.task_s > 2.0))
     });
     assert!(engaged, "the teleoperator never engaged");
-    ctl("blackhole=true");
+    let mono_s = || teleop_link::rt::monotonic_ns() as f64 * 1e-9;
+    let cut = (mono_s(), {
+        ctl("blackhole=true");
+        mono_s()
+    });
     std::thread::sleep(Duration::from_millis(1500));
-    ctl("blackhole=false");
+    let heal = (mono_s(), {
+        ctl("blackhole=false");
+        mono_s()
+    });
     assert!(master
         .wait(Duration::from_secs(120))
-        .expect("exits in time")
+        .expect("master exits")
         .success());
+    let master_summary = master
+        .wait_line("MASTER SUMMARY ", Duration::from_secs(5))
+        .unwrap();
     let mut slave = slave;
-    slave.stop(Duration::from_secs(15));
+    let status = slave.stop(Duration::from_secs(15)).expect("slave exits");
+    assert!(status.success(), "slave-node after SIGTERM: {status}");
+    let slave_summary = slave
+        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
+        .unwrap();
 
     let rows = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
+    let m = parse_master(&std::fs::read_to_string(d.join("master.csv")).unwrap()).unwrap();
+    assert_recording_complete(&slave_summary, rows.len());
+    assert_recording_complete(&master_summary, m.len());
+    let origin = |summary: &Value| summary["clock_origin_ns"].as_f64().unwrap() * 1e-9;
+    let (slave_t0, master_t0) = (origin(&slave_summary), origin(&master_summary));
     let modes: Vec<u8> = rows.iter().map(|r| r.mode).collect();
     let (engaged, safe, aligning) = (
         SlaveMode::Engaged.code(),
@@ -267,33 +302,67 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
         modes[first_safe..back].contains(&aligning),
         "re-engaged without aligning"
     );
-    // The first stretch of safe rows (the stream may flap while the link heals).
+
+    // The watchdog: safe once no master message has arrived for stale_timeout_s, within two
+    // control periods of it. Rows are recorded every exchange period (10 slave periods), so
+    // the first safe row is at most that late; netem stops delivering within its 2 ms poll
+    // of the cut.
+    let cfg = teleop_common::config::Config::default();
+    let (stale_s, period_s) = (cfg.engage.stale_timeout_s, 1.0 / cfg.slave.control.rate_hz);
+    let row_s = 1.0 / cfg.link.exchange_rate_hz;
+    let safe_at = slave_t0 + rows[first_safe].t_s;
+    let age = rows[first_safe].peer_age_s;
+    assert!(
+        age >= stale_s && age <= stale_s + 2.0 * period_s + row_s,
+        "safe with the master stream {age} s old (timeout {stale_s} s)"
+    );
+    assert!(
+        safe_at >= cut.0 + stale_s - 0.002
+            && safe_at <= cut.1 + 0.002 + stale_s + 2.0 * period_s + row_s,
+        "safe {:.4} s after the cut (ctl took {:.4} s), timeout {stale_s} s",
+        safe_at - cut.0,
+        cut.1 - cut.0
+    );
+    // The first stretch of safe rows (the stream may flap while the link heals) lasts from
+    // there until the streams have been live again for settle_s after the heal (plus the
+    // 50 ms each way the held bytes still travel).
     let safe_rows: Vec<_> = rows[first_safe..back]
         .iter()
         .take_while(|r| r.mode == safe)
         .collect();
+    let safe_end = slave_t0 + safe_rows.last().unwrap().t_s;
+    let settle = cfg.engage.settle_s;
     assert!(
-        safe_rows.len() > 100,
-        "safe for only {} rows",
-        safe_rows.len()
+        safe_end >= heal.0 + settle && safe_end <= heal.1 + settle + 0.3,
+        "safe until {:.3} s after the heal (settle {settle} s)",
+        safe_end - heal.0
+    );
+    eprintln!(
+        "safe {:.4} s after the cut (master stream {age:.4} s old), until {:.3} s after the heal",
+        safe_at - cut.0,
+        safe_end - heal.0
     );
     let x0 = safe_rows[0].x_s_um;
     for w in safe_rows.windows(2) {
         // Rows are one exchange period (1 ms of control time: 10 ticks in lockstep) apart, even
-        // when the loop caught up after a late wake-up; the safe state allows 200 V/s.
-        let dv = (w[1].voltage_v - w[0].voltage_v).abs();
+        // when the loop caught up after a late wake-up; the safe state allows 200 V/s, checked
+        // on the controller's own command (the applied voltage is clamped by the driver).
+        let dv = (w[1].command_v - w[0].command_v).abs();
         assert!(
-            dv <= 200.0 * 1e-3 + 1e-9,
-            "voltage slewed {dv} V in one exchange period in the safe state"
+            dv <= cfg.slave.control.safe_slew_v_per_s * row_s + 1e-9,
+            "the command slewed {dv} V in one exchange period in the safe state"
         );
-        assert!((0.0..=100.0).contains(&w[1].voltage_v));
+        assert!((0.0..=100.0).contains(&w[1].command_v));
+        assert_eq!(
+            w[1].voltage_v, w[1].command_v,
+            "the sim driver applies the command"
+        );
         assert!(
             (w[1].x_s_um - x0).abs() < 1.0,
             "the stage moved {} um while safe",
             w[1].x_s_um - x0
         );
     }
-    // The safe state begins within the watchdog timeout of the cut (0.25 s + a row or two).
     // Re-engaging brings the reference back to the master without a step in the command.
     for w in rows[back.saturating_sub(5)..(back + 50).min(rows.len())].windows(2) {
         assert!(
@@ -301,11 +370,20 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
             "voltage jumped at re-engagement"
         );
     }
-    let m = parse_master(&std::fs::read_to_string(d.join("master.csv")).unwrap()).unwrap();
-    let faded = m.iter().any(|r| r.task_s > 2.0 && r.feedback == 0.0);
+    // The master: force feedback fades out during the partition, never steps, and is fully
+    // back after the heal.
+    let during = |r: &&teleop_common::recording::MasterRecord| {
+        let t = master_t0 + r.t_s;
+        t > cut.1 + stale_s + 0.25 && t < heal.0
+    };
     assert!(
-        faded,
+        m.iter().filter(during).all(|r| r.feedback == 0.0),
         "force feedback did not fade out during the partition"
+    );
+    assert!(
+        m.iter()
+            .any(|r| master_t0 + r.t_s > heal.1 && r.feedback == 1.0),
+        "force feedback did not come back after the partition"
     );
     for w in m.windows(2) {
         assert!(
@@ -313,6 +391,13 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
             "force feedback stepped"
         );
     }
+}
+
+/// A node's summary accounts for every row of its recording, and none was dropped.
+fn assert_recording_complete(summary: &Value, csv_rows: usize) {
+    let r = &summary["recording"];
+    assert_eq!(r["rows"].as_u64(), Some(csv_rows as u64), "{r}");
+    assert_eq!(r["dropped_rows"].as_u64(), Some(0), "{r}");
 }
 
 /// Master (with netem) and slave on two network namespaces joined by a veth pair, each with
@@ -330,7 +415,11 @@ fn master_and_slave_on_two_network_namespaces() {
     let id = std::process::id() % 10_000;
     let (ns_m, ns_s) = (format!("tpm{id}"), format!("tps{id}"));
     if !ok(&["netns", "add", &ns_m]) {
-        eprintln!("SKIP master_and_slave_on_two_network_namespaces: cannot create network namespaces here (needs root and iproute2)");
+        crate::prerequisite::skip(
+            "netns",
+            "master_and_slave_on_two_network_namespaces",
+            "cannot create network namespaces here (needs root and iproute2)",
+        );
         return;
     }
     struct Cleanup(Vec<String>);
@@ -432,7 +521,8 @@ fn master_and_slave_on_two_network_namespaces() {
     let summary = master
         .wait_line("MASTER SUMMARY ", Duration::from_secs(5))
         .unwrap();
-    slave.stop(Duration::from_secs(15));
+    let status = slave.stop(Duration::from_secs(15)).expect("slave exits");
+    assert!(status.success(), "slave-node after SIGTERM: {status}");
     let rtt = summary["last_rtt_s"].as_f64().unwrap();
     assert!(
         (rtt - 0.2).abs() < 0.03,
@@ -440,7 +530,155 @@ fn master_and_slave_on_two_network_namespaces() {
     );
     let m = parse_master(&std::fs::read_to_string(d.join("master.csv")).unwrap()).unwrap();
     let sl = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
+    assert_recording_complete(&summary, m.len());
+    let slave_summary = slave
+        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    assert_recording_complete(&slave_summary, sl.len());
     let metrics = teleop_common::sim::metrics_of(&sl, &m, None, Default::default());
     assert!(metrics.stable && metrics.engaged_s > 5.0, "{metrics:?}");
     assert!(metrics.position_rmse_um < 1.0, "{metrics:?}");
+}
+
+/// Malformed and wrong-version messages published on both nodes' keys mid-run by a third Zenoh
+/// session: every one is counted as rejected by the node it reaches, and nothing else moves
+/// (the slave stays engaged, no safe entry, tracking as before).
+#[test]
+fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
+    use teleop_common::protocol::{MasterToSlave, Message, SlaveToMaster, Stamp};
+    use teleop_link::zenoh_link::{zenoh_config, LinkSpec, Role};
+    use zenoh::Wait;
+
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (slave_ep, master_ep) = (
+        format!("tcp/127.0.0.1:{}", free_tcp_port()),
+        format!("tcp/127.0.0.1:{}", free_tcp_port()),
+    );
+    let slave = start(
+        d,
+        "slave",
+        &[],
+        &bin("slave-node"),
+        &[
+            "--listen",
+            &slave_ep,
+            "--record",
+            "slave.csv",
+            "--scenario",
+            "free-motion",
+            "--delay",
+            "0,0",
+        ],
+    );
+    slave
+        .wait_line("SLAVE READY ", Duration::from_secs(60))
+        .unwrap();
+    let mut master = start(
+        d,
+        "master",
+        &[],
+        &bin("master-node"),
+        &[
+            "--connect",
+            &slave_ep,
+            "--listen",
+            &master_ep,
+            "--record",
+            "master.csv",
+            "--duration",
+            "8",
+            "--scenario",
+            "free-motion",
+            "--delay",
+            "0,0",
+        ],
+    );
+    let engaged = (0..600).any(|_| {
+        std::thread::sleep(Duration::from_millis(100));
+        std::fs::read_to_string(d.join("master.csv"))
+            .ok()
+            .and_then(|t| parse_master(&t).ok())
+            .is_some_and(|rows| rows.last().is_some_and(|r| r.task_s > 1.0))
+    });
+    assert!(engaged, "the teleoperator never engaged");
+
+    // A third party on both nodes' endpoints, publishing bad bytes on their keys.
+    let spec = LinkSpec {
+        role: Role::Master,
+        params: teleop_common::config::LinkParams::default(),
+        listen: vec![],
+        connect: vec![slave_ep.clone(), master_ep.clone()],
+    };
+    let session = zenoh::open(zenoh_config(&spec).unwrap()).wait().unwrap();
+    let keys = [
+        spec.params.key("master_to_slave"),
+        spec.params.key("slave_to_master"),
+    ];
+    let good = [
+        MasterToSlave::new(Stamp::default()).encode(),
+        SlaveToMaster::new(Stamp::default()).encode(),
+    ];
+    const EACH: u64 = 40;
+    for k in 0..EACH {
+        for (key, good) in keys.iter().zip(&good) {
+            let short = good[..good.len() - 1 - (k as usize % 5)].to_vec();
+            let mut version = good.clone();
+            version[0] = 2 + k as u8 % 7;
+            let mut kind = good.clone();
+            kind[2] = 7;
+            let mut nan = good.clone();
+            nan[35..43].copy_from_slice(&f64::NAN.to_le_bytes());
+            for payload in [short, version, kind, nan] {
+                session.put(key, payload).wait().unwrap();
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let injected_until = std::time::Instant::now();
+    assert!(master
+        .wait(Duration::from_secs(120))
+        .expect("master exits")
+        .success());
+    let master_summary = master
+        .wait_line("MASTER SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    let mut slave = slave;
+    assert!(slave
+        .stop(Duration::from_secs(15))
+        .expect("slave exits")
+        .success());
+    let slave_summary = slave
+        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    drop(session);
+    assert!(
+        injected_until.elapsed() > Duration::from_millis(500),
+        "injected mid-run"
+    );
+
+    for (who, summary) in [("slave", &slave_summary), ("master", &master_summary)] {
+        let rx = &summary["rx"];
+        for k in ["bad_length", "bad_version", "bad_kind", "non_finite"] {
+            assert_eq!(rx[k].as_u64(), Some(EACH), "{who} {k}: {rx}");
+        }
+        assert_eq!(rx["malformed"], 0, "{who}: {rx}");
+    }
+    assert_eq!(slave_summary["safe_entries"], 0, "{slave_summary}");
+    let rows = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
+    let first = rows
+        .iter()
+        .position(|r| r.mode == SlaveMode::Engaged.code())
+        .expect("engaged");
+    assert!(
+        rows[first..]
+            .iter()
+            .all(|r| r.mode == SlaveMode::Engaged.code()),
+        "the slave left the engaged mode"
+    );
+    let m = parse_master(&std::fs::read_to_string(d.join("master.csv")).unwrap()).unwrap();
+    let metrics = teleop_common::sim::metrics_of(&rows, &m, None, Default::default());
+    assert!(metrics.stable, "{metrics:?}");
+    assert!(metrics.position_max_error_um < 0.5, "{metrics:?}");
 }

@@ -99,7 +99,8 @@ fn sim_is_deterministic_and_writes_recording_and_figures() {
         assert_eq!(a[k], b[k], "{k} differs between identical runs");
     }
     assert_eq!(a["stable"], true);
-    assert!(a["position_rmse_um"].as_f64().unwrap() < 1.0);
+    // Measured 0.0131 µm (8 s of free motion, no delay).
+    assert!(a["position_rmse_um"].as_f64().unwrap() < 0.05, "{a}");
     assert!(a["realtime_factor"].as_f64().unwrap() > 1.0);
     let rec = fs::read_to_string(d.join("rec.csv")).unwrap();
     assert!(rec.starts_with("t_s,mode,x_ref_um,x_s_um"));
@@ -107,7 +108,11 @@ fn sim_is_deterministic_and_writes_recording_and_figures() {
     let out = teleop(d, &["sim", "--duration", "4", "--plot", "fig.png"]);
     let err = String::from_utf8_lossy(&out.stderr);
     if err.contains("no TrueType font") {
-        eprintln!("SKIP figure check: {}", err.trim());
+        crate::prerequisite::skip(
+            "fonts",
+            "sim_is_deterministic_and_writes_recording_and_figures (figure check)",
+            err.trim(),
+        );
     } else {
         ok(&out);
         let png = fs::read(d.join("fig.png")).unwrap();

@@ -5,5 +5,6 @@ mod hil;
 mod hysteresis;
 mod netem;
 mod nodes;
+mod prerequisite;
 mod sim;
 mod util;

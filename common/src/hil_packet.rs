@@ -353,5 +353,38 @@ mod tests {
             let _ = MasterCommandPacket::decode(&bytes);
             let _ = MasterSensorPacket::decode(&bytes);
         }
+
+        /// Exact-length packets of each kind with a valid header and a random body: accepted
+        /// only as exactly the bytes that re-encode to them, else rejected as non-finite.
+        #[test]
+        fn valid_headers_with_random_bodies_decode_exactly_or_are_rejected(
+            flags in any::<u8>(),
+            body in prop::collection::vec(any::<u8>(), MASTER_SENSORS_LEN - 4),
+        ) {
+            let packet = |kind: u8, len: usize| {
+                let mut b = HIL_VERSION.to_le_bytes().to_vec();
+                b.push(kind);
+                b.push(flags);
+                b.extend_from_slice(&body[..len - 4]);
+                b
+            };
+            macro_rules! check {
+                ($ty:ty, $kind:expr, $len:expr) => {{
+                    let b = packet($kind, $len);
+                    match <$ty>::decode(&b) {
+                        Ok(p) => {
+                            let mut out = [0u8; $len];
+                            p.encode(&mut out);
+                            prop_assert_eq!(out.to_vec(), b);
+                        }
+                        Err(e) => prop_assert_eq!(e, PacketError::NonFinite),
+                    }
+                }};
+            }
+            check!(SlaveCommandPacket, KIND_SLAVE_COMMAND, SLAVE_COMMAND_LEN);
+            check!(SlaveSensorPacket, KIND_SLAVE_SENSORS, SLAVE_SENSORS_LEN);
+            check!(MasterCommandPacket, KIND_MASTER_COMMAND, MASTER_COMMAND_LEN);
+            check!(MasterSensorPacket, KIND_MASTER_SENSORS, MASTER_SENSORS_LEN);
+        }
     }
 }

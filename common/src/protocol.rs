@@ -357,5 +357,45 @@ mod tests {
             let _ = MasterToSlave::decode(&bytes);
             let _ = SlaveToMaster::decode(&bytes);
         }
+
+        /// Exact-length messages with a valid header and a random body: most reach the body
+        /// decoder, and what it accepts is exactly what re-encodes to the same bytes (nothing
+        /// is misread), with every number finite.
+        #[test]
+        fn valid_headers_with_random_bodies_decode_exactly_or_are_rejected(
+            body in prop::collection::vec(any::<u8>(), MASTER_TO_SLAVE_LEN - 3),
+        ) {
+            let mut b = PROTOCOL_VERSION.to_le_bytes().to_vec();
+            b.push(KIND_MASTER_TO_SLAVE);
+            b.extend_from_slice(&body);
+            match MasterToSlave::decode(&b) {
+                Ok(m) => {
+                    prop_assert!(m.finite());
+                    prop_assert_eq!(m.encode(), b);
+                }
+                Err(e) => prop_assert_eq!(e, DecodeError::NonFinite),
+            }
+            let mut s = PROTOCOL_VERSION.to_le_bytes().to_vec();
+            s.push(KIND_SLAVE_TO_MASTER);
+            s.extend_from_slice(&body[..SLAVE_TO_MASTER_LEN - 3]);
+            match SlaveToMaster::decode(&s) {
+                Ok(m) => prop_assert_eq!(m.encode(), s),
+                Err(e) => prop_assert_eq!(e, DecodeError::NonFinite),
+            }
+        }
+
+        /// One flipped bit in a valid message: rejected with the error its position implies,
+        /// or accepted as exactly the flipped bytes.
+        #[test]
+        fn a_flipped_bit_is_rejected_or_read_exactly(bit in 0usize..MASTER_TO_SLAVE_LEN * 8) {
+            let mut b = m2s().encode();
+            b[bit / 8] ^= 1 << (bit % 8);
+            match MasterToSlave::decode(&b) {
+                Ok(m) => prop_assert_eq!(m.encode(), b),
+                Err(DecodeError::Version(v)) => prop_assert!(bit < 16 && v != PROTOCOL_VERSION),
+                Err(DecodeError::Kind { .. }) => prop_assert!((16..24).contains(&bit)),
+                Err(e) => prop_assert_eq!(e, DecodeError::NonFinite),
+            }
+        }
     }
 }

@@ -17,12 +17,16 @@ pub struct SlaveRecord {
     pub x_ref_um: f64,
     pub x_s_um: f64,
     pub f_e_n: f64,
+    /// The voltage the hardware applied (after its clamp) and the controller's own command.
     pub voltage_v: f64,
+    pub command_v: f64,
     pub voltage_tv_v: f64,
     pub s_m_s: f64,
     pub p_est_n: f64,
     /// Round trip measured from the echoed stamps (s); NaN before the first echo.
     pub rtt_s: f64,
+    /// Time since the last accepted message from the peer (s); NaN before the first.
+    pub peer_age_s: f64,
     /// Deadline misses of the control loop so far.
     pub misses: u64,
 }
@@ -43,6 +47,18 @@ pub struct MasterRecord {
     pub task_s: f64,
     pub u_n_m: f64,
     pub rtt_s: f64,
+    pub peer_age_s: f64,
+    pub misses: u64,
+}
+
+/// The link and loop figures every row carries.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RowTiming {
+    /// Round trip (s), NaN before the first echo.
+    pub rtt_s: f64,
+    /// Time since the peer's last accepted message (s), NaN before the first.
+    pub peer_age_s: f64,
+    /// Deadline misses of the loop so far.
     pub misses: u64,
 }
 

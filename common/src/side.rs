@@ -10,7 +10,7 @@ use crate::controller::{
 use crate::driver::{MasterSensors, OperatorState, SlaveSensors};
 use crate::engage::{EngageParams, ForceFade, SlaveEngage, SlaveMode};
 use crate::protocol::{MasterToSlave, SlaveToMaster, FLAG_SLAVE_STREAM_LIVE};
-use crate::recording::{MasterRecord, SlaveRecord};
+use crate::recording::{MasterRecord, RowTiming, SlaveRecord};
 
 /// Everything the slave side computes with: its law, the engage state machine, the scaling,
 /// and the master's desired impedance (the slave rebuilds `θ̈_m^d` from it, eq 46).
@@ -78,8 +78,7 @@ impl SlaveTick {
         s: &SlaveSensors,
         applied_v: f64,
         voltage_tv_v: f64,
-        rtt_s: f64,
-        misses: u64,
+        timing: RowTiming,
     ) -> SlaveRecord {
         SlaveRecord {
             t_s,
@@ -88,11 +87,13 @@ impl SlaveTick {
             x_s_um: s.x_um,
             f_e_n: s.f_e_n,
             voltage_v: applied_v,
+            command_v: self.out.voltage_v,
             voltage_tv_v,
             s_m_s: self.out.s_m_s,
             p_est_n: self.out.p_est_n,
-            rtt_s,
-            misses,
+            rtt_s: timing.rtt_s,
+            peer_age_s: timing.peer_age_s,
+            misses: timing.misses,
         }
     }
 }
@@ -280,8 +281,7 @@ impl MasterTick {
         t_s: f64,
         s: &MasterSensors,
         op: &OperatorState,
-        rtt_s: f64,
-        misses: u64,
+        timing: RowTiming,
     ) -> MasterRecord {
         MasterRecord {
             t_s,
@@ -296,8 +296,9 @@ impl MasterTick {
             x_intended_um: op.intended_um,
             task_s: op.task_s,
             u_n_m: self.out.u_n_m,
-            rtt_s,
-            misses,
+            rtt_s: timing.rtt_s,
+            peer_age_s: timing.peer_age_s,
+            misses: timing.misses,
         }
     }
 }

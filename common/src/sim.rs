@@ -11,7 +11,7 @@ use crate::driver::{Hardware, MasterDriver, SimMaster, SimSlave, SlaveDriver, Sl
 use crate::metrics::{self, Metrics, StabilityLimits};
 use crate::plant::Scenario;
 use crate::protocol::{MasterToSlave, SlaveToMaster, Stamp};
-use crate::recording::{self, MasterRecord, SlaveRecord};
+use crate::recording::{self, MasterRecord, RowTiming, SlaveRecord};
 use crate::side::{MasterSide, SlaveSide};
 
 /// What to simulate.
@@ -113,6 +113,8 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
     // Readings not yet seen by the controller (sensor age), oldest first.
     let mut aged: std::collections::VecDeque<SlaveSensors> =
         std::collections::VecDeque::with_capacity(opts.sensor_age_periods + 1);
+    // When each side last received a message (s; NaN: not yet).
+    let (mut master_rx_t, mut slave_rx_t) = (f64::NAN, f64::NAN);
     let mut k = 0usize;
     while k < cap_ticks {
         let t = k as f64 * dt;
@@ -120,6 +122,7 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
         if master_tick {
             if let Some(m) = to_master.receive(t) {
                 master.on_slave(&m);
+                master_rx_t = t;
             }
             let sensors = master_hw.read(dt_m).map_err(|e| e.to_string())?;
             let tick = master.step(dt_m, &sensors, true);
@@ -132,11 +135,17 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
             if op.started && op.task_s >= opts.duration_s {
                 break;
             }
-            pending_master = Some(tick.record(t, &sensors, &op, rtt_s, 0));
+            let timing = RowTiming {
+                rtt_s,
+                peer_age_s: t - master_rx_t,
+                misses: 0,
+            };
+            pending_master = Some(tick.record(t, &sensors, &op, timing));
         }
 
         if let Some(m) = to_slave.receive(t) {
             slave.on_master(&m);
+            slave_rx_t = t;
         }
         if k > 0 {
             let fresh = slave_hw.read(dt).map_err(|e| e.to_string())?;
@@ -155,7 +164,12 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
             let mut msg = SlaveToMaster::new(Stamp::default());
             slave.fill(&slave_sensors, &mut msg);
             to_master.send(t, msg);
-            slave_rec.push(tick.record(t, &slave_sensors, applied, slave.voltage_tv_v(), rtt_s, 0));
+            let timing = RowTiming {
+                rtt_s,
+                peer_age_s: t - slave_rx_t,
+                misses: 0,
+            };
+            slave_rec.push(tick.record(t, &slave_sensors, applied, slave.voltage_tv_v(), timing));
             if let Some(m) = pending_master.take() {
                 master_rec.push(m);
             }

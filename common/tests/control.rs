@@ -164,6 +164,118 @@ fn slave_closed_loop_matches_the_desired_impedance_inside_the_boundary_layer() {
     );
 }
 
+/// One run of the slave law against a plant of eq (6) whose mass, damping, stiffness and
+/// hysteresis gain (times the model's own hysteresis) are the given ones, while the law keeps
+/// its nominal model, with a sinusoidal reference and a smooth environment push. Returns the worst deviation of the
+/// position error from the desired impedance's (m), the peak of the desired error (m), and
+/// the RMS of the true perturbation and of P_est's error against it (N), after 0.2 s.
+fn perturbed_closed_loop(plant: (f64, f64, f64, f64), p_est_on: bool) -> (f64, f64, f64, f64) {
+    let cfg = Config::default();
+    let nominal = cfg.slave.nominal.clone();
+    let imp = cfg.slave.impedance.clone();
+    let mut control = cfg.slave.control.clone();
+    control.perturbation_estimation = p_est_on;
+    let model = nominal_hysteresis();
+    let comp = Compensator::new(FeedforwardModel::Pi(model.clone()), -1e3, 1e3, 40.0);
+    let mut ctrl = SlaveController::new(nominal.clone(), imp.clone(), &control, comp);
+    let (m_hat, b_hat, k_hat) = (
+        nominal.mass_kg,
+        nominal.damping_n_s_per_m,
+        nominal.stiffness_n_per_m,
+    );
+    let (m, b, k, gain) = plant;
+    let dt = 1.0 / control.rate_hz;
+    let mut fwd = model.rest_state(40.0);
+    // The law's model output H (m); the plant's drive is gain·H.
+    let h0 = model.step(&mut fwd, 40.0) * 1e-6;
+    // Start at the plant's equilibrium under the rest voltage.
+    let x0 = gain * h0;
+    let (mut x, mut v) = (x0, 0.0f64);
+    let (mut e_d, mut de_d) = (0.0f64, 0.0f64);
+    let mut p_true_lp = teleop_common::filters::LowPass::new(control.perturbation_filter_hz);
+    let (mut worst_dev, mut peak_err): (f64, f64) = (0.0, 0.0);
+    let (mut sum_p2, mut sum_err2, mut n_p) = (0.0f64, 0.0f64, 0usize);
+    let mut h_applied = h0;
+    let sub = 20;
+    let reference = |t: f64| {
+        let w = std::f64::consts::TAU * 0.5;
+        SlaveReference {
+            x_m: x0 + 10e-6 * (w * t).sin(),
+            v_m_s: 10e-6 * w * (w * t).cos(),
+            a_m_s2: -10e-6 * w * w * (w * t).sin(),
+        }
+    };
+    ctrl.align_surface(x, &reference(0.0));
+    for n in 0..(3.0 / dt) as usize {
+        let t = n as f64 * dt;
+        let f_e = 0.005 * (0.5 - 0.5 * (std::f64::consts::TAU * 0.7 * t).cos());
+        // The true perturbation in the law's terms, P = m̂ẍ + b̂ẋ + k̂x − k̂ H(v(t−δ)) + F_e,
+        // with the plant's own acceleration (eq 6 solved for ẍ).
+        let acc_now = (k * gain * h_applied - b * v - k * x - f_e) / m;
+        let p_true = m_hat * acc_now + b_hat * v + k_hat * x - k_hat * h_applied + f_e;
+        let p_ref = p_true_lp.update(p_true, dt);
+        let out = ctrl.step(
+            &SlaveInputs {
+                x_m: x,
+                f_e_n: f_e,
+                reference: reference(t),
+            },
+            dt,
+        );
+        h_applied = model.step(&mut fwd, out.voltage_v) * 1e-6;
+        let h = dt / sub as f64;
+        for _ in 0..sub {
+            let acc = (k * gain * h_applied - b * v - k * x - f_e) / m;
+            v += acc * h;
+            x += v * h;
+            let acc_d =
+                (-f_e - imp.damping_n_s_per_m * de_d - imp.stiffness_n_per_m * e_d) / imp.mass_kg;
+            de_d += acc_d * h;
+            e_d += de_d * h;
+        }
+        if t > 0.2 {
+            worst_dev = worst_dev.max((x - reference(t + dt).x_m - e_d).abs());
+            sum_p2 += p_ref * p_ref;
+            sum_err2 += (out.p_est_n - p_ref).powi(2);
+            n_p += 1;
+        }
+        peak_err = peak_err.max(e_d.abs());
+    }
+    let rms = |s: f64| (s / n_p as f64).sqrt();
+    (worst_dev, peak_err, rms(sum_p2), rms(sum_err2))
+}
+
+/// The same law on a plant off its nominal model (the simulated stage's 0.06 kg, 37 N·s/m,
+/// 2.5e5 N/m against the nominal 0.03 kg, 30 N·s/m, 2.2e5 N/m, and a hysteresis 20 % steeper
+/// than the model the inverse uses): the perturbation P is real, P_est tracks it, and with
+/// P_est the closed loop still follows the desired impedance, which it does not without.
+#[test]
+fn perturbation_estimate_tracks_a_real_perturbation_and_restores_the_impedance() {
+    let plant = (0.06, 37.0, 2.5e5, 1.2);
+    let (dev_on, peak, p_rms, p_err_rms) = perturbed_closed_loop(plant, true);
+    let (dev_off, _, _, _) = perturbed_closed_loop(plant, false);
+    eprintln!(
+        "P rms {:.4} N, P_est error rms {:.4} N; impedance deviation {:.3} um with P_est, {:.3} um without (peak {:.3} um)",
+        p_rms, p_err_rms, dev_on * 1e6, dev_off * 1e6, peak * 1e6
+    );
+    // Measured: P 1.49 N rms, P_est off by 0.0002 N rms; 0.003 µm from the impedance with
+    // P_est, 1372 µm without (peak 24 µm). The bounds are a few times those figures.
+    assert!(
+        p_rms > 0.5,
+        "the plant must really be off its nominal model ({p_rms} N)"
+    );
+    assert!(
+        p_err_rms < 0.002 * p_rms,
+        "P_est misses P by {p_err_rms} N rms"
+    );
+    assert!(
+        dev_on < 0.02e-6,
+        "with P_est: {} um off the impedance",
+        dev_on * 1e6
+    );
+    assert!(dev_off > 10.0 * peak, "without P_est: {} um", dev_off * 1e6);
+}
+
 fn run(cfg: &Config, scenario: Scenario, duration_s: f64) -> SimOutput {
     let (model, linear) = startup_model(&cfg.slave.stage, &cfg.identification).unwrap();
     let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
@@ -189,11 +301,11 @@ fn no_delay() -> Config {
 
 #[test]
 fn free_motion_is_accurate_and_beats_every_ablation() {
-    let travel_um = 100.0;
     let full = run(&no_delay(), Scenario::FreeMotion, 30.0).metrics;
     assert!(full.stable, "{full:?}");
+    // Measured 0.0133 µm, set by the load cell's noise through the impedance law.
     assert!(
-        full.position_rmse_um < 0.01 * travel_um,
+        full.position_rmse_um < 0.04,
         "RMSE {} um",
         full.position_rmse_um
     );
@@ -334,7 +446,7 @@ fn delayed_contact_is_stable_and_reflects_the_scaled_force() {
 
 #[test]
 fn llewellyn_verdict_agrees_with_simulation() {
-    let mut rejected_and_unstable = 0;
+    let (mut rejected_and_unstable, mut passed_and_stable) = (0, 0);
     for &(kf, bm) in &[
         (1.0, 0.7),
         (100.0, 0.7),
@@ -363,10 +475,29 @@ fn llewellyn_verdict_agrees_with_simulation() {
             if !verdict && !m.stable {
                 rejected_and_unstable += 1;
             }
+            if verdict && m.stable {
+                passed_and_stable += 1;
+            }
+            // Without delay η = g + 1 ≥ 1 for any passive gains; with the paper's delay the
+            // shipped damping passes at kf = 1 and 100 and a 35× smaller one does not.
+            let expected = match (t > 0.0, kf, bm) {
+                (false, _, _) => Some(true),
+                (true, k, b) if k <= 100.0 && b == 0.7 => Some(true),
+                (true, _, 0.02) => Some(false),
+                _ => None,
+            };
+            if let Some(e) = expected {
+                assert_eq!(verdict, e, "analyzer verdict for kf {kf}, b̄m {bm}, T {t}");
+            }
         }
     }
+    // Both kinds of agreement occur, so neither a constant "stable" nor "unstable" passes.
     assert!(
-        rejected_and_unstable >= 1,
-        "no rejected set went unstable in simulation"
+        rejected_and_unstable >= 3,
+        "only {rejected_and_unstable} rejected sets went unstable in simulation"
+    );
+    assert!(
+        passed_and_stable >= 6,
+        "only {passed_and_stable} passing sets were stable in simulation"
     );
 }

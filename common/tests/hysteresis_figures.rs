@@ -1,6 +1,9 @@
 //! The identification and feedforward figures the README quotes, checked against the targets:
 //! on the simulated stage (whose hysteresis is not a PI model) and on the real record.
 
+#[path = "../../tests/prerequisite.rs"]
+mod prerequisite;
+
 use std::path::PathBuf;
 
 use teleop_common::hysteresis::evaluation::evaluate_split;
@@ -57,7 +60,14 @@ fn real_data_dir() -> PathBuf {
 fn real_record_fits_and_generalises_to_its_second_half() {
     let path = real_data_dir().join("Model_Vi_Do.dat");
     let Ok(text) = std::fs::read_to_string(&path) else {
-        eprintln!("SKIP real_record_fits_and_generalises_to_its_second_half: {} is absent (set TELEOP_REAL_DATA to the folder holding Model_Vi_Do.dat)", path.display());
+        prerequisite::skip(
+            "data",
+            "real_record_fits_and_generalises_to_its_second_half",
+            &format!(
+                "{} is absent (set TELEOP_REAL_DATA to the folder holding Model_Vi_Do.dat)",
+                path.display()
+            ),
+        );
         return;
     };
     let t = Table::parse(&text).unwrap();

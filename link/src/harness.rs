@@ -15,6 +15,7 @@ use serde::Serialize;
 use teleop_common::driver::DriverTiming;
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::protocol::Message;
+use teleop_common::recording::RowTiming;
 use teleop_common::stability::TwoPort;
 
 use crate::inbox::RxCounts;
@@ -100,14 +101,13 @@ where
         self.sink.push(row);
     }
 
-    /// The newest round trip (s), NaN before the first echo.
-    pub fn rtt_s(&self) -> f64 {
-        self.stream.rtt_s()
-    }
-
-    /// Deadline misses of the loop so far.
-    pub fn misses(&self) -> u64 {
-        self.misses
+    /// The link and loop figures for this period's recorded row.
+    pub fn timing(&self) -> RowTiming {
+        RowTiming {
+            rtt_s: self.stream.rtt_s(),
+            peer_age_s: self.stream.age_s(self.now_ns),
+            misses: self.misses,
+        }
     }
 }
 
@@ -116,6 +116,9 @@ where
 pub struct LoopReport {
     pub driver: &'static str,
     pub rate_hz: f64,
+    /// CLOCK_MONOTONIC (ns) at the loop's start: the recording's `t_s` counts from here, so
+    /// another process on the host can place its own events on the recording's time axis.
+    pub clock_origin_ns: u64,
     pub thread: ThreadSetup,
     pub loop_timing: LatenessSummary,
     /// Deadlines passed over after late wake-ups (`udp` drivers; `sim` drivers catch up).
@@ -225,6 +228,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
             let report = LoopReport {
                 driver: hw.driver,
                 rate_hz: rate,
+                clock_origin_ns: t0,
                 thread,
                 loop_timing: timer.summary(),
                 skipped_periods: timer.skipped,

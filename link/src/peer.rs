@@ -65,6 +65,13 @@ impl PeerStream {
         self.stamper.next(now_ns)
     }
 
+    /// Time since the last accepted message (s), NaN before the first.
+    #[inline]
+    pub fn age_s(&self, now_ns: u64) -> f64 {
+        self.last_rx_ns
+            .map_or(f64::NAN, |t| now_ns.saturating_sub(t) as f64 * 1e-9)
+    }
+
     /// The newest round trip (s), NaN before the first echo.
     pub fn rtt_s(&self) -> f64 {
         self.stamper.rtt_ns().map_or(f64::NAN, |n| n as f64 * 1e-9)

@@ -212,20 +212,37 @@ impl LoopTimer {
 mod tests {
     use super::*;
 
+    /// After a late wake-up in skip mode, one tick covers the missed periods and the schedule
+    /// is re-anchored: the next deadline is a whole number of periods after the last, and not
+    /// in the past when that tick started. (No upper bound on lateness: the host can stall
+    /// any thread; the accounting must hold whatever it does.)
     #[test]
     fn skip_mode_re_anchors_and_counts() {
+        let _serial = serial();
         let mut t = LoopTimer::with_overrun(1e-3, 0, Overrun::Skip);
         t.wait();
         std::thread::sleep(std::time::Duration::from_millis(5));
         let tick = t.wait();
-        assert!(tick.periods >= 4, "{tick:?}");
+        let started = tick.deadline_ns + tick.late_ns;
+        assert!(tick.periods >= 5, "{tick:?}");
         assert_eq!(t.skipped, tick.periods - 1);
         let next = t.wait();
-        assert!(next.late_ns < 1_000_000 && next.periods == 1, "{next:?}");
+        let gap = next.deadline_ns - tick.deadline_ns;
+        assert_eq!(gap % t.period_ns(), 0, "{tick:?} {next:?}");
+        assert_eq!(gap / t.period_ns(), tick.periods, "{tick:?} {next:?}");
+        assert!(next.deadline_ns > started, "{tick:?} {next:?}");
+        assert_eq!(t.skipped, tick.periods - 1 + (next.periods - 1));
+    }
+
+    /// The timing tests run one at a time (a 2-core machine).
+    fn serial() -> std::sync::MutexGuard<'static, ()> {
+        static ONE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        ONE.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     #[test]
     fn timer_keeps_the_rate_on_average() {
+        let _serial = serial();
         setup_thread(1, 0);
         let mut t = LoopTimer::new(1e-3, 50);
         let start = monotonic_ns();

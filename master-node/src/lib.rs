@@ -194,7 +194,7 @@ impl MasterBody {
         let side = &self.side;
         t.publish(|msg| side.fill(&sensors, slave_live, msg));
         let op = driver.operator().unwrap_or_default();
-        t.record(tick.record(t.t_s, &sensors, &op, t.rtt_s(), t.misses()));
+        t.record(tick.record(t.t_s, &sensors, &op, t.timing()));
         Ok(())
     }
 }

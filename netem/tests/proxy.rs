@@ -98,6 +98,14 @@ fn proxy(proto: &str, upstream: SocketAddr, settings: Value, control: bool) -> N
     netem::start(cfg).unwrap()
 }
 
+/// The tests measure delays and rates: run one at a time, so on a 2-core machine they measure
+/// netem and not each other. The upper bounds on medians hold for a test alone; the lower
+/// ("never early") bounds hold always.
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static ONE: Mutex<()> = Mutex::new(());
+    ONE.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn median(v: Vec<f64>) -> f64 {
     teleop_common::histogram::median(v).expect("samples")
 }
@@ -144,6 +152,7 @@ fn wait_for(mut cond: impl FnMut() -> bool, timeout: Duration) -> bool {
 
 #[test]
 fn tcp_round_trip_is_up_plus_down_delay() {
+    let _serial = serial();
     let p = proxy(
         "tcp",
         tcp_echo(),
@@ -169,6 +178,7 @@ fn tcp_round_trip_is_up_plus_down_delay() {
 
 #[test]
 fn tcp_bytes_identical_and_in_order_under_jitter_then_half_close() {
+    let _serial = serial();
     let s = json!({"both": {"delay_ms": 2, "jitter_ms": 2, "jitter_dist": "normal"}});
     let p = proxy("tcp", tcp_echo(), s, false);
     let c = TcpStream::connect(p.listen_addr(0)).unwrap();
@@ -205,6 +215,7 @@ fn tcp_bytes_identical_and_in_order_under_jitter_then_half_close() {
 
 #[test]
 fn tcp_partition_stalls_then_heals_with_all_bytes() {
+    let _serial = serial();
     let p = proxy("tcp", tcp_echo(), json!({}), false);
     let mut c = TcpStream::connect(p.listen_addr(0)).unwrap();
     tcp_rtts(&mut c, 3);
@@ -234,6 +245,7 @@ fn tcp_partition_stalls_then_heals_with_all_bytes() {
 
 #[test]
 fn tcp_delay_changes_at_runtime_over_http() {
+    let _serial = serial();
     let p = proxy("tcp", tcp_echo(), json!({}), true);
     let api = Client::new(p.control_addr().unwrap().to_string());
     let mut c = TcpStream::connect(p.listen_addr(0)).unwrap();
@@ -250,6 +262,7 @@ fn tcp_delay_changes_at_runtime_over_http() {
 
 #[test]
 fn tcp_rate_limit_sets_throughput() {
+    let _serial = serial();
     let (up, got) = tcp_sink();
     // 1600 kbit/s = 200 kB/s: 100 kB should take ~0.5 s.
     let p = proxy(
@@ -276,6 +289,7 @@ fn tcp_rate_limit_sets_throughput() {
 
 #[test]
 fn tcp_upstream_down_closes_client() {
+    let _serial = serial();
     let dead = TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -293,6 +307,7 @@ fn tcp_upstream_down_closes_client() {
 
 #[test]
 fn shutdown_does_not_hang_on_a_peer_that_never_reads() {
+    let _serial = serial();
     let l = TcpListener::bind("127.0.0.1:0").unwrap();
     let up = l.local_addr().unwrap();
     // Accepts and holds the connection without reading.
@@ -324,6 +339,7 @@ fn shutdown_does_not_hang_on_a_peer_that_never_reads() {
 
 #[test]
 fn udp_loss_rate_matches_configured() {
+    let _serial = serial();
     let (up, got) = udp_sink();
     let p = proxy("udp", up, json!({"up": {"loss": 0.2}}), false);
     let c = UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -353,6 +369,7 @@ fn udp_loss_rate_matches_configured() {
 
 #[test]
 fn udp_round_trip_delay_and_per_client_mapping() {
+    let _serial = serial();
     let p = proxy("udp", udp_echo(), json!({"both": {"delay_ms": 5}}), false);
     let mut rtts = Vec::new();
     for k in 0..2u8 {
@@ -376,6 +393,7 @@ fn udp_round_trip_delay_and_per_client_mapping() {
 
 #[test]
 fn udp_idle_mapping_expires() {
+    let _serial = serial();
     let p = proxy("udp", udp_echo(), json!({"udp_idle_timeout_s": 0.3}), false);
     let c = UdpSocket::bind("127.0.0.1:0").unwrap();
     c.send_to(b"x", p.listen_addr(0)).unwrap();
@@ -394,6 +412,7 @@ fn udp_idle_mapping_expires() {
 
 #[test]
 fn udp_duplicate_reorder_and_blackhole() {
+    let _serial = serial();
     let (up, got) = udp_sink();
     let p = proxy("udp", up, json!({"up": {"duplicate": 1.0}}), false);
     let c = UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -443,6 +462,7 @@ fn udp_duplicate_reorder_and_blackhole() {
 
 #[test]
 fn http_api_rejects_bad_settings_with_400() {
+    let _serial = serial();
     let p = proxy("tcp", tcp_echo(), json!({}), true);
     let url = format!("http://{}", p.control_addr().unwrap());
     let send = |method: minreq::Method, path: &str, body: &str| {
@@ -496,6 +516,7 @@ fn http_api_rejects_bad_settings_with_400() {
 
 #[test]
 fn mixed_links_warn_about_udp_only_keys() {
+    let _serial = serial();
     let (a, b) = (tcp_echo(), udp_echo());
     let cfg = Config {
         control: Some("127.0.0.1:0".parse().unwrap()),

@@ -261,7 +261,7 @@ impl NodeBody for SlaveBody {
             let (side, sensors) = (&self.side, self.hw.last());
             t.publish(|msg| side.fill(&sensors, msg));
             let tv = side.voltage_tv_v();
-            t.record(tick.record(t.t_s, &sensors, applied, tv, t.rtt_s(), t.misses()));
+            t.record(tick.record(t.t_s, &sensors, applied, tv, t.timing()));
         }
         Ok(Flow::Continue)
     }

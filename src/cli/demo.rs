@@ -457,6 +457,8 @@ pub struct Summaries {
     master: Value,
     slave: Value,
     netem: Value,
+    /// Each process's exit code (null: killed by a signal, or could not be reaped).
+    exit_codes: Value,
 }
 
 /// Step 5: the master's summary, netem's statistics, then the others stopped in order (each
@@ -471,14 +473,15 @@ pub fn stop(mut system: System, master_status: ExitStatus) -> CliResult<Summarie
         .ok_or_else(|| CliError::failure("no master"))?;
     let master_summary = line(&master, "MASTER SUMMARY ");
     let netem_stats = netem_stats(&system);
+    let mut exit_codes = json!({"master": master_status.code()});
     let mut slave = system.take("slave");
     if let Some(s) = slave.as_mut() {
-        s.stop(Duration::from_secs(10));
+        exit_codes["slave"] = json!(s.stop(Duration::from_secs(10)).and_then(|st| st.code()));
     }
     let slave_summary = slave.map_or(Value::Null, |s| line(&s, "SLAVE SUMMARY "));
     for name in ["netem", "plant-slave", "plant-master"] {
         if let Some(mut p) = system.take(name) {
-            p.stop(Duration::from_secs(5));
+            exit_codes[name] = json!(p.stop(Duration::from_secs(5)).and_then(|st| st.code()));
         }
     }
     if !master_status.success() {
@@ -491,6 +494,7 @@ pub fn stop(mut system: System, master_status: ExitStatus) -> CliResult<Summarie
         master: master_summary,
         slave: slave_summary,
         netem: netem_stats,
+        exit_codes,
     })
 }
 
@@ -582,7 +586,7 @@ pub fn report(plan: &Plan, s: &Summaries, m: &Measured, sim: &Simulated) -> Valu
         "injected_round_trip_s": t.t1_s + t.t2_s,
         "driver": match plan.args.driver { DemoDriver::Sim => "sim", DemoDriver::Udp => "udp" },
         "measured_round_trip_s": m.rtt_median_s,
-        "master": s.master, "slave": s.slave, "netem": s.netem,
+        "master": s.master, "slave": s.slave, "netem": s.netem, "exit_codes": s.exit_codes,
     });
     merge(&mut j, &m.metrics);
     let mut sj = json!({});

@@ -82,7 +82,21 @@ impl Compensator {
     /// so a clamp never leaves the two out of step. No allocation.
     #[inline]
     pub fn command(&mut self, x_desired_um: f64) -> f64 {
-        let (v_min, v_max) = (self.v_min, self.v_max);
+        self.command_within(x_desired_um, None)
+    }
+
+    /// As [`Compensator::command`], with the voltage also kept within `window` (V, e.g. a slew
+    /// limit around the last voltage) before the model advances: one step, to the voltage
+    /// really applied.
+    #[inline]
+    pub fn command_within(&mut self, x_desired_um: f64, window: Option<(f64, f64)>) -> f64 {
+        let (v_min, v_max) = match window {
+            Some((lo, hi)) => (
+                lo.max(self.v_min),
+                hi.min(self.v_max).max(lo.max(self.v_min)),
+            ),
+            None => (self.v_min, self.v_max),
+        };
         match &mut self.kind {
             Kind::Pi {
                 model,
@@ -112,25 +126,6 @@ impl Compensator {
             }
         }
         self.last_v
-    }
-
-    /// Holds a voltage (the safe state's slew-limited output) and keeps the model in step.
-    pub fn apply(&mut self, v: f64) -> f64 {
-        let v = v.clamp(self.v_min, self.v_max);
-        match &mut self.kind {
-            Kind::Pi {
-                model,
-                inverse,
-                forward_state,
-                inverse_state,
-            } => {
-                self.last_x_um = model.step(forward_state, v);
-                inverse.state_from_forward(forward_state, inverse_state);
-            }
-            Kind::Linear(l) => self.last_x_um = l.predict(v),
-        }
-        self.last_v = v;
-        v
     }
 
     /// The model's displacement (µm) for the last applied voltage: `H_x(v(t − δ))`.
@@ -179,6 +174,25 @@ mod tests {
                     "inside the range the inverse is exact"
                 );
             }
+        }
+    }
+
+    /// With a slew window the model steps once per command, to the voltage applied: it stays
+    /// equal to a model driven by the applied voltages alone.
+    #[test]
+    fn a_windowed_command_moves_the_model_straight_to_the_applied_voltage() {
+        let m = model();
+        let mut c = Compensator::new(FeedforwardModel::Pi(m.clone()), 0.0, 100.0, 10.0);
+        let mut fwd = m.rest_state(10.0);
+        m.step(&mut fwd, 10.0);
+        let mut v_prev = 10.0;
+        for k in 0..300 {
+            let x_d = if k % 50 < 25 { 70.0 } else { 5.0 };
+            let v = c.command_within(x_d, Some((v_prev - 0.5, v_prev + 0.5)));
+            assert!((v - v_prev).abs() <= 0.5 + 1e-12);
+            let x = m.step(&mut fwd, v);
+            assert!((x - c.model_output_um()).abs() < 1e-9, "step {k}");
+            v_prev = v;
         }
     }
 }

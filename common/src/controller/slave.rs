@@ -295,16 +295,14 @@ impl SlaveController {
         let force_cmd =
             m * xddot_des + b * xdot + k * x + i.f_e_n - p_est - switching_n - self.lambda * s;
 
-        let prev_v = self.compensator.last_voltage();
-        let mut v = self.compensator.command(force_cmd / k * 1e6);
-        if let Some(rate) = self.slew_limit_v_per_s {
-            let dv = rate * dt_s;
-            let limited = v.clamp(prev_v - dv, prev_v + dv);
-            if limited != v {
-                // The compensator's model must follow the voltage really applied.
-                v = self.compensator.apply(limited);
-            }
-        }
+        // Both limits (amplifier range, and the slew limit in the safe state) are applied
+        // before the model steps, so its state goes from the previous voltage straight to
+        // the one applied (a detour through the unlimited voltage would move its operators).
+        let window = self.slew_limit_v_per_s.map(|rate| {
+            let prev_v = self.compensator.last_voltage();
+            (prev_v - rate * dt_s, prev_v + rate * dt_s)
+        });
+        let v = self.compensator.command_within(force_cmd / k * 1e6, window);
         SlaveOutput {
             voltage_v: v,
             s_m_s: s,
@@ -315,5 +313,73 @@ impl SlaveController {
             xddot_m_s2: xddot,
             x_err_m: x_err,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::controller::compensator::FeedforwardModel;
+    use crate::hysteresis::LinearModel;
+
+    fn controller(v0: f64) -> SlaveController {
+        let linear = LinearModel {
+            gain: 1.0,
+            offset: 0.0,
+        };
+        let comp = Compensator::new(FeedforwardModel::Linear(linear), 0.0, 100.0, v0);
+        SlaveController::new(
+            SlaveNominal::default(),
+            SlaveImpedance::default(),
+            &SlaveControlParams::default(),
+            comp,
+        )
+    }
+
+    /// A reference 60 µm away asks for a large voltage step: with the safe state's slew limit
+    /// the command moves by at most rate·dt per step, stays in range, and gets there.
+    #[test]
+    fn the_slew_limit_bounds_every_step_of_a_large_commanded_step() {
+        let dt = 1e-4;
+        let rate = SlaveControlParams::default().safe_slew_v_per_s;
+        let mut c = controller(20.0);
+        c.set_slew_limit(Some(rate));
+        let reference = SlaveReference {
+            x_m: 80e-6,
+            ..SlaveReference::default()
+        };
+        let mut prev = c.last_voltage();
+        let mut largest: f64 = 0.0;
+        for _ in 0..20_000 {
+            let out = c.step(
+                &SlaveInputs {
+                    x_m: 20e-6,
+                    f_e_n: 0.0,
+                    reference,
+                },
+                dt,
+            );
+            assert!((0.0..=100.0).contains(&out.voltage_v), "{}", out.voltage_v);
+            largest = largest.max((out.voltage_v - prev).abs());
+            assert!(
+                (out.voltage_v - prev).abs() <= rate * dt * (1.0 + 1e-12),
+                "stepped {} V in one period",
+                out.voltage_v - prev
+            );
+            prev = out.voltage_v;
+        }
+        assert!((largest - rate * dt).abs() < 1e-9, "the limit was reached");
+        assert_eq!(prev, 100.0, "the command ramps all the way to the clamp");
+        // Without the limit the first step jumps.
+        let mut free = controller(20.0);
+        let out = free.step(
+            &SlaveInputs {
+                x_m: 20e-6,
+                f_e_n: 0.0,
+                reference,
+            },
+            dt,
+        );
+        assert!(out.voltage_v - 20.0 > 10.0 * rate * dt, "{}", out.voltage_v);
     }
 }
