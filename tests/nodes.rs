@@ -541,8 +541,10 @@ fn master_and_slave_on_two_network_namespaces() {
 }
 
 /// Malformed and wrong-version messages published on both nodes' keys mid-run by a third Zenoh
-/// session: every one is counted as rejected by the node it reaches, and nothing else moves
-/// (the slave stays engaged, no safe entry, tracking as before).
+/// session, and well-formed ones from another session that would drive the stage to 80 µm
+/// (θ = 2.5 rad, sequence numbers far ahead): every one is counted by the node it reaches as
+/// rejected or foreign, and nothing else moves (the slave stays engaged, no safe entry, no
+/// jump in the reference or the stage).
 #[test]
 fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
     use teleop_common::protocol::{MasterToSlave, Message, SlaveToMaster, Stamp};
@@ -610,6 +612,7 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
         params: teleop_common::config::LinkParams::default(),
         listen: vec![],
         connect: vec![slave_ep.clone(), master_ep.clone()],
+        peer_timeout_s: 0.25,
     };
     let session = zenoh::open(zenoh_config(&spec).unwrap()).wait().unwrap();
     let keys = [
@@ -625,12 +628,27 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
         for (key, good) in keys.iter().zip(&good) {
             let short = good[..good.len() - 1 - (k as usize % 5)].to_vec();
             let mut version = good.clone();
-            version[0] = 2 + k as u8 % 7;
+            version[0] = 3 + k as u8 % 7; // never this build's 2
             let mut kind = good.clone();
             kind[2] = 7;
             let mut nan = good.clone();
             nan[35..43].copy_from_slice(&f64::NAN.to_le_bytes());
-            for payload in [short, version, kind, nan] {
+            let stamp = Stamp {
+                seq: 1_000_000 + k,
+                ..Stamp::default()
+            };
+            let rogue = if key.ends_with("master_to_slave") {
+                let mut m = MasterToSlave::stamped(stamp, 0xBAD);
+                m.theta_rad = 2.5;
+                m.flags = teleop_common::protocol::FLAG_SLAVE_STREAM_LIVE;
+                m.encode()
+            } else {
+                let mut m = SlaveToMaster::stamped(stamp, 0xBAD);
+                m.f_e_n = 1.0;
+                m.mode = SlaveMode::Engaged.code();
+                m.encode()
+            };
+            for payload in [short, version, kind, nan, rogue] {
                 session.put(key, payload).wait().unwrap();
             }
         }
@@ -660,10 +678,17 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
 
     for (who, summary) in [("slave", &slave_summary), ("master", &master_summary)] {
         let rx = &summary["rx"];
-        for k in ["bad_length", "bad_version", "bad_kind", "non_finite"] {
+        for k in [
+            "bad_length",
+            "bad_version",
+            "bad_kind",
+            "non_finite",
+            "foreign_session",
+        ] {
             assert_eq!(rx[k].as_u64(), Some(EACH), "{who} {k}: {rx}");
         }
         assert_eq!(rx["malformed"], 0, "{who}: {rx}");
+        assert_eq!(rx["session_changes"], 1, "{who} followed one peer: {rx}");
     }
     assert_eq!(slave_summary["safe_entries"], 0, "{slave_summary}");
     let rows = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
@@ -681,4 +706,11 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
     let metrics = teleop_common::sim::metrics_of(&rows, &m, None, Default::default());
     assert!(metrics.stable, "{metrics:?}");
     assert!(metrics.position_max_error_um < 0.5, "{metrics:?}");
+    // The reference never went near the rogue's 80 µm, and the master never rendered its 1 N.
+    let top = rows.iter().map(|r| r.x_ref_um).fold(f64::MIN, f64::max);
+    assert!(top < 62.0, "the reference reached {top} um");
+    assert!(
+        m.iter().all(|r| r.f_e_d_n.abs() < 0.05),
+        "the master took a rogue force"
+    );
 }

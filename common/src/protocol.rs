@@ -5,22 +5,24 @@
 //! Every message carries the protocol version, its kind, a sequence number, the sender's
 //! steady-clock timestamp, and the echo of the last timestamp it received from the peer with
 //! the time it held it, so each side measures the round trip without synchronised clocks:
-//! `rtt = now − echo_ns − echo_hold_ns` on the receiver's own clock.
+//! `rtt = now − echo_ns − echo_hold_ns` on the receiver's own clock. It ends with the sender's
+//! session: a random number drawn when the sending process starts, so a receiver can follow
+//! one peer and count (and ignore) messages from any other publisher on its key.
 
 use bincode::config::{Configuration, Fixint, LittleEndian, NoLimit};
 use serde::{Deserialize, Serialize};
 
-/// The protocol version this build speaks.
-pub const PROTOCOL_VERSION: u16 = 1;
+/// The protocol version this build speaks (2: the `session` field was added).
+pub const PROTOCOL_VERSION: u16 = 2;
 /// `kind` of a master → slave message.
 pub const KIND_MASTER_TO_SLAVE: u8 = 1;
 /// `kind` of a slave → master message.
 pub const KIND_SLAVE_TO_MASTER: u8 = 2;
 
 /// Encoded size of a [`MasterToSlave`] (bytes).
-pub const MASTER_TO_SLAVE_LEN: usize = 2 + 1 + 4 * 8 + 4 * 8 + 1;
+pub const MASTER_TO_SLAVE_LEN: usize = 2 + 1 + 4 * 8 + 4 * 8 + 1 + 8;
 /// Encoded size of a [`SlaveToMaster`] (bytes).
-pub const SLAVE_TO_MASTER_LEN: usize = 2 + 1 + 4 * 8 + 3 * 8 + 1;
+pub const SLAVE_TO_MASTER_LEN: usize = 2 + 1 + 4 * 8 + 3 * 8 + 1 + 8;
 
 const CONFIG: Configuration<LittleEndian, Fixint, NoLimit> = bincode::config::standard()
     .with_little_endian()
@@ -53,6 +55,8 @@ pub struct MasterToSlave {
     pub f_h_n: f64,
     pub f_e_d_echo_n: f64,
     pub flags: u8,
+    /// The sending process's session.
+    pub session: u64,
 }
 
 /// Slave → master: `x_s, ẋ_s, F_e` and the slave's mode (`engage::SlaveMode` code).
@@ -65,6 +69,8 @@ pub struct SlaveToMaster {
     pub xdot_s_um_s: f64,
     pub f_e_n: f64,
     pub mode: u8,
+    /// The sending process's session.
+    pub session: u64,
 }
 
 /// Why a received message was rejected (each is counted by the receiver, never acted on).
@@ -111,9 +117,11 @@ impl SlaveToMaster {
 pub trait Message: Sized + Serialize + for<'de> Deserialize<'de> {
     const LEN: usize;
     const KIND: u8;
-    /// A message of this kind, at this version, with `stamp` and every other field zero.
-    fn stamped(stamp: Stamp) -> Self;
+    /// A message of this kind, at this version, with `stamp` and `session` and every other
+    /// field zero.
+    fn stamped(stamp: Stamp, session: u64) -> Self;
     fn stamp(&self) -> Stamp;
+    fn session(&self) -> u64;
     fn header(&self) -> (u16, u8);
     fn finite(&self) -> bool;
 
@@ -165,11 +173,17 @@ pub trait Message: Sized + Serialize + for<'de> Deserialize<'de> {
 impl Message for MasterToSlave {
     const LEN: usize = MASTER_TO_SLAVE_LEN;
     const KIND: u8 = KIND_MASTER_TO_SLAVE;
-    fn stamped(stamp: Stamp) -> Self {
-        MasterToSlave::new(stamp)
+    fn stamped(stamp: Stamp, session: u64) -> Self {
+        MasterToSlave {
+            session,
+            ..MasterToSlave::new(stamp)
+        }
     }
     fn stamp(&self) -> Stamp {
         self.stamp
+    }
+    fn session(&self) -> u64 {
+        self.session
     }
     fn header(&self) -> (u16, u8) {
         (self.version, self.kind)
@@ -189,11 +203,17 @@ impl Message for MasterToSlave {
 impl Message for SlaveToMaster {
     const LEN: usize = SLAVE_TO_MASTER_LEN;
     const KIND: u8 = KIND_SLAVE_TO_MASTER;
-    fn stamped(stamp: Stamp) -> Self {
-        SlaveToMaster::new(stamp)
+    fn stamped(stamp: Stamp, session: u64) -> Self {
+        SlaveToMaster {
+            session,
+            ..SlaveToMaster::new(stamp)
+        }
     }
     fn stamp(&self) -> Stamp {
         self.stamp
+    }
+    fn session(&self) -> u64 {
+        self.session
     }
     fn header(&self) -> (u16, u8) {
         (self.version, self.kind)
@@ -265,7 +285,7 @@ mod tests {
         let m = m2s();
         let b = m.encode();
         assert_eq!(b.len(), MASTER_TO_SLAVE_LEN);
-        assert_eq!(&b[0..2], &1u16.to_le_bytes());
+        assert_eq!(&b[0..2], &2u16.to_le_bytes());
         assert_eq!(b[2], KIND_MASTER_TO_SLAVE);
         assert_eq!(&b[3..11], &7u64.to_le_bytes());
         assert_eq!(&b[11..19], &1000u64.to_le_bytes());
@@ -274,6 +294,11 @@ mod tests {
         assert_eq!(&b[35..43], &0.625f64.to_le_bytes());
         assert_eq!(&b[59..67], &0.002f64.to_le_bytes());
         assert_eq!(b[67], FLAG_SLAVE_STREAM_LIVE);
+        let with_session = MasterToSlave::stamped(m.stamp, 0x0102_0304_0506_0708).encode();
+        assert_eq!(
+            &with_session[68..76],
+            &0x0102_0304_0506_0708u64.to_le_bytes()
+        );
         let s = SlaveToMaster {
             x_s_um: 12.5,
             mode: 2,
@@ -283,6 +308,8 @@ mod tests {
         assert_eq!(b.len(), SLAVE_TO_MASTER_LEN);
         assert_eq!(&b[35..43], &12.5f64.to_le_bytes());
         assert_eq!(b[59], 2);
+        let with_session = SlaveToMaster::stamped(Stamp::default(), 9).encode();
+        assert_eq!(&with_session[60..68], &9u64.to_le_bytes());
     }
 
     #[test]
@@ -299,8 +326,8 @@ mod tests {
             Err(DecodeError::Length { .. })
         ));
         let mut v = b.clone();
-        v[0] = 2;
-        assert_eq!(MasterToSlave::decode(&v), Err(DecodeError::Version(2)));
+        v[0] = 1;
+        assert_eq!(MasterToSlave::decode(&v), Err(DecodeError::Version(1)));
         assert!(matches!(
             SlaveToMaster::decode(&b),
             Err(DecodeError::Length { .. })

@@ -363,7 +363,9 @@ impl MasterSide {
         msg.theta_rad = s.theta_rad;
         msg.theta_dot_rad_s = self.last.theta_dot_rad_s;
         msg.f_h_n = s.f_h_n;
-        msg.f_e_d_echo_n = self.f_e_d_n;
+        // Echo the force the master rendered (after the fade), which is what the desired
+        // master dynamics the slave rebuilds (eq 46) were driven by.
+        msg.f_e_d_echo_n = self.fade.gain() * self.f_e_d_n;
         msg.flags = if slave_stream_live {
             FLAG_SLAVE_STREAM_LIVE
         } else {

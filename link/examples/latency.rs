@@ -30,12 +30,14 @@ fn spec(role: Role, port: u16) -> LinkSpec {
             params,
             listen: vec![ep],
             connect: vec![],
+            peer_timeout_s: 0.25,
         },
         Role::Master => LinkSpec {
             role,
             params,
             listen: vec![],
             connect: vec![ep],
+            peer_timeout_s: 0.25,
         },
     }
 }

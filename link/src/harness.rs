@@ -90,7 +90,7 @@ where
     /// Publishes this node's state: a message stamped now, filled by `fill`.
     #[inline]
     pub fn publish(&mut self, fill: impl FnOnce(&mut Out)) {
-        let mut msg = Out::stamped(self.stream.stamp(self.now_ns));
+        let mut msg = Out::stamped(self.stream.stamp(self.now_ns), self.stream.session());
         fill(&mut msg);
         self.link.send(msg);
     }

@@ -1,6 +1,12 @@
 //! The newest accepted message from the peer, handed from Zenoh's receive thread to the
 //! control loop through a wait-free triple buffer (the loop never blocks or locks), with
 //! counters of everything received and rejected.
+//!
+//! The inbox follows one peer session (the `session` every message ends with): the first it
+//! hears, until that one has been silent for the session timeout, after which the next
+//! session heard takes over (a peer that restarted). Messages of any other session are counted
+//! and dropped here, on the receive thread, so another publisher on the key can neither steer
+//! the loop nor crowd the followed peer's messages out of the one-slot buffer.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -24,6 +30,8 @@ pub struct RxCounters {
     pub bad_kind: AtomicU64,
     pub malformed: AtomicU64,
     pub non_finite: AtomicU64,
+    pub foreign_session: AtomicU64,
+    pub session_changes: AtomicU64,
 }
 
 #[derive(Debug, Clone, Copy, Serialize, Default)]
@@ -34,6 +42,11 @@ pub struct RxCounts {
     pub bad_kind: u64,
     pub malformed: u64,
     pub non_finite: u64,
+    /// Well-formed messages from a session other than the one followed (dropped).
+    pub foreign_session: u64,
+    /// Times the followed session was taken over by a new one after going silent (the first
+    /// session heard counts as one).
+    pub session_changes: u64,
 }
 
 impl RxCounters {
@@ -46,6 +59,8 @@ impl RxCounters {
             bad_kind: g(&self.bad_kind),
             malformed: g(&self.malformed),
             non_finite: g(&self.non_finite),
+            foreign_session: g(&self.foreign_session),
+            session_changes: g(&self.session_changes),
         }
     }
 }
@@ -58,8 +73,16 @@ impl RxCounts {
 
 /// The receive side (used from Zenoh's callback thread only, so its lock is never contended).
 pub struct InboxWriter<M: Copy + Send> {
-    input: Mutex<triple_buffer::Input<Received<M>>>,
+    input: Mutex<Followed<M>>,
     counters: Arc<RxCounters>,
+    session_timeout_ns: u64,
+}
+
+/// The receive side's state: the buffer and the session it follows.
+struct Followed<M: Copy + Send> {
+    input: triple_buffer::Input<Received<M>>,
+    session: Option<u64>,
+    last_rx_ns: u64,
 }
 
 /// The control-loop side.
@@ -68,13 +91,21 @@ pub struct InboxReader<M: Copy + Send> {
     counters: Arc<RxCounters>,
 }
 
-pub fn inbox<M: Copy + Send + Default>() -> (InboxWriter<M>, InboxReader<M>) {
+/// An inbox whose followed session may be replaced once silent for `session_timeout_ns`.
+pub fn inbox<M: Copy + Send + Default>(
+    session_timeout_ns: u64,
+) -> (InboxWriter<M>, InboxReader<M>) {
     let (input, output) = triple_buffer::triple_buffer(&Received::default());
     let counters = Arc::new(RxCounters::default());
     (
         InboxWriter {
-            input: Mutex::new(input),
+            input: Mutex::new(Followed {
+                input,
+                session: None,
+                last_rx_ns: 0,
+            }),
             counters: Arc::clone(&counters),
+            session_timeout_ns,
         },
         InboxReader { output, counters },
     )
@@ -87,8 +118,19 @@ impl<M: Message + Copy + Send> InboxWriter<M> {
         c.received.fetch_add(1, Ordering::Relaxed);
         match M::decode(bytes) {
             Ok(msg) => {
-                if let Ok(mut input) = self.input.lock() {
-                    input.write(Received { msg, rx_ns });
+                if let Ok(mut f) = self.input.lock() {
+                    let session = msg.session();
+                    if f.session != Some(session) {
+                        let silent = rx_ns.saturating_sub(f.last_rx_ns) >= self.session_timeout_ns;
+                        if f.session.is_some() && !silent {
+                            c.foreign_session.fetch_add(1, Ordering::Relaxed);
+                            return Ok(());
+                        }
+                        f.session = Some(session);
+                        c.session_changes.fetch_add(1, Ordering::Relaxed);
+                    }
+                    f.last_rx_ns = rx_ns;
+                    f.input.write(Received { msg, rx_ns });
                 }
                 Ok(())
             }
@@ -126,7 +168,7 @@ mod tests {
 
     #[test]
     fn newest_wins_and_bad_payloads_are_counted() {
-        let (w, mut r) = inbox::<MasterToSlave>();
+        let (w, mut r) = inbox::<MasterToSlave>(1_000_000);
         assert!(r.take().is_none());
         for seq in 1..=3 {
             let m = MasterToSlave::new(Stamp {
@@ -148,5 +190,40 @@ mod tests {
             (5, 1, 1, 2)
         );
         assert!(r.take().is_none(), "rejected payloads never reach the loop");
+    }
+
+    /// One session is followed; another one's messages are counted and dropped until the
+    /// followed one has been silent for the timeout, then the new one takes over.
+    #[test]
+    fn one_session_is_followed_until_it_goes_silent() {
+        use teleop_common::protocol::Message;
+        let (w, mut r) = inbox::<MasterToSlave>(1_000);
+        let msg = |session, seq| {
+            MasterToSlave::stamped(
+                Stamp {
+                    seq,
+                    ..Default::default()
+                },
+                session,
+            )
+            .encode()
+        };
+        w.deliver(&msg(7, 1), 100).unwrap();
+        w.deliver(&msg(8, 50), 200).unwrap(); // another publisher, while 7 is live
+        w.deliver(&msg(8, 51), 1_000).unwrap(); // 7 silent for 900 ns: still followed
+        let got = r.take().unwrap();
+        assert_eq!((got.msg.session, got.msg.stamp.seq), (7, 1));
+        w.deliver(&msg(8, 52), 1_100).unwrap(); // 7 silent for 1000 ns: 8 takes over
+        let got = r.take().unwrap();
+        assert_eq!((got.msg.session, got.msg.stamp.seq), (8, 52));
+        w.deliver(&msg(7, 2), 1_200).unwrap(); // the old one is now the foreign one
+        assert!(r.take().is_none());
+        let c = r.counts();
+        assert_eq!((c.foreign_session, c.session_changes), (3, 2));
+        assert_eq!(
+            c.rejected(),
+            0,
+            "foreign messages are well formed, not rejected"
+        );
     }
 }

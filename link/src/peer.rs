@@ -11,6 +11,8 @@ use crate::zenoh_link::Link;
 pub struct PeerStream {
     seq: Sequencer,
     stamper: Stamper,
+    /// The peer session of the last accepted message.
+    session: Option<u64>,
     last_rx_ns: Option<u64>,
     rtt: RttCell,
     pub accepted: u64,
@@ -22,7 +24,8 @@ impl PeerStream {
     pub fn new(rtt: RttCell) -> PeerStream {
         PeerStream {
             seq: Sequencer::default(),
-            stamper: Stamper::default(),
+            stamper: Stamper::new_session(),
+            session: None,
             last_rx_ns: None,
             rtt,
             accepted: 0,
@@ -39,6 +42,11 @@ impl PeerStream {
     {
         let r = link.receive()?;
         let stamp = r.msg.stamp();
+        // A new peer session (the inbox follows one at a time) numbers from 1 again.
+        if self.session != Some(r.msg.session()) {
+            self.session = Some(r.msg.session());
+            self.seq.reset();
+        }
         if !self.seq.accept(stamp.seq) {
             self.out_of_order += 1;
             return None;
@@ -63,6 +71,11 @@ impl PeerStream {
     #[inline]
     pub fn stamp(&mut self, now_ns: u64) -> Stamp {
         self.stamper.next(now_ns)
+    }
+
+    /// This node's session, which its messages carry.
+    pub fn session(&self) -> u64 {
+        self.stamper.session()
     }
 
     /// Time since the last accepted message (s), NaN before the first.

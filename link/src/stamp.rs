@@ -5,6 +5,8 @@ use teleop_common::protocol::{round_trip_ns, Stamp};
 
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Stamper {
+    /// This process's session, sent with every message.
+    session: u64,
     seq: u64,
     peer_sent_ns: u64,
     peer_rx_ns: u64,
@@ -12,6 +14,18 @@ pub struct Stamper {
 }
 
 impl Stamper {
+    /// A stamper for a new session (a random non-zero number).
+    pub fn new_session() -> Stamper {
+        Stamper {
+            session: rand::random::<u64>().max(1),
+            ..Stamper::default()
+        }
+    }
+
+    pub fn session(&self) -> u64 {
+        self.session
+    }
+
     /// A message from the peer was accepted; `rx_ns` is when it arrived (our clock).
     pub fn received(&mut self, stamp: &Stamp, rx_ns: u64) {
         self.peer_sent_ns = stamp.sent_ns;

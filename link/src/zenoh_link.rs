@@ -55,6 +55,9 @@ pub struct LinkSpec {
     pub params: LinkParams,
     pub listen: Vec<String>,
     pub connect: Vec<String>,
+    /// A followed peer session silent this long may be taken over by another (s): the
+    /// watchdog's stale timeout, so a restarted peer is followed once the old one is stale.
+    pub peer_timeout_s: f64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -161,7 +164,7 @@ where
         let p = &spec.params;
         let role = spec.role;
 
-        let (writer, reader) = inbox::<In>();
+        let (writer, reader) = inbox::<In>((spec.peer_timeout_s * 1e9) as u64);
         let subscriber = session
             .declare_subscriber(p.key(role.peer().stream_leaf()))
             .callback(move |sample| {

@@ -89,6 +89,7 @@ fn run_cli(args: &MasterArgs) -> CliResult {
         params: cfg.link.clone(),
         listen: NodeArgs::endpoints(&args.node.listen, &cfg.link.master_listen),
         connect: NodeArgs::endpoints(&args.node.connect, &cfg.link.master_connect),
+        peer_timeout_s: cfg.engage.stale_timeout_s,
     };
     run(
         &cfg,

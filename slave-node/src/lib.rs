@@ -120,6 +120,7 @@ fn run_cli(args: &SlaveArgs) -> CliResult {
         params: cfg.link.clone(),
         listen: NodeArgs::endpoints(&args.node.listen, &cfg.link.slave_listen),
         connect: NodeArgs::endpoints(&args.node.connect, &cfg.link.slave_connect),
+        peer_timeout_s: cfg.engage.stale_timeout_s,
     };
     let ff = FeedforwardModel::Pi(model);
     run(
