@@ -38,6 +38,8 @@ enum Command {
     /// External plants for the nodes' `udp` driver (hardware-in-the-loop reference rig).
     #[command(subcommand)]
     Plant(cli::plant::PlantCmd),
+    /// A pair's certificates for the secure link: a CA and one certificate per role.
+    Certs(cli::certs::CertsArgs),
 }
 
 fn main() -> ExitCode {
@@ -53,6 +55,7 @@ fn main() -> ExitCode {
         Command::Sim(a) => cli::sim::sim_cmd(a),
         Command::Demo(a) => cli::demo::demo_cmd(a),
         Command::Plant(c) => cli::plant::plant_cmd(c),
+        Command::Certs(a) => cli::certs::certs_cmd(a),
     };
     ExitCode::from(teleop_common::exit::report("teleop", result))
 }

@@ -139,6 +139,38 @@ pub struct LinkParams {
     pub timer_slack_ns: u64,
     pub spin_us: u64,
     pub rt_priority: i32,
+    pub security: SecurityParams,
+}
+
+/// The secure link: QUIC (TLS 1.3) with mutual authentication, and access control from the
+/// certificates (`teleop certs`; `teleop_link::security`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SecurityParams {
+    /// The pair's folder from `teleop certs` (`ca.pem`, `ROLE-cert.pem`, `ROLE-key.pem`);
+    /// empty: the link is plain TCP/UDP. With it, endpoints are quic/HOST:PORT.
+    pub dir: String,
+    /// Check that the certificate a node connects to names the host it dialled (the
+    /// certificates must then carry that name: `teleop certs --host`).
+    pub verify_name: bool,
+    /// Zenoh access control from the certificates' common names, deny by default.
+    pub access_control: bool,
+}
+
+impl Default for SecurityParams {
+    fn default() -> Self {
+        SecurityParams {
+            dir: String::new(),
+            verify_name: false,
+            access_control: true,
+        }
+    }
+}
+
+impl SecurityParams {
+    pub fn enabled(&self) -> bool {
+        !self.dir.is_empty()
+    }
 }
 
 impl Default for LinkParams {
@@ -156,6 +188,7 @@ impl Default for LinkParams {
             timer_slack_ns: 1,
             spin_us: 20,
             rt_priority: 0,
+            security: SecurityParams::default(),
         }
     }
 }
@@ -206,11 +239,18 @@ impl LinkParams {
 /// A Zenoh endpoint `proto/host:port` with a protocol this build carries.
 pub fn check_endpoint(e: &str) -> Result<(), String> {
     let (proto, addr) = e.split_once('/').ok_or_else(|| {
-        format!("{e:?} is not an endpoint (expected tcp/HOST:PORT or udp/HOST:PORT)")
+        format!(
+            "{e:?} is not an endpoint (expected tcp/HOST:PORT, udp/HOST:PORT or quic/HOST:PORT)"
+        )
     })?;
-    if !matches!(proto, "tcp" | "udp") {
+    if proto == "tls" {
         return Err(format!(
-            "{e:?}: protocol {proto:?} is not built in (tcp or udp)"
+            "{e:?}: the secure link is QUIC (TLS 1.3 inside): use quic/HOST:PORT with --secure (zenoh 1.10's tls link is unsound under concurrent traffic, eclipse-zenoh/zenoh#2557)"
+        ));
+    }
+    if !matches!(proto, "tcp" | "udp" | "quic") {
+        return Err(format!(
+            "{e:?}: protocol {proto:?} is not built in (tcp, udp or quic)"
         ));
     }
     let addr = addr.split(['?', '#']).next().unwrap_or("");

@@ -216,7 +216,8 @@ mod tests {
         let mut p = Launch::new("sh")
             .args([
                 "-c",
-                "echo noise; echo 'X READY {\"port\": 7}'; echo oops >&2; trap 'exit 3' TERM; while :; do sleep 0.05; done",
+                // The trap is set before READY, so a SIGTERM after READY always finds it.
+                "trap 'exit 3' TERM; echo noise; echo 'X READY {\"port\": 7}'; echo oops >&2; while :; do sleep 0.05; done",
             ])
             .start("x", dir.path().join("x.log"))
             .unwrap();

@@ -10,7 +10,8 @@
 //! (round-trip bookkeeping), [`peer`] (the peer's stream as a loop sees it), [`rt`] (loop
 //! timer, thread setup), [`reading_guard`] (the missing-reading policy), [`udp_driver`] (the
 //! `udp` hardware drivers) and [`plant_server`] (the reference rig at the other end of the
-//! same packets, behind `teleop plant serve`), [`recorder`], [`monitor`] (live delay and Llewellyn margin),
+//! same packets, behind `teleop plant serve`), [`security`] (certificates and access control
+//! of the secure link), [`recorder`], [`monitor`] (live delay and Llewellyn margin),
 //! [`harness`] (the node frame both nodes run their tick in), [`node`] (flags, configuration,
 //! start-up and summary lines), [`launch`] (starting the processes and reading those lines),
 //! [`shutdown`] and [`logging`].
@@ -26,6 +27,7 @@ pub mod plant_server;
 pub mod reading_guard;
 pub mod recorder;
 pub mod rt;
+pub mod security;
 pub mod shutdown;
 pub mod stamp;
 pub mod udp_driver;

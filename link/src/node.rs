@@ -30,6 +30,13 @@ pub struct NodeArgs {
     /// Zenoh JSON5 configuration file passed through (mode, TLS, authentication, …).
     #[arg(long)]
     pub zenoh_config: Option<PathBuf>,
+    /// Secure the link with the pair's certificates from `teleop certs`: QUIC (TLS 1.3) with
+    /// mutual authentication, quic/HOST:PORT endpoints, access control by role.
+    #[arg(long, value_name = "DIR", conflicts_with = "insecure")]
+    pub secure: Option<PathBuf>,
+    /// Plain TCP/UDP even if the configuration names a certificate folder.
+    #[arg(long)]
+    pub insecure: bool,
     /// Record this node's signals to a CSV file (flushed every second, completed on exit).
     #[arg(long)]
     pub record: Option<PathBuf>,
@@ -126,6 +133,20 @@ impl NodeArgs {
                 )));
             }
             cfg.link.zenoh_config = z.display().to_string();
+        }
+        if let Some(d) = &self.secure {
+            if !d.is_dir() {
+                return Err(CliError::bad_input(format!(
+                    "--secure {}: no such folder (make it with teleop certs --pair {} --output {})",
+                    d.display(),
+                    cfg.link.pair,
+                    d.display()
+                )));
+            }
+            cfg.link.security.dir = d.display().to_string();
+        }
+        if self.insecure {
+            cfg.link.security.dir.clear();
         }
         if let Some(kf) = self.kf {
             cfg.teleop.kf = kf;

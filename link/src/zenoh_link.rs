@@ -77,9 +77,30 @@ fn json_list(v: &[String]) -> String {
 }
 
 /// The Zenoh configuration of a node: the JSON5 file if any, then this node's endpoints, and
-/// scouting off unless the file turned it on, so the configured path is the only path.
+/// scouting off unless the file turned it on, so the configured path is the only path; with
+/// `[link.security]`, QUIC (TLS 1.3) with the role's certificate and access control.
 pub fn zenoh_config(spec: &LinkSpec) -> Result<Config, LinkError> {
+    zenoh_config_as(spec, spec.role.name())
+}
+
+/// [`zenoh_config`] with the certificate of `identity` (`master`, `slave` or `observer`):
+/// for tools that join a pair in a role other than a node's (`teleop estop`, observers).
+pub fn zenoh_config_as(spec: &LinkSpec, identity: &str) -> Result<Config, LinkError> {
     let p = &spec.params;
+    let secure = p.security.enabled();
+    for e in spec.listen.iter().chain(&spec.connect) {
+        let quic = e.starts_with("quic/");
+        if secure != quic {
+            return Err(LinkError::Config {
+                key: "endpoints".into(),
+                reason: if secure {
+                    format!("{e}: the secure link takes quic/HOST:PORT endpoints (or --insecure)")
+                } else {
+                    format!("{e}: a quic/ endpoint needs the pair's certificates (--secure DIR)")
+                },
+            });
+        }
+    }
     let mut c = if p.zenoh_config.is_empty() {
         Config::default()
     } else {
@@ -119,6 +140,17 @@ pub fn zenoh_config(spec: &LinkSpec) -> Result<Config, LinkError> {
             "connect/retry",
             "{ period_init_ms: 200, period_max_ms: 1000, period_increase_factor: 2 }".into(),
         )?;
+    }
+    if secure {
+        let settings = crate::security::zenoh_settings(&p.security, p, identity).map_err(|e| {
+            LinkError::Config {
+                key: "link.security.dir".into(),
+                reason: e,
+            }
+        })?;
+        for (key, value) in settings {
+            set(&mut c, &key, value)?;
+        }
     }
     Ok(c)
 }

@@ -1,0 +1,68 @@
+//! `teleop certs`: a pair's certificate folder for the secure link — a CA, and a certificate
+//! and key per role (master, slave, observer) signed by it (`teleop_link::security`).
+
+use std::path::PathBuf;
+
+use clap::Args;
+use serde_json::json;
+use teleop_common::exit::{CliError, CliResult};
+use teleop_link::security;
+
+use super::io::print_json;
+
+#[derive(Debug, Args)]
+pub struct CertsArgs {
+    /// The pair's name (`[link] pair`): the certificates' common names are teleop-PAIR-ROLE,
+    /// which the access-control rules match.
+    #[arg(long)]
+    pub pair: String,
+    /// Folder to write ca.pem and ROLE-cert.pem / ROLE-key.pem into (created if needed).
+    #[arg(long)]
+    pub output: PathBuf,
+    /// A host name or IP address the nodes are reached at, written into every certificate
+    /// (repeatable; needed only with `[link.security] verify_name = true`).
+    #[arg(long = "host", default_values_t = ["localhost".to_string(), "127.0.0.1".to_string()])]
+    pub hosts: Vec<String>,
+    /// Validity in days.
+    #[arg(long, default_value_t = 365, value_parser = clap::value_parser!(u32).range(1..=3650))]
+    pub days: u32,
+    /// Replace the certificates already in the folder.
+    #[arg(long)]
+    pub force: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn certs_cmd(a: &CertsArgs) -> CliResult {
+    let link = teleop_common::config::LinkParams {
+        pair: a.pair.clone(),
+        ..Default::default()
+    };
+    link.validate()
+        .map_err(|e| CliError::bad_input(format!("--pair: {e}")))?;
+    let certs = security::generate(&a.pair, &a.hosts, a.days)
+        .map_err(|e| CliError::bad_input(format!("--host: {e}")))?;
+    let written = security::write(&a.output, &certs, a.force)?;
+    if a.json {
+        let names: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
+        print_json(
+            &json!({"pair": a.pair, "files": names, "days": a.days, "hosts": a.hosts,
+            "common_names": security::ROLES.iter().map(|r| security::common_name(&a.pair, r)).collect::<Vec<_>>()}),
+        );
+    } else {
+        println!(
+            "teleop certs: a CA and the master, slave and observer certificates of pair {:?} in {} (valid {} days)",
+            a.pair,
+            a.output.display(),
+            a.days
+        );
+        for p in written {
+            println!("  {}", p.display());
+        }
+        println!(
+            "run the nodes with --secure {} and quic/HOST:PORT endpoints; copy the folder to both machines, or only ca.pem and the node's own ROLE-cert.pem/ROLE-key.pem",
+            a.output.display()
+        );
+    }
+    Ok(())
+}
