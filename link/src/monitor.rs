@@ -105,3 +105,41 @@ impl Monitor {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The shipped impedances with kf = 100, T1 + T2 = 1.5 s: b̄m = 0.52 fails and 0.7 passes at
+    /// the monitor's 200 points per decade as at 2000, with the same margin (the bounds decide,
+    /// not the grid; the old grid called 0.52 stable).
+    #[test]
+    fn monitor_grid_does_not_change_the_verdict() {
+        let p = TwoPort {
+            jm: 0.002,
+            bm: 0.52,
+            km: 0.0,
+            lm: 0.1,
+            ms: 0.005,
+            bs: 15.0,
+            ks: 200.0,
+            kp: 100e-6 / std::f64::consts::PI,
+            kf: 100.0,
+            t1: 0.8,
+            t2: 0.7,
+        };
+        let band = (1e-3, std::f64::consts::PI * 1e4);
+        for (bm, stable) in [(0.52, false), (0.7, true)] {
+            let q = TwoPort { bm, ..p };
+            let fine = analyze(&q, band.0, band.1, 2000);
+            let (ok, margin) = margin_at(&q, 1.5, band, 200);
+            assert_eq!(ok, stable, "b̄m {bm}");
+            assert_eq!(fine.absolutely_stable, stable, "b̄m {bm}");
+            let (m, m_fine) = (margin.unwrap(), fine.margin.unwrap());
+            assert!(
+                (m - m_fine).abs() <= 1e-5 * m_fine,
+                "b̄m {bm}: {m} vs {m_fine}"
+            );
+        }
+    }
+}

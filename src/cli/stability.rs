@@ -5,7 +5,9 @@ use std::path::PathBuf;
 
 use clap::Args;
 use serde_json::json;
-use teleop_common::stability::{analyze, min_master_damping, Analysis};
+use teleop_common::stability::{
+    analyze, min_master_damping, Analysis, EtaCondition, ETA_TOLERANCE, RELATIVE_TOLERANCE,
+};
 
 use teleop_common::exit::{CliError, CliResult};
 use teleop_link::node::load_config;
@@ -136,13 +138,30 @@ fn print_text(an: &Analysis, design: Option<f64>) {
         an.min_re_h11,
         an.min_re_h22
     );
+    let where_ = |w: f64| {
+        // Say so when the minimum sits on a trough of the delay term.
+        let trough = ((w * (p.t1 + p.t2)).cos() + 1.0).abs() < 1e-9;
+        format!(
+            "ω = {w:.4e} rad/s{}",
+            if trough {
+                ", where cos ω(T1+T2) = −1"
+            } else {
+                ""
+            }
+        )
+    };
     println!(
-        "               η(ω) ≥ 1: {} (η_min = {:.4} at ω = {:.4e} rad/s)",
-        yes(an.eta_min >= 1.0),
+        "               η(ω) ≥ 1: {} (η_min = {:.4} at {}; proven η ≥ {:.4} on the whole band)",
+        match an.eta_condition {
+            EtaCondition::Holds => "holds",
+            EtaCondition::Fails => "FAILS",
+            EtaCondition::Unresolved => "NOT PROVEN (margin within the tolerance of 1)",
+        },
         an.eta_min,
-        an.omega_at_eta_min
+        where_(an.omega_at_eta_min),
+        an.eta_min_lower_bound
     );
-    if !an.eta_bands_rad_s.is_empty() && an.eta_min < 1.0 {
+    if !an.eta_bands_rad_s.is_empty() && an.eta_condition != EtaCondition::Holds {
         let bands: Vec<String> = an
             .eta_bands_rad_s
             .iter()
@@ -151,7 +170,7 @@ fn print_text(an: &Analysis, design: Option<f64>) {
             .collect();
         let more = an.eta_bands_rad_s.len().saturating_sub(8);
         println!(
-            "    η ≥ 1 holds on {}{}",
+            "    η ≥ 1 proven on {}{}",
             bands.join(" "),
             if more > 0 {
                 format!(" and {more} more bands")
@@ -168,12 +187,46 @@ fn print_text(an: &Analysis, design: Option<f64>) {
             "POTENTIALLY UNSTABLE"
         }
     );
+    println!(
+        "  (proven at every frequency of the band, not sampled: η within {ETA_TOLERANCE:.0e}, margin and delay within {RELATIVE_TOLERANCE:.0e} relative; {} evaluations{})",
+        an.evaluations,
+        if an.converged { "" } else { "; refinement budget exhausted, bounds looser" }
+    );
     if let Some(m) = an.margin {
-        println!("margin: the coupling terms are {m:.3}x what η ≥ 1 needs at this delay (≥ 1 passes; = b̄m / smallest passing b̄m)");
+        println!(
+            "margin: the coupling terms are {m:.3}x what η ≥ 1 needs at this delay (≥ 1 passes; = b̄m / smallest passing b̄m){}",
+            an.omega_at_margin_rad_s
+                .map(|w| format!(", smallest at {}", where_(w)))
+                .unwrap_or_default()
+        );
     }
     match an.max_total_delay_s {
-        Some(t) => println!("largest total delay T1+T2 these gains pass for: {t:.4} s"),
-        None => println!("largest total delay T1+T2 these gains pass for: unbounded"),
+        Some(t) => {
+            println!(
+                "largest total delay T1+T2 below which every delay passes η ≥ 1: {}{}",
+                if t >= 0.01 {
+                    format!("{t:.4} s")
+                } else {
+                    format!("{t:.3e} s")
+                },
+                an.omega_at_max_delay_rad_s
+                    .map(|w| format!(" (just above it η fails first at ω = {w:.4e} rad/s)"))
+                    .unwrap_or_default()
+            );
+            if an.eta_condition == EtaCondition::Holds && p.t1 + p.t2 > t {
+                println!("  the configured delay passes, but some shorter ones do not: the passing delays are not an interval");
+            }
+        }
+        None => {
+            println!("largest total delay T1+T2 below which every delay passes η ≥ 1: unbounded")
+        }
+    }
+    let delay_free = an.poles.no_rhp_poles
+        && an.poles.imaginary_poles_ok
+        && an.min_re_h11 >= 0.0
+        && an.min_re_h22 >= 0.0;
+    if !delay_free {
+        println!("  (conditions 1–2 or Re h ≥ 0 fail, at any delay)");
     }
     let q = &an.quartic;
     println!(

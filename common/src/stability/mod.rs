@@ -1,6 +1,8 @@
 //! Llewellyn's absolute-stability criterion for the delayed teleoperator two-port (paper §6),
-//! evaluated honestly: η(ω) of (49) with the exact delay terms on a dense log grid up to the
-//! band that matters, next to the paper's quartic test (57)–(62) and where they disagree.
+//! decided on the whole band, not at grid points: η(ω) of (49) with the exact delay terms is
+//! bounded over every cell between grid points (module `bound`), so the troughs of the delay
+//! term cannot fall between them; next to the paper's quartic test (57)–(62) and where they
+//! disagree.
 //!
 //! Convention (SI; NOTES §1.5): port 1 is the handle, force `F_h` (N) and angular velocity
 //! `θ̇_m` (rad/s); port 2 the stage, velocity `ẋ_s` (m/s) and force `−F_e` (N). From (24) and
@@ -8,10 +10,14 @@
 //! `h11 = (J̄ s + b̄_m + k̄_m/s)/L_m`, `h12 = −k_f e^{−sT2}`, `h21 = k_p e^{−sT1}`,
 //! `h22 = s/(m̄ s² + b̄_s s + k̄_s)`, and
 //! `η = 2 Re h11 Re h22/|h12 h21| − Re(h12 h21)/|h12 h21|` (the standard form (49); (50) has a
-//! sign error, NOTES §1.4).
+//! sign error, NOTES §1.4). With these, `η = g(ω) + cos ω(T1+T2)`, `g = 2 Re h11 Re h22/(k_f k_p)`.
+
+mod bound;
 
 use nalgebra::Complex;
 use serde::{Deserialize, Serialize};
+
+use bound::{minimise, Coupling, DelayRatio, EtaExcess, FirstFailingDelay, SlaveReal, Tolerance};
 
 /// Frequency band and grid of the analysis.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -135,7 +141,18 @@ impl TwoPort {
         2.0 * h11.re * h22.re / mag - p.re / mag
     }
 
-    /// `2 Re h11 Re h22 / |h12 h21|`: η without the delay term, so `η = g(ω) + cos(ω(T1+T2))`.
+    /// The slave impedance's part of `Re h22`, in the closed form the bounds use.
+    fn slave_real(&self) -> SlaveReal {
+        SlaveReal {
+            ms: self.ms,
+            bs: self.bs,
+            ks: self.ks,
+        }
+    }
+
+    /// `2 Re h11 Re h22 / |h12 h21|` in complex arithmetic: η without the delay term, so
+    /// `η = g(ω) + cos(ω(T1+T2))` (the tests hold the closed form of `bound` against it).
+    #[cfg(test)]
     fn coupling_margin(&self, omega: f64) -> f64 {
         let [h11, _, _, h22] = self.h(omega);
         let mag = self.kf * self.kp;
@@ -172,6 +189,25 @@ pub struct QuarticTest {
     pub band_rad_s: Option<(f64, f64)>,
 }
 
+/// η's lower bound on the band is reported within this of the true minimum (absolute).
+pub const ETA_TOLERANCE: f64 = 1e-6;
+/// The margin, the smallest passing `b̄_m` and the largest passing delay are reported within
+/// this fraction of their true values.
+pub const RELATIVE_TOLERANCE: f64 = 1e-6;
+
+/// What the analysis proved about η(ω) ≥ 1 on the band.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EtaCondition {
+    /// Proven at every frequency of the band, not only at grid points.
+    Holds,
+    /// η < 1 at `omega_at_eta_min`.
+    Fails,
+    /// Neither within the tolerances (the true margin is within `RELATIVE_TOLERANCE` of 1):
+    /// not called stable.
+    Unresolved,
+}
+
 /// The result of an analysis.
 #[derive(Debug, Clone, Serialize)]
 pub struct Analysis {
@@ -180,21 +216,40 @@ pub struct Analysis {
     pub omega_max_rad_s: f64,
     pub grid_points: usize,
     pub poles: PoleConditions,
-    /// min over the band of Re h11 and Re h22 (condition 3, first part).
+    /// min over the band of Re h11 and Re h22 (condition 3, first part; exact, closed form).
     pub min_re_h11: f64,
     pub min_re_h22: f64,
+    /// The smallest η found on the band (a value of η at `omega_at_eta_min`, which is often a
+    /// trough of the delay term, cos ω(T1+T2) = −1); the true minimum is in
+    /// `[eta_min_lower_bound, eta_min]`.
     pub eta_min: f64,
     pub omega_at_eta_min: f64,
-    /// Every condition holds on the whole band checked.
+    /// Proven: η ≥ this at every frequency of the band (within `ETA_TOLERANCE` of `eta_min`).
+    pub eta_min_lower_bound: f64,
+    pub eta_condition: EtaCondition,
+    /// Every condition holds on the whole band checked (proven, not sampled).
     pub absolutely_stable: bool,
-    /// Sub-bands (rad/s) of the grid where η ≥ 1.
+    /// Sub-bands (rad/s) where η ≥ 1 is proven (runs of grid cells whose bound is ≥ 1).
     pub eta_bands_rad_s: Vec<(f64, f64)>,
-    /// Largest total delay T1 + T2 for which the gains pass on the band (`None`: any delay).
+    /// The largest total delay T such that η ≥ 1 holds on the band for every delay in [0, T]
+    /// (a proven lower bound; `None`: any delay). 0 when only zero delay passes, or none
+    /// (`b̄_m b̄_s < 0`). A delay above it can still pass: the passing delays need not be an
+    /// interval.
     pub max_total_delay_s: Option<f64>,
+    /// Where a delay just above `max_total_delay_s` first fails.
+    pub omega_at_max_delay_rad_s: Option<f64>,
     /// `min_ω g(ω)/(1 − cos ω(T1+T2))` with `g = 2 Re h11 Re h22/|h12 h21|`: how many times the
     /// coupling terms exceed what η ≥ 1 needs at this delay (≥ 1 passes; it is also `b̄_m` over
-    /// the smallest passing `b̄_m`). `None` when nothing limits it (no delay or no coupling).
+    /// the smallest passing `b̄_m`). A proven lower bound; 0 when `g ≤ 0` (`b̄_m b̄_s ≤ 0`).
+    /// `None` when nothing limits it (no delay or no coupling).
     pub margin: Option<f64>,
+    /// Where the margin is smallest.
+    pub omega_at_margin_rad_s: Option<f64>,
+    /// Frequencies at which the analysis evaluated η or its ratios (grid, troughs, refinement).
+    pub evaluations: usize,
+    /// Every bound met its tolerance (false only if the refinement budget ran out; the bounds
+    /// reported still hold, only less tightly).
+    pub converged: bool,
     pub quartic: QuarticTest,
     /// A plain statement of where the quartic verdict and the numerical one disagree.
     pub disagreement: Option<String>,
@@ -298,62 +353,154 @@ pub fn quartic(p: &TwoPort) -> QuarticTest {
     }
 }
 
-/// Llewellyn's conditions on `[omega_min, omega_max]` with `per_decade` grid points per decade.
-pub fn analyze(p: &TwoPort, omega_min: f64, omega_max: f64, per_decade: usize) -> Analysis {
-    let grid = log_grid(omega_min, omega_max, per_decade);
-    let poles = pole_conditions(p);
-    let mut min_re11 = f64::INFINITY;
-    let mut min_re22 = f64::INFINITY;
-    let mut eta_min = f64::INFINITY;
-    let mut w_min = omega_min;
+/// What the three minimisations found about η on the band.
+struct EtaFindings {
+    condition: EtaCondition,
+    eta_min: f64,
+    omega_at_eta_min: f64,
+    eta_lower: f64,
+    bands: Vec<(f64, f64)>,
+    margin: Option<(f64, Option<f64>)>,
+    max_delay: Option<(f64, Option<f64>)>,
+    evaluations: usize,
+    converged: bool,
+}
+
+/// η ≥ 1 on the band: `g(ω) ≥ 1 − cos ωT` at every ω of it, decided by bounds over cells
+/// refined where they matter (`bound`), so the troughs of the delay term cannot be missed.
+fn eta_findings(g: Coupling, t: f64, grid: &[f64]) -> EtaFindings {
+    let (lo, hi) = (grid[0], grid[grid.len() - 1]);
+    let eta = minimise(
+        &EtaExcess { g, t },
+        grid,
+        Tolerance::Absolute(ETA_TOLERANCE),
+    );
+    let mut evaluations = eta.evaluations;
+    let mut converged = eta.converged;
+    let rel = Tolerance::Relative(RELATIVE_TOLERANCE);
+    let margin = (t > 0.0).then(|| {
+        if g.k() > 0.0 {
+            let m = minimise(&DelayRatio { g, t }, grid, rel);
+            evaluations += m.evaluations;
+            converged &= m.converged;
+            (m.lower, Some(m.at))
+        } else {
+            (0.0, None)
+        }
+    });
+    let max_delay = if g.k() > 0.0 {
+        let d = minimise(&FirstFailingDelay { g }, grid, rel);
+        evaluations += d.evaluations;
+        converged &= d.converged;
+        d.lower.is_finite().then_some((d.lower, Some(d.at)))
+    } else {
+        Some((0.0, None))
+    };
+    // Three independent proofs; a point with η < 1 overrides them (they can only agree up to
+    // rounding).
+    let proven = eta.lower >= 0.0
+        || margin.is_some_and(|(m, _)| m >= 1.0)
+        || (g.k() > 0.0 && max_delay.is_none_or(|(tm, _)| t <= tm));
+    let condition = if eta.value < 0.0 {
+        EtaCondition::Fails
+    } else if proven {
+        EtaCondition::Holds
+    } else {
+        EtaCondition::Unresolved
+    };
+    let eta_lower = if condition == EtaCondition::Holds {
+        (1.0 + eta.lower).max(1.0)
+    } else {
+        1.0 + eta.lower
+    };
+    let bands = if condition == EtaCondition::Holds {
+        vec![(lo, hi)]
+    } else {
+        proven_bands(grid, &eta.cell_lower)
+    };
+    EtaFindings {
+        condition,
+        eta_min: 1.0 + eta.value,
+        omega_at_eta_min: eta.at,
+        eta_lower,
+        bands,
+        margin,
+        max_delay,
+        evaluations,
+        converged,
+    }
+}
+
+/// Maximal runs of grid cells whose lower bound of η − 1 is ≥ 0.
+fn proven_bands(grid: &[f64], cell_lower: &[f64]) -> Vec<(f64, f64)> {
     let mut bands = vec![];
     let mut open: Option<f64> = None;
-    let mut prev_w = omega_min;
-    let total_delay = p.t1 + p.t2;
-    let mut t_max = f64::INFINITY;
-    let mut margin = f64::INFINITY;
-    for &w in &grid {
-        let [h11, _, _, h22] = p.h(w);
-        min_re11 = min_re11.min(h11.re);
-        min_re22 = min_re22.min(h22.re);
-        let eta = p.eta(w);
-        if eta < eta_min {
-            eta_min = eta;
-            w_min = w;
-        }
-        let ok = eta >= 1.0;
-        match (ok, open) {
-            (true, None) => open = Some(w),
+    for (i, &l) in cell_lower.iter().enumerate() {
+        match (l >= 0.0, open) {
+            (true, None) => open = Some(grid[i]),
             (false, Some(start)) => {
-                bands.push((start, prev_w));
+                bands.push((start, grid[i]));
                 open = None;
             }
             _ => {}
         }
-        prev_w = w;
-        // First delay at which this frequency fails: cos(ωT) < 1 − g(ω).
-        let g = p.coupling_margin(w);
-        let need = 1.0 - (w * total_delay).cos();
-        if need > 1e-300 {
-            margin = margin.min(g / need);
-        }
-        if g < 2.0 {
-            let t_fail = if g <= 0.0 { 0.0 } else { (1.0 - g).acos() / w };
-            t_max = t_max.min(t_fail);
-        }
     }
     if let Some(start) = open {
-        bands.push((start, prev_w));
+        bands.push((start, grid[grid.len() - 1]));
     }
+    bands
+}
+
+/// Llewellyn's conditions on `[omega_min, omega_max]`. `per_decade` sets the grid the bounds
+/// start from, and so the cost, not what is proven: η ≥ 1 is decided at every frequency of the
+/// band (module `bound`).
+pub fn analyze(p: &TwoPort, omega_min: f64, omega_max: f64, per_decade: usize) -> Analysis {
+    let grid = log_grid(omega_min, omega_max, per_decade);
+    let (lo, hi) = (grid[0], grid[grid.len() - 1]);
+    let poles = pole_conditions(p);
+    let h22 = p.slave_real();
+    // Re h11 = b̄m/Lm at every frequency (J̄m s and k̄m/s are imaginary at s = jω).
+    let min_re11 = p.bm / p.lm;
+    let min_re22 = h22.re_min(lo, hi);
+    let t = p.t1 + p.t2;
+    let e = match Coupling::new(p.bm, p.lm, p.kf * p.kp, h22) {
+        Some(g) => eta_findings(g, t, &grid),
+        // Decoupled ports: η is infinite.
+        None => EtaFindings {
+            condition: EtaCondition::Holds,
+            eta_min: f64::INFINITY,
+            omega_at_eta_min: lo,
+            eta_lower: f64::INFINITY,
+            bands: vec![(lo, hi)],
+            margin: None,
+            max_delay: None,
+            evaluations: 0,
+            converged: true,
+        },
+    };
     let cond3a = min_re11 >= 0.0 && min_re22 >= 0.0;
-    let absolutely_stable =
-        poles.no_rhp_poles && poles.imaginary_poles_ok && cond3a && eta_min >= 1.0;
+    let absolutely_stable = poles.no_rhp_poles
+        && poles.imaginary_poles_ok
+        && cond3a
+        && e.condition == EtaCondition::Holds;
     let q = quartic(p);
+    let failing = if e.condition == EtaCondition::Holds {
+        "conditions 1–2 or Re h ≥ 0 fail".to_string()
+    } else {
+        format!(
+            "η(ω) ≥ 1 {} on the band checked (η_min = {:.4} at {:.4e} rad/s)",
+            if e.condition == EtaCondition::Fails {
+                "fails"
+            } else {
+                "is not proven"
+            },
+            e.eta_min,
+            e.omega_at_eta_min
+        )
+    };
     let disagreement = match (q.passes, absolutely_stable) {
         (true, false) => Some(format!(
-            "the paper's quartic test passes, but η(ω) ≥ 1 fails on the band checked (η_min = {:.4} at {:.4e} rad/s){}",
-            eta_min,
-            w_min,
+            "the paper's quartic test passes, but {failing}{}",
             q.band_rad_s
                 .map(|(a, b)| format!("; the quartic inequality itself only holds for ω in [{a:.4e}, {b:.4e}] rad/s"))
                 .unwrap_or_default()
@@ -372,35 +519,51 @@ pub fn analyze(p: &TwoPort, omega_min: f64, omega_max: f64, per_decade: usize) -
         poles,
         min_re_h11: min_re11,
         min_re_h22: min_re22,
-        eta_min,
-        omega_at_eta_min: w_min,
+        eta_min: e.eta_min,
+        omega_at_eta_min: e.omega_at_eta_min,
+        eta_min_lower_bound: e.eta_lower,
+        eta_condition: e.condition,
         absolutely_stable,
-        eta_bands_rad_s: bands,
-        max_total_delay_s: t_max.is_finite().then_some(t_max),
-        margin: margin.is_finite().then_some(margin),
+        eta_bands_rad_s: e.bands,
+        max_total_delay_s: e.max_delay.map(|d| d.0),
+        omega_at_max_delay_rad_s: e.max_delay.and_then(|d| d.1),
+        margin: e.margin.map(|m| m.0),
+        omega_at_margin_rad_s: e.margin.and_then(|m| m.1),
+        evaluations: e.evaluations,
+        converged: e.converged,
         quartic: q,
         disagreement,
     }
 }
 
 /// Design helper: the smallest master damping `b̄_m` for which η ≥ 1 on the band, all other
-/// parameters as given (η grows linearly with `b̄_m`, so this is exact on the grid).
+/// parameters as given. η − 1 = b̄m g₁(ω) − (1 − cos ωT) with g₁ = g at b̄m = 1, so the answer is
+/// 1 / min g₁/(1 − cos ωT), from the same proven bound as the margin; rounded up by twice the
+/// tolerance so that `analyze` proves the value it returns. 0 when nothing limits it (no delay,
+/// no coupling); ∞ when no b̄m passes (b̄s ≤ 0: Re h22 ≤ 0).
 pub fn min_master_damping(p: &TwoPort, omega_min: f64, omega_max: f64, per_decade: usize) -> f64 {
     let t = p.t1 + p.t2;
-    log_grid(omega_min, omega_max, per_decade)
-        .into_iter()
-        .map(|w| {
-            let re22 = p.h(w)[3].re;
-            let need = 1.0 - (w * t).cos(); // 2 Re h11 Re h22/|h12 h21| ≥ 1 − cos ωT
-            if need <= 0.0 {
-                0.0
-            } else if re22 <= 0.0 {
-                f64::INFINITY
-            } else {
-                need * p.lm * p.kp * p.kf / (2.0 * re22)
-            }
-        })
-        .fold(0.0, f64::max)
+    let h22 = p.slave_real();
+    let Some(g1) = Coupling::new(1.0, p.lm, p.kf * p.kp, h22) else {
+        return 0.0;
+    };
+    if t == 0.0 {
+        return 0.0;
+    }
+    if g1.k() <= 0.0 {
+        return f64::INFINITY;
+    }
+    let grid = log_grid(omega_min, omega_max, per_decade);
+    let m = minimise(
+        &DelayRatio { g: g1, t },
+        &grid,
+        Tolerance::Relative(RELATIVE_TOLERANCE),
+    );
+    if m.lower > 0.0 {
+        (1.0 + 2.0 * RELATIVE_TOLERANCE) / m.lower
+    } else {
+        f64::INFINITY
+    }
 }
 
 #[cfg(test)]
@@ -473,6 +636,103 @@ mod tests {
         p.kf = 0.0;
         let a = analyze(&p, 1e-3, 2e4, 1000);
         assert!(a.absolutely_stable && a.max_total_delay_s.is_none());
+    }
+
+    /// The closed form the bounds use (`g = K/Q(ω²)`, `Re h22 = b̄s/Q`) is the complex-arithmetic
+    /// one for every sign of every parameter, with J̄m and k̄m ≠ 0 (they do not enter Re h11).
+    #[test]
+    fn closed_form_matches_complex_arithmetic() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..5000 {
+            let mut v = |lo: f64, hi: f64| {
+                let x = 10f64.powf(rng.gen_range(lo..hi));
+                if rng.gen_bool(0.25) {
+                    -x
+                } else {
+                    x
+                }
+            };
+            let p = TwoPort {
+                jm: v(-4.0, 0.0),
+                bm: v(-3.0, 1.0),
+                km: v(-2.0, 2.0),
+                lm: v(-2.0, 0.0).abs(),
+                ms: v(-4.0, 0.0),
+                bs: v(-1.0, 3.0),
+                ks: v(0.0, 4.0),
+                kp: v(-6.0, -4.0).abs(),
+                kf: v(-1.0, 4.0).abs(),
+                t1: 0.4,
+                t2: 0.3,
+            };
+            let g = Coupling::new(p.bm, p.lm, p.kf * p.kp, p.slave_real()).unwrap();
+            for w in [1e-3, 0.7, 31.0, 4e2, 3e4] {
+                let [h11, _, _, h22] = p.h(w);
+                assert!((h11.re - p.bm / p.lm).abs() <= 1e-12 * h11.re.abs());
+                let re22 = p.slave_real().re(w);
+                assert!(
+                    (h22.re - re22).abs() <= 1e-9 * re22.abs() + 1e-300,
+                    "{p:?} at {w}"
+                );
+                let want = p.coupling_margin(w);
+                assert!((g.g(w) - want).abs() <= 1e-9 * want.abs(), "{p:?} at {w}");
+            }
+        }
+    }
+
+    /// The regression of issue 11: at b̄m = 0.52 (the shipped impedances, kf = 100,
+    /// T1 + T2 = 1.5 s, up to the 10 kHz loop's Nyquist frequency) η dips to 0.969 at the last
+    /// trough of the delay term below π·10⁴ rad/s, which a 2000-per-decade grid stepped over.
+    #[test]
+    fn a_trough_between_grid_points_is_found() {
+        let p = TwoPort {
+            jm: 0.002,
+            bm: 0.52,
+            km: 0.0,
+            lm: 0.1,
+            ms: 0.005,
+            bs: 15.0,
+            ks: 200.0,
+            kp: 100e-6 / std::f64::consts::PI,
+            kf: 100.0,
+            t1: 0.8,
+            t2: 0.7,
+        };
+        let top = std::f64::consts::PI * 1e4;
+        for per_decade in [200, 2000] {
+            let a = analyze(&p, 1e-3, top, per_decade);
+            assert!(!a.absolutely_stable && a.eta_condition == EtaCondition::Fails);
+            assert!((a.eta_min - 0.9687).abs() < 1e-3, "η_min {}", a.eta_min);
+            let trough = 14999.0 * std::f64::consts::PI / 1.5;
+            assert!((a.omega_at_eta_min - trough).abs() < 1e-6 * trough);
+            assert!((a.eta_min - p.eta(a.omega_at_eta_min)).abs() < 1e-9);
+            assert!(a.eta_min_lower_bound <= a.eta_min);
+            assert!(a.eta_min - a.eta_min_lower_bound <= ETA_TOLERANCE);
+            // The delay this run reports passes; the configured one is above it.
+            assert!(a.max_total_delay_s.unwrap() < 1.5);
+        }
+    }
+
+    /// What `--design` returns is what the analyzer then proves stable, and 0.1 % less is not.
+    #[test]
+    fn the_design_value_is_proven_and_tight() {
+        let top = std::f64::consts::PI * 1e4;
+        for kf in [1.0, 100.0] {
+            let mut p = reference(1.0);
+            p.kf = kf;
+            let bm = min_master_damping(&p, 1e-3, top, 500);
+            p.bm = bm;
+            let a = analyze(&p, 1e-3, top, 500);
+            assert!(a.absolutely_stable, "kf {kf}: b̄m {bm} not proven");
+            let m = a.margin.unwrap();
+            assert!(
+                (1.0..=1.0 + 3.0 * RELATIVE_TOLERANCE).contains(&m),
+                "margin {m}"
+            );
+            p.bm = bm * 0.999;
+            assert!(!analyze(&p, 1e-3, top, 500).absolutely_stable);
+        }
     }
 
     #[test]
