@@ -40,6 +40,8 @@ enum Command {
     Plant(cli::plant::PlantCmd),
     /// A pair's certificates for the secure link: a CA and one certificate per role.
     Certs(cli::certs::CertsArgs),
+    /// Latch (or release) the slave's emergency stop, and wait for the slave to confirm.
+    Estop(cli::estop::EstopArgs),
 }
 
 fn main() -> ExitCode {
@@ -56,6 +58,7 @@ fn main() -> ExitCode {
         Command::Demo(a) => cli::demo::demo_cmd(a),
         Command::Plant(c) => cli::plant::plant_cmd(c),
         Command::Certs(a) => cli::certs::certs_cmd(a),
+        Command::Estop(a) => cli::estop::estop_cmd(a),
     };
     ExitCode::from(teleop_common::exit::report("teleop", result))
 }

@@ -95,7 +95,11 @@ fn demo_matches_sim(dir: &Path, extra: &[&str], t_total: f64) -> Value {
 fn demo_without_delay_matches_the_simulator() {
     let _g = heavy();
     let dir = tempfile::tempdir().unwrap();
-    demo_matches_sim(dir.path(), &["--delay", "0,0"], 0.0);
+    let j = demo_matches_sim(dir.path(), &["--delay", "0,0"], 0.0);
+    // The default demo runs the secure link: QUIC with its own certificates.
+    assert_eq!(j["transport"], "quic", "{}", j["transport"]);
+    let certs = std::path::PathBuf::from(j["secure"].as_str().expect("a certificate folder"));
+    assert!(certs.join("slave-key.pem").is_file());
 }
 
 #[test]
@@ -104,7 +108,15 @@ fn demo_over_tcp_with_the_papers_delay_and_kf_100_matches_the_simulator() {
     let dir = tempfile::tempdir().unwrap();
     let j = demo_matches_sim(
         dir.path(),
-        &["--delay", "0.8,0.7", "--kf", "100", "--transport", "tcp"],
+        &[
+            "--delay",
+            "0.8,0.7",
+            "--kf",
+            "100",
+            "--insecure",
+            "--transport",
+            "tcp",
+        ],
         1.5,
     );
     // netem's own account of the delay it applied.
@@ -121,7 +133,15 @@ fn demo_over_udp_with_5_percent_loss_matches_the_simulator() {
     let dir = tempfile::tempdir().unwrap();
     let j = demo_matches_sim(
         dir.path(),
-        &["--delay", "0.8,0.7", "--transport", "udp", "--loss", "0.05"],
+        &[
+            "--delay",
+            "0.8,0.7",
+            "--insecure",
+            "--transport",
+            "udp",
+            "--loss",
+            "0.05",
+        ],
         1.5,
     );
     let up = &j["netem"]["links"][0]["up"];
@@ -138,7 +158,18 @@ fn demo_over_udp_with_5_percent_loss_matches_the_simulator() {
 #[test]
 fn demo_rejects_bad_flags_with_one_line() {
     let dir = tempfile::tempdir().unwrap();
-    crate::util::bad_input(&teleop(dir.path(), &["demo", "--loss", "0.1"]), "UDP only");
+    crate::util::bad_input(
+        &teleop(dir.path(), &["demo", "--insecure", "--loss", "0.1"]),
+        "datagram links only",
+    );
+    crate::util::bad_input(
+        &teleop(dir.path(), &["demo", "--transport", "tcp"]),
+        "--insecure",
+    );
+    crate::util::bad_input(
+        &teleop(dir.path(), &["demo", "--insecure", "--transport", "quic"]),
+        "secure",
+    );
     crate::util::bad_input(&teleop(dir.path(), &["demo", "--delay", "x"]), "--delay");
     crate::util::bad_input(
         &teleop(dir.path(), &["demo", "--duration=-3"]),

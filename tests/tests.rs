@@ -6,5 +6,6 @@ mod hysteresis;
 mod netem;
 mod nodes;
 mod prerequisite;
+mod security;
 mod sim;
 mod util;

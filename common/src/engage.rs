@@ -16,6 +16,9 @@ pub enum SlaveMode {
     Engaged,
     /// A stream went stale: hold position with a slew-limited voltage until it comes back.
     Safe,
+    /// Emergency stop: the voltage ramps down at the safe slew limit and stays down until the
+    /// E-stop is released (then Safe, and aligning again before engaging).
+    EStop,
 }
 
 impl SlaveMode {
@@ -25,6 +28,7 @@ impl SlaveMode {
             SlaveMode::Aligning => 1,
             SlaveMode::Engaged => 2,
             SlaveMode::Safe => 3,
+            SlaveMode::EStop => 4,
         }
     }
     pub fn from_code(c: u8) -> Option<SlaveMode> {
@@ -33,6 +37,7 @@ impl SlaveMode {
             1 => SlaveMode::Aligning,
             2 => SlaveMode::Engaged,
             3 => SlaveMode::Safe,
+            4 => SlaveMode::EStop,
             _ => return None,
         })
     }
@@ -135,10 +140,27 @@ impl SlaveEngage {
     }
 
     /// The hardware stopped answering: safe state, holding `x_um`; leaving it goes through
-    /// aligning as after a stale stream.
+    /// aligning as after a stale stream. An E-stop stays latched.
     pub fn force_safe(&mut self, x_um: f64) {
-        self.mode = SlaveMode::Safe;
+        if self.mode != SlaveMode::EStop {
+            self.mode = SlaveMode::Safe;
+        }
         self.setpoint_um = x_um;
+    }
+
+    /// Latches the emergency stop (from any mode).
+    pub fn latch_estop(&mut self) {
+        self.mode = SlaveMode::EStop;
+    }
+
+    /// Releases a latched E-stop: safe, holding `x_um`, aligning again once the streams are
+    /// live and settled.
+    pub fn release_estop(&mut self, x_um: f64) {
+        if self.mode == SlaveMode::EStop {
+            self.mode = SlaveMode::Safe;
+            self.setpoint_um = x_um;
+            self.live_s = 0.0;
+        }
     }
 
     /// One step. `streams_live`: both directions fresh; `target_um`: the master's position
@@ -159,6 +181,7 @@ impl SlaveEngage {
         let settled = self.live_s >= self.p.settle_s;
         let p = &self.p;
         match (self.mode, streams_live, target_um) {
+            (SlaveMode::EStop, _, _) => self.setpoint_um = x_um,
             (SlaveMode::Engaged, true, Some(t)) => self.setpoint_um = t,
             (SlaveMode::Engaged, _, _) => {
                 // Stream lost: freeze where the stage is.

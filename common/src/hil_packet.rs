@@ -24,6 +24,9 @@ pub const FLAG_PROBE: u8 = 2;
 /// Master sensor flags: the rig measures the velocity / reports a simulated operator.
 pub const FLAG_HAS_VELOCITY: u8 = 1;
 pub const FLAG_HAS_OPERATOR: u8 = 2;
+/// Master sensor flag: the operator's E-stop button is pressed (the slave latches its
+/// emergency stop; a release needs `teleop estop --release`).
+pub const FLAG_ESTOP_BUTTON: u8 = 4;
 
 /// Why a packet was rejected.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]

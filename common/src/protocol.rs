@@ -43,6 +43,17 @@ pub struct Stamp {
 
 /// Bit 0 of [`MasterToSlave::flags`]: the master is receiving the slave's stream.
 pub const FLAG_SLAVE_STREAM_LIVE: u8 = 1;
+/// Bit 1 of [`MasterToSlave::flags`]: the operator's E-stop button is pressed (the slave
+/// latches its emergency stop; only an [`EstopCommand`] release lifts it).
+pub const FLAG_ESTOP: u8 = 2;
+/// `kind` of an E-stop command.
+pub const KIND_ESTOP: u8 = 3;
+/// Encoded size of an [`EstopCommand`] (bytes).
+pub const ESTOP_LEN: usize = 2 + 1 + 4 * 8 + 1 + 8;
+/// [`EstopCommand::action`]: latch the emergency stop.
+pub const ESTOP_STOP: u8 = 1;
+/// [`EstopCommand::action`]: release it.
+pub const ESTOP_RELEASE: u8 = 0;
 
 /// Master → slave: `θ_m, θ̇_m, F_h` and the echoed `F_e^d` (so the slave has `F_e^dd`).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -73,6 +84,17 @@ pub struct SlaveToMaster {
     pub session: u64,
 }
 
+/// An emergency stop, or its release, on `<namespace>/<pair>/estop` (`teleop estop`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct EstopCommand {
+    pub version: u16,
+    pub kind: u8,
+    pub stamp: Stamp,
+    /// [`ESTOP_STOP`] or [`ESTOP_RELEASE`]; any other value is rejected as malformed.
+    pub action: u8,
+    pub session: u64,
+}
+
 /// Why a received message was rejected (each is counted by the receiver, never acted on).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum DecodeError {
@@ -84,7 +106,8 @@ pub enum DecodeError {
     Kind { got: u8, expected: u8 },
     #[error("malformed message")]
     Malformed,
-    #[error("a field is not a finite number")]
+    /// A float that is not finite, or a code out of its range (an E-stop's action).
+    #[error("a field is not a finite number (or a code is out of range)")]
     NonFinite,
 }
 
@@ -222,6 +245,33 @@ impl Message for SlaveToMaster {
         [self.x_s_um, self.xdot_s_um_s, self.f_e_n]
             .iter()
             .all(|v| v.is_finite())
+    }
+}
+
+impl Message for EstopCommand {
+    const LEN: usize = ESTOP_LEN;
+    const KIND: u8 = KIND_ESTOP;
+    fn stamped(stamp: Stamp, session: u64) -> Self {
+        EstopCommand {
+            version: PROTOCOL_VERSION,
+            kind: KIND_ESTOP,
+            stamp,
+            action: ESTOP_STOP,
+            session,
+        }
+    }
+    fn stamp(&self) -> Stamp {
+        self.stamp
+    }
+    fn session(&self) -> u64 {
+        self.session
+    }
+    fn header(&self) -> (u16, u8) {
+        (self.version, self.kind)
+    }
+    /// No floats here: what must be in range is the action code.
+    fn finite(&self) -> bool {
+        matches!(self.action, ESTOP_STOP | ESTOP_RELEASE)
     }
 }
 

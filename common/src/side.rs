@@ -9,7 +9,7 @@ use crate::controller::{
 };
 use crate::driver::{MasterSensors, OperatorState, SlaveSensors};
 use crate::engage::{EngageParams, ForceFade, SlaveEngage, SlaveMode};
-use crate::protocol::{MasterToSlave, SlaveToMaster, FLAG_SLAVE_STREAM_LIVE};
+use crate::protocol::{MasterToSlave, SlaveToMaster, FLAG_ESTOP, FLAG_SLAVE_STREAM_LIVE};
 use crate::recording::{MasterRecord, RowTiming, SlaveRecord};
 
 /// Everything the slave side computes with: its law, the engage state machine, the scaling,
@@ -150,6 +150,21 @@ impl SlaveSide {
             a_m_s2: kp * a,
         });
         self.has_master = true;
+        if m.flags & FLAG_ESTOP != 0 {
+            self.estop();
+        }
+    }
+
+    /// Latches the emergency stop: from the next step on, the voltage ramps down at the safe
+    /// slew limit, whatever the streams do, until [`SlaveSide::release_estop`].
+    pub fn estop(&mut self) {
+        self.engage.latch_estop();
+    }
+
+    /// Releases a latched E-stop: safe, holding the stage at `x_um`, then aligning again.
+    pub fn release_estop(&mut self, x_um: f64) {
+        self.engage.release_estop(x_um);
+        self.prev_setpoint_um = x_um;
     }
 
     /// Whether any master message has arrived.
@@ -163,6 +178,26 @@ impl SlaveSide {
         let master_ref = self.hold.advance(dt_s);
         let target = self.has_master.then_some(master_ref.x_m * 1e6);
         let d = self.engage.step(dt_s, streams_live, target, s.x_um);
+        let changed = d.mode != self.last_mode;
+        if d.mode == SlaveMode::EStop {
+            let out = self.controller.ramp_down(self.safe_slew_v_per_s, dt_s);
+            self.prev_setpoint_um = d.setpoint_um;
+            self.last_out = out;
+            self.last_mode = d.mode;
+            return SlaveTick {
+                mode: d.mode,
+                reference: SlaveReference {
+                    x_m: d.setpoint_um * 1e-6,
+                    ..SlaveReference::default()
+                },
+                out,
+                changed,
+            };
+        }
+        if self.last_mode == SlaveMode::EStop {
+            // The estimators were not fed while the voltage ramped: restart them here.
+            self.controller.reset_estimators(s.x_um * 1e-6);
+        }
         let reference = if d.mode == SlaveMode::Engaged {
             master_ref
         } else {
@@ -173,7 +208,7 @@ impl SlaveSide {
             }
         };
         self.prev_setpoint_um = d.setpoint_um;
-        if d.changed {
+        if d.changed || changed {
             self.controller.align_surface(s.x_um * 1e-6, &reference);
             self.controller
                 .set_slew_limit((d.mode == SlaveMode::Safe).then_some(self.safe_slew_v_per_s));
@@ -192,7 +227,7 @@ impl SlaveSide {
             mode: d.mode,
             reference,
             out,
-            changed: d.changed,
+            changed,
         }
     }
 
@@ -200,7 +235,7 @@ impl SlaveSide {
     /// (constant, hence within range and slew-limited) and the mode is Safe, holding the last
     /// position read. The tick's output carries only the held voltage.
     pub fn hold_for_hardware_loss(&mut self, last_x_um: f64) -> SlaveTick {
-        let changed = self.last_mode != SlaveMode::Safe;
+        let changed = !matches!(self.last_mode, SlaveMode::Safe | SlaveMode::EStop);
         if changed {
             self.engage.force_safe(last_x_um);
             self.prev_setpoint_um = last_x_um;
@@ -208,7 +243,7 @@ impl SlaveSide {
             self.last_mode = SlaveMode::Safe;
         }
         SlaveTick {
-            mode: SlaveMode::Safe,
+            mode: self.last_mode,
             reference: SlaveReference {
                 x_m: last_x_um * 1e-6,
                 ..SlaveReference::default()
@@ -370,6 +405,6 @@ impl MasterSide {
             FLAG_SLAVE_STREAM_LIVE
         } else {
             0
-        };
+        } | if s.estop_pressed { FLAG_ESTOP } else { 0 };
     }
 }

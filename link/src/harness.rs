@@ -14,11 +14,11 @@ use std::time::Duration;
 use serde::Serialize;
 use teleop_common::driver::DriverTiming;
 use teleop_common::exit::{CliError, CliResult};
-use teleop_common::protocol::Message;
+use teleop_common::protocol::{EstopCommand, Message};
 use teleop_common::recording::RowTiming;
 use teleop_common::stability::TwoPort;
 
-use crate::inbox::RxCounts;
+use crate::inbox::{Received, RxCounts};
 use crate::monitor::{Monitor, RttCell};
 use crate::node::announce;
 use crate::peer::PeerStream;
@@ -26,7 +26,7 @@ use crate::reading_guard::HardwareReport;
 use crate::recorder::{self, RecordSink, RecordingSummary, Row};
 use crate::rt::{monotonic_ns, setup_thread, LatenessSummary, LoopTimer, Overrun, ThreadSetup};
 use crate::shutdown::Shutdown;
-use crate::zenoh_link::{Link, LinkSpec, TxCounts};
+use crate::zenoh_link::{Link, LinkError, LinkSpec, TxCounts};
 
 /// What a node does each control period, between its hardware and the link.
 pub trait NodeBody: Send + 'static {
@@ -75,6 +75,9 @@ where
     pub peer: Option<In>,
     /// An accepted message from the peer arrived less than the stale timeout ago.
     pub peer_fresh: bool,
+    /// An emergency-stop command that arrived since the last tick (slave), with its arrival
+    /// time on the steady clock.
+    pub estop: Option<Received<EstopCommand>>,
     stream: &'a mut PeerStream,
     link: &'a mut Link<Out, In>,
     sink: &'a mut RecordSink<R>,
@@ -125,6 +128,8 @@ pub struct LoopReport {
     pub skipped_periods: u64,
     pub rx: RxCounts,
     pub tx: TxCounts,
+    /// E-stop commands received and rejected (slave).
+    pub estop_rx: Option<RxCounts>,
     /// Accepted peer messages, and those dropped as stale or out of order.
     pub accepted: u64,
     pub out_of_order: u64,
@@ -154,8 +159,11 @@ pub struct Frame<'a> {
 /// recording is completed and the summary printed).
 pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResult<B::Summary> {
     let role = frame.link.role.name();
-    let mut link: Link<B::Out, B::In> =
-        Link::open(&frame.link).map_err(|e| CliError::failure(format!("zenoh link: {e}")))?;
+    let mut link: Link<B::Out, B::In> = Link::open(&frame.link).map_err(|e| match e {
+        // A setting the user can fix (endpoint, file, key): bad input.
+        LinkError::Config { .. } | LinkError::ConfigFile { .. } => CliError::bad_input(e),
+        _ => CliError::failure(format!("zenoh link: {e}")),
+    })?;
     let (driver, timing) = body.driver();
     announce(
         role,
@@ -199,6 +207,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                 let tick = timer.wait();
                 let now_ns = monotonic_ns();
                 let peer = stream.poll(&mut link);
+                let estop = link.receive_estop();
                 let mut t = Tick {
                     periods: tick.periods,
                     dt_s: dt * tick.periods as f64,
@@ -207,6 +216,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                     t_s: (now_ns - t0) as f64 * 1e-9,
                     peer,
                     peer_fresh: stream.fresh(now_ns, timeout_ns),
+                    estop,
                     stream: &mut stream,
                     link: &mut link,
                     sink: &mut sink,
@@ -224,6 +234,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
             // The loop's end of the ring goes, so the writer drains what is queued and stops.
             drop(sink);
             let hw = body.hardware();
+            let estop_rx = link.estop_counts();
             let (rx, tx) = link.close();
             let report = LoopReport {
                 driver: hw.driver,
@@ -234,6 +245,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                 skipped_periods: timer.skipped,
                 rx,
                 tx,
+                estop_rx,
                 accepted: stream.accepted,
                 out_of_order: stream.out_of_order,
                 hardware_losses: hw.losses,

@@ -13,8 +13,8 @@ use teleop_common::driver::{
     SlaveDriver, SlaveSensors,
 };
 use teleop_common::hil_packet::{
-    self, MasterCommandPacket, PacketError, SlaveCommandPacket, FLAG_ENGAGED, FLAG_HAS_OPERATOR,
-    FLAG_PROBE,
+    self, MasterCommandPacket, PacketError, SlaveCommandPacket, FLAG_ENGAGED, FLAG_ESTOP_BUTTON,
+    FLAG_HAS_OPERATOR, FLAG_PROBE,
 };
 use teleop_common::histogram::Histogram;
 
@@ -329,6 +329,7 @@ impl UdpMasterDriver {
         Some(MasterSensors {
             theta_rad: reply.theta_rad,
             f_h_n: reply.f_h_n,
+            estop_pressed: reply.flags & FLAG_ESTOP_BUTTON != 0,
         })
     }
 

@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use serde::Serialize;
 use teleop_common::config::LinkParams;
-use teleop_common::protocol::Message;
+use teleop_common::protocol::{EstopCommand, Message};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::SampleKind;
 use zenoh::{Config, Wait};
@@ -172,6 +172,8 @@ pub struct Link<Out: Message + Copy + Send + 'static, In: Message + Copy + Send 
     publisher: Option<JoinHandle<()>>,
     publisher_thread: std::thread::Thread,
     inbox: InboxReader<In>,
+    estop: Option<InboxReader<EstopCommand>>,
+    _estop_subscriber: Option<zenoh::pubsub::Subscriber<()>>,
     _subscriber: zenoh::pubsub::Subscriber<()>,
     _token: zenoh::liveliness::LivelinessToken,
     _presence: zenoh::pubsub::Subscriber<()>,
@@ -207,6 +209,22 @@ where
             })
             .wait()
             .map_err(z)?;
+
+        // The slave listens for emergency stops (`teleop estop`, or any holder of the master's
+        // certificate): any session, newest command wins.
+        let (estop, estop_subscriber) = if role == Role::Slave {
+            let (writer, reader) = inbox::<EstopCommand>(0);
+            let sub = session
+                .declare_subscriber(p.key("estop"))
+                .callback(move |sample| {
+                    let _ = writer.deliver(&sample.payload().to_bytes(), monotonic_ns());
+                })
+                .wait()
+                .map_err(z)?;
+            (Some(reader), Some(sub))
+        } else {
+            (None, None)
+        };
 
         let token = session
             .liveliness()
@@ -277,6 +295,8 @@ where
             publisher: Some(handle),
             publisher_thread,
             inbox: reader,
+            estop,
+            _estop_subscriber: estop_subscriber,
             _subscriber: subscriber,
             _token: token,
             _presence: presence,
@@ -301,6 +321,17 @@ where
     #[inline]
     pub fn receive(&mut self) -> Option<Received<In>> {
         self.inbox.take()
+    }
+
+    /// The newest E-stop command since the last call (slave only).
+    #[inline]
+    pub fn receive_estop(&mut self) -> Option<Received<EstopCommand>> {
+        self.estop.as_mut()?.take()
+    }
+
+    /// Counts of the E-stop commands received and rejected (slave only).
+    pub fn estop_counts(&self) -> Option<RxCounts> {
+        self.estop.as_ref().map(|e| e.counts())
     }
 
     /// Whether the peer's liveliness token is present.

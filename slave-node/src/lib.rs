@@ -19,7 +19,7 @@ use teleop_common::driver::{
 use teleop_common::engage::SlaveMode;
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::hysteresis::ModifiedPi;
-use teleop_common::protocol::{MasterToSlave, SlaveToMaster};
+use teleop_common::protocol::{MasterToSlave, SlaveToMaster, ESTOP_STOP};
 use teleop_common::recording::SlaveRecord;
 use teleop_common::side::SlaveSide;
 use teleop_common::stage_identification::startup_model;
@@ -51,6 +51,10 @@ pub struct SlaveSummary {
     pub report: LoopReport,
     pub engaged_s: f64,
     pub safe_entries: u64,
+    /// E-stops latched, and the longest time from a stop command's arrival to the control
+    /// period that latched it (s).
+    pub estops: u64,
+    pub estop_reaction_max_s: Option<f64>,
 }
 
 pub fn main() -> ExitCode {
@@ -180,6 +184,9 @@ pub fn run(
         master_sees_us: false,
         safe_entries: 0,
         engaged_ticks: 0,
+        estop_rx_ns: None,
+        estops: 0,
+        estop_reaction_max_s: None,
     };
     harness::run(&frame, body, shutdown)
 }
@@ -195,6 +202,10 @@ struct SlaveBody {
     master_sees_us: bool,
     safe_entries: u64,
     engaged_ticks: u64,
+    /// When the stop command now being latched arrived (steady clock, ns).
+    estop_rx_ns: Option<u64>,
+    estops: u64,
+    estop_reaction_max_s: Option<f64>,
 }
 
 impl NodeBody for SlaveBody {
@@ -216,6 +227,17 @@ impl NodeBody for SlaveBody {
             self.master_sees_us = m.slave_stream_live();
         }
         let live = t.peer_fresh && self.master_sees_us;
+        if let Some(e) = t.estop {
+            if e.msg.action == ESTOP_STOP {
+                if self.side.mode() != SlaveMode::EStop {
+                    self.side.estop();
+                    self.estop_rx_ns = Some(e.rx_ns);
+                }
+            } else if self.side.mode() == SlaveMode::EStop {
+                self.side.release_estop(self.hw.last().x_um);
+                tracing::info!("E-stop released: safe, aligning again once the streams are live");
+            }
+        }
         let tick = match self.hw.read(t.dt_s, t.periods)? {
             Reading::Lost { now: first_period } => {
                 if first_period {
@@ -245,6 +267,24 @@ impl NodeBody for SlaveBody {
                 let tick = self.side.step(t.dt_s, &self.hw.last(), live);
                 if tick.changed && tick.mode == SlaveMode::Safe {
                     self.safe_entries += 1;
+                }
+                if tick.changed && tick.mode == SlaveMode::EStop {
+                    self.estops += 1;
+                    let reaction = self
+                        .estop_rx_ns
+                        .take()
+                        .map(|rx| t.now_ns.saturating_sub(rx) as f64 * 1e-9);
+                    if let Some(r) = reaction {
+                        self.estop_reaction_max_s =
+                            Some(self.estop_reaction_max_s.map_or(r, |m: f64| m.max(r)));
+                    }
+                    tracing::warn!(
+                        "E-stop latched{}: the voltage ramps down at the safe slew limit",
+                        reaction.map_or(String::new(), |r| format!(
+                            " {:.1} us after the command arrived",
+                            r * 1e6
+                        ))
+                    );
                 }
                 if tick.mode == SlaveMode::Engaged {
                     self.engaged_ticks += 1;
@@ -276,6 +316,8 @@ impl NodeBody for SlaveBody {
             report,
             engaged_s: self.engaged_ticks as f64 * self.dt_s,
             safe_entries: self.safe_entries,
+            estops: self.estops,
+            estop_reaction_max_s: self.estop_reaction_max_s,
         }
     }
 }

@@ -32,7 +32,11 @@ use super::sim::{hysteresis_loops, merge, plot_run, print_metrics, RunArgs};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Transport {
+    /// QUIC: TLS 1.3 with the pair's certificates (the secure default; netem relays its UDP).
+    Quic,
+    /// Plain TCP (with --insecure).
     Tcp,
+    /// Plain UDP (with --insecure).
     Udp,
 }
 
@@ -52,9 +56,13 @@ pub struct DemoArgs {
     pub driver: DemoDriver,
     #[command(flatten)]
     pub run: RunArgs,
-    /// Zenoh link between the nodes (both through netem).
-    #[arg(long, value_enum, default_value_t = Transport::Tcp)]
-    pub transport: Transport,
+    /// Zenoh link between the nodes, through netem (default: quic, or tcp with --insecure).
+    #[arg(long, value_enum)]
+    pub transport: Option<Transport>,
+    /// A plain link: no certificates, no access control (the default is secure: the demo makes
+    /// the pair's certificates in the run folder and runs QUIC with mutual authentication).
+    #[arg(long)]
+    pub insecure: bool,
     /// Random packet loss injected by netem in both directions (UDP only), e.g. 0.05.
     #[arg(long)]
     pub loss: Option<f64>,
@@ -96,6 +104,9 @@ pub struct Plan<'a> {
     opts: SimOptions,
     out: PathBuf,
     cfg_path: PathBuf,
+    transport: Transport,
+    /// The pair's certificate folder (secure link), in the run folder.
+    certs: Option<PathBuf>,
     proto: &'static str,
     scenario: &'static str,
     bins: Binaries,
@@ -112,17 +123,35 @@ struct Binaries {
 
 impl<'a> Plan<'a> {
     pub fn new(a: &'a DemoArgs) -> CliResult<Plan<'a>> {
-        let cfg = a.run.config()?;
+        let mut cfg = a.run.config()?;
         let opts = a.run.options()?;
+        let transport = a.transport.unwrap_or(if a.insecure {
+            Transport::Tcp
+        } else {
+            Transport::Quic
+        });
+        match (transport, a.insecure) {
+            (Transport::Quic, true) => {
+                return Err(CliError::bad_input(
+                    "--transport quic is the secure link: drop --insecure",
+                ))
+            }
+            (Transport::Tcp | Transport::Udp, false) => {
+                return Err(CliError::bad_input(
+                    "--transport tcp and udp carry no encryption: add --insecure (or keep the default, quic)",
+                ))
+            }
+            _ => {}
+        }
         if let Some(l) = a.loss {
             if !(0.0..=1.0).contains(&l) {
                 return Err(CliError::bad_input(format!(
                     "--loss {l}: a probability within [0, 1]"
                 )));
             }
-            if a.transport == Transport::Tcp {
+            if transport == Transport::Tcp {
                 return Err(CliError::bad_input(
-                    "--loss applies to UDP only (TCP is a reliable byte stream); add --transport udp",
+                    "--loss applies to datagram links only (TCP is a reliable byte stream); use quic or --insecure --transport udp",
                 ));
             }
         }
@@ -135,6 +164,20 @@ impl<'a> Plan<'a> {
         });
         std::fs::create_dir_all(&out)
             .map_err(|e| CliError::bad_input(format!("{}: {e}", out.display())))?;
+        // The secure link: this run's own CA and certificates, which the nodes load.
+        let certs = (transport == Transport::Quic).then(|| out.join("certs"));
+        if let Some(dir) = &certs {
+            let pair = teleop_link::security::generate(
+                &cfg.link.pair,
+                &["localhost".to_string(), "127.0.0.1".to_string()],
+                30,
+            )
+            .map_err(CliError::failure)?;
+            teleop_link::security::write(dir, &pair, true)?;
+            cfg.link.security.dir = dir.display().to_string();
+        } else {
+            cfg.link.security.dir.clear();
+        }
         let cfg_path = out.join("config.toml");
         let cfg_text =
             toml::to_string(&cfg).map_err(|e| CliError::failure(format!("config: {e}")))?;
@@ -150,10 +193,13 @@ impl<'a> Plan<'a> {
             Instant::now() + Duration::from_secs_f64(opts.duration_s + 120.0 + 4.0 * rtt);
         Ok(Plan {
             args: a,
-            proto: match a.transport {
+            proto: match transport {
+                Transport::Quic => "quic",
                 Transport::Tcp => "tcp",
                 Transport::Udp => "udp",
             },
+            transport,
+            certs,
             scenario: match opts.scenario {
                 Scenario::FreeMotion => "free-motion",
                 Scenario::Contact => "contact",
@@ -286,7 +332,7 @@ pub fn launch(plan: &Plan) -> CliResult<System> {
     let slave_ep = format!(
         "{}/127.0.0.1:{}",
         plan.proto,
-        free_port(plan.args.transport == Transport::Udp)?
+        free_port(plan.transport != Transport::Tcp)?
     );
     let mut args = common("slave.csv");
     args.extend(["--listen".into(), slave_ep.clone()]);
@@ -302,7 +348,14 @@ pub fn launch(plan: &Plan) -> CliResult<System> {
     let t = &plan.cfg.teleop;
     let mut args: Vec<String> = vec![
         "--link".into(),
-        format!("{}/127.0.0.1:0={slave_ep}", plan.proto),
+        // netem relays bytes: QUIC's datagrams go over its UDP relay.
+        match plan.transport {
+            Transport::Quic => format!(
+                "udp/127.0.0.1:0=udp/{}",
+                slave_ep.trim_start_matches("quic/")
+            ),
+            _ => format!("{}/127.0.0.1:0={slave_ep}", plan.proto),
+        },
         "--control".into(),
         "127.0.0.1:0".into(),
         "--up-delay-ms".into(),
@@ -321,10 +374,14 @@ pub fn launch(plan: &Plan) -> CliResult<System> {
     let netem = plan.start("netem", &plan.bins.netem, args)?;
     let ready = netem.wait_line("NETEM READY ", Duration::from_secs(20))?;
     system.procs.push(netem);
-    let netem_ep = ready["links"][0]["listen"]
+    let netem_listen = ready["links"][0]["listen"]
         .as_str()
-        .ok_or_else(|| CliError::failure(format!("netem READY line without a link: {ready}")))?
-        .to_string();
+        .ok_or_else(|| CliError::failure(format!("netem READY line without a link: {ready}")))?;
+    // The master dials netem's relay with the link's own protocol.
+    let netem_ep = match plan.transport {
+        Transport::Quic => netem_listen.replacen("udp/", "quic/", 1),
+        _ => netem_listen.to_string(),
+    };
     system.netem_control = ready["control"].as_str().unwrap_or_default().to_string();
 
     // The master connects to netem only.
@@ -369,6 +426,7 @@ fn mode_name(code: u8) -> &'static str {
         Some(SlaveMode::Aligning) => "aligning",
         Some(SlaveMode::Engaged) => "engaged",
         Some(SlaveMode::Safe) => "safe",
+        Some(SlaveMode::EStop) => "E-stop",
         None => "?",
     }
 }
@@ -581,6 +639,7 @@ pub fn report(plan: &Plan, s: &Summaries, m: &Measured, sim: &Simulated) -> Valu
     let plotted = plot_run(&figure, &m.slave, &m.master, &sim.loops, &title);
     let mut j = json!({
         "run_folder": plan.out.display().to_string(), "transport": plan.proto,
+        "secure": plan.certs.as_ref().map(|d| d.display().to_string()),
         "scenario": plan.scenario, "t1_s": t.t1_s, "t2_s": t.t2_s, "kf": t.kf,
         "duration_s": plan.opts.duration_s, "loss": plan.args.loss,
         "injected_round_trip_s": t.t1_s + t.t2_s,

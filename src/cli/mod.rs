@@ -2,6 +2,7 @@
 
 pub mod certs;
 pub mod demo;
+pub mod estop;
 pub mod hysteresis;
 pub mod io;
 pub mod plant;

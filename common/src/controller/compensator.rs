@@ -128,6 +128,33 @@ impl Compensator {
         self.last_v
     }
 
+    /// Moves the voltage toward `v_target` (V) within `window` (V, a slew limit around the last
+    /// voltage) and the amplifier range, with the model following: an open-loop ramp.
+    pub fn ramp(&mut self, v_target: f64, window: (f64, f64)) -> f64 {
+        let lo = window.0.max(self.v_min);
+        let hi = window.1.min(self.v_max).max(lo);
+        let v = v_target.clamp(lo, hi);
+        match &mut self.kind {
+            Kind::Pi {
+                model,
+                inverse,
+                forward_state,
+                inverse_state,
+            } => {
+                self.last_x_um = model.step(forward_state, v);
+                inverse.state_from_forward(forward_state, inverse_state);
+            }
+            Kind::Linear(l) => self.last_x_um = l.predict(v),
+        }
+        self.last_v = v;
+        v
+    }
+
+    /// The low end of the amplifier range (V).
+    pub fn voltage_min(&self) -> f64 {
+        self.v_min
+    }
+
     /// The model's displacement (µm) for the last applied voltage: `H_x(v(t − δ))`.
     pub fn model_output_um(&self) -> f64 {
         self.last_x_um

@@ -247,6 +247,20 @@ impl SlaveController {
         self.compensator.last_voltage()
     }
 
+    /// The emergency stop's step: the voltage ramps toward the amplifier's low end at
+    /// `rate_v_per_s`, open loop (the model follows, so a later release starts from the truth).
+    pub fn ramp_down(&mut self, rate_v_per_s: f64, dt_s: f64) -> SlaveOutput {
+        let prev = self.compensator.last_voltage();
+        let dv = rate_v_per_s * dt_s;
+        let v = self
+            .compensator
+            .ramp(self.compensator.voltage_min(), (prev - dv, prev + dv));
+        SlaveOutput {
+            voltage_v: v,
+            ..SlaveOutput::default()
+        }
+    }
+
     /// One control step. No allocation, no I/O.
     #[inline]
     pub fn step(&mut self, i: &SlaveInputs, dt_s: f64) -> SlaveOutput {

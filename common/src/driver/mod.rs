@@ -16,6 +16,8 @@ pub struct MasterSensors {
     pub theta_rad: f64,
     /// Handle load cell (N).
     pub f_h_n: f64,
+    /// The device's E-stop button is pressed (a rig reports it; the simulated device has none).
+    pub estop_pressed: bool,
 }
 
 /// What the slave controller needs from its hardware each period.

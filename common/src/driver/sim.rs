@@ -104,6 +104,7 @@ impl Hardware for SimMaster {
         Ok(MasterSensors {
             theta_rad: self.device.encoder_rad(),
             f_h_n: self.device.measure_force_n(f_h),
+            estop_pressed: false,
         })
     }
 

@@ -1,0 +1,165 @@
+//! `teleop estop`: latch (or release) the slave's emergency stop over the pair's link, and wait
+//! until the slave's own stream says it did. With the secure link it speaks with the master's
+//! certificate, the only one access control lets put on `…/estop`.
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use clap::Args;
+use serde_json::json;
+use teleop_common::engage::SlaveMode;
+use teleop_common::exit::{CliError, CliResult};
+use teleop_common::protocol::{
+    EstopCommand, Message, SlaveToMaster, Stamp, ESTOP_RELEASE, ESTOP_STOP,
+};
+use teleop_link::node::load_config;
+use teleop_link::rt::monotonic_ns;
+use teleop_link::zenoh_link::{zenoh_config_as, LinkSpec, Role};
+use zenoh::Wait;
+
+use super::io::print_json;
+
+#[derive(Debug, Args)]
+pub struct EstopArgs {
+    /// Release a latched E-stop (the slave then aligns again before it engages).
+    #[arg(long)]
+    pub release: bool,
+    /// The pair (default: the configuration's `[link] pair`).
+    #[arg(long)]
+    pub pair: Option<String>,
+    /// Zenoh endpoint of the slave, e.g. quic/10.0.0.2:7447 (repeatable; default: the
+    /// configuration's `[link] master_connect`).
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// Configuration file (TOML) for the link's namespace, pair and security.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The pair's certificate folder (`teleop certs`): speak with the master's certificate.
+    #[arg(long, value_name = "DIR", conflicts_with = "insecure")]
+    pub secure: Option<PathBuf>,
+    /// Plain TCP/UDP even if the configuration names a certificate folder.
+    #[arg(long)]
+    pub insecure: bool,
+    /// How long to wait for the slave to confirm (s).
+    #[arg(long, default_value_t = 5.0)]
+    pub timeout: f64,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn estop_cmd(a: &EstopArgs) -> CliResult {
+    if !(a.timeout.is_finite() && a.timeout > 0.0) {
+        return Err(CliError::bad_input(format!(
+            "--timeout {}: a positive number of seconds",
+            a.timeout
+        )));
+    }
+    let mut cfg = load_config(a.config.as_deref())?;
+    if let Some(p) = &a.pair {
+        cfg.link.pair = p.clone();
+    }
+    if let Some(d) = &a.secure {
+        cfg.link.security.dir = d.display().to_string();
+    }
+    if a.insecure {
+        cfg.link.security.dir.clear();
+    }
+    cfg.link.validate().map_err(CliError::bad_input)?;
+    for e in &a.connect {
+        teleop_common::config::check_endpoint(e)
+            .map_err(|m| CliError::bad_input(format!("--connect {m}")))?;
+    }
+    let connect = if a.connect.is_empty() {
+        cfg.link.master_connect.clone()
+    } else {
+        a.connect.clone()
+    };
+    let spec = LinkSpec {
+        role: Role::Master,
+        params: cfg.link.clone(),
+        listen: vec![],
+        connect: connect.clone(),
+        peer_timeout_s: cfg.engage.stale_timeout_s,
+    };
+    let zc = zenoh_config_as(&spec, "master").map_err(CliError::bad_input)?;
+    let session = zenoh::open(zc)
+        .wait()
+        .map_err(|e| CliError::failure(format!("zenoh: {e}")))?;
+
+    // The slave's newest mode, from its own stream.
+    let mode: Arc<Mutex<Option<u8>>> = Arc::default();
+    let seen = Arc::clone(&mode);
+    let _sub = session
+        .declare_subscriber(cfg.link.key("slave_to_master"))
+        .callback(move |s| {
+            if let Ok(m) = SlaveToMaster::decode(&s.payload().to_bytes()) {
+                if let Ok(mut g) = seen.lock() {
+                    *g = Some(m.mode);
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| CliError::failure(format!("zenoh: {e}")))?;
+    let publisher = session
+        .declare_publisher(cfg.link.key("estop"))
+        .priority(zenoh::qos::Priority::RealTime)
+        .express(true)
+        .wait()
+        .map_err(|e| CliError::failure(format!("zenoh: {e}")))?;
+
+    let action = if a.release { ESTOP_RELEASE } else { ESTOP_STOP };
+    let done = |m: u8| (m == SlaveMode::EStop.code()) != a.release;
+    let session_id = teleop_link::stamp::Stamper::new_session().session();
+    let started = Instant::now();
+    let deadline = started + Duration::from_secs_f64(a.timeout);
+    let mut sent = 0u64;
+    let confirmed = loop {
+        // Repeated until confirmed: a command lost on the way is sent again 20 ms later.
+        sent += 1;
+        let mut cmd = EstopCommand::stamped(
+            Stamp {
+                seq: sent,
+                sent_ns: monotonic_ns(),
+                ..Stamp::default()
+            },
+            session_id,
+        );
+        cmd.action = action;
+        publisher
+            .put(cmd.encode())
+            .wait()
+            .map_err(|e| CliError::failure(format!("zenoh put: {e}")))?;
+        std::thread::sleep(Duration::from_millis(20));
+        let now_mode = mode.lock().ok().and_then(|g| *g);
+        if now_mode.is_some_and(done) {
+            break Some(started.elapsed());
+        }
+        if Instant::now() >= deadline {
+            break None;
+        }
+    };
+    let what = if a.release { "release" } else { "E-stop" };
+    match confirmed {
+        Some(after) => {
+            if a.json {
+                print_json(&json!({"action": what, "confirmed": true,
+                    "confirmed_after_s": after.as_secs_f64(), "commands_sent": sent,
+                    "pair": cfg.link.pair, "connect": connect}));
+            } else {
+                println!(
+                    "teleop estop: {what} confirmed by the slave of pair {:?} after {:.1} ms ({sent} command(s) sent)",
+                    cfg.link.pair,
+                    after.as_secs_f64() * 1e3
+                );
+            }
+            Ok(())
+        }
+        None => Err(CliError::failure(format!(
+            "no slave of pair {:?} confirmed the {what} within {} s ({sent} commands sent to {}); is the slave reachable there, with this pair's certificates?",
+            cfg.link.pair,
+            a.timeout,
+            connect.join(", ")
+        ))),
+    }
+}
