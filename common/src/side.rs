@@ -294,6 +294,8 @@ pub struct MasterSide {
     x_s_d_um: f64,
     slave_mode: SlaveMode,
     has_slave: bool,
+    /// Force feedback may be on (off while the round trip exceeds what the gains pass for).
+    feedback_allowed: bool,
     last: MasterOutput,
 }
 
@@ -352,6 +354,7 @@ impl MasterSide {
             x_s_d_um: 0.0,
             slave_mode: SlaveMode::Waiting,
             has_slave: false,
+            feedback_allowed: true,
             last: MasterOutput::default(),
         }
     }
@@ -367,7 +370,7 @@ impl MasterSide {
     #[inline]
     pub fn step(&mut self, dt_s: f64, s: &MasterSensors, slave_stream_live: bool) -> MasterTick {
         let engaged = slave_stream_live && self.has_slave && self.slave_mode == SlaveMode::Engaged;
-        let feedback = self.fade.step(dt_s, engaged);
+        let feedback = self.fade.step(dt_s, engaged && self.feedback_allowed);
         let out = self.controller.step(
             &MasterInputs {
                 theta_rad: s.theta_rad,
@@ -386,6 +389,12 @@ impl MasterSide {
             x_s_d_um: self.x_s_d_um,
             slave_mode: self.slave_mode,
         }
+    }
+
+    /// Allows force feedback, or fades it out (the round trip exceeds the largest delay the
+    /// gains are proven stable for: with no reflected force the two ports are decoupled).
+    pub fn allow_feedback(&mut self, allowed: bool) {
+        self.feedback_allowed = allowed;
     }
 
     /// The device's readings are back after a loss: restart the velocity estimate.

@@ -264,10 +264,11 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
     let (mut report, body, failure) = joined?;
     let mut finished = Ok(());
     if let Some(r) = recorder {
-        match r.finish() {
-            Ok(s) => report.recording = Some(s),
-            Err(e) => finished = Err(CliError::failure(format!("recording: {e}"))),
+        let rec = r.finish();
+        if let Some(e) = &rec.error {
+            finished = Err(CliError::failure(format!("recording incomplete: {e}")));
         }
+        report.recording = Some(rec);
     }
     let summary = body.finish(report);
     announce(role, "SUMMARY", &summary);

@@ -178,6 +178,12 @@ impl Process {
         self.child.wait().ok()
     }
 
+    /// Kills it outright (SIGKILL: no clean-up, as a crash would) and reaps it.
+    pub fn kill(&mut self) -> Option<ExitStatus> {
+        let _ = self.child.kill();
+        self.child.wait().ok()
+    }
+
     /// Sends `signal` (SIGSTOP, SIGCONT, SIGKILL, …) to the process.
     pub fn signal(&self, signal: i32) {
         #[allow(unsafe_code)]

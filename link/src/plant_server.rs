@@ -46,6 +46,8 @@ pub struct PlantCounts {
     pub rejected_non_finite: u64,
     /// Longest gap between two commands (s): how long the plant ran on a held command.
     pub longest_gap_s: f64,
+    /// Replies turned into garbage on purpose (`Faults`).
+    pub garbage: u64,
 }
 
 impl PlantCounts {
@@ -65,12 +67,34 @@ enum Plant {
 }
 
 /// Serves until `shutdown`; the plant's integration step is its parameters'.
+/// A fault the server injects, for testing what a node does with a rig that misbehaves.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Faults {
+    /// Answer garbage (short, wrong version, wrong kind, NaN, in turn) from this many seconds
+    /// after the first command, for `garbage_for_s`.
+    pub garbage_from_s: Option<f64>,
+    pub garbage_for_s: f64,
+}
+
+/// Serves until `shutdown`; the plant's integration step is its parameters'.
 pub fn serve(
     socket: &UdpSocket,
     role: &PlantRole,
     seed: u64,
     shutdown: &Shutdown,
 ) -> std::io::Result<PlantCounts> {
+    serve_with(socket, role, seed, Faults::default(), shutdown)
+}
+
+/// [`serve`], injecting `faults`.
+pub fn serve_with(
+    socket: &UdpSocket,
+    role: &PlantRole,
+    seed: u64,
+    faults: Faults,
+    shutdown: &Shutdown,
+) -> std::io::Result<PlantCounts> {
+    let mut first_ns: Option<u64> = None;
     let mut plant = match role {
         PlantRole::Slave { params, contact } => {
             Plant::Slave(Box::new(SimSlave::new(params, *contact, seed)))
@@ -163,8 +187,21 @@ pub fn serve(
                 }
             },
         };
-        if let Some(r) = reply {
+        if let Some(mut r) = reply {
             counts.longest_gap_s = counts.longest_gap_s.max(elapsed);
+            let since_s = (now - *first_ns.get_or_insert(now)) as f64 * 1e-9;
+            if faults
+                .garbage_from_s
+                .is_some_and(|t| since_s >= t && since_s < t + faults.garbage_for_s)
+            {
+                counts.garbage += 1;
+                match counts.garbage % 4 {
+                    0 => r[0] = 9,
+                    1 => r[2] = 0x33,
+                    2 => r[20..28].copy_from_slice(&f64::NAN.to_le_bytes()),
+                    _ => r.truncate(20),
+                }
+            }
             if socket.send_to(&r, from).is_ok() {
                 counts.replies += 1;
             }

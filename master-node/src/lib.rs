@@ -46,6 +46,11 @@ pub struct MasterSummary {
     /// Time from start until the slave reported engaged (s).
     pub engaged_after_s: Option<f64>,
     pub task_s: f64,
+    /// The largest total delay the gains pass Llewellyn's criterion for (s; None: any), and
+    /// the time force feedback was held off because the measured round trip exceeded it.
+    pub delay_limit_s: Option<f64>,
+    pub over_delay_s: f64,
+    pub over_delay_episodes: u64,
 }
 
 pub fn main() -> ExitCode {
@@ -124,6 +129,10 @@ pub fn run(
         // The body ends the run itself: on the operator's task time when there is one.
         duration_s: None,
     };
+    let (lo, hi) = cfg.analysis_band();
+    let delay_limit_s =
+        teleop_common::stability::analyze(&cfg.two_port(), lo, hi, cfg.analysis.points_per_decade)
+            .max_total_delay_s;
     let mut side = MasterSide::new(&cfg.master_side());
     // Start from the first real reading, with the velocity estimate at rest there.
     side.resume_after_hardware_loss(&first);
@@ -133,6 +142,10 @@ pub fn run(
         duration_s,
         engaged_after_s: None,
         task_s: 0.0,
+        delay_limit_s,
+        over_delay: false,
+        over_delay_s: 0.0,
+        over_delay_episodes: 0,
     };
     harness::run(&frame, body, shutdown)
 }
@@ -144,6 +157,11 @@ struct MasterBody {
     duration_s: Option<f64>,
     engaged_after_s: Option<f64>,
     task_s: f64,
+    delay_limit_s: Option<f64>,
+    /// The measured round trip is over the limit: force feedback held off.
+    over_delay: bool,
+    over_delay_s: f64,
+    over_delay_episodes: u64,
 }
 
 impl MasterBody {
@@ -156,6 +174,7 @@ impl MasterBody {
             self.side.on_slave(m);
         }
         let slave_live = t.peer_fresh;
+        self.watch_delay(t.timing().rtt_s, t.dt_s);
         match self.hw.read(t.dt_s, t.periods)? {
             Reading::Lost { now: first_period } => {
                 if first_period {
@@ -200,6 +219,37 @@ impl MasterBody {
     }
 }
 
+impl MasterBody {
+    /// Past the largest delay the gains pass for, the master fades force feedback out (the
+    /// ports decouple: stable whatever the delay) and says so; it comes back once the round
+    /// trip is 5 % under the limit again.
+    fn watch_delay(&mut self, rtt_s: f64, dt_s: f64) {
+        let Some(limit) = self.delay_limit_s else {
+            return;
+        };
+        if !rtt_s.is_finite() {
+            return;
+        }
+        if !self.over_delay && rtt_s > limit {
+            self.over_delay = true;
+            self.over_delay_episodes += 1;
+            tracing::warn!(
+                "measured round trip {rtt_s:.3} s exceeds the largest total delay these gains pass Llewellyn's criterion for ({limit:.3} s): force feedback fades out until it is back under {:.3} s",
+                0.95 * limit
+            );
+        } else if self.over_delay && rtt_s < 0.95 * limit {
+            self.over_delay = false;
+            tracing::info!(
+                "round trip {rtt_s:.3} s: back under the limit, force feedback fades in"
+            );
+        }
+        if self.over_delay {
+            self.over_delay_s += dt_s;
+        }
+        self.side.allow_feedback(!self.over_delay);
+    }
+}
+
 impl NodeBody for MasterBody {
     type Out = MasterToSlave;
     type In = SlaveToMaster;
@@ -232,6 +282,9 @@ impl NodeBody for MasterBody {
             report,
             engaged_after_s: self.engaged_after_s,
             task_s: self.task_s,
+            delay_limit_s: self.delay_limit_s,
+            over_delay_s: self.over_delay_s,
+            over_delay_episodes: self.over_delay_episodes,
         }
     }
 }

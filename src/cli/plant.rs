@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::json;
 use teleop_common::plant::Scenario;
-use teleop_link::plant_server::{serve, PlantRole};
+use teleop_link::plant_server::PlantRole;
 use teleop_link::shutdown::Shutdown;
 
 use teleop_common::exit::{CliError, CliResult};
@@ -44,6 +44,12 @@ pub struct ServeArgs {
     /// Seed of the sensor noise.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Fault injection: answer garbage (short, wrong version, wrong kind, NaN) from this many
+    /// seconds after the first command on, for --garbage-for seconds.
+    #[arg(long, value_name = "S")]
+    pub garbage_from: Option<f64>,
+    #[arg(long, value_name = "S", default_value_t = 1.0)]
+    pub garbage_for: f64,
 }
 
 pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
@@ -85,7 +91,21 @@ pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
         "READY",
         &json!({"role": name, "listen": addr.to_string()}),
     );
-    let counts = serve(&socket, &role, a.seed, &shutdown)
+    for (flag, v) in [
+        ("--garbage-from", a.garbage_from.unwrap_or(0.0)),
+        ("--garbage-for", a.garbage_for),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(CliError::bad_input(format!(
+                "{flag} {v}: a number of seconds, 0 or more"
+            )));
+        }
+    }
+    let faults = teleop_link::plant_server::Faults {
+        garbage_from_s: a.garbage_from,
+        garbage_for_s: a.garbage_for,
+    };
+    let counts = teleop_link::plant_server::serve_with(&socket, &role, a.seed, faults, &shutdown)
         .map_err(|e| CliError::failure(format!("plant server: {e}")))?;
     announce("plant", "SUMMARY", &counts);
     Ok(())

@@ -1,0 +1,666 @@
+//! The fault matrix (RELIABILITY.md), each row through the real processes with netem between
+//! them: processes killed and restarted, partitions each way, lossy, bursty, jittery,
+//! duplicating and reordering links, a delay step past what the gains pass for, a recording
+//! disk that fills up, and a rig that answers garbage. Every row is checked against the same
+//! invariants ([`check`]): the command in range and slew-limited whenever the slave is safe,
+//! no position jump at re-engagement, safe within the watchdog timeout plus two periods of the
+//! stream going quiet, recordings complete, counters that add up. Each row prints one line
+//! (`FAULT …`) with its figures; RELIABILITY.md quotes them.
+
+use std::path::Path;
+use std::time::Duration;
+
+use serde_json::Value;
+use teleop_common::config::Config;
+use teleop_common::engage::SlaveMode;
+use teleop_common::recording::{parse_master, parse_slave, MasterRecord, SlaveRecord};
+use teleop_link::launch::free_port;
+
+use crate::util::{bin, heavy, start, Process};
+
+fn cfg() -> Config {
+    Config::default()
+}
+
+fn mono_s() -> f64 {
+    teleop_link::rt::monotonic_ns() as f64 * 1e-9
+}
+
+/// One node incarnation's recording and summary.
+struct Incarnation {
+    rows: Vec<SlaveRecord>,
+    summary: Value,
+}
+
+fn slave(d: &Path, name: &str, listen: &str, extra: &[&str]) -> Process {
+    let record = format!("{name}.csv");
+    let mut args = vec![
+        "--listen",
+        listen,
+        "--record",
+        &record,
+        "--scenario",
+        "free-motion",
+        "--delay",
+        "0.1,0.1",
+    ];
+    args.extend_from_slice(extra);
+    let p = start(d, name, &[], &bin("slave-node"), &args);
+    p.wait_line("SLAVE READY ", Duration::from_secs(60))
+        .unwrap();
+    p
+}
+
+fn master(d: &Path, name: &str, connect: &str, duration_s: u32, extra: &[&str]) -> Process {
+    let (record, duration) = (format!("{name}.csv"), duration_s.to_string());
+    let mut args = vec![
+        "--connect",
+        connect,
+        "--record",
+        &record,
+        "--duration",
+        &duration,
+        "--scenario",
+        "free-motion",
+        "--delay",
+        "0.1,0.1",
+    ];
+    args.extend_from_slice(extra);
+    start(d, name, &[], &bin("master-node"), &args)
+}
+
+/// netem relaying `proto` from `listen_port` (0: any) to `upstream`, with `sets`. Returns the
+/// process, the endpoint to connect to and the control address.
+fn netem(
+    d: &Path,
+    name: &str,
+    proto: &str,
+    listen_port: u16,
+    upstream: &str,
+    sets: &[&str],
+) -> (Process, String, String) {
+    let link = format!("{proto}/127.0.0.1:{listen_port}={upstream}");
+    let mut args = vec!["--link", &link, "--control", "127.0.0.1:0", "--seed", "7"];
+    for s in sets {
+        args.extend(["--set", s]);
+    }
+    let p = start(d, name, &[], &bin("netem"), &args);
+    let ready = p
+        .wait_line("NETEM READY ", Duration::from_secs(20))
+        .unwrap();
+    let listen = ready["links"][0]["listen"].as_str().unwrap().to_string();
+    let control = ready["control"].as_str().unwrap().to_string();
+    (p, listen, control)
+}
+
+fn ctl(control: &str, set: &[&str]) {
+    let out = std::process::Command::new(bin("netem"))
+        .args(["ctl", "--control", control, "set"])
+        .args(set)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "netem ctl set {set:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn netem_stats(control: &str) -> Value {
+    let out = std::process::Command::new(bin("netem"))
+        .args(["ctl", "--control", control, "stats"])
+        .output()
+        .unwrap();
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Waits until the master's recording `name`.csv shows the operator's task past `task_s`.
+fn wait_task(d: &Path, name: &str, task_s: f64) {
+    let path = d.join(format!("{name}.csv"));
+    let ok = (0..900).any(|_| {
+        std::thread::sleep(Duration::from_millis(100));
+        std::fs::read_to_string(&path)
+            .ok()
+            .and_then(|t| parse_master(&t).ok())
+            .is_some_and(|rows| rows.last().is_some_and(|r| r.task_s > task_s))
+    });
+    assert!(ok, "{name}: the task never reached {task_s} s");
+}
+
+/// Waits for a master to finish its task and returns its summary.
+fn finish_master(p: &mut Process) -> Value {
+    let status = p.wait(Duration::from_secs(180)).expect("the master exits");
+    assert!(status.success(), "{}: {status}", p.name);
+    p.wait_line("MASTER SUMMARY ", Duration::from_secs(5))
+        .unwrap()
+}
+
+/// Stops a slave the normal way and reads its recording and summary.
+fn finish_slave(d: &Path, p: &mut Process) -> Incarnation {
+    let status = p.stop(Duration::from_secs(15)).expect("the slave exits");
+    assert!(status.success(), "{}: {status}", p.name);
+    let summary = p
+        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    let rows =
+        parse_slave(&std::fs::read_to_string(d.join(format!("{}.csv", p.name))).unwrap()).unwrap();
+    complete(&summary, rows.len());
+    Incarnation { rows, summary }
+}
+
+fn master_rows(d: &Path, name: &str, summary: &Value) -> Vec<MasterRecord> {
+    let rows =
+        parse_master(&std::fs::read_to_string(d.join(format!("{name}.csv"))).unwrap()).unwrap();
+    complete(summary, rows.len());
+    rows
+}
+
+/// The recording holds every row its node reported, none dropped, and it is complete.
+fn complete(summary: &Value, rows: usize) {
+    let r = &summary["recording"];
+    assert_eq!(r["rows"].as_u64(), Some(rows as u64), "{r}");
+    assert_eq!(r["dropped_rows"], 0, "{r}");
+    assert_eq!(r["complete"], true, "{r}");
+}
+
+/// What [`check`] found, for the row's line.
+#[derive(Debug, Default)]
+struct Figures {
+    safe_entries: usize,
+    /// The largest age of the master stream at the first safe row of each entry (s).
+    worst_safe_age_s: f64,
+    /// The largest position step between rows around a re-engagement (µm).
+    worst_reengage_step_um: f64,
+    /// The largest command step in the safe state, per row (V).
+    worst_safe_slew_v: f64,
+    reengagements: usize,
+}
+
+/// The invariants every fault row must keep, on one slave incarnation's rows.
+fn check(rows: &[SlaveRecord], summary: &Value, who: &str) -> Figures {
+    let c = cfg();
+    let (stale, period) = (c.engage.stale_timeout_s, 1.0 / c.slave.control.rate_hz);
+    let row_s = 1.0 / c.link.exchange_rate_hz;
+    let slew = c.slave.control.safe_slew_v_per_s;
+    let (safe, engaged) = (SlaveMode::Safe.code(), SlaveMode::Engaged.code());
+    let mut f = Figures::default();
+    for r in rows {
+        assert!(
+            (0.0..=100.0).contains(&r.command_v) && r.command_v.is_finite(),
+            "{who}: command {} V out of range at {} s",
+            r.command_v,
+            r.t_s
+        );
+    }
+    for (i, w) in rows.windows(2).enumerate() {
+        if w[1].mode == safe && w[0].mode == safe {
+            let dv = (w[1].command_v - w[0].command_v).abs();
+            f.worst_safe_slew_v = f.worst_safe_slew_v.max(dv);
+            assert!(
+                dv <= slew * row_s + 1e-9,
+                "{who}: safe command slewed {dv} V in a row at {} s",
+                w[1].t_s
+            );
+        }
+        if w[1].mode == safe && w[0].mode != safe {
+            f.safe_entries += 1;
+            // A stale master stream (not a lost rig) is the cause when the stream is old.
+            let age = w[1].peer_age_s;
+            if age >= stale {
+                f.worst_safe_age_s = f.worst_safe_age_s.max(age);
+                assert!(
+                    age <= stale + 2.0 * period + row_s,
+                    "{who}: safe {age} s after the master's last message (timeout {stale} s)"
+                );
+            }
+        }
+        if w[1].mode == engaged
+            && w[0].mode != engaged
+            && rows[..i].iter().any(|r| r.mode == engaged)
+        {
+            f.reengagements += 1;
+            let lo = i.saturating_sub(5);
+            let hi = (i + 50).min(rows.len() - 1);
+            for v in rows[lo..=hi].windows(2) {
+                let dx = (v[1].x_s_um - v[0].x_s_um).abs();
+                f.worst_reengage_step_um = f.worst_reengage_step_um.max(dx);
+                assert!(
+                    dx <= 0.5,
+                    "{who}: the stage jumped {dx} um at re-engagement ({} s)",
+                    v[1].t_s
+                );
+            }
+        }
+    }
+    counters_add_up(summary, who);
+    f
+}
+
+/// A node's receive counters: every rejection is counted in one bucket, and no more messages
+/// were accepted than arrived well formed.
+fn counters_add_up(summary: &Value, who: &str) {
+    let rx = &summary["rx"];
+    let n = |k: &str| rx[k].as_u64().unwrap_or(0);
+    let rejected =
+        n("bad_length") + n("bad_version") + n("bad_kind") + n("malformed") + n("non_finite");
+    let accepted =
+        summary["accepted"].as_u64().unwrap() + summary["out_of_order"].as_u64().unwrap();
+    assert!(
+        accepted + rejected + n("foreign_session") <= n("received"),
+        "{who}: {accepted} taken + {rejected} rejected + {} foreign > {} received",
+        n("foreign_session"),
+        n("received")
+    );
+}
+
+/// netem's own books: per direction, what came in went out, was dropped, or is still queued.
+fn netem_adds_up(stats: &Value) {
+    for dir in ["up", "down"] {
+        let s = &stats["links"][0][dir];
+        let n = |k: &str| s[k].as_u64().unwrap_or(0);
+        let dropped = n("dropped_loss") + n("dropped_blackhole") + n("dropped_queue");
+        let out = n("packets_out");
+        let extra = n("duplicated");
+        assert!(
+            n("packets_in") + extra >= out + dropped,
+            "netem {dir}: {} in + {extra} duplicated < {out} out + {dropped} dropped: {s}",
+            n("packets_in")
+        );
+    }
+}
+
+fn line(row: &str, f: &Figures, more: &str) {
+    use std::io::Write;
+    let _ = writeln!(
+        std::io::stderr().lock(),
+        "FAULT {row}: safe entries {}, worst stream age at safe {:.4} s, re-engagements {}, worst step at re-engagement {:.3} um, worst safe slew {:.3} V/row{more}",
+        f.safe_entries, f.worst_safe_age_s, f.reengagements, f.worst_reengage_step_um, f.worst_safe_slew_v
+    );
+}
+
+#[test]
+fn the_slave_killed_and_restarted() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ep = format!("tcp/127.0.0.1:{}", free_port(false).unwrap());
+    let mut s1 = slave(d, "slave1", &ep, &[]);
+    let (_n, via, _c) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=50"]);
+    let mut m = master(d, "master", &via, 14, &[]);
+    wait_task(d, "master", 2.0);
+    s1.kill();
+    std::thread::sleep(Duration::from_millis(1000));
+    let mut s2 = slave(d, "slave2", &ep, &[]);
+    let ms = finish_master(&mut m);
+    let second = finish_slave(d, &mut s2);
+    let mr = master_rows(d, "master", &ms);
+    let f = check(&second.rows, &second.summary, "slave2");
+    assert!(
+        second
+            .rows
+            .iter()
+            .any(|r| r.mode == SlaveMode::Engaged.code()),
+        "the new slave engaged"
+    );
+    assert_eq!(
+        ms["rx"]["session_changes"], 2,
+        "the master followed the new slave: {}",
+        ms["rx"]
+    );
+    // The master faded its force feedback while the slave was gone.
+    assert!(mr
+        .windows(2)
+        .all(|w| (w[1].feedback - w[0].feedback).abs() <= 0.006));
+    assert!(mr.iter().any(|r| r.task_s > 2.5 && r.feedback == 0.0));
+    counters_add_up(&ms, "master");
+    line("slave SIGKILL + restart", &f, "");
+}
+
+#[test]
+fn the_master_killed_and_restarted() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ep = format!("tcp/127.0.0.1:{}", free_port(false).unwrap());
+    let mut s = slave(d, "slave", &ep, &[]);
+    let (_n, via, _c) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=50"]);
+    let mut m1 = master(d, "master1", &via, 60, &[]);
+    wait_task(d, "master1", 2.0);
+    let killed = mono_s();
+    m1.kill();
+    std::thread::sleep(Duration::from_millis(1000));
+    let mut m2 = master(d, "master2", &via, 6, &[]);
+    let ms = finish_master(&mut m2);
+    let inc = finish_slave(d, &mut s);
+    master_rows(d, "master2", &ms);
+    let f = check(&inc.rows, &inc.summary, "slave");
+    let t0 = inc.summary["clock_origin_ns"].as_f64().unwrap() * 1e-9;
+    let first_safe = inc
+        .rows
+        .iter()
+        .find(|r| r.mode == SlaveMode::Safe.code() && t0 + r.t_s > killed)
+        .expect("the slave went safe");
+    let after = t0 + first_safe.t_s - killed;
+    assert!(f.reengagements >= 1, "the slave engaged the new master");
+    assert_eq!(
+        inc.summary["rx"]["session_changes"], 2,
+        "{}",
+        inc.summary["rx"]
+    );
+    line(
+        "master SIGKILL + restart",
+        &f,
+        &format!(", safe {after:.3} s after the kill (master messages still in netem's 50 ms)"),
+    );
+}
+
+#[test]
+fn netem_killed_and_restarted_on_its_port() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ep = format!("tcp/127.0.0.1:{}", free_port(false).unwrap());
+    let mut s = slave(d, "slave", &ep, &[]);
+    let port = free_port(false).unwrap();
+    let (mut n1, via, _c) = netem(d, "netem1", "tcp", port, &ep, &["delay_ms=50"]);
+    let mut m = master(d, "master", &via, 14, &[]);
+    wait_task(d, "master", 2.0);
+    n1.kill();
+    std::thread::sleep(Duration::from_millis(1000));
+    let (_n2, _, _) = netem(d, "netem2", "tcp", port, &ep, &["delay_ms=50"]);
+    let ms = finish_master(&mut m);
+    let inc = finish_slave(d, &mut s);
+    master_rows(d, "master", &ms);
+    let f = check(&inc.rows, &inc.summary, "slave");
+    assert!(f.safe_entries >= 1 && f.reengagements >= 1, "{f:?}");
+    line("netem SIGKILL + restart", &f, "");
+}
+
+#[test]
+fn a_two_second_partition_each_way() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ep = format!("tcp/127.0.0.1:{}", free_port(false).unwrap());
+    let mut s = slave(d, "slave", &ep, &[]);
+    let (_n, via, control) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=50"]);
+    let mut m = master(d, "master", &via, 20, &[]);
+    wait_task(d, "master", 2.0);
+    for dir_ in ["up", "down"] {
+        ctl(&control, &[&format!("{dir_}.blackhole=true")]);
+        std::thread::sleep(Duration::from_secs(2));
+        ctl(&control, &[&format!("{dir_}.blackhole=false")]);
+        std::thread::sleep(Duration::from_secs(5));
+    }
+    let ms = finish_master(&mut m);
+    let inc = finish_slave(d, &mut s);
+    let mr = master_rows(d, "master", &ms);
+    let f = check(&inc.rows, &inc.summary, "slave");
+    assert!(
+        f.safe_entries >= 2 && f.reengagements >= 2,
+        "safe and back, once per direction: {f:?}"
+    );
+    assert!(mr
+        .windows(2)
+        .all(|w| (w[1].feedback - w[0].feedback).abs() <= 0.006));
+    line("2 s partition, up then down", &f, "");
+}
+
+/// A UDP run with netem impairing both directions throughout; the slave must stay engaged
+/// once engaged (these links lose, burst, jitter, duplicate and reorder, but never go quiet
+/// for the watchdog's 0.25 s).
+fn impaired_udp(row: &str, sets: &[&str]) {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ep = format!("udp/127.0.0.1:{}", free_port(true).unwrap());
+    let mut s = slave(d, "slave", &ep, &[]);
+    let (_n, via, control) = netem(d, "netem", "udp", 0, &ep, sets);
+    let mut m = master(d, "master", &via, 10, &[]);
+    let ms = finish_master(&mut m);
+    let stats = netem_stats(&control);
+    let inc = finish_slave(d, &mut s);
+    let mr = master_rows(d, "master", &ms);
+    let f = check(&inc.rows, &inc.summary, "slave");
+    netem_adds_up(&stats);
+    let metrics = teleop_common::sim::metrics_of(&inc.rows, &mr, None, Default::default());
+    assert!(metrics.stable, "{row}: {metrics:?}");
+    assert!(metrics.position_rmse_um < 0.5, "{row}: {metrics:?}");
+    let up = &stats["links"][0]["up"];
+    line(
+        row,
+        &f,
+        &format!(
+            ", slave accepted {} / received {} / out of order {}, netem up in {} out {} lost {} duplicated {} reordered {}, position RMSE {:.4} um",
+            inc.summary["accepted"], inc.summary["rx"]["received"], inc.summary["out_of_order"],
+            up["packets_in"], up["packets_out"], up["dropped_loss"], up["duplicated"], up["reordered"],
+            metrics.position_rmse_um
+        ),
+    );
+    assert_eq!(f.safe_entries, 0, "{row}: the slave went safe");
+}
+
+#[test]
+fn twenty_percent_udp_loss() {
+    impaired_udp("20 % UDP loss", &["delay_ms=50", "loss=0.2"]);
+}
+
+#[test]
+fn gilbert_elliott_loss_bursts() {
+    // Bursts of 1/0.3 ≈ 3 packets, entered with probability 0.05: ~14 % lost, in bursts.
+    impaired_udp(
+        "Gilbert-Elliott bursts",
+        &["delay_ms=50", "ge_p=0.05", "ge_r=0.3"],
+    );
+}
+
+#[test]
+fn correlated_jitter_of_150_ms() {
+    impaired_udp(
+        "150 ms correlated jitter",
+        &[
+            "delay_ms=200",
+            "jitter_ms=150",
+            "jitter_dist=normal",
+            "jitter_correlation=0.99",
+        ],
+    );
+}
+
+#[test]
+fn duplication_and_reordering() {
+    impaired_udp(
+        "duplication and reordering",
+        &["delay_ms=50", "duplicate=0.1", "reorder=0.1"],
+    );
+}
+
+#[test]
+fn a_delay_step_past_what_the_gains_pass_for() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ep = format!("tcp/127.0.0.1:{}", free_port(false).unwrap());
+    let mut s = slave(d, "slave", &ep, &[]);
+    let (_n, via, control) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=100"]);
+    let mut m = master(d, "master", &via, 24, &[]);
+    wait_task(d, "master", 2.0);
+    ctl(&control, &["delay_ms=1500"]);
+    let ms = finish_master(&mut m);
+    let inc = finish_slave(d, &mut s);
+    let mr = master_rows(d, "master", &ms);
+    let f = check(&inc.rows, &inc.summary, "slave");
+    let limit = ms["delay_limit_s"]
+        .as_f64()
+        .expect("the gains' delay limit");
+    assert!(ms["over_delay_episodes"].as_u64().unwrap() >= 1, "{ms}");
+    // Whenever the measured round trip was over the limit, the force feedback was (fading) off
+    // after the fade time.
+    let fade = cfg().master.control.force_fade_s;
+    let over: Vec<&MasterRecord> = mr.iter().filter(|r| r.rtt_s > limit).collect();
+    assert!(over.len() > 1000, "the round trip went past {limit} s");
+    let settled = over.iter().skip((fade * 1000.0) as usize + 10);
+    assert!(
+        settled.clone().all(|r| r.feedback == 0.0),
+        "force feedback stayed on past the limit"
+    );
+    let log = std::fs::read_to_string(d.join("master.log")).unwrap();
+    assert!(
+        log.contains("exceeds the largest total delay these gains pass"),
+        "the master did not say so"
+    );
+    let metrics = teleop_common::sim::metrics_of(&inc.rows, &mr, None, Default::default());
+    assert!(metrics.stable, "{metrics:?}");
+    line(
+        "delay step 0.2 s to 3 s",
+        &f,
+        &format!(
+            ", gains pass up to {limit:.3} s; force feedback held off for {:.1} s",
+            ms["over_delay_s"].as_f64().unwrap()
+        ),
+    );
+}
+
+#[test]
+fn a_recording_disk_that_fills_up() {
+    let _g = heavy();
+    if !Path::new("/dev/full").exists() {
+        crate::prerequisite::skip(
+            "devfull",
+            "a_recording_disk_that_fills_up",
+            "/dev/full is absent",
+        );
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ep = format!("tcp/127.0.0.1:{}", free_port(false).unwrap());
+    let s = start(
+        d,
+        "slave",
+        &[],
+        &bin("slave-node"),
+        &[
+            "--listen",
+            &ep,
+            "--record",
+            "/dev/full",
+            "--scenario",
+            "free-motion",
+            "--delay",
+            "0,0",
+        ],
+    );
+    s.wait_line("SLAVE READY ", Duration::from_secs(60))
+        .unwrap();
+    let mut m = master(d, "master", &ep, 6, &[]);
+    let ms = finish_master(&mut m);
+    let mut s = s;
+    let status = s.stop(Duration::from_secs(15)).unwrap();
+    let summary = s
+        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    // The run went on to the end; the recording is marked incomplete with one clear error.
+    assert_eq!(status.code(), Some(1), "{status}");
+    let r = &summary["recording"];
+    assert_eq!(r["complete"], false, "{r}");
+    assert!(
+        r["error"].as_str().unwrap().contains("No space left"),
+        "{r}"
+    );
+    assert!(summary["engaged_s"].as_f64().unwrap() > 4.0, "{summary}");
+    let log = std::fs::read_to_string(d.join("slave.log")).unwrap();
+    let errors: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("ERROR") || l.contains("error:"))
+        .collect();
+    assert_eq!(
+        errors.len(),
+        2,
+        "one error when it happened, one at exit: {errors:?}"
+    );
+    let mr = master_rows(d, "master", &ms);
+    assert!(mr.iter().any(|r| r.slave_mode == SlaveMode::Engaged.code()));
+    use std::io::Write;
+    let _ = writeln!(
+        std::io::stderr().lock(),
+        "FAULT recording disk full: run went on (engaged {:.1} s), recording closed at {} rows, {} lost, error {:?}",
+        summary["engaged_s"].as_f64().unwrap(),
+        r["rows"],
+        r["lost_rows"],
+        r["error"]
+    );
+}
+
+#[test]
+fn a_rig_that_answers_garbage() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let plant = start(
+        d,
+        "plant",
+        &[],
+        &bin("teleop"),
+        &[
+            "plant",
+            "serve",
+            "--role",
+            "slave",
+            "--listen",
+            "127.0.0.1:0",
+            "--scenario",
+            "free-motion",
+            "--garbage-from",
+            "8",
+            "--garbage-for",
+            "1",
+        ],
+    );
+    let rig = plant
+        .wait_line("PLANT READY ", Duration::from_secs(20))
+        .unwrap()["listen"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let ep = format!("tcp/127.0.0.1:{}", free_port(false).unwrap());
+    let mut s = slave(d, "slave", &ep, &["--driver", "udp", "--rig", &rig]);
+    let mut m = master(d, "master", &ep, 10, &[]);
+    let ms = finish_master(&mut m);
+    let inc = finish_slave(d, &mut s);
+    master_rows(d, "master", &ms);
+    let mut plant = plant;
+    assert!(plant.stop(Duration::from_secs(10)).unwrap().success());
+    let garbage = plant
+        .wait_line("PLANT SUMMARY ", Duration::from_secs(5))
+        .unwrap()["garbage"]
+        .as_u64()
+        .unwrap();
+    let f = check(&inc.rows, &inc.summary, "slave");
+    let st = &inc.summary["driver_stats"];
+    let bad = st["bad_length"].as_u64().unwrap()
+        + st["bad_version"].as_u64().unwrap()
+        + st["bad_kind"].as_u64().unwrap()
+        + st["non_finite"].as_u64().unwrap();
+    assert_eq!(bad, garbage, "every garbage reply counted: {st}");
+    assert!(
+        inc.summary["hardware_losses"].as_u64().unwrap() >= 1,
+        "{}",
+        inc.summary
+    );
+    // While the rig was lost the command was held, and the slave re-aligned afterwards.
+    let lost: Vec<&SlaveRecord> = inc
+        .rows
+        .iter()
+        .filter(|r| r.mode == SlaveMode::Safe.code())
+        .collect();
+    assert!(lost
+        .windows(2)
+        .all(|w| (w[1].command_v - w[0].command_v).abs() <= 0.2 + 1e-9));
+    assert!(f.reengagements >= 1, "{f:?}");
+    line(
+        "rig answering garbage for 1 s",
+        &f,
+        &format!(", {garbage} garbage replies, all counted"),
+    );
+}
