@@ -45,7 +45,7 @@ fn value(k: u8, x: f64, s: &str) -> Value {
         1 => json!(-x),
         2 => json!(x * 1e300),
         3 => json!(s),
-        4 => json!(k % 2 == 0),
+        4 => json!(k.is_multiple_of(2)),
         5 => json!(null),
         6 => json!([x]),
         _ => json!({"a": x}),
