@@ -132,7 +132,9 @@ pub struct LinkParams {
     /// State messages per second in each direction (the slave's 10 kHz loop publishes every
     /// `slave.control.rate_hz / exchange_rate_hz` ticks).
     pub exchange_rate_hz: f64,
-    /// Zenoh link handshake timeouts (ms): a link through a long delay needs several round trips.
+    /// Zenoh link handshake timeouts (ms); 0: from the design delay ([`Config::link`]). A lost
+    /// handshake message costs one timeout before the next attempt, so it should not be longer
+    /// than the few round trips the handshake needs.
     pub open_timeout_ms: u64,
     /// Control-loop timing: the thread's timer slack (ns), how long before each deadline the loop
     /// stops sleeping and spins (µs), and the SCHED_FIFO priority to ask for (0: do not).
@@ -184,7 +186,7 @@ impl Default for LinkParams {
             slave_listen: vec!["tcp/0.0.0.0:7447".into()],
             slave_connect: vec![],
             exchange_rate_hz: 1000.0,
-            open_timeout_ms: 30_000,
+            open_timeout_ms: 0,
             timer_slack_ns: 1,
             spin_us: 20,
             rt_priority: 0,
@@ -318,6 +320,19 @@ impl Config {
     }
 
     /// The delayed two-port of the configured desired impedances, scaling and delays.
+    /// The link's parameters with the handshake timeout resolved: with `open_timeout_ms = 0`,
+    /// 1 s plus six design round trips (T1 + T2), enough for the TLS and Zenoh handshakes
+    /// through the delay; at 20 % loss a handshake fails more often than not, and each failure
+    /// waits this long before the next attempt.
+    pub fn link(&self) -> LinkParams {
+        let mut p = self.link.clone();
+        if p.open_timeout_ms == 0 {
+            let rtt_s = self.teleop.t1_s + self.teleop.t2_s;
+            p.open_timeout_ms = (1000.0 + 6000.0 * rtt_s).round() as u64;
+        }
+        p
+    }
+
     pub fn two_port(&self) -> TwoPort {
         let (mi, si) = (&self.master.impedance, &self.slave.impedance);
         TwoPort {
@@ -414,5 +429,8 @@ mod tests {
         let e = Config::from_toml("[teleop]\nkf = \"x\"\n").unwrap_err();
         assert!(e.contains("line 2"), "{e}");
         assert!(Config::from_toml("").is_ok());
+        // Found by the config fuzz target: a NaN in the family that is not selected.
+        let e = Config::from_toml("[slave.stage.bouc_wen]\nalpha = nan\n").unwrap_err();
+        assert!(e.contains("bouc_wen.alpha"), "{e}");
     }
 }

@@ -139,16 +139,14 @@ impl PiezoStageParams {
                 return Err(format!("{k} = {v} must be a non-negative number"));
             }
         }
-        match self.hysteresis {
-            HysteresisFamily::Preisach => self
-                .preisach
-                .validate()
-                .map_err(|e| format!("preisach.{e}"))?,
-            HysteresisFamily::BoucWen => self
-                .bouc_wen
-                .validate()
-                .map_err(|e| format!("bouc_wen.{e}"))?,
-        }
+        // Both families are checked whichever is selected: a value in the unused section is
+        // still read from the file, and must not wait for the day it is switched on.
+        self.preisach
+            .validate()
+            .map_err(|e| format!("preisach.{e}"))?;
+        self.bouc_wen
+            .validate()
+            .map_err(|e| format!("bouc_wen.{e}"))?;
         if self.voltage_min_v >= self.voltage_max_v
             || self.voltage_min_v.is_nan()
             || self.voltage_max_v.is_nan()
