@@ -129,7 +129,15 @@ fn wait_task(d: &Path, name: &str, task_s: f64) {
 
 /// Waits for a master to finish its task and returns its summary.
 fn finish_master(p: &mut Process) -> Value {
-    let status = p.wait(Duration::from_secs(180)).expect("the master exits");
+    let Some(status) = p.wait(Duration::from_secs(180)) else {
+        let log = std::fs::read_to_string(p.log()).unwrap_or_default();
+        let tail: Vec<&str> = log.lines().rev().take(15).collect();
+        panic!(
+            "{} did not finish in 180 s; its log ends:\n{}",
+            p.name,
+            tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+        );
+    };
     assert!(status.success(), "{}: {status}", p.name);
     p.wait_line("MASTER SUMMARY ", Duration::from_secs(5))
         .unwrap()
@@ -431,7 +439,8 @@ fn impaired_udp(row: &str, sets: &[&str]) {
         row,
         &f,
         &format!(
-            ", slave accepted {} / received {} / out of order {}, netem up in {} out {} lost {} duplicated {} reordered {}, position RMSE {:.4} um",
+            ", engaged after {:.1} s, slave accepted {} / received {} / out of order {}, netem up in {} out {} lost {} duplicated {} reordered {}, position RMSE {:.4} um",
+            ms["engaged_after_s"].as_f64().unwrap_or(f64::NAN),
             inc.summary["accepted"], inc.summary["rx"]["received"], inc.summary["out_of_order"],
             up["packets_in"], up["packets_out"], up["dropped_loss"], up["duplicated"], up["reordered"],
             metrics.position_rmse_um

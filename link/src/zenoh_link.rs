@@ -130,7 +130,10 @@ pub fn zenoh_config_as(spec: &LinkSpec, identity: &str) -> Result<Config, LinkEr
         "transport/unicast/open_timeout",
         "transport/unicast/accept_timeout",
     ] {
-        if unset(&c, key) {
+        // Zenoh has a default here, so "unset" means "as Zenoh's default" (a file that sets
+        // another value keeps it); 0 (unresolved, see `Config::link`) keeps Zenoh's.
+        let default = Config::default().get_json(key).ok();
+        if c.get_json(key).ok() == default && p.open_timeout_ms > 0 {
             set(&mut c, key, p.open_timeout_ms.to_string())?;
         }
     }
@@ -361,5 +364,45 @@ where
         let counts = (self.rx_counts(), self.tx_counts());
         let _ = self.session.close().wait();
         counts
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec(params: LinkParams) -> LinkSpec {
+        LinkSpec {
+            role: Role::Master,
+            params,
+            listen: vec![],
+            connect: vec!["tcp/127.0.0.1:7447".into()],
+            peer_timeout_s: 0.25,
+        }
+    }
+
+    #[test]
+    fn the_configured_handshake_timeout_and_retry_reach_zenoh() {
+        let params = LinkParams {
+            open_timeout_ms: 2200,
+            ..Default::default()
+        };
+        let c = zenoh_config(&spec(params)).unwrap();
+        for key in [
+            "transport/unicast/open_timeout",
+            "transport/unicast/accept_timeout",
+        ] {
+            assert_eq!(c.get_json(key).unwrap(), "2200", "{key}");
+        }
+        let retry = c.get_json("connect/retry").unwrap();
+        assert!(retry.contains("\"period_init_ms\":200"), "{retry}");
+        // 0: Zenoh's own default stays.
+        let c = zenoh_config(&spec(LinkParams::default())).unwrap();
+        assert_eq!(
+            c.get_json("transport/unicast/open_timeout").unwrap(),
+            Config::default()
+                .get_json("transport/unicast/open_timeout")
+                .unwrap()
+        );
     }
 }

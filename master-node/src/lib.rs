@@ -91,7 +91,7 @@ fn run_cli(args: &MasterArgs) -> CliResult {
     };
     let spec = LinkSpec {
         role: Role::Master,
-        params: cfg.link.clone(),
+        params: cfg.link(),
         listen: NodeArgs::endpoints(&args.node.listen, &cfg.link.master_listen),
         connect: NodeArgs::endpoints(&args.node.connect, &cfg.link.master_connect),
         peer_timeout_s: cfg.engage.stale_timeout_s,

@@ -121,7 +121,7 @@ fn run_cli(args: &SlaveArgs) -> CliResult {
     };
     let spec = LinkSpec {
         role: Role::Slave,
-        params: cfg.link.clone(),
+        params: cfg.link(),
         listen: NodeArgs::endpoints(&args.node.listen, &cfg.link.slave_listen),
         connect: NodeArgs::endpoints(&args.node.connect, &cfg.link.slave_connect),
         peer_timeout_s: cfg.engage.stale_timeout_s,

@@ -77,7 +77,7 @@ pub fn estop_cmd(a: &EstopArgs) -> CliResult {
     };
     let spec = LinkSpec {
         role: Role::Master,
-        params: cfg.link.clone(),
+        params: cfg.link(),
         listen: vec![],
         connect: connect.clone(),
         peer_timeout_s: cfg.engage.stale_timeout_s,
