@@ -4,7 +4,10 @@
 //! callback), in the same run, alternating blocks. One-way = round trip / 2, with the echoing
 //! side's hold time subtracted (the link's stamps do that; the plain pair echoes at once).
 //!
-//! Run: `cargo run --release -p teleop-link --example latency -- [SECONDS_PER_BLOCK] [BLOCKS]`
+//! With `--secure`, a third arm in the same run: the teleop link over QUIC with the pair's
+//! certificates (the secure link), next to the same link over TCP — the cost of TLS.
+//!
+//! Run: `cargo run --release -p teleop-link --example latency -- [SECONDS_PER_BLOCK] [BLOCKS] [--secure]`
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -19,11 +22,18 @@ use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
 
 fn spec(role: Role, port: u16) -> LinkSpec {
-    let ep = format!("tcp/127.0.0.1:{port}");
-    let params = LinkParams {
-        pair: "latency".into(),
+    spec_over(role, &format!("tcp/127.0.0.1:{port}"), "latency", "")
+}
+
+/// A link spec on endpoint `ep` (the slave listens, the master connects), pair `pair`, with
+/// the certificate folder `certs` ("" for none).
+fn spec_over(role: Role, ep: &str, pair: &str, certs: &str) -> LinkSpec {
+    let ep = ep.to_string();
+    let mut params = LinkParams {
+        pair: pair.into(),
         ..LinkParams::default()
     };
+    params.security.dir = certs.into();
     match role {
         Role::Slave => LinkSpec {
             role,
@@ -46,11 +56,16 @@ fn percentile(v: &[f64], q: f64) -> f64 {
     quantile(v.iter().copied(), q).unwrap_or(f64::NAN)
 }
 
-/// The echoing process: both a link slave and a plain Zenoh echo.
-fn child(port: u16) {
+/// The echoing process: a link slave (and one over QUIC when `secure` names the certificate
+/// folder and port) and a plain Zenoh echo.
+fn child(port: u16, secure: Option<(String, u16)>) {
     setup_thread(1, 0);
     let mut link: Link<SlaveToMaster, MasterToSlave> =
         Link::open(&spec(Role::Slave, port)).expect("link");
+    let mut quic: Option<Link<SlaveToMaster, MasterToSlave>> = secure.map(|(dir, qport)| {
+        let ep = format!("quic/127.0.0.1:{qport}");
+        Link::open(&spec_over(Role::Slave, &ep, "latency-quic", &dir)).expect("quic link")
+    });
     // The plain pair shares the session configuration but uses its own keys.
     let session = zenoh::open(zenoh_config(&spec(Role::Slave, port + 1)).unwrap())
         .wait()
@@ -71,7 +86,7 @@ fn child(port: u16) {
         .unwrap();
     println!("CHILD READY");
     let mut timer = LoopTimer::new(1e-4, 20);
-    let mut stamper = Stamper::default();
+    let (mut stamper, mut quic_stamper) = (Stamper::default(), Stamper::default());
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(3600) {
         timer.wait();
@@ -82,25 +97,51 @@ fn child(port: u16) {
             }
             link.send(SlaveToMaster::new(stamper.next(monotonic_ns())));
         }
+        if let Some(q) = quic.as_mut() {
+            if let Some(r) = q.receive() {
+                quic_stamper.received(&r.msg.stamp, r.rx_ns);
+                q.send(SlaveToMaster::new(quic_stamper.next(monotonic_ns())));
+            }
+        }
     }
     link.close();
+    if let Some(q) = quic {
+        q.close();
+    }
 }
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     if args.get(1).map(String::as_str) == Some("child") {
-        child(args[2].parse().unwrap());
+        let secure = args.get(3).map(|d| (d.clone(), args[4].parse().unwrap()));
+        child(args[2].parse().unwrap(), secure);
         return;
     }
-    let secs: f64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(5.0);
-    let blocks: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(3);
+    let secure = args.iter().any(|a| a == "--secure");
+    let numbers: Vec<&String> = args[1..].iter().filter(|a| !a.starts_with("--")).collect();
+    let secs: f64 = numbers.first().and_then(|s| s.parse().ok()).unwrap_or(5.0);
+    let blocks: usize = numbers.get(1).and_then(|s| s.parse().ok()).unwrap_or(3);
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
         .unwrap()
         .port();
+    // The secure arm: a pair's certificates in a temporary folder, and a UDP port for QUIC.
+    let certs = tempfile::tempdir().unwrap();
+    let qport = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let certs_dir = certs.path().display().to_string();
+    let mut child_args = vec!["child".to_string(), port.to_string()];
+    if secure {
+        let pair = teleop_link::security::generate("latency-quic", &[], 1).unwrap();
+        teleop_link::security::write(certs.path(), &pair, true).unwrap();
+        child_args.extend([certs_dir.clone(), qport.to_string()]);
+    }
     let mut kid = std::process::Command::new(std::env::current_exe().unwrap())
-        .args(["child", &port.to_string()])
+        .args(&child_args)
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -117,6 +158,10 @@ fn main() {
     setup_thread(1, 0);
     let mut link: Link<MasterToSlave, SlaveToMaster> =
         Link::open(&spec(Role::Master, port)).expect("link");
+    let mut quic: Option<Link<MasterToSlave, SlaveToMaster>> = secure.then(|| {
+        let ep = format!("quic/127.0.0.1:{qport}");
+        Link::open(&spec_over(Role::Master, &ep, "latency-quic", &certs_dir)).expect("quic link")
+    });
     let session = zenoh::open(zenoh_config(&spec(Role::Master, port + 1)).unwrap())
         .wait()
         .unwrap();
@@ -144,30 +189,39 @@ fn main() {
         .wait()
         .unwrap();
     std::thread::sleep(Duration::from_secs(2));
-    let mut ours = vec![];
-    let mut stamper = Stamper::default();
+    let (mut ours, mut ours_quic) = (vec![], vec![]);
+    let (mut stamper, mut quic_stamper) = (Stamper::default(), Stamper::default());
     let ticks = (secs * 1000.0) as usize;
-    for b in 0..2 * blocks {
-        let use_link = b % 2 == 1;
+    let arms = if secure { 3 } else { 2 };
+    for b in 0..arms * blocks {
         let mut timer = LoopTimer::new(1e-3, 20);
         for k in 0..ticks + 200 {
             timer.wait();
             let now = monotonic_ns();
-            if use_link {
-                if let Some(r) = link.receive() {
-                    stamper.received(&r.msg.stamp, r.rx_ns);
+            let (l, st, out) = match b % arms {
+                0 => {
                     if k > 200 {
-                        if let Some(rtt) = stamper.rtt_ns() {
-                            ours.push(rtt as f64 / 2e3);
-                        }
+                        let _ = ping.put(now.to_le_bytes().to_vec()).wait();
+                    }
+                    continue;
+                }
+                1 => (&mut link, &mut stamper, &mut ours),
+                _ => match quic.as_mut() {
+                    Some(q) => (q, &mut quic_stamper, &mut ours_quic),
+                    None => continue,
+                },
+            };
+            if let Some(r) = l.receive() {
+                st.received(&r.msg.stamp, r.rx_ns);
+                if k > 200 {
+                    if let Some(rtt) = st.rtt_ns() {
+                        out.push(rtt as f64 / 2e3);
                     }
                 }
-                let mut m = MasterToSlave::new(stamper.next(now));
-                m.theta_rad = 1.0;
-                link.send(m);
-            } else if k > 200 {
-                let _ = ping.put(now.to_le_bytes().to_vec()).wait();
             }
+            let mut m = MasterToSlave::new(st.next(now));
+            m.theta_rad = 1.0;
+            l.send(m);
         }
         std::thread::sleep(Duration::from_millis(300));
     }
@@ -176,6 +230,9 @@ fn main() {
     link.send(stop);
     std::thread::sleep(Duration::from_millis(200));
     link.close();
+    if let Some(q) = quic {
+        q.close();
+    }
     let _ = kid.wait();
     let plain = plain.lock().unwrap().clone();
     println!(
@@ -193,4 +250,12 @@ fn main() {
         percentile(&ours, 0.5),
         percentile(&ours, 0.99)
     );
+    if secure {
+        println!(
+            "  teleop link over QUIC with mTLS (the secure link, same path): n {}  p50 {:.1} us  p99 {:.1} us",
+            ours_quic.len(),
+            percentile(&ours_quic, 0.5),
+            percentile(&ours_quic, 0.99)
+        );
+    }
 }
