@@ -51,6 +51,16 @@ fn generate_identify_predict_invert_drive_pipeline() {
     assert_eq!(id["samples"], 6001);
     assert!(id["rms_pct"].as_f64().unwrap() < 1.0, "{id}");
     assert!(id["linear"]["max_pct"].as_f64().unwrap() > 10.0, "{id}");
+    // The validation figures next to the fit: 5 held-out segments, and what was chosen.
+    assert_eq!(id["validation"]["folds"], 5, "{id}");
+    assert_eq!(
+        id["validation"]["fold_rms_pct"].as_array().unwrap().len(),
+        5
+    );
+    assert!(id["validation"]["rms_pct"].as_f64().unwrap() < 1.0, "{id}");
+    assert_eq!(id["choice"]["class"], "pi", "{id}");
+    assert_eq!(id["alternative"]["choice"]["class"], "pi-duhem", "{id}");
+    assert_eq!(id["start_level_v"], 0.0, "{id}");
     let model: serde_json::Value =
         serde_json::from_str(&fs::read_to_string(d.join("model.json")).unwrap()).unwrap();
     assert_eq!(model["play"]["weights"].as_array().unwrap().len(), 25);
@@ -116,6 +126,139 @@ fn generate_identify_predict_invert_drive_pipeline() {
         .map(|(x, y)| (x - y).abs())
         .fold(0.0, f64::max);
     assert!(worst < 5.0, "feedforward worst error {worst} um");
+}
+
+/// The Bouc–Wen stage: the report shows both classes and that validation selects the Duhem
+/// extension; its model file (version 2) loads, predicts and inverts, and the inverted drive
+/// puts the stage on the desired path.
+#[test]
+fn bouc_wen_stage_gets_the_extended_class_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let rep = json(&teleop(
+        d,
+        &["hysteresis", "report", "--family", "bouc-wen", "--json"],
+    ));
+    assert_eq!(rep["selected"], "pi-duhem", "{rep}");
+    let (pi, ext) = (
+        rep["feedforward_pi"]["rms_pct"].as_f64().unwrap(),
+        rep["extended"]["feedforward_pi"]["rms_pct"]
+            .as_f64()
+            .unwrap(),
+    );
+    assert!(ext < 0.3 * pi, "feedforward {ext} % extended vs {pi} %");
+    assert!(rep["extended"]["validation"]["rms_pct"].as_f64().unwrap() > 0.0);
+    let text = ok(&teleop(
+        d,
+        &["hysteresis", "report", "--family", "bouc-wen"],
+    ));
+    assert!(
+        text.contains("with Duhem operators") && text.contains("selected by validation"),
+        "{text}"
+    );
+
+    for (kind, file, seconds) in [("sawtooth", "saw.csv", "10"), ("multisine", "ms.csv", "10")] {
+        ok(&teleop(
+            d,
+            &[
+                "generate",
+                kind,
+                "--family",
+                "bouc-wen",
+                "--output",
+                file,
+                "--seconds",
+                seconds,
+            ],
+        ));
+    }
+    let id = json(&teleop(
+        d,
+        &[
+            "identify", "--input", "saw.csv", "--output", "bw.json", "--json",
+        ],
+    ));
+    assert_eq!(id["choice"]["class"], "pi-duhem", "{id}");
+    let model: serde_json::Value =
+        serde_json::from_str(&fs::read_to_string(d.join("bw.json")).unwrap()).unwrap();
+    assert_eq!(model["version"], 2);
+    assert_eq!(model["duhem"]["weights"].as_array().unwrap().len(), 6);
+    let p = json(&teleop(
+        d,
+        &[
+            "hysteresis",
+            "predict",
+            "--model",
+            "bw.json",
+            "--input",
+            "ms.csv",
+            "--output",
+            "pred.csv",
+            "--json",
+        ],
+    ));
+    assert!(p["rms_pct"].as_f64().unwrap() < 1.0, "{p}");
+    ok(&teleop(
+        d,
+        &[
+            "hysteresis",
+            "invert",
+            "--model",
+            "bw.json",
+            "--input",
+            "ms.csv",
+            "--output",
+            "inv.csv",
+        ],
+    ));
+    ok(&teleop(
+        d,
+        &[
+            "generate",
+            "drive",
+            "--family",
+            "bouc-wen",
+            "--input",
+            "inv.csv",
+            "--output",
+            "drive.csv",
+        ],
+    ));
+    let read = |f: &str| {
+        teleop_common::table::Table::parse(&fs::read_to_string(d.join(f)).unwrap()).unwrap()
+    };
+    let col = "displacement".parse().unwrap();
+    let (want, got) = (read("ms.csv"), read("drive.csv"));
+    let worst = want
+        .column(&col)
+        .unwrap()
+        .iter()
+        .zip(got.column(&col).unwrap())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 1.5, "feedforward worst error {worst} um");
+
+    // A model file whose negative Duhem weights leave the output decreasing somewhere is
+    // refused on load, naming the key.
+    let mut bad = model.clone();
+    bad["duhem"]["weights"][0] = serde_json::json!(-100.0);
+    fs::write(d.join("bad.json"), bad.to_string()).unwrap();
+    bad_input(
+        &teleop(
+            d,
+            &[
+                "hysteresis",
+                "predict",
+                "--model",
+                "bad.json",
+                "--input",
+                "ms.csv",
+                "--output",
+                "p2.csv",
+            ],
+        ),
+        "duhem.weights",
+    );
 }
 
 #[test]

@@ -5,9 +5,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::hysteresis::identify::span;
+use crate::hysteresis::identify::{span, Choice};
 use crate::hysteresis::{
-    identify, FitReport, IdentifyError, IdentifyOptions, LinearModel, ModifiedPi,
+    identify, Alternative, FitReport, IdentifyError, IdentifyOptions, LinearModel, ModifiedPi,
+    Validation,
 };
 use crate::plant::PiezoStageParams;
 use crate::stage_records::{identification_record, replay_voltage, validation_record, StageRecord};
@@ -46,7 +47,8 @@ impl IdentificationParams {
 
 /// The hysteresis model a slave starts with when no model file is given, and the linear model
 /// of the same record (the no-feedforward ablation): identified from the simulated stage's
-/// sawtooth record.
+/// sawtooth record, in the class validation prefers (the Duhem extension only where it
+/// predicts the held-out segments clearly better).
 pub fn startup_model(
     stage: &PiezoStageParams,
     id: &IdentificationParams,
@@ -68,6 +70,10 @@ pub fn startup_model(
 pub struct StageEvaluation {
     pub travel_um: f64,
     pub training_fit: FitReport,
+    /// k-fold cross-validation by segments of the training record (% of its own range).
+    pub validation: Option<Validation>,
+    pub choice: Choice,
+    pub alternative: Option<Alternative>,
     /// Linear model on its own training record: `max` is the open-loop hysteresis figure
     /// (max |x − best linear fit|).
     pub open_loop_linear: FitReport,
@@ -98,14 +104,18 @@ pub fn evaluate_on_stage(
         .ok_or(IdentifyError::Constant { what: "input" })?;
     let lin_on =
         |rec: &StageRecord| -> Vec<f64> { rec.voltage_v.iter().map(|&v| lin.predict(v)).collect() };
+    let (validation, choice, alternative) = (id.validation, id.choice, id.alternative);
     let model = id.model;
     let pct =
         |measured: &[f64], predicted: &[f64]| FitReport::new(measured, predicted, Some(travel));
 
+    // Both records start with the stage at rest at the bottom of its range: the held-out one
+    // starts in the state identification found the training record to start in.
+    let start = id.start_level;
     let open_loop_linear = pct(&train.displacement_um, &lin_on(&train));
     let held_out_pi = pct(
         &test.displacement_um,
-        &model.predict(&test.voltage_v, &mut model.rest_state(test.voltage_v[0])),
+        &model.predict(&test.voltage_v, &mut model.rest_state(start)),
     );
     let held_out_linear = pct(&test.displacement_um, &lin_on(&test));
 
@@ -113,7 +123,9 @@ pub fn evaluate_on_stage(
     let desired = &test.displacement_um;
     let inverse = model.inverse();
     let mut state = vec![0.0; inverse.n_play()];
-    inverse.state_from_forward(&model.rest_state(model.input_offset()), &mut state);
+    let mut forward = model.rest_state(start);
+    model.step(&mut forward, test.voltage_v[0]);
+    inverse.state_from_forward(&forward, &mut state);
     let v_pi = inverse.invert(desired, &mut state);
     let replay_seed = seed.wrapping_add(2);
     let feedforward_pi = pct(
@@ -127,9 +139,12 @@ pub fn evaluate_on_stage(
     );
     Ok(StageEvaluation {
         travel_um: travel,
+        validation,
+        choice,
+        alternative,
         training_fit: FitReport::new(
             &train.displacement_um,
-            &model.predict(&train.voltage_v, &mut model.rest_state(train.voltage_v[0])),
+            &model.predict(&train.voltage_v, &mut model.rest_state(start)),
             Some(travel),
         ),
         open_loop_linear,

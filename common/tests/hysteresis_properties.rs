@@ -1,9 +1,11 @@
-//! Property tests of the modified PI model: the exact inverse (both cascades, from any
-//! consistent state), the play operator's laws, inverse-of-inverse, and identification.
+//! Property tests of the modified PI model and its extended class (with Duhem operators): the
+//! exact inverse (both cascades, from any consistent state), the operators' laws,
+//! inverse-of-inverse, and identification.
 
 use proptest::prelude::*;
 use teleop_common::hysteresis::{
-    identify, play, DeadZoneSuperposition, IdentifyOptions, ModifiedPi, PlaySuperposition, Units,
+    identify, play, DeadZoneSuperposition, DuhemSuperposition, IdentifyOptions, ModifiedPi,
+    PlaySuperposition, Units,
 };
 
 /// Thresholds `0 = t0 < t1 < …` from positive increments.
@@ -39,6 +41,30 @@ prop_compose! {
         let play = PlaySuperposition::new(thresholds(&r_inc), weights(&c)).unwrap();
         let dz = DeadZoneSuperposition::new(thresholds(&d_inc), weights(&e)).unwrap();
         ModifiedPi::new(play, dz, offsets.0, offsets.1, offsets.2, Units::default()).unwrap()
+    }
+}
+
+prop_compose! {
+    /// A model of the extended class: Duhem operators whose negative weights take at most 90 %
+    /// of the play part's smallest prefix sum off the slope (the invertibility condition).
+    fn arb_extended()(base in arb_model(), j in 1usize..4)(
+        base in Just(base),
+        rates in prop::collection::vec(0.005f64..0.1, j),
+        asym in prop::collection::vec(-0.8f64..0.8, j),
+        share in prop::collection::vec(-1.0f64..1.0, j),
+    ) -> ModifiedPi {
+        let mut acc = 0.0;
+        let min_prefix = base.play().weights().iter().fold(f64::INFINITY, |m, w| {
+            acc += w;
+            m.min(acc)
+        });
+        let weights: Vec<f64> = share.iter().zip(&asym).map(|(&f, &a)| {
+            let s_max = 2.0 / (1.0 + a);
+            // Positive weights are free; negative ones share 90 % of the margin.
+            if f >= 0.0 { f } else { 0.9 * f * min_prefix / (s_max * share.len() as f64) }
+        }).collect();
+        let d = DuhemSuperposition::new(rates, asym, weights).unwrap();
+        base.with_duhem(d).unwrap()
     }
 }
 
@@ -126,6 +152,82 @@ proptest! {
             for (a, b) in got.iter().zip(want) {
                 prop_assert!(close(*a, *b), "{} vs {}", a, b);
             }
+        }
+    }
+
+    /// The extended class: H(H⁻¹(x_d)) = x_d from a state reached by an arbitrary history.
+    #[test]
+    fn extended_forward_of_inverse_is_identity(
+        model in arb_extended(),
+        history in prop::collection::vec(-50.0f64..150.0, 0..30),
+        desired in prop::collection::vec(-80.0f64..250.0, 1..60),
+    ) {
+        let mut fwd = state_after(&model, &history);
+        let inv = model.inverse();
+        let mut inv_state = vec![0.0; inv.n_play()];
+        inv.state_from_forward(&fwd, &mut inv_state);
+        for &x_d in &desired {
+            let v = inv.step(&mut inv_state, x_d);
+            let x = model.step(&mut fwd, v);
+            prop_assert!(close(x, x_d), "x {} x_d {}", x, x_d);
+        }
+    }
+
+    /// The extended class: H⁻¹(H(v)) = v (the one-step map is strictly increasing).
+    #[test]
+    fn extended_inverse_of_forward_is_identity(
+        model in arb_extended(),
+        history in prop::collection::vec(-50.0f64..150.0, 0..30),
+        inputs in prop::collection::vec(-60.0f64..160.0, 1..60),
+    ) {
+        let mut fwd = state_after(&model, &history);
+        let inv = model.inverse();
+        let mut inv_state = vec![0.0; inv.n_play()];
+        inv.state_from_forward(&fwd, &mut inv_state);
+        for &v in &inputs {
+            let x = model.step(&mut fwd, v);
+            let back = inv.step(&mut inv_state, x);
+            prop_assert!((back - v).abs() <= 1e-7 * (1.0 + v.abs()), "v {} back {}", v, back);
+        }
+    }
+
+    /// The extended class's model file round-trips (to the JSON parser's last digit), and it
+    /// is written as version 2.
+    #[test]
+    fn extended_json_round_trip(
+        model in arb_extended(),
+        path in prop::collection::vec(-50.0f64..150.0, 1..30),
+    ) {
+        let text = model.to_json(None);
+        prop_assert!(text.contains("\"version\": 2"));
+        let back = ModifiedPi::from_json(&text).unwrap();
+        prop_assert_eq!(back.duhem().map(|d| d.len()), model.duhem().map(|d| d.len()));
+        let a = model.predict(&path, &mut model.rest_state(0.0));
+        let b = back.predict(&path, &mut back.rest_state(0.0));
+        for (x, y) in a.iter().zip(&b) {
+            prop_assert!(close(*x, *y), "{} vs {}", x, y);
+        }
+    }
+
+    /// Rate independence of the Duhem operators: splitting a move into sub-steps changes
+    /// nothing.
+    #[test]
+    fn duhem_is_rate_independent(
+        model in arb_extended(),
+        path in prop::collection::vec(-50.0f64..150.0, 1..20),
+        splits in 1usize..10,
+    ) {
+        let mut coarse = model.rest_state(0.0);
+        let mut fine = coarse.clone();
+        let mut prev = 0.0;
+        for &v in &path {
+            let a = model.step(&mut coarse, v);
+            let mut b = 0.0;
+            for k in 1..=splits {
+                b = model.step(&mut fine, prev + (v - prev) * k as f64 / splits as f64);
+            }
+            prop_assert!((a - b).abs() <= 1e-9 * (1.0 + a.abs()), "{} vs {}", a, b);
+            prev = v;
         }
     }
 

@@ -6,8 +6,10 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::json;
-use teleop_common::hysteresis::identify::Identified;
-use teleop_common::hysteresis::{identify, FitReport, IdentifyOptions, LinearModel, ModifiedPi};
+use teleop_common::hysteresis::{
+    identify, prefers_extended, start_level, ClassChoice, FitReport, Identified, IdentifyOptions,
+    LinearModel, ModifiedPi, OffsetMode, Validation,
+};
 use teleop_common::plant::{HysteresisFamily, PiezoStageParams};
 use teleop_common::stage_identification::evaluate_on_stage;
 use teleop_common::stage_records::{
@@ -118,9 +120,33 @@ pub struct IdentifyArgs {
     /// Measured displacement column (name, or 1-based index).
     #[arg(long, default_value = "displacement")]
     pub output_col: ColumnRef,
+    /// Model class: the modified PI model, with Duhem operators, or the one cross-validation
+    /// prefers.
+    #[arg(long, value_enum, default_value_t = Class::Auto)]
+    pub class: Class,
+    /// Contiguous segments of the k-fold cross-validation (below 2: no validation).
+    #[arg(long, default_value_t = 5)]
+    pub folds: usize,
     /// Print one JSON object with the figures instead of text.
     #[arg(long)]
     pub json: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Class {
+    Pi,
+    Extended,
+    Auto,
+}
+
+impl From<Class> for ClassChoice {
+    fn from(c: Class) -> ClassChoice {
+        match c {
+            Class::Pi => ClassChoice::Pi,
+            Class::Extended => ClassChoice::Extended,
+            Class::Auto => ClassChoice::Auto,
+        }
+    }
 }
 
 #[derive(Debug, Subcommand)]
@@ -261,19 +287,20 @@ fn fit_text(f: &FitReport, unit: &str) -> String {
     )
 }
 
+fn validation_json(v: &Validation) -> serde_json::Value {
+    json!({
+        "folds": v.folds, "samples": v.samples, "rms": v.rms, "max": v.max, "range": v.range,
+        "rms_pct": v.rms_pct, "max_pct": v.max_pct, "fold_rms_pct": v.fold_rms_pct,
+    })
+}
+
 /// Identifies from two columns, mapping the library's errors to bad-input errors on `path`.
 pub fn identify_columns(
     v: &[f64],
     x: &[f64],
-    n: usize,
-    m: usize,
+    opts: IdentifyOptions,
     path: &Path,
 ) -> CliResult<Identified> {
-    let opts = IdentifyOptions {
-        n_play: n,
-        n_dead_zone: m,
-        ..IdentifyOptions::default()
-    };
     identify(v, x, opts).map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))
 }
 
@@ -281,16 +308,32 @@ pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
     let table = read_table(&a.input)?;
     let v = column(&table, &a.input_col, &a.input)?;
     let x = column(&table, &a.output_col, &a.input)?;
-    let id = identify_columns(v, x, a.n, a.m, &a.input)?;
+    let opts = IdentifyOptions {
+        n_play: a.n,
+        n_dead_zone: a.m,
+        folds: a.folds,
+        class: a.class.into(),
+        ..IdentifyOptions::default()
+    };
+    let id = identify_columns(v, x, opts, &a.input)?;
     let lin = LinearModel::fit(v, x);
     let lin_fit = lin.map(|l| {
         let pred: Vec<f64> = v.iter().map(|&vv| l.predict(vv)).collect();
         FitReport::new(x, &pred, None)
     });
+    let validation = id.validation.as_ref().map(validation_json);
+    let choice = serde_json::to_value(&id.choice).unwrap_or_default();
+    let alternative = id.alternative.as_ref().map(|alt| {
+        json!({
+            "choice": serde_json::to_value(&alt.choice).unwrap_or_default(),
+            "validation": validation_json(&alt.validation),
+        })
+    });
     let meta = json!({
         "source": a.input.display().to_string(),
         "input_col": a.input_col.to_string(), "output_col": a.output_col.to_string(),
-        "n": a.n, "m": a.m, "fit": fit_json(&id.fit),
+        "n": a.n, "m": a.m, "fit": fit_json(&id.fit), "validation": validation,
+        "choice": choice, "start_level_v": id.start_level,
     });
     write_atomic(&a.output, id.model.to_json(Some(meta)).as_bytes())?;
     if a.json {
@@ -299,16 +342,47 @@ pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
             "samples": id.fit.samples, "rms": id.fit.rms, "max": id.fit.max,
             "range": id.fit.range, "rms_pct": id.fit.rms_pct, "max_pct": id.fit.max_pct,
             "linear": lin_fit.as_ref().map(fit_json),
+            "validation": validation, "choice": choice, "alternative": alternative,
+            "start_level_v": id.start_level,
         }));
     } else {
+        let class = match id.model.duhem() {
+            Some(d) => format!("modified PI model with {} Duhem operators", d.len()),
+            None => "modified PI model".to_string(),
+        };
         println!(
-            "identified a modified PI model (n = {}, m = {}) from {} samples of {}",
+            "identified a {class} (n = {}, m = {}) from {} samples of {}",
             a.n,
             a.m,
             id.fit.samples,
             a.input.display()
         );
         println!("  fit on the record:  {}", fit_text(&id.fit, "um"));
+        if let Some(val) = &id.validation {
+            println!(
+                "  validation, {} held-out segments (offset removed): RMS {:.3} um ({:.2} % of range), max {:.3} um ({:.2} %)",
+                val.folds, val.rms, val.rms_pct, val.max, val.max_pct
+            );
+        }
+        println!(
+            "  chosen by validation: first step {}, penalties {:e} (play) and {:e} (dead-zone), {} refinement rounds",
+            id.choice.first_step,
+            id.choice.lambda_play,
+            id.choice.lambda_dead_zone,
+            id.choice.refine_rounds
+        );
+        if let Some(alt) = &id.alternative {
+            println!(
+                "  the other class ({:?}) validates at RMS {:.2} % of range",
+                alt.choice.class, alt.validation.rms_pct
+            );
+        }
+        if id.start_level != v[0] {
+            println!(
+                "  the record starts mid-range: its state is rest at {:.3} V, then the first sample",
+                id.start_level
+            );
+        }
         if let Some(l) = &lin_fit {
             println!("  linear model, same: {}", fit_text(l, "um"));
         }
@@ -330,17 +404,22 @@ pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
             let model = load_model(&a.model)?;
             let table = read_table(&a.input)?;
             let v = column(&table, &a.input_col, &a.input)?;
-            let pred = model.predict(v, &mut model.rest_state(v[0]));
             let measured = table.column(&a.measured_col).ok();
+            // The state before the first sample: the one that predicts the measured samples up
+            // to where the input has covered its range best (the offset between recordings
+            // removed), or without a measurement the stage at rest at the bottom of its range.
+            let level = start_level(&model, v, measured, OffsetMode::Remove);
+            let pred = model.predict(v, &mut model.rest_state(level));
             let fit = measured.map(|x| FitReport::new(x, &pred, None));
             let out = table.clone().with_column("predicted", pred);
             write_atomic(&a.output, out.to_csv().as_bytes())?;
             if a.json {
-                let mut j = json!({"samples": v.len(), "output": a.output.display().to_string()});
+                let mut j = json!({"samples": v.len(), "output": a.output.display().to_string(),
+                    "start_level_v": level});
                 if let Some(f) = &fit {
                     j = json!({"samples": f.samples, "rms": f.rms, "max": f.max, "range": f.range,
                         "rms_pct": f.rms_pct, "max_pct": f.max_pct,
-                        "output": a.output.display().to_string()});
+                        "output": a.output.display().to_string(), "start_level_v": level});
                 }
                 print_json(&j);
             } else {
@@ -396,19 +475,34 @@ pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
 }
 
 /// The evaluation of identification and feedforward on the simulated stage, each figure next
-/// to the same figure for a linear (no-hysteresis) model fitted to the same record.
+/// to the same figure for a linear (no-hysteresis) model fitted to the same record, for the
+/// modified PI model and for the extended class, and which of the two validation selects.
 pub fn report(a: &ReportArgs) -> CliResult {
     let params = a.stage.params()?;
     let train_s = positive_seconds(Some(a.train_seconds), 10.0)?;
     let test_s = positive_seconds(Some(a.test_seconds), 20.0)?;
     let t0 = std::time::Instant::now();
-    let ev = evaluate_on_stage(&params, a.seed, train_s, test_s, IdentifyOptions::default())
-        .map_err(|e| CliError::failure(format!("identification: {e}")))?;
+    let evaluate = |class| {
+        let opts = IdentifyOptions {
+            class,
+            ..IdentifyOptions::default()
+        };
+        evaluate_on_stage(&params, a.seed, train_s, test_s, opts)
+            .map_err(|e| CliError::failure(format!("identification: {e}")))
+    };
+    let ev = evaluate(ClassChoice::Pi)?;
+    let ext = evaluate(ClassChoice::Extended)?;
     let elapsed_s = t0.elapsed().as_secs_f64();
+    let selected_extended = match (&ev.validation, &ext.validation) {
+        (Some(pi), Some(e)) => prefers_extended(pi, e),
+        _ => false,
+    };
     if a.json {
         let mut j = serde_json::to_value(&ev).unwrap_or_default();
         j["family"] = json!(format!("{:?}", a.stage.family));
         j["seed"] = json!(a.seed);
+        j["extended"] = serde_json::to_value(&ext).unwrap_or_default();
+        j["selected"] = json!(if selected_extended { "pi-duhem" } else { "pi" });
         print_json(&j);
         return Ok(());
     }
@@ -416,35 +510,56 @@ pub fn report(a: &ReportArgs) -> CliResult {
         "simulated stage ({:?} hysteresis), travel {:.1} um: identified on {:.0} s of the 0.5 Hz sawtooth, tested on a {:.0} s held-out multisine ({:.2} s)",
         a.stage.family, ev.travel_um, train_s, test_s, elapsed_s
     );
-    println!("  % of travel                           modified PI          linear");
-    let row = |name: &str, pi: &FitReport, lin: &FitReport| {
+    println!("  % of travel                           modified PI          with Duhem operators   linear");
+    let row = |name: &str, pi: &FitReport, ex: &FitReport, lin: &FitReport| {
         println!(
-            "  {name:<36} RMS {:5.2}  max {:5.2}   RMS {:5.2}  max {:5.2}",
-            pi.rms_pct, pi.max_pct, lin.rms_pct, lin.max_pct
+            "  {name:<36} RMS {:5.2}  max {:5.2}   RMS {:5.2}  max {:5.2}    RMS {:5.2}  max {:5.2}",
+            pi.rms_pct, pi.max_pct, ex.rms_pct, ex.max_pct, lin.rms_pct, lin.max_pct
         )
     };
     row(
         "fit on the training record",
         &ev.training_fit,
+        &ext.training_fit,
         &ev.open_loop_linear,
     );
+    if let (Some(vp), Some(ve)) = (&ev.validation, &ext.validation) {
+        println!(
+            "  {:<36} RMS {:5.2}  max {:5.2}   RMS {:5.2}  max {:5.2}    (% of the record's range)",
+            format!("validation, {} held-out segments", vp.folds),
+            vp.rms_pct,
+            vp.max_pct,
+            ve.rms_pct,
+            ve.max_pct
+        );
+    }
     row(
         "model on the held-out record",
         &ev.held_out_pi,
+        &ext.held_out_pi,
         &ev.held_out_linear,
     );
     row(
         "feedforward on the held-out record",
         &ev.feedforward_pi,
+        &ext.feedforward_pi,
         &ev.feedforward_linear,
+    );
+    println!(
+        "  selected by validation: {}",
+        if selected_extended {
+            "with Duhem operators"
+        } else {
+            "modified PI"
+        }
     );
     println!(
         "  open-loop hysteresis (max |x - best linear fit|): {:.2} % of travel",
         ev.open_loop_linear.max_pct
     );
     println!(
-        "  feedforward max error, linear / PI: {:.1}x",
-        ev.feedforward_max_ratio
+        "  feedforward max error, linear / model: {:.1}x (modified PI), {:.1}x (with Duhem operators)",
+        ev.feedforward_max_ratio, ext.feedforward_max_ratio
     );
     Ok(())
 }

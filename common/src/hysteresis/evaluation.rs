@@ -1,17 +1,22 @@
-//! Honest evaluation of identification on a real record: the fit on the whole record next to
-//! the error on its second half of a model trained on the first half.
+//! Honest evaluation of identification on a real record: the fit on the whole record and its
+//! k-fold cross-validation by segments, next to the error on its second half of a model trained
+//! on the first half.
 
 use serde::Serialize;
 
-use super::identify::{identify, FitReport, IdentifyError, IdentifyOptions, LinearModel};
+use super::identify::{
+    identify, FitReport, IdentifyError, IdentifyOptions, LinearModel, Validation,
+};
 
-/// Identification on a real record: the fit on the whole record, and the error on its second
-/// half of a model trained on the first half. The model runs through the whole input (its
-/// state follows the known drive), the error counts on the second half only, and the mean
-/// offset between the halves (sensor drift between recordings) is removed.
+/// Identification on a real record: the fit on the whole record with its cross-validation,
+/// and the error on its second half of a model trained on the first half. The model runs
+/// through the whole input (its state follows the known drive, from the start state
+/// identification found), the error counts on the second half only, and the mean offset
+/// between the halves (sensor drift between recordings) is removed.
 #[derive(Debug, Clone, Serialize)]
 pub struct SplitEvaluation {
     pub whole_fit: FitReport,
+    pub whole_validation: Option<Validation>,
     pub second_half: FitReport,
     pub second_half_linear: FitReport,
     pub offset_removed: f64,
@@ -25,8 +30,7 @@ pub fn evaluate_split(
     let whole = identify(input, output, opts)?;
     let half = input.len() / 2;
     let first = identify(&input[..half], &output[..half], opts)?;
-    let m = &first.model;
-    let pred = m.predict(input, &mut m.rest_state(input[0]));
+    let pred = first.predict(input);
     let offset = (half..input.len())
         .map(|k| pred[k] - output[k])
         .sum::<f64>()
@@ -45,6 +49,7 @@ pub fn evaluate_split(
     let lin_pred: Vec<f64> = lin_pred.iter().map(|p| p - lin_off).collect();
     Ok(SplitEvaluation {
         whole_fit: whole.fit,
+        whole_validation: whole.validation,
         second_half,
         second_half_linear: FitReport::new(&output[half..], &lin_pred, None),
         offset_removed: offset,

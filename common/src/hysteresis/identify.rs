@@ -1,33 +1,71 @@
 //! Identification of the modified PI model from an input/output record, with constraints that
-//! guarantee an invertible model (NOTES §3), and the linear baseline it is compared against.
+//! guarantee an invertible model (NOTES §3), validated on held-out segments of the record, and
+//! the linear baseline it is compared against.
 //!
 //! Thresholds are placed at equal intervals as in the paper: play thresholds `r` over
 //! `[0, span/2)` of the input, dead-zone thresholds `d` over `[0, max q)` of the (offset) play
 //! output. The weights are fitted through their prefix sums `c_i = Σ_{j≤i} w_j ≥ ε`, which keeps
 //! each step a non-negative least-squares problem:
 //!
-//! 1. play weights from Kuhnen's equation error `Σ w_h H_r[u] + b ≈ Σ w'_s S_d'[x − x_min]`
-//!    (the inverse saturation is linear in its weights; `w'_s0 = 1` fixes the scale);
-//! 2. dead-zone weights and the output offset from the output error of (13) itself;
-//! 3. a few alternating refinements (play weights against `S⁻¹(x)`, then step 2 again), keeping
-//!    the model with the smallest output error on the record.
+//! 1. play weights, either from Kuhnen's equation error `Σ w_h H_r[u] + b ≈ Σ w'_s S_d'[x]` or
+//!    from the output with a linear saturation, with a smoothness penalty on the play weights;
+//! 2. dead-zone weights and the output offset from the output error of (13), with a penalty on
+//!    the changes of consecutive dead-zone weights (the ill-conditioned direction);
+//! 3. refinement rounds: play weights against `S⁻¹(x)` weighted by `S'²` (the output error to
+//!    first order), then step 2 again, each kept only if the training error falls.
+//!
+//! Which first step, which penalties, how many refinement rounds and whether the Duhem
+//! operators of the extended class are added are chosen by k-fold cross-validation over
+//! contiguous segments of the record: the model of each fold is fitted without its segment,
+//! runs through the whole drive (its state follows the input) and is scored on the segment
+//! after removing the mean offset there. The record's start state (rest at some level, then
+//! the first sample) is estimated from the samples before the input has visited both ends of
+//! its range, where it matters, so a record that starts mid-range is not predicted from rest.
+//! Records longer than [`MAX_ROWS`] samples are thinned for the search and the play weights;
+//! the play states follow every sample, and the dead-zone weights, the offsets and the figures
+//! use every sample.
 
-use nalgebra::{DMatrix, DVector};
 use serde::Serialize;
 
+use super::design::{self, DeadZonePart, Design, Method, PlayPart};
+use super::duhem::DuhemSuperposition;
 use super::model::{ModifiedPi, Units};
-use super::operators::{dead_zone, DeadZoneSuperposition, PlaySuperposition};
-use crate::nnls::nnls_gram;
+use super::operators::{DeadZoneSuperposition, PlaySuperposition};
 
-/// Orders and refinement of the fit.
+/// Most samples the search works on; longer records are thinned to this many rows.
+pub const MAX_ROWS: usize = 6_000;
+/// Smoothness penalties tried on the play weights (relative: see `design`).
+const LAMBDA_PLAY: [f64; 3] = [0.0, 1e-4, 1e-3];
+/// Penalties tried on the dead-zone weights' changes.
+const LAMBDA_DZ: [f64; 5] = [0.0, 1e-6, 1e-5, 1e-4, 1e-3];
+/// Step halvings of a refinement round before it counts as converged.
+const LINE_SEARCH_STEPS: usize = 3;
+/// Start levels tried between the first sample ± the widest play threshold.
+const START_LEVELS: usize = 16;
+/// A record whose first sample lies within this share of the span from an end of its range
+/// starts at rest.
+const AT_REST: f64 = 0.01;
+/// A refinement round that keeps more than this share of the training error ends the rounds.
+const CONVERGED: f64 = 0.995;
+/// The extended class is chosen only if it lowers the validation RMS by this factor.
+/// (A class with more operators fits noise too; a clear gain says it predicts better.)
+const EXTENDED_GAIN: f64 = 0.9;
+
+/// Orders, refinement and validation of the fit.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IdentifyOptions {
     /// Number of play operators `n` (paper: 25).
     pub n_play: usize,
     /// Number of dead-zone operators `m` (paper: 15).
     pub n_dead_zone: usize,
-    /// Refinement rounds (Gauss–Newton on the play weights, exact refit of the dead-zones).
+    /// Most refinement rounds; validation keeps only the rounds that lower its error.
     pub refine_rounds: usize,
+    /// Contiguous segments of the k-fold cross-validation; below 2, no validation and the
+    /// default settings (Kuhnen's first step, the smallest dead-zone penalty, every round that
+    /// lowers the training error).
+    pub folds: usize,
+    /// Model class, or the one validation prefers.
+    pub class: ClassChoice,
 }
 
 impl Default for IdentifyOptions {
@@ -35,9 +73,31 @@ impl Default for IdentifyOptions {
         IdentifyOptions {
             n_play: 25,
             n_dead_zone: 15,
-            refine_rounds: 20,
+            refine_rounds: 8,
+            folds: 5,
+            class: ClassChoice::Auto,
         }
     }
+}
+
+/// Which model classes identification may return.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ClassChoice {
+    /// The modified PI model of the paper.
+    Pi,
+    /// The modified PI model with Duhem operators.
+    Extended,
+    /// The extended class only where validation says it predicts better (by 10 %).
+    Auto,
+}
+
+/// The class of an identified model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelClass {
+    Pi,
+    PiDuhem,
 }
 
 /// Error figures of a prediction against a measurement, in the output's units and in % of
@@ -133,15 +193,96 @@ pub enum IdentifyError {
     BadOrder { n: usize, m: usize },
 }
 
-/// An identified model with its fit on the training record.
+/// Cross-validation figures: the held-out segments' errors pooled over the folds, in the
+/// output's units and in % of the record's output range.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Validation {
+    pub folds: usize,
+    pub samples: usize,
+    pub rms: f64,
+    pub max: f64,
+    pub range: f64,
+    pub rms_pct: f64,
+    pub max_pct: f64,
+    /// RMS of each fold's held-out segment, % of range, in record order.
+    pub fold_rms_pct: Vec<f64>,
+}
+
+/// What the search chose.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Choice {
+    pub class: ModelClass,
+    /// `kuhnen` (equation error) or `direct` (output error with a linear saturation).
+    pub first_step: &'static str,
+    pub lambda_play: f64,
+    pub lambda_dead_zone: f64,
+    pub refine_rounds: usize,
+}
+
+/// An identified model with its fit on the training record and, when the record allows it,
+/// its cross-validation figures.
 #[derive(Debug, Clone)]
 pub struct Identified {
     pub model: ModifiedPi,
     pub fit: FitReport,
+    /// The model's state before the first sample is rest at this input level (V).
+    pub start_level: f64,
+    pub validation: Option<Validation>,
+    pub choice: Choice,
+    /// With [`ClassChoice::Auto`], what the search found for the class it did not choose.
+    pub alternative: Option<Alternative>,
+}
+
+/// The best setting of the class not chosen, and its validation.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Alternative {
+    pub choice: Choice,
+    pub validation: Validation,
+}
+
+/// The selection rule between the classes: the extended class only when its validation RMS
+/// is at least 10 % below the modified PI model's.
+pub fn prefers_extended(pi: &Validation, extended: &Validation) -> bool {
+    extended.rms < EXTENDED_GAIN * pi.rms
+}
+
+impl Identified {
+    /// The model's prediction of the record it was identified on, from its start state.
+    pub fn predict(&self, input: &[f64]) -> Vec<f64> {
+        self.model
+            .predict(input, &mut self.model.rest_state(self.start_level))
+    }
+}
+
+/// A candidate's settings in the search.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Settings {
+    extended: bool,
+    method: Method,
+    lambda_play: f64,
+    lambda_dz: f64,
+    rounds: usize,
+}
+
+/// The record and the quantities every part of the search shares.
+struct Record<'a> {
+    output: &'a [f64],
+    u: Vec<f64>,
+    r: Vec<f64>,
+    v_min: f64,
+    u_span: f64,
+    x_range: f64,
+    m: usize,
+}
+
+/// One fitted model in design form.
+#[derive(Debug, Clone)]
+struct Fit {
+    part: PlayPart,
+    dz: DeadZonePart,
 }
 
 /// Identifies a modified PI model from `input` (V) and `output` (µm) sampled together.
-/// The prediction starts from rest at the first input sample.
 pub fn identify(
     input: &[f64],
     output: &[f64],
@@ -172,7 +313,6 @@ pub fn identify(
     }
     let v_min = input.iter().copied().fold(f64::INFINITY, f64::min);
     let u_span = span(input);
-    let x_min = output.iter().copied().fold(f64::INFINITY, f64::min);
     let x_range = span(output);
     if u_span <= 0.0 {
         return Err(IdentifyError::Constant { what: "input" });
@@ -180,284 +320,500 @@ pub fn identify(
     if x_range <= 0.0 {
         return Err(IdentifyError::Constant { what: "output" });
     }
-
     // Play thresholds at equal intervals over [0, span/2): r_i = i·span/(2n).
     let r: Vec<f64> = (0..n)
         .map(|i| i as f64 * u_span / (2.0 * n as f64))
         .collect();
-    let u: Vec<f64> = input.iter().map(|v| v - v_min).collect();
-    let play_states = play_matrix(&u, &r);
-    // Prefix-sum regressors: Σ w_i y_i = Σ c_i (y_i − y_{i+1}), with y_n = 0.
-    let play_regressors = differences(&play_states, n);
-    let eps_play = 1e-3 * x_range / u_span;
+    let rec = Record {
+        output,
+        u: input.iter().map(|v| v - v_min).collect(),
+        r,
+        v_min,
+        u_span,
+        x_range,
+        m,
+    };
+    let start_u = estimate_start(&rec, needed);
+    let stride = input.len().div_ceil(MAX_ROWS);
+    let rows = input.len().div_ceil(stride);
+    // Each fold's training rows must still fit the weights comfortably.
+    let folds = if opts.folds >= 2 && rows >= opts.folds * 2 * needed {
+        opts.folds
+    } else {
+        1
+    };
+    let with_duhem = opts.class != ClassChoice::Pi;
+    let design = Design::build(
+        &rec.u, output, &rec.r, start_u, m, with_duhem, 0, stride, folds,
+    );
+    let classes: &[bool] = match opts.class {
+        ClassChoice::Pi => &[false],
+        ClassChoice::Extended => &[true],
+        ClassChoice::Auto => &[false, true],
+    };
+    let searched: Vec<(Settings, Option<Validation>)> = classes
+        .iter()
+        .map(|&extended| search_class(&rec, &design, extended, opts.refine_rounds))
+        .collect();
+    let (chosen, alternative) = match searched.as_slice() {
+        [(pi, Some(v_pi)), (ext, Some(v_ext))] => {
+            let (c, o, vo) = if prefers_extended(v_pi, v_ext) {
+                (1, pi, v_pi)
+            } else {
+                (0, ext, v_ext)
+            };
+            let alt = Alternative {
+                choice: choice(o),
+                validation: vo.clone(),
+            };
+            (c, Some(alt))
+        }
+        // Without validation the modified PI model of the paper.
+        _ => (0, None),
+    };
+    let (settings, validation) = searched[chosen].clone();
+    let mut id = finalize(&rec, &design, settings, validation, start_u, stride);
+    id.alternative = alternative;
+    Ok(id)
+}
 
-    // Step 1: Kuhnen's equation error `Σ c_i A_i + b = Σ e_j B_j` (B from the inverse
-    // saturation of the measured output), linear in (c, e); e_0 = 1 fixes the scale.
-    let d_inv: Vec<f64> = (0..m).map(|j| j as f64 * x_range / m as f64).collect();
-    let eps_sat_inv = 1e-3;
-    let mut eq = NormalEquations::new(n + m - 1);
-    let mut row = vec![0.0; n + m - 1];
-    let mut sat = vec![0.0; m];
-    for (k, &x) in output.iter().enumerate() {
-        let z = x - x_min;
-        for (s, &d) in sat.iter_mut().zip(&d_inv) {
-            *s = dead_zone(z, d);
-        }
-        let mut t = sat[0] - sat.get(1).copied().unwrap_or(0.0);
-        for i in 0..n {
-            let a = play_regressors[k * n + i];
-            row[i] = a;
-            t -= eps_play * a;
-        }
-        for j in 1..m {
-            let b = sat[j] - sat.get(j + 1).copied().unwrap_or(0.0);
-            row[n + j - 1] = -b;
-            t += eps_sat_inv * b;
-        }
-        eq.add(&row, t);
+/// The settings of one class: by the search when the record allows folds, else the defaults.
+fn search_class(
+    rec: &Record,
+    design: &Design,
+    extended: bool,
+    max_rounds: usize,
+) -> (Settings, Option<Validation>) {
+    let folds = design.segments.len();
+    if folds >= 2 {
+        let (s, score) = search(rec, design, extended, max_rounds);
+        (s, Some(validation(rec, folds, &score)))
+    } else {
+        let s = Settings {
+            extended,
+            method: Method::Kuhnen,
+            lambda_play: 0.0,
+            lambda_dz: LAMBDA_DZ[1],
+            rounds: max_rounds,
+        };
+        (s, None)
     }
-    let (theta, _) = eq.solve_centred();
-    let c: Vec<f64> = (0..n).map(|i| theta[i] + eps_play).collect();
+}
 
-    // Step 2 on these play weights places d over the play output range.
-    let play = PlaySuperposition::new(r.clone(), weights_from_prefix(&c))
-        .expect("prefix sums ≥ ε > 0 and increasing thresholds from 0 are valid");
-    let p = play_outputs(&play, &play_states);
+fn choice(s: &Settings) -> Choice {
+    Choice {
+        class: if s.extended {
+            ModelClass::PiDuhem
+        } else {
+            ModelClass::Pi
+        },
+        first_step: match s.method {
+            Method::Kuhnen => "kuhnen",
+            Method::Direct => "direct",
+        },
+        lambda_play: s.lambda_play,
+        lambda_dead_zone: s.lambda_dz,
+        refine_rounds: s.rounds,
+    }
+}
+
+/// The fit of the chosen settings on every row; for a thinned record the dead-zone weights
+/// and offsets again over every sample. The fit figures are over every sample.
+fn finalize(
+    rec: &Record,
+    design: &Design,
+    settings: Settings,
+    validation: Option<Validation>,
+    start_u: f64,
+    stride: usize,
+) -> Identified {
+    let mut fit = fit_settings(rec, design, None, settings);
+    let p = if stride > 1 {
+        let p = every_play_output(rec, start_u, &to_model(rec, design, &fit));
+        fit.dz = super::design::dz_stats_of(&p, rec.output, fit.dz.b, fit.dz.step, rec.m)
+            .solve(settings.lambda_dz, rec.x_range);
+        p
+    } else {
+        design.play_outputs(&fit.part)
+    };
+    // The model's prediction from its start state, in the design's terms (the same sums).
+    let pred: Vec<f64> = p
+        .iter()
+        .map(|&pk| fit.dz.eval(pk + fit.dz.b) + fit.dz.offset)
+        .collect();
+    Identified {
+        fit: FitReport::new(rec.output, &pred, None),
+        model: to_model(rec, design, &fit),
+        start_level: start_u + rec.v_min,
+        validation,
+        choice: choice(&settings),
+        alternative: None,
+    }
+}
+
+/// Pooled held-out sums over the folds, and each fold's mean square.
+#[derive(Debug, Clone, Default)]
+struct Score {
+    ss: f64,
+    rows: usize,
+    max: f64,
+    fold_ms: Vec<f64>,
+}
+
+impl Score {
+    fn add(&mut self, (ss, rows, max): (f64, usize, f64)) {
+        self.ss += ss;
+        self.rows += rows;
+        self.max = self.max.max(max);
+        self.fold_ms.push(ss / rows.max(1) as f64);
+    }
+    fn rms(&self) -> f64 {
+        (self.ss / self.rows.max(1) as f64).sqrt()
+    }
+    /// Whether `self` predicts no worse than `best` within the folds' noise: the mean of the
+    /// per-fold differences of mean squares is at most one standard error of that mean (the
+    /// folds are paired, so what every fold agrees on counts, not the folds' spread).
+    fn within_noise_of(&self, best: &Score) -> bool {
+        let d: Vec<f64> = self
+            .fold_ms
+            .iter()
+            .zip(&best.fold_ms)
+            .map(|(a, b)| a - b)
+            .collect();
+        let k = d.len() as f64;
+        let mean = d.iter().sum::<f64>() / k;
+        let var = d.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / (k - 1.0).max(1.0);
+        mean <= (var / k).sqrt()
+    }
+}
+
+/// The search: the plain fit (first step × penalties) that validates best, then its
+/// refinement rounds, the fewest that validate within noise of the best round count (a round
+/// is kept only when validation says it helps).
+fn search(rec: &Record, design: &Design, extended: bool, max_rounds: usize) -> (Settings, Score) {
+    let folds = design.segments.len();
+    let mut plain: Vec<(Settings, Score)> = Vec::new();
+    for method in [Method::Kuhnen, Method::Direct] {
+        for &lambda_play in &LAMBDA_PLAY {
+            let mut scores = vec![Score::default(); LAMBDA_DZ.len()];
+            for f in 0..folds {
+                let part = design.play_stage(Some(f), extended, method, lambda_play, rec.u_span);
+                let p = design.play_outputs(&part);
+                let (b, step) = placement(&p, rec.m);
+                let stats = design.dz_stats(Some(f), &p, b, step, rec.m);
+                for (score, &lambda_dz) in scores.iter_mut().zip(&LAMBDA_DZ) {
+                    let dz = stats.solve(lambda_dz, rec.x_range);
+                    score.add(design.held_out(f, &p, &dz));
+                }
+            }
+            for (score, &lambda_dz) in scores.into_iter().zip(&LAMBDA_DZ) {
+                let s = Settings {
+                    extended,
+                    method,
+                    lambda_play,
+                    lambda_dz,
+                    rounds: 0,
+                };
+                plain.push((s, score));
+            }
+        }
+    }
+    let (s, _) = plain
+        .iter()
+        .min_by(|a, b| a.1.rms().total_cmp(&b.1.rms()))
+        .expect("candidates")
+        .clone();
+    // Validation after each round of every fold's refinement.
+    let mut per_round = vec![Score::default(); max_rounds + 1];
+    for f in 0..folds {
+        let mut fit = fit_plain(rec, design, Some(f), s);
+        let mut p = design.play_outputs(&fit.part);
+        per_round[0].add(design.held_out(f, &p, &fit.dz));
+        let mut sse = design.train_sse(Some(f), &p, &fit.dz);
+        let mut converged = false;
+        for score in per_round.iter_mut().skip(1) {
+            if !converged {
+                match refine(rec, design, Some(f), s, &fit, &p, sse) {
+                    Some((next, p_next, sse_next)) => {
+                        converged = sse_next > CONVERGED * sse;
+                        fit = next;
+                        p = p_next;
+                        sse = sse_next;
+                    }
+                    None => converged = true,
+                }
+            }
+            score.add(design.held_out(f, &p, &fit.dz));
+        }
+    }
+    let best_round = per_round
+        .iter()
+        .min_by(|a, b| a.rms().total_cmp(&b.rms()))
+        .expect("rounds")
+        .clone();
+    let rounds = per_round
+        .iter()
+        .position(|score| score.within_noise_of(&best_round))
+        .expect("the best round validates within noise of itself");
+    (Settings { rounds, ..s }, per_round.swap_remove(rounds))
+}
+
+/// Pooled validation figures of a score.
+fn validation(rec: &Record, folds: usize, score: &Score) -> Validation {
+    let pct = |v: f64| 100.0 * v / rec.x_range;
+    Validation {
+        folds,
+        samples: score.rows,
+        rms: score.rms(),
+        max: score.max,
+        range: rec.x_range,
+        rms_pct: pct(score.rms()),
+        max_pct: pct(score.max),
+        fold_rms_pct: score.fold_ms.iter().map(|&v| pct(v.sqrt())).collect(),
+    }
+}
+
+/// The plain fit (first step, then the dead-zones) of a fold (`None`: every row).
+fn fit_plain(rec: &Record, design: &Design, fold: Option<usize>, s: Settings) -> Fit {
+    let part = design.play_stage(fold, s.extended, s.method, s.lambda_play, rec.u_span);
+    let p = design.play_outputs(&part);
+    let (b, step) = placement(&p, rec.m);
+    let dz = design
+        .dz_stats(fold, &p, b, step, rec.m)
+        .solve(s.lambda_dz, rec.x_range);
+    Fit { part, dz }
+}
+
+/// The plain fit followed by the setting's refinement rounds.
+fn fit_settings(rec: &Record, design: &Design, fold: Option<usize>, s: Settings) -> Fit {
+    let mut fit = fit_plain(rec, design, fold, s);
+    let mut p = design.play_outputs(&fit.part);
+    let mut sse = design.train_sse(fold, &p, &fit.dz);
+    for _ in 0..s.rounds {
+        match refine(rec, design, fold, s, &fit, &p, sse) {
+            Some((next, p_next, sse_next)) => {
+                let converged = sse_next > CONVERGED * sse;
+                fit = next;
+                p = p_next;
+                sse = sse_next;
+                if converged {
+                    break;
+                }
+            }
+            None => break,
+        }
+    }
+    fit
+}
+
+/// One refinement round with step halving; `None` when no step lowers the training error.
+fn refine(
+    rec: &Record,
+    design: &Design,
+    fold: Option<usize>,
+    s: Settings,
+    fit: &Fit,
+    p_now: &[f64],
+    sse: f64,
+) -> Option<(Fit, Vec<f64>, f64)> {
+    let (target, db) =
+        design.refine_play(fold, s.extended, &fit.dz, p_now, s.lambda_play, rec.u_span);
+    // p is linear in the coefficients: every trial step is a blend of two outputs.
+    let p_target = design.play_outputs(&target);
+    let mut lambda = 1.0;
+    for _ in 0..LINE_SEARCH_STEPS {
+        let part = design.blend(&fit.part, &target, lambda);
+        let p: Vec<f64> = p_now
+            .iter()
+            .zip(&p_target)
+            .map(|(a, b)| a + lambda * (b - a))
+            .collect();
+        let b = fit.dz.b + lambda * db;
+        let dz = design
+            .dz_stats(fold, &p, b, fit.dz.step, rec.m)
+            .solve(s.lambda_dz, rec.x_range);
+        let sse_try = design.train_sse(fold, &p, &dz);
+        if sse_try < sse {
+            return Some((Fit { part, dz }, p, sse_try));
+        }
+        lambda *= 0.5;
+    }
+    None
+}
+
+/// The play-output offset `b = −min p` and the dead-zone threshold step over `[0, max q)`.
+fn placement(p: &[f64], m: usize) -> (f64, f64) {
     let b = -p.iter().copied().fold(f64::INFINITY, f64::min);
     let q_max = p.iter().map(|v| v + b).fold(0.0, f64::max).max(1e-12);
-    let d: Vec<f64> = (0..m).map(|j| j as f64 * q_max / m as f64).collect();
-    let mut model = fit_dead_zone_weights(play, &p, b, d, output, v_min);
-    let mut rms = rms_on_record(&model, &p, output);
-
-    // Step 3: alternate a Gauss–Newton step on the play prefix sums and the play offset (the
-    // output is piecewise linear in them, with the local slope of the saturation as gain) with
-    // the exact least-squares refit of the dead-zone weights; keep only improving steps.
-    let mut row = vec![0.0; n + 2];
-    for _ in 0..opts.refine_rounds {
-        let b = model.play_offset();
-        let p_now = play_outputs(model.play(), &play_states);
-        // The offset is free: it gets a ± pair of columns so NNLS can give it either sign.
-        let mut eq = NormalEquations::new(n + 2);
-        for (k, &x) in output.iter().enumerate() {
-            let q = p_now[k] + b;
-            let g = saturation_slope(model.dead_zone(), q);
-            let x_hat = model.dead_zone().eval(q) + model.output_offset();
-            // Linearised: x ≈ x̂ + g·(Σ (c'_i − c_i) A_i + (b' − b)).
-            let mut t = x - x_hat + g * q;
-            for i in 0..n {
-                let reg = g * play_regressors[k * n + i];
-                row[i] = reg;
-                t -= eps_play * reg;
-            }
-            row[n] = g;
-            row[n + 1] = -g;
-            eq.add(&row, t);
-        }
-        let th = eq.solve();
-        let c_new: Vec<f64> = (0..n).map(|i| th[i] + eps_play).collect();
-        let b_new = th[n] - th[n + 1];
-        let c_old = prefix_sums(model.play().weights());
-        let mut improved = false;
-        // Step halving toward the current point while the step does not reduce the error.
-        let mut lambda = 1.0;
-        for _ in 0..6 {
-            let c_try: Vec<f64> = c_old
-                .iter()
-                .zip(&c_new)
-                .map(|(o, nw)| o + lambda * (nw - o))
-                .collect();
-            let b_try = b + lambda * (b_new - b);
-            let play = PlaySuperposition::new(r.clone(), weights_from_prefix(&c_try))
-                .expect("a convex combination of valid prefix sums is valid");
-            let p_try = play_outputs(&play, &play_states);
-            let d = model.dead_zone().thresholds().to_vec();
-            let cand = fit_dead_zone_weights(play, &p_try, b_try, d, output, v_min);
-            let rms_try = rms_on_record(&cand, &p_try, output);
-            if rms_try < rms {
-                // Converged once a round gains less than 1 % of the error.
-                improved = rms_try < rms * (1.0 - 1e-2);
-                model = cand;
-                rms = rms_try;
-                break;
-            }
-            lambda *= 0.5;
-        }
-        if !improved {
-            break;
-        }
-    }
-    let pred = model.predict(input, &mut model.rest_state(input[0]));
-    let fit = FitReport::new(output, &pred, None);
-    Ok(Identified { model, fit })
+    (b, q_max / m as f64)
 }
 
-/// Output RMS of `model` on the record, given its play outputs there (the record's play states
-/// are those of the model from rest at the first sample, so this equals a full prediction).
-fn rms_on_record(model: &ModifiedPi, p: &[f64], output: &[f64]) -> f64 {
-    let dz = model.dead_zone();
-    let (b, off) = (model.play_offset(), model.output_offset());
-    let sum2: f64 = p
+/// The play output (with Duhem operators) of `model` at every sample, from rest at `start_u`.
+fn every_play_output(rec: &Record, start_u: f64, model: &ModifiedPi) -> Vec<f64> {
+    let n = rec.r.len();
+    let mut state = model.rest_state(start_u + rec.v_min);
+    let duhem = model.duhem();
+    rec.u
         .iter()
-        .zip(output)
-        .map(|(&pk, &x)| {
-            let e = dz.eval(pk + b) + off - x;
-            e * e
-        })
-        .sum();
-    (sum2 / p.len().max(1) as f64).sqrt()
-}
-
-/// Local slope `dz/dq` of the saturation (the sum of the weights of the active dead-zones).
-fn saturation_slope(dz: &DeadZoneSuperposition, q: f64) -> f64 {
-    dz.thresholds()
-        .iter()
-        .zip(dz.weights())
-        .filter(|(&d, _)| d == 0.0 || q > d)
-        .map(|(_, &w)| w)
-        .sum()
-}
-
-fn play_outputs(play: &PlaySuperposition, states: &[f64]) -> Vec<f64> {
-    states
-        .chunks_exact(play.len())
-        .map(|s| play.output(s))
-        .collect()
-}
-
-fn prefix_sums(w: &[f64]) -> Vec<f64> {
-    let mut acc = 0.0;
-    w.iter()
-        .map(|w| {
-            acc += w;
-            acc
+        .map(|&u| {
+            let mut pk = model.play().step(&mut state[..n], u);
+            if let Some(d) = duhem {
+                let du = u - state[n];
+                state[n] = u;
+                pk += d.step(&mut state[n + 1..], du);
+            }
+            pk
         })
         .collect()
 }
 
-/// Dead-zone prefix sums (≥ ε) and output offset by least squares of (13), thresholds given.
-fn fit_dead_zone_weights(
-    play: PlaySuperposition,
-    p: &[f64],
-    b: f64,
-    d: Vec<f64>,
-    output: &[f64],
-    v_min: f64,
-) -> ModifiedPi {
-    let m = d.len();
-    let q_max = p.iter().map(|v| v + b).fold(0.0, f64::max).max(1e-12);
-    let eps = 1e-3 * span(output).max(1e-12) / q_max;
-    let mut eq = NormalEquations::new(m);
-    let mut sat = vec![0.0; m];
-    let mut row = vec![0.0; m];
-    for (&pk, &x) in p.iter().zip(output) {
-        for (s, &dj) in sat.iter_mut().zip(&d) {
-            *s = dead_zone(pk + b, dj);
-        }
-        let mut t = x;
-        for j in 0..m {
-            let reg = sat[j] - sat.get(j + 1).copied().unwrap_or(0.0);
-            row[j] = reg;
-            t -= eps * reg;
-        }
-        eq.add(&row, t);
-    }
-    let (theta, offset) = eq.solve_centred();
-    let e: Vec<f64> = (0..m).map(|j| theta[j] + eps).collect();
-    let dz = DeadZoneSuperposition::new(d, weights_from_prefix(&e))
+/// The model of a fit.
+fn to_model(rec: &Record, design: &Design, fit: &Fit) -> ModifiedPi {
+    let play = PlaySuperposition::new(rec.r.clone(), weights_from_prefix(&fit.part.c))
+        .expect("prefix sums ≥ ε > 0 and increasing thresholds from 0 are valid");
+    let dz = DeadZoneSuperposition::new(fit.dz.thresholds(), weights_from_prefix(&fit.dz.e))
         .expect("increasing thresholds from 0 and prefix sums ≥ ε are valid");
-    ModifiedPi::new(play, dz, v_min, b, offset, Units::default())
-        .expect("offsets computed from finite data are finite")
+    let model = ModifiedPi::new(
+        play,
+        dz,
+        rec.v_min,
+        fit.dz.b,
+        fit.dz.offset,
+        Units::default(),
+    )
+    .expect("offsets computed from finite data are finite");
+    if fit.part.omega.is_empty() {
+        return model;
+    }
+    let duhem = DuhemSuperposition::new(
+        design.duhem_rates.clone(),
+        design.duhem_asym.clone(),
+        fit.part.omega.clone(),
+    )
+    .expect("positive rates and asymmetries in (-1, 1) are valid");
+    model
+        .with_duhem(duhem)
+        .expect("the play prefix sums carry the negative Duhem weights' slope plus ε")
 }
 
-/// Normal equations accumulated row by row (no design matrix is stored): `AᵀA`, `Aᵀt`, and the
-/// column and target sums needed to eliminate a free intercept.
-struct NormalEquations {
-    p: usize,
-    gram: Vec<f64>,
-    rhs: Vec<f64>,
-    col_sum: Vec<f64>,
-    t_sum: f64,
-    rows: f64,
+/// The index after which the input has visited both ends of its range: from there on every
+/// play state is the same whatever the state before the first sample was.
+fn wipe_out_index(u: &[f64]) -> usize {
+    let (mut i_min, mut i_max) = (0, 0);
+    for (k, &v) in u.iter().enumerate() {
+        if v < u[i_min] {
+            i_min = k;
+        }
+        if v > u[i_max] {
+            i_max = k;
+        }
+    }
+    i_min.max(i_max)
 }
 
-impl NormalEquations {
-    fn new(p: usize) -> Self {
-        NormalEquations {
-            p,
-            gram: vec![0.0; p * p],
-            rhs: vec![0.0; p],
-            col_sum: vec![0.0; p],
-            t_sum: 0.0,
-            rows: 0.0,
+/// The rest level (in `u`) before the first sample: the one whose states make Kuhnen's
+/// equation error over the whole record least, the samples before the wipe-out index being the
+/// ones it changes. Rest at the first sample when the record starts at an end
+/// of its range, or never wipes out early enough to leave samples to fit on.
+fn estimate_start(rec: &Record, needed: usize) -> f64 {
+    let u = &rec.u;
+    // A record that starts at an end of its range starts at rest there (the stage sat at the
+    // amplifier's limit); only a mid-range start leaves the state open.
+    let at_end = u[0].min(rec.u_span - u[0]) <= AT_REST * rec.u_span;
+    let k_w = wipe_out_index(u);
+    if at_end || u.len() - k_w < 2 * needed || k_w > u.len() / 2 {
+        return u[0];
+    }
+    let stride = (u.len() - k_w).div_ceil(MAX_ROWS / 4);
+    let after = design::start_gram(u, rec.output, &rec.r, u[0], rec.m, (k_w, u.len(), stride));
+    // Levels farther than the widest threshold from the first sample give the same states.
+    let r_max = rec.r.last().copied().unwrap_or(0.0);
+    let (lo, hi) = ((u[0] - r_max).max(0.0), (u[0] + r_max).min(rec.u_span));
+    let candidates = (0..=START_LEVELS)
+        .map(|i| lo + i as f64 * (hi - lo) / START_LEVELS as f64)
+        .chain(std::iter::once(u[0]));
+    let mut best = (f64::INFINITY, u[0]);
+    for a in candidates {
+        let g = &after + design::start_gram(u, rec.output, &rec.r, a, rec.m, (0, k_w, 1));
+        let sse = design::start_sse(&g);
+        if sse < best.0 {
+            best = (sse, a);
         }
     }
-
-    fn add(&mut self, row: &[f64], t: f64) {
-        let p = self.p;
-        for i in 0..p {
-            let ri = row[i];
-            // Upper triangle only; mirrored in `gram_matrix`.
-            let g = &mut self.gram[i * p + i..i * p + p];
-            for (gij, &rj) in g.iter_mut().zip(&row[i..p]) {
-                *gij += ri * rj;
-            }
-            self.rhs[i] += ri * t;
-            self.col_sum[i] += ri;
-        }
-        self.t_sum += t;
-        self.rows += 1.0;
-    }
-
-    fn gram_matrix(&self) -> DMatrix<f64> {
-        let p = self.p;
-        DMatrix::from_fn(p, p, |i, j| {
-            let (a, b) = if i <= j { (i, j) } else { (j, i) };
-            self.gram[a * p + b]
-        })
-    }
-
-    /// Non-negative solution without intercept.
-    fn solve(&self) -> DVector<f64> {
-        nnls_gram(&self.gram_matrix(), &DVector::from_column_slice(&self.rhs))
-    }
-
-    /// Non-negative solution with a free intercept (the centred problem), and the intercept.
-    fn solve_centred(&self) -> (DVector<f64>, f64) {
-        let n = self.rows.max(1.0);
-        let mean = DVector::from_fn(self.p, |i, _| self.col_sum[i] / n);
-        let t_mean = self.t_sum / n;
-        let g = self.gram_matrix() - n * &mean * mean.transpose();
-        let h = DVector::from_column_slice(&self.rhs) - n * t_mean * &mean;
-        let theta = nnls_gram(&g, &h);
-        let intercept = t_mean - theta.dot(&mean);
-        (theta, intercept)
+    // Every level below `lo` (above `hi`) gives the same states: say "from the bottom (top)".
+    match best.1 {
+        a if a <= lo && a != u[0] => 0.0,
+        a if a >= hi && a != u[0] => rec.u_span,
+        a => a,
     }
 }
 
-/// Play states for every sample (row-major, `n` per row), from rest at the first sample.
-fn play_matrix(u: &[f64], r: &[f64]) -> Vec<f64> {
-    let n = r.len();
-    let mut out = Vec::with_capacity(u.len() * n);
-    let mut state = vec![u.first().copied().unwrap_or(0.0); n];
-    for &x in u {
-        for (y, &ri) in state.iter_mut().zip(r) {
-            *y = super::operators::play(x, ri, *y);
-        }
-        out.extend_from_slice(&state);
-    }
-    out
+/// How a start state is matched to a measured record whose absolute level may differ from
+/// the model's (sensor offset drift between recordings).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OffsetMode {
+    /// Compare as measured.
+    Known,
+    /// Remove the mean error over the samples after the wipe-out index first.
+    Remove,
 }
 
-/// Row-wise `s_i − s_{i+1}` (with `s_n = 0`): regressors of the prefix sums.
-fn differences(rows: &[f64], n: usize) -> Vec<f64> {
-    let mut out = Vec::with_capacity(rows.len());
-    for row in rows.chunks_exact(n) {
-        for i in 0..n {
-            let next = if i + 1 < n { row[i + 1] } else { 0.0 };
-            out.push(row[i] - next);
+/// The rest level (V) before the first sample of `input` that makes `model` predict the
+/// measured samples before the wipe-out index best; without a measurement, or when the
+/// record never wipes out, the bottom of the model's input range (the stage at rest there).
+pub fn start_level(
+    model: &ModifiedPi,
+    input: &[f64],
+    measured: Option<&[f64]>,
+    offset: OffsetMode,
+) -> f64 {
+    let bottom = model.input_offset();
+    let Some(x) = measured else {
+        return bottom;
+    };
+    let n = input.len().min(x.len());
+    let u: Vec<f64> = input[..n].iter().map(|v| v - bottom).collect();
+    let k_w = wipe_out_index(&u);
+    if n == 0 || k_w == 0 || k_w >= n {
+        return bottom;
+    }
+    // The samples after k_w do not depend on the start: they fix the offset once.
+    let shift = match offset {
+        OffsetMode::Known => 0.0,
+        OffsetMode::Remove => {
+            let pred = model.predict(&input[..n], &mut model.rest_state(input[0]));
+            pred[k_w..]
+                .iter()
+                .zip(&x[k_w..n])
+                .map(|(p, m)| p - m)
+                .sum::<f64>()
+                / (n - k_w) as f64
+        }
+    };
+    let (lo, hi) = input[..n]
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
+            (l.min(v), h.max(v))
+        });
+    let candidates = (0..=32)
+        .map(|i| lo + i as f64 * (hi - lo) / 32.0)
+        .chain([bottom, input[0]]);
+    let mut best = (f64::INFINITY, bottom);
+    for a in candidates {
+        let mut state = model.rest_state(a);
+        let sse: f64 = input[..k_w]
+            .iter()
+            .zip(&x[..k_w])
+            .map(|(&v, &xm)| {
+                let e = model.step(&mut state, v) - shift - xm;
+                e * e
+            })
+            .sum();
+        if sse < best.0 {
+            best = (sse, a);
         }
     }
-    out
+    best.1
 }
 
 fn weights_from_prefix(c: &[f64]) -> Vec<f64> {

@@ -1,18 +1,27 @@
 //! Modified Prandtl–Ishlinskii hysteresis (paper §3): the model (13), its exact analytical
-//! inverse (14)–(21) for feedforward compensation, and constrained identification.
+//! inverse (14)–(21) for feedforward compensation, and constrained identification validated
+//! on held-out segments of the record.
 //!
 //! Map: [`operators`] holds the play and dead-zone operators and their superpositions;
-//! [`model`] the offset-carrying forward and inverse models, their streaming state and the
-//! JSON model file; [`identify`] the least-squares fit with invertibility constraints;
-//! [`evaluation`] the held-out figures on a real record (the simulated stage's are in
-//! `stage_identification`, outside this module: hysteresis knows no plant).
+//! [`duhem`] the Bouc–Wen-type operators of the extended class; [`model`] the offset-carrying
+//! forward and inverse models, their streaming state and the JSON model file; [`identify`] the
+//! fit with invertibility constraints, its cross-validation and the choice of regularisation,
+//! refinement and class; [`design`] the normal equations it is built on; [`evaluation`] the
+//! held-out figures on a real record (the simulated stage's are in `stage_identification`,
+//! outside this module: hysteresis knows no plant).
 
+mod design;
+pub mod duhem;
 pub mod evaluation;
 pub mod identify;
 pub mod model;
 pub mod operators;
 
-pub use identify::{identify, FitReport, IdentifyError, IdentifyOptions, LinearModel};
+pub use duhem::DuhemSuperposition;
+pub use identify::{
+    identify, prefers_extended, start_level, Alternative, Choice, ClassChoice, FitReport,
+    Identified, IdentifyError, IdentifyOptions, LinearModel, ModelClass, OffsetMode, Validation,
+};
 pub use model::{InverseModel, ModifiedPi, Units, MODEL_FORMAT};
 pub use operators::{dead_zone, play, DeadZoneSuperposition, PlaySuperposition};
 
@@ -60,4 +69,12 @@ pub enum ModelError {
     },
     #[error("state has {found} entries, the model has {expected} play operators")]
     StateLength { found: usize, expected: usize },
+    #[error("{key} = {value} must be {condition}")]
+    DuhemValue {
+        key: String,
+        value: f64,
+        condition: &'static str,
+    },
+    #[error("duhem.weights: the negative Duhem weights can take {negative} off the slope, not less than the smallest prefix sum of the play weights ({min_prefix}), so the model has no inverse")]
+    NotMonotone { min_prefix: f64, negative: f64 },
 }

@@ -5,16 +5,22 @@
 //! Inverse: `z = x − x_off`, `q = Σ w'_s S_d'[z]`, `p = q − b`, `u = Σ w'_h H_r'[p]`, `v = u + v_off`.
 //! The play-output offset `b` places the dead-zone thresholds over the range of the play
 //! output (the one-sided dead-zones need `0 = d_0 < d_1 < …`).
+//!
+//! The extended class adds Duhem operators to the play output, `p = Σ w_h H_r[u] + Σ ω D[u]`.
+//! Its inverse solves the (strictly monotone, by the checked slope condition) one-step equation
+//! `p(u) = q − b` with a bracketed Newton iteration to rounding, instead of Kuhnen's formulas.
 
 use serde::{Deserialize, Serialize};
 
-use super::operators::{DeadZoneSuperposition, PlaySuperposition, RawWeighted};
+use super::duhem::DuhemSuperposition;
+use super::operators::{play, DeadZoneSuperposition, PlaySuperposition, RawWeighted};
 use super::ModelError;
 
 /// The `format` key of a model file.
 pub const MODEL_FORMAT: &str = "teleop/modified-pi";
-/// The `version` key of a model file this code writes and reads.
-pub const MODEL_VERSION: u32 = 1;
+/// The newest `version` of a model file this code reads: 1 without Duhem operators (what it
+/// writes for those, so older builds read them), 2 with them.
+pub const MODEL_VERSION: u32 = 2;
 
 /// Physical units of the model's input and output (informational, carried in the file).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -32,18 +38,21 @@ impl Default for Units {
     }
 }
 
-/// A validated modified Prandtl–Ishlinskii model. Construction checks invertibility.
+/// A validated modified Prandtl–Ishlinskii model, optionally with Duhem operators (the
+/// extended class). Construction checks invertibility.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModifiedPi {
     play: PlaySuperposition,
     dead_zone: DeadZoneSuperposition,
+    /// Boxed: the modified PI model of the paper stays as small as it was.
+    duhem: Option<Box<DuhemSuperposition>>,
     input_offset: f64,
     play_offset: f64,
     output_offset: f64,
     units: Units,
 }
 
-/// The analytical inverse of a [`ModifiedPi`]: desired output in, input out.
+/// The exact inverse of a [`ModifiedPi`]: desired output in, input out.
 #[derive(Debug, Clone, PartialEq)]
 pub struct InverseModel {
     forward_play: PlaySuperposition,
@@ -52,6 +61,16 @@ pub struct InverseModel {
     input_offset: f64,
     play_offset: f64,
     output_offset: f64,
+    extended: Option<Box<ExtendedInverse>>,
+}
+
+/// What the inverse of the extended class needs: the forward play and Duhem parts and the
+/// smallest slope of `p(u)` along a monotone move. Its state is the forward state.
+#[derive(Debug, Clone, PartialEq)]
+struct ExtendedInverse {
+    play: PlaySuperposition,
+    duhem: DuhemSuperposition,
+    slope_min: f64,
 }
 
 impl ModifiedPi {
@@ -75,11 +94,27 @@ impl ModifiedPi {
         Ok(ModifiedPi {
             play,
             dead_zone,
+            duhem: None,
             input_offset,
             play_offset,
             output_offset,
             units,
         })
+    }
+
+    /// The extended class: adds Duhem operators to the play output, checking that the output
+    /// stays strictly increasing along every monotone move (so the inverse exists).
+    pub fn with_duhem(mut self, duhem: DuhemSuperposition) -> Result<Self, ModelError> {
+        let min_prefix = min_prefix_sum(self.play.weights());
+        let negative = duhem.negative_slope_bound();
+        if min_prefix - negative <= 0.0 {
+            return Err(ModelError::NotMonotone {
+                min_prefix,
+                negative,
+            });
+        }
+        self.duhem = Some(Box::new(duhem));
+        Ok(self)
     }
 
     pub fn play(&self) -> &PlaySuperposition {
@@ -100,28 +135,50 @@ impl ModifiedPi {
     pub fn units(&self) -> &Units {
         &self.units
     }
-    /// Number of play operators (the size of a state vector).
+    /// The Duhem operators of the extended class, if the model has them.
+    pub fn duhem(&self) -> Option<&DuhemSuperposition> {
+        self.duhem.as_deref()
+    }
+    /// Length of a state vector: the play operators' states, and with Duhem operators also
+    /// the last input and their states.
     pub fn n_play(&self) -> usize {
-        self.play.len()
+        state_len(&self.play, self.duhem.as_deref())
     }
 
-    /// Play states at rest at input `v` (eq 8 with every `y0` centred on the input).
+    /// The state at rest at input `v` (eq 8 with every `y0` centred on the input; Duhem
+    /// operators demagnetised).
     pub fn rest_state(&self, v: f64) -> Vec<f64> {
-        self.play.rest_state(v - self.input_offset)
+        let u = v - self.input_offset;
+        let mut s = self.play.rest_state(u);
+        if let Some(d) = &self.duhem {
+            s.push(u);
+            s.extend(std::iter::repeat_n(0.0, d.len()));
+        }
+        s
     }
 
     /// One streaming step: advances `state` with input `v` and returns the output. No allocation.
     #[inline]
     pub fn step(&self, state: &mut [f64], v: f64) -> f64 {
-        let p = self.play.step(state, v - self.input_offset);
+        let u = v - self.input_offset;
+        let n = self.play.len();
+        let mut p = self.play.step(&mut state[..n], u);
+        if let Some(d) = &self.duhem {
+            let du = u - state[n];
+            state[n] = u;
+            p += d.step(&mut state[n + 1..], du);
+        }
         self.dead_zone.eval(p + self.play_offset) + self.output_offset
     }
 
     /// The output for the current `state`, without advancing it.
     pub fn output(&self, state: &[f64]) -> f64 {
-        self.dead_zone
-            .eval(self.play.output(state) + self.play_offset)
-            + self.output_offset
+        let n = self.play.len();
+        let mut p = self.play.output(&state[..n]);
+        if let Some(d) = &self.duhem {
+            p += d.output(&state[n + 1..]);
+        }
+        self.dead_zone.eval(p + self.play_offset) + self.output_offset
     }
 
     /// Batch form: the output for every input sample, advancing `state` through them.
@@ -129,8 +186,16 @@ impl ModifiedPi {
         inputs.iter().map(|&v| self.step(state, v)).collect()
     }
 
-    /// The exact analytical inverse (Kuhnen's formulas, eqs 16–20).
+    /// The exact inverse: Kuhnen's formulas (eqs 16–20), and for the extended class the
+    /// dead-zone inverse followed by a one-step monotone solve.
     pub fn inverse(&self) -> InverseModel {
+        let extended = self.duhem.as_ref().map(|d| {
+            Box::new(ExtendedInverse {
+                play: self.play.clone(),
+                duhem: (**d).clone(),
+                slope_min: min_prefix_sum(self.play.weights()) - d.negative_slope_bound(),
+            })
+        });
         InverseModel {
             forward_play: self.play.clone(),
             play: self.play.inverse(),
@@ -138,6 +203,7 @@ impl ModifiedPi {
             input_offset: self.input_offset,
             play_offset: self.play_offset,
             output_offset: self.output_offset,
+            extended,
         }
     }
 
@@ -146,13 +212,14 @@ impl ModifiedPi {
         let inv = self.inverse();
         let file = ModelFile {
             format: MODEL_FORMAT.into(),
-            version: MODEL_VERSION,
+            version: if self.duhem.is_some() { 2 } else { 1 },
             units: self.units.clone(),
             input_offset: self.input_offset,
             play_offset: self.play_offset,
             output_offset: self.output_offset,
             play: self.play.clone(),
             dead_zone: self.dead_zone.clone(),
+            duhem: self.duhem.as_deref().cloned(),
             inverse: Some(InverseFile {
                 play: inv.play.clone().into(),
                 dead_zone: inv.dead_zone.clone().into(),
@@ -173,10 +240,11 @@ impl ModifiedPi {
             }
             .into());
         }
-        if file.version != MODEL_VERSION {
+        let needed = if file.duhem.is_some() { 2 } else { 1 };
+        if !(needed..=MODEL_VERSION).contains(&file.version) {
             return Err(ModelFileError::Version(file.version));
         }
-        let model = ModifiedPi::new(
+        let mut model = ModifiedPi::new(
             file.play,
             file.dead_zone,
             file.input_offset,
@@ -184,6 +252,9 @@ impl ModifiedPi {
             file.output_offset,
             file.units,
         )?;
+        if let Some(d) = file.duhem {
+            model = model.with_duhem(d)?;
+        }
         if let Some(inv) = file.inverse {
             let computed = model.inverse();
             check_same(
@@ -201,6 +272,22 @@ impl ModifiedPi {
         }
         Ok(model)
     }
+}
+
+/// The smallest prefix sum of the weights: the least slope of the play superposition along a
+/// monotone move (the operators that move form a prefix, from r = 0 up).
+fn min_prefix_sum(w: &[f64]) -> f64 {
+    let mut acc = 0.0;
+    let mut min = f64::INFINITY;
+    for &wi in w {
+        acc += wi;
+        min = min.min(acc);
+    }
+    min
+}
+
+fn state_len(play: &PlaySuperposition, duhem: Option<&DuhemSuperposition>) -> usize {
+    play.len() + duhem.map_or(0, |d| 1 + d.len())
 }
 
 fn check_same(
@@ -241,30 +328,112 @@ impl InverseModel {
     pub fn dead_zone(&self) -> &DeadZoneSuperposition {
         &self.dead_zone
     }
+    /// Length of an inverse state vector (the forward state's length for the extended class).
     pub fn n_play(&self) -> usize {
-        self.play.len()
+        match &self.extended {
+            Some(e) => state_len(&e.play, Some(&e.duhem)),
+            None => self.play.len(),
+        }
     }
 
-    /// Eq (21): inverse play states matching the forward model's play states `forward`.
+    /// Eq (21): inverse play states matching the forward model's play states `forward` (for
+    /// the extended class, whose inverse works on the forward state, a copy).
     pub fn state_from_forward(&self, forward: &[f64], out: &mut [f64]) {
-        self.forward_play.inverse_state(forward, out);
+        match &self.extended {
+            Some(_) => out.copy_from_slice(forward),
+            None => self.forward_play.inverse_state(forward, out),
+        }
     }
 
     /// The reverse of [`Self::state_from_forward`]: forward states from inverse states.
     pub fn forward_state_from_inverse(&self, inverse: &[f64], out: &mut [f64]) {
-        self.play.inverse_state(inverse, out);
+        match &self.extended {
+            Some(_) => out.copy_from_slice(inverse),
+            None => self.play.inverse_state(inverse, out),
+        }
     }
 
     /// One streaming step: desired output in, model input out. No allocation.
     #[inline]
     pub fn step(&self, state: &mut [f64], x_desired: f64) -> f64 {
         let p = self.dead_zone.eval(x_desired - self.output_offset) - self.play_offset;
-        self.play.step(state, p) + self.input_offset
+        match &self.extended {
+            Some(e) => e.solve(state, p) + self.input_offset,
+            None => self.play.step(state, p) + self.input_offset,
+        }
     }
 
     /// Batch form over a slice of desired outputs.
     pub fn invert(&self, desired: &[f64], state: &mut [f64]) -> Vec<f64> {
         desired.iter().map(|&x| self.step(state, x)).collect()
+    }
+}
+
+impl ExtendedInverse {
+    /// The play output and its slope after moving from `state` to input `u` (no change).
+    fn trial(&self, state: &[f64], u: f64) -> (f64, f64) {
+        let n = self.play.len();
+        let du = u - state[n];
+        let (mut p, mut slope) = self.duhem.trial(&state[n + 1..], du);
+        for ((&y, &r), &w) in state[..n]
+            .iter()
+            .zip(self.play.thresholds())
+            .zip(self.play.weights())
+        {
+            p += w * play(u, r, y);
+            // An operator pushed by the input follows it with slope 1.
+            if (du > 0.0 && u - r >= y) || (du < 0.0 && u + r <= y) {
+                slope += w;
+            }
+        }
+        (p, slope)
+    }
+
+    /// Finds the input whose step from `state` gives play output `p_target`, advances the
+    /// state to it and returns it. `p(u)` rises by at least `slope_min·|Δu|` along the move,
+    /// which brackets the root; Newton steps that leave the bracket are replaced by bisection.
+    fn solve(&self, state: &mut [f64], p_target: f64) -> f64 {
+        let n = self.play.len();
+        let u0 = state[n];
+        let p0 = self.play.output(&state[..n]) + self.duhem.output(&state[n + 1..]);
+        let gap = p_target - p0;
+        if !gap.is_finite() || gap == 0.0 {
+            return u0;
+        }
+        let s = gap.signum();
+        let (mut lo, mut hi) = (0.0, gap.abs() / self.slope_min);
+        let mut t = hi.min(gap.abs() / self.trial(state, u0 + s * 1e-12).1.max(self.slope_min));
+        let mut best = (f64::INFINITY, hi);
+        for _ in 0..200 {
+            let (p, slope) = self.trial(state, u0 + s * t);
+            let f = s * (p - p_target);
+            if f.abs() < best.0 {
+                best = (f.abs(), t);
+            }
+            if f == 0.0 {
+                break;
+            }
+            if f < 0.0 {
+                lo = t;
+            } else {
+                hi = t;
+            }
+            if hi - lo <= 4.0 * f64::EPSILON * (u0.abs() + hi) {
+                break;
+            }
+            let newton = t - f / slope.max(self.slope_min);
+            t = if newton > lo && newton < hi {
+                newton
+            } else {
+                0.5 * (lo + hi)
+            };
+        }
+        let u = u0 + s * best.1;
+        let du = u - u0;
+        self.play.step(&mut state[..n], u);
+        state[n] = u;
+        self.duhem.step(&mut state[n + 1..], du);
+        u
     }
 }
 
@@ -275,7 +444,9 @@ pub enum ModelFileError {
     Json(serde_json::Error),
     #[error("{0}")]
     Model(#[from] ModelError),
-    #[error("version is {0}, this build reads version {MODEL_VERSION}")]
+    #[error(
+        "version is {0}, this build reads version 1 (modified PI) and 2 (with duhem operators)"
+    )]
     Version(u32),
 }
 
@@ -290,6 +461,8 @@ struct ModelFile {
     output_offset: f64,
     play: PlaySuperposition,
     dead_zone: DeadZoneSuperposition,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    duhem: Option<DuhemSuperposition>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     inverse: Option<InverseFile>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
