@@ -7,6 +7,17 @@ use nalgebra::{DMatrix, DVector};
 /// least-squares problem `min ‖Aθ − b‖²`. Columns are scaled to unit norm internally, so the
 /// result is independent of the regressors' units. Columns that are identically zero get 0.
 pub fn nnls_gram(g: &DMatrix<f64>, h: &DVector<f64>) -> DVector<f64> {
+    nnls_gram_warm(g, h, None).0
+}
+
+/// [`nnls_gram`] started from a guess of the positive set (a neighbouring problem's, as
+/// returned here): the guess is pruned to a feasible point, then the active-set iteration runs
+/// as usual, so the result is the same; only the number of iterations changes.
+pub fn nnls_gram_warm(
+    g: &DMatrix<f64>,
+    h: &DVector<f64>,
+    start: Option<&[bool]>,
+) -> (DVector<f64>, Vec<bool>) {
     let p = h.len();
     assert_eq!(
         g.shape(),
@@ -30,6 +41,23 @@ pub fn nnls_gram(g: &DMatrix<f64>, h: &DVector<f64>) -> DVector<f64> {
 
     let mut x = DVector::<f64>::zeros(p);
     let mut passive = vec![false; p];
+    if let Some(start) = start.filter(|s| s.len() == p) {
+        for i in 0..p {
+            passive[i] = start[i] && usable[i];
+        }
+        // Drop the guessed variables that come out non-positive until the rest are positive.
+        while passive.iter().any(|&b| b) {
+            let s = solve_passive(&gs, &hs, &passive);
+            let bad: Vec<usize> = (0..p).filter(|&i| passive[i] && s[i] <= 0.0).collect();
+            if bad.is_empty() {
+                x = s;
+                break;
+            }
+            for i in bad {
+                passive[i] = false;
+            }
+        }
+    }
     let max_iter = 5 * p + 10;
     for _ in 0..max_iter {
         let w = &hs - &gs * &x;
@@ -70,7 +98,7 @@ pub fn nnls_gram(g: &DMatrix<f64>, h: &DVector<f64>) -> DVector<f64> {
             break;
         }
     }
-    DVector::from_fn(p, |i, _| x[i] * scale[i])
+    (DVector::from_fn(p, |i, _| x[i] * scale[i]), passive)
 }
 
 /// Solves the unconstrained problem restricted to the passive set; zeros elsewhere.
@@ -135,6 +163,27 @@ mod tests {
             }
         }
         assert!((x[0] - 0.25).abs() < 1e-9 && x[1] == 0.0, "{x}");
+    }
+
+    #[test]
+    fn a_warm_start_gives_the_same_solution() {
+        let a = DMatrix::from_fn(12, 6, |i, j| {
+            ((i * 7 + j * 3) % 5) as f64 - 1.5 + 0.1 * j as f64
+        });
+        let b = DVector::from_fn(12, |i, _| (i as f64 * 0.7).sin());
+        let (g, h) = gram(&a, &b);
+        let cold = nnls_gram(&g, &h);
+        for guess in [
+            vec![true; 6],
+            vec![false; 6],
+            vec![true, false, true, false, true, false],
+        ] {
+            let (warm, support) = nnls_gram_warm(&g, &h, Some(&guess));
+            assert!((&warm - &cold).amax() < 1e-10, "{warm} vs {cold}");
+            for i in 0..6 {
+                assert_eq!(support[i], warm[i] > 0.0);
+            }
+        }
     }
 
     #[test]

@@ -12,7 +12,7 @@ use nalgebra::{DMatrix, DVector};
 
 use super::duhem::duhem_step;
 use super::operators::{dead_zone, play};
-use crate::nnls::nnls_gram;
+use crate::nnls::{nnls_gram, nnls_gram_warm};
 
 /// Bands of the measured output for the refinement's weights.
 const BANDS: usize = 24;
@@ -285,6 +285,7 @@ impl Design {
         method: Method,
         lambda_play: f64,
         u_span: f64,
+        warm: &mut Option<Vec<bool>>,
     ) -> PlayPart {
         let g = self.gram(fold);
         let mut vars = self.play_vars(extended);
@@ -303,7 +304,13 @@ impl Design {
         let normal = Normal::from_gram(g, &vars, target, self.col_one());
         let count = normal.count;
         let pen = play_penalty(self.n, vars.len());
-        let theta = normal.solve(&shift, true, &pen, lambda_play * count * u_span * u_span);
+        let theta = normal.solve(
+            &shift,
+            true,
+            &pen,
+            lambda_play * count * u_span * u_span,
+            warm,
+        );
         self.play_part(&theta.0[..self.play_vars(extended).len()])
     }
 
@@ -385,6 +392,7 @@ impl Design {
         p: &[f64],
         lambda_play: f64,
         u_span: f64,
+        warm: &mut Option<Vec<bool>>,
     ) -> (PlayPart, f64) {
         let w = self.band_weights(dz);
         let g = self.weighted_gram(fold, &w);
@@ -424,6 +432,7 @@ impl Design {
             true,
             &pen,
             lambda_play * mean_w * normal.count_unweighted * u_span * u_span,
+            warm,
         );
         (self.play_part(&theta.0), theta.1)
     }
@@ -667,13 +676,14 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     s
 }
 
-/// Interval index of `q` among thresholds `j·step` (index `m` for `q < 0`) and `q − d_I`.
+/// Interval index of `q` among thresholds `j·step` (index `m` for `q < 0`) and `q − d_I`;
+/// `inv` is `1/step`.
 #[inline]
-fn interval(q: f64, step: f64, m: usize) -> (usize, f64) {
+fn interval(q: f64, step: f64, inv: f64, m: usize) -> (usize, f64) {
     if q < 0.0 {
         (m, q)
     } else {
-        let i = ((q / step) as usize).min(m - 1);
+        let i = ((q * inv) as usize).min(m - 1);
         (i, q - i as f64 * step)
     }
 }
@@ -694,8 +704,9 @@ impl DzStats {
     }
 
     fn add(&mut self, p: &[f64], x: &[f64]) {
+        let inv = 1.0 / self.step;
         for (&pk, &xk) in p.iter().zip(x) {
-            let (i, s) = interval(pk + self.b, self.step, self.m);
+            let (i, s) = interval(pk + self.b, self.step, inv, self.m);
             self.cnt[i] += 1.0;
             self.s1[i] += s;
             self.s2[i] += s * s;
@@ -705,7 +716,12 @@ impl DzStats {
     }
 
     /// Dead-zone prefix sums `e ≥ ε` and the output offset, with the smoothness penalty `λ_d`.
-    pub fn solve(&self, lambda_dz: f64, x_range: f64) -> DeadZonePart {
+    pub fn solve(
+        &self,
+        lambda_dz: f64,
+        x_range: f64,
+        warm: &mut Option<Vec<bool>>,
+    ) -> DeadZonePart {
         let m = self.m;
         let step = self.step;
         let q_max = step * m as f64;
@@ -750,6 +766,7 @@ impl DzStats {
             true,
             &dz_penalty(m),
             lambda_dz * count * q_max * q_max,
+            warm,
         );
         DeadZonePart::new(self.b, step, e, offset)
     }
@@ -858,12 +875,14 @@ impl Normal {
 
     /// Minimises `‖A(θ + shift) − t + intercept‖² + μ‖P(θ + shift)‖²` over `θ ≥ 0`; returns
     /// `θ + shift` and the intercept.
+    /// `warm` carries the positive set from a neighbouring problem in and this one's out.
     fn solve(
         &self,
         shift: &[f64],
         intercept: bool,
         penalty: &DMatrix<f64>,
         mu: f64,
+        warm: &mut Option<Vec<bool>>,
     ) -> (Vec<f64>, f64) {
         let k = self.h.len();
         let sh = DVector::from_column_slice(shift);
@@ -885,7 +904,8 @@ impl Normal {
             h -= mu * &ptp * &sh;
             g += mu * ptp;
         }
-        let theta = nnls_gram(&g, &h);
+        let (theta, support) = nnls_gram_warm(&g, &h, warm.as_deref());
+        *warm = Some(support);
         let icpt = if intercept {
             (t_sum - theta.dot(&self.s)) / n
         } else {

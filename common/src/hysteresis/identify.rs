@@ -430,8 +430,11 @@ fn finalize(
     let mut fit = fit_settings(rec, design, None, settings);
     let p = if stride > 1 {
         let p = every_play_output(rec, start_u, &to_model(rec, design, &fit));
-        fit.dz = super::design::dz_stats_of(&p, rec.output, fit.dz.b, fit.dz.step, rec.m)
-            .solve(settings.lambda_dz, rec.x_range);
+        fit.dz = design::dz_stats_of(&p, rec.output, fit.dz.b, fit.dz.step, rec.m).solve(
+            settings.lambda_dz,
+            rec.x_range,
+            &mut None,
+        );
         p
     } else {
         design.play_outputs(&fit.part)
@@ -496,13 +499,23 @@ fn search(rec: &Record, design: &Design, extended: bool, max_rounds: usize) -> (
     for method in [Method::Kuhnen, Method::Direct] {
         for &lambda_play in &LAMBDA_PLAY {
             let mut scores = vec![Score::default(); LAMBDA_DZ.len()];
+            // The folds' problems are neighbours: each starts from the last one's positive set.
+            let mut warm_play = None;
             for f in 0..folds {
-                let part = design.play_stage(Some(f), extended, method, lambda_play, rec.u_span);
+                let part = design.play_stage(
+                    Some(f),
+                    extended,
+                    method,
+                    lambda_play,
+                    rec.u_span,
+                    &mut warm_play,
+                );
                 let p = design.play_outputs(&part);
                 let (b, step) = placement(&p, rec.m);
                 let stats = design.dz_stats(Some(f), &p, b, step, rec.m);
+                let mut warm_dz = None;
                 for (score, &lambda_dz) in scores.iter_mut().zip(&LAMBDA_DZ) {
-                    let dz = stats.solve(lambda_dz, rec.x_range);
+                    let dz = stats.solve(lambda_dz, rec.x_range, &mut warm_dz);
                     score.add(design.held_out(f, &p, &dz));
                 }
             }
@@ -531,9 +544,10 @@ fn search(rec: &Record, design: &Design, extended: bool, max_rounds: usize) -> (
         per_round[0].add(design.held_out(f, &p, &fit.dz));
         let mut sse = design.train_sse(Some(f), &p, &fit.dz);
         let mut converged = false;
+        let mut warm = None;
         for score in per_round.iter_mut().skip(1) {
             if !converged {
-                match refine(rec, design, Some(f), s, &fit, &p, sse) {
+                match refine(rec, design, Some(f), s, &fit, &p, sse, &mut warm) {
                     Some((next, p_next, sse_next)) => {
                         converged = sse_next > CONVERGED * sse;
                         fit = next;
@@ -575,12 +589,19 @@ fn validation(rec: &Record, folds: usize, score: &Score) -> Validation {
 
 /// The plain fit (first step, then the dead-zones) of a fold (`None`: every row).
 fn fit_plain(rec: &Record, design: &Design, fold: Option<usize>, s: Settings) -> Fit {
-    let part = design.play_stage(fold, s.extended, s.method, s.lambda_play, rec.u_span);
+    let part = design.play_stage(
+        fold,
+        s.extended,
+        s.method,
+        s.lambda_play,
+        rec.u_span,
+        &mut None,
+    );
     let p = design.play_outputs(&part);
     let (b, step) = placement(&p, rec.m);
     let dz = design
         .dz_stats(fold, &p, b, step, rec.m)
-        .solve(s.lambda_dz, rec.x_range);
+        .solve(s.lambda_dz, rec.x_range, &mut None);
     Fit { part, dz }
 }
 
@@ -589,8 +610,9 @@ fn fit_settings(rec: &Record, design: &Design, fold: Option<usize>, s: Settings)
     let mut fit = fit_plain(rec, design, fold, s);
     let mut p = design.play_outputs(&fit.part);
     let mut sse = design.train_sse(fold, &p, &fit.dz);
+    let mut warm = None;
     for _ in 0..s.rounds {
-        match refine(rec, design, fold, s, &fit, &p, sse) {
+        match refine(rec, design, fold, s, &fit, &p, sse, &mut warm) {
             Some((next, p_next, sse_next)) => {
                 let converged = sse_next > CONVERGED * sse;
                 fit = next;
@@ -615,9 +637,18 @@ fn refine(
     fit: &Fit,
     p_now: &[f64],
     sse: f64,
+    warm: &mut Option<Vec<bool>>,
 ) -> Option<(Fit, Vec<f64>, f64)> {
-    let (target, db) =
-        design.refine_play(fold, s.extended, &fit.dz, p_now, s.lambda_play, rec.u_span);
+    let (target, db) = design.refine_play(
+        fold,
+        s.extended,
+        &fit.dz,
+        p_now,
+        s.lambda_play,
+        rec.u_span,
+        warm,
+    );
+    let mut warm_dz = None;
     // p is linear in the coefficients: every trial step is a blend of two outputs.
     let p_target = design.play_outputs(&target);
     let mut lambda = 1.0;
@@ -629,9 +660,11 @@ fn refine(
             .map(|(a, b)| a + lambda * (b - a))
             .collect();
         let b = fit.dz.b + lambda * db;
-        let dz = design
-            .dz_stats(fold, &p, b, fit.dz.step, rec.m)
-            .solve(s.lambda_dz, rec.x_range);
+        let dz = design.dz_stats(fold, &p, b, fit.dz.step, rec.m).solve(
+            s.lambda_dz,
+            rec.x_range,
+            &mut warm_dz,
+        );
         let sse_try = design.train_sse(fold, &p, &dz);
         if sse_try < sse {
             return Some((Fit { part, dz }, p, sse_try));
