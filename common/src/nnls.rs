@@ -167,19 +167,19 @@ mod tests {
 
     #[test]
     fn a_warm_start_gives_the_same_solution() {
-        let a = DMatrix::from_fn(12, 6, |i, j| {
-            ((i * 7 + j * 3) % 5) as f64 - 1.5 + 0.1 * j as f64
-        });
+        // A full-rank problem (a unique solution) with some constraints active.
+        let a = DMatrix::from_fn(12, 6, |i, j| ((i as f64 + 1.0) * (j as f64 + 1.3)).sin());
         let b = DVector::from_fn(12, |i, _| (i as f64 * 0.7).sin());
         let (g, h) = gram(&a, &b);
         let cold = nnls_gram(&g, &h);
+        assert!(cold.iter().any(|&v| v == 0.0) && cold.iter().any(|&v| v > 0.0));
         for guess in [
             vec![true; 6],
             vec![false; 6],
             vec![true, false, true, false, true, false],
         ] {
             let (warm, support) = nnls_gram_warm(&g, &h, Some(&guess));
-            assert!((&warm - &cold).amax() < 1e-10, "{warm} vs {cold}");
+            assert!((&warm - &cold).amax() < 1e-9, "{warm} vs {cold}");
             for i in 0..6 {
                 assert_eq!(support[i], warm[i] > 0.0);
             }

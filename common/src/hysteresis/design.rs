@@ -276,15 +276,15 @@ impl Design {
         (0..count).collect()
     }
 
-    /// Play weights (and Duhem weights) by `method`, with the smoothness penalty `λ_p` on the
-    /// play weights' differences.
+    /// Play weights (and Duhem weights) by `method`, with the smoothness penalty on the play
+    /// weights' differences; `lambda_u2` is `λ_p` times the input span squared (the penalty per
+    /// row, in the output's units squared).
     pub fn play_stage(
         &self,
         fold: Option<usize>,
         extended: bool,
         method: Method,
-        lambda_play: f64,
-        u_span: f64,
+        lambda_u2: f64,
         warm: &mut Option<Vec<bool>>,
     ) -> PlayPart {
         let g = self.gram(fold);
@@ -304,13 +304,7 @@ impl Design {
         let normal = Normal::from_gram(g, &vars, target, self.col_one());
         let count = normal.count;
         let pen = play_penalty(self.n, vars.len());
-        let theta = normal.solve(
-            &shift,
-            true,
-            &pen,
-            lambda_play * count * u_span * u_span,
-            warm,
-        );
+        let theta = normal.solve(&shift, true, &pen, lambda_u2 * count, warm);
         self.play_part(&theta.0[..self.play_vars(extended).len()])
     }
 
@@ -390,8 +384,7 @@ impl Design {
         extended: bool,
         dz: &DeadZonePart,
         p: &[f64],
-        lambda_play: f64,
-        u_span: f64,
+        lambda_u2: f64,
         warm: &mut Option<Vec<bool>>,
     ) -> (PlayPart, f64) {
         let w = self.band_weights(dz);
@@ -431,7 +424,7 @@ impl Design {
             &shift,
             true,
             &pen,
-            lambda_play * mean_w * normal.count_unweighted * u_span * u_span,
+            lambda_u2 * mean_w * normal.count_unweighted,
             warm,
         );
         (self.play_part(&theta.0), theta.1)

@@ -506,8 +506,7 @@ fn search(rec: &Record, design: &Design, extended: bool, max_rounds: usize) -> (
                     Some(f),
                     extended,
                     method,
-                    lambda_play,
-                    rec.u_span,
+                    lambda_play * rec.u_span * rec.u_span,
                     &mut warm_play,
                 );
                 let p = design.play_outputs(&part);
@@ -539,25 +538,21 @@ fn search(rec: &Record, design: &Design, extended: bool, max_rounds: usize) -> (
     // Validation after each round of every fold's refinement.
     let mut per_round = vec![Score::default(); max_rounds + 1];
     for f in 0..folds {
-        let mut fit = fit_plain(rec, design, Some(f), s);
-        let mut p = design.play_outputs(&fit.part);
-        per_round[0].add(design.held_out(f, &p, &fit.dz));
-        let mut sse = design.train_sse(Some(f), &p, &fit.dz);
+        let mut now = State::plain(rec, design, Some(f), s);
+        per_round[0].add(design.held_out(f, &now.p, &now.fit.dz));
         let mut converged = false;
         let mut warm = None;
         for score in per_round.iter_mut().skip(1) {
             if !converged {
-                match refine(rec, design, Some(f), s, &fit, &p, sse, &mut warm) {
-                    Some((next, p_next, sse_next)) => {
-                        converged = sse_next > CONVERGED * sse;
-                        fit = next;
-                        p = p_next;
-                        sse = sse_next;
+                match refine(rec, design, Some(f), s, &now, &mut warm) {
+                    Some(next) => {
+                        converged = next.sse > CONVERGED * now.sse;
+                        now = next;
                     }
                     None => converged = true,
                 }
             }
-            score.add(design.held_out(f, &p, &fit.dz));
+            score.add(design.held_out(f, &now.p, &now.fit.dz));
         }
     }
     let best_round = per_round
@@ -593,8 +588,7 @@ fn fit_plain(rec: &Record, design: &Design, fold: Option<usize>, s: Settings) ->
         fold,
         s.extended,
         s.method,
-        s.lambda_play,
-        rec.u_span,
+        s.lambda_play * rec.u_span * rec.u_span,
         &mut None,
     );
     let p = design.play_outputs(&part);
@@ -607,17 +601,13 @@ fn fit_plain(rec: &Record, design: &Design, fold: Option<usize>, s: Settings) ->
 
 /// The plain fit followed by the setting's refinement rounds.
 fn fit_settings(rec: &Record, design: &Design, fold: Option<usize>, s: Settings) -> Fit {
-    let mut fit = fit_plain(rec, design, fold, s);
-    let mut p = design.play_outputs(&fit.part);
-    let mut sse = design.train_sse(fold, &p, &fit.dz);
+    let mut now = State::plain(rec, design, fold, s);
     let mut warm = None;
     for _ in 0..s.rounds {
-        match refine(rec, design, fold, s, &fit, &p, sse, &mut warm) {
-            Some((next, p_next, sse_next)) => {
-                let converged = sse_next > CONVERGED * sse;
-                fit = next;
-                p = p_next;
-                sse = sse_next;
+        match refine(rec, design, fold, s, &now, &mut warm) {
+            Some(next) => {
+                let converged = next.sse > CONVERGED * now.sse;
+                now = next;
                 if converged {
                     break;
                 }
@@ -625,7 +615,23 @@ fn fit_settings(rec: &Record, design: &Design, fold: Option<usize>, s: Settings)
             None => break,
         }
     }
-    fit
+    now.fit
+}
+
+/// A fit during refinement: the model, its play output on every row, its training error.
+struct State {
+    fit: Fit,
+    p: Vec<f64>,
+    sse: f64,
+}
+
+impl State {
+    fn plain(rec: &Record, design: &Design, fold: Option<usize>, s: Settings) -> State {
+        let fit = fit_plain(rec, design, fold, s);
+        let p = design.play_outputs(&fit.part);
+        let sse = design.train_sse(fold, &p, &fit.dz);
+        State { fit, p, sse }
+    }
 }
 
 /// One refinement round with step halving; `None` when no step lowers the training error.
@@ -634,40 +640,42 @@ fn refine(
     design: &Design,
     fold: Option<usize>,
     s: Settings,
-    fit: &Fit,
-    p_now: &[f64],
-    sse: f64,
+    now: &State,
     warm: &mut Option<Vec<bool>>,
-) -> Option<(Fit, Vec<f64>, f64)> {
+) -> Option<State> {
     let (target, db) = design.refine_play(
         fold,
         s.extended,
-        &fit.dz,
-        p_now,
-        s.lambda_play,
-        rec.u_span,
+        &now.fit.dz,
+        &now.p,
+        s.lambda_play * rec.u_span * rec.u_span,
         warm,
     );
-    let mut warm_dz = None;
     // p is linear in the coefficients: every trial step is a blend of two outputs.
     let p_target = design.play_outputs(&target);
+    let mut warm_dz = None;
     let mut lambda = 1.0;
     for _ in 0..LINE_SEARCH_STEPS {
-        let part = design.blend(&fit.part, &target, lambda);
-        let p: Vec<f64> = p_now
+        let part = design.blend(&now.fit.part, &target, lambda);
+        let p: Vec<f64> = now
+            .p
             .iter()
             .zip(&p_target)
             .map(|(a, b)| a + lambda * (b - a))
             .collect();
-        let b = fit.dz.b + lambda * db;
-        let dz = design.dz_stats(fold, &p, b, fit.dz.step, rec.m).solve(
+        let b = now.fit.dz.b + lambda * db;
+        let dz = design.dz_stats(fold, &p, b, now.fit.dz.step, rec.m).solve(
             s.lambda_dz,
             rec.x_range,
             &mut warm_dz,
         );
-        let sse_try = design.train_sse(fold, &p, &dz);
-        if sse_try < sse {
-            return Some((Fit { part, dz }, p, sse_try));
+        let sse = design.train_sse(fold, &p, &dz);
+        if sse < now.sse {
+            return Some(State {
+                fit: Fit { part, dz },
+                p,
+                sse,
+            });
         }
         lambda *= 0.5;
     }
