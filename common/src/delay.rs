@@ -8,6 +8,9 @@ use std::collections::VecDeque;
 pub struct DelayLine<T> {
     delay_s: f64,
     queue: VecDeque<(f64, T)>,
+    /// When the oldest message was sent (infinite: none queued), so the usual "nothing due
+    /// yet" costs one comparison.
+    oldest_sent_s: f64,
 }
 
 impl<T: Copy> DelayLine<T> {
@@ -17,10 +20,14 @@ impl<T: Copy> DelayLine<T> {
         DelayLine {
             delay_s,
             queue: VecDeque::with_capacity(capacity),
+            oldest_sent_s: f64::INFINITY,
         }
     }
 
     pub fn send(&mut self, t_s: f64, msg: T) {
+        if self.queue.is_empty() {
+            self.oldest_sent_s = t_s;
+        }
         self.queue.push_back((t_s, msg));
     }
 
@@ -28,6 +35,9 @@ impl<T: Copy> DelayLine<T> {
     #[inline]
     pub fn receive(&mut self, t_s: f64) -> Option<T> {
         let due = t_s - self.delay_s + 1e-12;
+        if !(self.oldest_sent_s <= due) {
+            return None;
+        }
         let mut latest = None;
         while let Some(&(sent, msg)) = self.queue.front() {
             if sent <= due {
@@ -37,6 +47,7 @@ impl<T: Copy> DelayLine<T> {
                 break;
             }
         }
+        self.oldest_sent_s = self.queue.front().map_or(f64::INFINITY, |m| m.0);
         latest
     }
 }

@@ -114,25 +114,30 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
     let mut aged: std::collections::VecDeque<SlaveSensors> =
         std::collections::VecDeque::with_capacity(opts.sensor_age_periods + 1);
     let mut k = 0usize;
+    // Slave ticks until the next master tick (a counter: no integer division per tick).
+    let mut to_master_tick = 0usize;
     while k < cap_ticks {
         let t = k as f64 * dt;
-        let master_tick = k.is_multiple_of(ratio);
+        let master_tick = to_master_tick == 0;
+        to_master_tick = if master_tick {
+            ratio - 1
+        } else {
+            to_master_tick - 1
+        };
         if master_tick {
-            if let Some(m) = to_master.receive(t) {
-                master.on_slave(&m);
+            match master_period(
+                t,
+                dt_m,
+                &mut master_hw,
+                &mut master,
+                &mut to_master,
+                &mut to_slave,
+                opts.duration_s,
+                rtt_s,
+            )? {
+                Some(rec) => pending_master = Some(rec),
+                None => break,
             }
-            let sensors = master_hw.read(dt_m).map_err(|e| e.to_string())?;
-            let tick = master.step(dt_m, &sensors, true);
-            master_hw.write(tick.out.u_n_m).map_err(|e| e.to_string())?;
-            master_hw.set_engaged(tick.engaged);
-            let mut msg = MasterToSlave::new(Stamp::default());
-            master.fill(&sensors, true, &mut msg);
-            to_slave.send(t, msg);
-            let op = master_hw.operator().unwrap_or_default();
-            if op.started && op.task_s >= opts.duration_s {
-                break;
-            }
-            pending_master = Some(tick.record(t, &sensors, &op, rtt_s, 0));
         }
 
         if let Some(m) = to_slave.receive(t) {
@@ -140,22 +145,27 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
         }
         if k > 0 {
             let fresh = slave_hw.read(dt).map_err(|e| e.to_string())?;
-            aged.push_back(fresh);
-            if aged.len() > opts.sensor_age_periods {
-                slave_sensors = aged.pop_front().unwrap_or(fresh);
+            if opts.sensor_age_periods == 0 {
+                slave_sensors = fresh;
+            } else {
+                aged.push_back(fresh);
+                if aged.len() > opts.sensor_age_periods {
+                    slave_sensors = aged.pop_front().unwrap_or(fresh);
+                }
             }
         }
-        let live = slave.has_master();
-        let tick = slave.step(dt, &slave_sensors, live);
-        let applied = slave_hw
-            .write(tick.out.voltage_v)
-            .map_err(|e| e.to_string())?;
-        slave.applied(applied);
+        slave_period(
+            t,
+            dt,
+            master_tick,
+            rtt_s,
+            &mut slave,
+            &mut slave_hw,
+            &slave_sensors,
+            &mut to_master,
+            &mut slave_rec,
+        )?;
         if master_tick {
-            let mut msg = SlaveToMaster::new(Stamp::default());
-            slave.fill(&slave_sensors, &mut msg);
-            to_master.send(t, msg);
-            slave_rec.push(tick.record(t, &slave_sensors, applied, slave.voltage_tv_v(), rtt_s, 0));
             if let Some(m) = pending_master.take() {
                 master_rec.push(m);
             }
@@ -173,6 +183,69 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
         realtime_factor: simulated_s / wall_s.max(1e-9),
         simulated_s,
     })
+}
+
+/// One master period: the newest slave message, the device, the law, the message to the slave.
+/// `None` when the operator's task is over. Out of line: it runs once per `ratio` slave
+/// periods, and kept apart it leaves the slave period's code its registers.
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+fn master_period(
+    t: f64,
+    dt_m: f64,
+    master_hw: &mut SimMaster,
+    master: &mut MasterSide,
+    to_master: &mut DelayLine<SlaveToMaster>,
+    to_slave: &mut DelayLine<MasterToSlave>,
+    duration_s: f64,
+    rtt_s: f64,
+) -> Result<Option<MasterRecord>, String> {
+    if let Some(m) = to_master.receive(t) {
+        master.on_slave(&m);
+    }
+    let sensors = master_hw.read(dt_m).map_err(|e| e.to_string())?;
+    let tick = master.step(dt_m, &sensors, true);
+    master_hw.write(tick.out.u_n_m).map_err(|e| e.to_string())?;
+    master_hw.set_engaged(tick.engaged);
+    let mut msg = MasterToSlave::new(Stamp::default());
+    master.fill(&sensors, true, &mut msg);
+    to_slave.send(t, msg);
+    let op = master_hw.operator().unwrap_or_default();
+    if op.started && op.task_s >= duration_s {
+        return Ok(None);
+    }
+    Ok(Some(tick.record(t, &sensors, &op, rtt_s, 0)))
+}
+
+/// The slave's law for one period, the voltage to the stage, and on master ticks the message
+/// to the master and the recording's row. Out of line, so the law's working values get the
+/// registers rather than everything else the loop keeps.
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+fn slave_period(
+    t: f64,
+    dt: f64,
+    master_tick: bool,
+    rtt_s: f64,
+    slave: &mut SlaveSide,
+    slave_hw: &mut SimSlave,
+    sensors: &SlaveSensors,
+    to_master: &mut DelayLine<SlaveToMaster>,
+    records: &mut Vec<SlaveRecord>,
+) -> Result<(), String> {
+    let live = slave.has_master();
+    let tick = slave.step(dt, sensors, live);
+    let applied = slave_hw
+        .write(tick.out.voltage_v)
+        .map_err(|e| e.to_string())?;
+    slave.applied(applied);
+    if master_tick {
+        let mut msg = SlaveToMaster::new(Stamp::default());
+        slave.fill(sensors, &mut msg);
+        to_master.send(t, msg);
+        records.push(tick.record(t, sensors, applied, slave.voltage_tv_v(), rtt_s, 0));
+    }
+    Ok(())
 }
 
 /// The metrics of a pair of recordings (the simulator's, or the nodes' read back from CSV).

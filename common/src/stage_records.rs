@@ -36,7 +36,7 @@ pub fn open_loop_record(
         rec.voltage_v.push(stage.voltage_v());
         rec.displacement_um.push(stage.measure_um());
         for j in 0..oversample {
-            stage.advance(dt, |_, _| 0.0);
+            stage.advance_free(dt);
             stage.set_voltage(drive(t + (j + 1) as f64 * dt));
         }
     }

@@ -2,7 +2,8 @@
 //! model, with the amplifier clamp handled so that the model keeps tracking the voltage that
 //! was really applied (`H_x(v(t − δ))` in `P_est` is the model's output for that voltage).
 
-use crate::hysteresis::{InverseModel, LinearModel, ModifiedPi};
+use super::incremental_pi::IncrementalPi;
+use crate::hysteresis::{LinearModel, ModifiedPi};
 
 /// The model the feedforward inverts.
 #[derive(Debug, Clone)]
@@ -24,7 +25,7 @@ impl FeedforwardModel {
     }
 }
 
-/// Streaming inverse with preallocated states.
+/// Streaming inverse with preallocated states (updated incrementally: `incremental_pi`).
 #[derive(Debug, Clone)]
 pub struct Compensator {
     kind: Kind,
@@ -36,12 +37,7 @@ pub struct Compensator {
 
 #[derive(Debug, Clone)]
 enum Kind {
-    Pi {
-        model: Box<ModifiedPi>,
-        inverse: Box<InverseModel>,
-        forward_state: Vec<f64>,
-        inverse_state: Vec<f64>,
-    },
+    Pi(Box<IncrementalPi>),
     Linear(LinearModel),
 }
 
@@ -51,20 +47,8 @@ impl Compensator {
         let v0 = v0.clamp(v_min, v_max);
         let (kind, x0) = match model {
             FeedforwardModel::Pi(model) => {
-                let inverse = model.inverse();
-                let mut forward_state = model.rest_state(v0);
-                let x0 = model.step(&mut forward_state, v0);
-                let mut inverse_state = vec![0.0; inverse.n_play()];
-                inverse.state_from_forward(&forward_state, &mut inverse_state);
-                (
-                    Kind::Pi {
-                        model: Box::new(model),
-                        inverse: Box::new(inverse),
-                        forward_state,
-                        inverse_state,
-                    },
-                    x0,
-                )
+                let (pi, x0) = IncrementalPi::at_rest(&model, v0);
+                (Kind::Pi(Box::new(pi)), x0)
             }
             FeedforwardModel::Linear(l) => (Kind::Linear(l), l.predict(v0)),
         };
@@ -84,20 +68,14 @@ impl Compensator {
     pub fn command(&mut self, x_desired_um: f64) -> f64 {
         let (v_min, v_max) = (self.v_min, self.v_max);
         match &mut self.kind {
-            Kind::Pi {
-                model,
-                inverse,
-                forward_state,
-                inverse_state,
-            } => {
-                let v = inverse.step(inverse_state, x_desired_um);
+            Kind::Pi(pi) => {
+                let v = pi.invert(x_desired_um);
                 let v = if v.is_finite() {
                     v.clamp(v_min, v_max)
                 } else {
                     self.last_v
                 };
-                self.last_x_um = model.step(forward_state, v);
-                inverse.state_from_forward(forward_state, inverse_state);
+                self.last_x_um = pi.step(v);
                 self.last_v = v;
             }
             Kind::Linear(l) => {
@@ -118,15 +96,7 @@ impl Compensator {
     pub fn apply(&mut self, v: f64) -> f64 {
         let v = v.clamp(self.v_min, self.v_max);
         match &mut self.kind {
-            Kind::Pi {
-                model,
-                inverse,
-                forward_state,
-                inverse_state,
-            } => {
-                self.last_x_um = model.step(forward_state, v);
-                inverse.state_from_forward(forward_state, inverse_state);
-            }
+            Kind::Pi(pi) => self.last_x_um = pi.step(v),
             Kind::Linear(l) => self.last_x_um = l.predict(v),
         }
         self.last_v = v;

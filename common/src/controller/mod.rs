@@ -3,6 +3,7 @@
 //! plots can see inside. The same code runs in the simulator and in the real-time nodes.
 
 pub mod compensator;
+mod incremental_pi;
 pub mod master;
 pub mod reference;
 pub mod slave;

@@ -159,7 +159,6 @@ pub struct SlaveController {
     imp: SlaveImpedance,
     gamma: f64,
     lambda: f64,
-    phi: f64,
     switching: Switching,
     use_p_est: bool,
     velocity: Differentiator,
@@ -169,6 +168,11 @@ pub struct SlaveController {
     integral: f64,
     compensator: Compensator,
     slew_limit_v_per_s: Option<f64>,
+    /// `1/m̄`, `1/φ` and `10⁶/k` (µm per N of actuator force): the step multiplies, since the
+    /// law sits on the loop's critical path.
+    per_mass: f64,
+    per_phi: f64,
+    um_per_n: f64,
 }
 
 /// Measurements and reference for one step (SI).
@@ -207,11 +211,8 @@ impl SlaveController {
         compensator: Compensator,
     ) -> SlaveController {
         SlaveController {
-            nominal,
-            imp,
             gamma: c.gamma_n,
             lambda: c.lambda_n_s_per_m,
-            phi: c.boundary_layer_m_s,
             switching: c.switching,
             use_p_est: c.perturbation_estimation,
             velocity: Differentiator::new(c.velocity_filter_hz),
@@ -220,6 +221,11 @@ impl SlaveController {
             integral: 0.0,
             compensator,
             slew_limit_v_per_s: None,
+            per_mass: 1.0 / imp.mass_kg,
+            per_phi: 1.0 / c.boundary_layer_m_s,
+            um_per_n: 1e6 / nominal.stiffness_n_per_m,
+            nominal,
+            imp,
         }
     }
 
@@ -255,11 +261,7 @@ impl SlaveController {
             self.nominal.damping_n_s_per_m,
             self.nominal.stiffness_n_per_m,
         );
-        let (mb, bb, kb) = (
-            self.imp.mass_kg,
-            self.imp.damping_n_s_per_m,
-            self.imp.stiffness_n_per_m,
-        );
+        let (bb, kb) = (self.imp.damping_n_s_per_m, self.imp.stiffness_n_per_m);
         let x = i.x_m;
         let xdot = self.velocity.update(x, dt_s);
         let xddot = self.acceleration.update(xdot, dt_s);
@@ -268,8 +270,9 @@ impl SlaveController {
         let v_err = xdot - r.v_m_s;
 
         // P_est with the force the model says the previous voltage produced: k H_x(v(t − δ)).
+        // Sums add the filtered derivatives last: they end the loop's critical path.
         let f_prev = k * self.compensator.model_output_um() * 1e-6;
-        let p_raw = m * xddot + b * xdot + k * x - f_prev + i.f_e_n;
+        let p_raw = k * x - f_prev + i.f_e_n + b * xdot + m * xddot;
         let p_est = if self.use_p_est {
             self.p_est_filter.update(p_raw, dt_s)
         } else {
@@ -277,9 +280,9 @@ impl SlaveController {
         };
 
         self.integral += (kb * x_err + i.f_e_n) * dt_s;
-        let s = v_err + (bb * x_err + self.integral) / mb;
+        let s = v_err + (bb * x_err + self.integral) * self.per_mass;
         let switch = match self.switching {
-            Switching::Sat => (s / self.phi).clamp(-1.0, 1.0),
+            Switching::Sat => (s * self.per_phi).clamp(-1.0, 1.0),
             Switching::Sgn => {
                 if s > 0.0 {
                     1.0
@@ -291,12 +294,12 @@ impl SlaveController {
             }
         };
         let switching_n = self.gamma * switch;
-        let xddot_des = r.a_m_s2 - (bb * v_err + kb * x_err + i.f_e_n) / mb;
+        let xddot_des = r.a_m_s2 - (kb * x_err + i.f_e_n + bb * v_err) * self.per_mass;
         let force_cmd =
-            m * xddot_des + b * xdot + k * x + i.f_e_n - p_est - switching_n - self.lambda * s;
+            k * x + i.f_e_n + b * xdot + m * xddot_des - self.lambda * s - switching_n - p_est;
 
         let prev_v = self.compensator.last_voltage();
-        let mut v = self.compensator.command(force_cmd / k * 1e6);
+        let mut v = self.compensator.command(force_cmd * self.um_per_n);
         if let Some(rate) = self.slew_limit_v_per_s {
             let dv = rate * dt_s;
             let limited = v.clamp(prev_v - dv, prev_v + dv);

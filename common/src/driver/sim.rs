@@ -87,12 +87,9 @@ impl Hardware for SimMaster {
     type Sensors = MasterSensors;
 
     fn read(&mut self, period_s: f64) -> Result<MasterSensors, DriverError> {
-        let intended = self.intended;
-        let (op, lever) = (&self.operator, self.lever_m);
+        let hand = self.operator.hand_spring(self.lever_m, self.intended);
         let substeps = (period_s / self.substep_s).ceil().max(1.0) as usize;
-        self.device.advance(period_s, substeps, |th, om| {
-            op.hand_force_n(lever, intended, th, om)
-        });
+        self.device.advance_with_hand(period_s, substeps, &hand);
         self.t_s += period_s;
         self.intended = self.intended_rad();
         let f_h = self.operator.hand_force_n(
@@ -164,8 +161,7 @@ impl Hardware for SimSlave {
     type Sensors = SlaveSensors;
 
     fn read(&mut self, period_s: f64) -> Result<SlaveSensors, DriverError> {
-        let env = &self.env;
-        self.stage.advance(period_s, |x, v| env.force_n(x, v));
+        self.stage.advance_against(period_s, self.env.law());
         let (x, v) = (self.stage.position_m(), self.stage.velocity_m_s());
         Ok(SlaveSensors {
             x_um: self.stage.measure_um(),

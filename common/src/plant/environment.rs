@@ -43,26 +43,69 @@ impl EnvironmentParams {
     }
 }
 
+/// The contact's force law: a unilateral spring–damper past `contact_m`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ContactLaw {
+    /// Where contact begins (m; infinite: nowhere).
+    pub contact_m: f64,
+    pub stiffness_n_per_m: f64,
+    pub damping_n_s_per_m: f64,
+}
+
+impl ContactLaw {
+    /// Nothing to touch.
+    pub const NONE: ContactLaw = ContactLaw {
+        contact_m: f64::INFINITY,
+        stiffness_n_per_m: 0.0,
+        damping_n_s_per_m: 0.0,
+    };
+
+    /// Force on the end effector, pushing it back (≥ 0: it cannot pull).
+    #[inline]
+    pub fn force_n(&self, x_m: f64, v_m_s: f64) -> f64 {
+        let pen = x_m - self.contact_m;
+        if pen > 0.0 {
+            (self.stiffness_n_per_m * pen + self.damping_n_s_per_m * v_m_s).max(0.0)
+        } else {
+            0.0
+        }
+    }
+
+    /// The same law, bit for bit (cheaper than `==` on three floats, which minds NaN).
+    #[inline]
+    pub fn same_as(&self, other: &ContactLaw) -> bool {
+        self.contact_m.to_bits() == other.contact_m.to_bits()
+            && self.stiffness_n_per_m.to_bits() == other.stiffness_n_per_m.to_bits()
+            && self.damping_n_s_per_m.to_bits() == other.damping_n_s_per_m.to_bits()
+    }
+
+    /// Whether it can exert any force at all.
+    pub fn pushes(&self) -> bool {
+        self.contact_m < f64::INFINITY
+            && (self.stiffness_n_per_m > 0.0 || self.damping_n_s_per_m > 0.0)
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Cantilever {
-    contact_m: f64,
-    k: f64,
-    b: f64,
+    law: ContactLaw,
     noise_n: f64,
     rng: ChaCha8Rng,
 }
 
 impl Cantilever {
-    /// `None` for free motion: no contact anywhere.
+    /// `enabled = false` for free motion: no contact anywhere.
     pub fn new(p: &EnvironmentParams, enabled: bool, seed: u64) -> Cantilever {
         Cantilever {
-            contact_m: if enabled {
-                p.contact_position_um * 1e-6
-            } else {
-                f64::INFINITY
+            law: ContactLaw {
+                contact_m: if enabled {
+                    p.contact_position_um * 1e-6
+                } else {
+                    f64::INFINITY
+                },
+                stiffness_n_per_m: p.stiffness_n_per_m,
+                damping_n_s_per_m: p.damping_n_s_per_m,
             },
-            k: p.stiffness_n_per_m,
-            b: p.damping_n_s_per_m,
             noise_n: p.force_noise_n,
             rng: ChaCha8Rng::seed_from_u64(seed),
         }
@@ -71,12 +114,11 @@ impl Cantilever {
     /// Force the cantilever exerts on the end effector, pushing it back (≥ 0: it cannot pull).
     #[inline]
     pub fn force_n(&self, x_m: f64, v_m_s: f64) -> f64 {
-        let pen = x_m - self.contact_m;
-        if pen > 0.0 {
-            (self.k * pen + self.b * v_m_s).max(0.0)
-        } else {
-            0.0
-        }
+        self.law.force_n(x_m, v_m_s)
+    }
+
+    pub fn law(&self) -> &ContactLaw {
+        &self.law
     }
 
     /// A load-cell reading of the contact force.

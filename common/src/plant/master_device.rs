@@ -7,6 +7,7 @@ use rand_distr::{Distribution, StandardNormal};
 
 use serde::{Deserialize, Serialize};
 
+use super::linear_step::{rk4, Rk4Map};
 use super::piezo_stage::quantise;
 use crate::checks;
 
@@ -60,6 +61,16 @@ impl MasterDeviceParams {
     }
 }
 
+/// A linear hand on the handle: `F_h = k (θ_i − θ) + b (θ̇_i − θ̇)` toward an intended angle
+/// and rate that are held over the period.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HandSpring {
+    pub stiffness_n_per_rad: f64,
+    pub damping_n_s_per_rad: f64,
+    pub intended_rad: f64,
+    pub intended_rad_s: f64,
+}
+
 #[derive(Debug, Clone)]
 pub struct MasterDevice {
     p: MasterDeviceParams,
@@ -67,6 +78,8 @@ pub struct MasterDevice {
     omega_rad_s: f64,
     torque_n_m: f64,
     rng: ChaCha8Rng,
+    /// The RK4 map of the last period, sub-step count and hand impedance (`advance_with_hand`).
+    map: Option<(f64, usize, f64, f64, Rk4Map)>,
 }
 
 impl MasterDevice {
@@ -77,6 +90,7 @@ impl MasterDevice {
             omega_rad_s: 0.0,
             torque_n_m: 0.0,
             rng: ChaCha8Rng::seed_from_u64(seed),
+            map: None,
         }
     }
 
@@ -98,8 +112,6 @@ impl MasterDevice {
     /// Integrates eq (1) over `dt_s` (RK4, `substeps` steps) with the torque held and the
     /// handle force `f_h(θ, θ̇)` from the operator.
     pub fn advance(&mut self, dt_s: f64, substeps: usize, f_h: impl Fn(f64, f64) -> f64) {
-        let n = substeps.max(1);
-        let h = dt_s / n as f64;
         let p = &self.p;
         let u = self.torque_n_m;
         let acc = |th: f64, om: f64| {
@@ -108,15 +120,36 @@ impl MasterDevice {
                 - p.stiffness_n_m_per_rad * th)
                 / p.inertia_kg_m2
         };
-        for _ in 0..n {
-            let (x, v) = (self.theta_rad, self.omega_rad_s);
-            let (k1x, k1v) = (v, acc(x, v));
-            let (k2x, k2v) = (v + 0.5 * h * k1v, acc(x + 0.5 * h * k1x, v + 0.5 * h * k1v));
-            let (k3x, k3v) = (v + 0.5 * h * k2v, acc(x + 0.5 * h * k2x, v + 0.5 * h * k2v));
-            let (k4x, k4v) = (v + h * k3v, acc(x + h * k3x, v + h * k3v));
-            self.theta_rad = x + h / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x);
-            self.omega_rad_s = v + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v);
-        }
+        rk4(
+            &mut self.theta_rad,
+            &mut self.omega_rad_s,
+            dt_s,
+            substeps,
+            acc,
+        );
+    }
+
+    /// [`Self::advance`] under a linear hand: the same RK4, computed as the affine map it is.
+    pub fn advance_with_hand(&mut self, dt_s: f64, substeps: usize, hand: &HandSpring) {
+        let (kh, bh) = (hand.stiffness_n_per_rad, hand.damping_n_s_per_rad);
+        let p = &self.p;
+        let (j, l) = (p.inertia_kg_m2, p.lever_arm_m);
+        let map = match self.map {
+            Some((dt, n, k, b, map)) if dt == dt_s && n == substeps && k == kh && b == bh => map,
+            _ => {
+                let n = substeps.max(1);
+                let map = Rk4Map::new(
+                    -(p.stiffness_n_m_per_rad + l * kh) / j,
+                    -(p.damping_n_m_s_per_rad + l * bh) / j,
+                    dt_s / n as f64,
+                    n,
+                );
+                self.map = Some((dt_s, substeps, kh, bh, map));
+                map
+            }
+        };
+        let a0 = (self.torque_n_m + l * (kh * hand.intended_rad + bh * hand.intended_rad_s)) / j;
+        (self.theta_rad, self.omega_rad_s) = map.apply(self.theta_rad, self.omega_rad_s, a0);
     }
 
     pub fn angle_rad(&self) -> f64 {

@@ -5,6 +5,7 @@ use std::f64::consts::TAU;
 
 use serde::{Deserialize, Serialize};
 
+use super::master_device::HandSpring;
 use crate::checks;
 
 /// The simulated operator: a passive hand impedance pulling the handle toward an intended
@@ -166,6 +167,16 @@ impl Operator {
         let (th_i, om_i) = intended;
         self.p.stiffness_n_per_m * lever_m * (th_i - theta_rad)
             + self.p.damping_n_s_per_m * lever_m * (om_i - omega_rad_s)
+    }
+
+    /// The same hand as a [`HandSpring`] (N per rad of the handle's angle).
+    pub fn hand_spring(&self, lever_m: f64, intended: (f64, f64)) -> HandSpring {
+        HandSpring {
+            stiffness_n_per_rad: self.p.stiffness_n_per_m * lever_m,
+            damping_n_s_per_rad: self.p.damping_n_s_per_m * lever_m,
+            intended_rad: intended.0,
+            intended_rad_s: intended.1,
+        }
     }
 
     pub fn scenario(&self) -> Scenario {

@@ -9,6 +9,8 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+use super::environment::ContactLaw;
+use super::linear_step::{rk4, Rk4Map};
 use super::preisach::{Preisach, PreisachParams};
 
 /// Which family the stage's true hysteresis comes from.
@@ -259,6 +261,43 @@ pub struct PiezoStage {
     v_m_s: f64,
     voltage_v: f64,
     rng: ChaCha8Rng,
+    /// The RK4 maps of the last period and contact law (`advance_against`).
+    maps: Option<StageMaps>,
+}
+
+/// One period of the stage's RK4 as affine maps: free, and pressed against the environment.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct StageMaps {
+    dt_s: f64,
+    law: ContactLaw,
+    free: Rk4Map,
+    touching: Rk4Map,
+    /// `k/m`: the held input's acceleration per metre of static displacement.
+    drive_per_m: f64,
+    /// `k_e·c/m`: the wall's share of the held input in contact.
+    contact_accel_m_s2: f64,
+}
+
+/// Sub-steps of a period of `dt_s`: the period split evenly, none longer than `substep_s`.
+fn substeps(p: &PiezoStageParams, dt_s: f64) -> usize {
+    (dt_s / p.substep_s).ceil().max(1.0) as usize
+}
+
+impl StageMaps {
+    fn new(p: &PiezoStageParams, dt_s: f64, law: &ContactLaw) -> StageMaps {
+        let n = substeps(p, dt_s);
+        let h = dt_s / n as f64;
+        let (m, b, k) = (p.mass_kg, p.damping_n_s_per_m, p.stiffness_n_per_m);
+        let (ke, be) = (law.stiffness_n_per_m, law.damping_n_s_per_m);
+        StageMaps {
+            dt_s,
+            law: *law,
+            free: Rk4Map::new(-k / m, -b / m, h, n),
+            touching: Rk4Map::new(-(k + ke) / m, -(b + be) / m, h, n),
+            drive_per_m: k / m,
+            contact_accel_m_s2: ke * law.contact_m / m,
+        }
+    }
 }
 
 impl PiezoStage {
@@ -275,6 +314,7 @@ impl PiezoStage {
             v_m_s: 0.0,
             voltage_v: v0,
             rng: ChaCha8Rng::seed_from_u64(seed),
+            maps: None,
         }
     }
 
@@ -291,11 +331,14 @@ impl PiezoStage {
         v
     }
 
+    fn substeps(&self, dt_s: f64) -> usize {
+        substeps(&self.p, dt_s)
+    }
+
     /// Integrates the dynamics over `dt_s` with the voltage held, under an external force
     /// `force_n(x_m, v_m_s)` pushing against the stage (the environment's reaction, `F_e`).
     pub fn advance(&mut self, dt_s: f64, force_n: impl Fn(f64, f64) -> f64) {
-        let steps = (dt_s / self.p.substep_s).ceil().max(1.0) as usize;
-        let h = dt_s / steps as f64;
+        let steps = self.substeps(dt_s);
         let (m, b, k) = (
             self.p.mass_kg,
             self.p.damping_n_s_per_m,
@@ -303,15 +346,60 @@ impl PiezoStage {
         );
         let drive = k * self.x_static_m;
         let acc = |x: f64, v: f64| (drive - b * v - k * x - force_n(x, v)) / m;
-        for _ in 0..steps {
-            let (x, v) = (self.x_m, self.v_m_s);
-            let (k1x, k1v) = (v, acc(x, v));
-            let (k2x, k2v) = (v + 0.5 * h * k1v, acc(x + 0.5 * h * k1x, v + 0.5 * h * k1v));
-            let (k3x, k3v) = (v + 0.5 * h * k2v, acc(x + 0.5 * h * k2x, v + 0.5 * h * k2v));
-            let (k4x, k4v) = (v + h * k3v, acc(x + h * k3x, v + h * k3v));
-            self.x_m = x + h / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x);
-            self.v_m_s = v + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v);
+        rk4(&mut self.x_m, &mut self.v_m_s, dt_s, steps, acc);
+    }
+
+    /// [`Self::advance`] against the environment's contact law, the same RK4 computed as the
+    /// affine map it is while the stage stays on one side of the contact for the whole period
+    /// (free, or pressed in): six products instead of sixteen force evaluations. Periods that
+    /// may touch the contact's edge take the explicit sub-steps.
+    pub fn advance_against(&mut self, dt_s: f64, law: &ContactLaw) {
+        if self
+            .maps
+            .as_ref()
+            .is_some_and(|m| m.dt_s.to_bits() != dt_s.to_bits() || !m.law.same_as(law))
+        {
+            self.maps = None;
         }
+        let p = &self.p;
+        let maps = self
+            .maps
+            .get_or_insert_with(|| StageMaps::new(p, dt_s, law));
+        let (x0, v0) = (self.x_m, self.v_m_s);
+        let drive = maps.drive_per_m * self.x_static_m;
+        let c = law.contact_m;
+        let (map, a0, pressed) = if x0 < c || !law.pushes() {
+            (&maps.free, drive, false)
+        } else {
+            (&maps.touching, drive + maps.contact_accel_m_s2, true)
+        };
+        let (x1, v1) = map.apply(x0, v0, a0);
+        // How far any RK4 stage point of the period can lie beyond the ends: the period is a
+        // small fraction of the resonance period, so twice the first- and second-order terms
+        // bound it with room to spare.
+        let speed = v0.abs() + v1.abs();
+        let accel = map.acceleration(x0, v0, a0).abs() + map.acceleration(x1, v1, a0).abs();
+        let reach = 2.0 * dt_s * (speed + dt_s * accel);
+        let one_side = if pressed {
+            let pen_lo = x0.min(x1) - reach - c;
+            // The cantilever pushes (it cannot pull) at every stage point.
+            pen_lo > 0.0
+                && law.stiffness_n_per_m * pen_lo
+                    > law.damping_n_s_per_m * (speed + dt_s * accel) * 2.0
+        } else {
+            x0.max(x1) + reach < c
+        };
+        if one_side {
+            self.x_m = x1;
+            self.v_m_s = v1;
+        } else {
+            self.advance(dt_s, |x, v| law.force_n(x, v));
+        }
+    }
+
+    /// [`Self::advance`] with nothing touching the stage.
+    pub fn advance_free(&mut self, dt_s: f64) {
+        self.advance_against(dt_s, &ContactLaw::NONE);
     }
 
     /// True position (m) and velocity (m/s).
@@ -338,13 +426,28 @@ impl PiezoStage {
 }
 
 /// Rounds to the nearest multiple of `step` (no-op for `step = 0`).
+#[inline]
 pub fn quantise(x: f64, step: f64) -> f64 {
-    // `+ 0.0` turns a negative zero into a positive one, so records never print "-0".
+    // `+ 0.0` turns a negative zero into a positive one, so records never print "-0". The
+    // reciprocal does not depend on `x`, so only a product is on the sensor's critical path.
     if step > 0.0 {
-        (x / step).round() * step + 0.0
+        round_half_away(x * (1.0 / step)) * step + 0.0
     } else {
         x + 0.0
     }
+}
+
+/// `f64::round` (half away from zero) inline, without the library call the baseline x86-64
+/// target makes of it: `trunc(x ± (½ − 2⁻⁵⁴))`. The sum rounds to the next integer exactly when
+/// `|x|`'s fraction is at least ½ (the constant is ½ less half an ulp of ½, so `x` just below
+/// a half stays below it). The sign of a zero result may differ, which `quantise` erases.
+#[inline]
+fn round_half_away(x: f64) -> f64 {
+    // 2^52: from there on every f64 is an integer (NaN fails the test and is returned too).
+    if !(x.abs() < 4_503_599_627_370_496.0) {
+        return x;
+    }
+    (x + 0.499_999_999_999_999_94_f64.copysign(x)) as i64 as f64
 }
 
 #[cfg(test)]
@@ -397,11 +500,81 @@ mod tests {
     }
 
     #[test]
+    fn quantise_rounds_half_away_from_zero_as_f64_round_does() {
+        let step = 0.002;
+        let same = |x: f64| round_half_away(x) == x.round();
+        // Half-integers and their neighbours one ulp away, at every magnitude up to 2^53.
+        for e in -60..54 {
+            let mag = 2f64.powi(e);
+            for base in [mag, mag + 0.5, mag - 0.5, (mag * 0.7).floor() + 0.5] {
+                if base <= 0.0 {
+                    continue;
+                }
+                // One ulp either side (positive values: the bit patterns are ordered).
+                let (up, down) = (
+                    f64::from_bits(base.to_bits() + 1),
+                    f64::from_bits(base.to_bits() - 1),
+                );
+                for x in [base, up, down] {
+                    assert!(same(x) && same(-x), "{x}");
+                }
+            }
+        }
+        let mut bits = 0x9E37_79B9_7F4A_7C15u64;
+        for _ in 0..200_000 {
+            bits ^= bits << 13;
+            bits ^= bits >> 7;
+            bits ^= bits << 17;
+            let x = f64::from_bits(bits);
+            let scaled = (bits >> 11) as f64 / (1u64 << 20) as f64 - 4e6;
+            assert!(same(x) || x.is_nan(), "{x}");
+            assert!(same(scaled), "{scaled}");
+        }
+        assert!(round_half_away(f64::NAN).is_nan());
+        assert_eq!(round_half_away(f64::INFINITY), f64::INFINITY);
+        let q = quantise(-0.0004, step);
+        assert_eq!(q.to_bits(), 0.0f64.to_bits(), "no negative zero");
+        assert_eq!(quantise(0.0031, step), 2.0 * step);
+    }
+
+    #[test]
     fn clamps_voltage_to_the_amplifier_range() {
         let mut s = PiezoStage::new(PiezoStageParams::default(), 1);
         assert_eq!(s.set_voltage(150.0), 100.0);
         assert_eq!(s.set_voltage(-5.0), 0.0);
         assert_eq!(s.set_voltage(f64::NAN), 0.0);
+    }
+
+    #[test]
+    fn the_affine_maps_follow_the_explicit_sub_steps_across_the_contact() {
+        use crate::plant::ContactLaw;
+        let law = ContactLaw {
+            contact_m: 50e-6,
+            stiffness_n_per_m: 300.0,
+            damping_n_s_per_m: 0.05,
+        };
+        let (mut fast, mut slow) = (
+            PiezoStage::new(PiezoStageParams::default(), 3),
+            PiezoStage::new(PiezoStageParams::default(), 3),
+        );
+        // Into the wall and back out, with steps that ring the resonance.
+        for k in 0..40_000 {
+            let v = 50.0 + 30.0 * (k as f64 * 2e-4).sin() + if k % 997 < 3 { 5.0 } else { 0.0 };
+            fast.set_voltage(v);
+            slow.set_voltage(v);
+            fast.advance_against(1e-4, &law);
+            slow.advance(1e-4, |x, v| law.force_n(x, v));
+            let (a, b) = (fast.position_m(), slow.position_m());
+            assert!(
+                (a - b).abs() <= 1e-12 * b.abs(),
+                "tick {k}: {a} against {b}"
+            );
+            let (a, b) = (fast.velocity_m_s(), slow.velocity_m_s());
+            assert!(
+                (a - b).abs() <= 1e-9 * (1e-3 + b.abs()),
+                "tick {k}: {a} against {b}"
+            );
+        }
     }
 
     #[test]

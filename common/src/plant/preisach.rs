@@ -87,8 +87,12 @@ impl PreisachParams {
 #[derive(Debug, Clone)]
 struct Everett {
     lo: f64,
-    step: f64,
+    /// `1/step` of the grid (the evaluation multiplies: it is on the plant's critical path).
+    per_step: f64,
     g: usize,
+    /// `g − 1`, the largest grid coordinate, and `g − 2`, the index of the last cell.
+    max_index: f64,
+    top_cell: u32,
     /// Row-major `g × g`, index `[i * g + j]` for `α = lo + i·step`, `β = lo + j·step`.
     table: Vec<f64>,
 }
@@ -137,7 +141,14 @@ impl Everett {
         if total > 0.0 {
             table.iter_mut().for_each(|e| *e /= total);
         }
-        Everett { lo, step, g, table }
+        Everett {
+            lo,
+            per_step: 1.0 / step,
+            g,
+            max_index: (g - 1) as f64,
+            top_cell: (g - 2) as u32,
+            table,
+        }
     }
 
     /// Bilinear interpolation of `E(α, β)`; zero when `α ≤ β`.
@@ -145,16 +156,44 @@ impl Everett {
         if alpha <= beta {
             return 0.0;
         }
-        let max = (self.g - 1) as f64;
-        let fa = ((alpha - self.lo) / self.step).clamp(0.0, max);
-        let fb = ((beta - self.lo) / self.step).clamp(0.0, max);
-        let (ia, ib) = ((fa as usize).min(self.g - 2), (fb as usize).min(self.g - 2));
-        let (ta, tb) = (fa - ia as f64, fb - ib as f64);
-        let t = |i: usize, j: usize| self.table[i * self.g + j];
-        let e = (1.0 - ta) * ((1.0 - tb) * t(ia, ib) + tb * t(ia, ib + 1))
-            + ta * ((1.0 - tb) * t(ia + 1, ib) + tb * t(ia + 1, ib + 1));
-        e.max(0.0)
+        // Grid coordinates clamped to [0, g − 1] (written as comparisons: single min/max
+        // instructions, where `f64::clamp` checks its bounds and minds NaN).
+        let max = self.max_index;
+        let coord = |v: f64| {
+            let f = (v - self.lo) * self.per_step;
+            let f = if f > 0.0 { f } else { 0.0 };
+            if f < max {
+                f
+            } else {
+                max
+            }
+        };
+        let (fa, fb) = (coord(alpha), coord(beta));
+        // `fa, fb ∈ [0, g − 1]`, g ≤ 2001: 32-bit conversions are exact, and one instruction
+        // each on the baseline target (64-bit unsigned ones are not).
+        let top = self.top_cell;
+        let (ia, ib) = ((fa as u32).min(top), (fb as u32).min(top));
+        let (ta, tb) = (fa - f64::from(ia), fb - f64::from(ib));
+        // The cell's four corners, one bounds check for all of them.
+        let g = self.g;
+        let base = ia as usize * g + ib as usize;
+        let t = &self.table[base..base + g + 2];
+        let e =
+            (1.0 - ta) * ((1.0 - tb) * t[0] + tb * t[1]) + ta * ((1.0 - tb) * t[g] + tb * t[g + 1]);
+        if e > 0.0 {
+            e
+        } else {
+            0.0
+        }
     }
+}
+
+/// One step of the memory staircase: a dominant extremum and the sum of the Everett
+/// contributions of every extremum up to and including it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Extremum {
+    at_v: f64,
+    completed: f64,
 }
 
 /// Preisach hysteresis state: the memory staircase of dominant extrema and the present input.
@@ -163,61 +202,67 @@ pub struct Preisach {
     everett: Everett,
     lo: f64,
     hi: f64,
-    /// Reversible displacement `∫ g(v) dv` from `lo`: `rev_scale·(exp(κ_r u) − 1)/κ_r` with
-    /// `u = (v − lo)/half`, or linear for `κ_r = 0`.
-    rev_scale_um: f64,
-    rev_skew: f64,
-    half: f64,
+    /// Reversible displacement `∫ g(v) dv` from `lo`, `rev_scale·(exp(κ_r u) − 1)/κ_r` with
+    /// `u = (v − lo)/half`, kept as `a·exp(c·(v − lo)) − a` (`a = rev_scale/κ_r`,
+    /// `c = κ_r/half`); linear, `slope·(v − lo)`, for `κ_r = 0`.
+    rev_amp_um: f64,
+    rev_rate_per_v: f64,
+    rev_slope_um_per_v: Option<f64>,
     hysteretic_um: f64,
     /// Alternating extrema `[m0 = lo, M1, m1, M2, …]`; odd length ⇒ the last is a minimum.
-    extrema: Vec<f64>,
-    /// Σ over completed extrema of their Everett contributions (kept incrementally).
-    completed: Vec<f64>,
+    stair: Vec<Extremum>,
     v: f64,
+    /// The last extremum's partial contribution at the present input, `±E` between the two:
+    /// when the input reverses, that is exactly the contribution of the extremum it leaves.
+    partial: f64,
 }
 
 impl Preisach {
     /// A demagnetised stage at the bottom of its range (every relay off).
     pub fn new(p: &PreisachParams, lo: f64, hi: f64) -> Preisach {
-        let span = hi - lo;
+        let half = 0.5 * (hi - lo);
+        let rev_scale_um = {
+            let rev = p.travel_um * (1.0 - p.hysteretic_fraction);
+            let k = p.reversible_skew * 2.0; // over the full span u goes 0 → 2
+            if k.abs() < 1e-12 {
+                rev
+            } else {
+                rev * p.reversible_skew / (k.exp() - 1.0)
+            }
+        };
+        let mut stair = Vec::with_capacity(64);
+        stair.push(Extremum {
+            at_v: lo,
+            completed: 0.0,
+        });
         Preisach {
             everett: Everett::new(p, lo, hi),
             lo,
             hi,
-            rev_scale_um: {
-                let rev = p.travel_um * (1.0 - p.hysteretic_fraction);
-                let k = p.reversible_skew * 2.0; // over the full span u goes 0 → 2
-                if k.abs() < 1e-12 {
-                    rev
-                } else {
-                    rev * p.reversible_skew / (k.exp() - 1.0)
-                }
-            },
-            rev_skew: p.reversible_skew,
-            half: 0.5 * span,
+            rev_amp_um: rev_scale_um / p.reversible_skew,
+            rev_rate_per_v: p.reversible_skew / half,
+            rev_slope_um_per_v: (p.reversible_skew.abs() < 1e-12)
+                .then_some(rev_scale_um / (2.0 * half)),
             hysteretic_um: p.travel_um * p.hysteretic_fraction,
-            extrema: {
-                let mut e = Vec::with_capacity(64);
-                e.push(lo);
-                e
-            },
-            completed: {
-                let mut c = Vec::with_capacity(64);
-                c.push(0.0);
-                c
-            },
+            stair,
             v: lo,
+            partial: 0.0,
         }
     }
 
     fn last_is_min(&self) -> bool {
-        self.extrema.len() % 2 == 1
+        self.stair.len() % 2 == 1
+    }
+
+    /// The last extremum (the staircase always holds the bottom of the range).
+    fn last(&self) -> Extremum {
+        self.stair[self.stair.len() - 1]
     }
 
     /// Contribution of extremum `k` given its predecessor: `+E(M, m_prev)` for a maximum,
     /// `−E(M_prev, m)` for a minimum.
     fn contribution(&self, k: usize) -> f64 {
-        let (prev, this) = (self.extrema[k - 1], self.extrema[k]);
+        let (prev, this) = (self.stair[k - 1].at_v, self.stair[k].at_v);
         if k % 2 == 1 {
             self.everett.eval(this, prev)
         } else {
@@ -225,62 +270,67 @@ impl Preisach {
         }
     }
 
-    fn push(&mut self, x: f64) {
-        self.extrema.push(x);
-        let k = self.extrema.len() - 1;
-        let c = self.completed[k - 1] + self.contribution(k);
-        self.completed.push(c);
-    }
-
-    fn pop2(&mut self) {
-        self.extrema.truncate(self.extrema.len() - 2);
-        self.completed.truncate(self.completed.len() - 2);
+    /// The present input becomes an extremum (the input reverses there).
+    fn push_present(&mut self) {
+        let completed = self.last().completed + self.partial;
+        self.stair.push(Extremum {
+            at_v: self.v,
+            completed,
+        });
+        debug_assert_eq!(
+            self.contribution(self.stair.len() - 1).to_bits(),
+            self.partial.to_bits()
+        );
     }
 
     /// Moves the input to `v` (clamped to the range) and returns the displacement (µm).
     pub fn update(&mut self, v: f64) -> f64 {
-        let u = v.clamp(self.lo, self.hi);
+        // Clamped (comparisons: no bound check or NaN handling; the stage never passes NaN).
+        let u = if v > self.lo { v } else { self.lo };
+        let u = if u < self.hi { u } else { self.hi };
         if self.last_is_min() {
             if u < self.v {
-                let top = self.v;
-                self.push(top);
+                self.push_present();
             }
         } else if u > self.v {
-            let bottom = self.v;
-            self.push(bottom);
+            self.push_present();
         }
         self.v = u;
         // Wiping-out: passing a previous extremum of the same kind erases that loop.
+        let n = |s: &Self| s.stair.len();
         if self.last_is_min() {
-            while self.extrema.len() >= 3 && u >= self.extrema[self.extrema.len() - 2] {
-                self.pop2();
+            while n(self) >= 3 && u >= self.stair[n(self) - 2].at_v {
+                self.stair.truncate(n(self) - 2);
             }
         } else {
-            while self.extrema.len() >= 3 && u <= self.extrema[self.extrema.len() - 2] {
-                self.pop2();
+            while n(self) >= 3 && u <= self.stair[n(self) - 2].at_v {
+                self.stair.truncate(n(self) - 2);
             }
         }
+        self.partial = self.partial_now();
         self.displacement_um()
     }
 
+    /// The displacement at the present input (µm).
     pub fn displacement_um(&self) -> f64 {
-        let k = self.extrema.len() - 1;
-        let last = self.extrema[k];
-        let partial = if self.last_is_min() {
-            self.everett.eval(self.v, last)
-        } else {
-            -self.everett.eval(last, self.v)
-        };
-        let on = self.completed[k] + partial;
+        let on = self.last().completed + self.partial;
         self.reversible_um() + self.hysteretic_um * on
     }
 
-    fn reversible_um(&self) -> f64 {
-        let u = (self.v - self.lo) / self.half;
-        if self.rev_skew.abs() < 1e-12 {
-            self.rev_scale_um * u / 2.0
+    fn partial_now(&self) -> f64 {
+        let last = self.last().at_v;
+        if self.last_is_min() {
+            self.everett.eval(self.v, last)
         } else {
-            self.rev_scale_um * ((self.rev_skew * u).exp() - 1.0) / self.rev_skew
+            -self.everett.eval(last, self.v)
+        }
+    }
+
+    fn reversible_um(&self) -> f64 {
+        let dv = self.v - self.lo;
+        match self.rev_slope_um_per_v {
+            Some(slope) => slope * dv,
+            None => self.rev_amp_um * (self.rev_rate_per_v * dv).exp() - self.rev_amp_um,
         }
     }
 }
@@ -328,7 +378,7 @@ mod tests {
         a.update(90.0);
         b.update(90.0);
         assert!((a.displacement_um() - b.displacement_um()).abs() < 1e-12);
-        assert_eq!(a.extrema, b.extrema);
+        assert_eq!(a.stair, b.stair);
         // Minor loops close: returning to a reversal point returns to its output.
         let mut c = model();
         c.update(70.0);
