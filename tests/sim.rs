@@ -118,3 +118,68 @@ fn sim_is_deterministic_and_writes_recording_and_figures() {
     bad_input(&teleop(d, &["sim", "--delay", "1,2,3"]), "--delay");
     bad_input(&teleop(d, &["sim", "--model", "nope.json"]), "nope.json");
 }
+
+#[test]
+fn a_sweep_file_gives_the_runs_of_sim_one_by_one_and_names_bad_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    fs::write(
+        d.join("sweep.toml"),
+        "[defaults]\nduration_s = 3\n\n[[runs]]\nname = \"base\"\n\n\
+         [[runs]]\nscenario = \"free-motion\"\nseed = 4\nset = { \"teleop.kf\" = 1 }\n",
+    )
+    .unwrap();
+    let out = ok(&teleop(d, &["sim", "--sweep", "sweep.toml"]));
+    let lines: Vec<serde_json::Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 2, "one JSON line per run");
+    let alone = [
+        json(&teleop(d, &["sim", "--duration", "3", "--json"])),
+        json(&teleop(
+            d,
+            &[
+                "sim",
+                "--duration",
+                "3",
+                "--scenario",
+                "free-motion",
+                "--seed",
+                "4",
+                "--kf",
+                "1",
+                "--json",
+            ],
+        )),
+    ];
+    for (swept, one) in lines.iter().zip(&alone) {
+        for k in [
+            "position_rmse_um",
+            "force_rmse_n",
+            "chattering_v_per_s",
+            "kf",
+        ] {
+            assert_eq!(
+                swept[k], one[k],
+                "{k}: the sweep's run differs from sim alone"
+            );
+        }
+        assert!(swept["realtime_factor"].as_f64().unwrap() > 1.0);
+    }
+    assert_eq!(lines[0]["name"], "base");
+    assert_eq!(lines[1]["name"], "run 2");
+    let array = json(&teleop(d, &["sim", "--sweep", "sweep.toml", "--json"]));
+    assert_eq!(array.as_array().map(Vec::len), Some(2));
+    fs::write(
+        d.join("bad.toml"),
+        "[[runs]]\nname = \"typo\"\nset = { \"slave.stage.stifness_n_per_m\" = 1 }\n",
+    )
+    .unwrap();
+    let e = bad_input(
+        &teleop(d, &["sim", "--sweep", "bad.toml"]),
+        "stifness_n_per_m",
+    );
+    assert!(e.contains("typo"), "{e}");
+    bad_input(&teleop(d, &["sim", "--sweep", "nope.toml"]), "nope.toml");
+}

@@ -1,5 +1,6 @@
 //! Control benchmarks: one master step, one slave step (with the inverse-PI feedforward and
-//! P_est), and the simulator at the default rates (real-time factor = simulated / wall time).
+//! P_est), and the simulator at the default rates (real-time factor = simulated / wall time):
+//! 10 s tasks, the default 60 s contact run of `teleop sim`, and a parallel sweep.
 //! Run: `cargo bench -p teleop-common --bench control`.
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
@@ -9,7 +10,7 @@ use teleop_common::controller::{
     SlaveReference,
 };
 use teleop_common::plant::Scenario;
-use teleop_common::sim::{self, SimOptions};
+use teleop_common::sim::{self, ModelSource, SimOptions, SweepRun};
 use teleop_common::stage_identification::startup_model;
 
 fn bench(c: &mut Criterion) {
@@ -84,6 +85,26 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    // The default `teleop sim` run: 60 s task, 66 s simulated.
+    g.bench_function("simulate_60s_Contact_default_run", |b| {
+        b.iter(|| {
+            let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
+            black_box(sim::run(&cfg, ff, &SimOptions::default()).unwrap().metrics)
+        })
+    });
+    // Eight independent 10 s contact runs (kf and seed varied) through the sweep runner, on
+    // every core; the model is given, so no start-up identification is timed.
+    let runs: Vec<SweepRun> = (0..8)
+        .map(|i| SweepRun {
+            duration_s: 10.0,
+            seed: i + 1,
+            ..SweepRun::new(format!("kf {}", 10 * (i + 1))).with("teleop.kf", 10.0 * (i + 1) as f64)
+        })
+        .collect();
+    let fixed = ModelSource::Fixed(Box::new(model.clone()), linear);
+    g.bench_function("sweep_8x10s_Contact_parallel", |b| {
+        b.iter(|| black_box(sim::sweep(&cfg, &runs, &fixed, &|_| {}).unwrap()))
+    });
     g.finish();
 }
 

@@ -4,6 +4,10 @@
 
 use std::time::Instant;
 
+pub mod sweep;
+
+pub use sweep::{sweep, ModelSource, SweepResult, SweepRun};
+
 use crate::config::Config;
 use crate::controller::{Compensator, FeedforwardModel};
 use crate::delay::DelayLine;

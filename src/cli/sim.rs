@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use clap::{Args, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 use teleop_common::config::Config;
 use teleop_common::controller::{FeedforwardModel, Switching};
@@ -13,7 +14,7 @@ use teleop_common::metrics::Metrics;
 use teleop_common::plant::PiezoStageParams;
 use teleop_common::recording::{MasterRecord, SlaveRecord};
 use teleop_common::signals::sawtooth;
-use teleop_common::sim::{self, SimOptions};
+use teleop_common::sim::{self, ModelSource, SimOptions};
 use teleop_common::stage_identification::startup_model;
 use teleop_common::stage_records::replay_voltage;
 
@@ -80,6 +81,33 @@ pub struct SimArgs {
     /// what a node's `udp` hardware driver adds.
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u16).range(0..=100))]
     pub sensor_age_periods: u16,
+    /// Run a sweep: many independent simulations from FILE, in parallel on every core
+    /// (RAYON_NUM_THREADS to limit), one JSON line per run on stdout in the file's order (a JSON
+    /// array with --json), a progress bar on stderr when long.
+    ///
+    /// FILE is TOML (or JSON of the same shape, for a name ending in .json):
+    ///
+    ///   [defaults]                  # optional, for every run
+    ///   duration_s = 20             # the run flags' names: scenario ("contact",
+    ///   seed = 1                    # "free-motion"), duration_s, seed,
+    ///   delay_s = [0.8, 0.7]        # delay_s = [T1, T2], sensor_age_periods
+    ///   set = { "teleop.kf" = 100 } # configuration overrides, dotted keys
+    ///
+    ///   [[runs]]
+    ///   name = "soft stage"         # optional ("run N" otherwise)
+    ///   set = { "slave.stage.stiffness_n_per_m" = 2.0e5, "slave.control.switching" = "sgn" }
+    ///
+    ///   [[runs]]
+    ///   scenario = "free-motion"
+    ///   seed = 2
+    ///
+    /// Overrides apply over --config, --delay, --kf and the ablation flags (the base for every
+    /// run); a run's set over the defaults'. Each line carries the run's parameters, t1_s, t2_s,
+    /// kf, the metrics, simulated_s, wall_s and realtime_factor. The feedforward model is
+    /// identified at start-up on each run's stage (once per distinct stage), or --model. A bad
+    /// file, key or value fails before any run, naming the run and the key (exit code 2).
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["scenario", "duration", "seed", "record", "plot", "sensor_age_periods"], verbatim_doc_comment)]
+    pub sweep: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
 }
@@ -140,6 +168,9 @@ impl RunArgs {
 }
 
 pub fn sim_cmd(a: &SimArgs) -> CliResult {
+    if let Some(path) = &a.sweep {
+        return sweep_cmd(a, path);
+    }
     let cfg = a.run.config()?;
     let mut opts = a.run.options()?;
     opts.sensor_age_periods = usize::from(a.sensor_age_periods);
@@ -173,6 +204,54 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
             if let Some(p) = p {
                 println!("  {what}: {}", p.display());
             }
+        }
+    }
+    Ok(())
+}
+
+/// `teleop sim --sweep FILE`.
+fn sweep_cmd(a: &SimArgs, path: &Path) -> CliResult {
+    let cfg = a.run.config()?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))?;
+    let runs = sim::sweep::parse(&text, &path.to_string_lossy())
+        .map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))?;
+    // Resolve every run before identifying anything: a typo fails at once.
+    for r in &runs {
+        r.resolve(&cfg)
+            .map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))?;
+    }
+    let models = match &a.run.model {
+        Some(_) => {
+            let (model, linear) = a.run.models(&cfg)?;
+            ModelSource::Fixed(Box::new(model), linear)
+        }
+        None => ModelSource::StartUp,
+    };
+    // A bar only for sweeps long enough to watch (indicatif draws nothing off a terminal).
+    let simulated: f64 = runs.iter().map(|r| r.duration_s).sum();
+    let bar = if runs.len() > 1 && simulated >= 600.0 {
+        ProgressBar::new(runs.len() as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} runs, {elapsed} (eta {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix("sweep");
+    let results = sim::sweep(&cfg, &runs, &models, &|_| bar.inc(1))
+        .map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))?;
+    bar.finish_and_clear();
+    let lines: Vec<serde_json::Value> = results
+        .iter()
+        .map(|r| serde_json::to_value(r).unwrap_or_default())
+        .collect();
+    if a.json {
+        print_json(&serde_json::Value::Array(lines));
+    } else {
+        for l in &lines {
+            print_json(l);
         }
     }
     Ok(())
