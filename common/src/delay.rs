@@ -35,7 +35,7 @@ impl<T: Copy> DelayLine<T> {
     #[inline]
     pub fn receive(&mut self, t_s: f64) -> Option<T> {
         let due = t_s - self.delay_s + 1e-12;
-        if !(self.oldest_sent_s <= due) {
+        if self.oldest_sent_s > due || self.oldest_sent_s.is_nan() {
             return None;
         }
         let mut latest = None;

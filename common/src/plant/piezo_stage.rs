@@ -443,8 +443,8 @@ pub fn quantise(x: f64, step: f64) -> f64 {
 /// a half stays below it). The sign of a zero result may differ, which `quantise` erases.
 #[inline]
 fn round_half_away(x: f64) -> f64 {
-    // 2^52: from there on every f64 is an integer (NaN fails the test and is returned too).
-    if !(x.abs() < 4_503_599_627_370_496.0) {
+    // 2^52: from there on every f64 is an integer (and NaN is returned as it is).
+    if x.is_nan() || x.abs() >= 4_503_599_627_370_496.0 {
         return x;
     }
     (x + 0.499_999_999_999_999_94_f64.copysign(x)) as i64 as f64
