@@ -2,6 +2,7 @@
 //! model, with the amplifier clamp handled so that the model keeps tracking the voltage that
 //! was really applied (`H_x(v(t − δ))` in `P_est` is the model's output for that voltage).
 
+use super::incremental_pi::IncrementalPi;
 use crate::hysteresis::{InverseModel, LinearModel, ModifiedPi};
 
 /// The model the feedforward inverts.
@@ -24,7 +25,7 @@ impl FeedforwardModel {
     }
 }
 
-/// Streaming inverse with preallocated states.
+/// Streaming inverse with preallocated states (updated incrementally: `incremental_pi`).
 #[derive(Debug, Clone)]
 pub struct Compensator {
     kind: Kind,
@@ -36,13 +37,47 @@ pub struct Compensator {
 
 #[derive(Debug, Clone)]
 enum Kind {
-    Pi {
-        model: Box<ModifiedPi>,
-        inverse: Box<InverseModel>,
-        forward_state: Vec<f64>,
-        inverse_state: Vec<f64>,
-    },
+    Pi(Box<IncrementalPi>),
+    /// A model with Duhem operators (the extended class): the model's own streaming inverse,
+    /// which the incremental form does not cover.
+    Extended(Box<Extended>),
     Linear(LinearModel),
+}
+
+#[derive(Debug, Clone)]
+struct Extended {
+    model: ModifiedPi,
+    inverse: InverseModel,
+    forward_state: Vec<f64>,
+    inverse_state: Vec<f64>,
+}
+
+impl Extended {
+    fn at_rest(model: &ModifiedPi, v0: f64) -> (Extended, f64) {
+        let inverse = model.inverse();
+        let mut forward_state = model.rest_state(v0);
+        let x0 = model.step(&mut forward_state, v0);
+        let mut inverse_state = vec![0.0; inverse.n_play()];
+        inverse.state_from_forward(&forward_state, &mut inverse_state);
+        let e = Extended {
+            model: model.clone(),
+            inverse,
+            forward_state,
+            inverse_state,
+        };
+        (e, x0)
+    }
+
+    fn invert(&mut self, x_um: f64) -> f64 {
+        self.inverse.step(&mut self.inverse_state, x_um)
+    }
+
+    fn step(&mut self, v: f64) -> f64 {
+        let x = self.model.step(&mut self.forward_state, v);
+        self.inverse
+            .state_from_forward(&self.forward_state, &mut self.inverse_state);
+        x
+    }
 }
 
 impl Compensator {
@@ -50,21 +85,13 @@ impl Compensator {
     pub fn new(model: FeedforwardModel, v_min: f64, v_max: f64, v0: f64) -> Compensator {
         let v0 = v0.clamp(v_min, v_max);
         let (kind, x0) = match model {
+            FeedforwardModel::Pi(model) if model.duhem().is_some() => {
+                let (e, x0) = Extended::at_rest(&model, v0);
+                (Kind::Extended(Box::new(e)), x0)
+            }
             FeedforwardModel::Pi(model) => {
-                let inverse = model.inverse();
-                let mut forward_state = model.rest_state(v0);
-                let x0 = model.step(&mut forward_state, v0);
-                let mut inverse_state = vec![0.0; inverse.n_play()];
-                inverse.state_from_forward(&forward_state, &mut inverse_state);
-                (
-                    Kind::Pi {
-                        model: Box::new(model),
-                        inverse: Box::new(inverse),
-                        forward_state,
-                        inverse_state,
-                    },
-                    x0,
-                )
+                let (pi, x0) = IncrementalPi::at_rest(&model, v0);
+                (Kind::Pi(Box::new(pi)), x0)
             }
             FeedforwardModel::Linear(l) => (Kind::Linear(l), l.predict(v0)),
         };
@@ -98,20 +125,24 @@ impl Compensator {
             None => (self.v_min, self.v_max),
         };
         match &mut self.kind {
-            Kind::Pi {
-                model,
-                inverse,
-                forward_state,
-                inverse_state,
-            } => {
-                let v = inverse.step(inverse_state, x_desired_um);
+            Kind::Pi(pi) => {
+                let v = pi.invert(x_desired_um);
                 let v = if v.is_finite() {
                     v.clamp(v_min, v_max)
                 } else {
                     self.last_v
                 };
-                self.last_x_um = model.step(forward_state, v);
-                inverse.state_from_forward(forward_state, inverse_state);
+                self.last_x_um = pi.step(v);
+                self.last_v = v;
+            }
+            Kind::Extended(e) => {
+                let v = e.invert(x_desired_um);
+                let v = if v.is_finite() {
+                    v.clamp(v_min, v_max)
+                } else {
+                    self.last_v
+                };
+                self.last_x_um = e.step(v);
                 self.last_v = v;
             }
             Kind::Linear(l) => {
@@ -135,15 +166,8 @@ impl Compensator {
         let hi = window.1.min(self.v_max).max(lo);
         let v = v_target.clamp(lo, hi);
         match &mut self.kind {
-            Kind::Pi {
-                model,
-                inverse,
-                forward_state,
-                inverse_state,
-            } => {
-                self.last_x_um = model.step(forward_state, v);
-                inverse.state_from_forward(forward_state, inverse_state);
-            }
+            Kind::Pi(pi) => self.last_x_um = pi.step(v),
+            Kind::Extended(e) => self.last_x_um = e.step(v),
             Kind::Linear(l) => self.last_x_um = l.predict(v),
         }
         self.last_v = v;
@@ -179,7 +203,18 @@ mod tests {
 
     #[test]
     fn unclamped_commands_are_exact_and_clamped_ones_stay_consistent() {
-        let m = model();
+        commands_are_exact_for(model());
+    }
+
+    /// The extended class (Duhem operators) takes the model's own inverse: the same identities.
+    #[test]
+    fn extended_models_are_inverted_exactly_too() {
+        let d = crate::hysteresis::DuhemSuperposition::new(vec![0.025], vec![-0.3], vec![-0.12])
+            .unwrap();
+        commands_are_exact_for(model().with_duhem(d).unwrap());
+    }
+
+    fn commands_are_exact_for(m: ModifiedPi) {
         let mut c = Compensator::new(FeedforwardModel::Pi(m.clone()), 0.0, 100.0, 0.0);
         let mut fwd = m.rest_state(0.0);
         m.step(&mut fwd, 0.0);
