@@ -414,17 +414,20 @@ fn a_two_second_partition_each_way() {
     line("2 s partition, up then down", &f, "");
 }
 
-/// A UDP run with netem impairing both directions throughout; the slave must stay engaged
-/// once engaged (these links lose, burst, jitter, duplicate and reorder, but never go quiet
-/// for the watchdog's 0.25 s).
-fn impaired_udp(row: &str, sets: &[&str]) {
+/// A UDP run with netem impairing both directions from the start of the operator's task
+/// (after `base` alone while Zenoh's handshake runs: see RELIABILITY.md, "Known limits"); the
+/// slave must stay engaged (these links lose, burst, jitter, duplicate and reorder, but never
+/// go quiet for the watchdog's 0.25 s).
+fn impaired_udp(row: &str, base: &[&str], sets: &[&str]) {
     let _g = heavy();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let ep = format!("udp/127.0.0.1:{}", free_port(true).unwrap());
     let mut s = slave(d, "slave", &ep, &[]);
-    let (_n, via, control) = netem(d, "netem", "udp", 0, &ep, sets);
+    let (_n, via, control) = netem(d, "netem", "udp", 0, &ep, base);
     let mut m = master(d, "master", &via, 10, &[]);
+    wait_task(d, "master", 0.0);
+    ctl(&control, sets);
     let ms = finish_master(&mut m);
     let stats = netem_stats(&control);
     let inc = finish_slave(d, &mut s);
@@ -451,7 +454,7 @@ fn impaired_udp(row: &str, sets: &[&str]) {
 
 #[test]
 fn twenty_percent_udp_loss() {
-    impaired_udp("20 % UDP loss", &["delay_ms=50", "loss=0.2"]);
+    impaired_udp("20 % UDP loss", &["delay_ms=50"], &["loss=0.2"]);
 }
 
 #[test]
@@ -459,7 +462,8 @@ fn gilbert_elliott_loss_bursts() {
     // Bursts of 1/0.3 ≈ 3 packets, entered with probability 0.05: ~14 % lost, in bursts.
     impaired_udp(
         "Gilbert-Elliott bursts",
-        &["delay_ms=50", "ge_p=0.05", "ge_r=0.3"],
+        &["delay_ms=50"],
+        &["ge_p=0.05", "ge_r=0.3"],
     );
 }
 
@@ -467,8 +471,8 @@ fn gilbert_elliott_loss_bursts() {
 fn correlated_jitter_of_150_ms() {
     impaired_udp(
         "150 ms correlated jitter",
+        &["delay_ms=200"],
         &[
-            "delay_ms=200",
             "jitter_ms=150",
             "jitter_dist=normal",
             "jitter_correlation=0.99",
@@ -480,7 +484,8 @@ fn correlated_jitter_of_150_ms() {
 fn duplication_and_reordering() {
     impaired_udp(
         "duplication and reordering",
-        &["delay_ms=50", "duplicate=0.1", "reorder=0.1"],
+        &["delay_ms=50"],
+        &["duplicate=0.1", "reorder=0.1"],
     );
 }
 
@@ -657,16 +662,9 @@ fn a_rig_that_answers_garbage() {
         "{}",
         inc.summary
     );
-    // While the rig was lost the command was held, and the slave re-aligned afterwards.
-    let lost: Vec<&SlaveRecord> = inc
-        .rows
-        .iter()
-        .filter(|r| r.mode == SlaveMode::Safe.code())
-        .collect();
-    assert!(lost
-        .windows(2)
-        .all(|w| (w[1].command_v - w[0].command_v).abs() <= 0.2 + 1e-9));
-    assert!(f.reengagements >= 1, "{f:?}");
+    // While the rig was lost the slave was safe (`check` holds the command's slew there, row
+    // to row within each episode), and it re-aligned afterwards.
+    assert!(f.safe_entries >= 1 && f.reengagements >= 1, "{f:?}");
     line(
         "rig answering garbage for 1 s",
         &f,

@@ -2,9 +2,13 @@
 //! reference external plant) and against the dependency-free Python rig of `examples/`, a rig
 //! that stops answering mid-run, and the five-process demo against the `sim` driver.
 //!
-//! Tolerance of udp against sim (stated once): position RMSE within 30 % + 0.05 µm, force RMSE
-//! within 15 % + 0.02 N, both stable. The udp path adds one period of sensor age and the
-//! plant's own clock, so its figures differ more than the sim driver's do from the simulator.
+//! Tolerance of udp against sim (stated once): position RMSE overall and in contact within
+//! 2 % + 0.01 µm, in free motion within 50 % + 0.01 µm, force RMSE within 4 % + 0.01 N, both
+//! stable. Measured (2026-12-15, two runs): +0.4/+0.6 %, −0.2/+0.1 %, +6/+13 % and
+//! −0.5/−0.2 % in this test; in 60 s demos on a loaded host the free-motion RMSE was up to +28 %
+//! (replies that miss their budget reuse the previous reading) and the others within 1.3 %. The
+//! udp path adds one period of sensor age and the plant's own clock, so its figures differ more
+//! than the sim driver's do.
 
 use std::path::Path;
 use std::time::Duration;
@@ -76,10 +80,10 @@ fn udp_driver_against_plant_servers_matches_the_sim_driver() {
     );
     let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
     for (k, rel, abs) in [
-        ("position_rmse_um", 0.30, 0.05),
-        ("position_rmse_free_um", 0.30, 0.05),
-        ("position_rmse_contact_um", 0.30, 0.05),
-        ("force_rmse_n", 0.15, 0.02),
+        ("position_rmse_um", 0.02, 0.01),
+        ("position_rmse_free_um", 0.50, 0.01),
+        ("position_rmse_contact_um", 0.02, 0.01),
+        ("force_rmse_n", 0.04, 0.01),
     ] {
         eprintln!(
             "{k}: udp {} vs sim {} ({:+.2} %)",

@@ -347,6 +347,11 @@ fn the_secure_link_admits_only_the_pair_and_each_role_does_only_its_part() {
     }
     assert_eq!(slave_summary["estops"], 1, "{slave_summary}");
     let reaction = slave_summary["estop_reaction_max_s"].as_f64().unwrap();
+    eprintln!(
+        "E-stop: confirmed after {:.1} ms at the tool, latched {:.0} us after arriving at the slave",
+        stop["confirmed_after_s"].as_f64().unwrap_or(f64::NAN) * 1e3,
+        reaction * 1e6
+    );
     assert!(
         reaction <= 2e-4,
         "E-stop latched {reaction} s after arriving"

@@ -360,6 +360,14 @@ mod tests {
         assert_eq!(b[59], 2);
         let with_session = SlaveToMaster::stamped(Stamp::default(), 9).encode();
         assert_eq!(&with_session[60..68], &9u64.to_le_bytes());
+        let mut e = EstopCommand::stamped(Stamp::default(), 11);
+        e.action = ESTOP_STOP;
+        let b = e.encode();
+        assert_eq!(b.len(), ESTOP_LEN);
+        assert_eq!(ESTOP_LEN, 44);
+        assert_eq!(b[2], KIND_ESTOP);
+        assert_eq!(b[35], ESTOP_STOP);
+        assert_eq!(&b[36..44], &11u64.to_le_bytes());
     }
 
     #[test]
