@@ -124,38 +124,17 @@ impl Compensator {
             ),
             None => (self.v_min, self.v_max),
         };
-        match &mut self.kind {
-            Kind::Pi(pi) => {
-                let v = pi.invert(x_desired_um);
-                let v = if v.is_finite() {
-                    v.clamp(v_min, v_max)
-                } else {
-                    self.last_v
-                };
-                self.last_x_um = pi.step(v);
-                self.last_v = v;
-            }
-            Kind::Extended(e) => {
-                let v = e.invert(x_desired_um);
-                let v = if v.is_finite() {
-                    v.clamp(v_min, v_max)
-                } else {
-                    self.last_v
-                };
-                self.last_x_um = e.step(v);
-                self.last_v = v;
-            }
-            Kind::Linear(l) => {
-                let v = l.invert(x_desired_um);
-                let v = if v.is_finite() {
-                    v.clamp(v_min, v_max)
-                } else {
-                    self.last_v
-                };
-                self.last_x_um = l.predict(v);
-                self.last_v = v;
-            }
-        }
+        let raw = match &mut self.kind {
+            Kind::Pi(pi) => pi.invert(x_desired_um),
+            Kind::Extended(e) => e.invert(x_desired_um),
+            Kind::Linear(l) => l.invert(x_desired_um),
+        };
+        let v = if raw.is_finite() {
+            raw.clamp(v_min, v_max)
+        } else {
+            self.last_v
+        };
+        self.advance(v);
         self.last_v
     }
 
@@ -165,13 +144,19 @@ impl Compensator {
         let lo = window.0.max(self.v_min);
         let hi = window.1.min(self.v_max).max(lo);
         let v = v_target.clamp(lo, hi);
-        match &mut self.kind {
-            Kind::Pi(pi) => self.last_x_um = pi.step(v),
-            Kind::Extended(e) => self.last_x_um = e.step(v),
-            Kind::Linear(l) => self.last_x_um = l.predict(v),
-        }
-        self.last_v = v;
+        self.advance(v);
         v
+    }
+
+    /// The model follows the voltage applied.
+    #[inline]
+    fn advance(&mut self, v: f64) {
+        self.last_x_um = match &mut self.kind {
+            Kind::Pi(pi) => pi.step(v),
+            Kind::Extended(e) => e.step(v),
+            Kind::Linear(l) => l.predict(v),
+        };
+        self.last_v = v;
     }
 
     /// The low end of the amplifier range (V).
