@@ -3,9 +3,12 @@
 //! the round trip each measures against the one netem injects, a partition that sends the slave
 //! to its safe state and back, and master and slave on two network namespaces.
 //!
-//! Tolerances (stated once, used by every comparison): position RMSE within 15 % + 0.02 µm of
-//! the simulator's, force RMSE within 15 % + 0.02 N, chattering within 30 %; the measured round
-//! trip within 30 ms of T1 + T2 (the nodes' own processing and loop periods come on top).
+//! Tolerances (stated once, used by every comparison): position RMSE within 3 % + 0.01 µm of
+//! the simulator's (15 % + 0.01 µm in free motion alone), force RMSE within 3 % + 0.01 N,
+//! chattering within 10 %; the measured round trip within 30 ms of T1 + T2 (the nodes' own
+//! processing and loop periods come on top). Measured in the three demos below (2026-12-15):
+//! position within 0.2 %, free motion within 2.3 %, force within 0.01 %, chattering within
+//! 0.8 % (the 60 s demo: free motion +2 %).
 
 use std::path::Path;
 
@@ -38,10 +41,10 @@ fn demo_matches_sim(dir: &Path, extra: &[&str], t_total: f64) -> Value {
         s["unstable_reason"]
     );
     for (k, rel, abs) in [
-        ("position_rmse_um", 0.15, 0.02),
-        ("position_rmse_free_um", 0.15, 0.02),
-        ("force_rmse_n", 0.15, 0.02),
-        ("chattering_v_per_s", 0.30, 0.0),
+        ("position_rmse_um", 0.03, 0.01),
+        ("position_rmse_free_um", 0.15, 0.01),
+        ("force_rmse_n", 0.03, 0.01),
+        ("chattering_v_per_s", 0.10, 0.0),
     ] {
         if s[k].is_null() {
             continue;
