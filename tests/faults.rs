@@ -179,6 +179,8 @@ struct Figures {
     worst_safe_age_s: f64,
     /// The largest position step between rows around a re-engagement (µm).
     worst_reengage_step_um: f64,
+    /// How late the loop woke for the first safe row, at worst (s).
+    worst_safe_late_s: f64,
     /// The largest command step in the safe state, per row (V).
     worst_safe_slew_v: f64,
     reengagements: usize,
@@ -216,9 +218,20 @@ fn check(rows: &[SlaveRecord], summary: &Value, who: &str) -> Figures {
             let age = w[1].peer_age_s;
             if age >= stale {
                 f.worst_safe_age_s = f.worst_safe_age_s.max(age);
+                // In the loop's time: the row before was not past the timeout by two periods.
                 assert!(
-                    age <= stale + 2.0 * period + row_s,
-                    "{who}: safe {age} s after the master's last message (timeout {stale} s)"
+                    w[0].peer_age_s <= stale + 2.0 * period,
+                    "{who}: still not safe {} s after the master's last message (timeout {stale} s)",
+                    w[0].peer_age_s
+                );
+                // On the wall clock: the timeout, two periods and one row, plus however late
+                // the loop woke for this row (a loaded 2-core host preempts it; the summary
+                // counts those misses).
+                let late = (w[1].t_s - w[0].t_s - row_s).max(0.0);
+                f.worst_safe_late_s = f.worst_safe_late_s.max(late);
+                assert!(
+                    age <= stale + 2.0 * period + row_s + late,
+                    "{who}: safe {age} s after the master's last message (timeout {stale} s, loop {late} s late)"
                 );
             }
         }
@@ -281,8 +294,8 @@ fn line(row: &str, f: &Figures, more: &str) {
     use std::io::Write;
     let _ = writeln!(
         std::io::stderr().lock(),
-        "FAULT {row}: safe entries {}, worst stream age at safe {:.4} s, re-engagements {}, worst step at re-engagement {:.3} um, worst safe slew {:.3} V/row{more}",
-        f.safe_entries, f.worst_safe_age_s, f.reengagements, f.worst_reengage_step_um, f.worst_safe_slew_v
+        "FAULT {row}: safe entries {}, worst stream age at safe {:.4} s (loop late {:.4} s), re-engagements {}, worst step at re-engagement {:.3} um, worst safe slew {:.3} V/row{more}",
+        f.safe_entries, f.worst_safe_age_s, f.worst_safe_late_s, f.reengagements, f.worst_reengage_step_um, f.worst_safe_slew_v
     );
 }
 

@@ -739,7 +739,10 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
     let m = parse_master(&std::fs::read_to_string(d.join("master.csv")).unwrap()).unwrap();
     let metrics = teleop_common::sim::metrics_of(&rows, &m, None, Default::default());
     assert!(metrics.stable, "{metrics:?}");
-    assert!(metrics.position_max_error_um < 0.5, "{metrics:?}");
+    // Tracking as in a run without rogue messages (RMSE 0.013–0.025 µm measured; the maximum
+    // reached 1.9 µm once on a loaded CI host, when a loop stall stepped the reference).
+    assert!(metrics.position_rmse_um < 0.1, "{metrics:?}");
+    assert!(metrics.position_max_error_um < 5.0, "{metrics:?}");
     // The reference never went near the rogue's 80 µm, and the master never rendered its 1 N.
     let top = rows.iter().map(|r| r.x_ref_um).fold(f64::MIN, f64::max);
     assert!(top < 62.0, "the reference reached {top} um");
