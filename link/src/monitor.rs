@@ -115,19 +115,8 @@ mod tests {
     /// not the grid; the old grid called 0.52 stable).
     #[test]
     fn monitor_grid_does_not_change_the_verdict() {
-        let p = TwoPort {
-            jm: 0.002,
-            bm: 0.52,
-            km: 0.0,
-            lm: 0.1,
-            ms: 0.005,
-            bs: 15.0,
-            ks: 200.0,
-            kp: 100e-6 / std::f64::consts::PI,
-            kf: 100.0,
-            t1: 0.8,
-            t2: 0.7,
-        };
+        let p = teleop_common::config::Config::default().two_port();
+        assert_eq!((p.kf, p.t1 + p.t2), (100.0, 1.5), "the shipped design");
         let band = (1e-3, std::f64::consts::PI * 1e4);
         for (bm, stable) in [(0.52, false), (0.7, true)] {
             let q = TwoPort { bm, ..p };

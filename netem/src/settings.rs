@@ -167,7 +167,8 @@ pub struct LinkKinds {
     pub udp: bool,
 }
 
-const DIR_KEYS: &[&str] = &[
+/// The keys a direction's settings take (`up.KEY`, `down.KEY`, or bare for both).
+pub const DIR_KEYS: &[&str] = &[
     "delay_ms",
     "jitter_ms",
     "jitter_dist",
@@ -183,7 +184,8 @@ const DIR_KEYS: &[&str] = &[
     "queue_bytes",
     "blackhole",
 ];
-const TOP_KEYS: &[&str] = &["udp_idle_timeout_s"];
+/// The keys of the settings as a whole.
+pub const TOP_KEYS: &[&str] = &["udp_idle_timeout_s"];
 
 impl Settings {
     /// Returns these settings with a JSON merge patch applied (RFC 7386:

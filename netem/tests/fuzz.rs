@@ -8,6 +8,7 @@
 
 use std::io::Write;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::LazyLock;
 
 use netem::settings::{self, LinkKinds, Settings};
 use serde_json::{json, Value};
@@ -20,24 +21,14 @@ fn report(target: &str, n: &AtomicU64) {
     );
 }
 
-const KEYS: [&str; 16] = [
-    "delay_ms",
-    "jitter_ms",
-    "jitter_dist",
-    "jitter_correlation",
-    "loss",
-    "ge_p",
-    "ge_r",
-    "ge_loss_bad",
-    "ge_loss_good",
-    "duplicate",
-    "reorder",
-    "rate_kbit",
-    "blackhole",
-    "queue_limit",
-    "bogus",
-    "",
-];
+/// Every key the settings take, from netem's own list (so a new key is fuzzed too), plus an
+/// unknown one and an empty one.
+static KEYS: LazyLock<Vec<&'static str>> = LazyLock::new(|| {
+    let mut k: Vec<&str> = settings::DIR_KEYS.to_vec();
+    k.extend_from_slice(settings::TOP_KEYS);
+    k.extend(["bogus", ""]);
+    k
+});
 
 fn value(k: u8, x: f64, s: &str) -> Value {
     match k % 8 {
