@@ -75,6 +75,19 @@ fn demo_matches_sim(dir: &Path, extra: &[&str], t_total: f64) -> Value {
         close(rtt, t_total, 0.0, 0.03),
         "round trip {rtt} s measured, {t_total} s injected"
     );
+    // The control loops do not allocate: only a tick that logs an event may (`alloc_count`).
+    for side in ["master", "slave"] {
+        let a = &j[side]["allocations"];
+        let ticks = a["ticks"]
+            .as_u64()
+            .expect("the node counts its loop's allocations");
+        let all = j[side]["loop_timing"]["ticks"].as_u64().unwrap_or(0);
+        eprintln!("{side}: {ticks} of {all} control ticks allocated");
+        assert!(
+            ticks <= 10,
+            "{side}: {ticks} of {all} control ticks allocated ({a})"
+        );
+    }
     // Every message that arrived was well formed.
     for side in ["master", "slave"] {
         let rx = &j[side]["rx"];

@@ -139,8 +139,15 @@ pub struct LinkParams {
     /// Control-loop timing: the thread's timer slack (ns), how long before each deadline the loop
     /// stops sleeping and spins (µs), and the SCHED_FIFO priority to ask for (0: do not).
     pub timer_slack_ns: u64,
-    pub spin_us: u64,
+    pub master_spin_us: u64,
+    pub slave_spin_us: u64,
     pub rt_priority: i32,
+    /// The publisher thread spins this long either side of the next message's due time
+    /// (µs; 0: it parks and the loop wakes it), so the hand-off adds no thread wake-up.
+    pub publisher_spin_us: u64,
+    /// The single-host demo caps `slave_spin_us` and `publisher_spin_us` at this (µs): its
+    /// three processes share the host's cores.
+    pub demo_spin_cap_us: u64,
     pub security: SecurityParams,
 }
 
@@ -188,8 +195,11 @@ impl Default for LinkParams {
             exchange_rate_hz: 1000.0,
             open_timeout_ms: 0,
             timer_slack_ns: 1,
-            spin_us: 20,
+            master_spin_us: 60,
+            slave_spin_us: 60,
             rt_priority: 0,
+            publisher_spin_us: 50,
+            demo_spin_cap_us: 20,
             security: SecurityParams::default(),
         }
     }
@@ -223,8 +233,15 @@ impl LinkParams {
                 check_endpoint(e).map_err(|m| format!("{k}: {m}"))?;
             }
         }
-        if self.spin_us > 10_000 {
-            return Err(format!("spin_us = {}: at most 10000", self.spin_us));
+        for (k, v) in [
+            ("master_spin_us", self.master_spin_us),
+            ("slave_spin_us", self.slave_spin_us),
+            ("publisher_spin_us", self.publisher_spin_us),
+            ("demo_spin_cap_us", self.demo_spin_cap_us),
+        ] {
+            if v > 10_000 {
+                return Err(format!("{k} = {v}: at most 10000"));
+            }
         }
         if !(0..=99).contains(&self.rt_priority) {
             return Err(format!("rt_priority = {}: 0 (off) … 99", self.rt_priority));

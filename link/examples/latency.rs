@@ -1,5 +1,6 @@
 //! One-way latency of a state message between two processes on loopback, without netem: the
-//! teleop link (control loop → ring → publisher thread → Zenoh → subscriber → inbox → loop)
+//! teleop link (control loop → ring → publisher thread → Zenoh → subscriber → inbox → loop;
+//! the echoing side is a 10 kHz loop publishing every tenth tick, as the slave node does)
 //! next to a plain Zenoh publisher/subscriber pair (put from the timer loop, echo from the
 //! callback), in the same run, alternating blocks. One-way = round trip / 2, with the echoing
 //! side's hold time subtracted (the link's stamps do that; the plain pair echoes at once).
@@ -7,7 +8,10 @@
 //! With `--secure`, a third arm in the same run: the teleop link over QUIC with the pair's
 //! certificates (the secure link), next to the same link over TCP — the cost of TLS.
 //!
-//! Run: `cargo run --release -p teleop-link --example latency -- [SECONDS_PER_BLOCK] [BLOCKS] [--secure]`
+//! `--publisher-spin-us N` sets both link ends' `link.publisher_spin_us` (default: the
+//! config's; 0 = the publisher thread parks and the loop wakes it).
+//!
+//! Run: `cargo run --release -p teleop-link --example latency -- [SECONDS_PER_BLOCK] [BLOCKS] [--secure] [--publisher-spin-us N]`
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -21,6 +25,23 @@ use teleop_link::zenoh_link::{zenoh_config, Link, LinkSpec, Role};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
 
+/// `--publisher-spin-us N` from the command line (the child gets it through the environment).
+fn publisher_spin_us() -> u64 {
+    let args: Vec<String> = std::env::args().collect();
+    let from_args = args
+        .iter()
+        .position(|a| a == "--publisher-spin-us")
+        .and_then(|i| args.get(i + 1))
+        .cloned();
+    match from_args.or_else(|| std::env::var("LATENCY_PUBLISHER_SPIN_US").ok()) {
+        Some(v) => v.parse().unwrap_or_else(|_| {
+            eprintln!("latency: --publisher-spin-us {v}: a whole number of µs");
+            std::process::exit(2)
+        }),
+        None => LinkParams::default().publisher_spin_us,
+    }
+}
+
 fn spec(role: Role, port: u16) -> LinkSpec {
     spec_over(role, &format!("tcp/127.0.0.1:{port}"), "latency", "")
 }
@@ -31,6 +52,7 @@ fn spec_over(role: Role, ep: &str, pair: &str, certs: &str) -> LinkSpec {
     let ep = ep.to_string();
     let mut params = LinkParams {
         pair: pair.into(),
+        publisher_spin_us: publisher_spin_us(),
         ..LinkParams::default()
     };
     params.security.dir = certs.into();
@@ -88,18 +110,32 @@ fn child(port: u16, secure: Option<(String, u16)>) {
     let mut timer = LoopTimer::new(1e-4, 20);
     let (mut stamper, mut quic_stamper) = (Stamper::default(), Stamper::default());
     let start = Instant::now();
-    while start.elapsed() < Duration::from_secs(3600) {
+    // As the slave node does: a 10 kHz loop publishing every tenth tick (1 kHz), each message
+    // echoing the newest one received; the stamps subtract how long it was held.
+    let (mut heard, mut heard_quic) = (false, false);
+    for tick in 0u64.. {
+        if start.elapsed() > Duration::from_secs(3600) {
+            break;
+        }
         timer.wait();
         if let Some(r) = link.receive() {
             stamper.received(&r.msg.stamp, r.rx_ns);
             if r.msg.theta_rad < 0.0 {
                 break;
             }
-            link.send(SlaveToMaster::new(stamper.next(monotonic_ns())));
+            heard = true;
         }
         if let Some(q) = quic.as_mut() {
             if let Some(r) = q.receive() {
                 quic_stamper.received(&r.msg.stamp, r.rx_ns);
+                heard_quic = true;
+            }
+        }
+        if tick % 10 == 0 {
+            if heard {
+                link.send(SlaveToMaster::new(stamper.next(monotonic_ns())));
+            }
+            if let (Some(q), true) = (quic.as_mut(), heard_quic) {
                 q.send(SlaveToMaster::new(quic_stamper.next(monotonic_ns())));
             }
         }
@@ -118,7 +154,13 @@ fn main() {
         return;
     }
     let secure = args.iter().any(|a| a == "--secure");
-    let numbers: Vec<&String> = args[1..].iter().filter(|a| !a.starts_with("--")).collect();
+    let spin = publisher_spin_us();
+    let numbers: Vec<&String> = args[1..]
+        .iter()
+        .enumerate()
+        .filter(|(i, a)| !a.starts_with("--") && args[*i] != "--publisher-spin-us")
+        .map(|(_, a)| a)
+        .collect();
     let secs: f64 = numbers.first().and_then(|s| s.parse().ok()).unwrap_or(5.0);
     let blocks: usize = numbers.get(1).and_then(|s| s.parse().ok()).unwrap_or(3);
     let port = std::net::TcpListener::bind("127.0.0.1:0")
@@ -142,6 +184,7 @@ fn main() {
     }
     let mut kid = std::process::Command::new(std::env::current_exe().unwrap())
         .args(&child_args)
+        .env("LATENCY_PUBLISHER_SPIN_US", spin.to_string())
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -229,7 +272,7 @@ fn main() {
     stop.theta_rad = -1.0;
     link.send(stop);
     std::thread::sleep(Duration::from_millis(200));
-    link.close();
+    let (_, tx) = link.close();
     if let Some(q) = quic {
         q.close();
     }
@@ -245,11 +288,17 @@ fn main() {
         percentile(&plain, 0.99)
     );
     println!(
-        "  teleop link (loop → ring → publisher thread → zenoh → inbox → loop): n {}  p50 {:.1} us  p99 {:.1} us",
+        "  teleop link (loop → ring → publisher thread → zenoh → inbox → loop): n {}  p50 {:.1} us  p99 {:.1} us  (publisher spin {spin} us)",
         ours.len(),
         percentile(&ours, 0.5),
         percentile(&ours, 0.99)
     );
+    if let (Some(h), Some(p)) = (tx.handoff, tx.put) {
+        println!(
+            "  of which the sending side's loop → publisher thread hand-off p50 {:.0} p99 {:.0} us, zenoh put p50 {:.0} p99 {:.0} us (1 us bins)",
+            h.p50_us, h.p99_us, p.p50_us, p.p99_us
+        );
+    }
     if secure {
         println!(
             "  teleop link over QUIC with mTLS (the secure link, same path): n {}  p50 {:.1} us  p99 {:.1} us",

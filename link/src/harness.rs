@@ -138,6 +138,16 @@ pub struct LoopReport {
     pub driver_stats: Option<serde_json::Value>,
     pub last_rtt_s: Option<f64>,
     pub recording: Option<RecordingSummary>,
+    /// Allocations on the control thread (where the binary counts them: `alloc_count`).
+    pub allocations: Option<LoopAllocations>,
+}
+
+/// The control thread's allocations: ticks whose body allocated, and all calls (start-up and
+/// shutdown included). Only ticks that log an event may allocate.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct LoopAllocations {
+    pub ticks: u64,
+    pub calls: u64,
 }
 
 /// Where a node runs and what its frame needs besides the body.
@@ -193,18 +203,26 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
     let timeout_ns = (frame.stale_timeout_s * 1e9) as u64;
     let end_ns = frame.duration_s.map(|d| monotonic_ns() + (d * 1e9) as u64);
     let lp = frame.link.params.clone();
+    let spin_us = match frame.link.role {
+        crate::zenoh_link::Role::Master => lp.master_spin_us,
+        crate::zenoh_link::Role::Slave => lp.slave_spin_us,
+    };
     let stop = shutdown.clone();
     let handle = std::thread::Builder::new()
         .name(format!("{role}-control"))
         .spawn(move || {
             let mut body = body;
             let thread = setup_thread(lp.timer_slack_ns, lp.rt_priority);
-            let mut timer = LoopTimer::with_overrun(dt, lp.spin_us, Overrun::for_driver(timing));
+            let mut timer = LoopTimer::with_overrun(dt, spin_us, Overrun::for_driver(timing));
             let mut stream = PeerStream::new(rtt);
             let mut failure = None;
+            let counting = crate::alloc_count::counting_installed();
+            crate::alloc_count::count_this_thread();
+            let mut alloc_ticks = 0u64;
             let t0 = monotonic_ns();
             while !(stop.requested() || end_ns.is_some_and(|e| monotonic_ns() >= e)) {
                 let tick = timer.wait();
+                let allocs_before = crate::alloc_count::this_thread_allocations();
                 let now_ns = monotonic_ns();
                 let peer = stream.poll(&mut link);
                 let estop = link.receive_estop();
@@ -222,7 +240,11 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                     sink: &mut sink,
                     misses: timer.misses,
                 };
-                match body.tick(&mut t) {
+                let flow = body.tick(&mut t);
+                if crate::alloc_count::this_thread_allocations() != allocs_before {
+                    alloc_ticks += 1;
+                }
+                match flow {
                     Ok(Flow::Continue) => {}
                     Ok(Flow::Stop) => break,
                     Err(e) => {
@@ -253,6 +275,10 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                 driver_stats: hw.stats,
                 last_rtt_s: Some(stream.rtt_s()).filter(|r| r.is_finite()),
                 recording: None,
+                allocations: counting.then(|| LoopAllocations {
+                    ticks: alloc_ticks,
+                    calls: crate::alloc_count::this_thread_allocations(),
+                }),
             };
             (report, body, failure)
         })

@@ -6,7 +6,7 @@
 //! READY/SUMMARY lines, recorder, monitor, control thread, shutdown) and the launcher that
 //! starts nodes and reads those lines.
 //!
-//! Map: [`zenoh_link`] (session, publisher thread, subscriber into an [`inbox`]), [`stamp`]
+//! Map: [`alloc_count`] (the control thread's allocations, counted), [`zenoh_link`] (session, publisher thread, subscriber into an [`inbox`]), [`stamp`]
 //! (round-trip bookkeeping), [`peer`] (the peer's stream as a loop sees it), [`rt`] (loop
 //! timer, thread setup), [`reading_guard`] (the missing-reading policy), [`udp_driver`] (the
 //! `udp` hardware drivers) and [`plant_server`] (the reference rig at the other end of the
@@ -16,6 +16,7 @@
 //! start-up and summary lines), [`launch`] (starting the processes and reading those lines),
 //! [`shutdown`] and [`logging`].
 
+pub mod alloc_count;
 pub mod harness;
 pub mod inbox;
 pub mod launch;

@@ -11,6 +11,7 @@ use std::time::Duration;
 
 use serde::Serialize;
 use teleop_common::config::LinkParams;
+use teleop_common::histogram::{Histogram, Quantiles};
 use teleop_common::protocol::{EstopCommand, Message};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::SampleKind;
@@ -158,6 +159,44 @@ pub fn zenoh_config_as(spec: &LinkSpec, identity: &str) -> Result<Config, LinkEr
     Ok(c)
 }
 
+/// How the publisher thread waits for the control loop's next message.
+#[derive(Debug, Clone, Copy)]
+struct PublishWait {
+    period_ns: u64,
+    spin_ns: u64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Idle {
+    Spin,
+    Park(u64),
+}
+
+/// Longest hand-off or put the publisher's histograms resolve (µs).
+const TIMING_CEILING_US: usize = 20_000;
+
+/// Longest park without a message: it only bounds a lost unpark.
+const PARK_NS: u64 = 2_000_000;
+
+impl PublishWait {
+    /// What to do at `now_ns` when the last message was queued at `last_ns` (0: none yet): park
+    /// until `spin` before the next is due, spin from then until `spin` after it, park (to be
+    /// unparked) when it is late or spinning is off.
+    fn next(&self, last_ns: u64, now_ns: u64) -> Idle {
+        if self.spin_ns == 0 || last_ns == 0 {
+            return Idle::Park(PARK_NS);
+        }
+        let due = last_ns + self.period_ns;
+        if now_ns + self.spin_ns < due {
+            Idle::Park(due - self.spin_ns - now_ns)
+        } else if now_ns <= due + self.spin_ns {
+            Idle::Spin
+        } else {
+            Idle::Park(PARK_NS)
+        }
+    }
+}
+
 /// Publisher-side counts.
 #[derive(Debug, Clone, Copy, Default, Serialize)]
 pub struct TxCounts {
@@ -165,14 +204,24 @@ pub struct TxCounts {
     pub put_errors: u64,
     /// Messages the control loop could not queue (ring full: the publisher fell behind).
     pub queue_full: u64,
+    /// From the loop's `send` to the publisher thread taking the message (µs), and the time
+    /// Zenoh's `put` took there: where the link's publish path spends its time (after close).
+    pub handoff: Option<Quantiles>,
+    pub put: Option<Quantiles>,
+}
+
+/// What the publisher thread measured.
+struct PublishTiming {
+    handoff: Histogram,
+    put: Histogram,
 }
 
 /// An open link: send this node's messages, receive the peer's.
 pub struct Link<Out: Message + Copy + Send + 'static, In: Message + Copy + Send + Default + 'static>
 {
     session: zenoh::Session,
-    outbox: rtrb::Producer<Out>,
-    publisher: Option<JoinHandle<()>>,
+    outbox: rtrb::Producer<(Out, u64)>,
+    publisher: Option<JoinHandle<PublishTiming>>,
     publisher_thread: std::thread::Thread,
     inbox: InboxReader<In>,
     estop: Option<InboxReader<EstopCommand>>,
@@ -261,7 +310,7 @@ where
             .congestion_control(CongestionControl::Drop)
             .wait()
             .map_err(z)?;
-        let (outbox, mut queue) = rtrb::RingBuffer::<Out>::new(4096);
+        let (outbox, mut queue) = rtrb::RingBuffer::<(Out, u64)>::new(4096);
         let stop = Arc::new(AtomicBool::new(false));
         let sent = Arc::new(AtomicU64::new(0));
         let put_errors = Arc::new(AtomicU64::new(0));
@@ -270,24 +319,48 @@ where
             Arc::clone(&sent),
             Arc::clone(&put_errors),
         );
+        // The loop publishes at the exchange rate; the publisher thread sleeps until shortly
+        // before the next message is due and spins across it, so the hand-off costs no
+        // wake-up of a parked thread (measured: BENCHMARKS.md, "Link latency").
+        let wait = PublishWait {
+            period_ns: (1e9 / p.exchange_rate_hz).round() as u64,
+            spin_ns: p.publisher_spin_us * 1000,
+        };
         let handle = std::thread::Builder::new()
             .name(format!("{}-publisher", role.name()))
-            .spawn(move || loop {
-                let mut any = false;
-                while let Ok(msg) = queue.pop() {
-                    any = true;
-                    match publisher.put(msg.encode()).wait() {
-                        Ok(()) => sent2.fetch_add(1, Ordering::Relaxed),
-                        Err(_) => errors2.fetch_add(1, Ordering::Relaxed),
-                    };
-                }
-                if stop2.load(Ordering::Acquire) && queue.is_empty() {
-                    let _ = publisher.undeclare().wait();
-                    break;
-                }
-                if !any {
-                    // Woken by the control loop's unpark; the timeout only bounds a lost wake-up.
-                    std::thread::park_timeout(Duration::from_millis(2));
+            .spawn(move || {
+                crate::rt::setup_thread(1, 0);
+                let mut timing = PublishTiming {
+                    handoff: Histogram::new(TIMING_CEILING_US),
+                    put: Histogram::new(TIMING_CEILING_US),
+                };
+                // When the newest message was queued: the loop's next one follows a period later.
+                let mut last_ns = 0;
+                loop {
+                    let mut any = false;
+                    while let Ok((msg, pushed_ns)) = queue.pop() {
+                        any = true;
+                        last_ns = pushed_ns;
+                        let taken_ns = monotonic_ns();
+                        timing.handoff.add_ns(taken_ns.saturating_sub(pushed_ns));
+                        match publisher.put(msg.encode()).wait() {
+                            Ok(()) => sent2.fetch_add(1, Ordering::Relaxed),
+                            Err(_) => errors2.fetch_add(1, Ordering::Relaxed),
+                        };
+                        timing.put.add_ns(monotonic_ns().saturating_sub(taken_ns));
+                    }
+                    if stop2.load(Ordering::Acquire) && queue.is_empty() {
+                        let _ = publisher.undeclare().wait();
+                        break timing;
+                    }
+                    if any {
+                        continue;
+                    }
+                    match wait.next(last_ns, monotonic_ns()) {
+                        Idle::Spin => std::hint::spin_loop(),
+                        // Woken by the control loop's unpark; a timeout only bounds a lost one.
+                        Idle::Park(ns) => std::thread::park_timeout(Duration::from_nanos(ns)),
+                    }
                 }
             })
             .map_err(LinkError::Thread)?;
@@ -314,7 +387,7 @@ where
     /// Queues a message for the publisher thread. Never blocks, never allocates.
     #[inline]
     pub fn send(&mut self, msg: Out) {
-        if self.outbox.push(msg).is_err() {
+        if self.outbox.push((msg, monotonic_ns())).is_err() {
             self.queue_full += 1;
         }
         self.publisher_thread.unpark();
@@ -351,6 +424,8 @@ where
             sent: self.sent.load(Ordering::Relaxed),
             put_errors: self.put_errors.load(Ordering::Relaxed),
             queue_full: self.queue_full,
+            handoff: None,
+            put: None,
         }
     }
 
@@ -358,10 +433,13 @@ where
     pub fn close(mut self) -> (RxCounts, TxCounts) {
         self.stop.store(true, Ordering::Release);
         self.publisher_thread.unpark();
-        if let Some(h) = self.publisher.take() {
-            let _ = h.join();
+        let timing = self.publisher.take().and_then(|h| h.join().ok());
+        let mut tx = self.tx_counts();
+        if let Some(t) = timing {
+            tx.handoff = Some(t.handoff.quantiles());
+            tx.put = Some(t.put.quantiles());
         }
-        let counts = (self.rx_counts(), self.tx_counts());
+        let counts = (self.rx_counts(), tx);
         let _ = self.session.close().wait();
         counts
     }
@@ -379,6 +457,24 @@ mod tests {
             connect: vec!["tcp/127.0.0.1:7447".into()],
             peer_timeout_s: 0.25,
         }
+    }
+
+    /// The publisher spins only across the window around the next message, and parks (to be
+    /// woken) before it, after it, and when spinning is off.
+    #[test]
+    fn the_publisher_spins_only_around_the_next_message() {
+        let w = PublishWait {
+            period_ns: 1_000_000,
+            spin_ns: 20_000,
+        };
+        let last = 5_000_000;
+        assert_eq!(w.next(last, last + 100_000), Idle::Park(880_000));
+        assert_eq!(w.next(last, last + 980_000), Idle::Spin);
+        assert_eq!(w.next(last, last + 1_020_000), Idle::Spin);
+        assert_eq!(w.next(last, last + 1_020_001), Idle::Park(PARK_NS));
+        assert_eq!(w.next(0, 100), Idle::Park(PARK_NS));
+        let off = PublishWait { spin_ns: 0, ..w };
+        assert_eq!(off.next(last, last + 990_000), Idle::Park(PARK_NS));
     }
 
     #[test]
