@@ -222,8 +222,9 @@ mod tests {
         let mut p = Launch::new("sh")
             .args([
                 "-c",
-                // The trap is set before READY, so a SIGTERM after READY always finds it.
-                "trap 'exit 3' TERM; echo noise; echo 'X READY {\"port\": 7}'; echo oops >&2; while :; do sleep 0.05; done",
+                // The trap is set and stderr written before READY, so a SIGTERM after READY
+                // always finds the trap and the log (a loaded host may run the stop first).
+                "trap 'exit 3' TERM; echo noise; echo oops >&2; echo 'X READY {\"port\": 7}'; while :; do sleep 0.05; done",
             ])
             .start("x", dir.path().join("x.log"))
             .unwrap();
