@@ -75,7 +75,8 @@ pub use teleop_link::launch::Process;
 
 /// Starts `program args…` in `dir` (optionally under `wrapper`, e.g. `ip netns exec NS`),
 /// through the launcher `teleop demo` uses: stdout lines read on a thread, stderr to
-/// `dir/<name>.log`, SIGTERM then SIGKILL when dropped.
+/// `dir/<name>.log`, SIGTERM then SIGKILL when dropped. The nodes get `--shared-host`, as
+/// the demo gives them: every process of a test shares this machine's two cores.
 pub fn start<S: AsRef<str>>(
     dir: &Path,
     name: &str,
@@ -83,8 +84,12 @@ pub fn start<S: AsRef<str>>(
     program: &Path,
     args: &[S],
 ) -> Process {
+    let node = program
+        .file_name()
+        .is_some_and(|n| n == "master-node" || n == "slave-node");
     teleop_link::launch::Launch::new(program)
         .args(args.iter().map(|a| a.as_ref()))
+        .args(node.then_some("--shared-host"))
         .wrapper(wrapper.iter().copied())
         .dir(dir)
         .start(name, dir.join(format!("{name}.log")))

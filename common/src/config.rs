@@ -145,9 +145,9 @@ pub struct LinkParams {
     /// The publisher thread spins this long either side of the next message's due time
     /// (µs; 0: it parks and the loop wakes it), so the hand-off adds no thread wake-up.
     pub publisher_spin_us: u64,
-    /// The single-host demo caps `slave_spin_us` and `publisher_spin_us` at this (µs): its
-    /// three processes share the host's cores.
-    pub demo_spin_cap_us: u64,
+    /// A node started with `--shared-host` (the loopback demo's, tests on one machine) caps
+    /// its loop's and its publisher's spin at this (µs): the pair's processes share the cores.
+    pub shared_host_spin_cap_us: u64,
     pub security: SecurityParams,
 }
 
@@ -199,7 +199,7 @@ impl Default for LinkParams {
             slave_spin_us: 60,
             rt_priority: 0,
             publisher_spin_us: 50,
-            demo_spin_cap_us: 20,
+            shared_host_spin_cap_us: 20,
             security: SecurityParams::default(),
         }
     }
@@ -237,7 +237,7 @@ impl LinkParams {
             ("master_spin_us", self.master_spin_us),
             ("slave_spin_us", self.slave_spin_us),
             ("publisher_spin_us", self.publisher_spin_us),
-            ("demo_spin_cap_us", self.demo_spin_cap_us),
+            ("shared_host_spin_cap_us", self.shared_host_spin_cap_us),
         ] {
             if v > 10_000 {
                 return Err(format!("{k} = {v}: at most 10000"));
@@ -247,6 +247,18 @@ impl LinkParams {
             return Err(format!("rt_priority = {}: 0 (off) … 99", self.rt_priority));
         }
         Ok(())
+    }
+
+    /// `--shared-host`: every spin at most `shared_host_spin_cap_us`.
+    pub fn cap_spins_for_a_shared_host(&mut self) {
+        let cap = self.shared_host_spin_cap_us;
+        for spin in [
+            &mut self.master_spin_us,
+            &mut self.slave_spin_us,
+            &mut self.publisher_spin_us,
+        ] {
+            *spin = (*spin).min(cap);
+        }
     }
 
     /// `<namespace>/<pair>/<leaf>`.
@@ -425,6 +437,24 @@ impl Config {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn a_shared_host_caps_every_spin_and_only_lowers() {
+        let mut l = LinkParams::default();
+        l.cap_spins_for_a_shared_host();
+        let cap = l.shared_host_spin_cap_us;
+        assert_eq!(
+            (l.master_spin_us, l.slave_spin_us, l.publisher_spin_us),
+            (cap, cap, cap)
+        );
+        let mut low = LinkParams {
+            slave_spin_us: 5,
+            ..LinkParams::default()
+        };
+        low.cap_spins_for_a_shared_host();
+        assert_eq!(low.slave_spin_us, 5);
+    }
+
     use super::*;
 
     /// The shipped, commented configuration is exactly the built-in default.

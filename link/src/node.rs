@@ -53,6 +53,11 @@ pub struct NodeArgs {
     /// Seed of the simulated hardware's noise.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// This node shares its host's cores with the rest of the pair (the loopback demo, tests
+    /// on one machine): cap the loop's and the publisher's spin at
+    /// `link.shared_host_spin_cap_us`, so the spinning threads leave the others a core.
+    #[arg(long)]
+    pub shared_host: bool,
 }
 
 /// Which hardware a node drives: the flags both nodes take after [`NodeArgs`].
@@ -122,6 +127,9 @@ impl NodeArgs {
     /// The configuration with these flags applied, validated.
     pub fn config(&self) -> CliResult<Config> {
         let mut cfg = load_config(self.config.as_deref())?;
+        if self.shared_host {
+            cfg.link.cap_spins_for_a_shared_host();
+        }
         if let Some(pair) = &self.pair {
             cfg.link.pair = pair.clone();
         }

@@ -178,25 +178,6 @@ impl<'a> Plan<'a> {
         } else {
             cfg.link.security.dir.clear();
         }
-        // Three processes share this host's cores: a 10 kHz slave spinning 60 µs a tick would
-        // take 60 % of one (BENCHMARKS.md, "Control-loop timing").
-        let cap = cfg.link.demo_spin_cap_us;
-        for (key, spin) in [
-            ("slave_spin_us", &mut cfg.link.slave_spin_us),
-            ("publisher_spin_us", &mut cfg.link.publisher_spin_us),
-        ] {
-            if *spin > cap {
-                let m = format!(
-                    "demo: link.{key} {spin} lowered to link.demo_spin_cap_us = {cap} (one host)"
-                );
-                if a.json {
-                    eprintln!("{m}");
-                } else {
-                    println!("{m}");
-                }
-                *spin = cap;
-            }
-        }
         let cfg_path = out.join("config.toml");
         let cfg_text =
             toml::to_string(&cfg).map_err(|e| CliError::failure(format!("config: {e}")))?;
@@ -344,6 +325,9 @@ pub fn launch(plan: &Plan) -> CliResult<System> {
             plan.scenario.into(),
             "--seed".into(),
             plan.seed(),
+            // Every process of the demo is on this host: spins capped (BENCHMARKS.md,
+            // "Control-loop timing").
+            "--shared-host".into(),
         ]
     };
 
