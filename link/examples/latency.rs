@@ -8,6 +8,9 @@
 //! With `--secure`, a third arm in the same run: the teleop link over QUIC with the pair's
 //! certificates (the secure link), next to the same link over TCP — the cost of TLS.
 //!
+//! A third arm is plain Zenoh echoed the way the link echoes (from a 10 kHz loop every tenth
+//! tick, the hold subtracted, put from the loop thread): the fair reference for the link.
+//!
 //! `--publisher-spin-us N` sets both link ends' `link.publisher_spin_us` (default: the
 //! config's; 0 = the publisher thread parks and the loop wakes it).
 //!
@@ -106,6 +109,28 @@ fn child(port: u16, secure: Option<(String, u16)>) {
         })
         .wait()
         .unwrap();
+    // The plain pair again, echoed the way the link is: from the 10 kHz loop every tenth tick,
+    // put from the loop thread, with the hold subtracted (payload: sent ns, hold ns).
+    let pong2 = session
+        .declare_publisher("bench/pong2")
+        .priority(Priority::RealTime)
+        .express(true)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .unwrap();
+    let slot: Arc<Mutex<Option<(u64, u64)>>> = Arc::new(Mutex::new(None));
+    let slot2 = Arc::clone(&slot);
+    let _sub2 = session
+        .declare_subscriber("bench/ping2")
+        .callback(move |s| {
+            let b = s.payload().to_bytes();
+            if b.len() == 8 {
+                let sent = u64::from_le_bytes(b[..8].try_into().unwrap());
+                *slot2.lock().unwrap() = Some((sent, monotonic_ns()));
+            }
+        })
+        .wait()
+        .unwrap();
     println!("CHILD READY");
     let mut timer = LoopTimer::new(1e-4, 20);
     let (mut stamper, mut quic_stamper) = (Stamper::default(), Stamper::default());
@@ -132,6 +157,11 @@ fn child(port: u16, secure: Option<(String, u16)>) {
             }
         }
         if tick % 10 == 0 {
+            if let Some((sent, rx)) = slot.lock().unwrap().take() {
+                let mut b = sent.to_le_bytes().to_vec();
+                b.extend_from_slice(&(monotonic_ns() - rx).to_le_bytes());
+                let _ = pong2.put(b).wait();
+            }
             if heard {
                 link.send(SlaveToMaster::new(stamper.next(monotonic_ns())));
             }
@@ -231,11 +261,33 @@ fn main() {
         })
         .wait()
         .unwrap();
+    let ping2 = session
+        .declare_publisher("bench/ping2")
+        .priority(Priority::RealTime)
+        .express(true)
+        .congestion_control(CongestionControl::Drop)
+        .wait()
+        .unwrap();
+    let looped: Arc<Mutex<Vec<f64>>> = Arc::new(Mutex::new(vec![]));
+    let looped2 = Arc::clone(&looped);
+    let _sub2 = session
+        .declare_subscriber("bench/pong2")
+        .callback(move |s| {
+            let b = s.payload().to_bytes();
+            if b.len() == 16 {
+                let sent = u64::from_le_bytes(b[..8].try_into().unwrap());
+                let hold = u64::from_le_bytes(b[8..].try_into().unwrap());
+                let rtt = monotonic_ns().saturating_sub(sent).saturating_sub(hold);
+                looped2.lock().unwrap().push(rtt as f64 / 2e3);
+            }
+        })
+        .wait()
+        .unwrap();
     std::thread::sleep(Duration::from_secs(2));
     let (mut ours, mut ours_quic) = (vec![], vec![]);
     let (mut stamper, mut quic_stamper) = (Stamper::default(), Stamper::default());
     let ticks = (secs * 1000.0) as usize;
-    let arms = if secure { 3 } else { 2 };
+    let arms = if secure { 4 } else { 3 };
     for b in 0..arms * blocks {
         let mut timer = LoopTimer::new(1e-3, 20);
         for k in 0..ticks + 200 {
@@ -249,6 +301,12 @@ fn main() {
                     continue;
                 }
                 1 => (&mut link, &mut stamper, &mut ours),
+                2 => {
+                    if k > 200 {
+                        let _ = ping2.put(now.to_le_bytes().to_vec()).wait();
+                    }
+                    continue;
+                }
                 _ => match quic.as_mut() {
                     Some(q) => (q, &mut quic_stamper, &mut ours_quic),
                     None => continue,
@@ -292,6 +350,13 @@ fn main() {
         ours.len(),
         percentile(&ours, 0.5),
         percentile(&ours, 0.99)
+    );
+    let looped = looped.lock().unwrap().clone();
+    println!(
+        "  plain zenoh, echoed as the link is (from a 10 kHz loop every tenth tick, hold subtracted): n {}  p50 {:.1} us  p99 {:.1} us",
+        looped.len(),
+        percentile(&looped, 0.5),
+        percentile(&looped, 0.99)
     );
     if let (Some(h), Some(p)) = (tx.handoff, tx.put) {
         println!(
