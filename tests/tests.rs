@@ -10,3 +10,4 @@ mod prerequisite;
 mod security;
 mod sim;
 mod util;
+mod view;

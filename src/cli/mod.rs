@@ -8,3 +8,4 @@ pub mod io;
 pub mod plant;
 pub mod sim;
 pub mod stability;
+pub mod view;

@@ -1,0 +1,277 @@
+//! `teleop view` against running nodes: a Foxglove WebSocket client (`examples/foxglove_client.py`,
+//! the protocol spoken by Python's `websockets`, not by the server's own library) subscribes to
+//! two channels and receives the values the nodes recorded.
+
+use std::path::Path;
+use std::time::Duration;
+
+use teleop_common::recording::{parse_master, parse_slave};
+
+use crate::util::{bin, free_tcp_port, heavy, start};
+
+/// Whether `python3` can import `module`.
+fn python_has(module: &str) -> bool {
+    std::process::Command::new("python3")
+        .args(["-c", &format!("import {module}")])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false)
+}
+
+#[test]
+fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
+    let test = "foxglove_client_receives_the_recorded_values_from_teleop_view";
+    if !python_has("websockets") {
+        crate::prerequisite::skip(
+            "python-websockets",
+            test,
+            "python3 with the websockets package is not installed (pip install websockets)",
+        );
+        return;
+    }
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let slave_ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
+    let master_ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
+    let mut slave = start(
+        d,
+        "slave",
+        &[],
+        &bin("slave-node"),
+        &[
+            "--listen",
+            &slave_ep,
+            "--record",
+            "slave.csv",
+            "--scenario",
+            "free-motion",
+            "--delay",
+            "0,0",
+        ],
+    );
+    slave
+        .wait_line("SLAVE READY ", Duration::from_secs(60))
+        .unwrap();
+    // In peer mode each node serves what it publishes: the view connects to both.
+    let mut master = start(
+        d,
+        "master",
+        &[],
+        &bin("master-node"),
+        &[
+            "--connect",
+            &slave_ep,
+            "--listen",
+            &master_ep,
+            "--record",
+            "master.csv",
+            "--duration",
+            "12",
+            "--scenario",
+            "free-motion",
+            "--delay",
+            "0,0",
+        ],
+    );
+    let mut view = start(
+        d,
+        "view",
+        &[],
+        &bin("teleop"),
+        &[
+            "view",
+            "--connect",
+            &slave_ep,
+            "--connect",
+            &master_ep,
+            "--ws",
+            "127.0.0.1:0",
+        ],
+    );
+    let ready = view
+        .wait_line("VIEW READY ", Duration::from_secs(30))
+        .unwrap();
+    let ws = ready["ws"].as_str().unwrap().to_string();
+    let engaged = (0..600).any(|_| {
+        std::thread::sleep(Duration::from_millis(100));
+        std::fs::read_to_string(d.join("master.csv"))
+            .ok()
+            .and_then(|t| parse_master(&t).ok())
+            .is_some_and(|rows| rows.last().is_some_and(|r| r.task_s > 1.0))
+    });
+    assert!(engaged, "the teleoperator never engaged");
+
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/foxglove_client.py");
+    let out = std::process::Command::new("python3")
+        .arg(&script)
+        .arg(&ws)
+        .args([
+            "--topic",
+            "/teleop/pair1/slave",
+            "--topic",
+            "/teleop/pair1/master",
+        ])
+        .args(["--count", "2000", "--seconds", "20"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "foxglove_client.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    // The link channel, at its slower rate: the round trip and its Llewellyn verdict.
+    let out = std::process::Command::new("python3")
+        .arg(&script)
+        .arg(&ws)
+        .args([
+            "--topic",
+            "/teleop/pair1/link",
+            "--count",
+            "3",
+            "--seconds",
+            "20",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "foxglove_client.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let link: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["message"].clone())
+        .collect();
+    assert_eq!(link.len(), 3, "{link:?}");
+    for l in &link {
+        let rtt = l["rtt_s"].as_f64().unwrap_or(f64::NAN);
+        assert!(rtt > 0.0 && rtt < 0.05, "loopback round trip {rtt} s: {l}");
+        assert_eq!(l["llewellyn_stable"], true, "{l}");
+        assert!(l["slave_msgs_per_s"].as_f64().unwrap() > 500.0, "{l}");
+    }
+
+    let status = master.wait(Duration::from_secs(60)).unwrap();
+    assert!(status.success(), "master-node: {status}");
+    let ms = master
+        .wait_line("MASTER SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    assert_eq!(ms["recording"]["dropped_rows"], 0, "{}", ms["recording"]);
+    // SIGTERM: the slave completes its recording, the view prints its summary.
+    let status = slave.stop(Duration::from_secs(20)).unwrap();
+    assert!(status.success(), "slave-node after SIGTERM: {status}");
+    let ss = slave
+        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    assert_eq!(ss["recording"]["dropped_rows"], 0, "{}", ss["recording"]);
+    view.stop(Duration::from_secs(20)).unwrap();
+    let summary = view
+        .wait_line("VIEW SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    assert_eq!(summary["rejected"], 0, "{summary}");
+    // Another test's process may reach these ports (a stale peer reconnecting to a reused
+    // port): the view shows only the pair's sessions and counts the others.
+    eprintln!("view: {summary}");
+
+    let slave_rows = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
+    let master_rows =
+        parse_master(&std::fs::read_to_string(d.join("master.csv")).unwrap()).unwrap();
+    let of = |topic: &str| -> Vec<&serde_json::Value> {
+        lines
+            .iter()
+            .filter(|l| l["topic"] == topic)
+            .map(|l| &l["message"])
+            .collect()
+    };
+    let (slave_msgs, master_msgs) = (of("/teleop/pair1/slave"), of("/teleop/pair1/master"));
+    assert!(
+        slave_msgs.len() >= 2000 && master_msgs.len() >= 2000,
+        "received {} slave and {} master messages",
+        slave_msgs.len(),
+        master_msgs.len()
+    );
+    // The values are the recorded ones, bit for bit (the CSV keeps shortest round-trip floats):
+    // each published slave state is the row recorded in the same tick, and the round trip the
+    // view derives from the stamps is the one the slave measured and recorded.
+    let found = |msgs: &[&serde_json::Value], key: &str, column: &[f64]| -> (usize, usize) {
+        let mut sorted: Vec<f64> = column.iter().copied().filter(|v| v.is_finite()).collect();
+        sorted.sort_by(f64::total_cmp);
+        // The JSON parser may round the last bit differently from the CSV's: 1e-12 relative.
+        let has = |v: f64| {
+            let i = sorted.partition_point(|c| *c < v);
+            [i.wrapping_sub(1), i]
+                .iter()
+                .filter_map(|&k| sorted.get(k))
+                .any(|c| (c - v).abs() <= 1e-12 * v.abs().max(1e-9))
+        };
+        let vals: Vec<f64> = msgs.iter().filter_map(|m| m[key].as_f64()).collect();
+        (vals.iter().filter(|v| has(**v)).count(), vals.len())
+    };
+    let x: Vec<f64> = slave_rows.iter().map(|r| r.x_s_um).collect();
+    let rtt: Vec<f64> = slave_rows.iter().map(|r| r.rtt_s).collect();
+    let theta: Vec<f64> = master_rows.iter().map(|r| r.theta_rad).collect();
+    for (what, (hits, n), need) in [
+        ("slave x_s_um", found(&slave_msgs, "x_s_um", &x), 1.0),
+        ("slave rtt_s", found(&slave_msgs, "rtt_s", &rtt), 1.0),
+        (
+            "master theta_rad",
+            found(&master_msgs, "theta_rad", &theta),
+            0.95,
+        ),
+    ] {
+        eprintln!("{what}: {hits} of {n} received values are in the recording");
+        assert!(
+            n > 1000 && hits as f64 >= need * n as f64,
+            "{what}: only {hits} of {n} received values are in the recording"
+        );
+    }
+    // The shipped Foxglove layout plots only what the view serves.
+    let layout: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("config/foxglove-layout.json"),
+        )
+        .unwrap(),
+    )
+    .expect("config/foxglove-layout.json is JSON");
+    let channels: Vec<&str> = ready["channels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|c| c.as_str())
+        .collect();
+    let mut paths = 0;
+    for panel in layout["configById"].as_object().unwrap().values() {
+        for p in panel["paths"].as_array().unwrap() {
+            let path = p["value"].as_str().unwrap();
+            let (topic, field) = path.rsplit_once('.').unwrap();
+            assert!(
+                channels.contains(&topic),
+                "layout plots {path}: no such channel"
+            );
+            let sample = match topic.rsplit('/').next() {
+                Some("slave") => slave_msgs[0],
+                Some("master") => master_msgs[0],
+                _ => &link[0],
+            };
+            assert!(
+                !sample[field].is_null(),
+                "layout plots {path}: no such field"
+            );
+            paths += 1;
+        }
+    }
+    assert!(paths >= 6, "the layout plots {paths} paths");
+    // Modes are names, and the stage moved.
+    assert!(slave_msgs.iter().any(|m| m["mode"] == "engaged"));
+    let xs: Vec<f64> = slave_msgs
+        .iter()
+        .filter_map(|m| m["x_s_um"].as_f64())
+        .collect();
+    let span =
+        xs.iter().cloned().fold(f64::MIN, f64::max) - xs.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(span > 1.0, "the stage moved only {span} um while viewed");
+}
