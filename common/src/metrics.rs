@@ -12,10 +12,25 @@
 //!   voltage at its control rate per second of engaged time.
 //! - `hold_excursion_um`: while the operator holds still (intended position constant for at
 //!   least a second), the peak-to-peak motion of the master (in slave µm) over the second half
-//!   of each hold; a stable teleoperator settles, an unstable one keeps moving (a limit cycle
-//!   stays bounded — the contact is unilateral — so bounds alone would not see it).
-//! - `stable`: every signal finite, the position error below `divergence_um` throughout, and
-//!   the hold excursion below `settle_um`.
+//!   of each hold (informative: a heavily damped master still creeping toward its rest counts).
+//! - `oscillation_um`: the largest master motion that was undone against the operator's
+//!   intent. The run is cut into strokes where the operator's intended position moves one way
+//!   (a move and the hold or rest after it); in each, the master's motion is cut into swings
+//!   between reversals (counted past a 0.1 µm hysteresis), and every pair of consecutive swings
+//!   after the stroke's first scores the smaller of the two: motion out and back. A master that
+//!   lags into the stroke or creeps monotonically toward its rest, however slowly, scores 0 (the
+//!   first swing is the previous stroke's lag); one that goes back and forth scores its swing. A
+//!   stable teleoperator settles; an unstable one keeps oscillating (a limit cycle stays
+//!   bounded, the contact being unilateral, so bounds alone would not see it). Strokes are
+//!   several seconds long, so an oscillation of the delayed loop, whose period is about two
+//!   round trips, shows in them.
+//! - `drag_n`: RMS hand force while the operator moves (intended position changing) in free
+//!   space (not in contact), with force feedback on: what the operator pushes through.
+//! - `force_tracking_rmse_n`: `force_rmse_contact_n` under the name of the stabiliser tables.
+//! - `stable`: every signal finite; in free space (slave and its reference both short of the
+//!   wall) the position error below `divergence_um`; anywhere the error below `runaway_um`; and
+//!   the oscillation below `settle_um`. In contact the position error is not judged: a
+//!   compliant slave held off by a wall lags its reference by `F_e / k̄s` by design.
 
 use serde::Serialize;
 
@@ -64,6 +79,11 @@ pub struct Metrics {
     pub max_voltage_v: f64,
     pub chattering_v_per_s: f64,
     pub hold_excursion_um: f64,
+    pub oscillation_um: f64,
+    /// RMS hand force while moving in free space (N); `None` without such samples.
+    pub drag_n: Option<f64>,
+    /// RMS of `F_h − k_f F_e^d` in contact (N): `force_rmse_contact_n`.
+    pub force_tracking_rmse_n: Option<f64>,
     pub stable: bool,
     pub unstable_reason: Option<String>,
     pub engaged_s: f64,
@@ -95,9 +115,11 @@ impl Acc {
 /// Limits beyond which a run counts as unstable.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StabilityLimits {
-    /// Position error (µm).
+    /// Position error in free space, away from the wall (µm).
     pub divergence_um: f64,
-    /// Master peak-to-peak motion while the operator holds still (µm, slave units).
+    /// Position error anywhere, contact included: more than the stage's travel (µm).
+    pub runaway_um: f64,
+    /// Master motion undone against the operator's intent (µm, slave units).
     pub settle_um: f64,
 }
 
@@ -105,32 +127,112 @@ impl Default for StabilityLimits {
     fn default() -> Self {
         StabilityLimits {
             divergence_um: 20.0,
+            runaway_um: 100.0,
             settle_um: 2.0,
         }
     }
 }
 
-/// Peak-to-peak master motion over the second half of every hold of at least `min_s`.
-fn hold_excursion(master: &[MasterSample], min_s: f64) -> f64 {
-    let mut worst: f64 = 0.0;
+/// Hysteresis of the reversal detector of [`oscillation`] (µm).
+const REVERSAL_UM: f64 = 0.1;
+
+/// The holds of at least `min_s`: index ranges of constant intended position.
+fn holds(master: &[MasterSample], min_s: f64) -> Vec<std::ops::Range<usize>> {
+    let mut out = Vec::new();
     let mut start = 0;
     for i in 1..=master.len() {
         let ends = i == master.len() || master[i].x_intended_um != master[start].x_intended_um;
         if ends {
-            let seg = &master[start..i];
-            if seg.len() >= 2 && seg[seg.len() - 1].t_s - seg[0].t_s >= min_s {
-                let tail = &seg[seg.len() / 2..];
-                let (lo, hi) = tail
-                    .iter()
-                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), m| {
-                        (l.min(m.x_master_um), h.max(m.x_master_um))
-                    });
-                worst = worst.max(hi - lo);
+            if i - start >= 2 && master[i - 1].t_s - master[start].t_s >= min_s {
+                out.push(start..i);
             }
             start = i;
         }
     }
-    worst
+    out
+}
+
+/// The signal's monotone swings between reversals (a reversal counts once the signal has come
+/// back by `eps` from its extreme): signed sizes, in order.
+fn swings(x: impl Iterator<Item = f64>, eps: f64) -> Vec<f64> {
+    let mut out = Vec::new();
+    let mut x = x.peekable();
+    let Some(&first) = x.peek() else {
+        return out;
+    };
+    let (mut start, mut ext, mut dir) = (first, first, 0.0_f64);
+    for v in x {
+        if dir == 0.0 {
+            if (v - start).abs() >= eps {
+                dir = (v - start).signum();
+                ext = v;
+            }
+        } else if (v - ext) * dir > 0.0 {
+            ext = v;
+        } else if (ext - v) * dir >= eps {
+            out.push(ext - start);
+            start = ext;
+            ext = v;
+            dir = -dir;
+        }
+    }
+    if dir != 0.0 {
+        out.push(ext - start);
+    }
+    out
+}
+
+/// The strokes of the operator: index ranges over which the intended position moves one way
+/// (steps of no motion belong to the stroke they follow).
+fn strokes(master: &[MasterSample]) -> Vec<std::ops::Range<usize>> {
+    let mut out = Vec::new();
+    let (mut start, mut dir) = (0, 0.0_f64);
+    for i in 1..master.len() {
+        let d = master[i].x_intended_um - master[i - 1].x_intended_um;
+        if d == 0.0 {
+            continue;
+        }
+        if dir != 0.0 && d.signum() != dir {
+            out.push(start..i);
+            start = i;
+        }
+        dir = d.signum();
+    }
+    if master.len() > start {
+        out.push(start..master.len());
+    }
+    out
+}
+
+/// The largest master motion undone against the operator's intent (see the module's notes).
+fn oscillation(master: &[MasterSample]) -> f64 {
+    strokes(master)
+        .into_iter()
+        .map(|r| {
+            let sw = swings(master[r].iter().map(|m| m.x_master_um), REVERSAL_UM);
+            sw.windows(2)
+                .skip(1)
+                .map(|w| w[0].abs().min(w[1].abs()))
+                .fold(0.0, f64::max)
+        })
+        .fold(0.0, f64::max)
+}
+
+/// Peak-to-peak master motion over the second half of every hold of at least `min_s`.
+fn hold_excursion(master: &[MasterSample], min_s: f64) -> f64 {
+    holds(master, min_s)
+        .into_iter()
+        .map(|r| {
+            let seg = &master[r];
+            let tail = &seg[seg.len() / 2..];
+            let (lo, hi) = tail
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), m| {
+                    (l.min(m.x_master_um), h.max(m.x_master_um))
+                });
+            hi - lo
+        })
+        .fold(0.0, f64::max)
 }
 
 /// Computes the metrics. `wall_um`: contact position (`None` for a scenario without contact).
@@ -142,6 +244,8 @@ pub fn compute(
 ) -> Metrics {
     let divergence_um = limits.divergence_um;
     let (mut all, mut free, mut contact) = (Acc::default(), Acc::default(), Acc::default());
+    // Free space: neither the slave nor its reference past the wall.
+    let mut away = Acc::default();
     let mut max_v: f64 = 0.0;
     let mut finite = true;
     let mut engaged_s = 0.0;
@@ -159,6 +263,9 @@ pub fn compute(
             Some(w) if s.x_s_um > w => contact.add(e),
             _ => free.add(e),
         }
+        if wall_um.is_none_or(|w| s.x_ref_um <= w && s.x_s_um <= w) {
+            away.add(e);
+        }
         max_v = max_v.max(s.voltage_v.abs());
         // Engaged time and voltage variation only between consecutive engaged samples.
         if let Some(prev) = i.checked_sub(1).map(|j| &slave[j]).filter(|p| p.engaged) {
@@ -167,10 +274,17 @@ pub fn compute(
         }
     }
     let (mut force, mut force_c, mut refl_c) = (Acc::default(), Acc::default(), Acc::default());
-    for m in master {
+    let mut drag = Acc::default();
+    for (i, m) in master.iter().enumerate() {
         finite &= m.f_h_n.is_finite() && m.reflected_n.is_finite();
         if !m.feedback_on {
             continue;
+        }
+        let moving = i
+            .checked_sub(1)
+            .is_some_and(|j| master[j].x_intended_um != m.x_intended_um);
+        if moving && !m.in_contact {
+            drag.add(m.f_h_n);
         }
         force.add(m.f_h_n - m.reflected_n);
         if m.in_contact {
@@ -180,18 +294,25 @@ pub fn compute(
     }
     let max_err = all.max().unwrap_or(0.0);
     let hold = hold_excursion(master, 1.0);
+    let oscillation = oscillation(master);
+    let away_err = away.max().unwrap_or(0.0);
     let unstable_reason = if !finite {
         Some("a signal became NaN or infinite".to_string())
     } else if all.n == 0 {
         Some("the slave never engaged".to_string())
-    } else if max_err > divergence_um {
+    } else if oscillation > limits.settle_um {
         Some(format!(
-            "position error reached {max_err:.1} um (limit {divergence_um} um)"
-        ))
-    } else if hold > limits.settle_um {
-        Some(format!(
-            "the master kept moving by {hold:.2} um (slave units) while the operator held still (limit {} um)",
+            "the master oscillated by {oscillation:.2} um (slave units) against the operator's intent (limit {} um)",
             limits.settle_um
+        ))
+    } else if away_err > divergence_um {
+        Some(format!(
+            "position error in free space reached {away_err:.1} um (limit {divergence_um} um)"
+        ))
+    } else if max_err > limits.runaway_um {
+        Some(format!(
+            "position error reached {max_err:.1} um (limit {} um)",
+            limits.runaway_um
         ))
     } else {
         None
@@ -209,6 +330,9 @@ pub fn compute(
         max_voltage_v: max_v,
         chattering_v_per_s: if engaged_s > 0.0 { tv / engaged_s } else { 0.0 },
         hold_excursion_um: hold,
+        oscillation_um: oscillation,
+        drag_n: drag.rms(),
+        force_tracking_rmse_n: force_c.rms(),
         stable: unstable_reason.is_none(),
         unstable_reason,
         engaged_s,
@@ -277,6 +401,107 @@ mod hold_tests {
             ..Default::default()
         }];
         let m = compute(&slave, &mk(5.0), None, StabilityLimits::default());
-        assert!(!m.stable && m.unstable_reason.unwrap().contains("kept moving"));
+        assert!(!m.stable && m.unstable_reason.unwrap().contains("oscillated"));
+    }
+
+    /// A heavily damped master still creeping toward its rest during a hold is not unstable,
+    /// however far it creeps: it does not come back.
+    #[test]
+    fn a_master_creeping_to_rest_in_a_hold_is_stable() {
+        let master: Vec<MasterSample> = (0..4000)
+            .map(|k| {
+                let t = k as f64 * 1e-3;
+                MasterSample {
+                    t_s: t,
+                    x_intended_um: 70.0,
+                    // 20 µm short of the target, closing with a 2 s time constant.
+                    x_master_um: 70.0 - 20.0 * (-t / 2.0).exp(),
+                    ..Default::default()
+                }
+            })
+            .collect();
+        let slave = [SlaveSample {
+            engaged: true,
+            ..Default::default()
+        }];
+        let m = compute(&slave, &master, None, StabilityLimits::default());
+        assert!(m.hold_excursion_um > 4.0, "{}", m.hold_excursion_um);
+        assert_eq!(m.oscillation_um, 0.0);
+        assert!(m.stable, "{:?}", m.unstable_reason);
+    }
+
+    /// A compliant slave held 20 µm off its reference by a wall is not diverging; the same
+    /// error away from the wall is.
+    #[test]
+    fn the_position_error_of_a_slave_held_off_by_a_wall_is_not_judged() {
+        let held: Vec<SlaveSample> = (0..100)
+            .map(|k| SlaveSample {
+                t_s: k as f64 * 0.01,
+                engaged: true,
+                x_ref_um: 70.5,
+                // Bouncing on the wall at 50 µm: both sides of it.
+                x_s_um: 50.0 + if k % 2 == 0 { 0.2 } else { -0.2 },
+                ..Default::default()
+            })
+            .collect();
+        let lim = StabilityLimits::default();
+        let m = compute(&held, &[], Some(50.0), lim);
+        assert!(m.position_max_error_um > 20.0);
+        assert!(m.stable, "{:?}", m.unstable_reason);
+        let m = compute(&held, &[], Some(80.0), lim);
+        assert!(!m.stable && m.unstable_reason.unwrap().contains("free space"));
+    }
+
+    /// A master lagging half a second behind a triangle stroke keeps going after the operator
+    /// turns: that is lag, not oscillation. Ringing on top of it is.
+    #[test]
+    fn a_lagging_master_does_not_oscillate_a_ringing_one_does() {
+        let tri = |t: f64| if t < 2.0 { 10.0 * t } else { 40.0 - 10.0 * t };
+        let mk = |ring: f64| -> Vec<MasterSample> {
+            (0..4000)
+                .map(|k| {
+                    let t = k as f64 * 1e-3;
+                    MasterSample {
+                        t_s: t,
+                        x_intended_um: tri(t),
+                        x_master_um: tri((t - 0.5).max(0.0)) + ring * (12.0 * t).sin(),
+                        ..Default::default()
+                    }
+                })
+                .collect()
+        };
+        assert_eq!(strokes(&mk(0.0)).len(), 2);
+        assert_eq!(oscillation(&mk(0.0)), 0.0);
+        assert!(oscillation(&mk(3.0)) > 2.0);
+    }
+
+    #[test]
+    fn swings_count_reversals_past_the_hysteresis() {
+        let x = [0.0, 1.0, 2.0, 1.95, 2.5, 1.0, 1.5, 1.45];
+        assert_eq!(swings(x.into_iter(), 0.1), vec![2.5, -1.5, 0.5]);
+        assert!(swings(std::iter::empty(), 0.1).is_empty());
+        assert!(swings([1.0, 1.05].into_iter(), 0.1).is_empty());
+    }
+
+    #[test]
+    fn drag_is_the_hand_force_while_moving_in_free_space() {
+        let master: Vec<MasterSample> = (0..1000)
+            .map(|k| MasterSample {
+                t_s: k as f64 * 1e-3,
+                feedback_on: true,
+                // Moving for the first half (3 N), held in contact for the second (9 N).
+                x_intended_um: if k < 500 { k as f64 * 0.01 } else { 5.0 },
+                in_contact: k >= 500,
+                f_h_n: if k < 500 { 3.0 } else { 9.0 },
+                ..Default::default()
+            })
+            .collect();
+        let slave = [SlaveSample {
+            engaged: true,
+            ..Default::default()
+        }];
+        let m = compute(&slave, &master, None, StabilityLimits::default());
+        assert!((m.drag_n.unwrap() - 3.0).abs() < 1e-12);
+        assert!((m.force_tracking_rmse_n.unwrap() - 9.0).abs() < 1e-12);
     }
 }
