@@ -17,7 +17,10 @@ use crate::controller::{
 };
 use crate::driver::{DriverParams, SimMasterParams, SimSlaveParams};
 use crate::engage::EngageParams;
-use crate::plant::{EnvironmentParams, MasterDeviceParams, OperatorParams, PiezoStageParams};
+use crate::plant::{
+    EnvironmentParams, MasterDeviceParams, OperatorParams, PiezoStageParams, Scenario,
+    StiffContactParams,
+};
 use crate::side::{MasterSideParams, SlaveSideParams};
 use crate::stability::{AnalysisParams, TwoPort};
 use crate::stage_identification::IdentificationParams;
@@ -35,6 +38,7 @@ pub struct Config {
     pub link: LinkParams,
     pub identification: IdentificationParams,
     pub analysis: AnalysisParams,
+    pub stiff_contact: StiffContactParams,
 }
 
 /// Master side: the (simulated) device of eq (1), its desired impedance (24), its loop and its
@@ -290,6 +294,7 @@ impl Config {
         in_section("link", self.link.validate())?;
         in_section("identification", self.identification.validate())?;
         in_section("analysis", self.analysis.validate())?;
+        in_section("stiff_contact", self.stiff_contact.validate())?;
         in_section("slave.driver", s.driver.validate(1.0 / s.control.rate_hz))?;
         in_section("master.driver", m.driver.validate(1.0 / m.control.rate_hz))?;
         let div = s.control.rate_hz / self.link.exchange_rate_hz;
@@ -309,6 +314,20 @@ impl Config {
     }
 
     /// `k_p` in SI (m/rad).
+    /// The configuration the simulated plants of `scenario` run with: `stiff-contact` replaces
+    /// the wall's stiffness and the hand's impedance by `[stiff_contact]`'s; the controllers'
+    /// parameters are the same for every scenario.
+    pub fn for_scenario(&self, scenario: Scenario) -> Config {
+        let mut cfg = self.clone();
+        if scenario == Scenario::StiffContact {
+            let s = &self.stiff_contact;
+            cfg.environment.stiffness_n_per_m = s.environment_stiffness_n_per_m;
+            cfg.operator.stiffness_n_per_m = s.operator_stiffness_n_per_m;
+            cfg.operator.damping_n_s_per_m = s.operator_damping_n_s_per_m;
+        }
+        cfg
+    }
+
     pub fn kp_m_per_rad(&self) -> f64 {
         self.teleop.kp_um_per_rad * 1e-6
     }

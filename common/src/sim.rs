@@ -79,11 +79,12 @@ pub fn check(cfg: &Config, opts: &SimOptions) -> Result<(), String> {
 /// if the slave never engages, after `duration_s` plus a minute).
 pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimOutput, String> {
     check(cfg, opts)?;
+    let cfg = &cfg.for_scenario(opts.scenario);
     let started = Instant::now();
     let dt = 1.0 / cfg.slave.control.rate_hz;
     let ratio = (cfg.slave.control.rate_hz / cfg.master.control.rate_hz).round() as usize;
     let dt_m = dt * ratio as f64;
-    let contact = opts.scenario == Scenario::Contact;
+    let contact = opts.scenario.has_contact();
     let wall_um = contact.then_some(cfg.environment.contact_position_um);
     let rtt_s = cfg.teleop.t1_s + cfg.teleop.t2_s;
 

@@ -501,3 +501,42 @@ fn llewellyn_verdict_agrees_with_simulation() {
         "only {passed_and_stable} passing sets were stable in simulation"
     );
 }
+
+/// A 10⁵ N/m wall holds the compliant slave about 20 µm off its reference (x̃ = −F_e/k̄s by
+/// design): with the paper's damping and with 35× less, the run is stable, although that
+/// error is above the old 20 µm "divergence" threshold.
+#[test]
+fn a_compliant_slave_held_by_a_stiff_wall_is_stable() {
+    for bm in [0.7, 0.02] {
+        let mut cfg = Config::default();
+        cfg.environment.stiffness_n_per_m = 1e5;
+        cfg.master.impedance.damping_n_m_s_per_rad = bm;
+        let m = run(&cfg, Scenario::Contact, 40.0).metrics;
+        assert!(
+            m.position_max_error_um > 19.0,
+            "b̄m {bm}: the wall should hold the slave off ({} um)",
+            m.position_max_error_um
+        );
+        assert!(m.stable, "b̄m {bm}: {:?}", m.unstable_reason);
+        assert!(m.oscillation_um < 1.0, "b̄m {bm}: {}", m.oscillation_um);
+    }
+}
+
+/// `stiff-contact` at T1 + T2 = 1.5 s: the fixed low-damping design (b̄m = 0.02, 26× below
+/// Llewellyn's 0.53) oscillates, with the reason given; the shipped Llewellyn design does not.
+#[test]
+fn stiff_contact_diverges_with_low_damping_and_not_with_the_llewellyn_design() {
+    let mut low = Config::default();
+    low.master.impedance.damping_n_m_s_per_rad = 0.02;
+    let m = run(&low, Scenario::StiffContact, 40.0).metrics;
+    assert!(!m.stable, "{m:?}");
+    let reason = m.unstable_reason.clone().unwrap_or_default();
+    assert!(reason.contains("oscillated"), "{reason}");
+    // Measured 14.1 µm of motion out and back (limit 2 µm).
+    assert!(m.oscillation_um > 5.0, "{}", m.oscillation_um);
+    let m = run(&Config::default(), Scenario::StiffContact, 40.0).metrics;
+    assert!(m.stable, "{:?}", m.unstable_reason);
+    assert!(m.oscillation_um < 0.5, "{}", m.oscillation_um);
+    // The Llewellyn design's price: the drag of 70 N·s/m at the handle.
+    assert!(m.force_tracking_rmse_n.is_some() && m.drag_n.unwrap() > 0.3);
+}

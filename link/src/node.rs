@@ -107,6 +107,8 @@ pub enum ScenarioArg {
     FreeMotion,
     /// The paper's task: home → wall → push → hold → home, repeated.
     Contact,
+    /// The contact task against a stiff wall with a light grip (`[stiff_contact]`).
+    StiffContact,
 }
 
 impl From<ScenarioArg> for Scenario {
@@ -114,6 +116,7 @@ impl From<ScenarioArg> for Scenario {
         match s {
             ScenarioArg::FreeMotion => Scenario::FreeMotion,
             ScenarioArg::Contact => Scenario::Contact,
+            ScenarioArg::StiffContact => Scenario::StiffContact,
         }
     }
 }

@@ -68,7 +68,7 @@ fn run_cli(args: &MasterArgs) -> CliResult {
         DriverKind::Sim => {
             let seed = args.node.seed.wrapping_mul(7919).wrapping_add(1);
             let scenario = Scenario::from(args.hardware.scenario);
-            let mut d = SimMaster::new(&cfg.sim_master(), scenario, seed);
+            let mut d = SimMaster::new(&cfg.for_scenario(scenario).sim_master(), scenario, seed);
             let first = d
                 .read(dt)
                 .map_err(|e| CliError::failure(format!("driver: {e}")))?;

@@ -19,12 +19,13 @@ use teleop_common::driver::{
 use teleop_common::engage::SlaveMode;
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::hysteresis::ModifiedPi;
+use teleop_common::plant::Scenario;
 use teleop_common::protocol::{MasterToSlave, SlaveToMaster, ESTOP_STOP};
 use teleop_common::recording::SlaveRecord;
 use teleop_common::side::SlaveSide;
 use teleop_common::stage_identification::startup_model;
 use teleop_link::harness::{self, Flow, Frame, LoopReport, NodeBody, Tick};
-use teleop_link::node::{node_main, HardwareArgs, NodeArgs, ScenarioArg};
+use teleop_link::node::{node_main, HardwareArgs, NodeArgs};
 use teleop_link::reading_guard::{GuardedDriver, HardwareReport, Reading};
 use teleop_link::shutdown::Shutdown;
 use teleop_link::udp_driver::UdpSlaveDriver;
@@ -87,9 +88,13 @@ fn run_cli(args: &SlaveArgs) -> CliResult {
     let st = &cfg.slave.stage;
     let hw = match cfg.slave.driver.kind {
         DriverKind::Sim => {
-            let contact = args.hardware.scenario == ScenarioArg::Contact;
+            let scenario = Scenario::from(args.hardware.scenario);
             let seed = args.node.seed.wrapping_mul(7919).wrapping_add(2);
-            let mut d = SimSlave::new(&cfg.sim_slave(), contact, seed);
+            let mut d = SimSlave::new(
+                &cfg.for_scenario(scenario).sim_slave(),
+                scenario.has_contact(),
+                seed,
+            );
             let first = d
                 .read(dt)
                 .map_err(|e| CliError::failure(format!("driver: {e}")))?;

@@ -21,7 +21,6 @@ use teleop_common::engage::SlaveMode;
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::histogram::median;
 use teleop_common::metrics::{Metrics, StabilityLimits};
-use teleop_common::plant::Scenario;
 use teleop_common::recording::{last_complete_row, parse_master, parse_slave};
 use teleop_common::recording::{MasterRecord, SlaveRecord};
 use teleop_common::sim::{self, SimOptions, SimOutput};
@@ -200,10 +199,7 @@ impl<'a> Plan<'a> {
             },
             transport,
             certs,
-            scenario: match opts.scenario {
-                Scenario::FreeMotion => "free-motion",
-                Scenario::Contact => "contact",
-            },
+            scenario: opts.scenario.name(),
             cfg,
             opts,
             out,
@@ -591,7 +587,10 @@ pub fn evaluate(plan: &Plan) -> CliResult<Measured> {
         .map_err(|e| CliError::failure(format!("slave.csv: {e}")))?;
     let master = parse_master(&read("master.csv")?)
         .map_err(|e| CliError::failure(format!("master.csv: {e}")))?;
-    let wall = (plan.opts.scenario == Scenario::Contact)
+    let wall = plan
+        .opts
+        .scenario
+        .has_contact()
         .then_some(plan.cfg.environment.contact_position_um);
     let metrics = sim::metrics_of(&slave, &master, wall, StabilityLimits::default());
     let rtt_median_s = median(master.iter().filter(|r| r.feedback >= 1.0).map(|r| r.rtt_s));

@@ -63,11 +63,11 @@ pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
     let scenario: Scenario = a.scenario.into();
     let role = match a.role {
         RoleArg::Slave => PlantRole::Slave {
-            params: cfg.sim_slave(),
-            contact: scenario == Scenario::Contact,
+            params: cfg.for_scenario(scenario).sim_slave(),
+            contact: scenario.has_contact(),
         },
         RoleArg::Master => PlantRole::Master {
-            params: cfg.sim_master(),
+            params: cfg.for_scenario(scenario).sim_master(),
             scenario,
         },
     };

@@ -9,7 +9,7 @@ pub mod preisach;
 
 pub use environment::{Cantilever, ContactLaw, EnvironmentParams};
 pub use master_device::{HandSpring, MasterDevice, MasterDeviceParams};
-pub use operator::{Operator, OperatorParams, Scenario};
+pub use operator::{Operator, OperatorParams, Scenario, StiffContactParams};
 pub use piezo_stage::{
     BoucWen, BoucWenParams, HysteresisFamily, PiezoStage, PiezoStageParams, StageHysteresis,
 };

@@ -73,6 +73,71 @@ pub enum Scenario {
     /// The paper's task: home → toward the wall until contact → push further → hold → home,
     /// repeated.
     Contact,
+    /// The contact task against a stiff wall held with a light grip ([`StiffContactParams`]):
+    /// passive terminations for which the delayed loop needs its damping.
+    StiffContact,
+}
+
+impl Scenario {
+    /// Whether the cantilever is there.
+    pub fn has_contact(self) -> bool {
+        matches!(self, Scenario::Contact | Scenario::StiffContact)
+    }
+
+    /// The name `--scenario` and the sweep files use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Scenario::FreeMotion => "free-motion",
+            Scenario::Contact => "contact",
+            Scenario::StiffContact => "stiff-contact",
+        }
+    }
+}
+
+/// The `stiff-contact` scenario: the contact task with a stiffer wall and a lighter grip than
+/// `[environment]` and `[operator]` give. The desired impedances, gains and scaling stay the
+/// configuration's, so the shipped Llewellyn design still covers it (the criterion holds for
+/// every passive operator and environment), while a master damping well below that design
+/// lets the delayed loop oscillate: with a grip this light, the reflected contact stiffness
+/// `k_f·k_p·k̄s/L` (6.4 N/m at the handle) exceeds the hand's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StiffContactParams {
+    /// Wall stiffness (N/m).
+    pub environment_stiffness_n_per_m: f64,
+    /// Hand stiffness at the handle (N/m): a light grip.
+    pub operator_stiffness_n_per_m: f64,
+    /// Hand damping at the handle (N·s/m).
+    pub operator_damping_n_s_per_m: f64,
+}
+
+impl Default for StiffContactParams {
+    fn default() -> Self {
+        StiffContactParams {
+            environment_stiffness_n_per_m: 1.0e5,
+            operator_stiffness_n_per_m: 8.0,
+            operator_damping_n_s_per_m: 1.0,
+        }
+    }
+}
+
+impl StiffContactParams {
+    pub fn validate(&self) -> Result<(), String> {
+        checks::positive(&[(
+            "environment_stiffness_n_per_m",
+            self.environment_stiffness_n_per_m,
+        )])?;
+        checks::non_negative(&[
+            (
+                "operator_stiffness_n_per_m",
+                self.operator_stiffness_n_per_m,
+            ),
+            (
+                "operator_damping_n_s_per_m",
+                self.operator_damping_n_s_per_m,
+            ),
+        ])
+    }
 }
 
 impl std::str::FromStr for Scenario {
@@ -81,8 +146,9 @@ impl std::str::FromStr for Scenario {
         match s {
             "free-motion" => Ok(Scenario::FreeMotion),
             "contact" => Ok(Scenario::Contact),
+            "stiff-contact" => Ok(Scenario::StiffContact),
             other => Err(format!(
-                "unknown scenario {other:?} (free-motion or contact)"
+                "unknown scenario {other:?} (free-motion, contact or stiff-contact)"
             )),
         }
     }
@@ -134,7 +200,7 @@ impl Operator {
                     dease / p.move_s * (x - p.home_um) + ease * dx,
                 )
             }
-            Scenario::Contact => {
+            Scenario::Contact | Scenario::StiffContact => {
                 let target = self.wall_um + p.push_um;
                 let cycle = 2.0 * p.move_s + p.hold_s + p.rest_s;
                 let tc = t_s.rem_euclid(cycle);

@@ -78,10 +78,7 @@ pub struct SweepRun {
 }
 
 fn scenario_name<S: serde::Serializer>(s: &Scenario, ser: S) -> Result<S::Ok, S::Error> {
-    ser.serialize_str(match s {
-        Scenario::Contact => "contact",
-        Scenario::FreeMotion => "free-motion",
-    })
+    ser.serialize_str(s.name())
 }
 
 impl SweepRun {
