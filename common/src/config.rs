@@ -22,7 +22,9 @@ use crate::plant::{
     StiffContactParams,
 };
 use crate::side::{MasterSideParams, SlaveSideParams};
-use crate::stability::{AnalysisParams, TwoPort};
+use crate::stability::{
+    AdaptiveDamping, AnalysisParams, DampingTable, StabilizerKind, StabilizerParams, TwoPort,
+};
 use crate::stage_identification::IdentificationParams;
 
 /// The whole configuration.
@@ -39,6 +41,7 @@ pub struct Config {
     pub identification: IdentificationParams,
     pub analysis: AnalysisParams,
     pub stiff_contact: StiffContactParams,
+    pub stabilizer: StabilizerParams,
 }
 
 /// Master side: the (simulated) device of eq (1), its desired impedance (24), its loop and its
@@ -295,6 +298,7 @@ impl Config {
         in_section("identification", self.identification.validate())?;
         in_section("analysis", self.analysis.validate())?;
         in_section("stiff_contact", self.stiff_contact.validate())?;
+        in_section("stabilizer", self.stabilizer.validate())?;
         in_section("slave.driver", s.driver.validate(1.0 / s.control.rate_hz))?;
         in_section("master.driver", m.driver.validate(1.0 / m.control.rate_hz))?;
         let div = s.control.rate_hz / self.link.exchange_rate_hz;
@@ -388,7 +392,24 @@ impl Config {
             kf: self.teleop.kf,
             velocity_filter_hz: self.master.control.velocity_filter_hz,
             force_fade_s: self.master.control.force_fade_s,
+            adaptive: self.adaptive_damping(),
         }
+    }
+
+    /// The `adaptive` stabiliser with its table designed (Llewellyn's smallest `b̄m` for every
+    /// round trip of the grid, on the analysis band), when `[stabilizer] kind` asks for it.
+    pub fn adaptive_damping(&self) -> Option<AdaptiveDamping> {
+        let s = &self.stabilizer;
+        (s.kind == StabilizerKind::Adaptive).then(|| {
+            let table = DampingTable::new(
+                &self.two_port(),
+                self.analysis_band(),
+                self.analysis.points_per_decade,
+                s.rtt_max_s,
+                s.rtt_step_s,
+            );
+            AdaptiveDamping::new(s, table, self.master.impedance.damping_n_m_s_per_rad)
+        })
     }
 
     pub fn slave_side(&self) -> SlaveSideParams {

@@ -16,12 +16,23 @@ pub struct DelayLine<T> {
 impl<T: Copy> DelayLine<T> {
     /// `rate_hz`: how often messages are sent, to size the buffer for the delay.
     pub fn new(delay_s: f64, rate_hz: f64) -> DelayLine<T> {
-        let capacity = (delay_s * rate_hz).ceil() as usize + 16;
+        DelayLine::with_room(delay_s, delay_s, rate_hz)
+    }
+
+    /// A line that starts at `delay_s` with room for `max_delay_s` without allocating.
+    pub fn with_room(delay_s: f64, max_delay_s: f64, rate_hz: f64) -> DelayLine<T> {
+        let capacity = (delay_s.max(max_delay_s) * rate_hz).ceil() as usize + 16;
         DelayLine {
             delay_s,
             queue: VecDeque::with_capacity(capacity),
             oldest_sent_s: f64::INFINITY,
         }
+    }
+
+    /// Changes the delay from now on: messages in flight arrive `delay_s` after they were sent
+    /// (a longer delay holds them back, a shorter one releases them at once).
+    pub fn set_delay(&mut self, delay_s: f64) {
+        self.delay_s = delay_s;
     }
 
     pub fn send(&mut self, t_s: f64, msg: T) {

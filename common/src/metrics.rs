@@ -61,6 +61,10 @@ pub struct MasterSample {
     /// The master's position and the operator's intended position, in slave micrometres.
     pub x_master_um: f64,
     pub x_intended_um: f64,
+    /// `b̄m` the master rendered (N·m·s/rad).
+    pub bm_n_m_s_per_rad: f64,
+    /// Energy the master's desired damping dissipated so far (J).
+    pub damper_energy_j: f64,
 }
 
 /// The figures of a run.
@@ -84,6 +88,13 @@ pub struct Metrics {
     pub drag_n: Option<f64>,
     /// RMS of `F_h − k_f F_e^d` in contact (N): `force_rmse_contact_n`.
     pub force_tracking_rmse_n: Option<f64>,
+    /// Energy the master's damping (the stabiliser) dissipated while engaged (J).
+    pub stabilizer_energy_j: f64,
+    /// Smallest and largest `b̄m` rendered with force feedback on (N·m·s/rad).
+    pub bm_min_n_m_s_per_rad: Option<f64>,
+    pub bm_max_n_m_s_per_rad: Option<f64>,
+    /// `[t_s, b̄m]` once a second with force feedback on: the adaptive design's trace.
+    pub bm_trace: Vec<[f64; 2]>,
     pub stable: bool,
     pub unstable_reason: Option<String>,
     pub engaged_s: f64,
@@ -275,10 +286,19 @@ pub fn compute(
     }
     let (mut force, mut force_c, mut refl_c) = (Acc::default(), Acc::default(), Acc::default());
     let mut drag = Acc::default();
+    let (mut bm_lo, mut bm_hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut bm_trace: Vec<[f64; 2]> = Vec::new();
+    let mut energy: f64 = 0.0;
     for (i, m) in master.iter().enumerate() {
         finite &= m.f_h_n.is_finite() && m.reflected_n.is_finite();
+        energy = energy.max(m.damper_energy_j);
         if !m.feedback_on {
             continue;
+        }
+        bm_lo = bm_lo.min(m.bm_n_m_s_per_rad);
+        bm_hi = bm_hi.max(m.bm_n_m_s_per_rad);
+        if bm_trace.last().is_none_or(|l| m.t_s - l[0] >= 1.0) {
+            bm_trace.push([m.t_s, m.bm_n_m_s_per_rad]);
         }
         let moving = i
             .checked_sub(1)
@@ -333,6 +353,10 @@ pub fn compute(
         oscillation_um: oscillation,
         drag_n: drag.rms(),
         force_tracking_rmse_n: force_c.rms(),
+        stabilizer_energy_j: energy,
+        bm_min_n_m_s_per_rad: bm_lo.is_finite().then_some(bm_lo),
+        bm_max_n_m_s_per_rad: bm_hi.is_finite().then_some(bm_hi),
+        bm_trace,
         stable: unstable_reason.is_none(),
         unstable_reason,
         engaged_s,

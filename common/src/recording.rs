@@ -49,6 +49,12 @@ pub struct MasterRecord {
     pub rtt_s: f64,
     pub peer_age_s: f64,
     pub misses: u64,
+    /// `b̄m` the master rendered (N·m·s/rad): the stabiliser's trace.
+    #[serde(default)]
+    pub bm_n_m_s_per_rad: f64,
+    /// Energy the master's desired damping dissipated so far (J).
+    #[serde(default)]
+    pub damper_energy_j: f64,
 }
 
 /// The link and loop figures every row carries.
@@ -87,6 +93,8 @@ impl MasterRecord {
             in_contact: wall_um.is_some_and(|w| self.x_s_d_um > w),
             x_master_um: self.x_master_um,
             x_intended_um: self.x_intended_um,
+            bm_n_m_s_per_rad: self.bm_n_m_s_per_rad,
+            damper_energy_j: self.damper_energy_j,
         }
     }
 }

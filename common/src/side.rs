@@ -11,6 +11,7 @@ use crate::driver::{MasterSensors, OperatorState, SlaveSensors};
 use crate::engage::{EngageParams, ForceFade, SlaveEngage, SlaveMode};
 use crate::protocol::{MasterToSlave, SlaveToMaster, FLAG_ESTOP, FLAG_SLAVE_STREAM_LIVE};
 use crate::recording::{MasterRecord, RowTiming, SlaveRecord};
+use crate::stability::AdaptiveDamping;
 
 /// Everything the slave side computes with: its law, the engage state machine, the scaling,
 /// and the master's desired impedance (the slave rebuilds `θ̈_m^d` from it, eq 46).
@@ -36,6 +37,8 @@ pub struct MasterSideParams {
     pub kf: f64,
     pub velocity_filter_hz: f64,
     pub force_fade_s: f64,
+    /// The `adaptive` stabiliser (its table designed at start-up); `None`: the fixed design.
+    pub adaptive: Option<AdaptiveDamping>,
 }
 
 /// The slave's per-period work: reference from the newest master message (first-order hold),
@@ -297,6 +300,9 @@ pub struct MasterSide {
     /// Force feedback may be on (off while the round trip exceeds what the gains pass for).
     feedback_allowed: bool,
     last: MasterOutput,
+    adaptive: Option<AdaptiveDamping>,
+    /// Energy the desired damping `b̄m θ̇²` dissipated while engaged (J).
+    damper_energy_j: f64,
 }
 
 /// What one master period decided.
@@ -309,6 +315,10 @@ pub struct MasterTick {
     pub f_e_d_n: f64,
     pub x_s_d_um: f64,
     pub slave_mode: SlaveMode,
+    /// `b̄m` rendered this period (N·m·s/rad).
+    pub damping: f64,
+    /// Energy the desired damping dissipated so far (J).
+    pub damper_energy_j: f64,
 }
 
 impl MasterTick {
@@ -336,6 +346,8 @@ impl MasterTick {
             rtt_s: timing.rtt_s,
             peer_age_s: timing.peer_age_s,
             misses: timing.misses,
+            bm_n_m_s_per_rad: self.damping,
+            damper_energy_j: self.damper_energy_j,
         }
     }
 }
@@ -356,7 +368,34 @@ impl MasterSide {
             has_slave: false,
             feedback_allowed: true,
             last: MasterOutput::default(),
+            adaptive: p.adaptive.clone(),
+            damper_energy_j: 0.0,
         }
+    }
+
+    /// The round trip just measured (s; NaN before the first echo): the `adaptive` stabiliser
+    /// re-designs `b̄m` from it. Nothing for the fixed design.
+    #[inline]
+    pub fn observe_rtt(&mut self, rtt_s: f64, dt_s: f64) {
+        if let Some(a) = &mut self.adaptive {
+            let b = a.step(rtt_s, dt_s);
+            self.controller.set_damping(b);
+        }
+    }
+
+    /// The `adaptive` stabiliser, if it runs.
+    pub fn adaptive(&self) -> Option<&AdaptiveDamping> {
+        self.adaptive.as_ref()
+    }
+
+    /// The desired damping rendered now (N·m·s/rad).
+    pub fn damping(&self) -> f64 {
+        self.controller.damping()
+    }
+
+    /// Energy dissipated by the desired damping so far, while engaged (J).
+    pub fn damper_energy_j(&self) -> f64 {
+        self.damper_energy_j
     }
 
     /// A new (accepted) slave message: `F_e^d` and the slave's state.
@@ -381,9 +420,15 @@ impl MasterSide {
             dt_s,
         );
         self.last = out;
+        if engaged {
+            let w = out.theta_dot_rad_s;
+            self.damper_energy_j += self.controller.damping() * w * w * dt_s;
+        }
         MasterTick {
             out,
             feedback,
+            damping: self.controller.damping(),
+            damper_energy_j: self.damper_energy_j,
             engaged,
             f_e_d_n: self.f_e_d_n,
             x_s_d_um: self.x_s_d_um,

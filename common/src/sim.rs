@@ -29,6 +29,8 @@ pub struct SimOptions {
     /// Periods by which the slave controller's sensor reading lags the stage: 0 for the `sim`
     /// driver, 1 for what the `udp` driver adds (the rig's answer to period k is used in k + 1).
     pub sensor_age_periods: usize,
+    /// A step of the delays mid-run: `(at_s, T1, T2)`, at simulated time `at_s`.
+    pub delay_step: Option<(f64, f64, f64)>,
 }
 
 impl Default for SimOptions {
@@ -39,6 +41,7 @@ impl Default for SimOptions {
             seed: 1,
             limits: StabilityLimits::default(),
             sensor_age_periods: 0,
+            delay_step: None,
         }
     }
 }
@@ -65,6 +68,14 @@ pub fn check(cfg: &Config, opts: &SimOptions) -> Result<(), String> {
             "slave.control.rate_hz / master.control.rate_hz = {ratio} must be an integer in the simulator"
         ));
     }
+    if let Some((at, t1, t2)) = opts.delay_step {
+        let ok = |v: f64| (0.0..=60.0).contains(&v);
+        if !(ok(t1) && ok(t2) && at.is_finite() && at >= 0.0) {
+            return Err(format!(
+                "delay step at {at} s to T1 = {t1} s, T2 = {t2} s: the time must be non-negative and the delays within 0…60 s"
+            ));
+        }
+    }
     if !(opts.duration_s.is_finite() && opts.duration_s > 0.0 && opts.duration_s <= 1e5) {
         return Err(format!(
             "duration {} s: must be positive and at most 100000 s",
@@ -86,7 +97,9 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
     let dt_m = dt * ratio as f64;
     let contact = opts.scenario.has_contact();
     let wall_um = contact.then_some(cfg.environment.contact_position_um);
-    let rtt_s = cfg.teleop.t1_s + cfg.teleop.t2_s;
+    let mut rtt_s = cfg.teleop.t1_s + cfg.teleop.t2_s;
+    let step = opts.delay_step;
+    let (max_t1, max_t2) = step.map_or((0.0, 0.0), |(_, a, b)| (a, b));
 
     // Independent noise streams per sensor, all from the one seed.
     let seed = |k: u64| {
@@ -102,11 +115,12 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
     let mut slave = SlaveSide::new(&cfg.slave_side(), compensator, x0_um, dt_m);
     let mut master = MasterSide::new(&cfg.master_side());
     let mut to_slave: DelayLine<MasterToSlave> =
-        DelayLine::new(cfg.teleop.t1_s, cfg.master.control.rate_hz);
+        DelayLine::with_room(cfg.teleop.t1_s, max_t1, cfg.master.control.rate_hz);
     let mut to_master: DelayLine<SlaveToMaster> =
-        DelayLine::new(cfg.teleop.t2_s, cfg.master.control.rate_hz);
+        DelayLine::with_room(cfg.teleop.t2_s, max_t2, cfg.master.control.rate_hz);
+    let mut stepped = false;
 
-    let cap_ticks = ((opts.duration_s + 60.0 + rtt_s) / dt).round() as usize;
+    let cap_ticks = ((opts.duration_s + 60.0 + rtt_s + max_t1 + max_t2) / dt).round() as usize;
     let expected_rows = ((opts.duration_s + 10.0) / dt_m) as usize;
     let mut slave_rec = Vec::with_capacity(expected_rows);
     let mut master_rec = Vec::with_capacity(expected_rows);
@@ -125,6 +139,14 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
     let mut to_master_tick = 0usize;
     while k < cap_ticks {
         let t = k as f64 * dt;
+        if let Some((at, t1, t2)) = step {
+            if !stepped && t >= at {
+                stepped = true;
+                to_slave.set_delay(t1);
+                to_master.set_delay(t2);
+                rtt_s = t1 + t2;
+            }
+        }
         let master_tick = to_master_tick == 0;
         to_master_tick = if master_tick {
             ratio - 1
@@ -218,6 +240,10 @@ fn master_period(
         master.on_slave(&m);
         *rx_t = t;
     }
+    // The simulator's round trip is the configured one (NaN until the first echo, as a
+    // node measures it).
+    let measured_rtt_s = if rx_t.is_nan() { f64::NAN } else { rtt_s };
+    master.observe_rtt(measured_rtt_s, dt_m);
     let sensors = master_hw.read(dt_m).map_err(|e| e.to_string())?;
     let tick = master.step(dt_m, &sensors, true);
     master_hw.write(tick.out.u_n_m).map_err(|e| e.to_string())?;

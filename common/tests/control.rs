@@ -540,3 +540,64 @@ fn stiff_contact_diverges_with_low_damping_and_not_with_the_llewellyn_design() {
     // The Llewellyn design's price: the drag of 70 N·s/m at the handle.
     assert!(m.force_tracking_rmse_n.is_some() && m.drag_n.unwrap() > 0.3);
 }
+
+/// `adaptive` through a delay step 0.2 s → 3 s mid-run in `stiff-contact`: every period it
+/// renders at least Llewellyn's smallest b̄m for the round trip the master measured (straight
+/// from the analysis, not the table) times the margin, rises at once at the step, and stays
+/// stable, where the fixed low-damping design oscillates through the same step.
+#[test]
+fn adaptive_never_renders_less_than_llewellyn_needs_for_the_measured_round_trip() {
+    use teleop_common::stability::{min_master_damping, StabilizerKind};
+    let mut cfg = Config::default();
+    cfg.teleop.t1_s = 0.1;
+    cfg.teleop.t2_s = 0.1;
+    cfg.stabilizer.kind = StabilizerKind::Adaptive;
+    let run_step = |cfg: &Config| {
+        let (model, linear) = startup_model(&cfg.slave.stage, &cfg.identification).unwrap();
+        let ff = FeedforwardModel::select(true, &model, &linear);
+        let opts = SimOptions {
+            scenario: Scenario::StiffContact,
+            duration_s: 50.0,
+            delay_step: Some((20.0, 1.6, 1.4)),
+            ..Default::default()
+        };
+        sim::run(cfg, ff, &opts).unwrap()
+    };
+    let out = run_step(&cfg);
+    let band = cfg.analysis_band();
+    let need = |rtt: f64| {
+        let mut p = cfg.two_port();
+        p.t1 = rtt * 0.5;
+        p.t2 = rtt * 0.5;
+        min_master_damping(&p, band.0, band.1, cfg.analysis.points_per_decade)
+            * cfg.stabilizer.margin
+    };
+    let (n02, n3) = (need(0.2), need(3.0));
+    assert!(n3 > 3.0 * n02, "{n3} vs {n02}");
+    let mut seen = (0, 0);
+    for r in out.master.iter().filter(|r| r.rtt_s.is_finite()) {
+        let n = if r.rtt_s < 1.0 { n02 } else { n3 };
+        assert!(
+            r.bm_n_m_s_per_rad >= n * (1.0 - 1e-9),
+            "t {} s: b̄m {} under {n} for a {} s round trip",
+            r.t_s,
+            r.bm_n_m_s_per_rad,
+            r.rtt_s
+        );
+        if r.rtt_s < 1.0 {
+            seen.0 += 1;
+        } else {
+            seen.1 += 1;
+        }
+    }
+    assert!(seen.0 > 10_000 && seen.1 > 10_000, "{seen:?}");
+    let m = &out.metrics;
+    assert!(m.stable, "{:?}", m.unstable_reason);
+    assert!(m.bm_max_n_m_s_per_rad.unwrap() >= n3 * (1.0 - 1e-9));
+    let mut low = Config::default();
+    low.teleop.t1_s = 0.1;
+    low.teleop.t2_s = 0.1;
+    low.master.impedance.damping_n_m_s_per_rad = 0.02;
+    let m = run_step(&low).metrics;
+    assert!(!m.stable, "{m:?}");
+}

@@ -11,6 +11,7 @@ use teleop_common::config::{check_endpoint, Config};
 use teleop_common::driver::{DriverKind, DriverParams};
 use teleop_common::exit::{self, CliError, CliResult};
 use teleop_common::plant::Scenario;
+use teleop_common::stability::StabilizerKind;
 
 /// Flags both nodes take.
 #[derive(Debug, Clone, Args)]
@@ -53,6 +54,9 @@ pub struct NodeArgs {
     /// Seed of the simulated hardware's noise.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Stabiliser of the master (default: the config's `[stabilizer] kind`, itself llewellyn).
+    #[arg(long, value_enum)]
+    pub stabilizer: Option<StabilizerArg>,
 }
 
 /// Which hardware a node drives: the flags both nodes take after [`NodeArgs`].
@@ -96,6 +100,24 @@ impl From<DriverArg> for DriverKind {
         match d {
             DriverArg::Sim => DriverKind::Sim,
             DriverArg::Udp => DriverKind::Udp,
+        }
+    }
+}
+
+/// `--stabilizer` values (the simulator, the demo and the nodes share them).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum StabilizerArg {
+    /// The paper's fixed design: `[master.impedance]` as configured.
+    Llewellyn,
+    /// b̄m re-designed online from the measured round trip (`[stabilizer]`).
+    Adaptive,
+}
+
+impl From<StabilizerArg> for StabilizerKind {
+    fn from(s: StabilizerArg) -> StabilizerKind {
+        match s {
+            StabilizerArg::Llewellyn => StabilizerKind::Llewellyn,
+            StabilizerArg::Adaptive => StabilizerKind::Adaptive,
         }
     }
 }
@@ -153,6 +175,9 @@ impl NodeArgs {
         }
         if let Some(kf) = self.kf {
             cfg.teleop.kf = kf;
+        }
+        if let Some(s) = self.stabilizer {
+            cfg.stabilizer.kind = s.into();
         }
         if let Some((t1, t2)) = self.delay {
             cfg.teleop.t1_s = t1;

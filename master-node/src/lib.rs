@@ -130,10 +130,20 @@ pub fn run(
         duration_s: None,
     };
     let (lo, hi) = cfg.analysis_band();
-    let delay_limit_s =
-        teleop_common::stability::analyze(&cfg.two_port(), lo, hi, cfg.analysis.points_per_decade)
-            .max_total_delay_s;
     let mut side = MasterSide::new(&cfg.master_side());
+    // The fixed design passes up to its largest delay; the adaptive one up to its table's.
+    let delay_limit_s = match side.adaptive() {
+        Some(a) => Some(a.rtt_max_s()),
+        None => {
+            teleop_common::stability::analyze(
+                &cfg.two_port(),
+                lo,
+                hi,
+                cfg.analysis.points_per_decade,
+            )
+            .max_total_delay_s
+        }
+    };
     // Start from the first real reading, with the velocity estimate at rest there.
     side.resume_after_hardware_loss(&first);
     let body = MasterBody {
@@ -174,6 +184,7 @@ impl MasterBody {
             self.side.on_slave(m);
         }
         let slave_live = t.peer_fresh;
+        self.side.observe_rtt(t.timing().rtt_s, t.dt_s);
         self.watch_delay(t.timing().rtt_s, t.dt_s);
         match self.hw.read(t.dt_s, t.periods)? {
             Reading::Lost { now: first_period } => {

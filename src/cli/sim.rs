@@ -24,7 +24,7 @@ use super::hysteresis::load_model;
 use super::io::{print_json, write_atomic};
 use crate::plot::{thin, write_png, Panel, Series, BLUE_, GREEN_, ORANGE_, RED_};
 
-pub use teleop_link::node::ScenarioArg;
+pub use teleop_link::node::{ScenarioArg, StabilizerArg};
 
 /// Flags shared by `sim` and `demo`: what to run and which parameters to override.
 #[derive(Debug, Args, Clone)]
@@ -59,6 +59,11 @@ pub struct RunArgs {
     /// Switching function of the sliding-mode term (sgn is the chattering ablation).
     #[arg(long, value_enum)]
     pub switching: Option<SwitchingArg>,
+    /// Stabiliser of the master (default: the config's `[stabilizer] kind`, itself llewellyn):
+    /// llewellyn is the paper's fixed b̄m; adaptive re-designs b̄m online from the measured
+    /// round trip (Llewellyn's smallest passing value × margin, README "Stabilisers").
+    #[arg(long, value_enum)]
+    pub stabilizer: Option<StabilizerArg>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -81,6 +86,11 @@ pub struct SimArgs {
     /// what a node's `udp` hardware driver adds.
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u16).range(0..=100))]
     pub sensor_age_periods: u16,
+    /// Step the delays mid-run: AT,T1,T2 in seconds of simulated time (alignment included),
+    /// e.g. 20,1.6,1.4 steps a 0.2 s round trip to 3 s at t = 20 s. Messages in flight then
+    /// arrive T1 (T2) after they were sent.
+    #[arg(long, value_name = "AT,T1,T2", value_parser = parse_delay_step)]
+    pub delay_step: Option<(f64, f64, f64)>,
     /// Run a sweep: many independent simulations from FILE, in parallel on every core
     /// (RAYON_NUM_THREADS to limit), one JSON line per run on stdout in the file's order (a JSON
     /// array with --json), a progress bar on stderr when long.
@@ -106,7 +116,7 @@ pub struct SimArgs {
     /// kf, the metrics, simulated_s, wall_s and realtime_factor. The feedforward model is
     /// identified at start-up on each run's stage (once per distinct stage), or --model. A bad
     /// file, key or value fails before any run, naming the run and the key (exit code 2).
-    #[arg(long, value_name = "FILE", conflicts_with_all = ["scenario", "duration", "seed", "record", "plot", "sensor_age_periods"], verbatim_doc_comment)]
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["scenario", "duration", "seed", "record", "plot", "sensor_age_periods", "delay_step"], verbatim_doc_comment)]
     pub sweep: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
@@ -122,6 +132,9 @@ impl RunArgs {
         }
         if let Some(kf) = self.kf {
             cfg.teleop.kf = kf;
+        }
+        if let Some(s) = self.stabilizer {
+            cfg.stabilizer.kind = s.into();
         }
         if self.no_feedforward {
             cfg.slave.control.feedforward = false;
@@ -174,6 +187,7 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
     let cfg = a.run.config()?;
     let mut opts = a.run.options()?;
     opts.sensor_age_periods = usize::from(a.sensor_age_periods);
+    opts.delay_step = a.delay_step;
     let (model, linear) = a.run.models(&cfg)?;
     let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
     let out = sim::run(&cfg, ff, &opts).map_err(CliError::bad_input)?;
@@ -190,6 +204,8 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
             "seed": opts.seed, "t1_s": cfg.teleop.t1_s, "t2_s": cfg.teleop.t2_s, "kf": cfg.teleop.kf,
             "realtime_factor": out.realtime_factor, "wall_s": out.wall_s, "simulated_s": out.simulated_s,
             "sensor_age_periods": opts.sensor_age_periods,
+            "stabilizer": cfg.stabilizer.kind.name(),
+            "delay_step": opts.delay_step.map(|(at, t1, t2)| json!({"at_s": at, "t1_s": t1, "t2_s": t2})),
         });
         merge(&mut j, &out.metrics);
         print_json(&j);
@@ -257,14 +273,40 @@ fn sweep_cmd(a: &SimArgs, path: &Path) -> CliResult {
     Ok(())
 }
 
+/// `--delay-step AT,T1,T2`.
+fn parse_delay_step(s: &str) -> Result<(f64, f64, f64), String> {
+    let (at, rest) = s
+        .split_once(',')
+        .ok_or("expected AT,T1,T2 in seconds, e.g. 20,1.6,1.4")?;
+    let at: f64 = at
+        .trim()
+        .parse()
+        .map_err(|_| format!("{at:?} is not a number of seconds"))?;
+    if !(at.is_finite() && at >= 0.0) {
+        return Err(format!("{at}: the step's time must be non-negative"));
+    }
+    let (t1, t2) = parse_delay(rest)?;
+    Ok((at, t1, t2))
+}
+
 pub fn title(cfg: &Config, opts: &SimOptions) -> String {
     let age = match opts.sensor_age_periods {
         0 => String::new(),
         n => format!(", sensor age {n} periods"),
     };
+    let step = match opts.delay_step {
+        Some((at, t1, t2)) => format!(", delays step to {t1} s, {t2} s at {at} s"),
+        None => String::new(),
+    };
     format!(
-        "{:?}, T1 = {} s, T2 = {} s, kf = {}, {} s, seed {}{age}",
-        opts.scenario, cfg.teleop.t1_s, cfg.teleop.t2_s, cfg.teleop.kf, opts.duration_s, opts.seed
+        "{}, T1 = {} s, T2 = {} s, kf = {}, {} s, seed {}, stabilizer {}{age}{step}",
+        opts.scenario.name(),
+        cfg.teleop.t1_s,
+        cfg.teleop.t2_s,
+        cfg.teleop.kf,
+        opts.duration_s,
+        opts.seed,
+        cfg.stabilizer.kind.name()
     )
 }
 
@@ -297,8 +339,25 @@ pub fn print_metrics(m: &Metrics) {
         opt(m.reflected_force_rms_contact_n, "N")
     );
     println!(
+        "  transparency: drag in free motion {} RMS, force tracking in contact {} RMS",
+        opt(m.drag_n, "N"),
+        opt(m.force_tracking_rmse_n, "N")
+    );
+    println!(
+        "  stabiliser: b̄m {}…{} N·m·s/rad, energy dissipated by the master's damping {:.4} J",
+        m.bm_min_n_m_s_per_rad
+            .map_or("-".to_string(), |v| format!("{v:.4}")),
+        m.bm_max_n_m_s_per_rad
+            .map_or("-".to_string(), |v| format!("{v:.4}")),
+        m.stabilizer_energy_j
+    );
+    println!(
         "  slave control signal: max {:.2} V, chattering (total variation) {:.1} V/s",
         m.max_voltage_v, m.chattering_v_per_s
+    );
+    println!(
+        "  oscillation against the operator's intent {:.3} um (hold excursion {:.3} um)",
+        m.oscillation_um, m.hold_excursion_um
     );
     println!(
         "  stable: {}{}; engaged for {:.2} s",

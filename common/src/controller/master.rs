@@ -176,6 +176,17 @@ impl MasterController {
     pub fn kf(&self) -> f64 {
         self.kf
     }
+
+    /// The desired damping `b̄m` rendered from the next step on (a stabiliser's choice).
+    #[inline]
+    pub fn set_damping(&mut self, b_n_m_s_per_rad: f64) {
+        self.imp.damping_n_m_s_per_rad = b_n_m_s_per_rad;
+    }
+
+    /// The desired damping `b̄m` rendered now (N·m·s/rad).
+    pub fn damping(&self) -> f64 {
+        self.imp.damping_n_m_s_per_rad
+    }
 }
 
 #[cfg(test)]

@@ -12,10 +12,13 @@
 //! `η = 2 Re h11 Re h22/|h12 h21| − Re(h12 h21)/|h12 h21|` (the standard form (49); (50) has a
 //! sign error, NOTES §1.4). With these, `η = g(ω) + cos ω(T1+T2)`, `g = 2 Re h11 Re h22/(k_f k_p)`.
 
+pub mod adaptive;
 mod bound;
 
 use nalgebra::Complex;
 use serde::{Deserialize, Serialize};
+
+pub use adaptive::{AdaptiveDamping, DampingTable, StabilizerKind, StabilizerParams};
 
 use bound::{minimise, Coupling, DelayRatio, EtaExcess, FirstFailingDelay, SlaveReal, Tolerance};
 
