@@ -188,3 +188,51 @@ fn a_sweep_file_gives_the_runs_of_sim_one_by_one_and_names_bad_keys() {
     assert!(e.contains("typo"), "{e}");
     bad_input(&teleop(d, &["sim", "--sweep", "nope.toml"]), "nope.toml");
 }
+
+/// `teleop sim --stabilizer` and `--delay-step` as a user runs them: the JSON names the
+/// stabiliser and carries the transparency figures and the b̄m trace, the adaptive design rises
+/// with the delay step, and bad values are refused.
+#[test]
+fn sim_runs_each_stabilizer_and_a_delay_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let base = [
+        "sim",
+        "--scenario",
+        "stiff-contact",
+        "--delay",
+        "0.1,0.1",
+        "--delay-step",
+        "12,1.6,1.4",
+        "--duration",
+        "20",
+        "--json",
+    ];
+    let fixed = json(&teleop(
+        d,
+        &[&base[..], &["--stabilizer", "llewellyn"]].concat(),
+    ));
+    let adaptive = json(&teleop(
+        d,
+        &[&base[..], &["--stabilizer", "adaptive"]].concat(),
+    ));
+    assert_eq!(fixed["stabilizer"], "llewellyn");
+    assert_eq!(adaptive["stabilizer"], "adaptive");
+    for j in [&fixed, &adaptive] {
+        assert_eq!(j["stable"], true, "{j}");
+        for k in ["drag_n", "oscillation_um", "stabilizer_energy_j"] {
+            assert!(j[k].as_f64().is_some(), "{k}: {j}");
+        }
+        assert!(j["bm_trace"].as_array().is_some_and(|t| t.len() > 10));
+    }
+    assert_eq!(fixed["bm_max_n_m_s_per_rad"], 0.7);
+    // Llewellyn's design at 3 s (1.91) × 1.325, from the first echo after the step.
+    let top = adaptive["bm_max_n_m_s_per_rad"].as_f64().unwrap();
+    assert!((2.5..2.6).contains(&top), "{adaptive}");
+    bad_input(&teleop(d, &["sim", "--delay-step", "5"]), "--delay-step");
+    bad_input(&teleop(d, &["sim", "--delay-step=-1,1,1"]), "--delay-step");
+    bad_input(
+        &teleop(d, &["sim", "--stabilizer", "magic"]),
+        "--stabilizer",
+    );
+}

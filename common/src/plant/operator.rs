@@ -98,8 +98,9 @@ impl Scenario {
 /// `[environment]` and `[operator]` give. The desired impedances, gains and scaling stay the
 /// configuration's, so the shipped Llewellyn design still covers it (the criterion holds for
 /// every passive operator and environment), while a master damping well below that design
-/// lets the delayed loop oscillate: with a grip this light, the reflected contact stiffness
-/// `k_f·k_p·k̄s/L` (6.4 N/m at the handle) exceeds the hand's.
+/// lets the delayed loop oscillate: the delayed contact stiffness reflected to the handle,
+/// `k_f·k_p·k̄s/L` = 6.4 N/m, is close to this light grip's 8 N/m (the default grip's 400 N/m
+/// makes the delayed loop's gain 0.016).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct StiffContactParams {
