@@ -501,3 +501,103 @@ fn llewellyn_verdict_agrees_with_simulation() {
         "only {passed_and_stable} passing sets were stable in simulation"
     );
 }
+
+/// A 10⁵ N/m wall holds the compliant slave about 20 µm off its reference (x̃ = −F_e/k̄s by
+/// design): with the paper's damping and with 35× less, the run is stable, although that
+/// error is above the old 20 µm "divergence" threshold.
+#[test]
+fn a_compliant_slave_held_by_a_stiff_wall_is_stable() {
+    for bm in [0.7, 0.02] {
+        let mut cfg = Config::default();
+        cfg.environment.stiffness_n_per_m = 1e5;
+        cfg.master.impedance.damping_n_m_s_per_rad = bm;
+        let m = run(&cfg, Scenario::Contact, 40.0).metrics;
+        assert!(
+            m.position_max_error_um > 19.0,
+            "b̄m {bm}: the wall should hold the slave off ({} um)",
+            m.position_max_error_um
+        );
+        assert!(m.stable, "b̄m {bm}: {:?}", m.unstable_reason);
+        assert!(m.oscillation_um < 1.0, "b̄m {bm}: {}", m.oscillation_um);
+    }
+}
+
+/// `stiff-contact` at T1 + T2 = 1.5 s: the fixed low-damping design (b̄m = 0.02, 26× below
+/// Llewellyn's 0.53) oscillates, with the reason given; the shipped Llewellyn design does not.
+#[test]
+fn stiff_contact_diverges_with_low_damping_and_not_with_the_llewellyn_design() {
+    let mut low = Config::default();
+    low.master.impedance.damping_n_m_s_per_rad = 0.02;
+    let m = run(&low, Scenario::StiffContact, 40.0).metrics;
+    assert!(!m.stable, "{m:?}");
+    let reason = m.unstable_reason.clone().unwrap_or_default();
+    assert!(reason.contains("oscillated"), "{reason}");
+    // Measured 14.1 µm of motion out and back (limit 2 µm).
+    assert!(m.oscillation_um > 5.0, "{}", m.oscillation_um);
+    let m = run(&Config::default(), Scenario::StiffContact, 40.0).metrics;
+    assert!(m.stable, "{:?}", m.unstable_reason);
+    assert!(m.oscillation_um < 0.5, "{}", m.oscillation_um);
+    // The Llewellyn design's price: the drag of 70 N·s/m at the handle.
+    assert!(m.force_tracking_rmse_n.is_some() && m.drag_n.unwrap() > 0.3);
+}
+
+/// `adaptive` through a delay step 0.2 s → 3 s mid-run in `stiff-contact`: every period it
+/// renders at least Llewellyn's smallest b̄m for the round trip the master measured (straight
+/// from the analysis, not the table) times the margin, rises at once at the step, and stays
+/// stable, where the fixed low-damping design oscillates through the same step.
+#[test]
+fn adaptive_never_renders_less_than_llewellyn_needs_for_the_measured_round_trip() {
+    use teleop_common::stability::{min_master_damping, StabilizerKind};
+    let mut cfg = Config::default();
+    cfg.teleop.t1_s = 0.1;
+    cfg.teleop.t2_s = 0.1;
+    cfg.stabilizer.kind = StabilizerKind::Adaptive;
+    let run_step = |cfg: &Config| {
+        let (model, linear) = startup_model(&cfg.slave.stage, &cfg.identification).unwrap();
+        let ff = FeedforwardModel::select(true, &model, &linear);
+        let opts = SimOptions {
+            scenario: Scenario::StiffContact,
+            duration_s: 50.0,
+            delay_step: Some((20.0, 1.6, 1.4)),
+            ..Default::default()
+        };
+        sim::run(cfg, ff, &opts).unwrap()
+    };
+    let out = run_step(&cfg);
+    let band = cfg.analysis_band();
+    let need = |rtt: f64| {
+        let mut p = cfg.two_port();
+        p.t1 = rtt * 0.5;
+        p.t2 = rtt * 0.5;
+        min_master_damping(&p, band.0, band.1, cfg.analysis.points_per_decade)
+            * cfg.stabilizer.margin
+    };
+    let (n02, n3) = (need(0.2), need(3.0));
+    assert!(n3 > 3.0 * n02, "{n3} vs {n02}");
+    let mut seen = (0, 0);
+    for r in out.master.iter().filter(|r| r.rtt_s.is_finite()) {
+        let n = if r.rtt_s < 1.0 { n02 } else { n3 };
+        assert!(
+            r.bm_n_m_s_per_rad >= n * (1.0 - 1e-9),
+            "t {} s: b̄m {} under {n} for a {} s round trip",
+            r.t_s,
+            r.bm_n_m_s_per_rad,
+            r.rtt_s
+        );
+        if r.rtt_s < 1.0 {
+            seen.0 += 1;
+        } else {
+            seen.1 += 1;
+        }
+    }
+    assert!(seen.0 > 10_000 && seen.1 > 10_000, "{seen:?}");
+    let m = &out.metrics;
+    assert!(m.stable, "{:?}", m.unstable_reason);
+    assert!(m.bm_max_n_m_s_per_rad.unwrap() >= n3 * (1.0 - 1e-9));
+    let mut low = Config::default();
+    low.teleop.t1_s = 0.1;
+    low.teleop.t2_s = 0.1;
+    low.master.impedance.damping_n_m_s_per_rad = 0.02;
+    let m = run_step(&low).metrics;
+    assert!(!m.stable, "{m:?}");
+}

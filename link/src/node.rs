@@ -11,6 +11,7 @@ use teleop_common::config::{check_endpoint, Config};
 use teleop_common::driver::{DriverKind, DriverParams};
 use teleop_common::exit::{self, CliError, CliResult};
 use teleop_common::plant::Scenario;
+use teleop_common::stability::StabilizerKind;
 
 /// Flags both nodes take.
 #[derive(Debug, Clone, Args)]
@@ -58,6 +59,9 @@ pub struct NodeArgs {
     /// `link.shared_host_spin_cap_us`, so the spinning threads leave the others a core.
     #[arg(long)]
     pub shared_host: bool,
+    /// Stabiliser of the master (default: the config's `[stabilizer] kind`, itself llewellyn).
+    #[arg(long, value_enum)]
+    pub stabilizer: Option<StabilizerArg>,
 }
 
 /// Which hardware a node drives: the flags both nodes take after [`NodeArgs`].
@@ -105,6 +109,24 @@ impl From<DriverArg> for DriverKind {
     }
 }
 
+/// `--stabilizer` values (the simulator, the demo and the nodes share them).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum StabilizerArg {
+    /// The paper's fixed design: `[master.impedance]` as configured.
+    Llewellyn,
+    /// b̄m re-designed online from the measured round trip (`[stabilizer]`).
+    Adaptive,
+}
+
+impl From<StabilizerArg> for StabilizerKind {
+    fn from(s: StabilizerArg) -> StabilizerKind {
+        match s {
+            StabilizerArg::Llewellyn => StabilizerKind::Llewellyn,
+            StabilizerArg::Adaptive => StabilizerKind::Adaptive,
+        }
+    }
+}
+
 /// `--scenario` values (the simulator, the nodes and the plant server share them).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ScenarioArg {
@@ -112,6 +134,8 @@ pub enum ScenarioArg {
     FreeMotion,
     /// The paper's task: home → wall → push → hold → home, repeated.
     Contact,
+    /// The contact task against a stiff wall with a light grip (`[stiff_contact]`).
+    StiffContact,
 }
 
 impl From<ScenarioArg> for Scenario {
@@ -119,6 +143,7 @@ impl From<ScenarioArg> for Scenario {
         match s {
             ScenarioArg::FreeMotion => Scenario::FreeMotion,
             ScenarioArg::Contact => Scenario::Contact,
+            ScenarioArg::StiffContact => Scenario::StiffContact,
         }
     }
 }
@@ -158,6 +183,9 @@ impl NodeArgs {
         }
         if let Some(kf) = self.kf {
             cfg.teleop.kf = kf;
+        }
+        if let Some(s) = self.stabilizer {
+            cfg.stabilizer.kind = s.into();
         }
         if let Some((t1, t2)) = self.delay {
             cfg.teleop.t1_s = t1;
