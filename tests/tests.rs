@@ -7,6 +7,7 @@ mod hysteresis;
 mod netem;
 mod nodes;
 mod prerequisite;
+mod recording;
 mod security;
 mod sim;
 mod util;

@@ -266,6 +266,12 @@ pub fn check_endpoint(e: &str) -> Result<(), String> {
 }
 
 impl Config {
+    /// The configuration as TOML (every section, defaults included): what a recording attaches
+    /// so the run can be repeated with `--config`.
+    pub fn to_toml(&self) -> Result<String, String> {
+        toml::to_string(self).map_err(|e| e.to_string())
+    }
+
     /// Parses a TOML configuration. Errors carry the TOML parser's line and key.
     pub fn from_toml(text: &str) -> Result<Config, String> {
         let cfg: Config = toml::from_str(text).map_err(|e| e.to_string().replace('\n', " "))?;

@@ -8,7 +8,7 @@
 //! steady clock, then calls the body's `tick` with a [`Tick`] to publish and record through.
 //! What a late wake-up does is a property of the body's driver ([`DriverTiming`]).
 
-use std::path::Path;
+use std::path::PathBuf;
 use std::time::Duration;
 
 use serde::Serialize;
@@ -23,7 +23,7 @@ use crate::monitor::{Monitor, RttCell};
 use crate::node::announce;
 use crate::peer::PeerStream;
 use crate::reading_guard::HardwareReport;
-use crate::recorder::{self, RecordSink, RecordingSummary, Row};
+use crate::recorder::{self, RecordSink, RecordingSummary, Row, RunInfo};
 use crate::rt::{monotonic_ns, setup_thread, LatenessSummary, LoopTimer, Overrun, ThreadSetup};
 use crate::shutdown::Shutdown;
 use crate::zenoh_link::{Link, LinkError, LinkSpec, TxCounts};
@@ -149,7 +149,10 @@ pub struct Frame<'a> {
     /// The running gains, for the live Llewellyn monitor, and its band (rad/s).
     pub two_port: TwoPort,
     pub band: (f64, f64),
-    pub record: Option<&'a Path>,
+    /// Files to record to (`.mcap` as MCAP, others as CSV), and what an MCAP file carries
+    /// besides the rows (the configuration and calibration as attachments).
+    pub record: &'a [PathBuf],
+    pub run_info: RunInfo,
     /// Stop after this much wall time (s).
     pub duration_s: Option<f64>,
 }
@@ -171,13 +174,16 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
         &serde_json::json!({"listen": frame.link.listen, "connect": frame.link.connect,
             "pair": frame.link.params.pair, "driver": driver}),
     );
-    let (mut sink, recorder) = match frame.record {
-        Some(p) => {
-            let (s, r) = recorder::start::<B::Row>(p, 1 << 16)
-                .map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))?;
-            (s, Some(r))
-        }
-        None => (RecordSink::none(), None),
+    let (mut sink, recorder) = if frame.record.is_empty() {
+        (RecordSink::none(), None)
+    } else {
+        let mut run = frame.run_info.clone();
+        run.info.push(("role", role.to_string()));
+        run.info.push(("pair", frame.link.params.pair.clone()));
+        run.info.push(("rate_hz", frame.rate_hz.to_string()));
+        let (s, r) =
+            recorder::start::<B::Row>(frame.record, 1 << 16, run).map_err(CliError::bad_input)?;
+        (s, Some(r))
     };
     let rtt = RttCell::default();
     let monitor = Monitor::start(
@@ -203,6 +209,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
             let mut stream = PeerStream::new(rtt);
             let mut failure = None;
             let t0 = monotonic_ns();
+            sink.set_origin(t0);
             while !(stop.requested() || end_ns.is_some_and(|e| monotonic_ns() >= e)) {
                 let tick = timer.wait();
                 let now_ns = monotonic_ns();

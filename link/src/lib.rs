@@ -2,7 +2,7 @@
 //! Zenoh link (state streams with real-time QoS, liveliness, round-trip stamps), the periodic
 //! real-time loop with its jitter statistics, the `udp` hardware drivers (and the reference
 //! rig they talk to), the recorder that
-//! writes CSV off the loop, the live delay and stability monitor, the one node frame (link,
+//! writes CSV and MCAP off the loop, the live delay and stability monitor, the one node frame (link,
 //! READY/SUMMARY lines, recorder, monitor, control thread, shutdown) and the launcher that
 //! starts nodes and reads those lines.
 //!
@@ -11,7 +11,7 @@
 //! timer, thread setup), [`reading_guard`] (the missing-reading policy), [`udp_driver`] (the
 //! `udp` hardware drivers) and [`plant_server`] (the reference rig at the other end of the
 //! same packets, behind `teleop plant serve`), [`security`] (certificates and access control
-//! of the secure link), [`recorder`], [`monitor`] (live delay and Llewellyn margin),
+//! of the secure link), [`recorder`] (with [`mcap_record`], the MCAP format), [`monitor`] (live delay and Llewellyn margin),
 //! [`harness`] (the node frame both nodes run their tick in), [`node`] (flags, configuration,
 //! start-up and summary lines), [`launch`] (starting the processes and reading those lines),
 //! [`shutdown`] and [`logging`].
@@ -20,6 +20,7 @@ pub mod harness;
 pub mod inbox;
 pub mod launch;
 pub mod logging;
+pub mod mcap_record;
 pub mod monitor;
 pub mod node;
 pub mod peer;

@@ -12,6 +12,9 @@ use teleop_common::driver::{DriverKind, DriverParams};
 use teleop_common::exit::{self, CliError, CliResult};
 use teleop_common::plant::Scenario;
 
+use crate::mcap_record::Attachment;
+use crate::recorder::RunInfo;
+
 /// Flags both nodes take.
 #[derive(Debug, Clone, Args)]
 pub struct NodeArgs {
@@ -37,9 +40,11 @@ pub struct NodeArgs {
     /// Plain TCP/UDP even if the configuration names a certificate folder.
     #[arg(long)]
     pub insecure: bool,
-    /// Record this node's signals to a CSV file (flushed every second, completed on exit).
-    #[arg(long)]
-    pub record: Option<PathBuf>,
+    /// Record this node's signals to FILE: MCAP if it ends in .mcap (Foxglove, PlotJuggler;
+    /// a chunk every second), CSV otherwise. Repeatable (e.g. run.csv and run.mcap); each file
+    /// is flushed every second and completed on exit.
+    #[arg(long, value_name = "FILE")]
+    pub record: Vec<PathBuf>,
     /// Stop after this many seconds (the master: of the operator's task; default: until
     /// SIGINT/SIGTERM).
     #[arg(long)]
@@ -176,6 +181,21 @@ impl NodeArgs {
         } else {
             flag.to_vec()
         }
+    }
+}
+
+/// What a node's MCAP recording attaches: the configuration it runs with (every section, as
+/// TOML, so `--config` repeats the run), and `extra` (calibration).
+pub fn run_info(cfg: &Config, extra: Vec<Attachment>) -> RunInfo {
+    let mut attachments = Vec::new();
+    match cfg.to_toml() {
+        Ok(t) => attachments.push(Attachment::text("config.toml", "application/toml", t)),
+        Err(e) => tracing::warn!("the recording goes without its configuration: {e}"),
+    }
+    attachments.extend(extra);
+    RunInfo {
+        info: vec![("version", env!("CARGO_PKG_VERSION").to_string())],
+        attachments,
     }
 }
 

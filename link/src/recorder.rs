@@ -1,7 +1,9 @@
-//! Recording off the control loop: the loop pushes fixed-size rows into a lock-free ring, a
-//! writer thread writes them as CSV (`teleop_common::recording`: serde through the `csv`
-//! crate). The file is flushed every second and completed (flushed and synced) when the
-//! recorder stops, so a recording survives SIGINT/SIGTERM whole.
+//! Recording off the control loop: the loop pushes fixed-size rows into a lock-free ring, one
+//! writer thread writes them to every file asked for: CSV (`teleop_common::recording`: serde
+//! through the `csv` crate) and MCAP (`crate::mcap_record`). Each file is flushed every second
+//! (MCAP: its chunk closed, so a killed process leaves it readable up to there) and completed
+//! (flushed and synced; MCAP: summary and footer) when the recorder stops, so a recording
+//! survives SIGINT/SIGTERM whole.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -14,15 +16,19 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 use teleop_common::recording;
 
-/// A row a recorder can write: plain numbers, serialised by field name.
-pub trait Row: Copy + Send + Serialize + Default + 'static {}
+use crate::mcap_record::{Attachment, Clock, McapRecording, McapRow, Side};
 
-impl<R: Copy + Send + Serialize + Default + 'static> Row for R {}
+/// A row a recorder can write: plain numbers, serialised by field name (CSV) and split into
+/// the side's channels (MCAP).
+pub trait Row: Copy + Send + Serialize + Default + McapRow + 'static {}
+
+impl<R: Copy + Send + Serialize + Default + McapRow + 'static> Row for R {}
 
 /// The loop's end: pushing never blocks; a full ring drops the row and counts it.
 pub struct RecordSink<R: Row> {
     producer: Option<rtrb::Producer<R>>,
     dropped: Arc<AtomicU64>,
+    origin_ns: Arc<AtomicU64>,
 }
 
 impl<R: Row> RecordSink<R> {
@@ -31,7 +37,14 @@ impl<R: Row> RecordSink<R> {
         RecordSink {
             producer: None,
             dropped: Arc::new(AtomicU64::new(0)),
+            origin_ns: Arc::new(AtomicU64::new(0)),
         }
+    }
+
+    /// The steady clock's reading (CLOCK_MONOTONIC ns) the rows' `t_s` count from: set before
+    /// the first push (the ring makes it visible to the writer with the first row).
+    pub fn set_origin(&mut self, origin_ns: u64) {
+        self.origin_ns.store(origin_ns, Ordering::Relaxed);
     }
 
     #[inline]
@@ -46,30 +59,62 @@ impl<R: Row> RecordSink<R> {
 
 /// The writer thread.
 pub struct Recorder {
-    path: PathBuf,
+    paths: Vec<PathBuf>,
     stop: Arc<AtomicBool>,
     handle: Option<JoinHandle<Written>>,
     dropped: Arc<AtomicU64>,
 }
 
-/// Opens `path` (created or truncated), writes the header, and starts the writer.
-pub fn start<R: Row>(path: &Path, capacity: usize) -> std::io::Result<(RecordSink<R>, Recorder)> {
-    let file = File::create(path)?;
+/// What an MCAP recording carries besides the rows: the `run` metadata's entries (role,
+/// pair, …) and the attached files (configuration, calibration).
+#[derive(Debug, Clone, Default)]
+pub struct RunInfo {
+    pub info: Vec<(&'static str, String)>,
+    pub attachments: Vec<Attachment>,
+}
+
+/// The format a path records in: MCAP for `.mcap`, CSV otherwise.
+pub fn is_mcap(path: &Path) -> bool {
+    path.extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
+}
+
+/// Opens every path (created or truncated; `.mcap` as MCAP, anything else as CSV), writes the
+/// headers, and starts the one writer thread that writes every row to all of them.
+pub fn start<R: Row>(
+    paths: &[PathBuf],
+    capacity: usize,
+    run: RunInfo,
+) -> std::io::Result<(RecordSink<R>, Recorder)> {
+    let mut outputs = Vec::new();
+    for p in paths {
+        let shown = p.display().to_string();
+        let file =
+            File::create(p).map_err(|e| std::io::Error::new(e.kind(), format!("{shown}: {e}")))?;
+        let out = BufWriter::with_capacity(1 << 20, file);
+        outputs.push(if is_mcap(p) {
+            Output::mcap(out, &run, &shown)
+        } else {
+            Output::csv(out, &shown)
+        });
+    }
     let (producer, consumer) = rtrb::RingBuffer::<R>::new(capacity.max(1024));
     let stop = Arc::new(AtomicBool::new(false));
     let dropped = Arc::new(AtomicU64::new(0));
+    let origin_ns = Arc::new(AtomicU64::new(0));
     let stop2 = Arc::clone(&stop);
-    let shown = path.display().to_string();
+    let origin2 = Arc::clone(&origin_ns);
     let handle = std::thread::Builder::new()
         .name("recorder".into())
-        .spawn(move || write_rows::<R>(file, consumer, &stop2, &shown))?;
+        .spawn(move || write_rows::<R>(outputs, consumer, &stop2, &origin2, &run))?;
     Ok((
         RecordSink {
             producer: Some(producer),
             dropped: Arc::clone(&dropped),
+            origin_ns,
         },
         Recorder {
-            path: path.to_path_buf(),
+            paths: paths.to_vec(),
             stop,
             handle: Some(handle),
             dropped,
@@ -81,54 +126,199 @@ pub fn start<R: Row>(path: &Path, capacity: usize) -> std::io::Result<(RecordSin
 struct Written {
     rows: u64,
     lost_rows: u64,
+    mcap_messages: Option<u64>,
     error: Option<String>,
 }
 
-/// The writer thread: rows to the file until `stop` and the ring is empty. A write error (a
-/// full disk) ends the file there, is logged once, and the rows that keep coming are drained
+/// An MCAP file being written, and the channels of its side.
+type McapOut<R> = Box<(McapRecording<BufWriter<File>>, Side<R>)>;
+
+/// One file being written; `None` once it failed.
+enum Output<R: Row> {
+    Csv {
+        w: Option<Box<csv::Writer<BufWriter<File>>>>,
+        path: String,
+    },
+    Mcap {
+        w: Option<McapOut<R>>,
+        path: String,
+        /// The `run` metadata (which needs the clock origin) is written with the first row.
+        started: bool,
+        messages: u64,
+    },
+    Failed {
+        error: String,
+    },
+}
+
+impl<R: Row> Output<R> {
+    fn csv(mut out: BufWriter<File>, path: &str) -> Output<R> {
+        match writeln!(out, "{}", recording::header::<R>()) {
+            Ok(()) => Output::Csv {
+                w: Some(Box::new(recording::row_writer(out))),
+                path: path.into(),
+            },
+            Err(e) => Output::failed(path, &e),
+        }
+    }
+
+    fn mcap(out: BufWriter<File>, run: &RunInfo, path: &str) -> Output<R> {
+        let opened = McapRecording::create(out).and_then(|mut m| {
+            let side = m.side::<R>()?;
+            for a in &run.attachments {
+                m.attach(a)?;
+            }
+            Ok(Box::new((m, side)))
+        });
+        match opened {
+            Ok(w) => Output::Mcap {
+                w: Some(w),
+                path: path.into(),
+                started: false,
+                messages: 0,
+            },
+            Err(e) => Output::failed(path, &e),
+        }
+    }
+
+    fn failed(path: &str, e: &dyn std::fmt::Display) -> Output<R> {
+        let error = format!("{path}: {e}");
+        tracing::error!("recording stopped, the run goes on: {error}");
+        Output::Failed { error }
+    }
+
+    /// Writes one row; false if this output has failed (now or before).
+    fn write(&mut self, row: &R, origin_ns: u64, run: &RunInfo) -> bool {
+        let result = match self {
+            Output::Csv { w: Some(w), .. } => w.serialize(row).map_err(|e| e.to_string()),
+            Output::Mcap {
+                w: Some(w),
+                started,
+                ..
+            } => {
+                let (m, side) = &mut **w;
+                let begun = if *started {
+                    Ok(())
+                } else {
+                    *started = true;
+                    m.run_info(Clock::steady(origin_ns), &run.info)
+                };
+                begun
+                    .and_then(|()| m.row(side, row))
+                    .map_err(|e| e.to_string())
+            }
+            _ => return false,
+        };
+        self.check(result)
+    }
+
+    /// Flushes (MCAP: closes the chunk, so a crash keeps everything so far).
+    fn flush(&mut self) {
+        let result = match self {
+            Output::Csv { w: Some(w), .. } => w.flush().map_err(|e| e.to_string()),
+            Output::Mcap { w: Some(w), .. } => w.0.end_chunk().map_err(|e| e.to_string()),
+            _ => return,
+        };
+        self.check(result);
+    }
+
+    fn check(&mut self, result: Result<(), String>) -> bool {
+        match result {
+            Ok(()) => true,
+            Err(e) => {
+                let path = match self {
+                    Output::Csv { path, .. } | Output::Mcap { path, .. } => path.clone(),
+                    Output::Failed { .. } => return false,
+                };
+                *self = Output::failed(&path, &e);
+                false
+            }
+        }
+    }
+
+    /// Completes the file (flushed and synced; MCAP: summary and footer). The error, if any,
+    /// and the MCAP messages written.
+    fn close(self, origin_ns: u64, run: &RunInfo) -> (Option<String>, Option<u64>) {
+        let sync = |path: &str, b: BufWriter<File>| -> Option<String> {
+            b.into_inner()
+                .map_err(|e| e.error().to_string())
+                .and_then(|f| f.sync_all().map_err(|e| e.to_string()))
+                .err()
+                .map(|e| format!("{path}: {e}"))
+        };
+        match self {
+            Output::Csv { w: Some(w), path } => (
+                match (*w).into_inner() {
+                    Ok(b) => sync(&path, b),
+                    Err(e) => Some(format!("{path}: {}", e.error())),
+                },
+                None,
+            ),
+            Output::Mcap {
+                w: Some(w),
+                path,
+                started,
+                ..
+            } => {
+                let (mut m, _) = *w;
+                let begun = if started {
+                    Ok(())
+                } else {
+                    m.run_info(Clock::steady(origin_ns), &run.info)
+                };
+                let messages = m.messages();
+                let closed = begun.and_then(|()| m.finish());
+                (
+                    match closed {
+                        Ok(b) => sync(&path, b),
+                        Err(e) => Some(format!("{path}: {e}")),
+                    },
+                    Some(messages),
+                )
+            }
+            Output::Mcap { messages, .. } => (None, Some(messages)),
+            Output::Csv { .. } => (None, None),
+            Output::Failed { error, .. } => (Some(error), None),
+        }
+    }
+}
+
+/// The writer thread: rows to the files until `stop` and the ring is empty. A write error (a
+/// full disk) ends that file there, is logged once, and the rows that keep coming are drained
 /// and counted as lost, so the control loop never notices.
 fn write_rows<R: Row>(
-    file: File,
+    mut outputs: Vec<Output<R>>,
     mut consumer: rtrb::Consumer<R>,
     stop: &AtomicBool,
-    path: &str,
+    origin_ns: &AtomicU64,
+    run: &RunInfo,
 ) -> Written {
     let mut done = Written {
         rows: 0,
         lost_rows: 0,
+        mcap_messages: None,
         error: None,
     };
-    let mut w = None;
-    let fail = |done: &mut Written, e: &dyn std::fmt::Display| {
-        let msg = format!("{path}: {e}");
-        tracing::error!("recording stopped, the run goes on: {msg}");
-        done.error = Some(msg);
-    };
-    let mut out = BufWriter::with_capacity(1 << 20, file);
-    match writeln!(out, "{}", recording::header::<R>()) {
-        Ok(()) => w = Some(recording::row_writer(out)),
-        Err(e) => fail(&mut done, &e),
-    }
     let mut last_flush = Instant::now();
     loop {
         let stopping = stop.load(Ordering::Acquire);
         let mut any = false;
         while let Ok(row) = consumer.pop() {
             any = true;
-            match w.as_mut().map(|w| w.serialize(row)) {
-                Some(Ok(())) => done.rows += 1,
-                Some(Err(e)) => {
-                    fail(&mut done, &e);
-                    w = None;
-                    done.lost_rows += 1;
-                }
-                None => done.lost_rows += 1,
+            let origin = origin_ns.load(Ordering::Relaxed);
+            let mut all = true;
+            for o in outputs.iter_mut() {
+                all &= o.write(&row, origin, run);
+            }
+            if all {
+                done.rows += 1;
+            } else {
+                done.lost_rows += 1;
             }
         }
         if last_flush.elapsed() > Duration::from_secs(1) {
-            if let Some(Err(e)) = w.as_mut().map(|w| w.flush()) {
-                fail(&mut done, &e);
-                w = None;
+            for o in outputs.iter_mut() {
+                o.flush();
             }
             last_flush = Instant::now();
         }
@@ -139,14 +329,14 @@ fn write_rows<R: Row>(
             std::thread::sleep(Duration::from_millis(5));
         }
     }
-    if let Some(w) = w {
-        let closed = w
-            .into_inner()
-            .map_err(|e| e.to_string())
-            .and_then(|b| b.into_inner().map_err(|e| e.error().to_string()))
-            .and_then(|f| f.sync_all().map_err(|e| e.to_string()));
-        if let Err(e) = closed {
-            fail(&mut done, &e);
+    let origin = origin_ns.load(Ordering::Relaxed);
+    for o in outputs {
+        let (error, messages) = o.close(origin, run);
+        if let Some(n) = messages {
+            *done.mcap_messages.get_or_insert(0) += n;
+        }
+        if done.error.is_none() {
+            done.error = error;
         }
     }
     done
@@ -155,14 +345,18 @@ fn write_rows<R: Row>(
 /// What a finished recording holds.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct RecordingSummary {
+    /// The first file (CSV or MCAP), and all of them.
     pub path: String,
+    pub files: Vec<String>,
     /// Rows written; the file holds exactly these when `complete`.
     pub rows: u64,
     /// Rows the control loop could not queue (the writer fell behind).
     pub dropped_rows: u64,
     /// Rows that came after a write error, not written.
     pub lost_rows: u64,
-    /// Every row reached the file and it was synced.
+    /// Messages in the MCAP file(s): one per channel of a row's signal groups, and the events.
+    pub mcap_messages: Option<u64>,
+    /// Every row reached every file and they were synced.
     pub complete: bool,
     pub error: Option<String>,
 }
@@ -176,18 +370,26 @@ impl Recorder {
             Some(Err(_)) => Written {
                 rows: 0,
                 lost_rows: 0,
+                mcap_messages: None,
                 error: Some("the recorder thread panicked".into()),
             },
             None => Written {
                 rows: 0,
                 lost_rows: 0,
+                mcap_messages: None,
                 error: None,
             },
         };
         let dropped_rows = self.dropped.load(Ordering::Relaxed);
         RecordingSummary {
-            path: self.path.display().to_string(),
+            path: self
+                .paths
+                .first()
+                .map(|p| p.display().to_string())
+                .unwrap_or_default(),
+            files: self.paths.iter().map(|p| p.display().to_string()).collect(),
             rows: done.rows,
+            mcap_messages: done.mcap_messages,
             dropped_rows,
             lost_rows: done.lost_rows,
             complete: done.error.is_none() && dropped_rows == 0,
@@ -205,7 +407,8 @@ mod tests {
     fn every_pushed_row_is_in_the_file() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("rec.csv");
-        let (mut sink, rec) = start::<SlaveRecord>(&path, 4096).unwrap();
+        let (mut sink, rec) =
+            start::<SlaveRecord>(std::slice::from_ref(&path), 4096, RunInfo::default()).unwrap();
         for k in 0..3000 {
             sink.push(SlaveRecord {
                 t_s: k as f64,
@@ -222,6 +425,59 @@ mod tests {
         assert_eq!(rows[2999].t_s, 2999.0);
     }
 
+    /// One ring, two files: the MCAP file holds a state, a link and a loop message per CSV
+    /// row, the configuration attached and the clock origin in its metadata.
+    #[test]
+    fn csv_and_mcap_from_the_same_rows() {
+        let dir = tempfile::tempdir().unwrap();
+        let (csv_path, mcap_path) = (dir.path().join("r.csv"), dir.path().join("r.mcap"));
+        let run = RunInfo {
+            info: vec![("role", "slave".into())],
+            attachments: vec![Attachment::text(
+                "config.toml",
+                "application/toml",
+                "a = 1\n".into(),
+            )],
+        };
+        let (mut sink, rec) =
+            start::<SlaveRecord>(&[csv_path.clone(), mcap_path.clone()], 4096, run).unwrap();
+        sink.set_origin(5_000_000_000);
+        for k in 0..2500 {
+            sink.push(SlaveRecord {
+                t_s: k as f64 * 1e-3,
+                ..Default::default()
+            });
+            if k % 500 == 0 {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        }
+        drop(sink);
+        let s = rec.finish();
+        assert!(s.complete, "{s:?}");
+        assert_eq!(s.rows, 2500);
+        // Three messages a row and the first row's mode event.
+        assert_eq!(s.mcap_messages, Some(3 * 2500 + 1));
+        assert_eq!(
+            parse_slave(&std::fs::read_to_string(&csv_path).unwrap())
+                .unwrap()
+                .len(),
+            2500
+        );
+        let bytes = std::fs::read(&mcap_path).unwrap();
+        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+        assert_eq!(summary.stats.as_ref().unwrap().message_count, 3 * 2500 + 1);
+        let meta = mcap::read::metadata(&bytes, &summary.metadata_indexes[0]).unwrap();
+        assert_eq!(meta.metadata["clock_origin_ns"], "5000000000");
+        assert_eq!(meta.metadata["role"], "slave");
+        let first = mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap();
+        assert_eq!(first.log_time, 5_000_000_000);
+        assert_eq!(summary.attachment_indexes[0].name, "config.toml");
+    }
+
     /// A full disk (/dev/full): the writer stops at the first error, logs it, and the rows that
     /// keep coming are drained and counted as lost; pushing never blocks.
     #[test]
@@ -230,7 +486,8 @@ mod tests {
         if !path.exists() {
             return;
         }
-        let (mut sink, rec) = start::<SlaveRecord>(path, 1024).unwrap();
+        let (mut sink, rec) =
+            start::<SlaveRecord>(&[path.to_path_buf()], 1024, RunInfo::default()).unwrap();
         for k in 0..100_000 {
             sink.push(SlaveRecord {
                 t_s: k as f64,

@@ -8,6 +8,7 @@
 //! feedback fades out while the slave stream is stale), write the torque, publish the
 //! master's state and record a row.
 
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
@@ -22,7 +23,7 @@ use teleop_common::protocol::{MasterToSlave, SlaveToMaster};
 use teleop_common::recording::MasterRecord;
 use teleop_common::side::MasterSide;
 use teleop_link::harness::{self, Flow, Frame, LoopReport, NodeBody, Tick};
-use teleop_link::node::{node_main, HardwareArgs, NodeArgs};
+use teleop_link::node::{node_main, run_info, HardwareArgs, NodeArgs};
 use teleop_link::reading_guard::{GuardedDriver, HardwareReport, Reading};
 use teleop_link::shutdown::Shutdown;
 use teleop_link::udp_driver::UdpMasterDriver;
@@ -101,7 +102,7 @@ fn run_cli(args: &MasterArgs) -> CliResult {
         spec,
         driver,
         first,
-        args.node.record.as_deref(),
+        &args.node.record,
         args.node.duration,
         &shutdown,
     )
@@ -115,7 +116,7 @@ pub fn run(
     link: LinkSpec,
     driver: Box<dyn MasterDriver>,
     first: MasterSensors,
-    record: Option<&std::path::Path>,
+    record: &[PathBuf],
     duration_s: Option<f64>,
     shutdown: &Shutdown,
 ) -> CliResult<MasterSummary> {
@@ -126,6 +127,7 @@ pub fn run(
         two_port: cfg.two_port(),
         band: cfg.analysis_band(),
         record,
+        run_info: run_info(cfg, Vec::new()),
         // The body ends the run itself: on the operator's task time when there is one.
         duration_s: None,
     };

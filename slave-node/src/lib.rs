@@ -24,7 +24,8 @@ use teleop_common::recording::SlaveRecord;
 use teleop_common::side::SlaveSide;
 use teleop_common::stage_identification::startup_model;
 use teleop_link::harness::{self, Flow, Frame, LoopReport, NodeBody, Tick};
-use teleop_link::node::{node_main, HardwareArgs, NodeArgs, ScenarioArg};
+use teleop_link::mcap_record::Attachment;
+use teleop_link::node::{node_main, run_info, HardwareArgs, NodeArgs, ScenarioArg};
 use teleop_link::reading_guard::{GuardedDriver, HardwareReport, Reading};
 use teleop_link::shutdown::Shutdown;
 use teleop_link::udp_driver::UdpSlaveDriver;
@@ -132,7 +133,7 @@ fn run_cli(args: &SlaveArgs) -> CliResult {
         spec,
         ff,
         hw,
-        args.node.record.as_deref(),
+        &args.node.record,
         args.node.duration,
         &shutdown,
     )
@@ -152,7 +153,7 @@ pub fn run(
     link: LinkSpec,
     ff: FeedforwardModel,
     hw: OpenedStage,
-    record: Option<&std::path::Path>,
+    record: &[PathBuf],
     duration_s: Option<f64>,
     shutdown: &Shutdown,
 ) -> CliResult<SlaveSummary> {
@@ -160,6 +161,14 @@ pub fn run(
     let dt = 1.0 / rate;
     let div = (rate / cfg.link.exchange_rate_hz).round().max(1.0) as u64;
     let st = &cfg.slave.stage;
+    let calibration = match &ff {
+        FeedforwardModel::Pi(m) => vec![Attachment::text(
+            "calibration/hysteresis-model.json",
+            "application/json",
+            m.to_json(None),
+        )],
+        FeedforwardModel::Linear(_) => Vec::new(),
+    };
     let compensator = Compensator::new(ff, st.voltage_min_v, st.voltage_max_v, hw.v0);
     let side = SlaveSide::new(
         &cfg.slave_side(),
@@ -174,6 +183,7 @@ pub fn run(
         two_port: cfg.two_port(),
         band: cfg.analysis_band(),
         record,
+        run_info: run_info(cfg, calibration),
         duration_s,
     };
     let body = SlaveBody {

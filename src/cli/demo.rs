@@ -92,9 +92,27 @@ pub fn run_demo(a: &DemoArgs) -> CliResult<Value> {
     wait_engaged(&plan, &mut system)?;
     let status = run(&plan, &mut system)?;
     let summaries = stop(system, status)?;
+    let mcap = join_mcap(&plan)?;
     let measured = evaluate(&plan)?;
     let simulated = compare(&plan)?;
-    Ok(report(&plan, &summaries, &measured, &simulated))
+    let mut j = report(&plan, &summaries, &measured, &simulated);
+    j["mcap"] = json!({"path": mcap.0.display().to_string(), "messages": mcap.1});
+    if !a.json {
+        println!(
+            "MCAP recording of both nodes: {} ({} messages; open it in Foxglove or PlotJuggler)",
+            mcap.0.display(),
+            mcap.1
+        );
+    }
+    Ok(j)
+}
+
+/// Step 5b: the nodes' MCAP recordings joined into run.mcap (both on the host's steady clock).
+fn join_mcap(plan: &Plan) -> CliResult<(PathBuf, u64)> {
+    let (m, s) = (plan.out.join("master.mcap"), plan.out.join("slave.mcap"));
+    let out = plan.out.join("run.mcap");
+    let n = teleop_link::mcap_record::merge(&[&m, &s], &out).map_err(CliError::failure)?;
+    Ok((out, n))
 }
 
 /// Step 1: what will run, checked before anything starts.
@@ -315,12 +333,15 @@ pub fn launch(plan: &Plan) -> CliResult<System> {
             .map(|(_, a)| vec!["--driver".into(), "udp".into(), "--rig".into(), a.clone()])
             .unwrap_or_default()
     };
-    let common = |record: &str| -> Vec<String> {
+    // Each node records CSV (the metrics below) and MCAP (joined into run.mcap at the end).
+    let common = |role: &str| -> Vec<String> {
         vec![
             "--config".into(),
             cfg_path.clone(),
             "--record".into(),
-            plan.out.join(record).display().to_string(),
+            plan.out.join(format!("{role}.csv")).display().to_string(),
+            "--record".into(),
+            plan.out.join(format!("{role}.mcap")).display().to_string(),
             "--scenario".into(),
             plan.scenario.into(),
             "--seed".into(),
@@ -334,7 +355,7 @@ pub fn launch(plan: &Plan) -> CliResult<System> {
         plan.proto,
         free_port(plan.transport != Transport::Tcp)?
     );
-    let mut args = common("slave.csv");
+    let mut args = common("slave");
     args.extend(["--listen".into(), slave_ep.clone()]);
     if let Some(m) = &plan.args.run.model {
         args.extend(["--model".into(), m.display().to_string()]);
@@ -385,7 +406,7 @@ pub fn launch(plan: &Plan) -> CliResult<System> {
     system.netem_control = ready["control"].as_str().unwrap_or_default().to_string();
 
     // The master connects to netem only.
-    let mut args = common("master.csv");
+    let mut args = common("master");
     args.extend([
         "--connect".into(),
         netem_ep.clone(),

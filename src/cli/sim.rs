@@ -17,6 +17,7 @@ use teleop_common::signals::sawtooth;
 use teleop_common::sim::{self, ModelSource, SimOptions};
 use teleop_common::stage_identification::startup_model;
 use teleop_common::stage_records::replay_voltage;
+use teleop_link::mcap_record::{self, Attachment};
 
 use teleop_link::node::{load_config, parse_delay};
 
@@ -71,8 +72,9 @@ pub enum SwitchingArg {
 pub struct SimArgs {
     #[command(flatten)]
     pub run: RunArgs,
-    /// Write the recording (one row per master tick) to this CSV file.
-    #[arg(long)]
+    /// Write the recording to FILE: MCAP if it ends in .mcap (both sides' channels on the
+    /// simulated clock, the config and the model attached), else CSV (one row per master tick).
+    #[arg(long, value_name = "FILE")]
     pub record: Option<PathBuf>,
     /// Write the figures (positions, forces, control signal, hysteresis) to this PNG file.
     #[arg(long)]
@@ -178,7 +180,38 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
     let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
     let out = sim::run(&cfg, ff, &opts).map_err(CliError::bad_input)?;
     if let Some(path) = &a.record {
-        write_atomic(path, sim::combined_csv(&out).as_bytes())?;
+        if teleop_link::recorder::is_mcap(path) {
+            let attachments = vec![
+                Attachment::text(
+                    "config.toml",
+                    "application/toml",
+                    cfg.to_toml().map_err(CliError::failure)?,
+                ),
+                Attachment::text(
+                    "calibration/hysteresis-model.json",
+                    "application/json",
+                    model.to_json(None),
+                ),
+            ];
+            let info = [
+                ("role", "sim".to_string()),
+                ("scenario", format!("{:?}", opts.scenario)),
+                ("seed", opts.seed.to_string()),
+                ("version", env!("CARGO_PKG_VERSION").to_string()),
+            ];
+            let bytes = mcap_record::write_sim(
+                std::io::Cursor::new(Vec::new()),
+                &out.slave,
+                &out.master,
+                &info,
+                &attachments,
+            )
+            .map_err(|e| CliError::failure(format!("{}: {e}", path.display())))?
+            .into_inner();
+            write_atomic(path, &bytes)?;
+        } else {
+            write_atomic(path, sim::combined_csv(&out).as_bytes())?;
+        }
     }
     if let Some(path) = &a.plot {
         let loops = hysteresis_loops(&cfg.slave.stage, &model, &linear, a.run.seed);
