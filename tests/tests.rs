@@ -6,6 +6,7 @@ mod hil;
 mod hysteresis;
 mod netem;
 mod nodes;
+mod observe;
 mod prerequisite;
 mod recording;
 mod security;
