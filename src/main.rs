@@ -42,6 +42,8 @@ enum Command {
     Certs(cli::certs::CertsArgs),
     /// Latch (or release) the slave's emergency stop, and wait for the slave to confirm.
     Estop(cli::estop::EstopArgs),
+    /// A Zenoh router for many pairs: nodes reach it with --router ENDPOINT (Zenoh clients).
+    Router(cli::router::RouterArgs),
 }
 
 fn main() -> ExitCode {
@@ -59,6 +61,7 @@ fn main() -> ExitCode {
         Command::Plant(c) => cli::plant::plant_cmd(c),
         Command::Certs(a) => cli::certs::certs_cmd(a),
         Command::Estop(a) => cli::estop::estop_cmd(a),
+        Command::Router(a) => cli::router::router_cmd(a),
     };
     ExitCode::from(teleop_common::exit::report("teleop", result))
 }

@@ -9,6 +9,7 @@ mod nodes;
 mod observe;
 mod prerequisite;
 mod recording;
+mod router;
 mod security;
 mod sim;
 mod util;

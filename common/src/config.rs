@@ -129,6 +129,11 @@ pub struct LinkParams {
     pub master_connect: Vec<String>,
     pub slave_listen: Vec<String>,
     pub slave_connect: Vec<String>,
+    /// Zenoh routers (`teleop router`, `zenohd`) to go through: when given, a node runs in
+    /// Zenoh client mode, connects to these only and listens on nothing (its `*_listen` and
+    /// `*_connect` lists are not used). Many pairs can share a router; each is kept apart by
+    /// its key space (`<namespace>/<pair>/…`).
+    pub router: Vec<String>,
     /// State messages per second in each direction (the slave's 10 kHz loop publishes every
     /// `slave.control.rate_hz / exchange_rate_hz` ticks).
     pub exchange_rate_hz: f64,
@@ -185,6 +190,7 @@ impl Default for LinkParams {
             master_connect: vec!["tcp/127.0.0.1:7447".into()],
             slave_listen: vec!["tcp/0.0.0.0:7447".into()],
             slave_connect: vec![],
+            router: vec![],
             exchange_rate_hz: 1000.0,
             open_timeout_ms: 0,
             timer_slack_ns: 1,
@@ -218,6 +224,7 @@ impl LinkParams {
             ("master_connect", &self.master_connect),
             ("slave_listen", &self.slave_listen),
             ("slave_connect", &self.slave_connect),
+            ("router", &self.router),
         ] {
             for e in list {
                 check_endpoint(e).map_err(|m| format!("{k}: {m}"))?;

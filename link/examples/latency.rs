@@ -7,7 +7,10 @@
 //! With `--secure`, a third arm in the same run: the teleop link over QUIC with the pair's
 //! certificates (the secure link), next to the same link over TCP — the cost of TLS.
 //!
-//! Run: `cargo run --release -p teleop-link --example latency -- [SECONDS_PER_BLOCK] [BLOCKS] [--secure]`
+//! With `--router`, another arm in the same run: the teleop link through a Zenoh router (a third
+//! process, as `teleop router`), both ends Zenoh clients of it — the cost of the router hop.
+//!
+//! Run: `cargo run --release -p teleop-link --example latency -- [SECONDS_PER_BLOCK] [BLOCKS] [--secure] [--router]`
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -52,13 +55,34 @@ fn spec_over(role: Role, ep: &str, pair: &str, certs: &str) -> LinkSpec {
     }
 }
 
+/// A link spec through the router on `port` (both ends Zenoh clients of it).
+fn routed_spec(role: Role, port: u16) -> LinkSpec {
+    let mut s = spec_over(role, "tcp/127.0.0.1:1", "latency-routed", "");
+    s.params.router = vec![format!("tcp/127.0.0.1:{port}")];
+    s
+}
+
+/// The router process: a Zenoh router on `port` until killed.
+fn router(port: u16) {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"router\"").unwrap();
+    c.insert_json5("listen/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
+        .unwrap();
+    for key in ["scouting/multicast/enabled", "scouting/gossip/enabled"] {
+        c.insert_json5(key, "false").unwrap();
+    }
+    let _session = zenoh::open(c).wait().expect("router");
+    println!("CHILD READY");
+    std::thread::sleep(Duration::from_secs(3600));
+}
+
 fn percentile(v: &[f64], q: f64) -> f64 {
     quantile(v.iter().copied(), q).unwrap_or(f64::NAN)
 }
 
 /// The echoing process: a link slave (and one over QUIC when `secure` names the certificate
-/// folder and port) and a plain Zenoh echo.
-fn child(port: u16, secure: Option<(String, u16)>) {
+/// folder and port, and one through the router on `routed`) and a plain Zenoh echo.
+fn child(port: u16, secure: Option<(String, u16)>, routed: Option<u16>) {
     setup_thread(1, 0);
     let mut link: Link<SlaveToMaster, MasterToSlave> =
         Link::open(&spec(Role::Slave, port)).expect("link");
@@ -66,6 +90,8 @@ fn child(port: u16, secure: Option<(String, u16)>) {
         let ep = format!("quic/127.0.0.1:{qport}");
         Link::open(&spec_over(Role::Slave, &ep, "latency-quic", &dir)).expect("quic link")
     });
+    let mut via_router: Option<Link<SlaveToMaster, MasterToSlave>> =
+        routed.map(|rport| Link::open(&routed_spec(Role::Slave, rport)).expect("routed link"));
     // The plain pair shares the session configuration but uses its own keys.
     let session = zenoh::open(zenoh_config(&spec(Role::Slave, port + 1)).unwrap())
         .wait()
@@ -87,6 +113,7 @@ fn child(port: u16, secure: Option<(String, u16)>) {
     println!("CHILD READY");
     let mut timer = LoopTimer::new(1e-4, 20);
     let (mut stamper, mut quic_stamper) = (Stamper::default(), Stamper::default());
+    let mut routed_stamper = Stamper::default();
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(3600) {
         timer.wait();
@@ -103,21 +130,49 @@ fn child(port: u16, secure: Option<(String, u16)>) {
                 q.send(SlaveToMaster::new(quic_stamper.next(monotonic_ns())));
             }
         }
+        if let Some(q) = via_router.as_mut() {
+            if let Some(r) = q.receive() {
+                routed_stamper.received(&r.msg.stamp, r.rx_ns);
+                q.send(SlaveToMaster::new(routed_stamper.next(monotonic_ns())));
+            }
+        }
     }
     link.close();
-    if let Some(q) = quic {
+    for q in [quic, via_router].into_iter().flatten() {
         q.close();
     }
+}
+
+/// The arms of a run, alternating block by block.
+#[derive(Clone, Copy, PartialEq)]
+enum Arm {
+    Plain,
+    Link,
+    Quic,
+    Routed,
+}
+
+/// `--name VALUE…` in `args`: the `n` values after the flag.
+fn flag_values(args: &[String], name: &str, n: usize) -> Option<Vec<String>> {
+    let i = args.iter().position(|a| a == name)?;
+    Some(args[i + 1..i + 1 + n].to_vec())
 }
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     if args.get(1).map(String::as_str) == Some("child") {
-        let secure = args.get(3).map(|d| (d.clone(), args[4].parse().unwrap()));
-        child(args[2].parse().unwrap(), secure);
+        let secure =
+            flag_values(&args, "--secure", 2).map(|v| (v[0].clone(), v[1].parse().unwrap()));
+        let routed = flag_values(&args, "--router", 1).map(|v| v[0].parse().unwrap());
+        child(args[2].parse().unwrap(), secure, routed);
+        return;
+    }
+    if args.get(1).map(String::as_str) == Some("router") {
+        router(args[2].parse().unwrap());
         return;
     }
     let secure = args.iter().any(|a| a == "--secure");
+    let routed = args.iter().any(|a| a == "--router");
     let numbers: Vec<&String> = args[1..].iter().filter(|a| !a.starts_with("--")).collect();
     let secs: f64 = numbers.first().and_then(|s| s.parse().ok()).unwrap_or(5.0);
     let blocks: usize = numbers.get(1).and_then(|s| s.parse().ok()).unwrap_or(3);
@@ -138,14 +193,14 @@ fn main() {
     if secure {
         let pair = teleop_link::security::generate("latency-quic", &[], 1).unwrap();
         teleop_link::security::write(certs.path(), &pair, true).unwrap();
-        child_args.extend([certs_dir.clone(), qport.to_string()]);
+        child_args.extend(["--secure".into(), certs_dir.clone(), qport.to_string()]);
     }
-    let mut kid = std::process::Command::new(std::env::current_exe().unwrap())
-        .args(&child_args)
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    {
+    let spawn = |args: &[String]| {
+        let mut kid = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
         use std::io::BufRead;
         let out = kid.stdout.take().unwrap();
         let mut lines = std::io::BufReader::new(out).lines();
@@ -154,7 +209,19 @@ fn main() {
                 break;
             }
         }
+        kid
+    };
+    // The router hop's arm: a router process both ends reach as Zenoh clients.
+    let rport = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let mut router_kid = routed.then(|| spawn(&["router".to_string(), rport.to_string()]));
+    if routed {
+        child_args.extend(["--router".into(), rport.to_string()]);
     }
+    let mut kid = spawn(&child_args);
     setup_thread(1, 0);
     let mut link: Link<MasterToSlave, SlaveToMaster> =
         Link::open(&spec(Role::Master, port)).expect("link");
@@ -162,6 +229,8 @@ fn main() {
         let ep = format!("quic/127.0.0.1:{qport}");
         Link::open(&spec_over(Role::Master, &ep, "latency-quic", &certs_dir)).expect("quic link")
     });
+    let mut via_router: Option<Link<MasterToSlave, SlaveToMaster>> =
+        routed.then(|| Link::open(&routed_spec(Role::Master, rport)).expect("routed link"));
     let session = zenoh::open(zenoh_config(&spec(Role::Master, port + 1)).unwrap())
         .wait()
         .unwrap();
@@ -189,25 +258,36 @@ fn main() {
         .wait()
         .unwrap();
     std::thread::sleep(Duration::from_secs(2));
-    let (mut ours, mut ours_quic) = (vec![], vec![]);
+    let (mut ours, mut ours_quic, mut ours_routed) = (vec![], vec![], vec![]);
     let (mut stamper, mut quic_stamper) = (Stamper::default(), Stamper::default());
+    let mut routed_stamper = Stamper::default();
     let ticks = (secs * 1000.0) as usize;
-    let arms = if secure { 3 } else { 2 };
-    for b in 0..arms * blocks {
+    let mut arms = vec![Arm::Plain, Arm::Link];
+    if secure {
+        arms.push(Arm::Quic);
+    }
+    if routed {
+        arms.push(Arm::Routed);
+    }
+    for b in 0..arms.len() * blocks {
         let mut timer = LoopTimer::new(1e-3, 20);
         for k in 0..ticks + 200 {
             timer.wait();
             let now = monotonic_ns();
-            let (l, st, out) = match b % arms {
-                0 => {
+            let (l, st, out) = match arms[b % arms.len()] {
+                Arm::Plain => {
                     if k > 200 {
                         let _ = ping.put(now.to_le_bytes().to_vec()).wait();
                     }
                     continue;
                 }
-                1 => (&mut link, &mut stamper, &mut ours),
-                _ => match quic.as_mut() {
+                Arm::Link => (&mut link, &mut stamper, &mut ours),
+                Arm::Quic => match quic.as_mut() {
                     Some(q) => (q, &mut quic_stamper, &mut ours_quic),
+                    None => continue,
+                },
+                Arm::Routed => match via_router.as_mut() {
+                    Some(q) => (q, &mut routed_stamper, &mut ours_routed),
                     None => continue,
                 },
             };
@@ -230,10 +310,14 @@ fn main() {
     link.send(stop);
     std::thread::sleep(Duration::from_millis(200));
     link.close();
-    if let Some(q) = quic {
+    for q in [quic, via_router].into_iter().flatten() {
         q.close();
     }
     let _ = kid.wait();
+    if let Some(r) = router_kid.as_mut() {
+        let _ = r.kill();
+        let _ = r.wait();
+    }
     let plain = plain.lock().unwrap().clone();
     println!(
         "one-way latency on loopback, two processes, TCP, 1 kHz, {blocks} alternating blocks of {secs} s each:"
@@ -256,6 +340,14 @@ fn main() {
             ours_quic.len(),
             percentile(&ours_quic, 0.5),
             percentile(&ours_quic, 0.99)
+        );
+    }
+    if routed {
+        println!(
+            "  teleop link through a zenoh router (both ends its clients, same path + one hop): n {}  p50 {:.1} us  p99 {:.1} us",
+            ours_routed.len(),
+            percentile(&ours_routed, 0.5),
+            percentile(&ours_routed, 0.99)
         );
     }
 }

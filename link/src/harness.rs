@@ -172,6 +172,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
         role,
         "READY",
         &serde_json::json!({"listen": frame.link.listen, "connect": frame.link.connect,
+            "router": frame.link.params.router,
             "pair": frame.link.params.pair, "driver": driver}),
     );
     let (mut sink, recorder) = if frame.record.is_empty() {

@@ -27,6 +27,11 @@ pub struct NodeArgs {
     /// Zenoh endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; replaces the config's list).
     #[arg(long)]
     pub connect: Vec<String>,
+    /// Go through this Zenoh router (`teleop router`, `zenohd`), e.g. tcp/10.0.0.1:7447, as a
+    /// Zenoh client (repeatable; replaces the config's `[link] router`; --listen and --connect
+    /// are then not used).
+    #[arg(long, value_name = "ENDPOINT", conflicts_with_all = ["listen", "connect"])]
+    pub router: Vec<String>,
     /// Name of the master–slave pair (key expressions teleop/<pair>/…).
     #[arg(long)]
     pub pair: Option<String>,
@@ -167,7 +172,10 @@ impl NodeArgs {
                 )));
             }
         }
-        for e in self.listen.iter().chain(&self.connect) {
+        if !self.router.is_empty() {
+            cfg.link.router = self.router.clone();
+        }
+        for e in self.listen.iter().chain(&self.connect).chain(&self.router) {
             check_endpoint(e).map_err(|m| CliError::bad_input(format!("endpoint {m}")))?;
         }
         cfg.validate().map_err(CliError::bad_input)?;

@@ -88,7 +88,14 @@ pub fn zenoh_config(spec: &LinkSpec) -> Result<Config, LinkError> {
 pub fn zenoh_config_as(spec: &LinkSpec, identity: &str) -> Result<Config, LinkError> {
     let p = &spec.params;
     let secure = p.security.enabled();
-    for e in spec.listen.iter().chain(&spec.connect) {
+    // Through a router: a Zenoh client of the routers, listening on nothing.
+    let routed = !p.router.is_empty();
+    let (listen, connect) = if routed {
+        (&[][..], &p.router[..])
+    } else {
+        (&spec.listen[..], &spec.connect[..])
+    };
+    for e in listen.iter().chain(connect) {
         let quic = e.starts_with("quic/");
         if secure != quic {
             return Err(LinkError::Config {
@@ -116,11 +123,13 @@ pub fn zenoh_config_as(spec: &LinkSpec, identity: &str) -> Result<Config, LinkEr
             reason: e.to_string(),
         })
     };
-    if unset(&c, "mode") {
+    if routed {
+        set(&mut c, "mode", "\"client\"".into())?;
+    } else if unset(&c, "mode") {
         set(&mut c, "mode", "\"peer\"".into())?;
     }
-    set(&mut c, "listen/endpoints", json_list(&spec.listen))?;
-    set(&mut c, "connect/endpoints", json_list(&spec.connect))?;
+    set(&mut c, "listen/endpoints", json_list(listen))?;
+    set(&mut c, "connect/endpoints", json_list(connect))?;
     for key in ["scouting/multicast/enabled", "scouting/gossip/enabled"] {
         if unset(&c, key) {
             set(&mut c, key, "false".into())?;

@@ -6,5 +6,6 @@ pub mod estop;
 pub mod hysteresis;
 pub mod io;
 pub mod plant;
+pub mod router;
 pub mod sim;
 pub mod stability;
