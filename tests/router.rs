@@ -198,3 +198,81 @@ fn three_pairs_through_one_router_each_track_and_stay_apart() {
         }
     }
 }
+
+/// The secure router: QUIC with the pair's `router` certificate and the pair's access rules;
+/// both nodes reach it with their own certificates and the pair engages through it.
+#[test]
+fn a_pair_through_a_secure_router_engages() {
+    let _h = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let certs = d.join("certs").display().to_string();
+    crate::util::ok(&teleop(d, &["certs", "--pair", "sp", "--output", &certs]));
+    let ep = format!(
+        "quic/127.0.0.1:{}",
+        teleop_link::launch::free_port(true).unwrap()
+    );
+    // A plain endpoint with --secure is refused in one line.
+    crate::util::bad_input(
+        &teleop(
+            d,
+            &[
+                "router",
+                "--listen",
+                "tcp/127.0.0.1:1",
+                "--secure",
+                &certs,
+                "--pair",
+                "sp",
+            ],
+        ),
+        "quic/HOST:PORT",
+    );
+    let router = start(
+        d,
+        "router",
+        &[],
+        &bin("teleop"),
+        &[
+            "router", "--listen", &ep, "--secure", &certs, "--pair", "sp",
+        ],
+    );
+    router
+        .wait_line("ROUTER READY ", Duration::from_secs(30))
+        .unwrap();
+    let node = |role: &str| -> Vec<String> {
+        ["--router", &ep, "--secure", &certs, "--pair", "sp"]
+            .iter()
+            .map(|s| s.to_string())
+            .chain(
+                (role == "master")
+                    .then(|| ["--duration".to_string(), "6".to_string()])
+                    .into_iter()
+                    .flatten(),
+            )
+            .collect()
+    };
+    let mut slave = start(d, "slave", &[], &bin("slave-node"), &node("slave"));
+    slave
+        .wait_line("SLAVE READY ", Duration::from_secs(90))
+        .unwrap();
+    let master = start(d, "master", &[], &bin("master-node"), &node("master"));
+    let ms = master
+        .wait_line("MASTER SUMMARY ", Duration::from_secs(120))
+        .unwrap();
+    slave.stop(Duration::from_secs(10));
+    let ss = slave
+        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    assert!(
+        ss["engaged_s"].as_f64().unwrap() > 3.0,
+        "the slave engaged through the secure router: {ss}"
+    );
+    for (side, s) in [("master", &ms), ("slave", &ss)] {
+        assert!(
+            s["rx"]["received"].as_u64().unwrap_or(0) > 3000,
+            "{side}: {}",
+            s["rx"]
+        );
+    }
+}

@@ -153,7 +153,7 @@ fn the_secure_link_admits_only_the_pair_and_each_role_does_only_its_part() {
                 "--json",
             ],
         ));
-        assert_eq!(made["files"].as_array().unwrap().len(), 7, "{made}");
+        assert_eq!(made["files"].as_array().unwrap().len(), 9, "{made}");
     }
     // A folder is never overwritten by accident.
     crate::util::bad_input(

@@ -6,7 +6,9 @@
 //!
 //! - `master` may put on `…/master_to_slave` (and `…/estop`), and receives `…/slave_to_master`;
 //! - `slave` may put on `…/slave_to_master`, and receives `…/master_to_slave`;
-//! - `observer` may only subscribe: it receives both streams and may put on nothing.
+//! - `observer` may only subscribe: it receives both streams and may put on nothing;
+//! - `router` (`teleop router --secure`) forwards the pair's keys both ways; it applies the
+//!   same rules to the nodes it serves, so a node's role still bounds what it may put.
 //!
 //! `teleop certs` writes the folder ([`generate`], [`write`]); a node given it (`--secure DIR`
 //! or `[link.security] dir`) uses `DIR/ca.pem` and its role's `DIR/ROLE-cert.pem` /
@@ -20,7 +22,7 @@ use teleop_common::config::{LinkParams, SecurityParams};
 use teleop_common::exit::{CliError, CliResult};
 
 /// The roles a pair's CA certifies.
-pub const ROLES: [&str; 3] = ["master", "slave", "observer"];
+pub const ROLES: [&str; 4] = ["master", "slave", "observer", "router"];
 
 /// The common name of `role`'s certificate in `pair` (what access control matches on).
 pub fn common_name(pair: &str, role: &str) -> String {
@@ -234,6 +236,19 @@ pub fn access_control(link: &LinkParams) -> String {
             &["s2m_in", "m2s_out", "estop_out", "subscribe", "presence"],
         ),
         policy("observer", &["m2s_out", "s2m_out", "subscribe", "presence"]),
+        policy(
+            "router",
+            &[
+                "m2s_in",
+                "m2s_out",
+                "s2m_in",
+                "s2m_out",
+                "estop_in",
+                "estop_out",
+                "subscribe",
+                "presence",
+            ],
+        ),
     ];
     serde_json::json!({"enabled": true, "default_permission": "deny",
         "rules": rules, "subjects": subjects, "policies": policies})
@@ -249,7 +264,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let certs = generate("lab", &["localhost".into(), "127.0.0.1".into()], 30).unwrap();
         let written = write(dir.path(), &certs, false).unwrap();
-        assert_eq!(written.len(), 7);
+        assert_eq!(written.len(), 9);
         for role in ROLES {
             let (ca, cert, key) = files(dir.path(), role);
             assert!(std::fs::read_to_string(ca)

@@ -1,5 +1,5 @@
 //! `teleop certs`: a pair's certificate folder for the secure link — a CA, and a certificate
-//! and key per role (master, slave, observer) signed by it (`teleop_link::security`).
+//! and key per role (master, slave, observer, router) signed by it (`teleop_link::security`).
 
 use std::path::PathBuf;
 

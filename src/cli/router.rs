@@ -29,6 +29,16 @@ pub struct RouterArgs {
     /// router mode are applied on top.
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
+    /// Secure the router with the pair's certificates from `teleop certs` (its `router`
+    /// certificate): QUIC with mutual TLS on quic/HOST:PORT endpoints, and the pair's access
+    /// control on every node it serves. One folder is one CA: a secure router serves the pairs
+    /// whose nodes trust that CA.
+    #[arg(long, value_name = "DIR")]
+    pub secure: Option<PathBuf>,
+    /// The pair whose access rules a secure router applies (default: the config's
+    /// `[link] pair`).
+    #[arg(long)]
+    pub pair: Option<String>,
     /// Stop after this many seconds (default: until SIGINT/SIGTERM).
     #[arg(long)]
     pub duration: Option<f64>,
@@ -41,7 +51,34 @@ fn router_config(a: &RouterArgs) -> CliResult<zenoh::Config> {
             .map_err(|e| CliError::bad_input(format!("--zenoh-config {}: {e}", p.display())))?,
         None => zenoh::Config::default(),
     };
-    let cfg = load_config(a.config.as_deref())?;
+    let mut cfg = load_config(a.config.as_deref())?;
+    if let Some(p) = &a.pair {
+        cfg.link.pair = p.clone();
+    }
+    cfg.link.validate().map_err(CliError::bad_input)?;
+    if let Some(d) = &a.secure {
+        if !d.is_dir() {
+            return Err(CliError::bad_input(format!(
+                "--secure {}: no such folder (make it with teleop certs --pair {} --output {})",
+                d.display(),
+                cfg.link.pair,
+                d.display()
+            )));
+        }
+        cfg.link.security.dir = d.display().to_string();
+    }
+    let secure = a.secure.is_some();
+    for e in &a.listen {
+        if secure != e.starts_with("quic/") {
+            return Err(CliError::bad_input(if secure {
+                format!("--listen {e}: the secure router takes quic/HOST:PORT endpoints")
+            } else {
+                format!(
+                    "--listen {e}: a quic/ endpoint needs the pair's certificates (--secure DIR)"
+                )
+            }));
+        }
+    }
     let set = |c: &mut zenoh::Config, key: &str, value: String| {
         c.insert_json5(key, &value)
             .map_err(|e| CliError::bad_input(format!("zenoh {key} = {value}: {e}")))
@@ -62,6 +99,14 @@ fn router_config(a: &RouterArgs) -> CliResult<zenoh::Config> {
             "transport/unicast/accept_timeout",
         ] {
             set(&mut c, key, timeout_ms.to_string())?;
+        }
+    }
+    if secure {
+        let link = cfg.link();
+        let settings = teleop_link::security::zenoh_settings(&link.security, &link, "router")
+            .map_err(CliError::bad_input)?;
+        for (key, value) in settings {
+            set(&mut c, &key, value)?;
         }
     }
     Ok(c)
