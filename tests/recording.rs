@@ -240,3 +240,48 @@ fn a_killed_nodes_mcap_reads_up_to_its_last_chunk() {
         r["metadata"]
     );
 }
+
+/// `teleop sim --record FILE.mcap`: both sides' channels on the simulated clock, one state
+/// message per exchange period, the configuration and the model attached.
+#[test]
+fn the_simulators_mcap_has_both_sides_on_the_simulated_clock() {
+    let test = "the_simulators_mcap_has_both_sides_on_the_simulated_clock";
+    if !have_mcap(test) {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("sim.mcap");
+    let f = file.display().to_string();
+    let j = json(&crate::util::teleop(
+        dir.path(),
+        &["sim", "--json", "--duration", "3", "--record", &f],
+    ));
+    // The task's 3 s and the simulator's approach and engage before it.
+    let simulated_s = j["simulated_s"].as_f64().unwrap();
+    let r = check(&file, &[]);
+    assert_eq!(r["complete"], true);
+    assert_eq!(r["monotone"], true);
+    assert_eq!(r["topics"].as_object().unwrap().len(), 8);
+    for side in ["slave", "master"] {
+        let t = &r["topics"][&format!("/{side}/state")];
+        let n = t["count"].as_u64().unwrap() as f64;
+        assert!(
+            (n - simulated_s * 1000.0).abs() <= 2.0,
+            "/{side}/state: {n} messages in {simulated_s} s simulated"
+        );
+        // The last message at the end of the run on the simulated clock (ns).
+        let last = t["last_log_time"].as_f64().unwrap() * 1e-9;
+        assert!(
+            (last - simulated_s).abs() < 2e-3,
+            "{last} s vs {simulated_s} s"
+        );
+    }
+    assert_eq!(r["metadata"][0]["metadata"]["clock"], "simulated");
+    let names: Vec<&str> = r["attachments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["config.toml", "calibration/hysteresis-model.json"]);
+}
