@@ -44,6 +44,8 @@ enum Command {
     Estop(cli::estop::EstopArgs),
     /// Serve a running pair's streams live to Foxglove (WebSocket protocol), as an observer.
     View(cli::view::ViewArgs),
+    /// A Zenoh router for many pairs: nodes reach it with --router ENDPOINT (Zenoh clients).
+    Router(cli::router::RouterArgs),
 }
 
 fn main() -> ExitCode {
@@ -62,6 +64,7 @@ fn main() -> ExitCode {
         Command::Certs(a) => cli::certs::certs_cmd(a),
         Command::Estop(a) => cli::estop::estop_cmd(a),
         Command::View(a) => cli::view::view_cmd(a),
+        Command::Router(a) => cli::router::router_cmd(a),
     };
     ExitCode::from(teleop_common::exit::report("teleop", result))
 }

@@ -13,6 +13,9 @@ use teleop_common::exit::{self, CliError, CliResult};
 use teleop_common::plant::Scenario;
 use teleop_common::stability::StabilizerKind;
 
+use crate::mcap_record::Attachment;
+use crate::recorder::RunInfo;
+
 /// Flags both nodes take.
 #[derive(Debug, Clone, Args)]
 pub struct NodeArgs {
@@ -25,6 +28,11 @@ pub struct NodeArgs {
     /// Zenoh endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; replaces the config's list).
     #[arg(long)]
     pub connect: Vec<String>,
+    /// Go through this Zenoh router (`teleop router`, `zenohd`), e.g. tcp/10.0.0.1:7447, as a
+    /// Zenoh client (repeatable; replaces the config's `[link] router`; --listen and --connect
+    /// are then not used).
+    #[arg(long, value_name = "ENDPOINT", conflicts_with_all = ["listen", "connect"])]
+    pub router: Vec<String>,
     /// Name of the master–slave pair (key expressions teleop/<pair>/…).
     #[arg(long)]
     pub pair: Option<String>,
@@ -38,9 +46,11 @@ pub struct NodeArgs {
     /// Plain TCP/UDP even if the configuration names a certificate folder.
     #[arg(long)]
     pub insecure: bool,
-    /// Record this node's signals to a CSV file (flushed every second, completed on exit).
-    #[arg(long)]
-    pub record: Option<PathBuf>,
+    /// Record this node's signals to FILE: MCAP if it ends in .mcap (Foxglove, PlotJuggler;
+    /// a chunk every second), CSV otherwise. Repeatable (e.g. run.csv and run.mcap); each file
+    /// is flushed every second and completed on exit.
+    #[arg(long, value_name = "FILE")]
+    pub record: Vec<PathBuf>,
     /// Stop after this many seconds (the master: of the operator's task; default: until
     /// SIGINT/SIGTERM).
     #[arg(long)]
@@ -198,7 +208,10 @@ impl NodeArgs {
                 )));
             }
         }
-        for e in self.listen.iter().chain(&self.connect) {
+        if !self.router.is_empty() {
+            cfg.link.router = self.router.clone();
+        }
+        for e in self.listen.iter().chain(&self.connect).chain(&self.router) {
             check_endpoint(e).map_err(|m| CliError::bad_input(format!("endpoint {m}")))?;
         }
         cfg.validate().map_err(CliError::bad_input)?;
@@ -212,6 +225,21 @@ impl NodeArgs {
         } else {
             flag.to_vec()
         }
+    }
+}
+
+/// What a node's MCAP recording attaches: the configuration it runs with (every section, as
+/// TOML, so `--config` repeats the run), and `extra` (calibration).
+pub fn run_info(cfg: &Config, extra: Vec<Attachment>) -> RunInfo {
+    let mut attachments = Vec::new();
+    match cfg.to_toml() {
+        Ok(t) => attachments.push(Attachment::text("config.toml", "application/toml", t)),
+        Err(e) => tracing::warn!("the recording goes without its configuration: {e}"),
+    }
+    attachments.extend(extra);
+    RunInfo {
+        info: vec![("version", env!("CARGO_PKG_VERSION").to_string())],
+        attachments,
     }
 }
 
