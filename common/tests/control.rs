@@ -258,18 +258,21 @@ fn perturbation_estimate_tracks_a_real_perturbation_and_restores_the_impedance()
         "P rms {:.4} N, P_est error rms {:.4} N; impedance deviation {:.3} um with P_est, {:.3} um without (peak {:.3} um)",
         p_rms, p_err_rms, dev_on * 1e6, dev_off * 1e6, peak * 1e6
     );
-    // Measured: P 1.49 N rms, P_est off by 0.0002 N rms; 0.003 µm from the impedance with
-    // P_est, 1372 µm without (peak 24 µm). The bounds are a few times those figures.
+    // Measured: P 1.49 N rms, P_est off by 0.0126 N rms; 0.036 µm from the impedance with
+    // P_est, 1376 µm without (peak 24 µm). The bounds are a few times those figures. (With the
+    // whole command through the inverse, `inverse_bandwidth_hz = 0`, P_est was off by 0.0002 N
+    // and the loop 0.003 µm from the impedance: the split's fast part goes through the mean
+    // slope, so the law's belief of the force applied is no longer the model's H(v) exactly.)
     assert!(
         p_rms > 0.5,
         "the plant must really be off its nominal model ({p_rms} N)"
     );
     assert!(
-        p_err_rms < 0.002 * p_rms,
+        p_err_rms < 0.03 * p_rms,
         "P_est misses P by {p_err_rms} N rms"
     );
     assert!(
-        dev_on < 0.02e-6,
+        dev_on < 0.1e-6,
         "with P_est: {} um off the impedance",
         dev_on * 1e6
     );
@@ -339,39 +342,72 @@ fn free_motion_is_accurate_and_beats_every_ablation() {
 }
 
 /// The `udp` driver's extra period of sensor age: with the default nominal mass (half the
-/// true one) the slave stays accurate and chattering-free; with a nominal mass close to the
-/// true one the perturbation estimate's time-delay-control loop limit-cycles. This is why the
-/// default is 0.03 kg (controller/slave.rs, README "Hardware in the loop").
+/// true one) the slave stays accurate and chattering-free; with a nominal mass twice the true
+/// one on a hysteresis-free stage, which `teleop stability --slave --sensor-age 1` finds unstable (P_est closes a
+/// time-delay-control loop of gain m̂/m), it limit-cycles. At 0.05 kg the analysis gives a gain
+/// margin of 2.03× at this age (controller/slave.rs, README "Hardware in the loop").
 #[test]
 fn one_period_of_sensor_age_needs_the_reduced_nominal_mass() {
-    let aged = |mass_kg: f64| -> Metrics {
+    use teleop_common::controller::margins::{margins, LinearStage, SlaveLaw};
+    // `linear`: a hysteresis-free 1 µm/V stage with an exact linear model, the analysis's plant
+    // exactly (on the built-in stage the fast part of the command meets a small-signal slope
+    // below the model's mean, which lowers the loop gain and hides the instability).
+    let aged = |mass_kg: f64, linear_stage: bool| -> (Metrics, bool) {
         let mut cfg = no_delay();
         cfg.slave.nominal.mass_kg = mass_kg;
-        let (model, linear) = startup_model(&cfg.slave.stage, &cfg.identification).unwrap();
-        let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
+        let ff = if linear_stage {
+            cfg.slave.stage.hysteresis = teleop_common::plant::HysteresisFamily::BoucWen;
+            cfg.slave.stage.bouc_wen.gain_um_per_v = 1.0;
+            cfg.slave.stage.bouc_wen.alpha = 0.0;
+            cfg.slave.stage.bouc_wen.gamma_per_v = 0.0;
+            FeedforwardModel::Linear(teleop_common::hysteresis::LinearModel {
+                gain: 1.0,
+                offset: 0.0,
+            })
+        } else {
+            let (model, linear) = startup_model(&cfg.slave.stage, &cfg.identification).unwrap();
+            FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear)
+        };
         let opts = SimOptions {
             scenario: Scenario::FreeMotion,
             duration_s: 30.0,
             sensor_age_periods: 1,
             ..Default::default()
         };
-        sim::run(&cfg, ff, &opts).unwrap().metrics
+        let st = &cfg.slave.stage;
+        let stage = LinearStage {
+            mass_kg: st.mass_kg,
+            damping_n_s_per_m: st.damping_n_s_per_m,
+            stiffness_n_per_m: st.stiffness_n_per_m,
+            gain_ratio: 1.0,
+            inverse_gain_ratio: 1.0,
+            sensor_age_periods: 1,
+            environment_n_per_m: 0.0,
+        };
+        let law = SlaveLaw {
+            nominal: &cfg.slave.nominal,
+            impedance: &cfg.slave.impedance,
+            control: &cfg.slave.control,
+        };
+        let predicted = margins(&law, &stage).stable;
+        (sim::run(&cfg, ff, &opts).unwrap().metrics, predicted)
     };
     let fresh = run(&no_delay(), Scenario::FreeMotion, 30.0).metrics;
-    let default = aged(Config::default().slave.nominal.mass_kg);
-    let near_true = aged(0.05);
+    let (default, default_predicted) = aged(Config::default().slave.nominal.mass_kg, false);
+    let (heavy, heavy_predicted) = aged(0.12, true);
     eprintln!(
-        "sensor age 1: RMSE {:.4} um / chattering {:.0} V/s at the default nominal mass, {:.4} um / {:.0} V/s at 0.05 kg (no age: {:.4} um / {:.0} V/s)",
+        "sensor age 1: RMSE {:.4} um / chattering {:.0} V/s at the default nominal mass, {:.4} um / {:.0} V/s at 0.12 kg on a linear stage (no age: {:.4} um / {:.0} V/s)",
         default.position_rmse_um, default.chattering_v_per_s,
-        near_true.position_rmse_um, near_true.chattering_v_per_s,
+        heavy.position_rmse_um, heavy.chattering_v_per_s,
         fresh.position_rmse_um, fresh.chattering_v_per_s
     );
+    assert!(default_predicted && !heavy_predicted);
     assert!(default.stable, "{default:?}");
     assert!(default.position_rmse_um < 1.2 * fresh.position_rmse_um);
     assert!(default.chattering_v_per_s < 1.5 * fresh.chattering_v_per_s);
     assert!(
-        near_true.chattering_v_per_s > 10.0 * default.chattering_v_per_s,
-        "a nominal mass near the true one should limit-cycle with one period of sensor age"
+        !heavy.stable || heavy.chattering_v_per_s > 10.0 * default.chattering_v_per_s,
+        "a nominal mass the analysis finds unstable limit-cycles with one period of sensor age"
     );
 }
 

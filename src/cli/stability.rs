@@ -9,6 +9,7 @@ use teleop_common::stability::{
     analyze, min_master_damping, Analysis, EtaCondition, ETA_TOLERANCE, RELATIVE_TOLERANCE,
 };
 
+use teleop_common::controller::margins::{margins, LinearStage, SlaveLaw};
 use teleop_common::exit::{CliError, CliResult};
 use teleop_link::node::load_config;
 
@@ -61,12 +62,26 @@ pub struct StabilityArgs {
     /// Also report the smallest master damping b̄m that passes at this delay and kf.
     #[arg(long)]
     pub design: bool,
+    /// Instead of the two-port: the robust stability of the sampled slave loop (SMBIC + P_est
+    /// with its filters, the one-step input delay, the sensor age) on the configured stage's
+    /// dynamics ([slave.stage]) against a gain, resonance and damping error: gain_margin_low,
+    /// gain_margin_high (the true stage's small-signal gain over the model's mean slope),
+    /// resonance_margin_pct, damping_margin_pct, stable_with_sensor_age (one more period).
+    #[arg(long)]
+    pub slave: bool,
+    /// With --slave: periods by which the reading lags the stage (0: the sim driver; 1: the
+    /// udp driver, which uses the rig's answer to the previous command).
+    #[arg(long, default_value_t = 0, requires = "slave")]
+    pub sensor_age: usize,
     #[arg(long)]
     pub json: bool,
 }
 
 pub fn stability(a: &StabilityArgs) -> CliResult {
     let cfg = load_config(a.config.as_deref())?;
+    if a.slave {
+        return slave_margins(&cfg, a);
+    }
     let mut p = cfg.two_port();
     let set = |slot: &mut f64, v: Option<f64>| {
         if let Some(v) = v {
@@ -253,4 +268,72 @@ fn print_text(an: &Analysis, design: Option<f64>) {
             p.bm
         );
     }
+}
+
+/// `teleop stability --slave`: the slave loop's margins on the configured stage.
+fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliResult {
+    if a.sensor_age > 100 {
+        return Err(CliError::bad_input(format!(
+            "--sensor-age {}: at most 100 periods",
+            a.sensor_age
+        )));
+    }
+    let st = &cfg.slave.stage;
+    let stage = LinearStage {
+        mass_kg: st.mass_kg,
+        damping_n_s_per_m: st.damping_n_s_per_m,
+        stiffness_n_per_m: st.stiffness_n_per_m,
+        gain_ratio: 1.0,
+        inverse_gain_ratio: 1.0,
+        sensor_age_periods: a.sensor_age,
+        environment_n_per_m: 0.0,
+    };
+    let law = SlaveLaw {
+        nominal: &cfg.slave.nominal,
+        impedance: &cfg.slave.impedance,
+        control: &cfg.slave.control,
+    };
+    let m = margins(&law, &stage);
+    if a.json {
+        print_json(&serde_json::to_value(&m).unwrap_or_default());
+        return Ok(());
+    }
+    println!(
+        "slave loop at {} Hz on a stage of {} kg, {} N·s/m, {} N/m ({:.0} Hz, ζ {:.3}), sensor age {} period(s)",
+        cfg.slave.control.rate_hz,
+        st.mass_kg,
+        st.damping_n_s_per_m,
+        st.stiffness_n_per_m,
+        stage.resonance_hz(),
+        stage.damping_ratio(),
+        a.sensor_age
+    );
+    println!(
+        "  spectral radius {:.6}: {}",
+        m.spectral_radius,
+        if m.stable { "stable" } else { "UNSTABLE" }
+    );
+    println!(
+        "  gain margin: stable for {:.3}x … {:.3}x the model's mean slope",
+        m.gain_margin_low, m.gain_margin_high
+    );
+    println!(
+        "  resonance margin {:.0} %, damping margin {:.0} %",
+        m.resonance_margin_pct, m.damping_margin_pct
+    );
+    println!(
+        "  inverse's local slope may fall to 1/{:.2} of the stage's before the loop fails",
+        m.inverse_slope_margin
+    );
+    println!(
+        "  one more period of sensor age: {} (gain {:.3}x … {:.3}x)",
+        if m.stable_with_sensor_age {
+            "stable"
+        } else {
+            "UNSTABLE"
+        },
+        m.gain_margin_low_with_age,
+        m.gain_margin_high_with_age
+    );
+    Ok(())
 }

@@ -26,6 +26,14 @@ impl FeedforwardModel {
 }
 
 /// Streaming inverse with preallocated states (updated incrementally: `incremental_pi`).
+///
+/// With a bandwidth set ([`Compensator::set_inverse_bandwidth`]) the desired displacement is
+/// split: its low-passed part goes through the hysteresis inverse, the rest through the model's
+/// mean slope (its loading curve from one end of the range to the other). The loop's
+/// small-signal gain is then the stage's over that slope, whatever branch the inverse is on:
+/// sensor noise no longer makes a micro-reversal of the inverse at every tick, whose slope
+/// after a reversal is a fraction of its mean (0.23 against 1.0 µm/V for the start-up model),
+/// so a stage with less hysteresis than the model does not see its loop gain multiplied.
 #[derive(Debug, Clone)]
 pub struct Compensator {
     kind: Kind,
@@ -33,6 +41,20 @@ pub struct Compensator {
     v_max: f64,
     last_v: f64,
     last_x_um: f64,
+    mean_slope_um_per_v: Option<f64>,
+    split: Option<Split>,
+}
+
+/// The state of the split: the low-pass, the slope, and the inverse's share.
+#[derive(Debug, Clone, Copy)]
+struct Split {
+    /// `e^(−dt/τ)` of the low-pass.
+    keep: f64,
+    x_lp_um: f64,
+    slope_um_per_v: f64,
+    /// The voltage and displacement of the inverse's share (the model's state follows it).
+    v_ff: f64,
+    x_ff_um: f64,
 }
 
 #[derive(Debug, Clone)]
@@ -84,6 +106,15 @@ impl Compensator {
     /// Starts with the stage at rest at `v0` (within `[v_min, v_max]`, the amplifier range).
     pub fn new(model: FeedforwardModel, v_min: f64, v_max: f64, v0: f64) -> Compensator {
         let v0 = v0.clamp(v_min, v_max);
+        let mean_slope_um_per_v = match &model {
+            FeedforwardModel::Pi(m) => {
+                let mut st = m.rest_state(v_min);
+                let x0 = m.step(&mut st, v_min);
+                let slope = (ramp_to(m, &mut st, v_min, v_max) - x0) / (v_max - v_min);
+                (slope.is_finite() && slope > 0.0).then_some(slope)
+            }
+            FeedforwardModel::Linear(_) => None,
+        };
         let (kind, x0) = match model {
             FeedforwardModel::Pi(model) if model.duhem().is_some() => {
                 let (e, x0) = Extended::at_rest(&model, v0);
@@ -101,7 +132,32 @@ impl Compensator {
             v_max,
             last_v: v0,
             last_x_um: x0,
+            mean_slope_um_per_v,
+            split: None,
         }
+    }
+
+    /// The model's mean slope (µm/V): its loading curve from rest at the bottom of the range
+    /// to the top, end to end. `None` for a linear model (its slope is the inverse's).
+    pub fn mean_slope_um_per_v(&self) -> Option<f64> {
+        self.mean_slope_um_per_v
+    }
+
+    /// Splits every command from now on: the desired displacement low-passed at `cutoff_hz`
+    /// (sampled every `dt_s`) through the inverse, the rest through the mean slope. No effect
+    /// on a linear model, or with a cut-off of 0 (then the whole command goes through the
+    /// inverse, as without a split).
+    pub fn set_inverse_bandwidth(&mut self, cutoff_hz: f64, dt_s: f64) {
+        self.split = match self.mean_slope_um_per_v() {
+            Some(slope) if cutoff_hz > 0.0 && dt_s > 0.0 => Some(Split {
+                keep: (-std::f64::consts::TAU * cutoff_hz * dt_s).exp(),
+                x_lp_um: self.last_x_um,
+                slope_um_per_v: slope,
+                v_ff: self.last_v,
+                x_ff_um: self.last_x_um,
+            }),
+            _ => None,
+        };
     }
 
     /// The voltage for a desired displacement (µm), clamped to the amplifier range. The model
@@ -124,6 +180,9 @@ impl Compensator {
             ),
             None => (self.v_min, self.v_max),
         };
+        if let Some(sp) = self.split {
+            return self.command_split(sp, x_desired_um, v_min, v_max);
+        }
         let raw = match &mut self.kind {
             Kind::Pi(pi) => pi.invert(x_desired_um),
             Kind::Extended(e) => e.invert(x_desired_um),
@@ -138,6 +197,34 @@ impl Compensator {
         self.last_v
     }
 
+    /// The split command: the inverse's share within the amplifier range (the model steps to
+    /// it), the remainder over the mean slope, the sum within `[v_min, v_max]`. The model's
+    /// displacement for the applied voltage is its share's plus the slope times the remainder.
+    #[inline]
+    fn command_split(&mut self, mut sp: Split, x_desired_um: f64, v_min: f64, v_max: f64) -> f64 {
+        if !x_desired_um.is_finite() {
+            return self.last_v;
+        }
+        sp.x_lp_um = sp.keep * sp.x_lp_um + (1.0 - sp.keep) * x_desired_um;
+        let raw = match &mut self.kind {
+            Kind::Pi(pi) => pi.invert(sp.x_lp_um),
+            Kind::Extended(e) => e.invert(sp.x_lp_um),
+            Kind::Linear(l) => l.invert(sp.x_lp_um),
+        };
+        let v_ff = if raw.is_finite() {
+            raw.clamp(self.v_min, self.v_max)
+        } else {
+            sp.v_ff
+        };
+        sp.x_ff_um = self.step_model(v_ff);
+        sp.v_ff = v_ff;
+        let v = (v_ff + (x_desired_um - sp.x_ff_um) / sp.slope_um_per_v).clamp(v_min, v_max);
+        self.last_v = v;
+        self.last_x_um = sp.x_ff_um + sp.slope_um_per_v * (v - v_ff);
+        self.split = Some(sp);
+        v
+    }
+
     /// Moves the voltage toward `v_target` (V) within `window` (V, a slew limit around the last
     /// voltage) and the amplifier range, with the model following: an open-loop ramp.
     pub fn ramp(&mut self, v_target: f64, window: (f64, f64)) -> f64 {
@@ -148,15 +235,26 @@ impl Compensator {
         v
     }
 
-    /// The model follows the voltage applied.
+    /// The model follows the voltage applied (with a split, the inverse's share restarts at
+    /// it: an open-loop ramp leaves no remainder).
     #[inline]
     fn advance(&mut self, v: f64) {
-        self.last_x_um = match &mut self.kind {
+        self.last_x_um = self.step_model(v);
+        self.last_v = v;
+        if let Some(sp) = &mut self.split {
+            sp.v_ff = v;
+            sp.x_ff_um = self.last_x_um;
+            sp.x_lp_um = self.last_x_um;
+        }
+    }
+
+    #[inline]
+    fn step_model(&mut self, v: f64) -> f64 {
+        match &mut self.kind {
             Kind::Pi(pi) => pi.step(v),
             Kind::Extended(e) => e.step(v),
             Kind::Linear(l) => l.predict(v),
-        };
-        self.last_v = v;
+        }
     }
 
     /// The low end of the amplifier range (V).
@@ -172,6 +270,16 @@ impl Compensator {
     pub fn last_voltage(&self) -> f64 {
         self.last_v
     }
+}
+
+/// Steps `model` from `from` to `to` (V) in small increments; the last displacement (µm).
+fn ramp_to(model: &ModifiedPi, state: &mut [f64], from: f64, to: f64) -> f64 {
+    let n = 200;
+    let mut x = 0.0;
+    for i in 1..=n {
+        x = model.step(state, from + (to - from) * i as f64 / n as f64);
+    }
+    x
 }
 
 #[cfg(test)]

@@ -4,6 +4,7 @@
 
 pub mod compensator;
 mod incremental_pi;
+pub mod margins;
 pub mod master;
 pub mod reference;
 pub mod slave;

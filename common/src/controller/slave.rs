@@ -112,6 +112,12 @@ pub struct SlaveControlParams {
     pub acceleration_filter_hz: f64,
     /// Use the inverse-PI feedforward (off: a linear inverse `x/gain`; ablation).
     pub feedforward: bool,
+    /// The inverse-PI feedforward sees the desired displacement low-passed at this (Hz); the
+    /// rest goes through the model's mean slope, so the loop's small-signal gain does not
+    /// depend on the branch the inverse is on (`Compensator::set_inverse_bandwidth`). 0: the
+    /// whole command through the inverse (the paper's scheme; its loop gain on a stage with
+    /// less hysteresis than the model is up to 4× the nominal one).
+    pub inverse_bandwidth_hz: f64,
     /// Use the perturbation estimate `P_est` (off: ablation).
     pub perturbation_estimation: bool,
     /// Voltage slew limit in the safe state (V/s).
@@ -126,10 +132,11 @@ impl Default for SlaveControlParams {
             lambda_n_s_per_m: 10.0,
             boundary_layer_m_s: 0.002,
             switching: Switching::Sat,
-            perturbation_filter_hz: 300.0,
+            perturbation_filter_hz: 150.0,
             velocity_filter_hz: 1000.0,
             acceleration_filter_hz: 500.0,
             feedforward: true,
+            inverse_bandwidth_hz: 20.0,
             perturbation_estimation: true,
             safe_slew_v_per_s: 200.0,
         }
@@ -149,6 +156,7 @@ impl SlaveControlParams {
         checks::non_negative(&[
             ("gamma_n", self.gamma_n),
             ("lambda_n_s_per_m", self.lambda_n_s_per_m),
+            ("inverse_bandwidth_hz", self.inverse_bandwidth_hz),
         ])
     }
 }
@@ -208,8 +216,9 @@ impl SlaveController {
         nominal: SlaveNominal,
         imp: SlaveImpedance,
         c: &SlaveControlParams,
-        compensator: Compensator,
+        mut compensator: Compensator,
     ) -> SlaveController {
+        compensator.set_inverse_bandwidth(c.inverse_bandwidth_hz, 1.0 / c.rate_hz);
         SlaveController {
             gamma: c.gamma_n,
             lambda: c.lambda_n_s_per_m,
