@@ -58,7 +58,10 @@ def main():
         if version != VERSION or kind != KIND_COMMAND or not math.isfinite(voltage):
             counts["rejected"] += 1
             continue
-        now = time.monotonic()
+        # PROTOCOL.md: measure on arrival (the result of the previous command, held since it
+        # arrived), answer with that and the voltage held from now on, then apply.
+        now_ns = time.monotonic_ns()
+        now = now_ns * 1e-9
         # The toy stage moves toward GAIN * applied voltage since the previous command.
         if last is not None:
             dt = min(now - last, 1.0)
@@ -69,7 +72,7 @@ def main():
             counts["probes"] += 1
         else:
             applied_v = min(max(voltage, V_MIN), V_MAX)
-        reply = SLAVE_SENSORS.pack(VERSION, KIND_SENSORS, 0, seq, time.monotonic_ns(), x_um, 0.0, applied_v)
+        reply = SLAVE_SENSORS.pack(VERSION, KIND_SENSORS, 0, seq, now_ns, x_um, 0.0, applied_v)
         sock.sendto(reply, peer)
     print("RIG SUMMARY " + json.dumps(counts), flush=True)
     return 0

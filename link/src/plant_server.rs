@@ -209,3 +209,66 @@ pub fn serve_with(
     }
     Ok(counts)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::shutdown::Shutdown;
+    use teleop_common::config::Config;
+
+    /// PROTOCOL.md's order: each answer carries the measurement taken on the command's arrival
+    /// (the previous command's result) and the voltage held from now on for this command (the
+    /// command clamped to the amplifier range); a probe changes nothing.
+    #[test]
+    fn answers_measure_before_applying_and_report_the_clamped_new_command() {
+        let server = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let addr = server.local_addr().unwrap();
+        let shutdown = Shutdown::manual();
+        let stop = shutdown.clone();
+        let role = PlantRole::Slave {
+            params: Config::default().sim_slave(),
+            contact: false,
+        };
+        let h = std::thread::spawn(move || serve(&server, &role, 1, &stop).unwrap());
+        let node = UdpSocket::bind("127.0.0.1:0").unwrap();
+        node.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        let mut seq = 0;
+        let mut send = |voltage_v: f64, flags: u8| {
+            seq += 1;
+            let mut b = [0u8; hil_packet::SLAVE_COMMAND_LEN];
+            SlaveCommandPacket {
+                flags,
+                seq,
+                node_time_ns: 0,
+                voltage_v,
+                period_s: 1e-4,
+            }
+            .encode(&mut b);
+            node.send_to(&b, addr).unwrap();
+            let mut r = [0u8; 64];
+            let (n, _) = node.recv_from(&mut r).unwrap();
+            hil_packet::SlaveSensorPacket::decode(&r[..n]).unwrap()
+        };
+        let first = send(60.0, 0);
+        assert_eq!(first.applied_v, 60.0);
+        assert!(first.x_um.abs() < 1.0, "measured before 60 V was applied");
+        std::thread::sleep(Duration::from_millis(50));
+        let second = send(150.0, 0);
+        assert!(
+            second.x_um > 30.0,
+            "60 V held for 50 ms: {} um",
+            second.x_um
+        );
+        assert_eq!(second.applied_v, 100.0, "the new command, clamped");
+        assert!(second.rig_time_ns > first.rig_time_ns);
+        std::thread::sleep(Duration::from_millis(5));
+        let probe = send(0.0, FLAG_PROBE);
+        assert_eq!(probe.applied_v, 100.0, "a probe reports the held voltage");
+        assert!(
+            probe.x_um > second.x_um,
+            "100 V held since the second command"
+        );
+        shutdown.request();
+        h.join().unwrap();
+    }
+}
