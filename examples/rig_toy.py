@@ -7,7 +7,7 @@ toy: a first-order lag from voltage to position (1 um/V, 1 ms time constant), no
 no environment. Packet layouts: PROTOCOL.md, "Hardware-in-the-loop".
 
 Run:  python3 examples/rig_toy.py --listen 127.0.0.1:9100
-Then: target/release/slave-node --driver udp --rig 127.0.0.1:9100 --listen tcp/127.0.0.1:7447
+Then: target/release/slave-node --driver udp --rig 127.0.0.1:9100 --listen tcp/127.0.0.1:7447 --allow-uncalibrated
 """
 import argparse
 import json

@@ -651,7 +651,12 @@ fn a_rig_that_answers_garbage() {
         .unwrap()
         .to_string();
     let ep = format!("tcp/127.0.0.1:{}", free_port(false).unwrap());
-    let mut s = slave(d, "slave", &ep, &["--driver", "udp", "--rig", &rig]);
+    let mut s = slave(
+        d,
+        "slave",
+        &ep,
+        &["--driver", "udp", "--rig", &rig, "--allow-uncalibrated"],
+    );
     let mut m = master(d, "master", &ep, 10, &[]);
     let ms = finish_master(&mut m);
     let inc = finish_slave(d, &mut s);

@@ -32,6 +32,8 @@ fn udp_slave(dir: &Path, rig: String, ep: &str, extra: &[&str]) -> Process {
         rig,
         s("--listen"),
         s(ep),
+        // The plant servers here are the built-in stage: its start-up model is the right one.
+        s("--allow-uncalibrated"),
     ];
     args.extend(extra.iter().map(|a| s(a)));
     start(dir, "slave", &[], &bin("slave-node"), &args)
@@ -185,6 +187,7 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
             s("udp"),
             s("--rig"),
             master_rig,
+            s("--allow-uncalibrated"),
             s("--connect"),
             ep,
             s("--duration"),
@@ -392,5 +395,39 @@ fn plant_serve_rejects_bad_flags() {
             ],
         ),
         "--role",
+    );
+}
+
+/// A node on the udp driver with no model of the rig's own plant refuses to start (exit 2, one
+/// line naming what to do) before it opens a socket; `--allow-uncalibrated` is the escape
+/// (used by the tests above, whose rigs are the built-in plants).
+#[test]
+fn a_node_on_the_udp_driver_without_a_model_refuses_to_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, args: &[&str]| {
+        std::process::Command::new(bin(name))
+            .args(args)
+            .current_dir(dir.path())
+            .output()
+            .unwrap()
+    };
+    // A rig address nobody serves: the refusal comes before any packet is sent.
+    let rig = ["--driver", "udp", "--rig", "127.0.0.1:9", "--duration", "1"];
+    let err = crate::util::bad_input(&run("slave-node", &rig), "--model MODEL.json");
+    assert!(
+        err.contains("--allow-uncalibrated") && err.contains("teleop identify"),
+        "{err}"
+    );
+    let err = crate::util::bad_input(&run("master-node", &rig), "--allow-uncalibrated");
+    assert!(err.contains("[master.device]"), "{err}");
+    // The same refusal when the configuration file selects the driver.
+    std::fs::write(
+        dir.path().join("udp.toml"),
+        "[slave.driver]\nkind = \"udp\"\npeer = \"127.0.0.1:9\"\n",
+    )
+    .unwrap();
+    crate::util::bad_input(
+        &run("slave-node", &["--config", "udp.toml", "--duration", "1"]),
+        "--model MODEL.json",
     );
 }

@@ -68,6 +68,11 @@ pub struct HardwareArgs {
     /// or its absence on the slave.
     #[arg(long, value_enum, default_value_t = ScenarioArg::Contact)]
     pub scenario: ScenarioArg,
+    /// With the `udp` driver, run without a model of the rig's own plant: the controller then
+    /// uses the simulated plant's (the slave's hysteresis model identified on the simulated
+    /// stage; the master's [master.device]). Without this flag the node refuses to start.
+    #[arg(long)]
+    pub allow_uncalibrated: bool,
 }
 
 impl HardwareArgs {

@@ -61,6 +61,11 @@ fn run_cli(args: &MasterArgs) -> CliResult {
     let mut cfg = args.node.config()?;
     args.hardware.apply(&mut cfg.master.driver);
     cfg.validate().map_err(CliError::bad_input)?;
+    if cfg.master.driver.kind == DriverKind::Udp && !args.hardware.allow_uncalibrated {
+        return Err(CliError::bad_input(
+            "the udp driver needs the rig's own device model, and the master's is [master.device] of the configuration (the simulated device's unless your file sets it): set it to your device and pass --allow-uncalibrated",
+        ));
+    }
     let shutdown =
         Shutdown::install().map_err(|e| CliError::failure(format!("signal handlers: {e}")))?;
     let dt = 1.0 / cfg.master.control.rate_hz;

@@ -38,8 +38,9 @@ pub struct SlaveArgs {
     pub node: NodeArgs,
     #[command(flatten)]
     pub hardware: HardwareArgs,
-    /// Hysteresis model for the feedforward (default: identified at start-up from the
-    /// simulated stage's sawtooth record).
+    /// Hysteresis model for the feedforward (default with the sim driver, or with the udp
+    /// driver and --allow-uncalibrated: identified at start-up from the simulated stage's
+    /// sawtooth record).
     #[arg(long)]
     pub model: Option<PathBuf>,
 }
@@ -65,6 +66,14 @@ fn run_cli(args: &SlaveArgs) -> CliResult {
     let mut cfg = args.node.config()?;
     args.hardware.apply(&mut cfg.slave.driver);
     cfg.validate().map_err(CliError::bad_input)?;
+    if cfg.slave.driver.kind == DriverKind::Udp
+        && args.model.is_none()
+        && !args.hardware.allow_uncalibrated
+    {
+        return Err(CliError::bad_input(
+            "the udp driver needs a model of the rig's own stage: identify one from the rig's 0.5 Hz, 100 V peak-to-peak sawtooth record (`teleop identify`) and pass --model MODEL.json, or pass --allow-uncalibrated to use the simulated stage's",
+        ));
+    }
     let model = match &args.model {
         Some(p) => {
             let text = std::fs::read_to_string(p)

@@ -312,7 +312,16 @@ pub fn launch(plan: &Plan) -> CliResult<System> {
     let rig = |role: &str| -> Vec<String> {
         rigs.iter()
             .find(|(r, _)| r == role)
-            .map(|(_, a)| vec!["--driver".into(), "udp".into(), "--rig".into(), a.clone()])
+            // The plant servers are the built-in plants: the simulated models are theirs.
+            .map(|(_, a)| {
+                vec![
+                    "--driver".into(),
+                    "udp".into(),
+                    "--rig".into(),
+                    a.clone(),
+                    "--allow-uncalibrated".into(),
+                ]
+            })
             .unwrap_or_default()
     };
     let common = |record: &str| -> Vec<String> {

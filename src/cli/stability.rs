@@ -322,10 +322,6 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
         m.resonance_margin_pct, m.damping_margin_pct
     );
     println!(
-        "  inverse's local slope may fall to 1/{:.2} of the stage's before the loop fails",
-        m.inverse_slope_margin
-    );
-    println!(
         "  one more period of sensor age: {} (gain {:.3}x … {:.3}x)",
         if m.stable_with_sensor_age {
             "stable"

@@ -257,10 +257,6 @@ pub struct SlaveMargins {
     /// Gain margins with that extra period of sensor age.
     pub gain_margin_low_with_age: f64,
     pub gain_margin_high_with_age: f64,
-    /// With the stage at the mean slope, how far the inverse's local slope may fall below it
-    /// (its true-over-local ratio) before the loop fails: covers a model with more hysteresis
-    /// than the stage when it exceeds the model's mean over its smallest slope.
-    pub inverse_slope_margin: f64,
 }
 
 /// The interval of gain ratios around `r = 1` (the same error on both paths) for which the
@@ -337,20 +333,6 @@ pub fn margins(law: &SlaveLaw, stage: &LinearStage) -> SlaveMargins {
         ..stage
     };
     let (alo, ahi) = gain_interval(law, &aged);
-    let inverse_ok = |r: f64| {
-        spectral_radius(
-            law,
-            &LinearStage {
-                inverse_gain_ratio: r,
-                ..stage
-            },
-        ) < 1.0
-    };
-    let inverse_high = if rho < 1.0 {
-        edge(&inverse_ok, 1.0, 100.0)
-    } else {
-        1.0
-    };
     SlaveMargins {
         stage,
         spectral_radius: rho,
@@ -362,6 +344,5 @@ pub fn margins(law: &SlaveLaw, stage: &LinearStage) -> SlaveMargins {
         stable_with_sensor_age: spectral_radius(law, &aged) < 1.0,
         gain_margin_low_with_age: alo,
         gain_margin_high_with_age: ahi,
-        inverse_slope_margin: inverse_high,
     }
 }

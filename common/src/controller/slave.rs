@@ -32,8 +32,8 @@ impl Default for SlaveNominal {
     fn default() -> Self {
         // Off the simulated stage (0.06 kg, 37 N·s/m, 2.5e5 N/m): P_est absorbs the difference.
         // The mass is taken at half the true one on purpose: the perturbation estimate closes a
-        // time-delay-control loop whose gain is m̂/m, and with the one period of sensor age the
-        // udp driver adds, m̂/m ≈ 0.8 limit-cycles while 0.5 keeps a wide margin.
+        // time-delay-control loop whose gain is m̂/m; with the one period of sensor age the udp
+        // driver adds, the gain margin is 3.80× at 0.5 and 2.03× at 0.83 (`controller::margins`).
         SlaveNominal {
             mass_kg: 0.03,
             damping_n_s_per_m: 30.0,
