@@ -396,6 +396,39 @@ fn plant_serve_rejects_bad_flags() {
         ),
         "--role",
     );
+    // The stage flags describe the slave's stage, and must describe a valid one.
+    crate::util::bad_input(
+        &teleop(
+            dir.path(),
+            &[
+                "plant",
+                "serve",
+                "--role",
+                "master",
+                "--listen",
+                "127.0.0.1:0",
+                "--gain",
+                "1.2",
+            ],
+        ),
+        "--role slave",
+    );
+    crate::util::bad_input(
+        &teleop(
+            dir.path(),
+            &[
+                "plant",
+                "serve",
+                "--role",
+                "slave",
+                "--listen",
+                "127.0.0.1:0",
+                "--resonance",
+                "0",
+            ],
+        ),
+        "resonance",
+    );
 }
 
 /// A node on the udp driver with no model of the rig's own plant refuses to start (exit 2, one

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::json;
-use teleop_common::plant::Scenario;
+use teleop_common::plant::{Scenario, StageVariant, VariantHysteresis};
 use teleop_link::plant_server::PlantRole;
 use teleop_link::shutdown::Shutdown;
 
@@ -50,6 +50,29 @@ pub struct ServeArgs {
     pub garbage_from: Option<f64>,
     #[arg(long, value_name = "S", default_value_t = 1.0)]
     pub garbage_for: f64,
+    /// Slave: the stage's mean gain (µm/V; the configured stage: 1.0), so the rig can be any
+    /// stage of the family a controller should hold.
+    #[arg(long, value_name = "UM_PER_V")]
+    pub gain: Option<f64>,
+    /// Slave: the stage's resonance (Hz; the stiffness moves, the mass stays; configured: 325).
+    #[arg(long, value_name = "HZ")]
+    pub resonance: Option<f64>,
+    /// Slave: the stage's damping ratio ζ (configured: 0.151).
+    #[arg(long)]
+    pub zeta: Option<f64>,
+    /// Slave: the stage's hysteresis (bouc-wen: the configured asymmetric loop; none: linear).
+    #[arg(long, value_enum)]
+    pub hysteresis: Option<HysteresisArg>,
+    /// Slave: strain-gauge noise, standard deviation (µm; configured: 0.002).
+    #[arg(long, value_name = "UM")]
+    pub sensor_noise: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum HysteresisArg {
+    Preisach,
+    BoucWen,
+    None,
 }
 
 pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
@@ -61,9 +84,30 @@ pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
         .local_addr()
         .map_err(|e| CliError::failure(e.to_string()))?;
     let scenario: Scenario = a.scenario.into();
+    let variant = StageVariant {
+        gain_um_per_v: a.gain,
+        resonance_hz: a.resonance,
+        zeta: a.zeta,
+        hysteresis: a.hysteresis.map(|h| match h {
+            HysteresisArg::Preisach => VariantHysteresis::Preisach,
+            HysteresisArg::BoucWen => VariantHysteresis::BoucWen,
+            HysteresisArg::None => VariantHysteresis::None,
+        }),
+        sensor_noise_um: a.sensor_noise,
+    };
+    if variant != StageVariant::default() && a.role == RoleArg::Master {
+        return Err(CliError::bad_input(
+            "--gain, --resonance, --zeta, --hysteresis and --sensor-noise describe the slave's stage: use them with --role slave",
+        ));
+    }
+    let mut slave = cfg.sim_slave();
+    slave.stage = slave
+        .stage
+        .with_variant(&variant)
+        .map_err(|e| CliError::bad_input(format!("stage flags: {e}")))?;
     let role = match a.role {
         RoleArg::Slave => PlantRole::Slave {
-            params: cfg.sim_slave(),
+            params: slave,
             contact: scenario == Scenario::Contact,
         },
         RoleArg::Master => PlantRole::Master {

@@ -12,5 +12,6 @@ pub use master_device::{HandSpring, MasterDevice, MasterDeviceParams};
 pub use operator::{Operator, OperatorParams, Scenario};
 pub use piezo_stage::{
     BoucWen, BoucWenParams, HysteresisFamily, PiezoStage, PiezoStageParams, StageHysteresis,
+    StageVariant, VariantHysteresis,
 };
 pub use preisach::{Preisach, PreisachParams};

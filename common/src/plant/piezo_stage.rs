@@ -169,6 +169,77 @@ impl PiezoStageParams {
     }
 }
 
+/// The hysteresis of a stage variant: the two families, or none (a linear stage).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VariantHysteresis {
+    Preisach,
+    /// The configured asymmetric Bouc–Wen loop.
+    BoucWen,
+    /// Hysteresis-free: `x = g·v` (Bouc–Wen with α = γ = 0).
+    None,
+}
+
+/// A stage of the family around the configured one: each field given replaces what the
+/// configuration says (`teleop plant serve`'s stage flags).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StageVariant {
+    /// Mean gain (µm/V): the Preisach travel over 100 V, the Bouc–Wen gain over 1.22 (its
+    /// loop's mean slope is about g/1.22), or the linear gain.
+    pub gain_um_per_v: Option<f64>,
+    /// Undamped resonance (Hz): the stiffness moves, the mass stays.
+    pub resonance_hz: Option<f64>,
+    /// Damping ratio ζ.
+    pub zeta: Option<f64>,
+    pub hysteresis: Option<VariantHysteresis>,
+    pub sensor_noise_um: Option<f64>,
+}
+
+impl PiezoStageParams {
+    /// This stage with `v` applied, validated.
+    pub fn with_variant(&self, v: &StageVariant) -> Result<PiezoStageParams, String> {
+        let mut p = self.clone();
+        if let Some(f) = v.resonance_hz {
+            if !(f.is_finite() && f > 0.0) {
+                return Err(format!("resonance {f} Hz: must be positive"));
+            }
+            let w = std::f64::consts::TAU * f;
+            let zeta = p.damping_n_s_per_m / (2.0 * (p.stiffness_n_per_m * p.mass_kg).sqrt());
+            p.stiffness_n_per_m = p.mass_kg * w * w;
+            p.damping_n_s_per_m = 2.0 * zeta * p.mass_kg * w;
+        }
+        if let Some(z) = v.zeta {
+            if !(z.is_finite() && z >= 0.0) {
+                return Err(format!("zeta {z}: must be 0 or more"));
+            }
+            p.damping_n_s_per_m = 2.0 * z * (p.stiffness_n_per_m * p.mass_kg).sqrt();
+        }
+        if let Some(n) = v.sensor_noise_um {
+            p.sensor_noise_um = n;
+        }
+        match v.hysteresis {
+            Some(VariantHysteresis::Preisach) => p.hysteresis = HysteresisFamily::Preisach,
+            Some(VariantHysteresis::BoucWen) => p.hysteresis = HysteresisFamily::BoucWen,
+            Some(VariantHysteresis::None) => {
+                p.hysteresis = HysteresisFamily::BoucWen;
+                p.bouc_wen.alpha = 0.0;
+                p.bouc_wen.gamma_per_v = 0.0;
+                p.bouc_wen.gain_um_per_v = 1.0;
+            }
+            None => {}
+        }
+        if let Some(g) = v.gain_um_per_v {
+            if !(g.is_finite() && g > 0.0) {
+                return Err(format!("gain {g} um/V: must be positive"));
+            }
+            let linear = v.hysteresis == Some(VariantHysteresis::None);
+            p.preisach.travel_um = 100.0 * g;
+            p.bouc_wen.gain_um_per_v = if linear { g } else { 1.22 * g };
+        }
+        p.validate()?;
+        Ok(p)
+    }
+}
+
 /// The rate-independent hysteresis of the stage: `x = g·v − h` with the Bouc–Wen state
 /// `dh = α g dv − β |dv| h − γ dv |h|`, integrated along the voltage path.
 #[derive(Debug, Clone)]
@@ -533,6 +604,48 @@ mod tests {
         let q = quantise(-0.0004, step);
         assert_eq!(q.to_bits(), 0.0f64.to_bits(), "no negative zero");
         assert_eq!(quantise(0.0031, step), 2.0 * step);
+    }
+
+    /// A variant moves what it names and nothing else: resonance through the stiffness (ζ
+    /// kept), ζ through the damping, the gain into the selected family's parameter.
+    #[test]
+    fn a_stage_variant_sets_gain_resonance_damping_and_family() {
+        let base = PiezoStageParams::default();
+        let zeta0 = base.damping_n_s_per_m / (2.0 * (base.stiffness_n_per_m * base.mass_kg).sqrt());
+        let v = StageVariant {
+            resonance_hz: Some(450.0),
+            ..StageVariant::default()
+        };
+        let p = base.with_variant(&v).unwrap();
+        assert!((p.resonance_hz() - 450.0).abs() < 1e-9);
+        assert_eq!(p.mass_kg, base.mass_kg);
+        let zeta = p.damping_n_s_per_m / (2.0 * (p.stiffness_n_per_m * p.mass_kg).sqrt());
+        assert!((zeta - zeta0).abs() < 1e-12);
+        let p = base
+            .with_variant(&StageVariant {
+                zeta: Some(0.05),
+                gain_um_per_v: Some(1.22),
+                hysteresis: Some(VariantHysteresis::None),
+                ..StageVariant::default()
+            })
+            .unwrap();
+        let zeta = p.damping_n_s_per_m / (2.0 * (p.stiffness_n_per_m * p.mass_kg).sqrt());
+        assert!((zeta - 0.05).abs() < 1e-12);
+        let mut h = StageHysteresis::new(&p, 0.0);
+        assert!((h.update(50.0) - 61.0).abs() < 1e-9, "linear at 1.22 um/V");
+        let p = base
+            .with_variant(&StageVariant {
+                gain_um_per_v: Some(1.5),
+                ..StageVariant::default()
+            })
+            .unwrap();
+        assert_eq!(p.preisach.travel_um, 150.0);
+        assert!(base
+            .with_variant(&StageVariant {
+                gain_um_per_v: Some(-1.0),
+                ..StageVariant::default()
+            })
+            .is_err());
     }
 
     #[test]
