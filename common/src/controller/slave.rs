@@ -32,8 +32,8 @@ impl Default for SlaveNominal {
     fn default() -> Self {
         // Off the simulated stage (0.06 kg, 37 N·s/m, 2.5e5 N/m): P_est absorbs the difference.
         // The mass is taken at half the true one on purpose: the perturbation estimate closes a
-        // time-delay-control loop whose gain is m̂/m, and with the one period of sensor age the
-        // udp driver adds, m̂/m ≈ 0.8 limit-cycles while 0.5 keeps a wide margin.
+        // time-delay-control loop whose gain is m̂/m; with the one period of sensor age the udp
+        // driver adds, the gain margin is 3.80× at 0.5 and 2.03× at 0.83 (`controller::margins`).
         SlaveNominal {
             mass_kg: 0.03,
             damping_n_s_per_m: 30.0,
@@ -112,6 +112,12 @@ pub struct SlaveControlParams {
     pub acceleration_filter_hz: f64,
     /// Use the inverse-PI feedforward (off: a linear inverse `x/gain`; ablation).
     pub feedforward: bool,
+    /// The inverse-PI feedforward sees the desired displacement low-passed at this (Hz); the
+    /// rest goes through the model's mean slope, so the loop's small-signal gain does not
+    /// depend on the branch the inverse is on (`Compensator::set_inverse_bandwidth`). 0: the
+    /// whole command through the inverse (the paper's scheme; its loop gain on a stage with
+    /// less hysteresis than the model is up to 4× the nominal one).
+    pub inverse_bandwidth_hz: f64,
     /// Use the perturbation estimate `P_est` (off: ablation).
     pub perturbation_estimation: bool,
     /// Voltage slew limit in the safe state (V/s).
@@ -126,10 +132,11 @@ impl Default for SlaveControlParams {
             lambda_n_s_per_m: 10.0,
             boundary_layer_m_s: 0.002,
             switching: Switching::Sat,
-            perturbation_filter_hz: 300.0,
+            perturbation_filter_hz: 150.0,
             velocity_filter_hz: 1000.0,
             acceleration_filter_hz: 500.0,
             feedforward: true,
+            inverse_bandwidth_hz: 20.0,
             perturbation_estimation: true,
             safe_slew_v_per_s: 200.0,
         }
@@ -149,6 +156,7 @@ impl SlaveControlParams {
         checks::non_negative(&[
             ("gamma_n", self.gamma_n),
             ("lambda_n_s_per_m", self.lambda_n_s_per_m),
+            ("inverse_bandwidth_hz", self.inverse_bandwidth_hz),
         ])
     }
 }
@@ -208,8 +216,9 @@ impl SlaveController {
         nominal: SlaveNominal,
         imp: SlaveImpedance,
         c: &SlaveControlParams,
-        compensator: Compensator,
+        mut compensator: Compensator,
     ) -> SlaveController {
+        compensator.set_inverse_bandwidth(c.inverse_bandwidth_hz, 1.0 / c.rate_hz);
         SlaveController {
             gamma: c.gamma_n,
             lambda: c.lambda_n_s_per_m,
