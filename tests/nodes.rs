@@ -111,11 +111,27 @@ fn demo_matches_sim(dir: &Path, extra: &[&str], t_total: f64) -> Value {
 fn demo_without_delay_matches_the_simulator() {
     let _g = heavy();
     let dir = tempfile::tempdir().unwrap();
-    let j = demo_matches_sim(dir.path(), &["--delay", "0,0"], 0.0);
+    let j = demo_matches_sim(
+        dir.path(),
+        &["--delay", "0,0", "--view", "--view-ws", "127.0.0.1:0"],
+        0.0,
+    );
     // The default demo runs the secure link: QUIC with its own certificates.
     assert_eq!(j["transport"], "quic", "{}", j["transport"]);
     let certs = std::path::PathBuf::from(j["secure"].as_str().expect("a certificate folder"));
     assert!(certs.join("slave-key.pem").is_file());
+    // --view: `teleop view` joined the secure pair with the observer certificate and heard
+    // both streams whole (tests/view.rs checks what it serves).
+    let v = &j["view"];
+    for k in ["master_messages", "slave_messages"] {
+        assert!(
+            v[k].as_u64().unwrap_or(0) > 10_000,
+            "view heard too little: {v}"
+        );
+    }
+    assert_eq!(v["rejected"], 0, "{v}");
+    assert_eq!(v["foreign_session"], 0, "{v}");
+    assert_eq!(j["exit_codes"]["view"], 0, "{}", j["exit_codes"]);
 }
 
 #[test]

@@ -68,6 +68,14 @@ pub struct DemoArgs {
     /// Further netem settings KEY=VALUE (see `netem --help`), repeatable.
     #[arg(long = "netem-set")]
     pub netem_set: Vec<String>,
+    /// Also serve the run live to Foxglove: `teleop view` joins the pair as an observer (the
+    /// master then listens too) on --view-ws; in Foxglove, open a Foxglove WebSocket
+    /// connection there and import config/foxglove-layout.json.
+    #[arg(long)]
+    pub view: bool,
+    /// Where `--view` serves Foxglove, HOST:PORT (port 0: a free one, printed).
+    #[arg(long, default_value = "127.0.0.1:8765")]
+    pub view_ws: String,
     /// Run folder for the recordings, logs and plots (default: runs/demo-<unix time>).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -413,7 +421,8 @@ pub fn launch(plan: &Plan) -> CliResult<System> {
     };
     system.netem_control = ready["control"].as_str().unwrap_or_default().to_string();
 
-    // The master connects to netem only.
+    // The master connects to netem only (and with --view listens for the viewer, which in
+    // peer mode hears each node's stream from that node).
     let mut args = common("master");
     args.extend([
         "--connect".into(),
@@ -421,10 +430,38 @@ pub fn launch(plan: &Plan) -> CliResult<System> {
         "--duration".into(),
         format!("{}", plan.opts.duration_s),
     ]);
+    let master_ep = format!(
+        "{}/127.0.0.1:{}",
+        plan.proto,
+        free_port(plan.transport != Transport::Tcp)?
+    );
+    if plan.args.view {
+        args.extend(["--listen".into(), master_ep.clone()]);
+    }
     args.extend(rig("master"));
     system
         .procs
         .push(plan.start("master", &plan.bins.master, args)?);
+    if plan.args.view {
+        let args = vec![
+            "view".into(),
+            "--config".into(),
+            cfg_path.clone(),
+            "--connect".into(),
+            slave_ep.clone(),
+            "--connect".into(),
+            master_ep,
+            "--ws".into(),
+            plan.args.view_ws.clone(),
+        ];
+        let view = plan.start("view", &plan.bins.teleop, args)?;
+        let ready = view.wait_line("VIEW READY ", Duration::from_secs(30))?;
+        plan.say(format!(
+            "demo: live in Foxglove at {} (Open connection → Foxglove WebSocket; layout config/foxglove-layout.json)",
+            ready["ws"].as_str().unwrap_or_default()
+        ));
+        system.procs.push(view);
+    }
     plan.say(format!(
         "demo: slave-node on {slave_ep}, netem {netem_ep} → {slave_ep} (T1 = {} s, T2 = {} s{}), master-node → {netem_ep}; run folder {}",
         t.t1_s,
@@ -544,6 +581,8 @@ pub struct Summaries {
     master: Value,
     slave: Value,
     netem: Value,
+    /// `teleop view`'s summary (null without --view).
+    view: Value,
     /// Each process's exit code (null: killed by a signal, or could not be reaped).
     exit_codes: Value,
 }
@@ -566,6 +605,11 @@ pub fn stop(mut system: System, master_status: ExitStatus) -> CliResult<Summarie
         exit_codes["slave"] = json!(s.stop(Duration::from_secs(10)).and_then(|st| st.code()));
     }
     let slave_summary = slave.map_or(Value::Null, |s| line(&s, "SLAVE SUMMARY "));
+    let mut view = system.take("view");
+    if let Some(v) = view.as_mut() {
+        exit_codes["view"] = json!(v.stop(Duration::from_secs(10)).and_then(|st| st.code()));
+    }
+    let view_summary = view.map_or(Value::Null, |v| line(&v, "VIEW SUMMARY "));
     for name in ["netem", "plant-slave", "plant-master"] {
         if let Some(mut p) = system.take(name) {
             exit_codes[name] = json!(p.stop(Duration::from_secs(5)).and_then(|st| st.code()));
@@ -581,6 +625,7 @@ pub fn stop(mut system: System, master_status: ExitStatus) -> CliResult<Summarie
         master: master_summary,
         slave: slave_summary,
         netem: netem_stats,
+        view: view_summary,
         exit_codes,
     })
 }
@@ -677,7 +722,8 @@ pub fn report(plan: &Plan, s: &Summaries, m: &Measured, sim: &Simulated) -> Valu
         "injected_round_trip_s": t.t1_s + t.t2_s,
         "driver": match plan.args.driver { DemoDriver::Sim => "sim", DemoDriver::Udp => "udp" },
         "measured_round_trip_s": m.rtt_median_s,
-        "master": s.master, "slave": s.slave, "netem": s.netem, "exit_codes": s.exit_codes,
+        "master": s.master, "slave": s.slave, "netem": s.netem, "view": s.view,
+        "exit_codes": s.exit_codes,
     });
     merge(&mut j, &m.metrics);
     let mut sj = json!({});
