@@ -248,6 +248,61 @@ pub fn run_info(cfg: &Config, extra: Vec<Attachment>) -> RunInfo {
     }
 }
 
+/// How a tool joins a running pair (`teleop estop`, `teleop view`): which pair, where, and
+/// how secured. The tool speaks with its own role's certificate from the pair's folder.
+#[derive(Debug, Clone, Args)]
+pub struct PairArgs {
+    /// The pair (default: the configuration's `[link] pair`).
+    #[arg(long)]
+    pub pair: Option<String>,
+    /// Zenoh endpoint of a node of the pair, e.g. quic/10.0.0.2:7447 (repeatable; default:
+    /// the configuration's `[link] master_connect`).
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// Configuration file (TOML): the link's namespace, pair and security.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// The pair's certificate folder (`teleop certs`).
+    #[arg(long, value_name = "DIR", conflicts_with = "insecure")]
+    pub secure: Option<PathBuf>,
+    /// Plain TCP/UDP even if the configuration names a certificate folder.
+    #[arg(long)]
+    pub insecure: bool,
+}
+
+impl PairArgs {
+    /// The configuration with these flags applied (its link section validated), and the
+    /// endpoints to dial.
+    pub fn config(&self) -> CliResult<(Config, Vec<String>)> {
+        let mut cfg = load_config(self.config.as_deref())?;
+        if let Some(p) = &self.pair {
+            cfg.link.pair = p.clone();
+        }
+        if let Some(d) = &self.secure {
+            if !d.is_dir() {
+                return Err(CliError::bad_input(format!(
+                    "--secure {}: no such folder (make it with teleop certs)",
+                    d.display()
+                )));
+            }
+            cfg.link.security.dir = d.display().to_string();
+        }
+        if self.insecure {
+            cfg.link.security.dir.clear();
+        }
+        cfg.link.validate().map_err(CliError::bad_input)?;
+        for e in &self.connect {
+            check_endpoint(e).map_err(|m| CliError::bad_input(format!("--connect {m}")))?;
+        }
+        let connect = if self.connect.is_empty() {
+            cfg.link.master_connect.clone()
+        } else {
+            self.connect.clone()
+        };
+        Ok((cfg, connect))
+    }
+}
+
 /// Loads and validates a configuration file (the error names the file and the key), or the
 /// built-in defaults without one.
 pub fn load_config(path: Option<&Path>) -> CliResult<Config> {

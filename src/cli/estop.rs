@@ -2,7 +2,6 @@
 //! until the slave's own stream says it did. With the secure link it speaks with the master's
 //! certificate, the only one access control lets put on `…/estop`.
 
-use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -13,7 +12,7 @@ use teleop_common::exit::{CliError, CliResult};
 use teleop_common::protocol::{
     EstopCommand, Message, SlaveToMaster, Stamp, ESTOP_RELEASE, ESTOP_STOP,
 };
-use teleop_link::node::load_config;
+use teleop_link::node::PairArgs;
 use teleop_link::rt::monotonic_ns;
 use teleop_link::zenoh_link::{zenoh_config_as, LinkSpec, Role};
 use zenoh::Wait;
@@ -25,22 +24,10 @@ pub struct EstopArgs {
     /// Release a latched E-stop (the slave then aligns again before it engages).
     #[arg(long)]
     pub release: bool,
-    /// The pair (default: the configuration's `[link] pair`).
-    #[arg(long)]
-    pub pair: Option<String>,
-    /// Zenoh endpoint of the slave, e.g. quic/10.0.0.2:7447 (repeatable; default: the
-    /// configuration's `[link] master_connect`).
-    #[arg(long)]
-    pub connect: Vec<String>,
-    /// Configuration file (TOML) for the link's namespace, pair and security.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// The pair's certificate folder (`teleop certs`): speak with the master's certificate.
-    #[arg(long, value_name = "DIR", conflicts_with = "insecure")]
-    pub secure: Option<PathBuf>,
-    /// Plain TCP/UDP even if the configuration names a certificate folder.
-    #[arg(long)]
-    pub insecure: bool,
+    /// Which pair and where (`--connect` the slave's endpoint); with `--secure`, it speaks
+    /// with the master's certificate.
+    #[command(flatten)]
+    pub to: PairArgs,
     /// How long to wait for the slave to confirm (s).
     #[arg(long, default_value_t = 5.0)]
     pub timeout: f64,
@@ -55,26 +42,7 @@ pub fn estop_cmd(a: &EstopArgs) -> CliResult {
             a.timeout
         )));
     }
-    let mut cfg = load_config(a.config.as_deref())?;
-    if let Some(p) = &a.pair {
-        cfg.link.pair = p.clone();
-    }
-    if let Some(d) = &a.secure {
-        cfg.link.security.dir = d.display().to_string();
-    }
-    if a.insecure {
-        cfg.link.security.dir.clear();
-    }
-    cfg.link.validate().map_err(CliError::bad_input)?;
-    for e in &a.connect {
-        teleop_common::config::check_endpoint(e)
-            .map_err(|m| CliError::bad_input(format!("--connect {m}")))?;
-    }
-    let connect = if a.connect.is_empty() {
-        cfg.link.master_connect.clone()
-    } else {
-        a.connect.clone()
-    };
+    let (cfg, connect) = a.to.config()?;
     let spec = LinkSpec {
         role: Role::Master,
         params: cfg.link(),

@@ -6,7 +6,6 @@
 //! and nothing else. `config/foxglove-layout.json` is a ready layout of these channels.
 
 use std::collections::VecDeque;
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -14,35 +13,22 @@ use std::time::{Duration, Instant};
 use clap::Args;
 use serde::Serialize;
 use serde_json::json;
-use teleop_common::config::Config;
 use teleop_common::engage::SlaveMode;
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::protocol::{round_trip_ns, MasterToSlave, Message, SlaveToMaster};
 use teleop_link::monitor::margin_at;
-use teleop_link::node::{announce, load_config};
+use teleop_link::node::{announce, PairArgs};
 use teleop_link::shutdown::Shutdown;
 use teleop_link::zenoh_link::{zenoh_config_as, LinkSpec, Role};
 use zenoh::Wait;
 
 #[derive(Debug, Args)]
 pub struct ViewArgs {
-    /// The pair (default: the configuration's `[link] pair`).
-    #[arg(long)]
-    pub pair: Option<String>,
-    /// Zenoh endpoint of a node, e.g. tcp/10.0.0.2:7447 (repeatable; default: the
-    /// configuration's `[link] master_connect`).
-    #[arg(long)]
-    pub connect: Vec<String>,
-    /// Configuration file (TOML): the link's namespace, pair and security, and the gains the
-    /// Llewellyn margin is computed for.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// The pair's certificate folder (`teleop certs`): join with the observer certificate.
-    #[arg(long, value_name = "DIR", conflicts_with = "insecure")]
-    pub secure: Option<PathBuf>,
-    /// Plain TCP/UDP even if the configuration names a certificate folder.
-    #[arg(long)]
-    pub insecure: bool,
+    /// Which pair and where (`--connect` both nodes' endpoints: in peer mode each serves what
+    /// it publishes); with `--secure`, it joins with the observer certificate. The
+    /// configuration also gives the gains the Llewellyn margin is computed for.
+    #[command(flatten)]
+    pub from: PairArgs,
     /// Where Foxglove connects, HOST:PORT (port 0: a free one; the READY line says which).
     #[arg(long, default_value = "127.0.0.1:8765")]
     pub ws: String,
@@ -246,39 +232,9 @@ fn check_args(a: &ViewArgs) -> CliResult<(String, u16)> {
     Ok((host.trim_matches(['[', ']']).to_string(), port))
 }
 
-fn configured(a: &ViewArgs) -> CliResult<(Config, Vec<String>)> {
-    let mut cfg = load_config(a.config.as_deref())?;
-    if let Some(p) = &a.pair {
-        cfg.link.pair = p.clone();
-    }
-    if let Some(d) = &a.secure {
-        if !d.is_dir() {
-            return Err(CliError::bad_input(format!(
-                "--secure {}: no such folder (make it with teleop certs)",
-                d.display()
-            )));
-        }
-        cfg.link.security.dir = d.display().to_string();
-    }
-    if a.insecure {
-        cfg.link.security.dir.clear();
-    }
-    cfg.link.validate().map_err(CliError::bad_input)?;
-    for e in &a.connect {
-        teleop_common::config::check_endpoint(e)
-            .map_err(|m| CliError::bad_input(format!("--connect {m}")))?;
-    }
-    let connect = if a.connect.is_empty() {
-        cfg.link.master_connect.clone()
-    } else {
-        a.connect.clone()
-    };
-    Ok((cfg, connect))
-}
-
 pub fn view_cmd(a: &ViewArgs) -> CliResult {
     let (host, port) = check_args(a)?;
-    let (cfg, connect) = configured(a)?;
+    let (cfg, connect) = a.from.config()?;
     let spec = LinkSpec {
         role: Role::Master,
         params: cfg.link(),
