@@ -22,6 +22,17 @@ pub enum SlaveMode {
 }
 
 impl SlaveMode {
+    /// The mode's name in JSON, recordings and the live view (the serde name).
+    pub fn name(self) -> &'static str {
+        match self {
+            SlaveMode::Waiting => "waiting",
+            SlaveMode::Aligning => "aligning",
+            SlaveMode::Engaged => "engaged",
+            SlaveMode::Safe => "safe",
+            SlaveMode::EStop => "e-stop",
+        }
+    }
+
     pub fn code(self) -> u8 {
         match self {
             SlaveMode::Waiting => 0,

@@ -354,7 +354,7 @@ fn known(x: f64) -> Option<f64> {
 
 fn mode_name(code: u8) -> String {
     match SlaveMode::from_code(code) {
-        Some(m) => format!("{m:?}").to_lowercase(),
+        Some(m) => m.name().to_string(),
         None => format!("unknown({code})"),
     }
 }

@@ -183,15 +183,7 @@ impl NodeArgs {
             cfg.link.zenoh_config = z.display().to_string();
         }
         if let Some(d) = &self.secure {
-            if !d.is_dir() {
-                return Err(CliError::bad_input(format!(
-                    "--secure {}: no such folder (make it with teleop certs --pair {} --output {})",
-                    d.display(),
-                    cfg.link.pair,
-                    d.display()
-                )));
-            }
-            cfg.link.security.dir = d.display().to_string();
+            cfg.link.security.dir = certs_folder(d, &cfg.link.pair)?;
         }
         if self.insecure {
             cfg.link.security.dir.clear();
@@ -279,13 +271,7 @@ impl PairArgs {
             cfg.link.pair = p.clone();
         }
         if let Some(d) = &self.secure {
-            if !d.is_dir() {
-                return Err(CliError::bad_input(format!(
-                    "--secure {}: no such folder (make it with teleop certs)",
-                    d.display()
-                )));
-            }
-            cfg.link.security.dir = d.display().to_string();
+            cfg.link.security.dir = certs_folder(d, &cfg.link.pair)?;
         }
         if self.insecure {
             cfg.link.security.dir.clear();
@@ -301,6 +287,18 @@ impl PairArgs {
         };
         Ok((cfg, connect))
     }
+}
+
+/// `--secure DIR`: the pair's certificate folder, which must exist.
+pub fn certs_folder(dir: &Path, pair: &str) -> CliResult<String> {
+    if !dir.is_dir() {
+        return Err(CliError::bad_input(format!(
+            "--secure {}: no such folder (make it with teleop certs --pair {pair} --output {})",
+            dir.display(),
+            dir.display()
+        )));
+    }
+    Ok(dir.display().to_string())
 }
 
 /// Loads and validates a configuration file (the error names the file and the key), or the

@@ -487,14 +487,7 @@ fn rtt_text(r: &MasterRecord, none: &str) -> String {
 }
 
 fn mode_name(code: u8) -> &'static str {
-    match SlaveMode::from_code(code) {
-        Some(SlaveMode::Waiting) => "waiting",
-        Some(SlaveMode::Aligning) => "aligning",
-        Some(SlaveMode::Engaged) => "engaged",
-        Some(SlaveMode::Safe) => "safe",
-        Some(SlaveMode::EStop) => "E-stop",
-        None => "?",
-    }
+    SlaveMode::from_code(code).map_or("?", SlaveMode::name)
 }
 
 /// Polls the master every 100 ms, printing `progress` every 3 s, until `done` says so or the

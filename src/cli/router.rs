@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use clap::Args;
 use serde_json::json;
 use teleop_common::exit::{CliError, CliResult};
-use teleop_link::node::{announce, load_config};
+use teleop_link::node::{announce, certs_folder, load_config};
 use teleop_link::shutdown::Shutdown;
 use zenoh::Wait;
 
@@ -57,15 +57,7 @@ fn router_config(a: &RouterArgs) -> CliResult<zenoh::Config> {
     }
     cfg.link.validate().map_err(CliError::bad_input)?;
     if let Some(d) = &a.secure {
-        if !d.is_dir() {
-            return Err(CliError::bad_input(format!(
-                "--secure {}: no such folder (make it with teleop certs --pair {} --output {})",
-                d.display(),
-                cfg.link.pair,
-                d.display()
-            )));
-        }
-        cfg.link.security.dir = d.display().to_string();
+        cfg.link.security.dir = certs_folder(d, &cfg.link.pair)?;
     }
     let secure = a.secure.is_some();
     for e in &a.listen {

@@ -85,17 +85,6 @@ struct LinkView {
     foreign_session: u64,
 }
 
-fn mode_name(m: Option<SlaveMode>) -> &'static str {
-    match m {
-        Some(SlaveMode::Waiting) => "waiting",
-        Some(SlaveMode::Aligning) => "aligning",
-        Some(SlaveMode::Engaged) => "engaged",
-        Some(SlaveMode::Safe) => "safe",
-        Some(SlaveMode::EStop) => "e-stop",
-        None => "unknown",
-    }
-}
-
 /// The JSON schema of one channel (Foxglove's and PlotJuggler's convention: `jsonschema`).
 fn schema(title: &str, fields: &[(&str, &str)]) -> foxglove::Schema {
     let props: serde_json::Map<String, serde_json::Value> = fields
@@ -364,7 +353,7 @@ pub fn view_cmd(a: &ViewArgs) -> CliResult {
                 x_s_um: m.x_s_um,
                 xdot_s_um_s: m.xdot_s_um_s,
                 f_e_n: m.f_e_n,
-                mode: mode_name(SlaveMode::from_code(m.mode)),
+                mode: SlaveMode::from_code(m.mode).map_or("unknown", SlaveMode::name),
                 mode_code: m.mode,
                 rtt_s: rtt_ns.map(|n| n as f64 * 1e-9),
             };
