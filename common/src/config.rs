@@ -23,7 +23,7 @@ use crate::plant::{
 };
 use crate::side::{MasterSideParams, SlaveSideParams};
 use crate::stability::{
-    AdaptiveDamping, AnalysisParams, DampingTable, StabilizerKind, StabilizerParams, TwoPort,
+    self, AdaptiveDamping, AnalysisParams, DampingTable, StabilizerKind, StabilizerParams, TwoPort,
 };
 use crate::stage_identification::IdentificationParams;
 
@@ -428,13 +428,32 @@ impl Config {
     }
 
     pub fn master_side(&self) -> MasterSideParams {
+        let adaptive = self.adaptive_damping();
         MasterSideParams {
             model: self.master_model(),
             impedance: self.master.impedance.clone(),
             kf: self.teleop.kf,
             velocity_filter_hz: self.master.control.velocity_filter_hz,
             force_fade_s: self.master.control.force_fade_s,
-            adaptive: self.adaptive_damping(),
+            delay_limit_s: self.delay_limit_s(adaptive.as_ref()),
+            adaptive,
+        }
+    }
+
+    /// The largest round trip the master's stabiliser is proven for, where the delay guard
+    /// fades force feedback out: the fixed design's Llewellyn limit, the adaptive table's end;
+    /// `None` with `[stabilizer] delay_guard = false`.
+    pub fn delay_limit_s(&self, adaptive: Option<&AdaptiveDamping>) -> Option<f64> {
+        if !self.stabilizer.delay_guard {
+            return None;
+        }
+        match adaptive {
+            Some(a) => Some(a.rtt_max_s()),
+            None => {
+                let (lo, hi) = self.analysis_band();
+                stability::analyze(&self.two_port(), lo, hi, self.analysis.points_per_decade)
+                    .max_total_delay_s
+            }
         }
     }
 

@@ -11,7 +11,7 @@ use crate::driver::{MasterSensors, OperatorState, SlaveSensors};
 use crate::engage::{EngageParams, ForceFade, SlaveEngage, SlaveMode};
 use crate::protocol::{MasterToSlave, SlaveToMaster, FLAG_ESTOP, FLAG_SLAVE_STREAM_LIVE};
 use crate::recording::{MasterRecord, RowTiming, SlaveRecord};
-use crate::stability::AdaptiveDamping;
+use crate::stability::{AdaptiveDamping, DelayGuard, GuardChange};
 
 /// Everything the slave side computes with: its law, the engage state machine, the scaling,
 /// and the master's desired impedance (the slave rebuilds `θ̈_m^d` from it, eq 46).
@@ -39,6 +39,9 @@ pub struct MasterSideParams {
     pub force_fade_s: f64,
     /// The `adaptive` stabiliser (its table designed at start-up); `None`: the fixed design.
     pub adaptive: Option<AdaptiveDamping>,
+    /// The largest round trip the stabiliser is proven for (s): past it force feedback fades
+    /// out (`stability::guard`); `None`: no limit.
+    pub delay_limit_s: Option<f64>,
 }
 
 /// The slave's per-period work: reference from the newest master message (first-order hold),
@@ -297,8 +300,8 @@ pub struct MasterSide {
     x_s_d_um: f64,
     slave_mode: SlaveMode,
     has_slave: bool,
-    /// Force feedback may be on (off while the round trip exceeds what the gains pass for).
-    feedback_allowed: bool,
+    /// Force feedback off past the largest round trip the gains pass for.
+    guard: DelayGuard,
     last: MasterOutput,
     adaptive: Option<AdaptiveDamping>,
     /// Energy the desired damping `b̄m θ̇²` dissipated while engaged (J).
@@ -366,21 +369,28 @@ impl MasterSide {
             x_s_d_um: 0.0,
             slave_mode: SlaveMode::Waiting,
             has_slave: false,
-            feedback_allowed: true,
+            guard: DelayGuard::new(p.delay_limit_s),
             last: MasterOutput::default(),
             adaptive: p.adaptive.clone(),
             damper_energy_j: 0.0,
         }
     }
 
-    /// The round trip just measured (s; NaN before the first echo): the `adaptive` stabiliser
-    /// re-designs `b̄m` from it. Nothing for the fixed design.
+    /// The round trip just measured (s; NaN before the first echo): the delay guard judges it
+    /// and the `adaptive` stabiliser re-designs `b̄m` from it. Returns the guard's change, if
+    /// any, for the node to log.
     #[inline]
-    pub fn observe_rtt(&mut self, rtt_s: f64, dt_s: f64) {
+    pub fn observe_rtt(&mut self, rtt_s: f64, dt_s: f64) -> Option<GuardChange> {
         if let Some(a) = &mut self.adaptive {
             let b = a.step(rtt_s, dt_s);
             self.controller.set_damping(b);
         }
+        self.guard.observe(rtt_s, dt_s)
+    }
+
+    /// The delay guard (its limit, the time spent over it and how often).
+    pub fn guard(&self) -> &DelayGuard {
+        &self.guard
     }
 
     /// The `adaptive` stabiliser, if it runs.
@@ -409,7 +419,8 @@ impl MasterSide {
     #[inline]
     pub fn step(&mut self, dt_s: f64, s: &MasterSensors, slave_stream_live: bool) -> MasterTick {
         let engaged = slave_stream_live && self.has_slave && self.slave_mode == SlaveMode::Engaged;
-        let feedback = self.fade.step(dt_s, engaged && self.feedback_allowed);
+        let on = engaged && self.guard.allows_feedback();
+        let feedback = self.fade.step(dt_s, on);
         let out = self.controller.step(
             &MasterInputs {
                 theta_rad: s.theta_rad,
@@ -434,12 +445,6 @@ impl MasterSide {
             x_s_d_um: self.x_s_d_um,
             slave_mode: self.slave_mode,
         }
-    }
-
-    /// Allows force feedback, or fades it out (the round trip exceeds the largest delay the
-    /// gains are proven stable for: with no reflected force the two ports are decoupled).
-    pub fn allow_feedback(&mut self, allowed: bool) {
-        self.feedback_allowed = allowed;
     }
 
     /// The device's readings are back after a loss: restart the velocity estimate.

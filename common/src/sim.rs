@@ -57,6 +57,10 @@ pub struct SimOutput {
     pub realtime_factor: f64,
     /// Simulated time in all (alignment + task), s.
     pub simulated_s: f64,
+    /// The delay guard's limit (s; `None`: none) and the time force feedback was held off
+    /// past it (s), as the master node reports them.
+    pub delay_limit_s: Option<f64>,
+    pub over_delay_s: f64,
 }
 
 /// Checks what the simulator needs beyond `Config::validate`.
@@ -217,6 +221,8 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
         wall_s,
         realtime_factor: simulated_s / wall_s.max(1e-9),
         simulated_s,
+        delay_limit_s: master.guard().limit_s(),
+        over_delay_s: master.guard().over_s(),
     })
 }
 

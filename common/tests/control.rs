@@ -493,6 +493,8 @@ fn llewellyn_verdict_agrees_with_simulation() {
     ] {
         for &t in &[0.0, 1.5] {
             let mut cfg = Config::default();
+            // The design itself, without the guard that would fade feedback out past its limit.
+            cfg.stabilizer.delay_guard = false;
             cfg.teleop.kf = kf;
             cfg.master.impedance.damping_n_m_s_per_rad = bm;
             cfg.teleop.t1_s = t * 0.8 / 1.5;
@@ -559,17 +561,28 @@ fn a_compliant_slave_held_by_a_stiff_wall_is_stable() {
 }
 
 /// `stiff-contact` at T1 + T2 = 1.5 s: the fixed low-damping design (b̄m = 0.02, 26× below
-/// Llewellyn's 0.53) oscillates, with the reason given; the shipped Llewellyn design does not.
+/// Llewellyn's 0.53) oscillates unguarded, with the reason given; the shipped Llewellyn design
+/// does not. With the delay guard on (the default) the low design never reflects force (its
+/// Llewellyn limit is below any delay), so it stays stable, decoupled.
 #[test]
 fn stiff_contact_diverges_with_low_damping_and_not_with_the_llewellyn_design() {
     let mut low = Config::default();
     low.master.impedance.damping_n_m_s_per_rad = 0.02;
+    low.stabilizer.delay_guard = false;
     let m = run(&low, Scenario::StiffContact, 40.0).metrics;
     assert!(!m.stable, "{m:?}");
     let reason = m.unstable_reason.clone().unwrap_or_default();
     assert!(reason.contains("oscillated"), "{reason}");
     // Measured 14.1 µm of motion out and back (limit 2 µm).
     assert!(m.oscillation_um > 5.0, "{}", m.oscillation_um);
+    low.stabilizer.delay_guard = true;
+    let guarded = run(&low, Scenario::StiffContact, 40.0);
+    assert!(
+        guarded.metrics.stable,
+        "{:?}",
+        guarded.metrics.unstable_reason
+    );
+    assert!(guarded.master.iter().all(|r| r.feedback == 0.0));
     let m = run(&Config::default(), Scenario::StiffContact, 40.0).metrics;
     assert!(m.stable, "{:?}", m.unstable_reason);
     assert!(m.oscillation_um < 0.5, "{}", m.oscillation_um);
@@ -634,6 +647,7 @@ fn adaptive_never_renders_less_than_llewellyn_needs_for_the_measured_round_trip(
     low.teleop.t1_s = 0.1;
     low.teleop.t2_s = 0.1;
     low.master.impedance.damping_n_m_s_per_rad = 0.02;
+    low.stabilizer.delay_guard = false;
     let m = run_step(&low).metrics;
     assert!(!m.stable, "{m:?}");
 }

@@ -22,6 +22,7 @@ use teleop_common::plant::Scenario;
 use teleop_common::protocol::{MasterToSlave, SlaveToMaster};
 use teleop_common::recording::MasterRecord;
 use teleop_common::side::MasterSide;
+use teleop_common::stability::guard::{GuardChange, REARM_FRACTION};
 use teleop_link::harness::{self, Flow, Frame, LoopReport, NodeBody, Tick};
 use teleop_link::node::{node_main, run_info, HardwareArgs, NodeArgs};
 use teleop_link::reading_guard::{GuardedDriver, HardwareReport, Reading};
@@ -136,21 +137,8 @@ pub fn run(
         // The body ends the run itself: on the operator's task time when there is one.
         duration_s: None,
     };
-    let (lo, hi) = cfg.analysis_band();
+    // Its delay guard has the fixed design's Llewellyn limit, or the adaptive table's end.
     let mut side = MasterSide::new(&cfg.master_side());
-    // The fixed design passes up to its largest delay; the adaptive one up to its table's.
-    let delay_limit_s = match side.adaptive() {
-        Some(a) => Some(a.rtt_max_s()),
-        None => {
-            teleop_common::stability::analyze(
-                &cfg.two_port(),
-                lo,
-                hi,
-                cfg.analysis.points_per_decade,
-            )
-            .max_total_delay_s
-        }
-    };
     // Start from the first real reading, with the velocity estimate at rest there.
     side.resume_after_hardware_loss(&first);
     let body = MasterBody {
@@ -159,10 +147,6 @@ pub fn run(
         duration_s,
         engaged_after_s: None,
         task_s: 0.0,
-        delay_limit_s,
-        over_delay: false,
-        over_delay_s: 0.0,
-        over_delay_episodes: 0,
     };
     harness::run(&frame, body, shutdown)
 }
@@ -174,11 +158,6 @@ struct MasterBody {
     duration_s: Option<f64>,
     engaged_after_s: Option<f64>,
     task_s: f64,
-    delay_limit_s: Option<f64>,
-    /// The measured round trip is over the limit: force feedback held off.
-    over_delay: bool,
-    over_delay_s: f64,
-    over_delay_episodes: u64,
 }
 
 impl MasterBody {
@@ -191,8 +170,16 @@ impl MasterBody {
             self.side.on_slave(m);
         }
         let slave_live = t.peer_fresh;
-        self.side.observe_rtt(t.timing().rtt_s, t.dt_s);
-        self.watch_delay(t.timing().rtt_s, t.dt_s);
+        match self.side.observe_rtt(t.timing().rtt_s, t.dt_s) {
+            Some(GuardChange::Tripped { rtt_s, limit_s }) => tracing::warn!(
+                "measured round trip {rtt_s:.3} s exceeds the largest total delay these gains pass Llewellyn's criterion for ({limit_s:.3} s): force feedback fades out until it is back under {:.3} s",
+                REARM_FRACTION * limit_s
+            ),
+            Some(GuardChange::Cleared { rtt_s, .. }) => tracing::info!(
+                "round trip {rtt_s:.3} s: back under the limit, force feedback fades in"
+            ),
+            None => {}
+        }
         match self.hw.read(t.dt_s, t.periods)? {
             Reading::Lost { now: first_period } => {
                 if first_period {
@@ -237,37 +224,6 @@ impl MasterBody {
     }
 }
 
-impl MasterBody {
-    /// Past the largest delay the gains pass for, the master fades force feedback out (the
-    /// ports decouple: stable whatever the delay) and says so; it comes back once the round
-    /// trip is 5 % under the limit again.
-    fn watch_delay(&mut self, rtt_s: f64, dt_s: f64) {
-        let Some(limit) = self.delay_limit_s else {
-            return;
-        };
-        if !rtt_s.is_finite() {
-            return;
-        }
-        if !self.over_delay && rtt_s > limit {
-            self.over_delay = true;
-            self.over_delay_episodes += 1;
-            tracing::warn!(
-                "measured round trip {rtt_s:.3} s exceeds the largest total delay these gains pass Llewellyn's criterion for ({limit:.3} s): force feedback fades out until it is back under {:.3} s",
-                0.95 * limit
-            );
-        } else if self.over_delay && rtt_s < 0.95 * limit {
-            self.over_delay = false;
-            tracing::info!(
-                "round trip {rtt_s:.3} s: back under the limit, force feedback fades in"
-            );
-        }
-        if self.over_delay {
-            self.over_delay_s += dt_s;
-        }
-        self.side.allow_feedback(!self.over_delay);
-    }
-}
-
 impl NodeBody for MasterBody {
     type Out = MasterToSlave;
     type In = SlaveToMaster;
@@ -300,9 +256,9 @@ impl NodeBody for MasterBody {
             report,
             engaged_after_s: self.engaged_after_s,
             task_s: self.task_s,
-            delay_limit_s: self.delay_limit_s,
-            over_delay_s: self.over_delay_s,
-            over_delay_episodes: self.over_delay_episodes,
+            delay_limit_s: self.side.guard().limit_s(),
+            over_delay_s: self.side.guard().over_s(),
+            over_delay_episodes: self.side.guard().episodes(),
         }
     }
 }

@@ -239,12 +239,20 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
             "sensor_age_periods": opts.sensor_age_periods,
             "stabilizer": cfg.stabilizer.kind.name(),
             "delay_step": opts.delay_step.map(|(at, t1, t2)| json!({"at_s": at, "t1_s": t1, "t2_s": t2})),
+            "delay_limit_s": out.delay_limit_s, "over_delay_s": out.over_delay_s,
         });
         merge(&mut j, &out.metrics);
         print_json(&j);
     } else {
         println!("{}", title(&cfg, &opts));
         print_metrics(&out.metrics);
+        if out.over_delay_s > 0.0 {
+            println!(
+                "  force feedback held off {:.1} s: the round trip exceeded the {:.3} s the stabiliser is proven for ([stabilizer] delay_guard)",
+                out.over_delay_s,
+                out.delay_limit_s.unwrap_or(f64::NAN)
+            );
+        }
         println!(
             "  realtime factor: {:.0}x ({:.1} s simulated in {:.2} s)",
             out.realtime_factor, out.simulated_s, out.wall_s

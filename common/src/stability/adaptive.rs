@@ -64,6 +64,10 @@ pub struct StabilizerParams {
     pub rtt_max_s: f64,
     /// The table's round-trip step (s).
     pub rtt_step_s: f64,
+    /// Past the largest round trip the design is proven for, force feedback fades out
+    /// (`stability::guard`). `false` renders the design at any round trip: only to show what
+    /// an unguarded design does (README "Stabilisers"), never for a real operator.
+    pub delay_guard: bool,
 }
 
 impl Default for StabilizerParams {
@@ -75,6 +79,7 @@ impl Default for StabilizerParams {
             max_decrease_per_s: 0.1,
             rtt_max_s: 4.0,
             rtt_step_s: 0.02,
+            delay_guard: true,
         }
     }
 }
