@@ -706,7 +706,15 @@ pub fn report(plan: &Plan, s: &Summaries, m: &Measured, sim: &Simulated) -> Valu
         t.kf
     );
     let figure = plan.out.join("demo.png");
-    let plotted = plot_run(&figure, &m.slave, &m.master, &sim.loops, &title);
+    let plotted = plot_run(
+        &figure,
+        &m.slave,
+        &m.master,
+        &sim.loops,
+        &title,
+        plan.cfg.stabilizer.kind.name(),
+        &m.metrics,
+    );
     let mut j = json!({
         "run_folder": plan.out.display().to_string(), "transport": plan.proto,
         "secure": plan.certs.as_ref().map(|d| d.display().to_string()),

@@ -229,7 +229,15 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
     }
     if let Some(path) = &a.plot {
         let loops = hysteresis_loops(&cfg.slave.stage, &model, &linear, a.run.seed);
-        plot_run(path, &out.slave, &out.master, &loops, &title(&cfg, &opts))?;
+        plot_run(
+            path,
+            &out.slave,
+            &out.master,
+            &loops,
+            &title(&cfg, &opts),
+            cfg.stabilizer.kind.name(),
+            &out.metrics,
+        )?;
     }
     if a.json {
         let mut j = json!({
@@ -456,12 +464,17 @@ pub fn hysteresis_loops(
     }
 }
 
+/// The run's figure: positions, forces, control signal, hysteresis loops, and the stabiliser
+/// (`stabilizer` names it; its b̄m, the force feedback gain and the energy it dissipated, with
+/// the transparency figures of `metrics` in the panel's title).
 pub fn plot_run(
     path: &Path,
     slave: &[SlaveRecord],
     master: &[MasterRecord],
     loops: &Loops,
     title: &str,
+    stabilizer: &str,
+    metrics: &Metrics,
 ) -> CliResult {
     let sp =
         |f: &dyn Fn(&SlaveRecord) -> f64| thin(slave.iter().map(|r| (r.t_s, f(r))).collect(), 4000);
@@ -469,6 +482,12 @@ pub fn plot_run(
         thin(master.iter().map(|r| (r.t_s, f(r))).collect(), 4000)
     };
     let positions = format!("Master/slave positions: {title}");
+    let figure = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
+    let stab_title = format!(
+        "Stabiliser {stabilizer}: drag {} N, force tracking {} N RMS",
+        figure(metrics.drag_n),
+        figure(metrics.force_tracking_rmse_n)
+    );
     let panels = [
         Panel {
             title: &positions,
@@ -531,6 +550,33 @@ pub fn plot_run(
                 },
             ],
         },
+        Panel {
+            title: &stab_title,
+            x_label: "t (s)",
+            y_label: "b̄m (N·m·s/rad), feedback gain (0–1)",
+            series: vec![
+                Series {
+                    label: "b̄m rendered",
+                    color: BLUE_,
+                    points: mp(&|r| r.bm_n_m_s_per_rad),
+                },
+                Series {
+                    label: "force feedback gain",
+                    color: ORANGE_,
+                    points: mp(&|r| r.feedback),
+                },
+            ],
+        },
+        Panel {
+            title: "Energy the master's damping dissipated",
+            x_label: "t (s)",
+            y_label: "energy (J)",
+            series: vec![Series {
+                label: "stabiliser energy",
+                color: GREEN_,
+                points: mp(&|r| r.damper_energy_j),
+            }],
+        },
     ];
-    write_png(path, &panels, 2, 1600, 1000)
+    write_png(path, &panels, 2, 1600, 1500)
 }
