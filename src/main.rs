@@ -28,6 +28,10 @@ enum Command {
     /// Use an identified model: predict, invert, or evaluate on the simulated stage.
     #[command(subcommand)]
     Hysteresis(HysteresisCmd),
+    /// Calibrate a rig's stage over the udp driver: the paper's sawtooth, a small-signal PRBS,
+    /// the hysteresis model, gain, resonance, damping, noise, and the controller's nominal plant
+    /// (a calibration file for `slave-node --calibration`).
+    Calibrate(cli::calibrate::CalibrateArgs),
     /// Llewellyn absolute-stability analysis of the delayed two-port (and the design helper).
     Stability(cli::stability::StabilityArgs),
     /// Deterministic one-process simulation of the delayed teleoperator, with metrics and plots.
@@ -57,6 +61,7 @@ fn main() -> ExitCode {
         Command::Generate(c) => cli::hysteresis::generate(c),
         Command::Identify(a) => cli::hysteresis::identify_cmd(a),
         Command::Hysteresis(c) => cli::hysteresis::hysteresis(c),
+        Command::Calibrate(a) => cli::calibrate::calibrate_cmd(a),
         Command::Stability(a) => cli::stability::stability(a),
         Command::Sim(a) => cli::sim::sim_cmd(a),
         Command::Demo(a) => cli::demo::demo_cmd(a),

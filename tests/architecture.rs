@@ -28,7 +28,7 @@ const LAYERS: &[&[&str]] = &[
     ],
     &["controller", "plant"],
     &["driver", "stage_records", "recording"],
-    &["side", "stage_identification"],
+    &["side", "stage_identification", "calibration"],
     &["config"],
     &["sim"],
 ];

@@ -446,11 +446,23 @@ fn a_node_on_the_udp_driver_without_a_model_refuses_to_start() {
     };
     // A rig address nobody serves: the refusal comes before any packet is sent.
     let rig = ["--driver", "udp", "--rig", "127.0.0.1:9", "--duration", "1"];
-    let err = crate::util::bad_input(&run("slave-node", &rig), "--model MODEL.json");
+    let err = crate::util::bad_input(&run("slave-node", &rig), "--calibration CAL.json");
     assert!(
-        err.contains("--allow-uncalibrated") && err.contains("teleop identify"),
+        err.contains("--allow-uncalibrated")
+            && err.contains("teleop calibrate")
+            && err.contains("--model MODEL.json"),
         "{err}"
     );
+    // A calibration file that is not one: one line naming the file and the field.
+    std::fs::write(
+        dir.path().join("bad.json"),
+        r#"{"format":"teleop-calibration","version":1,"slave":{"rig":"x"}}"#,
+    )
+    .unwrap();
+    let mut with = rig.to_vec();
+    with.extend(["--calibration", "bad.json"]);
+    let err = crate::util::bad_input(&run("slave-node", &with), "bad.json");
+    assert!(err.contains("amplifier_range_v"), "{err}");
     let err = crate::util::bad_input(&run("master-node", &rig), "--allow-uncalibrated");
     assert!(err.contains("[master.device]"), "{err}");
     // The same refusal when the configuration file selects the driver.
@@ -461,6 +473,207 @@ fn a_node_on_the_udp_driver_without_a_model_refuses_to_start() {
     .unwrap();
     crate::util::bad_input(
         &run("slave-node", &["--config", "udp.toml", "--duration", "1"]),
-        "--model MODEL.json",
+        "teleop calibrate",
+    );
+}
+
+/// An off-nominal stage nobody tuned for (gain 1.3 µm/V, 400 Hz, ζ 0.1, asymmetric
+/// Bouc–Wen) served by `teleop plant serve`: `teleop calibrate` over UDP finds its gain,
+/// resonance and damping (tolerances: mean gain ±5 %, resonance ±3 %, ζ ±20 %, noise within
+/// 1–4 nm of the served 2 nm) and writes a calibration whose margins cover 0.5×–2× of the gain;
+/// `teleop stability --slave --calibration` reports the same margins; then slave-node on the
+/// udp driver with `--calibration` and master-node (sim driver), without delay, track free
+/// motion and stay stable in contact.
+#[test]
+fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let plant = |scenario: &str| {
+        let p = start(
+            d,
+            &format!("plant-{scenario}"),
+            &[],
+            &bin("teleop"),
+            &[
+                "plant",
+                "serve",
+                "--role",
+                "slave",
+                "--listen",
+                "127.0.0.1:0",
+                "--scenario",
+                scenario,
+                "--gain",
+                "1.3",
+                "--resonance",
+                "400",
+                "--zeta",
+                "0.1",
+                "--hysteresis",
+                "bouc-wen",
+            ],
+        );
+        let addr = p
+            .wait_line("PLANT READY ", Duration::from_secs(20))
+            .unwrap()["listen"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        (p, addr)
+    };
+    let (free_plant, rig) = plant("free-motion");
+    let cal = json(&teleop(
+        d,
+        &[
+            "calibrate",
+            "--role",
+            "slave",
+            "--rig",
+            &rig,
+            "--output",
+            "cal.json",
+            "--json",
+        ],
+    ));
+    let st = &cal["slave"]["stage"];
+    let f = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
+    eprintln!(
+        "calibrated: gain {} um/V, resonance {} Hz, zeta {}, noise {} um, fit {} %, confidence {}",
+        st["gain_um_per_v"],
+        st["resonance_hz"],
+        st["damping_ratio"],
+        st["sensor_noise_um"],
+        st["fit_pct"],
+        st["confidence"]
+    );
+    assert!(close(f(&st["gain_um_per_v"]), 1.3, 0.05, 0.0), "{st}");
+    assert!(close(f(&st["resonance_hz"]), 400.0, 0.03, 0.0), "{st}");
+    assert!(close(f(&st["damping_ratio"]), 0.1, 0.2, 0.0), "{st}");
+    assert!((0.001..=0.004).contains(&f(&st["sensor_noise_um"])), "{st}");
+    let m = &cal["slave"]["margins"];
+    assert!(
+        f(&m["gain_margin_low"]) <= 0.5 && f(&m["gain_margin_high"]) >= 2.0,
+        "{m}"
+    );
+    let rows = std::fs::read_to_string(d.join("cal.csv")).unwrap();
+    assert!(
+        rows.lines().count() > 100_000,
+        "the record has every period"
+    );
+    let stab = json(&teleop(
+        d,
+        &[
+            "stability",
+            "--slave",
+            "--calibration",
+            "cal.json",
+            "--json",
+        ],
+    ));
+    // The same analysis (JSON's last-digit rounding moves the bisected edge a little).
+    assert!(
+        close(
+            f(&stab["gain_margin_high"]),
+            f(&m["gain_margin_high"]),
+            1e-3,
+            0.0
+        ),
+        "{stab}"
+    );
+
+    let run = |rig: &str, scenario: &str| {
+        let port = free_tcp_port();
+        let ep = format!("tcp/127.0.0.1:{port}");
+        let slave_csv = format!("slave-{scenario}.csv");
+        let master_csv = format!("master-{scenario}.csv");
+        let mut slave = start(
+            d,
+            &format!("slave-{scenario}"),
+            &[],
+            &bin("slave-node"),
+            &[
+                "--driver",
+                "udp",
+                "--rig",
+                rig,
+                "--calibration",
+                "cal.json",
+                "--listen",
+                &ep,
+                "--record",
+                &slave_csv,
+                "--delay",
+                "0,0",
+                "--scenario",
+                scenario,
+            ],
+        );
+        slave
+            .wait_line("SLAVE READY ", Duration::from_secs(60))
+            .unwrap();
+        let mut master = start(
+            d,
+            &format!("master-{scenario}"),
+            &[],
+            &bin("master-node"),
+            &[
+                "--connect",
+                &ep,
+                "--duration",
+                "20",
+                "--delay",
+                "0,0",
+                "--scenario",
+                scenario,
+                "--record",
+                &master_csv,
+            ],
+        );
+        assert!(master
+            .wait(Duration::from_secs(120))
+            .expect("exits in time")
+            .success());
+        assert!(slave.stop(Duration::from_secs(15)).unwrap().success());
+        let s = parse_slave(&std::fs::read_to_string(d.join(&slave_csv)).unwrap()).unwrap();
+        let mm = teleop_common::recording::parse_master(
+            &std::fs::read_to_string(d.join(&master_csv)).unwrap(),
+        )
+        .unwrap();
+        let wall = (scenario == "contact").then_some(
+            teleop_common::config::Config::default()
+                .environment
+                .contact_position_um,
+        );
+        teleop_common::sim::metrics_of(
+            &s,
+            &mm,
+            wall,
+            teleop_common::metrics::StabilityLimits::default(),
+        )
+    };
+    let free = run(&rig, "free-motion");
+    drop(free_plant);
+    eprintln!(
+        "free motion: RMSE {:.4} um, max {:.3} um, chattering {:.1} V/s, stable {}",
+        free.position_rmse_um, free.position_max_error_um, free.chattering_v_per_s, free.stable
+    );
+    let (_contact_plant, rig_contact) = plant("contact");
+    let contact = run(&rig_contact, "contact");
+    eprintln!(
+        "contact: RMSE {:.4} um (free part {:?}, contact part {:?}), stable {} {:?}",
+        contact.position_rmse_um,
+        contact.position_rmse_free_um,
+        contact.position_rmse_contact_um,
+        contact.stable,
+        contact.unstable_reason
+    );
+    assert!(free.stable, "{:?}", free.unstable_reason);
+    assert!(contact.stable, "{:?}", contact.unstable_reason);
+    assert!(free.engaged_s > 10.0, "engaged {} s", free.engaged_s);
+    assert!(
+        free.position_rmse_um <= 0.05,
+        "free-motion RMSE {} um",
+        free.position_rmse_um
     );
 }

@@ -10,6 +10,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::calibration::CalibrationParams;
 use crate::checks::{self, in_section};
 use crate::controller::{
     MasterControlParams, MasterImpedance, MasterModel, SlaveControlParams, SlaveImpedance,
@@ -39,6 +40,7 @@ pub struct Config {
     pub engage: EngageParams,
     pub link: LinkParams,
     pub identification: IdentificationParams,
+    pub calibration: CalibrationParams,
     pub analysis: AnalysisParams,
     pub stiff_contact: StiffContactParams,
     pub stabilizer: StabilizerParams,
@@ -338,6 +340,7 @@ impl Config {
         in_section("engage", self.engage.validate())?;
         in_section("link", self.link.validate())?;
         in_section("identification", self.identification.validate())?;
+        in_section("calibration", self.calibration.validate())?;
         in_section("analysis", self.analysis.validate())?;
         in_section("stiff_contact", self.stiff_contact.validate())?;
         in_section("stabilizer", self.stabilizer.validate())?;

@@ -21,6 +21,7 @@
 //!   figures), [`sim`] (the simulator), [`exit`] (how every binary reports an error).
 #![forbid(unsafe_code)]
 
+pub mod calibration;
 pub mod checks;
 pub mod config;
 pub mod controller;

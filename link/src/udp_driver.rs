@@ -225,6 +225,13 @@ impl UdpSlaveDriver {
         })
     }
 
+    /// One command, clamped to the amplifier range, and the rig's whole answer (with its
+    /// clock and the voltage it applies), or `None` when none came within the budget: what
+    /// `teleop calibrate` records.
+    pub fn command(&mut self, voltage_v: f64) -> Option<hil_packet::SlaveSensorPacket> {
+        self.exchange(voltage_v.clamp(self.v_range.0, self.v_range.1), 0)
+    }
+
     pub fn counts(&self) -> RigCounts {
         self.x.counts()
     }

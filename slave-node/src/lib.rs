@@ -11,6 +11,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use serde::Serialize;
+use teleop_common::calibration::CalibrationFile;
 use teleop_common::config::Config;
 use teleop_common::controller::{Compensator, FeedforwardModel};
 use teleop_common::driver::{
@@ -43,8 +44,13 @@ pub struct SlaveArgs {
     /// Hysteresis model for the feedforward (default with the sim driver, or with the udp
     /// driver and --allow-uncalibrated: identified at start-up from the simulated stage's
     /// sawtooth record).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "calibration")]
     pub model: Option<PathBuf>,
+    /// Calibration file from `teleop calibrate --role slave` (the rig's hysteresis model, the
+    /// nominal plant m̂, b̂, k̂ and the gains derived from them); the model and [slave.nominal]
+    /// and the perturbation filter of the configuration give way to it.
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
 }
 
 /// What a run did, printed as `SLAVE SUMMARY {json}` at exit.
@@ -70,20 +76,36 @@ fn run_cli(args: &SlaveArgs) -> CliResult {
     cfg.validate().map_err(CliError::bad_input)?;
     if cfg.slave.driver.kind == DriverKind::Udp
         && args.model.is_none()
+        && args.calibration.is_none()
         && !args.hardware.allow_uncalibrated
     {
         return Err(CliError::bad_input(
-            "the udp driver needs a model of the rig's own stage: identify one from the rig's 0.5 Hz, 100 V peak-to-peak sawtooth record (`teleop identify`) and pass --model MODEL.json, or pass --allow-uncalibrated to use the simulated stage's",
+            "the udp driver needs a calibration of the rig's own stage: run `teleop calibrate --role slave --rig IP:PORT --output CAL.json` and pass --calibration CAL.json (or a hysteresis model with --model MODEL.json; --allow-uncalibrated uses the simulated stage's)",
         ));
     }
-    let model = match &args.model {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))?;
-            ModifiedPi::from_json(&text)
-                .map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))?
+    let read = |p: &PathBuf| {
+        std::fs::read_to_string(p).map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))
+    };
+    let model = match (&args.model, &args.calibration) {
+        (_, Some(p)) => {
+            let bad = |e: String| CliError::bad_input(format!("{}: {e}", p.display()));
+            let file = CalibrationFile::from_json(&read(p)?).map_err(bad)?;
+            let cal = file.slave().map_err(bad)?;
+            cal.apply(&mut cfg.slave.nominal, &mut cfg.slave.control);
+            cfg.validate().map_err(bad)?;
+            tracing::info!(
+                "calibration {}: m̂ {:.5} kg, b̂ {:.2} N·s/m, k̂ {} N/m, P_est filter {} Hz",
+                p.display(),
+                cfg.slave.nominal.mass_kg,
+                cfg.slave.nominal.damping_n_s_per_m,
+                cfg.slave.nominal.stiffness_n_per_m,
+                cfg.slave.control.perturbation_filter_hz
+            );
+            cal.model().map_err(bad)?
         }
-        None => {
+        (Some(p), None) => ModifiedPi::from_json(&read(p)?)
+            .map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))?,
+        (None, None) => {
             tracing::info!(
                 "identifying the hysteresis model from the simulated stage's sawtooth record"
             );

@@ -9,6 +9,7 @@ use teleop_common::stability::{
     analyze, min_master_damping, Analysis, EtaCondition, ETA_TOLERANCE, RELATIVE_TOLERANCE,
 };
 
+use teleop_common::calibration::CalibrationFile;
 use teleop_common::controller::margins::{margins, LinearStage, SlaveLaw};
 use teleop_common::exit::{CliError, CliResult};
 use teleop_link::node::load_config;
@@ -71,8 +72,13 @@ pub struct StabilityArgs {
     pub slave: bool,
     /// With --slave: periods by which the reading lags the stage (0: the sim driver; 1: the
     /// udp driver, which uses the rig's answer to the previous command).
-    #[arg(long, default_value_t = 0, requires = "slave")]
-    pub sensor_age: usize,
+    /// Default 0, or with --calibration the calibration's (the udp driver's one plus the rig's).
+    #[arg(long, requires = "slave")]
+    pub sensor_age: Option<usize>,
+    /// With --slave: the stage and the law from a calibration file (`teleop calibrate`): its
+    /// resonance and damping with k̂, its nominal plant and perturbation filter.
+    #[arg(long, requires = "slave")]
+    pub calibration: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
 }
@@ -272,21 +278,39 @@ fn print_text(an: &Analysis, design: Option<f64>) {
 
 /// `teleop stability --slave`: the slave loop's margins on the configured stage.
 fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliResult {
-    if a.sensor_age > 100 {
+    let mut cfg = cfg.clone();
+    let cal = match &a.calibration {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))?;
+            let bad = |e: String| CliError::bad_input(format!("{}: {e}", p.display()));
+            let file = CalibrationFile::from_json(&text).map_err(bad)?;
+            let s = file.slave().map_err(bad)?.clone();
+            s.apply(&mut cfg.slave.nominal, &mut cfg.slave.control);
+            Some(s)
+        }
+        None => None,
+    };
+    let age = a
+        .sensor_age
+        .unwrap_or_else(|| cal.as_ref().map_or(0, |c| c.margins.sensor_age_periods));
+    if age > 100 {
         return Err(CliError::bad_input(format!(
-            "--sensor-age {}: at most 100 periods",
-            a.sensor_age
+            "--sensor-age {age}: at most 100 periods"
         )));
     }
     let st = &cfg.slave.stage;
-    let stage = LinearStage {
-        mass_kg: st.mass_kg,
-        damping_n_s_per_m: st.damping_n_s_per_m,
-        stiffness_n_per_m: st.stiffness_n_per_m,
-        gain_ratio: 1.0,
-        inverse_gain_ratio: 1.0,
-        sensor_age_periods: a.sensor_age,
-        environment_n_per_m: 0.0,
+    let stage = match &cal {
+        Some(c) => c.linear_stage(age),
+        None => LinearStage {
+            mass_kg: st.mass_kg,
+            damping_n_s_per_m: st.damping_n_s_per_m,
+            stiffness_n_per_m: st.stiffness_n_per_m,
+            gain_ratio: 1.0,
+            inverse_gain_ratio: 1.0,
+            sensor_age_periods: age,
+            environment_n_per_m: 0.0,
+        },
     };
     let law = SlaveLaw {
         nominal: &cfg.slave.nominal,
@@ -295,19 +319,34 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
     };
     let m = margins(&law, &stage);
     if a.json {
-        print_json(&serde_json::to_value(&m).unwrap_or_default());
+        let mut j = serde_json::to_value(&m).unwrap_or_default();
+        if let Some(c) = &cal {
+            j["small_signal_gain_ratio"] = serde_json::json!(c.margins.small_signal_gain_ratio);
+        }
+        print_json(&j);
         return Ok(());
     }
     println!(
-        "slave loop at {} Hz on a stage of {} kg, {} N·s/m, {} N/m ({:.0} Hz, ζ {:.3}), sensor age {} period(s)",
+        "slave loop at {} Hz on {} stage of {:.5} kg, {:.2} N·s/m, {} N/m ({:.0} Hz, ζ {:.3}), sensor age {} period(s)",
         cfg.slave.control.rate_hz,
-        st.mass_kg,
-        st.damping_n_s_per_m,
-        st.stiffness_n_per_m,
+        if cal.is_some() { "the calibrated" } else { "a" },
+        stage.mass_kg,
+        stage.damping_n_s_per_m,
+        stage.stiffness_n_per_m,
         stage.resonance_hz(),
         stage.damping_ratio(),
-        a.sensor_age
+        age
     );
+    if let Some(c) = &cal {
+        println!(
+            "  law from the calibration: m̂ {:.5} kg, b̂ {:.2} N·s/m, k̂ {} N/m, P_est filter {} Hz; the stage's small-signal gain is {:.3}x the model's mean slope",
+            cfg.slave.nominal.mass_kg,
+            cfg.slave.nominal.damping_n_s_per_m,
+            cfg.slave.nominal.stiffness_n_per_m,
+            cfg.slave.control.perturbation_filter_hz,
+            c.margins.small_signal_gain_ratio
+        );
+    }
     println!(
         "  spectral radius {:.6}: {}",
         m.spectral_radius,

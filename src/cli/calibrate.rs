@@ -1,0 +1,342 @@
+//! `teleop calibrate --role slave`: the on-rig calibration of a stage through the node's own
+//! `udp` driver and packets. The experiment and its analysis are `common::calibration`'s; this
+//! runs the plan at the slave's control rate, watches every answer (missing replies,
+//! saturation, position limits: ramp down at the safe slew and exit 1), records everything to
+//! CSV and writes the calibration file.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use clap::Args;
+use teleop_common::calibration::{
+    analyse, check_reply, ramp_toward, AnalysisInputs, CalibrationFile, Plan, Reply, Row,
+};
+use teleop_common::exit::{CliError, CliResult};
+use teleop_common::hysteresis::IdentifyOptions;
+use teleop_link::node::load_config;
+use teleop_link::rt::{monotonic_ns, LoopTimer, Overrun};
+use teleop_link::udp_driver::UdpSlaveDriver;
+
+use super::io::{print_json, write_atomic};
+use super::plant::RoleArg;
+
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// Which rig: the slave's stage (the master's device is not calibrated yet).
+    #[arg(long, value_enum)]
+    pub role: RoleArg,
+    /// The rig's UDP address, IP:PORT (the slave packets of PROTOCOL.md).
+    #[arg(long, required_unless_present = "dry_run")]
+    pub rig: Option<String>,
+    /// The calibration file to write (JSON; `slave-node --calibration`).
+    #[arg(long, required_unless_present = "dry_run")]
+    pub output: Option<PathBuf>,
+    /// The record (CSV, one row per control period); default: beside --output, .csv.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Configuration file: [calibration] (the experiment), [slave.stage] (amplifier range),
+    /// [slave.nominal] (k̂), [slave.control] (rate, gains), [slave.driver] (bind, budget).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Print the plan (phases, durations, voltage ranges) and exit without driving anything.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// Print the calibration as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn calibrate_cmd(a: &CalibrateArgs) -> CliResult {
+    if a.role == RoleArg::Master {
+        return Err(CliError::bad_input(
+            "--role master: calibrating a master device is not implemented yet (issue 10); calibrate the slave's stage with --role slave",
+        ));
+    }
+    let mut cfg = load_config(a.config.as_deref())?;
+    if let Some(r) = &a.rig {
+        cfg.slave.driver.peer = r.clone();
+    }
+    cfg.validate().map_err(CliError::bad_input)?;
+    let st = &cfg.slave.stage;
+    let range = (st.voltage_min_v, st.voltage_max_v);
+    let rate = cfg.slave.control.rate_hz;
+    let dt = 1.0 / rate;
+    let p = &cfg.calibration;
+    if a.dry_run {
+        let plan = Plan::new(p, range, range.0, rate)
+            .map_err(|e| CliError::bad_input(format!("[calibration]: {e}")))?;
+        print!("{}", plan_text(&plan, rate));
+        return Ok(());
+    }
+    let (Some(rig), Some(output)) = (&a.rig, &a.output) else {
+        return Err(CliError::bad_input("--rig and --output are needed"));
+    };
+    let record = a
+        .record
+        .clone()
+        .unwrap_or_else(|| output.with_extension("csv"));
+    let mut d = UdpSlaveDriver::open(&cfg.slave.driver, range, dt)
+        .map_err(|e| CliError::bad_input(format!("udp driver: {e}")))?;
+    let (first, v0) = d
+        .probe(300)
+        .map_err(|e| CliError::failure(format!("calibrate: {e}")))?;
+    let plan = Plan::new(p, range, v0, rate)
+        .map_err(|e| CliError::bad_input(format!("[calibration]: {e}")))?;
+    eprintln!(
+        "calibrate: the rig at {rig} answers (stage at {:.3} um, amplifier at {:.2} V); {} phases, {:.1} s",
+        first.x_um,
+        v0,
+        plan.phases.len(),
+        plan.duration_s()
+    );
+    // The same thread setup as the nodes' loops (timer slack, SCHED_FIFO if configured).
+    teleop_link::rt::setup_thread(cfg.link.timer_slack_ns, cfg.link.rt_priority);
+    let run = run_plan(&mut d, &plan, p, rate, cfg.link.shared_host_spin_cap_us);
+    write_record(&record, &plan, &run.rows)?;
+    eprintln!("calibrate: record {}", record.display());
+    if let Some(reason) = run.abort {
+        return Err(CliError::failure(format!(
+            "calibrate: aborted at {:.2} s ({}): {reason}; voltage ramped down to {} V at {} V/s",
+            run.rows.last().map_or(0.0, |r| r.node_time_s),
+            run.rows
+                .last()
+                .map_or("start", |r| kind_name(&plan, r.phase)),
+            range.0,
+            p.ramp_slew_v_per_s
+        )));
+    }
+    eprintln!("calibrate: identifying the hysteresis model and fitting the dynamics");
+    let inputs = AnalysisInputs {
+        params: p,
+        identify: IdentifyOptions {
+            n_play: cfg.identification.n_play,
+            n_dead_zone: cfg.identification.n_dead_zone,
+            ..IdentifyOptions::default()
+        },
+        nominal_stiffness_n_per_m: cfg.slave.nominal.stiffness_n_per_m,
+        impedance: &cfg.slave.impedance,
+        control: &cfg.slave.control,
+        driver_sensor_age: 1,
+    };
+    let cal = analyse(&plan, &run.rows, &inputs, rig, range)
+        .map_err(|e| CliError::failure(format!("calibrate: {e}")))?;
+    let file = CalibrationFile::new(cal);
+    write_atomic(output, file.to_json().as_bytes())?;
+    let Some(s) = &file.slave else {
+        return Err(CliError::failure("calibrate: no slave part"));
+    };
+    if a.json {
+        print_json(&serde_json::to_value(&file).unwrap_or_default());
+    } else {
+        let f = &s.stage;
+        println!(
+            "stage: mean gain {:.4} um/V (PI model: RMS {:.2} %, max {:.2} % of {:.1} um), small-signal gain {:.4} um/V, resonance {:.1} Hz, ζ {:.4}, sensor age {} period(s), noise {:.2} nm",
+            f.gain_um_per_v,
+            f.model_rms_pct,
+            f.model_max_pct,
+            f.travel_um,
+            f.small_signal_gain_um_per_v,
+            f.resonance_hz,
+            f.damping_ratio,
+            f.sensor_age_periods,
+            f.sensor_noise_um * 1e3
+        );
+        println!(
+            "  fit {:.1} % (worst point); across the points resonance ±{:.1} %, ζ ±{:.1} %, small-signal gain ±{:.1} %; confidence {:.2}",
+            f.fit_pct,
+            f.resonance_spread_pct,
+            f.damping_spread_pct,
+            f.small_signal_gain_spread_pct,
+            f.confidence
+        );
+        println!(
+            "nominal: m̂ {:.5} kg ({} × identified), b̂ {:.2} N·s/m, k̂ {} N/m; perturbation filter {} Hz",
+            s.nominal.mass_kg,
+            s.control.mass_fraction,
+            s.nominal.damping_n_s_per_m,
+            s.nominal.stiffness_n_per_m,
+            s.control.perturbation_filter_hz
+        );
+        let m = &s.margins;
+        println!(
+            "margins (sensor age {}): gain {:.3}x … {:.3}x (the stage sits at {:.3}x), resonance {:.0} %, damping {:.0} %",
+            m.sensor_age_periods,
+            m.gain_margin_low,
+            m.gain_margin_high,
+            m.small_signal_gain_ratio,
+            m.resonance_margin_pct,
+            m.damping_margin_pct
+        );
+        println!("wrote {}", output.display());
+    }
+    let c = d.counts();
+    eprintln!(
+        "calibrate: {} commands, {} replies, {} missing, {} late",
+        c.commands, c.replies, c.missing, c.late
+    );
+    Ok(())
+}
+
+fn kind_name(plan: &Plan, phase: usize) -> &'static str {
+    use teleop_common::calibration::PhaseKind::*;
+    match plan.phases[phase].kind {
+        Ramp => "ramp",
+        Settle => "settle",
+        Noise => "noise hold",
+        Sawtooth => "sawtooth",
+        SmallSignal => "small-signal PRBS",
+    }
+}
+
+/// The plan as `--dry-run` prints it.
+fn plan_text(plan: &Plan, rate: f64) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "calibration plan at {rate} Hz: {:.1} s, {} control periods",
+        plan.duration_s(),
+        plan.ticks()
+    );
+    for (i, ph) in plan.phases.iter().enumerate() {
+        let (lo, hi) = ph.v_range();
+        let _ = writeln!(
+            s,
+            "  {:>2}. {:<18} {:>7.2} s … {:>7.2} s ({:>5.2} s)  {:>6.1} … {:>6.1} V",
+            i + 1,
+            kind_name(plan, i),
+            ph.start_s,
+            ph.start_s + ph.duration_s,
+            ph.duration_s,
+            lo,
+            hi
+        );
+    }
+    let _ = writeln!(
+        s,
+        "(the first ramp starts from the voltage the rig reports; the last one ends at rest)"
+    );
+    s
+}
+
+struct RunOutcome {
+    rows: Vec<Row>,
+    abort: Option<String>,
+}
+
+/// Runs the plan at `rate`; on a reason to stop, ramps down at the safe slew and says why.
+fn run_plan(
+    d: &mut UdpSlaveDriver,
+    plan: &Plan,
+    p: &teleop_common::calibration::CalibrationParams,
+    rate: f64,
+    spin_us: u64,
+) -> RunOutcome {
+    let dt = 1.0 / rate;
+    let ticks = plan.ticks();
+    let mut rows = Vec::with_capacity(ticks);
+    let mut timer = LoopTimer::with_overrun(dt, spin_us, Overrun::Skip);
+    let start = monotonic_ns();
+    let mut missed = 0u32;
+    let mut abort = None;
+    let mut last_v = plan.command(0).1;
+    let mut phase_seen = usize::MAX;
+    let mut next_progress = 0.0;
+    for k in 0..ticks {
+        timer.wait();
+        let (phase, v) = plan.command(k);
+        if phase != phase_seen {
+            phase_seen = phase;
+            let ph = &plan.phases[phase];
+            let (lo, hi) = ph.v_range();
+            eprintln!(
+                "calibrate: {:>5.1} s  phase {}/{} {} ({:.1} s, {:.1} … {:.1} V)",
+                ph.start_s,
+                phase + 1,
+                plan.phases.len(),
+                kind_name(plan, phase),
+                ph.duration_s,
+                lo,
+                hi
+            );
+        }
+        let t = (monotonic_ns() - start) as f64 * 1e-9;
+        if t >= next_progress {
+            eprintln!(
+                "calibrate: {:>3.0} % ({t:.0} s of {:.0} s)",
+                100.0 * k as f64 / ticks as f64,
+                plan.duration_s()
+            );
+            next_progress += 5.0;
+        }
+        let reply = d.command(v).map(|r| Reply {
+            rig_time_s: (r.rig_time_ns > 0).then_some(r.rig_time_ns as f64 * 1e-9),
+            x_um: r.x_um,
+            f_e_n: r.f_e_n,
+            applied_v: r.applied_v,
+        });
+        rows.push(Row {
+            phase,
+            node_time_s: t,
+            command_v: v,
+            reply,
+        });
+        last_v = reply.map_or(v, |r| r.applied_v);
+        match reply {
+            None => {
+                missed += 1;
+                if missed > p.max_missed_in_a_row {
+                    abort = Some(format!("{missed} replies in a row missing from the rig"));
+                    break;
+                }
+            }
+            Some(r) => {
+                missed = 0;
+                if let Err(e) = check_reply(p, v, &r) {
+                    abort = Some(e);
+                    break;
+                }
+            }
+        }
+    }
+    if abort.is_some() {
+        // Ramp down from where the amplifier is, whatever the rig answers.
+        let rest = plan.phases.last().map_or(0.0, |ph| ph.to_v);
+        let mut v = last_v;
+        while (v - rest).abs() > 1e-9 {
+            timer.wait();
+            v = ramp_toward(v, rest, p.ramp_slew_v_per_s, dt);
+            let _ = d.command(v);
+        }
+    }
+    RunOutcome { rows, abort }
+}
+
+fn write_record(path: &Path, plan: &Plan, rows: &[Row]) -> CliResult {
+    let mut s = String::with_capacity(rows.len() * 80);
+    s.push_str("phase,kind,node_time_s,command_v,replied,rig_time_s,x_um,f_e_n,applied_v\n");
+    for r in rows {
+        let (ok, rt, x, f, v) = match r.reply {
+            Some(p) => (
+                1,
+                p.rig_time_s.unwrap_or(f64::NAN),
+                p.x_um,
+                p.f_e_n,
+                p.applied_v,
+            ),
+            None => (0, f64::NAN, f64::NAN, f64::NAN, f64::NAN),
+        };
+        let _ = writeln!(
+            s,
+            "{},{},{:.7},{:.6},{ok},{:.9},{:.6},{:.6},{:.6}",
+            r.phase,
+            kind_name(plan, r.phase),
+            r.node_time_s,
+            r.command_v,
+            rt,
+            x,
+            f,
+            v
+        );
+    }
+    write_atomic(path, s.as_bytes())
+}
