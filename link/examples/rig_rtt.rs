@@ -50,6 +50,7 @@ fn main() {
         let role = PlantRole::Slave {
             params: Config::default().sim_slave(),
             contact: true,
+            sensor_age_periods: 0,
         };
         let _ = serve(&rig, &role, 1, &stop_rig);
     });

@@ -27,6 +27,9 @@ pub enum PlantRole {
     Slave {
         params: SimSlaveParams,
         contact: bool,
+        /// The rig reports the position (and force) measured this many commands ago: a
+        /// sensor chain with its own latency (`--sensor-age-periods`).
+        sensor_age_periods: usize,
     },
     /// The master device with the simulated operator performing `scenario`.
     Master {
@@ -96,9 +99,9 @@ pub fn serve_with(
 ) -> std::io::Result<PlantCounts> {
     let mut first_ns: Option<u64> = None;
     let mut plant = match role {
-        PlantRole::Slave { params, contact } => {
-            Plant::Slave(Box::new(SimSlave::new(params, *contact, seed)))
-        }
+        PlantRole::Slave {
+            params, contact, ..
+        } => Plant::Slave(Box::new(SimSlave::new(params, *contact, seed))),
         PlantRole::Master { params, scenario } => {
             Plant::Master(Box::new(SimMaster::new(params, *scenario, seed)))
         }
@@ -107,6 +110,15 @@ pub fn serve_with(
     let mut counts = PlantCounts::default();
     let mut buf = [0u8; 256];
     let mut last_ns: Option<u64> = None;
+    let age = match role {
+        PlantRole::Slave {
+            sensor_age_periods, ..
+        } => *sensor_age_periods,
+        PlantRole::Master { .. } => 0,
+    };
+    // The last `age + 1` measurements, oldest first.
+    let mut aged: std::collections::VecDeque<teleop_common::driver::SlaveSensors> =
+        std::collections::VecDeque::with_capacity(age + 1);
     while !shutdown.requested() {
         let (n, from): (usize, SocketAddr) = match socket.recv_from(&mut buf) {
             Ok(r) => r,
@@ -131,7 +143,12 @@ pub fn serve_with(
                 Ok(cmd) => {
                     counts.commands += 1;
                     last_ns = Some(now);
-                    let s = p.read(elapsed).unwrap_or_default();
+                    let fresh = p.read(elapsed).unwrap_or_default();
+                    if aged.len() > age {
+                        aged.pop_front();
+                    }
+                    aged.push_back(fresh);
+                    let s = aged.front().copied().unwrap_or(fresh);
                     let applied = if cmd.flags & FLAG_PROBE != 0 {
                         counts.probes += 1;
                         p.stage().voltage_v()
@@ -228,6 +245,7 @@ mod tests {
         let role = PlantRole::Slave {
             params: Config::default().sim_slave(),
             contact: false,
+            sensor_age_periods: 0,
         };
         let h = std::thread::spawn(move || serve(&server, &role, 1, &stop).unwrap());
         let node = UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -268,6 +286,47 @@ mod tests {
             probe.x_um > second.x_um,
             "100 V held since the second command"
         );
+        shutdown.request();
+        h.join().unwrap();
+    }
+
+    /// `--sensor-age-periods 1`: each answer carries the measurement the previous command's
+    /// arrival took, so the 60 V step shows one answer later than on a rig without that age.
+    #[test]
+    fn a_sensor_age_delays_the_reported_position_by_that_many_commands() {
+        let server = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let addr = server.local_addr().unwrap();
+        let shutdown = Shutdown::manual();
+        let stop = shutdown.clone();
+        let role = PlantRole::Slave {
+            params: Config::default().sim_slave(),
+            contact: false,
+            sensor_age_periods: 1,
+        };
+        let h = std::thread::spawn(move || serve(&server, &role, 1, &stop).unwrap());
+        let node = UdpSocket::bind("127.0.0.1:0").unwrap();
+        node.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        let mut seq = 0;
+        let mut send = |voltage_v: f64| {
+            seq += 1;
+            let mut b = [0u8; hil_packet::SLAVE_COMMAND_LEN];
+            SlaveCommandPacket {
+                flags: 0,
+                seq,
+                node_time_ns: 0,
+                voltage_v,
+                period_s: 1e-4,
+            }
+            .encode(&mut b);
+            node.send_to(&b, addr).unwrap();
+            let mut r = [0u8; 64];
+            let (n, _) = node.recv_from(&mut r).unwrap();
+            std::thread::sleep(Duration::from_millis(50));
+            hil_packet::SlaveSensorPacket::decode(&r[..n]).unwrap().x_um
+        };
+        let (a, b, c) = (send(60.0), send(60.0), send(60.0));
+        assert!(a.abs() < 1.0 && b.abs() < 1.0, "{a} {b}: one command old");
+        assert!(c > 30.0, "60 V held since the first command: {c} um");
         shutdown.request();
         h.join().unwrap();
     }

@@ -66,6 +66,10 @@ pub struct ServeArgs {
     /// Slave: strain-gauge noise, standard deviation (µm; configured: 0.002).
     #[arg(long, value_name = "UM")]
     pub sensor_noise: Option<f64>,
+    /// Slave: report the position measured this many commands ago (a sensor chain's own
+    /// latency, on top of the one period every udp rig has; default 0).
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub sensor_age_periods: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -95,9 +99,16 @@ pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
         }),
         sensor_noise_um: a.sensor_noise,
     };
-    if variant != StageVariant::default() && a.role == RoleArg::Master {
+    if a.sensor_age_periods > 100 {
+        return Err(CliError::bad_input(format!(
+            "--sensor-age-periods {}: at most 100",
+            a.sensor_age_periods
+        )));
+    }
+    if (variant != StageVariant::default() || a.sensor_age_periods > 0) && a.role == RoleArg::Master
+    {
         return Err(CliError::bad_input(
-            "--gain, --resonance, --zeta, --hysteresis and --sensor-noise describe the slave's stage: use them with --role slave",
+            "--gain, --resonance, --zeta, --hysteresis, --sensor-noise and --sensor-age-periods describe the slave's stage: use them with --role slave",
         ));
     }
     let mut slave = cfg.for_scenario(scenario).sim_slave();
@@ -109,6 +120,7 @@ pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
         RoleArg::Slave => PlantRole::Slave {
             params: slave,
             contact: scenario.has_contact(),
+            sensor_age_periods: a.sensor_age_periods,
         },
         RoleArg::Master => PlantRole::Master {
             params: cfg.for_scenario(scenario).sim_master(),
