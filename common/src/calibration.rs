@@ -974,6 +974,46 @@ pub fn gain_rule(
     )))
 }
 
+/// The plan run in-process against the simulated stage, answering as a udp rig does
+/// (PROTOCOL.md: measure on the command's arrival, answer, then apply), with `rig_age` commands
+/// of the rig's own sensor age: the record `teleop calibrate` would take of that stage, on a
+/// perfect clock (the plant-family test calibrates each stage with it).
+pub fn record_on_simulated_stage(
+    plan: &Plan,
+    params: &crate::driver::SimSlaveParams,
+    seed: u64,
+    rig_age: usize,
+) -> Vec<Row> {
+    use crate::driver::{Hardware, SimSlave, SlaveDriver};
+    let dt = 1.0 / plan.rate_hz;
+    let mut rig = SimSlave::new(params, false, seed);
+    let mut aged = std::collections::VecDeque::with_capacity(rig_age + 1);
+    (0..plan.ticks())
+        .map(|k| {
+            let (phase, v) = plan.command(k);
+            let s = rig.read(dt).unwrap_or_default();
+            if aged.len() > rig_age {
+                aged.pop_front();
+            }
+            aged.push_back(s);
+            let m = aged.front().copied().unwrap_or(s);
+            let applied = rig.write(v).unwrap_or(v);
+            let t = k as f64 * dt;
+            Row {
+                phase,
+                node_time_s: t,
+                command_v: v,
+                reply: Some(Reply {
+                    rig_time_s: Some(t),
+                    x_um: m.x_um,
+                    f_e_n: m.f_e_n,
+                    applied_v: applied,
+                }),
+            }
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

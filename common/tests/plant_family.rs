@@ -1,17 +1,20 @@
 //! The slave loop on a family of stages it was not tuned on (issue 10): 24 stages drawn, seeded,
 //! across gain 0.6–1.6 µm/V, resonance 250–550 Hz, ζ 0.05–0.25, hysteresis Preisach /
-//! asymmetric Bouc–Wen / none, sensor noise 1–10 nm and sensor age 0–1 period. With the
-//! hysteresis model identified on each stage's own sawtooth record (the start-up
-//! identification, on that stage: the hysteresis part of a calibration; the nominal dynamics
-//! stay the shipped ones), free motion without delay tracks within 0.05 µm RMSE, chatters at
-//! most 2× the built-in stage at the same sensor noise (per µm/V of gain), and delayed contact
-//! stays stable. With the built-in stage's
-//! model instead, on stages whose gain is off by up to ±40 %, the loop stays stable within
-//! 0.5 µm RMSE. Prints the table.
+//! asymmetric Bouc–Wen / none, sensor noise 1–10 nm and sensor age 0–1 period. Each stage is
+//! calibrated as `teleop calibrate` would on its rig (`calibration::record_on_simulated_stage`:
+//! the same plan, answered in-process as a udp rig answers, with the stage's sensor age; then
+//! `calibration::analyse`: its PI model, nominal m̂, b̂, k̂ and P_est filter); with that
+//! calibration, free motion without delay tracks within 0.05 µm RMSE, chatters at most 2× the
+//! built-in stage at the same sensor noise (per µm/V of gain), and delayed contact stays
+//! stable. With the built-in stage's model instead, on stages whose gain is off by up to
+//! ±40 %, the loop stays stable within 0.5 µm RMSE. Prints the tables.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use teleop_common::calibration::{analyse, record_on_simulated_stage, AnalysisInputs, Plan};
 use teleop_common::config::Config;
+use teleop_common::hysteresis::{IdentifyOptions, LinearModel};
 use teleop_common::plant::Scenario;
 use teleop_common::sim::{self, ModelSource, SweepResult, SweepRun};
 use teleop_common::stage_identification::startup_model;
@@ -104,16 +107,104 @@ fn reference_of(s: &Stage) -> SweepRun {
 /// volts). Against the built-in stage at its own 2 nm of noise alone, the noisier stages fail
 /// by noise, not by a limit cycle: at 9.8 nm a calibrated stage chatters 319 V/s where the
 /// built-in one at 9.8 nm chatters about as much.
+/// `s` calibrated on its simulated rig: the model, and the overrides of the nominal plant and
+/// the P_est filter the gain rule derived.
+fn calibrate(s: &Stage) -> (teleop_common::calibration::SlaveCalibration, SweepRun) {
+    let base = Config::default();
+    let free = run_of(s, Scenario::FreeMotion);
+    let (cfg, _) = free.resolve(&base).unwrap();
+    let st = &cfg.slave.stage;
+    let range = (st.voltage_min_v, st.voltage_max_v);
+    let rate = cfg.slave.control.rate_hz;
+    let plan = Plan::new(&cfg.calibration, range, range.0, rate).unwrap();
+    let rows = record_on_simulated_stage(&plan, &cfg.sim_slave(), 77, s.age);
+    let inputs = AnalysisInputs {
+        params: &cfg.calibration,
+        identify: IdentifyOptions {
+            n_play: cfg.identification.n_play,
+            n_dead_zone: cfg.identification.n_dead_zone,
+            ..IdentifyOptions::default()
+        },
+        nominal_stiffness_n_per_m: cfg.slave.nominal.stiffness_n_per_m,
+        impedance: &cfg.slave.impedance,
+        control: &cfg.slave.control,
+        // The sim driver reads in lockstep: no age beyond the rig's own.
+        driver_sensor_age: 0,
+    };
+    let cal = analyse(&plan, &rows, &inputs, "simulated", range)
+        .unwrap_or_else(|e| panic!("{}: {e}", s.name));
+    (cal, free)
+}
+
+fn calibrated(run: SweepRun, cal: &teleop_common::calibration::SlaveCalibration) -> SweepRun {
+    run.with("slave.nominal.mass_kg", cal.nominal.mass_kg)
+        .with(
+            "slave.nominal.damping_n_s_per_m",
+            cal.nominal.damping_n_s_per_m,
+        )
+        .with(
+            "slave.nominal.stiffness_n_per_m",
+            cal.nominal.stiffness_n_per_m,
+        )
+        .with(
+            "slave.control.perturbation_filter_hz",
+            cal.control.perturbation_filter_hz,
+        )
+}
+
 #[test]
 fn calibrated_stages_of_the_family_track_without_limit_cycles_and_stay_stable_in_contact() {
     let stages = draw(24, 10);
+    let cals: Vec<_> = stages.par_iter().map(calibrate).collect();
+    let builtin = Config::default();
+    let reference_model = startup_model(&builtin.slave.stage, &builtin.identification).unwrap();
     let mut runs = vec![];
-    for s in &stages {
-        runs.push(run_of(s, Scenario::FreeMotion));
-        runs.push(run_of(s, Scenario::Contact));
+    let mut models = vec![];
+    for (s, (cal, free)) in stages.iter().zip(&cals) {
+        let model = cal.model().unwrap();
+        let linear = LinearModel {
+            gain: cal.stage.gain_um_per_v,
+            offset: 0.0,
+        };
+        runs.push(calibrated(free.clone(), cal));
+        runs.push(calibrated(run_of(s, Scenario::Contact), cal));
         runs.push(reference_of(s));
+        models.push((model.clone(), linear));
+        models.push((model, linear));
+        models.push(reference_model.clone());
     }
-    let results = sweep(&runs, &ModelSource::StartUp);
+    println!("| stage | gain um/V | calibrated | resonance Hz | calibrated | zeta | calibrated | age | calibrated | noise nm | calibrated |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    for (s, (cal, _)) in stages.iter().zip(&cals) {
+        let f = &cal.stage;
+        println!(
+            "| {} | {:.3} | {:.3} | {:.1} | {:.1} | {:.3} | {:.3} | {} | {} | {:.1} | {:.1} |",
+            s.name,
+            s.gain_um_per_v,
+            f.gain_um_per_v,
+            s.resonance_hz,
+            f.resonance_hz,
+            s.zeta,
+            f.damping_ratio,
+            s.age,
+            f.sensor_age_periods,
+            s.noise_nm,
+            f.sensor_noise_um * 1e3
+        );
+        // The calibration finds the stage: the mean gain within 3 % (the Bouc–Wen loop's mean
+        // slope is not exactly g/1.22), resonance 1 %, ζ 10 %, the age, the noise within 0.5 nm.
+        let near = |got: f64, want: f64, rel: f64| (got / want - 1.0).abs() <= rel;
+        assert!(
+            near(f.gain_um_per_v, s.gain_um_per_v, 0.03)
+                && near(f.resonance_hz, s.resonance_hz, 0.01)
+                && near(f.damping_ratio, s.zeta, 0.10)
+                && f.sensor_age_periods == s.age
+                && (f.sensor_noise_um * 1e3 - s.noise_nm).abs() <= 0.5,
+            "{}: {f:?}",
+            s.name
+        );
+    }
+    let results = sweep(&runs, &ModelSource::PerRun(models));
     println!("| stage | gain um/V | resonance Hz | zeta | hysteresis | noise nm | age | free RMSE um | free max um | chattering V/s | built-in at that noise V/s | contact stable | contact RMSE um |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut failures = vec![];

@@ -222,6 +222,8 @@ pub enum ModelSource {
     StartUp,
     /// One model for every run (its linear model for the no-feedforward ablation too).
     Fixed(Box<ModifiedPi>, LinearModel),
+    /// One model per run, in the runs' order (each stage's own calibration).
+    PerRun(Vec<(ModifiedPi, LinearModel)>),
 }
 
 /// One finished run: its parameters, the configuration's delays and force scale, metrics and
@@ -258,7 +260,7 @@ pub fn sweep(
         serde_json::to_string(&(&cfg.slave.stage, &cfg.identification)).unwrap_or_default()
     };
     let identified: BTreeMap<String, (ModifiedPi, LinearModel)> = match models {
-        ModelSource::Fixed(..) => BTreeMap::new(),
+        ModelSource::Fixed(..) | ModelSource::PerRun(_) => BTreeMap::new(),
         ModelSource::StartUp => {
             let mut distinct: BTreeMap<String, &Config> = BTreeMap::new();
             for (cfg, _) in &resolved {
@@ -274,11 +276,18 @@ pub fn sweep(
                 .collect::<Result<_, _>>()?
         }
     };
+    if let ModelSource::PerRun(m) = models {
+        if m.len() != runs.len() {
+            return Err(format!("{} models for {} runs", m.len(), runs.len()));
+        }
+    }
     runs.par_iter()
         .zip(resolved.par_iter())
-        .map(|(r, (cfg, opts))| {
+        .enumerate()
+        .map(|(i, (r, (cfg, opts)))| {
             let (model, linear) = match models {
                 ModelSource::Fixed(m, l) => (m.as_ref(), l),
+                ModelSource::PerRun(m) => (&m[i].0, &m[i].1),
                 ModelSource::StartUp => {
                     let (m, l) = &identified[&key(cfg)];
                     (m, l)
