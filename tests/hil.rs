@@ -677,3 +677,101 @@ fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
         free.position_rmse_um
     );
 }
+
+/// `teleop calibrate` stops safely: a stage that reads outside the configured position limits
+/// aborts the experiment (exit 1, one line saying why), the voltage is ramped down to rest
+/// (a probe afterwards finds the amplifier at 0 V), and the record is kept; `--dry-run` prints
+/// the plan without a rig; `--role master` is refused (exit 2).
+#[test]
+fn calibrate_aborts_outside_the_limits_and_ramps_the_voltage_down() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let plant = start(
+        d,
+        "plant",
+        &[],
+        &bin("teleop"),
+        &[
+            "plant",
+            "serve",
+            "--role",
+            "slave",
+            "--listen",
+            "127.0.0.1:0",
+            "--scenario",
+            "free-motion",
+        ],
+    );
+    let rig = plant
+        .wait_line("PLANT READY ", Duration::from_secs(20))
+        .unwrap()["listen"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    std::fs::write(
+        d.join("limits.toml"),
+        "[calibration]\nposition_max_um = 20.0\n",
+    )
+    .unwrap();
+    let out = teleop(
+        d,
+        &[
+            "calibrate",
+            "--role",
+            "slave",
+            "--rig",
+            &rig,
+            "--output",
+            "cal.json",
+            "--config",
+            "limits.toml",
+        ],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    let last = err.trim().lines().last().unwrap_or_default().to_string();
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        last.contains("aborted")
+            && last.contains("position_max_um")
+            && last.contains("ramped down"),
+        "{last}"
+    );
+    assert!(
+        !d.join("cal.json").exists(),
+        "no calibration from an aborted run"
+    );
+    assert!(d.join("cal.csv").exists(), "the record is kept");
+    // The amplifier is back at rest.
+    let params = teleop_common::driver::DriverParams {
+        peer: rig.clone(),
+        bind: "127.0.0.1:0".into(),
+        reply_budget_us: 20_000,
+        ..Default::default()
+    };
+    let mut probe =
+        teleop_link::udp_driver::UdpSlaveDriver::open(&params, (0.0, 100.0), 1e-4).unwrap();
+    let (_, v) = probe.probe(100).unwrap();
+    assert!(v.abs() < 1e-9, "amplifier at {v} V after the abort");
+
+    let plan = crate::util::ok(&teleop(d, &["calibrate", "--role", "slave", "--dry-run"]));
+    assert!(
+        plan.contains("sawtooth") && plan.contains("small-signal PRBS"),
+        "{plan}"
+    );
+    crate::util::bad_input(
+        &teleop(
+            d,
+            &[
+                "calibrate",
+                "--role",
+                "master",
+                "--rig",
+                &rig,
+                "--output",
+                "m.json",
+            ],
+        ),
+        "not implemented",
+    );
+}
