@@ -22,7 +22,7 @@ import sys
 import threading
 import time
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 
 # Little-endian, fixed-size (PROTOCOL.md): the common header is version u16, kind u8, seq u64,
 # sent_ns u64, echo_ns u64, echo_hold_ns u64 (35 bytes).
@@ -32,16 +32,28 @@ MESSAGES = {
     # key suffix: (kind, struct format, body field names)
     "master_to_slave": (
         1,
-        HEADER + "ddddBQ",
-        ("theta_rad", "theta_dot_rad_s", "f_h_n", "f_e_d_echo_n", "flags", "session"),
+        HEADER + "ddddBQdddB",
+        (
+            "theta_rad",
+            "theta_dot_rad_s",
+            "f_h_n",
+            "f_e_d_echo_n",
+            "flags",
+            "session",
+            "damping_n_m_s_per_rad",
+            "energy_in_j",
+            "energy_out_j",
+            "stabilizer",
+        ),
     ),
     "slave_to_master": (
         2,
-        HEADER + "dddBQ",
-        ("x_s_um", "xdot_s_um_s", "f_e_n", "mode", "session"),
+        HEADER + "dddBQdd",
+        ("x_s_um", "xdot_s_um_s", "f_e_n", "mode", "session", "energy_in_j", "energy_out_j"),
     ),
 }
 MODES = {0: "waiting", 1: "aligning", 2: "engaged", 3: "safe", 4: "estop"}
+STABILIZERS = {0: "llewellyn", 1: "adaptive", 2: "tdpa"}
 
 
 class Stream:
@@ -62,13 +74,15 @@ class Stream:
     def on_sample(self, sample):
         data = sample.payload.to_bytes()
         with self.lock:
+            # The version first: another version's messages have other sizes.
+            if len(data) >= 2 and struct.unpack_from("<H", data)[0] != PROTOCOL_VERSION:
+                version = struct.unpack_from("<H", data)[0]
+                self.reject("version", f"version {version}, expected {PROTOCOL_VERSION}")
+                return
             if len(data) != self.size:
                 self.reject("size", f"{len(data)} bytes, expected {self.size}")
                 return
             msg = dict(zip(self.fields, struct.unpack(self.fmt, data)))
-            if msg["version"] != PROTOCOL_VERSION:
-                self.reject("version", f"version {msg['version']}, expected {PROTOCOL_VERSION}")
-                return
             if msg["kind"] != self.kind:
                 self.reject("kind", f"kind {msg['kind']}, expected {self.kind}")
                 return
@@ -97,7 +111,9 @@ def describe(name, msg):
         )
     return (
         f"theta {msg['theta_rad']:8.5f} rad  f_h {msg['f_h_n']:7.4f} N  "
-        f"feedback {'on' if msg['flags'] & 1 else 'off'}"
+        f"feedback {'on' if msg['flags'] & 1 else 'off'}  "
+        f"b_m {msg['damping_n_m_s_per_rad']:.3f} N*m*s/rad "
+        f"({STABILIZERS.get(msg['stabilizer'], msg['stabilizer'])})"
     )
 
 

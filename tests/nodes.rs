@@ -603,8 +603,8 @@ fn master_and_slave_on_two_network_namespaces() {
     assert!(metrics.position_rmse_um < 1.0, "{metrics:?}");
 }
 
-/// Malformed and wrong-version messages published on both nodes' keys mid-run by a third Zenoh
-/// session, and well-formed ones from another session that would drive the stage to 80 µm
+/// Malformed and wrong-version messages (half of them as a protocol-2 peer sends them)
+/// published on both nodes' keys mid-run by a third Zenoh session, and well-formed ones from another session that would drive the stage to 80 µm
 /// (θ = 2.5 rad, sequence numbers far ahead): every one is counted by the node it reaches as
 /// rejected or foreign, and nothing else moves (the slave stays engaged, no safe entry, no
 /// jump in the reference or the stage).
@@ -690,8 +690,22 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
     for k in 0..EACH {
         for (key, good) in keys.iter().zip(&good) {
             let short = good[..good.len() - 1 - (k as usize % 5)].to_vec();
-            let mut version = good.clone();
-            version[0] = 3 + k as u8 % 7; // never this build's 2
+            // Half of them as a version-2 peer sends them (its sizes, 76 and 68 bytes), the
+            // others from a future version: never this build's 3.
+            let version = if k % 2 == 0 {
+                let v2_len = if key.ends_with("master_to_slave") {
+                    76
+                } else {
+                    68
+                };
+                let mut v = good[..v2_len].to_vec();
+                v[..2].copy_from_slice(&2u16.to_le_bytes());
+                v
+            } else {
+                let mut v = good.clone();
+                v[0] = 4 + k as u8 % 7;
+                v
+            };
             let mut kind = good.clone();
             kind[2] = 7;
             let mut nan = good.clone();

@@ -53,9 +53,10 @@ pub fn client_summary(out: &Output) -> Value {
 }
 
 /// Both streams near the exchange rate (1000 Hz), every message well formed, protocol
-/// version 2 and the documented sizes, and values a running pair has.
+/// version 3 and the documented sizes, and values a running pair has (the master's b̄m and
+/// stabiliser, the ports' energies).
 pub fn assert_pair_seen(s: &Value) {
-    for (key, bytes) in [("master_to_slave", 76), ("slave_to_master", 68)] {
+    for (key, bytes) in [("master_to_slave", 101), ("slave_to_master", 84)] {
         let st = &s["streams"][key];
         let rate = st["rate_hz"].as_f64().unwrap();
         assert!((900.0..=1100.0).contains(&rate), "{key}: {rate} Hz: {st}");
@@ -64,7 +65,11 @@ pub fn assert_pair_seen(s: &Value) {
             assert_eq!(n, 0, "{key}: {what} rejected");
         }
         let last = &st["last"];
-        assert_eq!(last["version"], 2, "{key}");
+        assert_eq!(last["version"], 3, "{key}");
+        for e in ["energy_in_j", "energy_out_j"] {
+            let v = last[e].as_f64().unwrap();
+            assert!(v.is_finite() && v >= 0.0, "{key} {e}: {last}");
+        }
         assert!(last["seq"].as_u64().unwrap() > 1000, "{key}: {last}");
         assert_ne!(last["session"], 0, "{key}");
     }
@@ -80,6 +85,9 @@ pub fn assert_pair_seen(s: &Value) {
     );
     let theta = m2s["theta_rad"].as_f64().unwrap();
     assert!(theta.is_finite() && theta.abs() < 10.0, "theta {theta}");
+    // The shipped llewellyn design: b̄m = 0.7 N·m·s/rad, stabiliser code 0.
+    assert_eq!(m2s["damping_n_m_s_per_rad"], 0.7, "{m2s}");
+    assert_eq!(m2s["stabilizer"], 0, "{m2s}");
 }
 
 #[test]

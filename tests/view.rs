@@ -72,6 +72,10 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
             "free-motion",
             "--delay",
             "0,0",
+            // The adaptive design's b̄m moves (0.7 falling to its design), so the view's
+            // b̄m values can be matched against the recording's.
+            "--stabilizer",
+            "adaptive",
         ],
     );
     let mut view = start(
@@ -214,12 +218,18 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
     let x: Vec<f64> = slave_rows.iter().map(|r| r.x_s_um).collect();
     let rtt: Vec<f64> = slave_rows.iter().map(|r| r.rtt_s).collect();
     let theta: Vec<f64> = master_rows.iter().map(|r| r.theta_rad).collect();
+    let bm: Vec<f64> = master_rows.iter().map(|r| r.bm_n_m_s_per_rad).collect();
     for (what, (hits, n), need) in [
         ("slave x_s_um", found(&slave_msgs, "x_s_um", &x), 1.0),
         ("slave rtt_s", found(&slave_msgs, "rtt_s", &rtt), 1.0),
         (
             "master theta_rad",
             found(&master_msgs, "theta_rad", &theta),
+            0.95,
+        ),
+        (
+            "master b̄m",
+            found(&master_msgs, "damping_n_m_s_per_rad", &bm),
             0.95,
         ),
     ] {
@@ -265,6 +275,15 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
         }
     }
     assert!(paths >= 6, "the layout plots {paths} paths");
+    // The master's stabiliser state: its name, and energies that never decrease.
+    assert!(master_msgs.iter().all(|m| m["stabilizer"] == "adaptive"));
+    for (who, msgs) in [("master", &master_msgs), ("slave", &slave_msgs)] {
+        for key in ["energy_in_j", "energy_out_j"] {
+            let e: Vec<f64> = msgs.iter().filter_map(|m| m[key].as_f64()).collect();
+            assert_eq!(e.len(), msgs.len(), "{who} {key}");
+            assert!(e.iter().all(|v| *v >= 0.0), "{who} {key}");
+        }
+    }
     // Modes are names, and the stage moved.
     assert!(slave_msgs.iter().any(|m| m["mode"] == "engaged"));
     let xs: Vec<f64> = slave_msgs

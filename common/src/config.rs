@@ -428,13 +428,21 @@ impl Config {
     }
 
     pub fn master_side(&self) -> MasterSideParams {
+        let mut impedance = self.master.impedance.clone();
+        if self.stabilizer.kind == StabilizerKind::Tdpa {
+            // Under tdpa the master renders the low fixed damping; its passivity controller
+            // adds what the channel's energy books require.
+            impedance.damping_n_m_s_per_rad = self.stabilizer.tdpa.damping_n_m_s_per_rad;
+        }
         MasterSideParams {
             model: self.master_model(),
-            impedance: self.master.impedance.clone(),
+            impedance,
             kf: self.teleop.kf,
             velocity_filter_hz: self.master.control.velocity_filter_hz,
             force_fade_s: self.master.control.force_fade_s,
             adaptive: self.adaptive_damping(),
+            stabilizer: self.stabilizer.kind,
+            tdpa: self.stabilizer.tdpa.clone(),
         }
     }
 
@@ -465,6 +473,7 @@ impl Config {
             kf: self.teleop.kf,
             master_impedance: self.master.impedance.clone(),
             master_lever_arm_m: self.master.device.lever_arm_m,
+            tdpa: self.stabilizer.tdpa.clone(),
         }
     }
 

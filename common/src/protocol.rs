@@ -12,17 +12,18 @@
 use bincode::config::{Configuration, Fixint, LittleEndian, NoLimit};
 use serde::{Deserialize, Serialize};
 
-/// The protocol version this build speaks (2: the `session` field was added).
-pub const PROTOCOL_VERSION: u16 = 2;
+/// The protocol version this build speaks (2 added the `session` field; 3 the passivity
+/// observers' port energies and the master's stabiliser state).
+pub const PROTOCOL_VERSION: u16 = 3;
 /// `kind` of a master → slave message.
 pub const KIND_MASTER_TO_SLAVE: u8 = 1;
 /// `kind` of a slave → master message.
 pub const KIND_SLAVE_TO_MASTER: u8 = 2;
 
 /// Encoded size of a [`MasterToSlave`] (bytes).
-pub const MASTER_TO_SLAVE_LEN: usize = 2 + 1 + 4 * 8 + 4 * 8 + 1 + 8;
+pub const MASTER_TO_SLAVE_LEN: usize = 2 + 1 + 4 * 8 + 4 * 8 + 1 + 8 + 3 * 8 + 1;
 /// Encoded size of a [`SlaveToMaster`] (bytes).
-pub const SLAVE_TO_MASTER_LEN: usize = 2 + 1 + 4 * 8 + 3 * 8 + 1 + 8;
+pub const SLAVE_TO_MASTER_LEN: usize = 2 + 1 + 4 * 8 + 3 * 8 + 1 + 8 + 2 * 8;
 
 const CONFIG: Configuration<LittleEndian, Fixint, NoLimit> = bincode::config::standard()
     .with_little_endian()
@@ -68,6 +69,16 @@ pub struct MasterToSlave {
     pub flags: u8,
     /// The sending process's session.
     pub session: u64,
+    /// The desired damping `b̄m` the master renders now, its stabiliser's included
+    /// (N·m·s/rad): the slave rebuilds `θ̈_m^d` with it (eq 46).
+    pub damping_n_m_s_per_rad: f64,
+    /// Energy that entered the communication channel at the master port so far (J,
+    /// cumulative, never decreasing; `stability::tdpa`).
+    pub energy_in_j: f64,
+    /// Energy that left the channel at the master port so far (J, cumulative).
+    pub energy_out_j: f64,
+    /// The master's stabiliser (`StabilizerKind::code`: 0 llewellyn, 1 adaptive, 2 tdpa).
+    pub stabilizer: u8,
 }
 
 /// Slave → master: `x_s, ẋ_s, F_e` and the slave's mode (`engage::SlaveMode` code).
@@ -82,6 +93,10 @@ pub struct SlaveToMaster {
     pub mode: u8,
     /// The sending process's session.
     pub session: u64,
+    /// Energy that entered the channel at the slave port so far (J, cumulative).
+    pub energy_in_j: f64,
+    /// Energy that left the channel at the slave port so far (J, cumulative).
+    pub energy_out_j: f64,
 }
 
 /// An emergency stop, or its release, on `<namespace>/<pair>/estop` (`teleop estop`).
@@ -161,19 +176,22 @@ pub trait Message: Sized + Serialize + for<'de> Deserialize<'de> {
         v
     }
 
-    /// Decodes one message, rejecting wrong length (including trailing bytes), version, kind
+    /// Decodes one message, rejecting wrong version, length (including trailing bytes), kind
     /// and non-finite numbers.
     fn decode(bytes: &[u8]) -> Result<Self, DecodeError> {
+        // The version first: another version's messages have other sizes, and a peer of
+        // another version must be told so, not that its length is wrong.
+        if let [a, b, ..] = *bytes {
+            let version = u16::from_le_bytes([a, b]);
+            if version != PROTOCOL_VERSION {
+                return Err(DecodeError::Version(version));
+            }
+        }
         if bytes.len() != Self::LEN {
             return Err(DecodeError::Length {
                 got: bytes.len(),
                 expected: Self::LEN,
             });
-        }
-        // Check the version before the body, so a newer peer gets the right error.
-        let version = u16::from_le_bytes([bytes[0], bytes[1]]);
-        if version != PROTOCOL_VERSION {
-            return Err(DecodeError::Version(version));
         }
         if bytes[2] != Self::KIND {
             return Err(DecodeError::Kind {
@@ -217,6 +235,9 @@ impl Message for MasterToSlave {
             self.theta_dot_rad_s,
             self.f_h_n,
             self.f_e_d_echo_n,
+            self.damping_n_m_s_per_rad,
+            self.energy_in_j,
+            self.energy_out_j,
         ]
         .iter()
         .all(|v| v.is_finite())
@@ -242,9 +263,15 @@ impl Message for SlaveToMaster {
         (self.version, self.kind)
     }
     fn finite(&self) -> bool {
-        [self.x_s_um, self.xdot_s_um_s, self.f_e_n]
-            .iter()
-            .all(|v| v.is_finite())
+        [
+            self.x_s_um,
+            self.xdot_s_um_s,
+            self.f_e_n,
+            self.energy_in_j,
+            self.energy_out_j,
+        ]
+        .iter()
+        .all(|v| v.is_finite())
     }
 }
 
@@ -335,7 +362,8 @@ mod tests {
         let m = m2s();
         let b = m.encode();
         assert_eq!(b.len(), MASTER_TO_SLAVE_LEN);
-        assert_eq!(&b[0..2], &2u16.to_le_bytes());
+        assert_eq!(MASTER_TO_SLAVE_LEN, 101);
+        assert_eq!(&b[0..2], &3u16.to_le_bytes());
         assert_eq!(b[2], KIND_MASTER_TO_SLAVE);
         assert_eq!(&b[3..11], &7u64.to_le_bytes());
         assert_eq!(&b[11..19], &1000u64.to_le_bytes());
@@ -344,20 +372,36 @@ mod tests {
         assert_eq!(&b[35..43], &0.625f64.to_le_bytes());
         assert_eq!(&b[59..67], &0.002f64.to_le_bytes());
         assert_eq!(b[67], FLAG_SLAVE_STREAM_LIVE);
-        let with_session = MasterToSlave::stamped(m.stamp, 0x0102_0304_0506_0708).encode();
+        let with_session = MasterToSlave {
+            damping_n_m_s_per_rad: 0.02,
+            energy_in_j: 1.25,
+            energy_out_j: 0.5,
+            stabilizer: 2,
+            ..MasterToSlave::stamped(m.stamp, 0x0102_0304_0506_0708)
+        }
+        .encode();
         assert_eq!(
             &with_session[68..76],
             &0x0102_0304_0506_0708u64.to_le_bytes()
         );
+        assert_eq!(&with_session[76..84], &0.02f64.to_le_bytes());
+        assert_eq!(&with_session[84..92], &1.25f64.to_le_bytes());
+        assert_eq!(&with_session[92..100], &0.5f64.to_le_bytes());
+        assert_eq!(with_session[100], 2);
         let s = SlaveToMaster {
             x_s_um: 12.5,
             mode: 2,
+            energy_in_j: 0.75,
+            energy_out_j: 2.5,
             ..SlaveToMaster::new(Stamp::default())
         };
         let b = s.encode();
         assert_eq!(b.len(), SLAVE_TO_MASTER_LEN);
+        assert_eq!(SLAVE_TO_MASTER_LEN, 84);
         assert_eq!(&b[35..43], &12.5f64.to_le_bytes());
         assert_eq!(b[59], 2);
+        assert_eq!(&b[68..76], &0.75f64.to_le_bytes());
+        assert_eq!(&b[76..84], &2.5f64.to_le_bytes());
         let with_session = SlaveToMaster::stamped(Stamp::default(), 9).encode();
         assert_eq!(&with_session[60..68], &9u64.to_le_bytes());
         let mut e = EstopCommand::stamped(Stamp::default(), 11);
@@ -401,6 +445,34 @@ mod tests {
         assert_eq!(MasterToSlave::decode(&nan), Err(DecodeError::NonFinite));
     }
 
+    /// A version-2 peer's messages (76 and 68 bytes, version 2) are refused for their version,
+    /// not their length, so the receiver counts them as `bad_version`.
+    #[test]
+    fn a_version_2_message_is_refused_for_its_version() {
+        let v2 = |len: usize, kind: u8| {
+            let mut b = vec![0u8; len];
+            b[..2].copy_from_slice(&2u16.to_le_bytes());
+            b[2] = kind;
+            b
+        };
+        assert_eq!(
+            MasterToSlave::decode(&v2(76, KIND_MASTER_TO_SLAVE)),
+            Err(DecodeError::Version(2))
+        );
+        assert_eq!(
+            SlaveToMaster::decode(&v2(68, KIND_SLAVE_TO_MASTER)),
+            Err(DecodeError::Version(2))
+        );
+        assert_eq!(
+            EstopCommand::decode(&v2(44, KIND_ESTOP)),
+            Err(DecodeError::Version(2))
+        );
+        assert!(matches!(
+            MasterToSlave::decode(&[3]),
+            Err(DecodeError::Length { .. })
+        ));
+    }
+
     #[test]
     fn sequencer_drops_stale_and_duplicates() {
         let mut s = Sequencer::default();
@@ -430,15 +502,16 @@ mod tests {
                             a in -1e9f64..1e9, b in -1e9f64..1e9, c in -1e3f64..1e3, flags in any::<u8>()) {
             let m = MasterToSlave {
                 theta_rad: a, theta_dot_rad_s: b, f_h_n: c, f_e_d_echo_n: -c, flags,
+                damping_n_m_s_per_rad: c.abs(), energy_in_j: a.abs(), energy_out_j: b.abs(), stabilizer: flags,
                 ..MasterToSlave::new(Stamp { seq, sent_ns: t, echo_ns: e, echo_hold_ns: h })
             };
             prop_assert_eq!(MasterToSlave::decode(&m.encode()).unwrap(), m);
-            let s = SlaveToMaster { x_s_um: a, xdot_s_um_s: b, f_e_n: c, mode: flags, ..SlaveToMaster::new(m.stamp) };
+            let s = SlaveToMaster { x_s_um: a, xdot_s_um_s: b, f_e_n: c, mode: flags, energy_in_j: b.abs(), energy_out_j: a.abs(), ..SlaveToMaster::new(m.stamp) };
             prop_assert_eq!(SlaveToMaster::decode(&s.encode()).unwrap(), s);
         }
 
         #[test]
-        fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..100)) {
+        fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..120)) {
             let _ = MasterToSlave::decode(&bytes);
             let _ = SlaveToMaster::decode(&bytes);
         }

@@ -11,10 +11,11 @@ use crate::driver::{MasterSensors, OperatorState, SlaveSensors};
 use crate::engage::{EngageParams, ForceFade, SlaveEngage, SlaveMode};
 use crate::protocol::{MasterToSlave, SlaveToMaster, FLAG_ESTOP, FLAG_SLAVE_STREAM_LIVE};
 use crate::recording::{MasterRecord, RowTiming, SlaveRecord};
-use crate::stability::AdaptiveDamping;
+use crate::stability::{AdaptiveDamping, PassivityController, StabilizerKind, TdpaParams};
 
 /// Everything the slave side computes with: its law, the engage state machine, the scaling,
-/// and the master's desired impedance (the slave rebuilds `θ̈_m^d` from it, eq 46).
+/// and the master's desired impedance (the slave rebuilds `θ̈_m^d` from it, eq 46, with the
+/// `b̄m` each master message carries).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SlaveSideParams {
     pub nominal: SlaveNominal,
@@ -26,6 +27,8 @@ pub struct SlaveSideParams {
     pub kf: f64,
     pub master_impedance: MasterImpedance,
     pub master_lever_arm_m: f64,
+    /// The slave port's passivity controller (on while the master says it runs `tdpa`).
+    pub tdpa: TdpaParams,
 }
 
 /// Everything the master side computes with.
@@ -39,6 +42,9 @@ pub struct MasterSideParams {
     pub force_fade_s: f64,
     /// The `adaptive` stabiliser (its table designed at start-up); `None`: the fixed design.
     pub adaptive: Option<AdaptiveDamping>,
+    /// Which stabiliser runs (`tdpa`: the master port's passivity controller is on).
+    pub stabilizer: StabilizerKind,
+    pub tdpa: TdpaParams,
 }
 
 /// The slave's per-period work: reference from the newest master message (first-order hold),
@@ -60,6 +66,10 @@ pub struct SlaveSide {
     prev_voltage_v: f64,
     last_out: SlaveOutput,
     last_mode: SlaveMode,
+    /// The slave port's passivity observer and controller.
+    tdpa: PassivityController,
+    /// The master's newest message says it runs `tdpa`.
+    tdpa_active: bool,
 }
 
 /// What one slave period decided.
@@ -131,12 +141,18 @@ impl SlaveSide {
             prev_voltage_v: v0,
             last_out: SlaveOutput::default(),
             last_mode: SlaveMode::Waiting,
+            tdpa: PassivityController::new(&p.tdpa),
+            tdpa_active: false,
         }
     }
 
     /// A new (accepted) master message: `θ_m^d, θ̇_m^d, F_h^d` and the echoed `F_e^dd` define the
-    /// reference, with `θ̈_m^d` from the desired master dynamics as (46) does.
+    /// reference, with `θ̈_m^d` from the desired master dynamics as (46) does, with the damping
+    /// the master rendered (its stabiliser's choice, carried in the message).
     pub fn on_master(&mut self, m: &MasterToSlave) {
+        self.master_imp.damping_n_m_s_per_rad = m.damping_n_m_s_per_rad;
+        self.tdpa_active = m.stabilizer == StabilizerKind::Tdpa.code();
+        self.tdpa.on_peer(m.energy_in_j);
         let a = master_acceleration_rad_s2(
             &self.master_imp,
             self.lever_m,
@@ -201,8 +217,29 @@ impl SlaveSide {
             // The estimators were not fed while the voltage ramped: restart them here.
             self.controller.reset_estimators(s.x_um * 1e-6);
         }
-        let reference = if d.mode == SlaveMode::Engaged {
-            master_ref
+        let engaged = d.mode == SlaveMode::Engaged;
+        // The slave port of the channel: while engaged, the master's velocity flows out here
+        // against the environment's torque at the master's scale.
+        let kp_m = self.kp_um * 1e-6;
+        let torque_n_m = if engaged {
+            self.lever_m * self.kf * s.f_e_n
+        } else {
+            0.0
+        };
+        let flow = if engaged {
+            master_ref.v_m_s / kp_m
+        } else {
+            0.0
+        };
+        let c = self
+            .tdpa
+            .slave_step(torque_n_m, flow, dt_s, engaged && self.tdpa_active);
+        let reference = if engaged {
+            SlaveReference {
+                x_m: master_ref.x_m - kp_m * c.drift_rad,
+                v_m_s: kp_m * c.flow_rad_s,
+                a_m_s2: master_ref.a_m_s2,
+            }
         } else {
             SlaveReference {
                 x_m: d.setpoint_um * 1e-6,
@@ -284,6 +321,14 @@ impl SlaveSide {
         msg.xdot_s_um_s = self.last_out.xdot_m_s * 1e6;
         msg.f_e_n = s.f_e_n;
         msg.mode = self.last_mode.code();
+        let e = self.tdpa.energy();
+        msg.energy_in_j = e.in_j;
+        msg.energy_out_j = e.out_j;
+    }
+
+    /// The slave port's passivity controller (its energies, drift and dissipation).
+    pub fn passivity(&self) -> &PassivityController {
+        &self.tdpa
     }
 }
 
@@ -301,8 +346,15 @@ pub struct MasterSide {
     feedback_allowed: bool,
     last: MasterOutput,
     adaptive: Option<AdaptiveDamping>,
-    /// Energy the desired damping `b̄m θ̇²` dissipated while engaged (J).
+    /// Energy the desired damping `b̄m θ̇²` dissipated while engaged (J), the passivity
+    /// controller's included.
     damper_energy_j: f64,
+    stabilizer: StabilizerKind,
+    /// The master port's passivity observer and controller (it acts under `tdpa`).
+    tdpa: PassivityController,
+    /// The damping the passivity controller added this period (N·m·s/rad).
+    added_damping: f64,
+    lever_m: f64,
 }
 
 /// What one master period decided.
@@ -370,6 +422,10 @@ impl MasterSide {
             last: MasterOutput::default(),
             adaptive: p.adaptive.clone(),
             damper_energy_j: 0.0,
+            stabilizer: p.stabilizer,
+            tdpa: PassivityController::new(&p.tdpa),
+            added_damping: 0.0,
+            lever_m: p.model.lever_arm_m,
         }
     }
 
@@ -388,9 +444,18 @@ impl MasterSide {
         self.adaptive.as_ref()
     }
 
-    /// The desired damping rendered now (N·m·s/rad).
+    /// The desired damping rendered now, the passivity controller's included (N·m·s/rad).
     pub fn damping(&self) -> f64 {
-        self.controller.damping()
+        self.controller.damping() + self.added_damping
+    }
+
+    pub fn stabilizer(&self) -> StabilizerKind {
+        self.stabilizer
+    }
+
+    /// The master port's passivity controller (its energies and dissipation).
+    pub fn passivity(&self) -> &PassivityController {
+        &self.tdpa
     }
 
     /// Energy dissipated by the desired damping so far, while engaged (J).
@@ -404,13 +469,14 @@ impl MasterSide {
         self.x_s_d_um = m.x_s_um;
         self.slave_mode = SlaveMode::from_code(m.mode).unwrap_or(SlaveMode::Safe);
         self.has_slave = true;
+        self.tdpa.on_peer(m.energy_in_j);
     }
 
     #[inline]
     pub fn step(&mut self, dt_s: f64, s: &MasterSensors, slave_stream_live: bool) -> MasterTick {
         let engaged = slave_stream_live && self.has_slave && self.slave_mode == SlaveMode::Engaged;
         let feedback = self.fade.step(dt_s, engaged && self.feedback_allowed);
-        let out = self.controller.step(
+        let mut out = self.controller.step(
             &MasterInputs {
                 theta_rad: s.theta_rad,
                 f_h_n: s.f_h_n,
@@ -419,15 +485,27 @@ impl MasterSide {
             },
             dt_s,
         );
+        // The master port of the channel: its torque on the handle against the handle's motion.
+        let w = out.theta_dot_rad_s;
+        self.added_damping = self.tdpa.master_step(
+            self.lever_m * out.reflected_force_n,
+            w,
+            dt_s,
+            engaged && self.stabilizer == StabilizerKind::Tdpa,
+        );
+        if self.added_damping > 0.0 {
+            let extra = self.controller.damping_torque(self.added_damping, w);
+            out.u_n_m += extra;
+            out.damping_term += extra;
+        }
         self.last = out;
         if engaged {
-            let w = out.theta_dot_rad_s;
-            self.damper_energy_j += self.controller.damping() * w * w * dt_s;
+            self.damper_energy_j += self.damping() * w * w * dt_s;
         }
         MasterTick {
             out,
             feedback,
-            damping: self.controller.damping(),
+            damping: self.damping(),
             damper_energy_j: self.damper_energy_j,
             engaged,
             f_e_d_n: self.f_e_d_n,
@@ -460,5 +538,10 @@ impl MasterSide {
         } else {
             0
         } | if s.estop_pressed { FLAG_ESTOP } else { 0 };
+        msg.damping_n_m_s_per_rad = self.damping();
+        let e = self.tdpa.energy();
+        msg.energy_in_j = e.in_j;
+        msg.energy_out_j = e.out_j;
+        msg.stabilizer = self.stabilizer.code();
     }
 }

@@ -637,3 +637,55 @@ fn adaptive_never_renders_less_than_llewellyn_needs_for_the_measured_round_trip(
     let m = run_step(&low).metrics;
     assert!(!m.stable, "{m:?}");
 }
+
+/// `tdpa` (time-domain passivity over b̄m = 0.02) in `stiff-contact` at T1 + T2 = 1.5 s, where
+/// the same fixed low damping alone oscillates by 14 µm: the passivity controllers keep it
+/// under the 2 µm limit (measured 1.98 µm: a narrow pass, README "Stabilisers"), dissipating
+/// energy to do so, and the master still renders the low damping in free motion.
+#[test]
+fn tdpa_is_stable_in_stiff_contact_where_the_fixed_low_damping_diverges() {
+    use teleop_common::stability::StabilizerKind;
+    let mut low = Config::default();
+    low.master.impedance.damping_n_m_s_per_rad = 0.02;
+    let fixed = run(&low, Scenario::StiffContact, 40.0).metrics;
+    assert!(!fixed.stable, "{fixed:?}");
+    let mut cfg = Config::default();
+    cfg.stabilizer.kind = StabilizerKind::Tdpa;
+    let out = run(&cfg, Scenario::StiffContact, 40.0);
+    let m = &out.metrics;
+    assert!(m.stable, "{:?}", m.unstable_reason);
+    assert!(
+        m.oscillation_um < 0.2 * fixed.oscillation_um,
+        "{} vs {}",
+        m.oscillation_um,
+        fixed.oscillation_um
+    );
+    // The master's damper acted (b̄m above the base at times), and never past its cap.
+    let base = cfg.stabilizer.tdpa.damping_n_m_s_per_rad;
+    let cap = base + cfg.stabilizer.tdpa.damping_cap_n_m_s_per_rad;
+    assert!(out.master.iter().any(|r| r.bm_n_m_s_per_rad > base));
+    assert!(out
+        .master
+        .iter()
+        .all(|r| r.bm_n_m_s_per_rad >= base && r.bm_n_m_s_per_rad <= cap + 1e-12));
+}
+
+/// The goal at T1 + T2 = 1.5 s, kf = 100, in `contact`: `tdpa` has at most a third of
+/// the fixed Llewellyn design's drag and force-tracking error (measured 0.196 N against
+/// 3.223 N, and 0.177 N against 2.579 N), and stays stable.
+#[test]
+fn tdpa_has_a_third_of_the_llewellyn_designs_drag_and_force_error() {
+    use teleop_common::stability::StabilizerKind;
+    let fixed = run(&Config::default(), Scenario::Contact, 40.0).metrics;
+    let mut cfg = Config::default();
+    cfg.stabilizer.kind = StabilizerKind::Tdpa;
+    let m = run(&cfg, Scenario::Contact, 40.0).metrics;
+    assert!(m.stable && fixed.stable, "{:?}", m.unstable_reason);
+    let (d, df) = (m.drag_n.unwrap(), fixed.drag_n.unwrap());
+    let (f, ff) = (
+        m.force_tracking_rmse_n.unwrap(),
+        fixed.force_tracking_rmse_n.unwrap(),
+    );
+    assert!(d <= df / 3.0, "drag {d} vs {df}");
+    assert!(f <= ff / 3.0, "force tracking {f} vs {ff}");
+}

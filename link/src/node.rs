@@ -131,6 +131,9 @@ pub enum StabilizerArg {
     Llewellyn,
     /// b̄m re-designed online from the measured round trip (`[stabilizer]`).
     Adaptive,
+    /// Time-domain passivity of the delayed channel over a low fixed b̄m
+    /// (`[stabilizer.tdpa]`).
+    Tdpa,
 }
 
 impl From<StabilizerArg> for StabilizerKind {
@@ -138,6 +141,7 @@ impl From<StabilizerArg> for StabilizerKind {
         match s {
             StabilizerArg::Llewellyn => StabilizerKind::Llewellyn,
             StabilizerArg::Adaptive => StabilizerKind::Adaptive,
+            StabilizerArg::Tdpa => StabilizerKind::Tdpa,
         }
     }
 }

@@ -22,6 +22,7 @@ use teleop_common::plant::Scenario;
 use teleop_common::protocol::{MasterToSlave, SlaveToMaster};
 use teleop_common::recording::MasterRecord;
 use teleop_common::side::MasterSide;
+use teleop_common::stability::StabilizerKind;
 use teleop_link::harness::{self, Flow, Frame, LoopReport, NodeBody, Tick};
 use teleop_link::node::{node_main, run_info, HardwareArgs, NodeArgs};
 use teleop_link::reading_guard::{GuardedDriver, HardwareReport, Reading};
@@ -138,9 +139,11 @@ pub fn run(
     };
     let (lo, hi) = cfg.analysis_band();
     let mut side = MasterSide::new(&cfg.master_side());
-    // The fixed design passes up to its largest delay; the adaptive one up to its table's.
+    // The fixed design passes up to its largest delay; the adaptive one up to its table's;
+    // tdpa's passivity holds at any delay.
     let delay_limit_s = match side.adaptive() {
         Some(a) => Some(a.rtt_max_s()),
+        None if side.stabilizer() == StabilizerKind::Tdpa => None,
         None => {
             teleop_common::stability::analyze(
                 &cfg.two_port(),

@@ -62,7 +62,8 @@ pub struct RunArgs {
     pub switching: Option<SwitchingArg>,
     /// Stabiliser of the master (default: the config's `[stabilizer] kind`, itself llewellyn):
     /// llewellyn is the paper's fixed b̄m; adaptive re-designs b̄m online from the measured
-    /// round trip (Llewellyn's smallest passing value × margin, README "Stabilisers").
+    /// round trip (Llewellyn's smallest passing value × margin); tdpa renders [stabilizer.tdpa]
+    /// damping_n_m_s_per_rad with time-domain passivity control (README "Stabilisers").
     #[arg(long, value_enum)]
     pub stabilizer: Option<StabilizerArg>,
 }

@@ -16,6 +16,7 @@ use serde_json::json;
 use teleop_common::engage::SlaveMode;
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::protocol::{round_trip_ns, MasterToSlave, Message, SlaveToMaster};
+use teleop_common::stability::StabilizerKind;
 use teleop_link::monitor::margin_at;
 use teleop_link::node::{announce, PairArgs};
 use teleop_link::shutdown::Shutdown;
@@ -54,6 +55,13 @@ struct MasterView {
     x_ref_um: f64,
     slave_stream_live: bool,
     estop_pressed: bool,
+    /// The damping the master renders, its stabiliser's included (N·m·s/rad).
+    damping_n_m_s_per_rad: f64,
+    stabilizer: &'static str,
+    stabilizer_code: u8,
+    /// The master port's cumulative channel energies (J, `tdpa`'s observer).
+    energy_in_j: f64,
+    energy_out_j: f64,
 }
 
 /// `/teleop/<pair>/slave`: the slave's message, and the round trip it measured with the
@@ -67,6 +75,9 @@ struct SlaveView {
     f_e_n: f64,
     mode: &'static str,
     mode_code: u8,
+    /// The slave port's cumulative channel energies (J).
+    energy_in_j: f64,
+    energy_out_j: f64,
     /// The round trip the slave measured on receiving the master message this one echoes
     /// (s; absent until both echoes are seen).
     rtt_s: Option<f64>,
@@ -254,6 +265,11 @@ pub fn view_cmd(a: &ViewArgs) -> CliResult {
                 ("x_ref_um", "number"),
                 ("slave_stream_live", "boolean"),
                 ("estop_pressed", "boolean"),
+                ("damping_n_m_s_per_rad", "number"),
+                ("stabilizer", "string"),
+                ("stabilizer_code", "integer"),
+                ("energy_in_j", "number"),
+                ("energy_out_j", "number"),
             ],
         ),
     )?;
@@ -270,6 +286,8 @@ pub fn view_cmd(a: &ViewArgs) -> CliResult {
                 ("f_e_n", "number"),
                 ("mode", "string"),
                 ("mode_code", "integer"),
+                ("energy_in_j", "number"),
+                ("energy_out_j", "number"),
                 ("rtt_s", "number?"),
             ],
         ),
@@ -327,6 +345,12 @@ pub fn view_cmd(a: &ViewArgs) -> CliResult {
                 x_ref_um: kp * m.theta_rad + offset,
                 slave_stream_live: m.slave_stream_live(),
                 estop_pressed: m.flags & teleop_common::protocol::FLAG_ESTOP != 0,
+                damping_n_m_s_per_rad: m.damping_n_m_s_per_rad,
+                stabilizer: StabilizerKind::from_code(m.stabilizer)
+                    .map_or("unknown", StabilizerKind::name),
+                stabilizer_code: m.stabilizer,
+                energy_in_j: m.energy_in_j,
+                energy_out_j: m.energy_out_j,
             };
             if let Ok(b) = serde_json::to_vec(&v) {
                 master_ch.log(&b);
@@ -355,6 +379,8 @@ pub fn view_cmd(a: &ViewArgs) -> CliResult {
                 f_e_n: m.f_e_n,
                 mode: SlaveMode::from_code(m.mode).map_or("unknown", SlaveMode::name),
                 mode_code: m.mode,
+                energy_in_j: m.energy_in_j,
+                energy_out_j: m.energy_out_j,
                 rtt_s: rtt_ns.map(|n| n as f64 * 1e-9),
             };
             if let Ok(b) = serde_json::to_vec(&v) {

@@ -187,6 +187,13 @@ impl MasterController {
     pub fn damping(&self) -> f64 {
         self.imp.damping_n_m_s_per_rad
     }
+
+    /// The torque that renders an extra desired damping `b` at velocity `theta_dot` (N·m): the
+    /// law's damping term for `b` alone (a passivity controller's damper).
+    #[inline]
+    pub fn damping_torque(&self, b_n_m_s_per_rad: f64, theta_dot_rad_s: f64) -> f64 {
+        -(self.device.inertia_kg_m2 / self.imp.inertia_kg_m2) * b_n_m_s_per_rad * theta_dot_rad_s
+    }
 }
 
 #[cfg(test)]

@@ -13,7 +13,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{min_master_damping, TwoPort};
+use super::{min_master_damping, TdpaParams, TwoPort};
 use crate::checks;
 
 /// Which stabiliser the master runs.
@@ -25,6 +25,8 @@ pub enum StabilizerKind {
     Llewellyn,
     /// `b̄m` re-designed online from the measured round trip.
     Adaptive,
+    /// Time-domain passivity of the delayed channel (`stability::tdpa`) over a low fixed `b̄m`.
+    Tdpa,
 }
 
 impl StabilizerKind {
@@ -32,6 +34,25 @@ impl StabilizerKind {
         match self {
             StabilizerKind::Llewellyn => "llewellyn",
             StabilizerKind::Adaptive => "adaptive",
+            StabilizerKind::Tdpa => "tdpa",
+        }
+    }
+
+    /// The code on the wire (`MasterToSlave::stabilizer`).
+    pub fn code(self) -> u8 {
+        match self {
+            StabilizerKind::Llewellyn => 0,
+            StabilizerKind::Adaptive => 1,
+            StabilizerKind::Tdpa => 2,
+        }
+    }
+
+    pub fn from_code(code: u8) -> Option<StabilizerKind> {
+        match code {
+            0 => Some(StabilizerKind::Llewellyn),
+            1 => Some(StabilizerKind::Adaptive),
+            2 => Some(StabilizerKind::Tdpa),
+            _ => None,
         }
     }
 }
@@ -42,8 +63,9 @@ impl std::str::FromStr for StabilizerKind {
         match s {
             "llewellyn" => Ok(StabilizerKind::Llewellyn),
             "adaptive" => Ok(StabilizerKind::Adaptive),
+            "tdpa" => Ok(StabilizerKind::Tdpa),
             other => Err(format!(
-                "unknown stabilizer {other:?} (llewellyn or adaptive)"
+                "unknown stabilizer {other:?} (llewellyn, adaptive or tdpa)"
             )),
         }
     }
@@ -64,6 +86,8 @@ pub struct StabilizerParams {
     pub rtt_max_s: f64,
     /// The table's round-trip step (s).
     pub rtt_step_s: f64,
+    /// `[stabilizer.tdpa]`: the passivity controllers' settings.
+    pub tdpa: TdpaParams,
 }
 
 impl Default for StabilizerParams {
@@ -75,6 +99,7 @@ impl Default for StabilizerParams {
             max_decrease_per_s: 0.1,
             rtt_max_s: 4.0,
             rtt_step_s: 0.02,
+            tdpa: TdpaParams::default(),
         }
     }
 }
@@ -99,7 +124,7 @@ impl StabilizerParams {
                 "rtt_max_s / rtt_step_s = {n:.0}: at most 10000 table entries"
             ));
         }
-        Ok(())
+        self.tdpa.validate().map_err(|e| format!("tdpa.{e}"))
     }
 }
 

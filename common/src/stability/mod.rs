@@ -14,11 +14,13 @@
 
 pub mod adaptive;
 mod bound;
+pub mod tdpa;
 
 use nalgebra::Complex;
 use serde::{Deserialize, Serialize};
 
 pub use adaptive::{AdaptiveDamping, DampingTable, StabilizerKind, StabilizerParams};
+pub use tdpa::{PassivityController, PortEnergy, TdpaParams};
 
 use bound::{minimise, Coupling, DelayRatio, EtaExcess, FirstFailingDelay, SlaveReal, Tolerance};
 
