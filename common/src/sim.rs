@@ -4,6 +4,9 @@
 
 use std::time::Instant;
 
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
 pub mod sweep;
 
 pub use sweep::{sweep, ModelSource, SweepResult, SweepRun};
@@ -31,6 +34,8 @@ pub struct SimOptions {
     pub sensor_age_periods: usize,
     /// A step of the delays mid-run: `(at_s, T1, T2)`, at simulated time `at_s`.
     pub delay_step: Option<(f64, f64, f64)>,
+    /// Fraction of the state messages lost, each direction, independently (0: none).
+    pub loss: f64,
 }
 
 impl Default for SimOptions {
@@ -42,6 +47,7 @@ impl Default for SimOptions {
             limits: StabilityLimits::default(),
             sensor_age_periods: 0,
             delay_step: None,
+            loss: 0.0,
         }
     }
 }
@@ -75,6 +81,12 @@ pub fn check(cfg: &Config, opts: &SimOptions) -> Result<(), String> {
                 "delay step at {at} s to T1 = {t1} s, T2 = {t2} s: the time must be non-negative and the delays within 0…60 s"
             ));
         }
+    }
+    if !(0.0..1.0).contains(&opts.loss) {
+        return Err(format!(
+            "loss {}: must be a fraction in 0 … 1 (exclusive)",
+            opts.loss
+        ));
     }
     if !(opts.duration_s.is_finite() && opts.duration_s > 0.0 && opts.duration_s <= 1e5) {
         return Err(format!(
@@ -119,6 +131,9 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
     let mut to_master: DelayLine<SlaveToMaster> =
         DelayLine::with_room(cfg.teleop.t2_s, max_t2, cfg.master.control.rate_hz);
     let mut stepped = false;
+    // Which messages the link loses: a stream of its own, drawn once per master period.
+    let mut loss_rng = ChaCha8Rng::seed_from_u64(seed(3));
+    let (mut send_down, mut send_up) = (true, true);
 
     let cap_ticks = ((opts.duration_s + 60.0 + rtt_s + max_t1 + max_t2) / dt).round() as usize;
     let expected_rows = ((opts.duration_s + 10.0) / dt_m) as usize;
@@ -153,6 +168,10 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
         } else {
             to_master_tick - 1
         };
+        if master_tick && opts.loss > 0.0 {
+            send_down = loss_rng.gen::<f64>() >= opts.loss;
+            send_up = loss_rng.gen::<f64>() >= opts.loss;
+        }
         if master_tick {
             match master_period(
                 t,
@@ -164,6 +183,7 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
                 opts.duration_s,
                 rtt_s,
                 &mut master_rx_t,
+                send_down,
             )? {
                 Some(rec) => pending_master = Some(rec),
                 None => break,
@@ -199,6 +219,7 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
             &slave_sensors,
             &mut to_master,
             &mut slave_rec,
+            send_up,
         )?;
         if master_tick {
             if let Some(m) = pending_master.take() {
@@ -235,6 +256,7 @@ fn master_period(
     duration_s: f64,
     rtt_s: f64,
     rx_t: &mut f64,
+    send: bool,
 ) -> Result<Option<MasterRecord>, String> {
     if let Some(m) = to_master.receive(t) {
         master.on_slave(&m);
@@ -250,7 +272,9 @@ fn master_period(
     master_hw.set_engaged(tick.engaged);
     let mut msg = MasterToSlave::new(Stamp::default());
     master.fill(&sensors, true, &mut msg);
-    to_slave.send(t, msg);
+    if send {
+        to_slave.send(t, msg);
+    }
     let op = master_hw.operator().unwrap_or_default();
     if op.started && op.task_s >= duration_s {
         return Ok(None);
@@ -278,6 +302,7 @@ fn slave_period(
     sensors: &SlaveSensors,
     to_master: &mut DelayLine<SlaveToMaster>,
     records: &mut Vec<SlaveRecord>,
+    send: bool,
 ) -> Result<(), String> {
     let live = slave.has_master();
     let tick = slave.step(dt, sensors, live);
@@ -288,7 +313,9 @@ fn slave_period(
     if master_tick {
         let mut msg = SlaveToMaster::new(Stamp::default());
         slave.fill(sensors, &mut msg);
-        to_master.send(t, msg);
+        if send {
+            to_master.send(t, msg);
+        }
         records.push(tick.record(t, sensors, applied, slave.voltage_tv_v(), timing));
     }
     Ok(())

@@ -689,3 +689,41 @@ fn tdpa_has_a_third_of_the_llewellyn_designs_drag_and_force_error() {
     assert!(d <= df / 3.0, "drag {d} vs {df}");
     assert!(f <= ff / 3.0, "force tracking {f} vs {ff}");
 }
+
+/// 10 % of the messages lost each way (`SimOptions::loss`): `tdpa` keeps what each side
+/// believes of the other's energy to the largest received, so it stays stable in `contact`
+/// with the same third of the fixed design's drag and force error.
+#[test]
+fn tdpa_keeps_its_goal_with_ten_percent_loss() {
+    use teleop_common::stability::StabilizerKind;
+    let mut cfg = Config::default();
+    cfg.stabilizer.kind = StabilizerKind::Tdpa;
+    let (model, linear) = startup_model(&cfg.slave.stage, &cfg.identification).unwrap();
+    let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
+    let opts = |loss| SimOptions {
+        scenario: Scenario::Contact,
+        duration_s: 40.0,
+        loss,
+        ..Default::default()
+    };
+    let lossy = sim::run(&cfg, ff.clone(), &opts(0.1)).unwrap();
+    let clean = sim::run(&cfg, ff.clone(), &opts(0.0)).unwrap();
+    // The loss is real: the slave's newest master message is older than one exchange period
+    // far more often.
+    let stale = |o: &SimOutput| o.slave.iter().filter(|r| r.peer_age_s > 1.5e-3).count();
+    assert!(
+        stale(&lossy) > 10 * stale(&clean).max(1),
+        "{} vs {}",
+        stale(&lossy),
+        stale(&clean)
+    );
+    let m = &lossy.metrics;
+    assert!(m.stable, "{:?}", m.unstable_reason);
+    let fixed = run(&Config::default(), Scenario::Contact, 40.0).metrics;
+    assert!(m.drag_n.unwrap() <= fixed.drag_n.unwrap() / 3.0);
+    assert!(m.force_tracking_rmse_n.unwrap() <= fixed.force_tracking_rmse_n.unwrap() / 3.0);
+    assert!(
+        sim::run(&cfg, ff, &opts(1.5)).is_err(),
+        "a loss over 1 is refused"
+    );
+}

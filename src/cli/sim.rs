@@ -94,6 +94,10 @@ pub struct SimArgs {
     /// arrive T1 (T2) after they were sent.
     #[arg(long, value_name = "AT,T1,T2", value_parser = parse_delay_step)]
     pub delay_step: Option<(f64, f64, f64)>,
+    /// Fraction of the state messages the link loses, each direction, independently
+    /// (0 … 1, e.g. 0.1 for 10 %; seeded by --seed).
+    #[arg(long, default_value_t = 0.0)]
+    pub loss: f64,
     /// Run a sweep: many independent simulations from FILE, in parallel on every core
     /// (RAYON_NUM_THREADS to limit), one JSON line per run on stdout in the file's order (a JSON
     /// array with --json), a progress bar on stderr when long.
@@ -119,7 +123,7 @@ pub struct SimArgs {
     /// kf, the metrics, simulated_s, wall_s and realtime_factor. The feedforward model is
     /// identified at start-up on each run's stage (once per distinct stage), or --model. A bad
     /// file, key or value fails before any run, naming the run and the key (exit code 2).
-    #[arg(long, value_name = "FILE", conflicts_with_all = ["scenario", "duration", "seed", "record", "plot", "sensor_age_periods", "delay_step"], verbatim_doc_comment)]
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["scenario", "duration", "seed", "record", "plot", "sensor_age_periods", "delay_step", "loss"], verbatim_doc_comment)]
     pub sweep: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
@@ -191,6 +195,7 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
     let mut opts = a.run.options()?;
     opts.sensor_age_periods = usize::from(a.sensor_age_periods);
     opts.delay_step = a.delay_step;
+    opts.loss = a.loss;
     let (model, linear) = a.run.models(&cfg)?;
     let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
     let out = sim::run(&cfg, ff, &opts).map_err(CliError::bad_input)?;
@@ -240,6 +245,7 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
             "sensor_age_periods": opts.sensor_age_periods,
             "stabilizer": cfg.stabilizer.kind.name(),
             "delay_step": opts.delay_step.map(|(at, t1, t2)| json!({"at_s": at, "t1_s": t1, "t2_s": t2})),
+            "loss": opts.loss,
         });
         merge(&mut j, &out.metrics);
         print_json(&j);
