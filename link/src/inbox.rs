@@ -180,7 +180,8 @@ mod tests {
         let got = r.take().unwrap();
         assert_eq!((got.msg.stamp.seq, got.rx_ns), (3, 30));
         assert!(r.take().is_none());
-        assert!(w.deliver(&[1, 2, 3], 0).is_err());
+        // Short, with this version: a length error (another version is a version error).
+        assert!(w.deliver(&[3, 0, 1], 0).is_err());
         let mut b = MasterToSlave::new(Stamp::default()).encode();
         b[0] = 9;
         assert!(w.deliver(&b, 0).is_err());
