@@ -431,23 +431,32 @@ impl Config {
     }
 
     pub fn master_side(&self) -> MasterSideParams {
+        let mut impedance = self.master.impedance.clone();
+        if self.stabilizer.kind == StabilizerKind::Tdpa {
+            // Under tdpa the master renders the low fixed damping; its passivity controller
+            // adds what the channel's energy books require.
+            impedance.damping_n_m_s_per_rad = self.stabilizer.tdpa.damping_n_m_s_per_rad;
+        }
         let adaptive = self.adaptive_damping();
         MasterSideParams {
             model: self.master_model(),
-            impedance: self.master.impedance.clone(),
+            impedance,
             kf: self.teleop.kf,
             velocity_filter_hz: self.master.control.velocity_filter_hz,
             force_fade_s: self.master.control.force_fade_s,
             delay_limit_s: self.delay_limit_s(adaptive.as_ref()),
             adaptive,
+            stabilizer: self.stabilizer.kind,
+            tdpa: self.stabilizer.tdpa.clone(),
         }
     }
 
     /// The largest round trip the master's stabiliser is proven for, where the delay guard
     /// fades force feedback out: the fixed design's Llewellyn limit, the adaptive table's end;
-    /// `None` with `[stabilizer] delay_guard = false`.
+    /// `None` (no limit) for `tdpa`, whose passivity holds at any delay, and with
+    /// `[stabilizer] delay_guard = false`.
     pub fn delay_limit_s(&self, adaptive: Option<&AdaptiveDamping>) -> Option<f64> {
-        if !self.stabilizer.delay_guard {
+        if !self.stabilizer.delay_guard || self.stabilizer.kind == StabilizerKind::Tdpa {
             return None;
         }
         match adaptive {
@@ -487,6 +496,7 @@ impl Config {
             kf: self.teleop.kf,
             master_impedance: self.master.impedance.clone(),
             master_lever_arm_m: self.master.device.lever_arm_m,
+            tdpa: self.stabilizer.tdpa.clone(),
         }
     }
 

@@ -15,12 +15,14 @@
 pub mod adaptive;
 mod bound;
 pub mod guard;
+pub mod tdpa;
 
 use nalgebra::Complex;
 use serde::{Deserialize, Serialize};
 
 pub use adaptive::{AdaptiveDamping, DampingTable, StabilizerKind, StabilizerParams};
 pub use guard::{DelayGuard, GuardChange};
+pub use tdpa::{PassivityController, PortEnergy, TdpaParams};
 
 use bound::{minimise, Coupling, DelayRatio, EtaExcess, FirstFailingDelay, SlaveReal, Tolerance};
 
