@@ -236,3 +236,53 @@ fn sim_runs_each_stabilizer_and_a_delay_step() {
         "--stabilizer",
     );
 }
+
+/// `--jitter-ms` with `--jitter-correlation`: the master measures a round trip that varies
+/// with the jitter (netem's 150 ms correlated jitter row), the run is as deterministic as
+/// without it, and bad values are refused.
+#[test]
+fn sim_jitter_varies_the_measured_round_trip_deterministically() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let run = |out: &str| {
+        let csv = d.join(out);
+        let j = json(&teleop(
+            d,
+            &[
+                "sim",
+                "--delay",
+                "0.8,0.7",
+                "--jitter-ms",
+                "150",
+                "--jitter-correlation",
+                "0.99",
+                "--duration",
+                "20",
+                "--json",
+                "--record",
+                csv.to_str().unwrap(),
+            ],
+        ));
+        (j, std::fs::read_to_string(csv).unwrap())
+    };
+    let (a, csv_a) = run("a.csv");
+    let (b, csv_b) = run("b.csv");
+    assert_eq!(csv_a, csv_b, "the same seed gives the same run");
+    assert_eq!(a["drag_n"], b["drag_n"]);
+    assert_eq!(a["jitter_ms"], 150.0);
+    let mut lines = csv_a.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == "m_rtt_s").unwrap();
+    let rtt: Vec<f64> = lines
+        .filter_map(|l| l.split(',').nth(col)?.parse().ok())
+        .filter(|v: &f64| v.is_finite())
+        .collect();
+    let (lo, hi) = rtt
+        .iter()
+        .fold((f64::INFINITY, 0.0f64), |(l, h), &v| (l.min(v), h.max(v)));
+    // Two directions of σ = 150 ms: the round trip spreads by several hundred ms, never
+    // below zero.
+    assert!(hi - lo > 0.2 && lo > 0.0, "round trip {lo} … {hi} s");
+    bad_input(&teleop(d, &["sim", "--jitter-ms", "20000"]), "jitter");
+    bad_input(&teleop(d, &["sim", "--jitter-correlation", "1"]), "jitter");
+}

@@ -13,7 +13,7 @@ pub use sweep::{sweep, ModelSource, SweepResult, SweepRun};
 
 use crate::config::Config;
 use crate::controller::{Compensator, FeedforwardModel};
-use crate::delay::DelayLine;
+use crate::delay::{DelayLine, Jitter};
 use crate::driver::{Hardware, MasterDriver, SimMaster, SimSlave, SlaveDriver, SlaveSensors};
 use crate::metrics::{self, Metrics, StabilityLimits};
 use crate::plant::Scenario;
@@ -36,6 +36,10 @@ pub struct SimOptions {
     pub delay_step: Option<(f64, f64, f64)>,
     /// Fraction of the state messages lost, each direction, independently (0: none).
     pub loss: f64,
+    /// Correlated jitter of each direction's delay: `(std_s, correlation)` of an AR(1) normal
+    /// sequence, one sample per message, in order (netem's `jitter_dist=normal` through its
+    /// stream relay). `(0, 0)`: none.
+    pub jitter: (f64, f64),
 }
 
 impl Default for SimOptions {
@@ -48,6 +52,7 @@ impl Default for SimOptions {
             sensor_age_periods: 0,
             delay_step: None,
             loss: 0.0,
+            jitter: (0.0, 0.0),
         }
     }
 }
@@ -90,6 +95,12 @@ pub fn check(cfg: &Config, opts: &SimOptions) -> Result<(), String> {
         return Err(format!(
             "loss {}: must be a fraction in 0 … 1 (exclusive)",
             opts.loss
+        ));
+    }
+    let (std_s, corr) = opts.jitter;
+    if !(std_s.is_finite() && (0.0..=10.0).contains(&std_s) && (0.0..1.0).contains(&corr)) {
+        return Err(format!(
+            "jitter {std_s} s with correlation {corr}: the standard deviation must be within 0 … 10 s and the correlation within [0, 1)"
         ));
     }
     if !(opts.duration_s.is_finite() && opts.duration_s > 0.0 && opts.duration_s <= 1e5) {
@@ -138,6 +149,14 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
     // Which messages the link loses: a stream of its own, drawn once per master period.
     let mut loss_rng = ChaCha8Rng::seed_from_u64(seed(3));
     let (mut send_down, mut send_up) = (true, true);
+    // Each direction's jitter, its own stream; what the newest received message had of it
+    // adds to the round trip the master measures.
+    let (std_s, corr) = opts.jitter;
+    let (mut jitter_down, mut jitter_up) = (
+        Jitter::new(std_s, corr, seed(4)),
+        Jitter::new(std_s, corr, seed(5)),
+    );
+    let (mut extra_down_s, mut extra_up_s) = (0.0, 0.0);
 
     let cap_ticks = ((opts.duration_s + 60.0 + rtt_s + max_t1 + max_t2) / dt).round() as usize;
     let expected_rows = ((opts.duration_s + 10.0) / dt_m) as usize;
@@ -176,6 +195,11 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
             send_down = loss_rng.gen::<f64>() >= opts.loss;
             send_up = loss_rng.gen::<f64>() >= opts.loss;
         }
+        let (j_down, j_up) = if master_tick {
+            (jitter_down.sample(), jitter_up.sample())
+        } else {
+            (0.0, 0.0)
+        };
         if master_tick {
             match master_period(
                 t,
@@ -185,18 +209,20 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
                 &mut to_master,
                 &mut to_slave,
                 opts.duration_s,
-                rtt_s,
+                rtt_s + extra_down_s,
                 &mut master_rx_t,
-                send_down,
+                &mut extra_up_s,
+                send_down.then_some(j_down),
             )? {
                 Some(rec) => pending_master = Some(rec),
                 None => break,
             }
         }
 
-        if let Some(m) = to_slave.receive(t) {
+        if let Some((m, extra)) = to_slave.receive_with_extra(t) {
             slave.on_master(&m);
             slave_rx_t = t;
+            extra_down_s = extra;
         }
         if k > 0 {
             let fresh = slave_hw.read(dt).map_err(|e| e.to_string())?;
@@ -223,7 +249,7 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
             &slave_sensors,
             &mut to_master,
             &mut slave_rec,
-            send_up,
+            send_up.then_some(j_up),
         )?;
         if master_tick {
             if let Some(m) = pending_master.take() {
@@ -262,14 +288,17 @@ fn master_period(
     duration_s: f64,
     rtt_s: f64,
     rx_t: &mut f64,
-    send: bool,
+    extra_up_s: &mut f64,
+    send: Option<f64>,
 ) -> Result<Option<MasterRecord>, String> {
-    if let Some(m) = to_master.receive(t) {
+    if let Some((m, extra)) = to_master.receive_with_extra(t) {
         master.on_slave(&m);
         *rx_t = t;
+        *extra_up_s = extra;
     }
-    // The simulator's round trip is the configured one (NaN until the first echo, as a
-    // node measures it).
+    // The simulator's round trip is the configured one with the jitter the newest messages
+    // had each way (NaN until the first echo, as a node measures it).
+    let rtt_s = rtt_s + *extra_up_s;
     let measured_rtt_s = if rx_t.is_nan() { f64::NAN } else { rtt_s };
     master.observe_rtt(measured_rtt_s, dt_m);
     let sensors = master_hw.read(dt_m).map_err(|e| e.to_string())?;
@@ -278,8 +307,8 @@ fn master_period(
     master_hw.set_engaged(tick.engaged);
     let mut msg = MasterToSlave::new(Stamp::default());
     master.fill(&sensors, true, &mut msg);
-    if send {
-        to_slave.send(t, msg);
+    if let Some(extra_s) = send {
+        to_slave.send_with(t, extra_s, msg);
     }
     let op = master_hw.operator().unwrap_or_default();
     if op.started && op.task_s >= duration_s {
@@ -308,7 +337,7 @@ fn slave_period(
     sensors: &SlaveSensors,
     to_master: &mut DelayLine<SlaveToMaster>,
     records: &mut Vec<SlaveRecord>,
-    send: bool,
+    send: Option<f64>,
 ) -> Result<(), String> {
     let live = slave.has_master();
     let tick = slave.step(dt, sensors, live);
@@ -319,8 +348,8 @@ fn slave_period(
     if master_tick {
         let mut msg = SlaveToMaster::new(Stamp::default());
         slave.fill(sensors, &mut msg);
-        if send {
-            to_master.send(t, msg);
+        if let Some(extra_s) = send {
+            to_master.send_with(t, extra_s, msg);
         }
         records.push(tick.record(t, sensors, applied, slave.voltage_tv_v(), timing));
     }

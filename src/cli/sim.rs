@@ -98,6 +98,14 @@ pub struct SimArgs {
     /// (0 … 1, e.g. 0.1 for 10 %; seeded by --seed).
     #[arg(long, default_value_t = 0.0)]
     pub loss: f64,
+    /// Jitter of each direction's delay, standard deviation in ms: a normal AR(1) sequence, one
+    /// sample per message, delivered in order (netem's jitter_dist=normal through its stream
+    /// relay; seeded by --seed).
+    #[arg(long, default_value_t = 0.0)]
+    pub jitter_ms: f64,
+    /// Correlation of successive jitter samples, [0, 1) (netem's jitter_correlation).
+    #[arg(long, default_value_t = 0.0)]
+    pub jitter_correlation: f64,
     /// Run a sweep: many independent simulations from FILE, in parallel on every core
     /// (RAYON_NUM_THREADS to limit), one JSON line per run on stdout in the file's order (a JSON
     /// array with --json), a progress bar on stderr when long.
@@ -123,7 +131,7 @@ pub struct SimArgs {
     /// kf, the metrics, simulated_s, wall_s and realtime_factor. The feedforward model is
     /// identified at start-up on each run's stage (once per distinct stage), or --model. A bad
     /// file, key or value fails before any run, naming the run and the key (exit code 2).
-    #[arg(long, value_name = "FILE", conflicts_with_all = ["scenario", "duration", "seed", "record", "plot", "sensor_age_periods", "delay_step", "loss"], verbatim_doc_comment)]
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["scenario", "duration", "seed", "record", "plot", "sensor_age_periods", "delay_step", "loss", "jitter_ms", "jitter_correlation"], verbatim_doc_comment)]
     pub sweep: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
@@ -196,6 +204,7 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
     opts.sensor_age_periods = usize::from(a.sensor_age_periods);
     opts.delay_step = a.delay_step;
     opts.loss = a.loss;
+    opts.jitter = (a.jitter_ms * 1e-3, a.jitter_correlation);
     let (model, linear) = a.run.models(&cfg)?;
     let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
     let out = sim::run(&cfg, ff, &opts).map_err(CliError::bad_input)?;
@@ -254,7 +263,7 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
             "stabilizer": cfg.stabilizer.kind.name(),
             "delay_step": opts.delay_step.map(|(at, t1, t2)| json!({"at_s": at, "t1_s": t1, "t2_s": t2})),
             "delay_limit_s": out.delay_limit_s, "over_delay_s": out.over_delay_s,
-            "loss": opts.loss,
+            "loss": opts.loss, "jitter_ms": a.jitter_ms, "jitter_correlation": a.jitter_correlation,
         });
         merge(&mut j, &out.metrics);
         print_json(&j);
