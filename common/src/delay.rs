@@ -132,7 +132,10 @@ mod tests {
         let samples: Vec<f64> = (0..n).map(|_| j.sample()).collect();
         let mean = samples.iter().sum::<f64>() / n as f64;
         let std = (samples.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
-        assert!(mean.abs() < 0.03 && (std - 0.15).abs() < 0.03, "{mean} {std}");
+        assert!(
+            mean.abs() < 0.03 && (std - 0.15).abs() < 0.03,
+            "{mean} {std}"
+        );
         // Successive messages sent 1 ms apart are received in order, none before its time.
         let (mut last, mut got) = (None, 0);
         for k in 0..20_000usize {
