@@ -16,7 +16,7 @@ use teleop_common::engage::SlaveMode;
 use teleop_common::recording::{parse_master, parse_slave, MasterRecord, SlaveRecord};
 use teleop_link::launch::free_port;
 
-use crate::util::{bin, heavy, start, Process};
+use crate::util::{bin, heavy, plant_serve, start, Process};
 
 fn cfg() -> Config {
     Config::default()
@@ -624,18 +624,12 @@ fn a_rig_that_answers_garbage() {
     let _g = heavy();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let plant = start(
+    let (plant, rig) = plant_serve(
         d,
         "plant",
-        &[],
-        &bin("teleop"),
         &[
-            "plant",
-            "serve",
             "--role",
             "slave",
-            "--listen",
-            "127.0.0.1:0",
             "--scenario",
             "free-motion",
             "--garbage-from",
@@ -644,12 +638,6 @@ fn a_rig_that_answers_garbage() {
             "1",
         ],
     );
-    let rig = plant
-        .wait_line("PLANT READY ", Duration::from_secs(20))
-        .unwrap()["listen"]
-        .as_str()
-        .unwrap()
-        .to_string();
     let ep = format!("tcp/127.0.0.1:{}", free_port(false).unwrap());
     let mut s = slave(
         d,

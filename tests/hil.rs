@@ -17,7 +17,9 @@ use serde_json::Value;
 use teleop_common::engage::SlaveMode;
 use teleop_common::recording::parse_slave;
 
-use crate::util::{assert_none_rejected, bin, free_tcp_port, heavy, json, start, teleop, Process};
+use crate::util::{
+    assert_none_rejected, bin, free_tcp_port, heavy, json, plant_serve, start, teleop, Process,
+};
 
 fn s(v: &str) -> String {
     v.to_string()
@@ -133,29 +135,11 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let plant = |role: &str| {
-        let p = start(
+        plant_serve(
             d,
             &format!("plant-{role}"),
-            &[],
-            &bin("teleop"),
-            &[
-                s("plant"),
-                s("serve"),
-                s("--role"),
-                s(role),
-                s("--listen"),
-                s("127.0.0.1:0"),
-                s("--scenario"),
-                s("free-motion"),
-            ],
-        );
-        let addr = p
-            .wait_line("PLANT READY ", Duration::from_secs(20))
-            .unwrap()["listen"]
-            .as_str()
-            .unwrap()
-            .to_string();
-        (p, addr)
+            &["--role", role, "--scenario", "free-motion"],
+        )
     };
     let (slave_plant, slave_rig) = plant("slave");
     let (_master_plant, master_rig) = plant("master");
@@ -490,18 +474,12 @@ fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let plant = |scenario: &str| {
-        let p = start(
+        plant_serve(
             d,
             &format!("plant-{scenario}"),
-            &[],
-            &bin("teleop"),
             &[
-                "plant",
-                "serve",
                 "--role",
                 "slave",
-                "--listen",
-                "127.0.0.1:0",
                 "--scenario",
                 scenario,
                 "--gain",
@@ -513,14 +491,7 @@ fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
                 "--hysteresis",
                 "bouc-wen",
             ],
-        );
-        let addr = p
-            .wait_line("PLANT READY ", Duration::from_secs(20))
-            .unwrap()["listen"]
-            .as_str()
-            .unwrap()
-            .to_string();
-        (p, addr)
+        )
     };
     let (free_plant, rig) = plant("free-motion");
     let cal = json(&teleop(
@@ -687,28 +658,11 @@ fn calibrate_aborts_outside_the_limits_and_ramps_the_voltage_down() {
     let _g = heavy();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let plant = start(
+    let (_plant, rig) = plant_serve(
         d,
         "plant",
-        &[],
-        &bin("teleop"),
-        &[
-            "plant",
-            "serve",
-            "--role",
-            "slave",
-            "--listen",
-            "127.0.0.1:0",
-            "--scenario",
-            "free-motion",
-        ],
+        &["--role", "slave", "--scenario", "free-motion"],
     );
-    let rig = plant
-        .wait_line("PLANT READY ", Duration::from_secs(20))
-        .unwrap()["listen"]
-        .as_str()
-        .unwrap()
-        .to_string();
     std::fs::write(
         d.join("limits.toml"),
         "[calibration]\nposition_max_um = 20.0\n",

@@ -96,6 +96,20 @@ pub fn start<S: AsRef<str>>(
         .unwrap_or_else(|e| panic!("{e}"))
 }
 
+/// `teleop plant serve --listen 127.0.0.1:0 ARGS…` (a rig on a free loopback port), started as
+/// `name` and waited for: the process and the address it listens on.
+pub fn plant_serve(dir: &Path, name: &str, args: &[&str]) -> (Process, String) {
+    let all = [&["plant", "serve", "--listen", "127.0.0.1:0"][..], args].concat();
+    let p = start(dir, name, &[], &bin("teleop"), &all);
+    let addr = p
+        .wait_line("PLANT READY ", std::time::Duration::from_secs(20))
+        .unwrap_or_else(|e| panic!("{name}: {e}"))["listen"]
+        .as_str()
+        .unwrap_or_else(|| panic!("{name}: READY without listen"))
+        .to_string();
+    (p, addr)
+}
+
 /// A free loopback TCP port.
 pub fn free_tcp_port() -> u16 {
     teleop_link::launch::free_port(false).unwrap()
