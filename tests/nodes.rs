@@ -187,6 +187,67 @@ fn demo_over_udp_with_5_percent_loss_matches_the_simulator() {
     );
 }
 
+/// `teleop demo --delay-step`: netem's delays step from 0.1 s to 3 s of round trip mid-run; the
+/// master measures both, `adaptive` raises b̄m to what the simulator's same step gives, and
+/// the run stays stable.
+#[test]
+fn demo_steps_netems_delays_mid_run_and_adaptive_follows() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = d.join("run");
+    let o = teleop(
+        d,
+        &[
+            "demo",
+            "--json",
+            "--duration",
+            "15",
+            "--out",
+            out.to_str().unwrap(),
+            "--insecure",
+            "--transport",
+            "udp",
+            "--scenario",
+            "stiff-contact",
+            "--stabilizer",
+            "adaptive",
+            "--delay",
+            "0.05,0.05",
+            "--delay-step",
+            "10,1.6,1.4",
+        ],
+    );
+    let stderr = String::from_utf8_lossy(&o.stderr).to_string();
+    assert!(
+        stderr.contains("delays stepped to T1 = 1.6 s, T2 = 1.4 s"),
+        "{stderr}"
+    );
+    let j = json(&o);
+    assert_eq!(j["stable"], true, "{}", j["unstable_reason"]);
+    let rows = parse_master(&std::fs::read_to_string(out.join("master.csv")).unwrap()).unwrap();
+    let rtt: Vec<f64> = rows
+        .iter()
+        .map(|r| r.rtt_s)
+        .filter(|v| v.is_finite())
+        .collect();
+    let (first, last) = (rtt[0], rtt[rtt.len() - 1]);
+    assert!(
+        (first - 0.1).abs() < 0.03 && (last - 3.0).abs() < 0.05,
+        "round trip {first} s at first, {last} s at the end"
+    );
+    let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    let (demo_bm, sim_bm) = (
+        f(&j, "bm_max_n_m_s_per_rad"),
+        f(&j["sim"], "bm_max_n_m_s_per_rad"),
+    );
+    assert!(
+        sim_bm > 2.0 && close(demo_bm, sim_bm, 0.05, 0.0),
+        "b̄m after the step: demo {demo_bm}, sim {sim_bm}"
+    );
+    crate::util::bad_input(&teleop(d, &["demo", "--delay-step", "5"]), "--delay-step");
+}
+
 #[test]
 fn demo_rejects_bad_flags_with_one_line() {
     let dir = tempfile::tempdir().unwrap();

@@ -68,6 +68,10 @@ pub struct DemoArgs {
     /// Further netem settings KEY=VALUE (see `netem --help`), repeatable.
     #[arg(long = "netem-set")]
     pub netem_set: Vec<String>,
+    /// Step netem's delays mid-run: AT,T1,T2 in seconds, AT on the master's clock (alignment
+    /// included, as `teleop sim --delay-step`), e.g. 20,1.6,1.4 steps a 0.2 s round trip to 3 s.
+    #[arg(long, value_name = "AT,T1,T2", value_parser = super::sim::parse_delay_step)]
+    pub delay_step: Option<(f64, f64, f64)>,
     /// Also serve the run live to Foxglove: `teleop view` joins the pair as an observer (the
     /// master then listens too) on --view-ws; in Foxglove, open a Foxglove WebSocket
     /// connection there and import config/foxglove-layout.json.
@@ -149,7 +153,9 @@ struct Binaries {
 impl<'a> Plan<'a> {
     pub fn new(a: &'a DemoArgs) -> CliResult<Plan<'a>> {
         let mut cfg = a.run.config()?;
-        let opts = a.run.options()?;
+        let mut opts = a.run.options()?;
+        // The simulator's comparison run steps at the same time of its clock.
+        opts.delay_step = a.delay_step;
         let transport = a.transport.unwrap_or(if a.insecure {
             Transport::Tcp
         } else {
@@ -213,7 +219,8 @@ impl<'a> Plan<'a> {
             master: bin_path("master-node")?,
             netem: bin_path("netem")?,
         };
-        let rtt = cfg.teleop.t1_s + cfg.teleop.t2_s;
+        let rtt = (cfg.teleop.t1_s + cfg.teleop.t2_s)
+            .max(opts.delay_step.map_or(0.0, |(_, t1, t2)| t1 + t2));
         let deadline =
             Instant::now() + Duration::from_secs_f64(opts.duration_s + 120.0 + 4.0 * rtt);
         Ok(Plan {
@@ -281,6 +288,8 @@ pub struct System {
     /// In start order: the plants (udp driver), slave, netem, master.
     procs: Vec<Process>,
     netem_control: String,
+    /// `--delay-step` was applied to netem.
+    stepped: bool,
 }
 
 impl System {
@@ -304,6 +313,7 @@ pub fn launch(plan: &Plan) -> CliResult<System> {
     let mut system = System {
         procs: vec![],
         netem_control: String::new(),
+        stepped: false,
     };
     let mut rigs: Vec<(String, String)> = vec![];
     if plan.args.driver == DemoDriver::Udp {
@@ -514,6 +524,12 @@ fn watch(
             )));
         }
         let row = master_row(plan);
+        if let (Some((at, t1, t2)), Some(r)) = (plan.args.delay_step, row.as_ref()) {
+            if !system.stepped && r.t_s >= at {
+                system.stepped = true;
+                step_delays(plan, system, t1, t2)?;
+            }
+        }
         if done(row.as_ref()) {
             return Ok(None);
         }
@@ -621,6 +637,27 @@ pub fn stop(mut system: System, master_status: ExitStatus) -> CliResult<Summarie
         view: view_summary,
         exit_codes,
     })
+}
+
+/// `--delay-step`: netem's delays become T1, T2 from now on (`netem ctl … set`).
+fn step_delays(plan: &Plan, system: &System, t1_s: f64, t2_s: f64) -> CliResult {
+    let bin = bin_path("netem")?;
+    let out = std::process::Command::new(bin)
+        .args(["ctl", "--control", &system.netem_control, "set"])
+        .arg(format!("up.delay_ms={}", t1_s * 1e3))
+        .arg(format!("down.delay_ms={}", t2_s * 1e3))
+        .output()
+        .map_err(|e| CliError::failure(format!("netem ctl: {e}")))?;
+    if !out.status.success() {
+        return Err(CliError::failure(format!(
+            "netem ctl set: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        )));
+    }
+    plan.say(format!(
+        "demo: delays stepped to T1 = {t1_s} s, T2 = {t2_s} s (netem)"
+    ));
+    Ok(())
 }
 
 /// netem's statistics through its control API (`netem ctl … stats`).

@@ -339,7 +339,7 @@ fn sweep_cmd(a: &SimArgs, path: &Path) -> CliResult {
 }
 
 /// `--delay-step AT,T1,T2`.
-fn parse_delay_step(s: &str) -> Result<(f64, f64, f64), String> {
+pub(crate) fn parse_delay_step(s: &str) -> Result<(f64, f64, f64), String> {
     let (at, rest) = s
         .split_once(',')
         .ok_or("expected AT,T1,T2 in seconds, e.g. 20,1.6,1.4")?;
