@@ -170,8 +170,12 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
     // Readings not yet seen by the controller (sensor age), oldest first.
     let mut aged: std::collections::VecDeque<SlaveSensors> =
         std::collections::VecDeque::with_capacity(opts.sensor_age_periods + 1);
-    // When each side last received a message (s; NaN: not yet).
+    // When each side last received a message (s; NaN: not yet). A stream is live as in the
+    // nodes: its newest message arrived less than the stale timeout ago; the slave also needs
+    // the master to say it sees the slave's stream (the flag of its newest message).
     let (mut master_rx_t, mut slave_rx_t) = (f64::NAN, f64::NAN);
+    let stale_s = cfg.engage.stale_timeout_s;
+    let mut master_sees_slave = false;
     let mut k = 0usize;
     // Slave ticks until the next master tick (a counter: no integer division per tick).
     let mut to_master_tick = 0usize;
@@ -210,6 +214,7 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
                 &mut to_slave,
                 opts.duration_s,
                 rtt_s + extra_down_s,
+                stale_s,
                 &mut master_rx_t,
                 &mut extra_up_s,
                 send_down.then_some(j_down),
@@ -221,6 +226,7 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
 
         if let Some((m, extra)) = to_slave.receive_with_extra(t) {
             slave.on_master(&m);
+            master_sees_slave = m.slave_stream_live();
             slave_rx_t = t;
             extra_down_s = extra;
         }
@@ -235,10 +241,12 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
                 }
             }
         }
+        let slave_live = master_sees_slave && t - slave_rx_t < stale_s;
         slave_period(
             t,
             dt,
             master_tick,
+            slave_live,
             RowTiming {
                 rtt_s,
                 peer_age_s: t - slave_rx_t,
@@ -287,6 +295,7 @@ fn master_period(
     to_slave: &mut DelayLine<MasterToSlave>,
     duration_s: f64,
     rtt_s: f64,
+    stale_s: f64,
     rx_t: &mut f64,
     extra_up_s: &mut f64,
     send: Option<f64>,
@@ -301,12 +310,14 @@ fn master_period(
     let rtt_s = rtt_s + *extra_up_s;
     let measured_rtt_s = if rx_t.is_nan() { f64::NAN } else { rtt_s };
     master.observe_rtt(measured_rtt_s, dt_m);
+    // NaN (nothing received yet) compares false: not live.
+    let slave_live = t - *rx_t < stale_s;
     let sensors = master_hw.read(dt_m).map_err(|e| e.to_string())?;
-    let tick = master.step(dt_m, &sensors, true);
+    let tick = master.step(dt_m, &sensors, slave_live);
     master_hw.write(tick.out.u_n_m).map_err(|e| e.to_string())?;
     master_hw.set_engaged(tick.engaged);
     let mut msg = MasterToSlave::new(Stamp::default());
-    master.fill(&sensors, true, &mut msg);
+    master.fill(&sensors, slave_live, &mut msg);
     if let Some(extra_s) = send {
         to_slave.send_with(t, extra_s, msg);
     }
@@ -331,6 +342,7 @@ fn slave_period(
     t: f64,
     dt: f64,
     master_tick: bool,
+    live: bool,
     timing: RowTiming,
     slave: &mut SlaveSide,
     slave_hw: &mut SimSlave,
@@ -339,7 +351,6 @@ fn slave_period(
     records: &mut Vec<SlaveRecord>,
     send: Option<f64>,
 ) -> Result<(), String> {
-    let live = slave.has_master();
     let tick = slave.step(dt, sensors, live);
     let applied = slave_hw
         .write(tick.out.voltage_v)
