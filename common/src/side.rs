@@ -246,9 +246,17 @@ impl SlaveSide {
                 a_m_s2: master_ref.a_m_s2,
             }
         } else {
+            // The setpoint's rate, except where the mode changed: leaving `Engaged` the
+            // setpoint jumps from the master's position to the stage's, which is a new hold,
+            // not a velocity (one period of it is a spike of tens of mm/s into the law).
+            let v_m_s = if d.changed {
+                0.0
+            } else {
+                (d.setpoint_um - self.prev_setpoint_um) * 1e-6 / dt_s
+            };
             SlaveReference {
                 x_m: d.setpoint_um * 1e-6,
-                v_m_s: (d.setpoint_um - self.prev_setpoint_um) * 1e-6 / dt_s,
+                v_m_s,
                 a_m_s2: 0.0,
             }
         };
@@ -477,9 +485,14 @@ impl MasterSide {
 
     /// A new (accepted) slave message: `F_e^d` and the slave's state.
     pub fn on_slave(&mut self, m: &SlaveToMaster) {
-        self.f_e_d_n = m.f_e_n;
-        self.x_s_d_um = m.x_s_um;
         self.slave_mode = SlaveMode::from_code(m.mode).unwrap_or(SlaveMode::Safe);
+        // Only a force measured while the slave followed the master is reflected: once it
+        // holds on its own (safe, aligning), the fade-out ramps the last such force down
+        // instead of rendering what the hold's transient measures.
+        if self.slave_mode == SlaveMode::Engaged {
+            self.f_e_d_n = m.f_e_n;
+        }
+        self.x_s_d_um = m.x_s_um;
         self.has_slave = true;
         self.tdpa.on_peer(m.energy_in_j);
     }
