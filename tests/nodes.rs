@@ -201,8 +201,11 @@ fn demo_steps_netems_delays_mid_run_and_adaptive_follows() {
         &[
             "demo",
             "--json",
+            // The step's 1.5 s gap sends the slave to safe; it aligns and engages again a few
+            // seconds later, and the run must last well past that for b̄m to show with force
+            // feedback on, however loaded the host.
             "--duration",
-            "15",
+            "25",
             "--out",
             out.to_str().unwrap(),
             "--insecure",

@@ -364,7 +364,7 @@ impl Config {
 
     /// `k_p` in SI (m/rad).
     /// The configuration the simulated plants of `scenario` run with: `stiff-contact` replaces
-    /// the wall's stiffness and the hand's impedance by `[stiff_contact]`'s; the controllers'
+    /// the wall's stiffness, the hand's impedance and the hold by `[stiff_contact]`'s; the controllers'
     /// parameters are the same for every scenario.
     pub fn for_scenario(&self, scenario: Scenario) -> Config {
         let mut cfg = self.clone();
@@ -373,6 +373,7 @@ impl Config {
             cfg.environment.stiffness_n_per_m = s.environment_stiffness_n_per_m;
             cfg.operator.stiffness_n_per_m = s.operator_stiffness_n_per_m;
             cfg.operator.damping_n_s_per_m = s.operator_damping_n_s_per_m;
+            cfg.operator.hold_s = s.hold_s;
         }
         cfg
     }

@@ -14,16 +14,21 @@
 //!   least a second), the peak-to-peak motion of the master (in slave µm) over the second half
 //!   of each hold (informative: a heavily damped master still creeping toward its rest counts).
 //! - `oscillation_um`: the largest master motion that was undone against the operator's
-//!   intent. The run is cut into strokes where the operator's intended position moves one way
-//!   (a move and the hold or rest after it); in each, the master's motion is cut into swings
-//!   between reversals (counted past a 0.1 µm hysteresis), and every pair of consecutive swings
-//!   after the stroke's first scores the smaller of the two: motion out and back. A master that
-//!   lags into the stroke or creeps monotonically toward its rest, however slowly, scores 0 (the
-//!   first swing is the previous stroke's lag); one that goes back and forth scores its swing. A
-//!   stable teleoperator settles; an unstable one keeps oscillating (a limit cycle stays
-//!   bounded, the contact being unilateral, so bounds alone would not see it). Strokes are
-//!   several seconds long, so an oscillation of the delayed loop, whose period is about two
-//!   round trips, shows in them.
+//!   intent and then redone. The run is cut into strokes where the operator's intended position
+//!   moves one way (a move and the hold or rest after it); in each, the master's motion is cut
+//!   into swings between reversals (counted past a 0.1 µm hysteresis), and every three
+//!   consecutive swings score the smallest of the three: out, back and out again. A master that
+//!   lags into the stroke (its first swing, against the stroke's direction) or creeps monotonically toward its rest, however slowly, scores 0; so
+//!   does one pushed back once by a reflected force it then rests against (a delayed force
+//!   arrives after the hand got there: an overshoot that settles); one that goes back and forth
+//!   scores its swing. A stable teleoperator settles; an unstable one keeps oscillating (a limit
+//!   cycle stays bounded, the contact being unilateral, so bounds alone would not see it). The
+//!   holds must be longer than the delayed loop's period, about two round trips, for it to show
+//!   (`[stiff_contact] hold_s`).
+//! - `pushback_um` (informative): the largest motion undone once, out and back: an overshoot
+//!   or a push-back by the reflected force, which a light grip on a transparent master feels by
+//!   design. A stroke's first swing against its direction is the previous stroke's lag and
+//!   counts in neither.
 //! - `drag_n`: RMS hand force while the operator moves (intended position changing) in free
 //!   space (not in contact), with force feedback on: what the operator pushes through.
 //! - `force_tracking_rmse_n`: `force_rmse_contact_n` under the name of the stabiliser tables.
@@ -84,6 +89,8 @@ pub struct Metrics {
     pub chattering_v_per_s: f64,
     pub hold_excursion_um: f64,
     pub oscillation_um: f64,
+    /// Master motion undone once against the operator's intent (µm, slave units; informative).
+    pub pushback_um: f64,
     /// RMS hand force while moving in free space (N); `None` without such samples.
     pub drag_n: Option<f64>,
     /// RMS of `F_h − k_f F_e^d` in contact (N): `force_rmse_contact_n`.
@@ -130,7 +137,7 @@ pub struct StabilityLimits {
     pub divergence_um: f64,
     /// Position error anywhere, contact included: more than the stage's travel (µm).
     pub runaway_um: f64,
-    /// Master motion undone against the operator's intent (µm, slave units).
+    /// Master motion undone against the operator's intent and redone (µm, slave units).
     pub settle_um: f64,
 }
 
@@ -215,15 +222,30 @@ fn strokes(master: &[MasterSample]) -> Vec<std::ops::Range<usize>> {
     out
 }
 
-/// The largest master motion undone against the operator's intent (see the module's notes).
+/// The largest master motion undone against the operator's intent and redone (see the
+/// module's notes).
 fn oscillation(master: &[MasterSample]) -> f64 {
+    largest_swing_run(master, 3)
+}
+
+/// The largest master motion undone once (out and back).
+fn pushback(master: &[MasterSample]) -> f64 {
+    largest_swing_run(master, 2)
+}
+
+/// Over every stroke, the largest of the smallest swing of `n` consecutive ones. A stroke's
+/// first swing against its direction is the previous stroke's lag (the master still going
+/// where the operator came from) and does not count.
+fn largest_swing_run(master: &[MasterSample], n: usize) -> f64 {
     strokes(master)
         .into_iter()
         .map(|r| {
+            let dir = master[r.end - 1].x_intended_um - master[r.start].x_intended_um;
             let sw = swings(master[r].iter().map(|m| m.x_master_um), REVERSAL_UM);
-            sw.windows(2)
-                .skip(1)
-                .map(|w| w[0].abs().min(w[1].abs()))
+            let lag = sw.first().is_some_and(|s| s * dir < 0.0);
+            sw[usize::from(lag)..]
+                .windows(n)
+                .map(|w| w.iter().fold(f64::INFINITY, |a, v| a.min(v.abs())))
                 .fold(0.0, f64::max)
         })
         .fold(0.0, f64::max)
@@ -351,6 +373,7 @@ pub fn compute(
         chattering_v_per_s: if engaged_s > 0.0 { tv / engaged_s } else { 0.0 },
         hold_excursion_um: hold,
         oscillation_um: oscillation,
+        pushback_um: pushback(master),
         drag_n: drag.rms(),
         force_tracking_rmse_n: force_c.rms(),
         stabilizer_energy_j: energy,
@@ -497,6 +520,42 @@ mod hold_tests {
         assert_eq!(strokes(&mk(0.0)).len(), 2);
         assert_eq!(oscillation(&mk(0.0)), 0.0);
         assert!(oscillation(&mk(3.0)) > 2.0);
+    }
+
+    /// A master that reaches its target and is then pushed back 3 µm by a delayed reflected
+    /// force, and rests there, overshot once: a push-back, not an oscillation. The same push-back
+    /// followed by a return and another push-back is one.
+    #[test]
+    fn a_single_pushback_is_not_an_oscillation_a_repeated_one_is() {
+        let mk = |rebound: bool| -> Vec<MasterSample> {
+            (0..8000)
+                .map(|k| {
+                    let t = k as f64 * 1e-3;
+                    // The previous stroke's lag first (1 µm on down), then the approach.
+                    let x = if t < 0.2 {
+                        -5.0 * t
+                    } else if t < 2.0 {
+                        -1.0 + 51.0 * (t - 0.2) / 1.8
+                    } else if t < 3.0 || !rebound {
+                        50.0 - 3.0 * (1.0 - (-(t - 2.0) / 0.3).exp())
+                    } else {
+                        // Back out toward the target and pushed back again, a 2 s period.
+                        47.0 + 3.0 * (0.5 - 0.5 * (std::f64::consts::PI * (t - 3.0)).cos())
+                    };
+                    MasterSample {
+                        t_s: t,
+                        x_intended_um: 50.0 * (t / 2.0).min(1.0),
+                        x_master_um: x,
+                        ..Default::default()
+                    }
+                })
+                .collect()
+        };
+        let once = mk(false);
+        assert_eq!(oscillation(&once), 0.0);
+        assert!((pushback(&once) - 3.0).abs() < 0.1, "{}", pushback(&once));
+        let repeated = mk(true);
+        assert!(oscillation(&repeated) > 2.5, "{}", oscillation(&repeated));
     }
 
     #[test]

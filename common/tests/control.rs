@@ -464,18 +464,36 @@ fn delayed_contact_is_stable_and_reflects_the_scaled_force() {
             "kf = {kf}: only {} contact holds",
             holds.len()
         );
-        for (f_h, reflected, se) in holds {
+        for &(_, reflected, se) in &holds {
             assert!(reflected > 0.0, "kf = {kf}: no force reflected in contact");
-            // At rest the master's impedance (k̄m = 0) leaves F_h = k_f F_e^d: within 10 %,
-            // plus three standard errors of the measured mean.
-            assert!(
-                (f_h - reflected).abs() < 0.1 * reflected + 3.0 * se,
-                "kf = {kf}: hand force {f_h} N (± {se}) vs reflected {reflected} N"
-            );
             assert!(
                 se < 0.5 * reflected.max(2e-3),
                 "kf = {kf}: the hold is too noisy to judge (± {se} N)"
             );
+        }
+        // At rest the master's impedance (k̄m = 0) leaves F_h = k_f F_e^d: the mean over the
+        // holds within 10 %, plus three standard errors of that mean from the spread between
+        // holds. (One hold's block standard error misses the load-cell noise that the hand
+        // low-passes over seconds: at kf = 1, 2.4 mN reflected against 2 mN of noise, single
+        // holds of the same run scatter by ±0.9 mN across seeds.)
+        let n = holds.len() as f64;
+        let diffs: Vec<f64> = holds.iter().map(|h| h.0 - h.1).collect();
+        let mean_diff = diffs.iter().sum::<f64>() / n;
+        let spread =
+            (diffs.iter().map(|d| (d - mean_diff).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+        let reflected = holds.iter().map(|h| h.1).sum::<f64>() / n;
+        assert!(
+            mean_diff.abs() < 0.1 * reflected + 3.0 * spread / n.sqrt(),
+            "kf = {kf}: hand force exceeds the reflected {reflected} N by {mean_diff} N on average (spread {spread} N over {n} holds)"
+        );
+        if kf >= 100.0 {
+            // Where the force stands well above the noise, every hold on its own.
+            for &(f_h, reflected, se) in &holds {
+                assert!(
+                    (f_h - reflected).abs() < 0.1 * reflected + 3.0 * se,
+                    "kf = {kf}: hand force {f_h} N (± {se}) vs reflected {reflected} N"
+                );
+            }
         }
     }
 }
@@ -573,7 +591,7 @@ fn stiff_contact_diverges_with_low_damping_and_not_with_the_llewellyn_design() {
     assert!(!m.stable, "{m:?}");
     let reason = m.unstable_reason.clone().unwrap_or_default();
     assert!(reason.contains("oscillated"), "{reason}");
-    // Measured 14.1 µm of motion out and back (limit 2 µm).
+    // Measured 9.7 µm of motion out, back and out again (limit 2 µm).
     assert!(m.oscillation_um > 5.0, "{}", m.oscillation_um);
     low.stabilizer.delay_guard = true;
     let guarded = run(&low, Scenario::StiffContact, 40.0);
@@ -652,37 +670,44 @@ fn adaptive_never_renders_less_than_llewellyn_needs_for_the_measured_round_trip(
     assert!(!m.stable, "{m:?}");
 }
 
-/// `tdpa` (time-domain passivity over b̄m = 0.02) in `stiff-contact` at T1 + T2 = 1.5 s, where
-/// the same fixed low damping alone oscillates by 14 µm: the passivity controllers keep it
-/// under the 2 µm limit (measured 1.98 µm: a narrow pass, README "Stabilisers"), dissipating
-/// energy to do so, and the master still renders the low damping in free motion.
+/// `tdpa` (time-domain passivity over b̄m = 0.02) in `stiff-contact` at T1 + T2 = 1.5 s and
+/// 3 s, where the same fixed low damping alone oscillates (measured 9.7 and 12.6 µm out, back
+/// and out again): the passivity controllers keep the master from oscillating (measured 0 µm:
+/// it is pushed back once by the delayed contact force, 3.7 and 6.8 µm, and rests there),
+/// dissipating energy to do so, and the master still renders the low damping in free motion.
 #[test]
 fn tdpa_is_stable_in_stiff_contact_where_the_fixed_low_damping_diverges() {
     use teleop_common::stability::StabilizerKind;
-    let mut low = Config::default();
-    low.master.impedance.damping_n_m_s_per_rad = 0.02;
-    low.stabilizer.delay_guard = false;
-    let fixed = run(&low, Scenario::StiffContact, 40.0).metrics;
-    assert!(!fixed.stable, "{fixed:?}");
-    let mut cfg = Config::default();
-    cfg.stabilizer.kind = StabilizerKind::Tdpa;
-    let out = run(&cfg, Scenario::StiffContact, 40.0);
-    let m = &out.metrics;
-    assert!(m.stable, "{:?}", m.unstable_reason);
-    assert!(
-        m.oscillation_um < 0.2 * fixed.oscillation_um,
-        "{} vs {}",
-        m.oscillation_um,
-        fixed.oscillation_um
-    );
-    // The master's damper acted (b̄m above the base at times), and never past its cap.
-    let base = cfg.stabilizer.tdpa.damping_n_m_s_per_rad;
-    let cap = base + cfg.stabilizer.tdpa.damping_cap_n_m_s_per_rad;
-    assert!(out.master.iter().any(|r| r.bm_n_m_s_per_rad > base));
-    assert!(out
-        .master
-        .iter()
-        .all(|r| r.bm_n_m_s_per_rad >= base && r.bm_n_m_s_per_rad <= cap + 1e-12));
+    for (t1, t2) in [(0.8, 0.7), (1.5, 1.5)] {
+        let mut low = Config::default();
+        low.teleop.t1_s = t1;
+        low.teleop.t2_s = t2;
+        low.master.impedance.damping_n_m_s_per_rad = 0.02;
+        low.stabilizer.delay_guard = false;
+        let fixed = run(&low, Scenario::StiffContact, 40.0).metrics;
+        assert!(!fixed.stable, "{t1},{t2}: {fixed:?}");
+        let mut cfg = low.clone();
+        cfg.master.impedance = Config::default().master.impedance;
+        cfg.stabilizer = Config::default().stabilizer;
+        cfg.stabilizer.kind = StabilizerKind::Tdpa;
+        let out = run(&cfg, Scenario::StiffContact, 40.0);
+        let m = &out.metrics;
+        assert!(m.stable, "{t1},{t2}: {:?}", m.unstable_reason);
+        assert!(
+            m.oscillation_um < 0.2 * fixed.oscillation_um,
+            "{t1},{t2}: {} vs {}",
+            m.oscillation_um,
+            fixed.oscillation_um
+        );
+        // The master's damper acted (b̄m above the base at times), and never past its cap.
+        let base = cfg.stabilizer.tdpa.damping_n_m_s_per_rad;
+        let cap = base + cfg.stabilizer.tdpa.damping_cap_n_m_s_per_rad;
+        assert!(out.master.iter().any(|r| r.bm_n_m_s_per_rad > base));
+        assert!(out
+            .master
+            .iter()
+            .all(|r| r.bm_n_m_s_per_rad >= base && r.bm_n_m_s_per_rad <= cap + 1e-12));
+    }
 }
 
 /// The goal at T1 + T2 = 1.5 s, kf = 100, in `contact`: `tdpa` has at most a third of
@@ -741,4 +766,58 @@ fn tdpa_keeps_its_goal_with_ten_percent_loss() {
         sim::run(&cfg, ff, &opts(1.5)).is_err(),
         "a loss over 1 is refused"
     );
+}
+
+/// A delay step 0.2 s → 3 s leaves a 1.5 s gap in the master's stream. As in the nodes, the
+/// simulated slave judges the stream stale after `[engage] stale_timeout_s`, goes safe holding
+/// the stage where it is, and aligns and engages again once the stream is back. Held off the
+/// stiff wall at the moment it goes safe, the stage stays put (it used to dip 29 µm: the
+/// jump of the setpoint from the master's position to the stage's entered the law as a
+/// velocity), and `tdpa` stays stable across the re-engagement.
+#[test]
+fn a_stale_stream_makes_the_simulated_slave_hold_where_it_is_and_engage_again() {
+    use teleop_common::engage::SlaveMode;
+    use teleop_common::stability::StabilizerKind;
+    let mut cfg = Config::default();
+    cfg.teleop.t1_s = 0.1;
+    cfg.teleop.t2_s = 0.1;
+    cfg.stabilizer.kind = StabilizerKind::Tdpa;
+    let (model, linear) = startup_model(&cfg.slave.stage, &cfg.identification).unwrap();
+    let ff = FeedforwardModel::select(true, &model, &linear);
+    let opts = SimOptions {
+        scenario: Scenario::StiffContact,
+        duration_s: 40.0,
+        // Mid-hold: the stage rests on the wall, its reference past it.
+        delay_step: Some((12.0, 1.6, 1.4)),
+        ..Default::default()
+    };
+    let out = sim::run(&cfg, ff, &opts).unwrap();
+    let safe = SlaveMode::Safe.code();
+    let engaged = SlaveMode::Engaged.code();
+    let first_safe = out.slave.iter().position(|r| r.mode == safe);
+    let i = first_safe.expect("the slave never went safe across a 1.5 s gap");
+    assert!(out.slave[i].t_s > 12.0, "safe at {} s", out.slave[i].t_s);
+    let held: Vec<_> = out.slave[i..]
+        .iter()
+        .take_while(|r| r.mode == safe)
+        .collect();
+    let x0 = out.slave[i].x_s_um;
+    let wall = cfg.environment.contact_position_um;
+    assert!(
+        x0 > wall - 0.5 && out.slave[i - 1].x_ref_um > wall + 2.0,
+        "not held off the wall when it went safe: stage {x0} um, reference {} um",
+        out.slave[i - 1].x_ref_um
+    );
+    let worst = held
+        .iter()
+        .map(|r| (r.x_s_um - x0).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 1.0, "the held stage moved {worst} um from {x0} um");
+    assert!(
+        out.slave[i + held.len()..]
+            .iter()
+            .any(|r| r.mode == engaged),
+        "never engaged again"
+    );
+    assert!(out.metrics.stable, "{:?}", out.metrics.unstable_reason);
 }

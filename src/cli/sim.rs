@@ -421,8 +421,8 @@ pub fn print_metrics(m: &Metrics) {
         m.max_voltage_v, m.chattering_v_per_s
     );
     println!(
-        "  oscillation against the operator's intent {:.3} um (hold excursion {:.3} um)",
-        m.oscillation_um, m.hold_excursion_um
+        "  oscillation against the operator's intent {:.3} um (push-back {:.3} um, hold excursion {:.3} um)",
+        m.oscillation_um, m.pushback_um, m.hold_excursion_um
     );
     println!(
         "  stable: {}{}; engaged for {:.2} s",

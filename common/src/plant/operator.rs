@@ -110,6 +110,10 @@ pub struct StiffContactParams {
     pub operator_stiffness_n_per_m: f64,
     /// Hand damping at the handle (N·s/m).
     pub operator_damping_n_s_per_m: f64,
+    /// How long the operator holds against the wall (s): longer than the contact task's, so
+    /// that an oscillation of the delayed loop (a period of about two round trips) shows
+    /// within a hold at round trips up to 3 s.
+    pub hold_s: f64,
 }
 
 impl Default for StiffContactParams {
@@ -118,16 +122,20 @@ impl Default for StiffContactParams {
             environment_stiffness_n_per_m: 1.0e5,
             operator_stiffness_n_per_m: 8.0,
             operator_damping_n_s_per_m: 1.0,
+            hold_s: 8.0,
         }
     }
 }
 
 impl StiffContactParams {
     pub fn validate(&self) -> Result<(), String> {
-        checks::positive(&[(
-            "environment_stiffness_n_per_m",
-            self.environment_stiffness_n_per_m,
-        )])?;
+        checks::positive(&[
+            (
+                "environment_stiffness_n_per_m",
+                self.environment_stiffness_n_per_m,
+            ),
+            ("hold_s", self.hold_s),
+        ])?;
         checks::non_negative(&[
             (
                 "operator_stiffness_n_per_m",
