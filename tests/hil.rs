@@ -15,6 +15,7 @@ use std::time::Duration;
 
 use serde_json::Value;
 use teleop_common::engage::SlaveMode;
+use teleop_common::metrics::Metrics;
 use teleop_common::recording::parse_slave;
 
 use crate::util::{
@@ -448,7 +449,15 @@ fn a_node_on_the_udp_driver_without_a_model_refuses_to_start() {
     let err = crate::util::bad_input(&run("slave-node", &with), "bad.json");
     assert!(err.contains("amplifier_range_v"), "{err}");
     let err = crate::util::bad_input(&run("master-node", &rig), "--allow-uncalibrated");
-    assert!(err.contains("[master.device]"), "{err}");
+    assert!(
+        err.contains("teleop calibrate --role master") && err.contains("--calibration CAL.json"),
+        "{err}"
+    );
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    let mut with = rig.to_vec();
+    with.extend(["--calibration", "bad.json"]);
+    let err = crate::util::bad_input(&run("master-node", &with), "bad.json");
+    assert!(err.contains("amplifier_range_v"), "{err}");
     // The same refusal when the configuration file selects the driver.
     std::fs::write(
         dir.path().join("udp.toml"),
@@ -652,7 +661,7 @@ fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
 /// `teleop calibrate` stops safely: a stage that reads outside the configured position limits
 /// aborts the experiment (exit 1, one line saying why), the voltage is ramped down to rest
 /// (a probe afterwards finds the amplifier at 0 V), and the record is kept; `--dry-run` prints
-/// the plan without a rig; `--role master` is refused (exit 2).
+/// the plan without a rig, for either role.
 #[test]
 fn calibrate_aborts_outside_the_limits_and_ramps_the_voltage_down() {
     let _g = heavy();
@@ -713,19 +722,259 @@ fn calibrate_aborts_outside_the_limits_and_ramps_the_voltage_down() {
         plan.contains("sawtooth") && plan.contains("small-signal PRBS"),
         "{plan}"
     );
-    crate::util::bad_input(
-        &teleop(
-            d,
-            &[
-                "calibrate",
-                "--role",
-                "master",
-                "--rig",
-                &rig,
-                "--output",
-                "m.json",
-            ],
-        ),
-        "not implemented",
+    let plan = crate::util::ok(&teleop(d, &["calibrate", "--role", "master", "--dry-run"]));
+    assert!(
+        plan.contains("torque PRBS") && plan.contains("26.0 s"),
+        "{plan}"
     );
+}
+
+/// Runs master-node on the udp driver against the master rig `rig` (a device with the
+/// simulated operator in the contact task) and slave-node on the sim driver, no delay, 20 s
+/// of task; `extra` is `--calibration CAL` or `--allow-uncalibrated`. The metrics of the
+/// recordings, with the force rendering error against the configured desired impedance.
+fn master_on_a_rig(d: &Path, rig: &str, name: &str, extra: &[&str]) -> Metrics {
+    let port = free_tcp_port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let slave_csv = format!("slave-{name}.csv");
+    let master_csv = format!("master-{name}.csv");
+    let mut slave = start(
+        d,
+        &format!("slave-{name}"),
+        &[],
+        &bin("slave-node"),
+        &[
+            "--listen",
+            &ep,
+            "--record",
+            &slave_csv,
+            "--delay",
+            "0,0",
+            "--scenario",
+            "contact",
+        ],
+    );
+    slave
+        .wait_line("SLAVE READY ", Duration::from_secs(60))
+        .unwrap();
+    let mut args = vec![
+        "--driver",
+        "udp",
+        "--rig",
+        rig,
+        "--connect",
+        &ep,
+        "--duration",
+        "20",
+        "--delay",
+        "0,0",
+        "--record",
+        &master_csv,
+    ];
+    args.extend_from_slice(extra);
+    let mut master = start(
+        d,
+        &format!("master-{name}"),
+        &[],
+        &bin("master-node"),
+        &args,
+    );
+    assert!(master
+        .wait(Duration::from_secs(120))
+        .expect("exits in time")
+        .success());
+    assert!(slave.stop(Duration::from_secs(15)).unwrap().success());
+    let s = parse_slave(&std::fs::read_to_string(d.join(&slave_csv)).unwrap()).unwrap();
+    let m = teleop_common::recording::parse_master(
+        &std::fs::read_to_string(d.join(&master_csv)).unwrap(),
+    )
+    .unwrap();
+    let cfg = teleop_common::config::Config::default();
+    teleop_common::sim::metrics_of_config(
+        &cfg,
+        &s,
+        &m,
+        Some(cfg.environment.contact_position_um),
+        teleop_common::metrics::StabilityLimits::default(),
+    )
+}
+
+/// A master device nobody tuned for (inertia +25 %, friction +50 %, spring −20 % of
+/// `[master.nominal]`) served by `teleop plant serve --role master --hand-off`: `teleop
+/// calibrate --role master` over UDP finds Ĵ, b̂, k̂ within 5 % each and writes a master
+/// calibration (slave-node refuses it); then master-node on the udp driver against that
+/// device (with the operator's hand, contact task) and a slave node: with the calibration the
+/// force it renders with the handle held in contact is within a quarter of the error it
+/// renders with `--allow-uncalibrated` (the nominal model), both stable.
+#[test]
+fn calibrate_an_off_nominal_master_over_udp_then_render_force_with_it() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(
+        d.join("device.toml"),
+        "[master.device]\ninertia_kg_m2 = 0.00025\ndamping_n_m_s_per_rad = 0.0015\nstiffness_n_m_per_rad = 0.008\n",
+    )
+    .unwrap();
+    let (bench, rig) = plant_serve(
+        d,
+        "bench",
+        &["--role", "master", "--hand-off", "--config", "device.toml"],
+    );
+    let started = std::time::Instant::now();
+    let out = teleop(
+        d,
+        &[
+            "calibrate",
+            "--role",
+            "master",
+            "--rig",
+            &rig,
+            "--output",
+            "mcal.json",
+            "--json",
+        ],
+    );
+    let took_s = started.elapsed().as_secs_f64();
+    let cal = json(&out);
+    drop(bench);
+    let dev = &cal["master"]["device"];
+    let f = |v: &Value| v.as_f64().unwrap_or(f64::NAN);
+    eprintln!(
+        "calibrated in {took_s:.1} s: J {} kg m2, b {} N m s/rad, k {} N m/rad, fit {} %, VAF {} %, confidence {}, spreads {} {} {} %, load cell noise {} N",
+        dev["inertia_kg_m2"],
+        dev["damping_n_m_s_per_rad"],
+        dev["stiffness_n_m_per_rad"],
+        dev["fit_pct"],
+        dev["vaf_pct"],
+        dev["confidence"],
+        dev["inertia_spread_pct"],
+        dev["damping_spread_pct"],
+        dev["stiffness_spread_pct"],
+        dev["force_noise_n"]
+    );
+    let n = &cal["master"]["nominal"];
+    assert!(close(f(&n["inertia_kg_m2"]), 2.5e-4, 0.05, 0.0), "{dev}");
+    assert!(
+        close(f(&n["damping_n_m_s_per_rad"]), 1.5e-3, 0.05, 0.0),
+        "{dev}"
+    );
+    assert!(
+        close(f(&n["stiffness_n_m_per_rad"]), 8e-3, 0.05, 0.0),
+        "{dev}"
+    );
+    assert_eq!(f(&n["lever_arm_m"]), 0.1);
+    assert!((0.001..=0.004).contains(&f(&dev["force_noise_n"])), "{dev}");
+    assert!(took_s < 60.0, "{took_s} s");
+    let rows = std::fs::read_to_string(d.join("mcal.csv")).unwrap();
+    assert!(rows.lines().count() > 25_000, "the record has every period");
+    // The wrong role's file is refused by the slave, naming it.
+    let err = crate::util::bad_input(
+        &std::process::Command::new(bin("slave-node"))
+            .args(["--calibration", "mcal.json", "--duration", "1"])
+            .current_dir(d)
+            .output()
+            .unwrap(),
+        "mcal.json",
+    );
+    assert!(err.contains("master calibration"), "{err}");
+
+    // The same device with the operator's hand on it, in the contact task.
+    let (_device, rig) = plant_serve(
+        d,
+        "device",
+        &[
+            "--role",
+            "master",
+            "--scenario",
+            "contact",
+            "--config",
+            "device.toml",
+        ],
+    );
+    let calibrated = master_on_a_rig(d, &rig, "calibrated", &["--calibration", "mcal.json"]);
+    let nominal = master_on_a_rig(d, &rig, "nominal", &["--allow-uncalibrated"]);
+    let held = |m: &Metrics| m.force_rendering_error_held_n.unwrap_or(f64::NAN);
+    eprintln!(
+        "force rendering error, handle held in contact: calibrated {:.4} N, uncalibrated {:.4} N; in contact: {:?} N, {:?} N; reflected force RMS {:?} N",
+        held(&calibrated),
+        held(&nominal),
+        calibrated.force_rendering_error_n,
+        nominal.force_rendering_error_n,
+        nominal.reflected_force_rms_contact_n
+    );
+    assert!(calibrated.stable, "{:?}", calibrated.unstable_reason);
+    assert!(nominal.stable, "{:?}", nominal.unstable_reason);
+    assert!(held(&nominal) > 0.3, "{nominal:?}");
+    assert!(held(&calibrated) < 0.25 * held(&nominal), "{calibrated:?}");
+}
+
+/// `teleop calibrate --role master` stops safely: a handle that turns past the configured
+/// angle limit aborts the experiment (exit 1, one line saying why and that the torque was
+/// ramped to 0), nothing is written but the record, and the device is back at rest on its
+/// spring (a probe 3 s later finds it at θ ≈ 0, where a held torque would keep it off); a rig
+/// that does not answer fails the same way before any torque.
+#[test]
+fn calibrate_master_aborts_past_the_angle_limit_and_ramps_the_torque_to_zero() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (_bench, rig) = plant_serve(d, "bench", &["--role", "master", "--hand-off"]);
+    std::fs::write(
+        d.join("limits.toml"),
+        "[calibration.master]\nangle_limit_rad = 0.05\n",
+    )
+    .unwrap();
+    let args = |rig: &str| {
+        vec![
+            "calibrate".to_string(),
+            "--role".into(),
+            "master".into(),
+            "--rig".into(),
+            rig.to_string(),
+            "--output".into(),
+            "mcal.json".into(),
+            "--config".into(),
+            "limits.toml".into(),
+        ]
+    };
+    let a = args(&rig);
+    let out = teleop(d, &a.iter().map(String::as_str).collect::<Vec<_>>());
+    let err = String::from_utf8_lossy(&out.stderr);
+    let last = err.trim().lines().last().unwrap_or_default().to_string();
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        last.contains("aborted")
+            && last.contains("angle_limit_rad")
+            && last.contains("torque ramped to 0"),
+        "{last}"
+    );
+    assert!(
+        !d.join("mcal.json").exists(),
+        "no calibration from an aborted run"
+    );
+    assert!(d.join("mcal.csv").exists(), "the record is kept");
+    std::thread::sleep(Duration::from_secs(3));
+    let params = teleop_common::driver::DriverParams {
+        peer: rig.clone(),
+        bind: "127.0.0.1:0".into(),
+        reply_budget_us: 20_000,
+        ..Default::default()
+    };
+    let mut probe =
+        teleop_link::udp_driver::UdpMasterDriver::open(&params, 1e-3, 1.0, 0.0).unwrap();
+    let s = probe.probe(100).unwrap();
+    // A torque of 0.002 N·m left on would hold the handle at 0.002/0.009 = 0.22 rad.
+    assert!(
+        s.theta_rad.abs() < 0.01,
+        "handle at {} rad after the abort",
+        s.theta_rad
+    );
+
+    let a = args("127.0.0.1:9");
+    let out = teleop(d, &a.iter().map(String::as_str).collect::<Vec<_>>());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("does not answer"), "{err}");
+    assert!(!d.join("mcal.json").exists());
 }

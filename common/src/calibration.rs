@@ -13,6 +13,10 @@ use crate::controller::{SlaveControlParams, SlaveImpedance, SlaveNominal};
 use crate::hysteresis::{identify, FitReport, IdentifyOptions, LinearModel, ModifiedPi};
 use crate::signals::sawtooth;
 
+pub mod master;
+
+pub use master::{MasterCalibration, MasterCalibrationParams};
+
 /// `format` of a calibration file, and the version this build writes and reads.
 pub const CALIBRATION_FORMAT: &str = "teleop-calibration";
 pub const CALIBRATION_VERSION: u32 = 1;
@@ -54,6 +58,9 @@ pub struct CalibrationParams {
     /// from `required_gain_low` to `required_gain_high` × the model's mean slope).
     pub required_gain_low: f64,
     pub required_gain_high: f64,
+    /// `[calibration.master]`: the master device's experiment (`teleop calibrate --role
+    /// master`).
+    pub master: MasterCalibrationParams,
 }
 
 impl Default for CalibrationParams {
@@ -77,6 +84,7 @@ impl Default for CalibrationParams {
             mass_fraction: 0.5,
             required_gain_low: 0.5,
             required_gain_high: 2.0,
+            master: MasterCalibrationParams::default(),
         }
     }
 }
@@ -119,7 +127,7 @@ impl CalibrationParams {
         if self.required_gain_high <= self.required_gain_low {
             return Err("required_gain_high must be above required_gain_low".into());
         }
-        Ok(())
+        checks::in_section("master", self.master.validate())
     }
 }
 
@@ -423,13 +431,17 @@ pub struct SlaveCalibration {
     pub model: serde_json::Value,
 }
 
-/// A calibration file: versioned; `slave` (and, later, `master`) parts.
+/// A calibration file: versioned; one role's part (`slave` or `master`), as the role's
+/// `teleop calibrate` wrote it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CalibrationFile {
     pub format: String,
     pub version: u32,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub slave: Option<SlaveCalibration>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub master: Option<MasterCalibration>,
 }
 
 impl CalibrationFile {
@@ -438,6 +450,16 @@ impl CalibrationFile {
             format: CALIBRATION_FORMAT.into(),
             version: CALIBRATION_VERSION,
             slave: Some(slave),
+            master: None,
+        }
+    }
+
+    pub fn new_master(master: MasterCalibration) -> CalibrationFile {
+        CalibrationFile {
+            format: CALIBRATION_FORMAT.into(),
+            version: CALIBRATION_VERSION,
+            slave: None,
+            master: Some(master),
         }
     }
 
@@ -463,14 +485,35 @@ impl CalibrationFile {
         if let Some(s) = &f.slave {
             s.validate()?;
         }
+        if let Some(m) = &f.master {
+            m.validate()?;
+        }
+        if f.slave.is_none() && f.master.is_none() {
+            return Err("neither a slave nor a master part".into());
+        }
         Ok(f)
     }
 
-    /// The slave part, or an error saying it is missing.
+    /// The slave part, or an error saying it is missing (a master's file, say).
     pub fn slave(&self) -> Result<&SlaveCalibration, String> {
-        self.slave
-            .as_ref()
-            .ok_or_else(|| "slave: missing (calibrate with --role slave)".to_string())
+        self.slave.as_ref().ok_or_else(|| {
+            if self.master.is_some() {
+                "this is a master calibration (teleop calibrate --role master); the slave needs its stage's, from teleop calibrate --role slave".to_string()
+            } else {
+                "slave: missing (calibrate with --role slave)".to_string()
+            }
+        })
+    }
+
+    /// The master part, or an error saying it is missing (a slave's file, say).
+    pub fn master(&self) -> Result<&MasterCalibration, String> {
+        self.master.as_ref().ok_or_else(|| {
+            if self.slave.is_some() {
+                "this is a slave calibration (teleop calibrate --role slave); the master needs its device's, from teleop calibrate --role master".to_string()
+            } else {
+                "master: missing (calibrate with --role master)".to_string()
+            }
+        })
     }
 }
 
@@ -607,8 +650,20 @@ fn project(seg: &Segment, y: &[f64], age: usize) -> (f64, f64) {
 }
 
 /// Output-error fit of a second-order stage with gain, resonance, damping and sensor age
-/// (0…3 periods) to one segment: a grid over (resonance, ζ), then Nelder–Mead in their logs.
+/// (0…3 periods) to one segment: a grid over (resonance 60–3000 Hz, ζ 0.01–0.9), then
+/// Nelder–Mead in their logs.
 pub fn fit_segment(seg: &Segment) -> Option<PointFit> {
+    fit_segment_in(seg, (60.0, 3000.0), (0.01, 0.9)).map(|(p, _)| p)
+}
+
+/// [`fit_segment`] over a given resonance band (Hz) and damping-ratio range (below 1: the
+/// model is the underdamped response); also returns the residual over the signal's variance
+/// (`1 − VAF`).
+pub fn fit_segment_in(
+    seg: &Segment,
+    band_hz: (f64, f64),
+    zeta_range: (f64, f64),
+) -> Option<(PointFit, f64)> {
     if seg.t_s.len() < 50 {
         return None;
     }
@@ -635,9 +690,10 @@ pub fn fit_segment(seg: &Segment) -> Option<PointFit> {
     let nf = 36;
     let nz = 16;
     for i in 0..nf {
-        let lf = (60.0f64).ln() + (3000.0f64 / 60.0).ln() * i as f64 / (nf - 1) as f64;
+        let lf = band_hz.0.ln() + (band_hz.1 / band_hz.0).ln() * i as f64 / (nf - 1) as f64;
         for j in 0..nz {
-            let lz = (0.01f64).ln() + (0.9f64 / 0.01).ln() * j as f64 / (nz - 1) as f64;
+            let lz =
+                zeta_range.0.ln() + (zeta_range.1 / zeta_range.0).ln() * j as f64 / (nz - 1) as f64;
             let c = cost(lf, lz);
             if c.0 < best.0 {
                 best = c;
@@ -689,14 +745,18 @@ pub fn fit_segment(seg: &Segment) -> Option<PointFit> {
     let xs: Vec<f64> = seg.x_um.iter().copied().filter(|v| v.is_finite()).collect();
     let mean = xs.iter().sum::<f64>() / xs.len().max(1) as f64;
     let sst: f64 = xs.iter().map(|x| (x - mean) * (x - mean)).sum();
-    Some(PointFit {
-        point_v: seg.point_v,
-        small_signal_gain_um_per_v: g,
-        resonance_hz: lf.exp(),
-        damping_ratio: lz.exp(),
-        sensor_age_periods: age,
-        fit_pct: 100.0 * (1.0 - (ssr / sst.max(1e-30)).sqrt()),
-    })
+    let lz = lz.min(0.999f64.ln());
+    Some((
+        PointFit {
+            point_v: seg.point_v,
+            small_signal_gain_um_per_v: g,
+            resonance_hz: lf.exp(),
+            damping_ratio: lz.exp(),
+            sensor_age_periods: age,
+            fit_pct: 100.0 * (1.0 - (ssr / sst.max(1e-30)).sqrt()),
+        },
+        ssr / sst.max(1e-30),
+    ))
 }
 
 fn median(mut v: Vec<f64>) -> f64 {

@@ -46,12 +46,13 @@ pub struct Config {
     pub stabilizer: StabilizerParams,
 }
 
-/// Master side: the (simulated) device of eq (1), its desired impedance (24), its loop and its
-/// hardware driver.
+/// Master side: the (simulated) device of eq (1), the controller's nominal model of it, its
+/// desired impedance (24), its loop and its hardware driver.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MasterConfig {
     pub device: MasterDeviceParams,
+    pub nominal: MasterModel,
     pub impedance: MasterImpedance,
     pub control: MasterControlParams,
     pub driver: DriverParams,
@@ -61,6 +62,7 @@ impl Default for MasterConfig {
     fn default() -> Self {
         MasterConfig {
             device: MasterDeviceParams::default(),
+            nominal: MasterModel::default(),
             impedance: MasterImpedance::default(),
             control: MasterControlParams::default(),
             // The master's period is 1 ms: a rig on another port, with a longer answer budget.
@@ -328,6 +330,7 @@ impl Config {
     pub fn validate(&self) -> Result<(), String> {
         let (m, s) = (&self.master, &self.slave);
         in_section("master.device", m.device.validate())?;
+        in_section("master.nominal", m.nominal.validate())?;
         in_section("master.impedance", m.impedance.validate())?;
         in_section("master.control", m.control.validate())?;
         in_section("slave.stage", s.stage.validate())?;
@@ -407,7 +410,7 @@ impl Config {
             jm: mi.inertia_kg_m2,
             bm: mi.damping_n_m_s_per_rad,
             km: mi.stiffness_n_m_per_rad,
-            lm: self.master.device.lever_arm_m,
+            lm: self.master.nominal.lever_arm_m,
             ms: si.mass_kg,
             bs: si.damping_n_s_per_m,
             ks: si.stiffness_n_per_m,
@@ -418,16 +421,25 @@ impl Config {
         }
     }
 
-    /// The master controller's model of its device: today the simulated device's own
-    /// parameters (the controller renders the desired impedance exactly on that device).
+    /// The master controller's model of its device: `[master.nominal]` (not the simulated
+    /// device, `[master.device]`, which is off it by documented amounts; `teleop calibrate
+    /// --role master` identifies it on a rig).
     pub fn master_model(&self) -> MasterModel {
+        self.master.nominal
+    }
+
+    /// `[master.nominal]` set to the simulated device's own figures: the controller that knows
+    /// its device exactly (the reference of `force_rendering_error_n`).
+    pub fn with_exact_master_model(&self) -> Config {
+        let mut cfg = self.clone();
         let d = &self.master.device;
-        MasterModel {
+        cfg.master.nominal = MasterModel {
             inertia_kg_m2: d.inertia_kg_m2,
             damping_n_m_s_per_rad: d.damping_n_m_s_per_rad,
             stiffness_n_m_per_rad: d.stiffness_n_m_per_rad,
             lever_arm_m: d.lever_arm_m,
-        }
+        };
+        cfg
     }
 
     pub fn master_side(&self) -> MasterSideParams {
@@ -495,7 +507,7 @@ impl Config {
             slave_offset_um: self.teleop.slave_offset_um,
             kf: self.teleop.kf,
             master_impedance: self.master.impedance.clone(),
-            master_lever_arm_m: self.master.device.lever_arm_m,
+            master_lever_arm_m: self.master.nominal.lever_arm_m,
             tdpa: self.stabilizer.tdpa.clone(),
         }
     }

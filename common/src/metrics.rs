@@ -27,6 +27,18 @@
 //! - `drag_n`: RMS hand force while the operator moves (intended position changing) in free
 //!   space (not in contact), with force feedback on: what the operator pushes through.
 //! - `force_tracking_rmse_n`: `force_rmse_contact_n` under the name of the stabiliser tables.
+//! - `force_rendering_error_n` ([`force_rendering_error_n`]): how far the handle force is from
+//!   what the desired master impedance (24) driven by `k_f F_e^d` requires, at the motion the
+//!   device really made: the RMS over contact samples with force feedback on of
+//!   `F_h − F_h^d`, `F_h^d = (J̄ θ̈ + b̄m θ̇ + k̄ θ)/L + k_f F_e^d`, with `θ̇, θ̈` central
+//!   differences of the recorded encoder angle over ±[`RENDERING_HALF_WINDOW`] samples. The
+//!   controller's model error is what makes it non-zero: with `ĵ, b̂, k̂` for a device
+//!   `j, b, k` the law gives exactly `F_h − F_h^d = (J̄/ĵ)·((j−ĵ) θ̈ + (b−b̂) θ̇ + (k−k̂) θ)/L`
+//!   (`controller::master`), so a held handle at θ shows `(J̄/ĵ)(k−k̂) θ/L`; with the exact
+//!   model only the load-cell noise and the loop's discretisation remain (in motion the 1 kHz
+//!   loop's torque, held over the period, renders `J̄ = 10 ĵ` with an error of its own).
+//!   `force_rendering_error_held_n` is the same over the samples where the handle is held
+//!   (|θ̇| below [`HELD_RAD_S`]): the static error, where the discretisation has no part.
 //! - `stable`: every signal finite; in free space (slave and its reference both short of the
 //!   wall) the position error below `divergence_um`; anywhere the error below `runaway_um`; and
 //!   the oscillation below `settle_um`. In contact the position error is not judged: a
@@ -63,6 +75,8 @@ pub struct MasterSample {
     pub x_intended_um: f64,
     /// `b̄m` the master rendered (N·m·s/rad).
     pub bm_n_m_s_per_rad: f64,
+    /// The encoder angle (rad).
+    pub theta_rad: f64,
     /// Energy the master's desired damping dissipated so far (J).
     pub damper_energy_j: f64,
 }
@@ -88,6 +102,12 @@ pub struct Metrics {
     pub drag_n: Option<f64>,
     /// RMS of `F_h − k_f F_e^d` in contact (N): `force_rmse_contact_n`.
     pub force_tracking_rmse_n: Option<f64>,
+    /// RMS of `F_h − F_h^d` in contact (N): the force rendering error of the master's model
+    /// mismatch ([`force_rendering_error_n`]); `None` without contact or without the desired
+    /// impedance (set by the caller that knows it: `sim::metrics_of_config`).
+    pub force_rendering_error_n: Option<f64>,
+    /// The same over the contact samples with the handle held (|θ̇| < [`HELD_RAD_S`]).
+    pub force_rendering_error_held_n: Option<f64>,
     /// Energy the master's damping (the stabiliser) dissipated while engaged (J).
     pub stabilizer_energy_j: f64,
     /// Smallest and largest `b̄m` rendered with force feedback on (N·m·s/rad).
@@ -353,6 +373,8 @@ pub fn compute(
         oscillation_um: oscillation,
         drag_n: drag.rms(),
         force_tracking_rmse_n: force_c.rms(),
+        force_rendering_error_n: None,
+        force_rendering_error_held_n: None,
         stabilizer_energy_j: energy,
         bm_min_n_m_s_per_rad: bm_lo.is_finite().then_some(bm_lo),
         bm_max_n_m_s_per_rad: bm_hi.is_finite().then_some(bm_hi),
@@ -363,6 +385,69 @@ pub fn compute(
         slave_samples: slave.len(),
         master_samples: master.len(),
     }
+}
+
+/// The desired master impedance (24) a rendering is judged against: `J̄, k̄` and the lever
+/// arm (`b̄m` is each sample's own, the stabiliser's choice).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DesiredRendering {
+    pub inertia_kg_m2: f64,
+    pub stiffness_n_m_per_rad: f64,
+    pub lever_arm_m: f64,
+}
+
+/// Half-width (samples) of the central differences that give `θ̇, θ̈` from the recorded angle
+/// (10 ms at the master's 1 kHz: the encoder's count is then 0.03 rad/s² of θ̈).
+pub const RENDERING_HALF_WINDOW: usize = 10;
+
+/// Below this speed (rad/s) the handle counts as held (`force_rendering_error_held_n`).
+pub const HELD_RAD_S: f64 = 0.05;
+
+/// `force_rendering_error_n` and `force_rendering_error_held_n` (module docs): RMS over the
+/// samples in contact with force feedback on, whose ±[`RENDERING_HALF_WINDOW`] neighbours are
+/// evenly spaced (no gap in the record), of `F_h − (J̄ θ̈ + b̄m θ̇ + k̄ θ)/L − k_f F_e^d`; and
+/// over those of them with |θ̇| < [`HELD_RAD_S`]. `None` without such samples.
+pub fn force_rendering_error_n(
+    master: &[MasterSample],
+    d: &DesiredRendering,
+) -> (Option<f64>, Option<f64>) {
+    let h = RENDERING_HALF_WINDOW;
+    if master.len() < 2 * h + 2 {
+        return (None, None);
+    }
+    let span = master[master.len() - 1].t_s - master[0].t_s;
+    let dt = span / (master.len() - 1) as f64;
+    let (mut acc, mut held) = (Acc::default(), Acc::default());
+    for i in h..master.len() - h {
+        let m = &master[i];
+        if !(m.in_contact && m.feedback_on) {
+            continue;
+        }
+        let (a, b) = (&master[i - h], &master[i + h]);
+        let (ta, tb) = (m.t_s - a.t_s, b.t_s - m.t_s);
+        if !(ta > 0.0 && tb > 0.0 && ta < 1.5 * h as f64 * dt && tb < 1.5 * h as f64 * dt) {
+            continue;
+        }
+        let (va, vb) = (
+            (m.theta_rad - a.theta_rad) / ta,
+            (b.theta_rad - m.theta_rad) / tb,
+        );
+        let theta_dot = (b.theta_rad - a.theta_rad) / (ta + tb);
+        let theta_ddot = (vb - va) / (0.5 * (ta + tb));
+        let desired = (d.inertia_kg_m2 * theta_ddot
+            + m.bm_n_m_s_per_rad * theta_dot
+            + d.stiffness_n_m_per_rad * m.theta_rad)
+            / d.lever_arm_m
+            + m.reflected_n;
+        let e = m.f_h_n - desired;
+        if e.is_finite() {
+            acc.add(e);
+            if theta_dot.abs() < HELD_RAD_S {
+                held.add(e);
+            }
+        }
+    }
+    (acc.rms(), held.rms())
 }
 
 #[cfg(test)]

@@ -94,6 +94,7 @@ impl MasterRecord {
             x_master_um: self.x_master_um,
             x_intended_um: self.x_intended_um,
             bm_n_m_s_per_rad: self.bm_n_m_s_per_rad,
+            theta_rad: self.theta_rad,
             damper_energy_j: self.damper_energy_j,
         }
     }

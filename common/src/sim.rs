@@ -260,7 +260,7 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
     }
     let simulated_s = k as f64 * dt;
     let wall_s = started.elapsed().as_secs_f64();
-    let metrics = metrics_of(&slave_rec, &master_rec, wall_um, opts.limits);
+    let metrics = metrics_of_config(cfg, &slave_rec, &master_rec, wall_um, opts.limits);
     Ok(SimOutput {
         slave: slave_rec,
         master: master_rec,
@@ -366,6 +366,33 @@ pub fn metrics_of(
     let s: Vec<_> = slave.iter().map(SlaveRecord::sample).collect();
     let m: Vec<_> = master.iter().map(|r| r.sample(wall_um)).collect();
     metrics::compute(&s, &m, wall_um, limits)
+}
+
+/// The desired master impedance of `cfg` that `force_rendering_error_n` judges against:
+/// `[master.impedance]`'s `J̄, k̄` and the controller's lever arm.
+pub fn desired_rendering(cfg: &Config) -> metrics::DesiredRendering {
+    metrics::DesiredRendering {
+        inertia_kg_m2: cfg.master.impedance.inertia_kg_m2,
+        stiffness_n_m_per_rad: cfg.master.impedance.stiffness_n_m_per_rad,
+        lever_arm_m: cfg.master.nominal.lever_arm_m,
+    }
+}
+
+/// [`metrics_of`] with the force rendering error against `cfg`'s desired master impedance.
+pub fn metrics_of_config(
+    cfg: &Config,
+    slave: &[SlaveRecord],
+    master: &[MasterRecord],
+    wall_um: Option<f64>,
+    limits: StabilityLimits,
+) -> Metrics {
+    let mut out = metrics_of(slave, master, wall_um, limits);
+    let m: Vec<_> = master.iter().map(|r| r.sample(wall_um)).collect();
+    (
+        out.force_rendering_error_n,
+        out.force_rendering_error_held_n,
+    ) = metrics::force_rendering_error_n(&m, &desired_rendering(cfg));
+    out
 }
 
 /// The combined CSV of a simulation: slave and master columns side by side, one row per

@@ -27,8 +27,10 @@ fn master_closed_loop_matches_the_desired_impedance() {
         ..MasterImpedance::default()
     };
     let kf = 100.0;
-    // The controller's model is the device itself (the configuration's default composition).
-    let model = Config::default().master_model();
+    // The controller's model is the device itself (`[master.nominal]` set to `[master.device]`;
+    // the default nominal is off the device, the subject of
+    // `the_master_models_error_shows_in_force_rendering_and_a_calibration_removes_it`).
+    let model = Config::default().with_exact_master_model().master_model();
     assert_eq!(model.inertia_kg_m2, device.inertia_kg_m2);
     let mut ctrl = MasterController::new(model, imp.clone(), kf, 1e6);
     let dt = 1e-5;
@@ -413,8 +415,8 @@ fn one_period_of_sensor_age_needs_the_reduced_nominal_mass() {
 
 /// Means of F_h and of k_f F_e^d over the second half of each contact hold, with the standard
 /// error of the F_h mean (from 0.25 s block means: the load-cell noise, amplified by J̄/j and
-/// low-passed by the hand, is correlated over a few hundred milliseconds).
-fn hold_forces(out: &SimOutput, cfg: &Config) -> Vec<(f64, f64, f64)> {
+/// low-passed by the hand, is correlated over a few hundred milliseconds), and the mean angle.
+fn hold_forces(out: &SimOutput, cfg: &Config) -> Vec<(f64, f64, f64, f64)> {
     let wall = cfg.environment.contact_position_um;
     let mut res = vec![];
     let rows = &out.master;
@@ -440,6 +442,7 @@ fn hold_forces(out: &SimOutput, cfg: &Config) -> Vec<(f64, f64, f64)> {
                     mean_h,
                     tail.iter().map(|r| r.reflected_n).sum::<f64>() / n,
                     (var / nb).sqrt(),
+                    tail.iter().map(|r| r.theta_rad).sum::<f64>() / n,
                 ));
             }
             start = i;
@@ -448,13 +451,19 @@ fn hold_forces(out: &SimOutput, cfg: &Config) -> Vec<(f64, f64, f64)> {
     res
 }
 
+/// With the controller's model equal to its device, a held handle in contact feels exactly
+/// `k_f F_e^d`; with the default device, off `[master.nominal]`, the law leaves the static
+/// error `(J̄/ĵ)(k − k̂) θ/L` on top (−0.22 N at θ ≈ 2.2 rad), whatever kf.
 #[test]
 fn delayed_contact_is_stable_and_reflects_the_scaled_force() {
-    for kf in [1.0, 100.0] {
+    for (kf, exact) in [(1.0, true), (100.0, true), (1.0, false), (100.0, false)] {
         let mut cfg = Config::default();
         cfg.teleop.t1_s = 0.8;
         cfg.teleop.t2_s = 0.7;
         cfg.teleop.kf = kf;
+        if exact {
+            cfg = cfg.with_exact_master_model();
+        }
         let out = run(&cfg, Scenario::Contact, 60.0);
         let m = &out.metrics;
         assert!(m.stable, "kf = {kf}: {m:?}");
@@ -464,13 +473,19 @@ fn delayed_contact_is_stable_and_reflects_the_scaled_force() {
             "kf = {kf}: only {} contact holds",
             holds.len()
         );
-        for (f_h, reflected, se) in holds {
+        let (n, d) = (&cfg.master.nominal, &cfg.master.device);
+        let static_n_per_rad = cfg.master.impedance.inertia_kg_m2 / n.inertia_kg_m2
+            * (d.stiffness_n_m_per_rad - n.stiffness_n_m_per_rad)
+            / n.lever_arm_m;
+        for (f_h, reflected, se, theta) in holds {
             assert!(reflected > 0.0, "kf = {kf}: no force reflected in contact");
-            // At rest the master's impedance (k̄m = 0) leaves F_h = k_f F_e^d: within 10 %,
-            // plus three standard errors of the measured mean.
+            // At rest the master's impedance (k̄m = 0) leaves F_h = k_f F_e^d plus the model's
+            // static error: within 10 % of the reflected force, plus three standard errors of
+            // the measured mean.
+            let want = reflected + static_n_per_rad * theta;
             assert!(
-                (f_h - reflected).abs() < 0.1 * reflected + 3.0 * se,
-                "kf = {kf}: hand force {f_h} N (± {se}) vs reflected {reflected} N"
+                (f_h - want).abs() < 0.1 * reflected + 3.0 * se,
+                "kf = {kf}, exact model {exact}: hand force {f_h} N (± {se}) vs {want} N (reflected {reflected} N)"
             );
             assert!(
                 se < 0.5 * reflected.max(2e-3),
@@ -741,4 +756,54 @@ fn tdpa_keeps_its_goal_with_ten_percent_loss() {
         sim::run(&cfg, ff, &opts(1.5)).is_err(),
         "a loss over 1 is refused"
     );
+}
+
+/// The master's model error shows in the force it renders, and a calibration removes it: in the
+/// contact task, with `[master.nominal]` equal to the simulated device the handle force held in
+/// contact is the desired impedance's within the load cell's noise; with the default device
+/// (off the nominal: inertia +15 %, friction +30 %, spring −10 %) the held error is the law's
+/// `(J̄/ĵ)(k − k̂) θ/L` at the held angle; with the nominal from `calibration::master` on that
+/// device (the record the rig would give, seeded) it falls back to the exact model's.
+#[test]
+fn the_master_models_error_shows_in_force_rendering_and_a_calibration_removes_it() {
+    use teleop_common::calibration::master::{
+        analyse_master, record_on_simulated_master, MasterPlan,
+    };
+    let base = Config::default();
+    let exact = run(&base.with_exact_master_model(), Scenario::Contact, 20.0).metrics;
+    let off = run(&base, Scenario::Contact, 20.0).metrics;
+    let p = &base.calibration.master;
+    let plan = MasterPlan::new(p, base.master.device.torque_limit_n_m, 1000.0).unwrap();
+    let rows = record_on_simulated_master(&plan, &base.master.device, 5);
+    let cal = analyse_master(&plan, &rows, p, base.master.nominal.lever_arm_m, "sim").unwrap();
+    let mut calibrated = base.clone();
+    cal.apply(&mut calibrated.master.nominal);
+    let fixed = run(&calibrated, Scenario::Contact, 20.0).metrics;
+    let held = |m: &teleop_common::metrics::Metrics| m.force_rendering_error_held_n.unwrap();
+    let all = |m: &teleop_common::metrics::Metrics| m.force_rendering_error_n.unwrap();
+    eprintln!(
+        "held: exact {:.4} N, off-nominal {:.4} N, calibrated {:.4} N; in contact: {:.4}, {:.4}, {:.4} N",
+        held(&exact),
+        held(&off),
+        held(&fixed),
+        all(&exact),
+        all(&off),
+        all(&fixed)
+    );
+    assert!(exact.stable && off.stable && fixed.stable);
+    assert!(held(&exact) < 0.02, "{exact:?}");
+    // (J̄/ĵ)(k − k̂) θ/L at the held θ ≈ 2.2 rad: 10 · 0.001 · 2.2 / 0.1 = 0.22 N.
+    let (nominal, dev) = (&base.master.nominal, &base.master.device);
+    let predicted = base.master.impedance.inertia_kg_m2 / nominal.inertia_kg_m2
+        * (nominal.stiffness_n_m_per_rad - dev.stiffness_n_m_per_rad)
+        * 2.2
+        / nominal.lever_arm_m;
+    assert!(
+        (held(&off) / predicted - 1.0).abs() < 0.1,
+        "{} vs {predicted}",
+        held(&off)
+    );
+    assert!(held(&off) > 10.0 * held(&exact));
+    assert!(held(&fixed) < 0.03, "{fixed:?}");
+    assert!(all(&fixed) < 1.5 * all(&exact), "{fixed:?}");
 }

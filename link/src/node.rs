@@ -89,7 +89,8 @@ pub struct HardwareArgs {
     pub scenario: ScenarioArg,
     /// With the `udp` driver, run without a model of the rig's own plant: the controller then
     /// uses the simulated plant's (the slave's hysteresis model identified on the simulated
-    /// stage; the master's [master.device]). Without this flag the node refuses to start.
+    /// stage; the master's [master.nominal], not fitted to the rig). Without this flag the node
+    /// refuses to start.
     #[arg(long)]
     pub allow_uncalibrated: bool,
 }

@@ -31,10 +31,12 @@ pub enum PlantRole {
         /// sensor chain with its own latency (`--sensor-age-periods`).
         sensor_age_periods: usize,
     },
-    /// The master device with the simulated operator performing `scenario`.
+    /// The master device with the simulated operator performing `scenario`; with `hand_off`,
+    /// nobody holds the handle (the rig a calibration drives: it starts at rest at θ = 0).
     Master {
         params: SimMasterParams,
         scenario: Scenario,
+        hand_off: bool,
     },
 }
 
@@ -102,9 +104,15 @@ pub fn serve_with(
         PlantRole::Slave {
             params, contact, ..
         } => Plant::Slave(Box::new(SimSlave::new(params, *contact, seed))),
-        PlantRole::Master { params, scenario } => {
-            Plant::Master(Box::new(SimMaster::new(params, *scenario, seed)))
-        }
+        PlantRole::Master {
+            params,
+            scenario,
+            hand_off,
+        } => Plant::Master(Box::new(if *hand_off {
+            SimMaster::without_operator(&params.device, seed)
+        } else {
+            SimMaster::new(params, *scenario, seed)
+        })),
     };
     socket.set_read_timeout(Some(Duration::from_millis(100)))?;
     let mut counts = PlantCounts::default();
@@ -183,10 +191,15 @@ pub fn serve_with(
                         let _ = p.write(cmd.u_n_m);
                         p.set_engaged(cmd.flags & FLAG_ENGAGED != 0);
                     }
-                    let op = p.operator().unwrap_or_default();
+                    let operator = p.operator();
+                    let op = operator.unwrap_or_default();
                     let mut out = [0u8; hil_packet::MASTER_SENSORS_LEN];
                     hil_packet::MasterSensorPacket {
-                        flags: FLAG_HAS_OPERATOR,
+                        flags: if operator.is_some() {
+                            FLAG_HAS_OPERATOR
+                        } else {
+                            0
+                        },
                         seq: cmd.seq,
                         rig_time_ns: now,
                         theta_rad: s.theta_rad,

@@ -278,6 +278,7 @@ pub struct UdpMasterDriver {
     operator: Option<OperatorState>,
     kp_um: f64,
     offset_um: f64,
+    last_rig_time_ns: u64,
 }
 
 impl UdpMasterDriver {
@@ -295,6 +296,7 @@ impl UdpMasterDriver {
             operator: None,
             kp_um,
             offset_um,
+            last_rig_time_ns: 0,
         })
     }
 
@@ -312,6 +314,14 @@ impl UdpMasterDriver {
         )))
     }
 
+    /// One command outside a node's loop (`teleop calibrate --role master`): sends the torque
+    /// and returns the rig's answer, its clock (ns; 0: none) and the readings measured on the
+    /// command's arrival, before the rig applies it.
+    pub fn command(&mut self, u_n_m: f64) -> Option<(u64, MasterSensors)> {
+        let s = self.exchange(u_n_m, 0)?;
+        Some((self.last_rig_time_ns, s))
+    }
+
     fn exchange(&mut self, u_n_m: f64, extra: u8) -> Option<MasterSensors> {
         self.x.seq += 1;
         let flags = extra | if self.engaged { FLAG_ENGAGED } else { 0 };
@@ -327,6 +337,7 @@ impl UdpMasterDriver {
         let reply = self.x.round_trip(&b, |bytes| {
             hil_packet::MasterSensorPacket::decode(bytes).map(|s| (s.seq, s))
         })?;
+        self.last_rig_time_ns = reply.rig_time_ns;
         self.operator = (reply.flags & FLAG_HAS_OPERATOR != 0).then(|| OperatorState {
             intended_um: reply.intended_um,
             master_um: self.kp_um * reply.theta_rad + self.offset_um,

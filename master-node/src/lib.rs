@@ -13,6 +13,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use serde::Serialize;
+use teleop_common::calibration::CalibrationFile;
 use teleop_common::config::Config;
 use teleop_common::driver::{
     DriverKind, DriverTiming, Hardware, MasterDriver, MasterSensors, SimMaster,
@@ -38,6 +39,11 @@ pub struct MasterArgs {
     pub node: NodeArgs,
     #[command(flatten)]
     pub hardware: HardwareArgs,
+    /// Calibration file from `teleop calibrate --role master` (the rig's device Ĵ, b̂, k̂):
+    /// `[master.nominal]` of the configuration gives way to it; the desired impedance, the
+    /// gains and the stabiliser stay the configured design.
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
 }
 
 /// What a run did, printed as `MASTER SUMMARY {json}` at exit.
@@ -63,10 +69,29 @@ fn run_cli(args: &MasterArgs) -> CliResult {
     let mut cfg = args.node.config()?;
     args.hardware.apply(&mut cfg.master.driver);
     cfg.validate().map_err(CliError::bad_input)?;
-    if cfg.master.driver.kind == DriverKind::Udp && !args.hardware.allow_uncalibrated {
+    if cfg.master.driver.kind == DriverKind::Udp
+        && args.calibration.is_none()
+        && !args.hardware.allow_uncalibrated
+    {
         return Err(CliError::bad_input(
-            "the udp driver needs the rig's own device model, and the master's is [master.device] of the configuration (the simulated device's unless your file sets it): set it to your device and pass --allow-uncalibrated",
+            "the udp driver needs a calibration of the rig's own device: run `teleop calibrate --role master --rig IP:PORT --output CAL.json` and pass --calibration CAL.json (--allow-uncalibrated uses [master.nominal] of the configuration)",
         ));
+    }
+    if let Some(p) = &args.calibration {
+        let bad = |e: String| CliError::bad_input(format!("{}: {e}", p.display()));
+        let text = std::fs::read_to_string(p).map_err(|e| bad(e.to_string()))?;
+        let file = CalibrationFile::from_json(&text).map_err(bad)?;
+        file.master().map_err(bad)?.apply(&mut cfg.master.nominal);
+        cfg.validate().map_err(bad)?;
+        let n = &cfg.master.nominal;
+        tracing::info!(
+            "calibration {}: Ĵ {:.4e} kg·m², b̂ {:.4e} N·m·s/rad, k̂ {:.4e} N·m/rad, lever arm {} m",
+            p.display(),
+            n.inertia_kg_m2,
+            n.damping_n_m_s_per_rad,
+            n.stiffness_n_m_per_rad,
+            n.lever_arm_m
+        );
     }
     let shutdown =
         Shutdown::install().map_err(|e| CliError::failure(format!("signal handlers: {e}")))?;

@@ -1,41 +1,50 @@
-//! `teleop calibrate --role slave`: the on-rig calibration of a stage through the node's own
-//! `udp` driver and packets. The experiment and its analysis are `common::calibration`'s; this
-//! runs the plan at the slave's control rate, watches every answer (missing replies,
-//! saturation, position limits: ramp down at the safe slew and exit 1), records everything to
-//! CSV and writes the calibration file.
+//! `teleop calibrate --role slave|master`: the on-rig calibration of a stage (or of a master
+//! device) through the node's own `udp` driver and packets. The experiment and its analysis
+//! are `common::calibration`'s (`calibration::master` for the device); this runs the plan at
+//! the role's control rate, watches every answer (missing replies, saturation, position or
+//! angle limits, a hand on the handle: ramp down and exit 1), records everything to CSV and
+//! writes the calibration file.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use clap::Args;
+use teleop_common::calibration::master::{
+    analyse_master, check_master_reply, check_still, MasterPhaseKind, MasterPlan, MasterReply,
+    MasterRow,
+};
 use teleop_common::calibration::{
     analyse, check_reply, ramp_toward, AnalysisInputs, CalibrationFile, Plan, Reply, Row,
 };
+use teleop_common::config::Config;
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::hysteresis::IdentifyOptions;
 use teleop_link::node::load_config;
 use teleop_link::rt::{monotonic_ns, LoopTimer, Overrun};
-use teleop_link::udp_driver::UdpSlaveDriver;
+use teleop_link::udp_driver::{UdpMasterDriver, UdpSlaveDriver};
 
 use super::io::{print_json, write_atomic};
 use super::plant::RoleArg;
 
 #[derive(Debug, Args)]
 pub struct CalibrateArgs {
-    /// Which rig: the slave's stage (the master's device is not calibrated yet).
+    /// Which rig: the slave's stage, or the master's device (nobody holding its handle).
     #[arg(long, value_enum)]
     pub role: RoleArg,
-    /// The rig's UDP address, IP:PORT (the slave packets of PROTOCOL.md).
+    /// The rig's UDP address, IP:PORT (the role's packets of PROTOCOL.md).
     #[arg(long, required_unless_present = "dry_run")]
     pub rig: Option<String>,
-    /// The calibration file to write (JSON; `slave-node --calibration`).
+    /// The calibration file to write (JSON; `slave-node --calibration`, `master-node
+    /// --calibration`).
     #[arg(long, required_unless_present = "dry_run")]
     pub output: Option<PathBuf>,
     /// The record (CSV, one row per control period); default: beside --output, .csv.
     #[arg(long)]
     pub record: Option<PathBuf>,
     /// Configuration file: [calibration] (the experiment), [slave.stage] (amplifier range),
-    /// [slave.nominal] (k̂), [slave.control] (rate, gains), [slave.driver] (bind, budget).
+    /// [slave.nominal] (k̂), [slave.control] (rate, gains), [slave.driver] (bind, budget); for
+    /// the master [calibration.master], [master.device] torque_limit_n_m, [master.nominal]
+    /// lever_arm_m, [master.control] rate_hz, [master.driver].
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Print the plan (phases, durations, voltage ranges) and exit without driving anything.
@@ -48,9 +57,7 @@ pub struct CalibrateArgs {
 
 pub fn calibrate_cmd(a: &CalibrateArgs) -> CliResult {
     if a.role == RoleArg::Master {
-        return Err(CliError::bad_input(
-            "--role master: calibrating a master device is not implemented yet (issue 10); calibrate the slave's stage with --role slave",
-        ));
+        return calibrate_master(a);
     }
     let mut cfg = load_config(a.config.as_deref())?;
     if let Some(r) = &a.rig {
@@ -336,6 +343,264 @@ fn write_record(path: &Path, plan: &Plan, rows: &[Row]) -> CliResult {
             x,
             f,
             v
+        );
+    }
+    write_atomic(path, s.as_bytes())
+}
+
+/// `master-node --calibration`, `teleop sim --master-calibration`: `[master.nominal]` from a
+/// master calibration file (a slave's is refused, naming the file).
+pub fn apply_master_calibration(p: &Path, cfg: &mut Config) -> CliResult {
+    let bad = |e: String| CliError::bad_input(format!("{}: {e}", p.display()));
+    let text = std::fs::read_to_string(p).map_err(|e| bad(e.to_string()))?;
+    let file = CalibrationFile::from_json(&text).map_err(bad)?;
+    file.master().map_err(bad)?.apply(&mut cfg.master.nominal);
+    cfg.validate().map_err(bad)
+}
+
+/// `teleop calibrate --role master`.
+fn calibrate_master(a: &CalibrateArgs) -> CliResult {
+    let mut cfg = load_config(a.config.as_deref())?;
+    if let Some(r) = &a.rig {
+        cfg.master.driver.peer = r.clone();
+    }
+    cfg.validate().map_err(CliError::bad_input)?;
+    let rate = cfg.master.control.rate_hz;
+    let dt = 1.0 / rate;
+    let p = &cfg.calibration.master;
+    let plan = MasterPlan::new(p, cfg.master.device.torque_limit_n_m, rate)
+        .map_err(|e| CliError::bad_input(format!("[calibration.master]: {e}")))?;
+    if a.dry_run {
+        print!("{}", master_plan_text(&plan, rate));
+        return Ok(());
+    }
+    let (Some(rig), Some(output)) = (&a.rig, &a.output) else {
+        return Err(CliError::bad_input("--rig and --output are needed"));
+    };
+    let record = a
+        .record
+        .clone()
+        .unwrap_or_else(|| output.with_extension("csv"));
+    let mut d = UdpMasterDriver::open(&cfg.master.driver, dt, cfg.teleop.kp_um_per_rad, 0.0)
+        .map_err(|e| CliError::bad_input(format!("udp driver: {e}")))?;
+    let first = d
+        .probe(300)
+        .map_err(|e| CliError::failure(format!("calibrate: {e}")))?;
+    eprintln!(
+        "calibrate: the master rig at {rig} answers (handle at {:.4} rad, load cell {:.4} N); {} phases, {:.1} s; keep your hands off the handle",
+        first.theta_rad,
+        first.f_h_n,
+        plan.phases.len(),
+        plan.duration_s()
+    );
+    teleop_link::rt::setup_thread(cfg.link.timer_slack_ns, cfg.link.rt_priority);
+    let run = run_master_plan(&mut d, &plan, p, rate, cfg.link.shared_host_spin_cap_us);
+    write_master_record(&record, &plan, &run.rows)?;
+    eprintln!("calibrate: record {}", record.display());
+    if let Some(reason) = run.abort {
+        return Err(CliError::failure(format!(
+            "calibrate: aborted at {:.2} s ({}): {reason}; torque ramped to 0 at {} N·m/s",
+            run.rows.last().map_or(0.0, |r| r.node_time_s),
+            run.rows
+                .last()
+                .map_or("start", |r| plan.phases[r.phase].kind.name()),
+            p.ramp_n_m_per_s
+        )));
+    }
+    eprintln!("calibrate: fitting the device's inertia, damping and stiffness");
+    let cal = analyse_master(&plan, &run.rows, p, cfg.master.nominal.lever_arm_m, rig)
+        .map_err(|e| CliError::failure(format!("calibrate: {e}")))?;
+    let file = CalibrationFile::new_master(cal);
+    write_atomic(output, file.to_json().as_bytes())?;
+    let Some(m) = &file.master else {
+        return Err(CliError::failure("calibrate: no master part"));
+    };
+    if a.json {
+        print_json(&serde_json::to_value(&file).unwrap_or_default());
+    } else {
+        let f = &m.device;
+        println!(
+            "device: Ĵ {:.4e} kg·m² (±{:.1} %), b̂ {:.4e} N·m·s/rad (±{:.1} %), k̂ {:.4e} N·m/rad (±{:.1} %): resonance {:.3} Hz, ζ {:.3}, sensor age {} period(s)",
+            f.inertia_kg_m2,
+            f.inertia_spread_pct,
+            f.damping_n_m_s_per_rad,
+            f.damping_spread_pct,
+            f.stiffness_n_m_per_rad,
+            f.stiffness_spread_pct,
+            f.resonance_hz,
+            f.damping_ratio,
+            f.sensor_age_periods
+        );
+        println!(
+            "  fit {:.2} % (worst burst, NRMSE), VAF {:.3} %; confidence {:.2}; encoder noise {:.2e} rad (step {:.2e} rad), load cell noise {:.4} N (offset {:.4} N)",
+            f.fit_pct,
+            f.vaf_pct,
+            f.confidence,
+            f.encoder_noise_rad,
+            f.encoder_step_rad,
+            f.force_noise_n,
+            f.force_offset_n
+        );
+        println!(
+            "nominal: [master.nominal] = these Ĵ, b̂, k̂ with lever arm {} m (configured); the desired impedance and the stabiliser stay the configured design",
+            m.nominal.lever_arm_m
+        );
+        println!("wrote {}", output.display());
+    }
+    let c = d.counts();
+    eprintln!(
+        "calibrate: {} commands, {} replies, {} missing, {} late",
+        c.commands, c.replies, c.missing, c.late
+    );
+    Ok(())
+}
+
+/// The master plan as `--dry-run` prints it.
+fn master_plan_text(plan: &MasterPlan, rate: f64) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "master calibration plan at {rate} Hz: {:.1} s, {} control periods, nobody holding the handle",
+        plan.duration_s(),
+        plan.ticks()
+    );
+    for (i, ph) in plan.phases.iter().enumerate() {
+        let _ = writeln!(
+            s,
+            "  {:>2}. {:<20} {:>7.2} s … {:>7.2} s ({:>5.2} s)  torque ±{:.4} N·m",
+            i + 1,
+            ph.kind.name(),
+            ph.start_s,
+            ph.start_s + ph.duration_s,
+            ph.duration_s,
+            ph.amplitude_n_m
+        );
+    }
+    let _ = writeln!(
+        s,
+        "(the handle must be still by the end of phase 1; it ends with no torque)"
+    );
+    s
+}
+
+struct MasterRunOutcome {
+    rows: Vec<MasterRow>,
+    abort: Option<String>,
+}
+
+/// Runs the master plan at `rate`; on a reason to stop, ramps the torque to 0 and says why.
+fn run_master_plan(
+    d: &mut UdpMasterDriver,
+    plan: &MasterPlan,
+    p: &teleop_common::calibration::MasterCalibrationParams,
+    rate: f64,
+    spin_us: u64,
+) -> MasterRunOutcome {
+    let dt = 1.0 / rate;
+    let ticks = plan.ticks();
+    let mut rows: Vec<MasterRow> = Vec::with_capacity(ticks);
+    let mut timer = LoopTimer::with_overrun(dt, spin_us, Overrun::Skip);
+    let start = monotonic_ns();
+    let mut missed = 0u32;
+    let mut abort = None;
+    let mut last_u = 0.0;
+    let mut phase_seen = usize::MAX;
+    let mut next_progress = 0.0;
+    for k in 0..ticks {
+        timer.wait();
+        let (phase, u) = plan.command(k);
+        if phase != phase_seen {
+            // The end of the still hold: nobody may be moving the handle.
+            if phase_seen != usize::MAX && plan.phases[phase_seen].kind == MasterPhaseKind::Still {
+                if let Err(e) = check_still(p, &rows) {
+                    abort = Some(e);
+                    break;
+                }
+            }
+            phase_seen = phase;
+            let ph = &plan.phases[phase];
+            eprintln!(
+                "calibrate: {:>5.1} s  phase {}/{} {} ({:.1} s, ±{:.4} N·m)",
+                ph.start_s,
+                phase + 1,
+                plan.phases.len(),
+                ph.kind.name(),
+                ph.duration_s,
+                ph.amplitude_n_m
+            );
+        }
+        let t = (monotonic_ns() - start) as f64 * 1e-9;
+        if t >= next_progress {
+            eprintln!(
+                "calibrate: {:>3.0} % ({t:.0} s of {:.0} s)",
+                100.0 * k as f64 / ticks as f64,
+                plan.duration_s()
+            );
+            next_progress += 5.0;
+        }
+        let reply = d.command(u).map(|(rig_ns, s)| MasterReply {
+            rig_time_s: (rig_ns > 0).then_some(rig_ns as f64 * 1e-9),
+            theta_rad: s.theta_rad,
+            f_h_n: s.f_h_n,
+        });
+        rows.push(MasterRow {
+            phase,
+            node_time_s: t,
+            command_n_m: u,
+            reply,
+        });
+        last_u = u;
+        match reply {
+            None => {
+                missed += 1;
+                if missed > p.max_missed_in_a_row {
+                    abort = Some(format!("{missed} replies in a row missing from the rig"));
+                    break;
+                }
+            }
+            Some(r) => {
+                missed = 0;
+                if let Err(e) = check_master_reply(p, &r) {
+                    abort = Some(e);
+                    break;
+                }
+            }
+        }
+    }
+    if abort.is_some() {
+        // Ramp the torque to 0 from the last command, whatever the rig answers; the last
+        // command sent is exactly 0.
+        let mut u = last_u;
+        loop {
+            timer.wait();
+            u = ramp_toward(u, 0.0, p.ramp_n_m_per_s, dt);
+            let _ = d.command(u);
+            if u == 0.0 {
+                break;
+            }
+        }
+    }
+    MasterRunOutcome { rows, abort }
+}
+
+fn write_master_record(path: &Path, plan: &MasterPlan, rows: &[MasterRow]) -> CliResult {
+    let mut s = String::with_capacity(rows.len() * 80);
+    s.push_str("phase,kind,node_time_s,command_n_m,replied,rig_time_s,theta_rad,f_h_n\n");
+    for r in rows {
+        let (ok, rt, th, f) = match r.reply {
+            Some(p) => (1, p.rig_time_s.unwrap_or(f64::NAN), p.theta_rad, p.f_h_n),
+            None => (0, f64::NAN, f64::NAN, f64::NAN),
+        };
+        let _ = writeln!(
+            s,
+            "{},{},{:.7},{:.7},{ok},{:.9},{:.9},{:.6}",
+            r.phase,
+            plan.phases[r.phase].kind.name(),
+            r.node_time_s,
+            r.command_n_m,
+            rt,
+            th,
+            f
         );
     }
     write_atomic(path, s.as_bytes())

@@ -70,6 +70,11 @@ pub struct ServeArgs {
     /// latency, on top of the one period every udp rig has; default 0).
     #[arg(long, value_name = "N", default_value_t = 0)]
     pub sensor_age_periods: usize,
+    /// Master: nobody holds the handle (no simulated operator; the device starts at rest at
+    /// θ = 0): the rig `teleop calibrate --role master` drives. The device is `[master.device]`
+    /// of --config (the default is off `[master.nominal]` by documented amounts).
+    #[arg(long)]
+    pub hand_off: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -111,6 +116,11 @@ pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
             "--gain, --resonance, --zeta, --hysteresis, --sensor-noise and --sensor-age-periods describe the slave's stage: use them with --role slave",
         ));
     }
+    if a.hand_off && a.role == RoleArg::Slave {
+        return Err(CliError::bad_input(
+            "--hand-off takes the operator's hand off the master's handle: use it with --role master",
+        ));
+    }
     let mut slave = cfg.for_scenario(scenario).sim_slave();
     slave.stage = slave
         .stage
@@ -125,6 +135,7 @@ pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
         RoleArg::Master => PlantRole::Master {
             params: cfg.for_scenario(scenario).sim_master(),
             scenario,
+            hand_off: a.hand_off,
         },
     };
     // The plant answers within the node's budget only if it is scheduled promptly: same

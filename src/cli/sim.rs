@@ -66,6 +66,14 @@ pub struct RunArgs {
     /// damping_n_m_s_per_rad with time-domain passivity control (README "Stabilisers").
     #[arg(long, value_enum)]
     pub stabilizer: Option<StabilizerArg>,
+    /// The master controller's model of its device from a calibration file (`teleop calibrate
+    /// --role master`) instead of `[master.nominal]`.
+    #[arg(long, value_name = "CAL.json", conflicts_with = "exact_master_model")]
+    pub master_calibration: Option<PathBuf>,
+    /// `[master.nominal]` set to the simulated device's own figures (`[master.device]`): the
+    /// controller that knows its device exactly, the reference of `force_rendering_error_n`.
+    #[arg(long)]
+    pub exact_master_model: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -162,6 +170,12 @@ impl RunArgs {
                 SwitchingArg::Sat => Switching::Sat,
                 SwitchingArg::Sgn => Switching::Sgn,
             };
+        }
+        if self.exact_master_model {
+            cfg = cfg.with_exact_master_model();
+        }
+        if let Some(p) = &self.master_calibration {
+            super::calibrate::apply_master_calibration(p, &mut cfg)?;
         }
         cfg.validate().map_err(CliError::bad_input)?;
         Ok(cfg)
@@ -406,7 +420,12 @@ pub fn print_metrics(m: &Metrics) {
     println!(
         "  transparency: drag in free motion {} RMS, force tracking in contact {} RMS",
         opt(m.drag_n, "N"),
-        opt(m.force_tracking_rmse_n, "N")
+        opt(m.force_tracking_rmse_n, "N"),
+    );
+    println!(
+        "  force rendering error (F_h vs the desired impedance's, the master's model error): in contact {} RMS, handle held {} RMS",
+        opt(m.force_rendering_error_n, "N"),
+        opt(m.force_rendering_error_held_n, "N")
     );
     println!(
         "  stabiliser: b̄m {}…{} N·m·s/rad, energy dissipated by the master's damping {:.4} J",

@@ -9,8 +9,11 @@ use serde::{Deserialize, Serialize};
 use crate::checks;
 use crate::filters::Differentiator;
 
-/// What the controller believes the device of eq (1) is: `ĵ θ̈ + b̂ θ̇ + k̂ θ = u + L F_h`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+/// What the controller believes the device of eq (1) is: `ĵ θ̈ + b̂ θ̇ + k̂ θ = u + L F_h`,
+/// the `[master.nominal]` section (the datasheet's figures, or `teleop calibrate --role
+/// master`'s), apart from `[master.device]`, the simulated device the controller meets.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct MasterModel {
     /// Rotor + handle inertia (kg·m²).
     pub inertia_kg_m2: f64,
@@ -20,6 +23,35 @@ pub struct MasterModel {
     pub stiffness_n_m_per_rad: f64,
     /// Lever arm between the handle force and the shaft (m).
     pub lever_arm_m: f64,
+}
+
+/// The `[master.nominal]` section is the controller's model of its device.
+pub type MasterNominal = MasterModel;
+
+impl Default for MasterModel {
+    /// The datasheet's device: the figures the simulated device is off by documented amounts
+    /// (`[master.device]`, config/teleop.toml).
+    fn default() -> Self {
+        MasterModel {
+            inertia_kg_m2: 2.0e-4,
+            damping_n_m_s_per_rad: 1.0e-3,
+            stiffness_n_m_per_rad: 0.01,
+            lever_arm_m: 0.1,
+        }
+    }
+}
+
+impl MasterModel {
+    pub fn validate(&self) -> Result<(), String> {
+        checks::positive(&[
+            ("inertia_kg_m2", self.inertia_kg_m2),
+            ("lever_arm_m", self.lever_arm_m),
+        ])?;
+        checks::non_negative(&[
+            ("damping_n_m_s_per_rad", self.damping_n_m_s_per_rad),
+            ("stiffness_n_m_per_rad", self.stiffness_n_m_per_rad),
+        ])
+    }
 }
 
 /// Desired master impedance (24): `J̄ θ̈ + b̄ θ̇ + k̄ θ = L (F_h − k_f F_e^d)`.

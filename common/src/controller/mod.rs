@@ -11,7 +11,8 @@ pub mod slave;
 
 pub use compensator::{Compensator, FeedforwardModel};
 pub use master::{
-    MasterControlParams, MasterController, MasterImpedance, MasterInputs, MasterModel, MasterOutput,
+    MasterControlParams, MasterController, MasterImpedance, MasterInputs, MasterModel,
+    MasterNominal, MasterOutput,
 };
 pub use reference::{master_acceleration_rad_s2, ReferenceHold, SlaveReference};
 pub use slave::{

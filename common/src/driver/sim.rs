@@ -7,8 +7,8 @@ use super::{
     SlaveSensors,
 };
 use crate::plant::{
-    Cantilever, EnvironmentParams, MasterDevice, MasterDeviceParams, Operator, OperatorParams,
-    PiezoStage, PiezoStageParams, Scenario,
+    Cantilever, EnvironmentParams, HandSpring, MasterDevice, MasterDeviceParams, Operator,
+    OperatorParams, PiezoStage, PiezoStageParams, Scenario,
 };
 
 /// What the simulated master hardware is made of: the device, the operator's hand and task,
@@ -34,7 +34,8 @@ pub struct SimSlaveParams {
 #[derive(Debug, Clone)]
 pub struct SimMaster {
     device: MasterDevice,
-    operator: Operator,
+    /// `None`: nobody holds the handle (`without_operator`).
+    operator: Option<Operator>,
     lever_m: f64,
     kp_um: f64,
     offset_um: f64,
@@ -55,7 +56,7 @@ impl SimMaster {
         let theta0 = (home - offset_um) / kp_um;
         SimMaster {
             device: MasterDevice::new(p.device.clone(), theta0, seed),
-            operator,
+            operator: Some(operator),
             lever_m: p.device.lever_arm_m,
             kp_um,
             offset_um,
@@ -64,6 +65,24 @@ impl SimMaster {
             engaged_at: None,
             t_s: 0.0,
             intended: (theta0, 0.0),
+        }
+    }
+
+    /// The device with nobody's hand on the handle, at rest at θ = 0 (its spring's rest): the
+    /// rig a calibration drives (`teleop plant serve --role master --hand-off`). The load cell
+    /// reads its noise around 0 N.
+    pub fn without_operator(device: &MasterDeviceParams, seed: u64) -> SimMaster {
+        SimMaster {
+            device: MasterDevice::new(device.clone(), 0.0, seed),
+            operator: None,
+            lever_m: device.lever_arm_m,
+            kp_um: 1.0,
+            offset_um: 0.0,
+            start_delay_s: 0.0,
+            substep_s: 1e-4,
+            engaged_at: None,
+            t_s: 0.0,
+            intended: (0.0, 0.0),
         }
     }
 
@@ -76,8 +95,11 @@ impl SimMaster {
     }
 
     fn intended_rad(&self) -> (f64, f64) {
+        let Some(op) = &self.operator else {
+            return (0.0, 0.0);
+        };
         let task = self.task_s();
-        let (x, v) = self.operator.intended_um(task.max(0.0));
+        let (x, v) = op.intended_um(task.max(0.0));
         let v = if task > 0.0 { v } else { 0.0 };
         ((x - self.offset_um) / self.kp_um, v / self.kp_um)
     }
@@ -87,17 +109,27 @@ impl Hardware for SimMaster {
     type Sensors = MasterSensors;
 
     fn read(&mut self, period_s: f64) -> Result<MasterSensors, DriverError> {
-        let hand = self.operator.hand_spring(self.lever_m, self.intended);
+        let hand = match &self.operator {
+            Some(op) => op.hand_spring(self.lever_m, self.intended),
+            None => HandSpring {
+                stiffness_n_per_rad: 0.0,
+                damping_n_s_per_rad: 0.0,
+                intended_rad: 0.0,
+                intended_rad_s: 0.0,
+            },
+        };
         let substeps = (period_s / self.substep_s).ceil().max(1.0) as usize;
         self.device.advance_with_hand(period_s, substeps, &hand);
         self.t_s += period_s;
         self.intended = self.intended_rad();
-        let f_h = self.operator.hand_force_n(
-            self.lever_m,
-            self.intended,
-            self.device.angle_rad(),
-            self.device.velocity_rad_s(),
-        );
+        let f_h = self.operator.as_ref().map_or(0.0, |op| {
+            op.hand_force_n(
+                self.lever_m,
+                self.intended,
+                self.device.angle_rad(),
+                self.device.velocity_rad_s(),
+            )
+        });
         Ok(MasterSensors {
             theta_rad: self.device.encoder_rad(),
             f_h_n: self.device.measure_force_n(f_h),
@@ -128,6 +160,7 @@ impl MasterDriver for SimMaster {
     }
 
     fn operator(&self) -> Option<OperatorState> {
+        self.operator.as_ref()?;
         let task = self.task_s();
         Some(OperatorState {
             intended_um: self.kp_um * self.intended.0 + self.offset_um,

@@ -34,9 +34,11 @@ pub struct MasterDeviceParams {
 impl Default for MasterDeviceParams {
     fn default() -> Self {
         MasterDeviceParams {
-            inertia_kg_m2: 2.0e-4,
-            damping_n_m_s_per_rad: 1.0e-3,
-            stiffness_n_m_per_rad: 0.01,
+            // Off the controller's nominal model (`MasterModel::default()`, 2e-4, 1e-3, 0.01)
+            // by a device's typical spread: inertia +15 %, friction +30 %, spring −10 %.
+            inertia_kg_m2: 2.3e-4,
+            damping_n_m_s_per_rad: 1.3e-3,
+            stiffness_n_m_per_rad: 0.009,
             lever_arm_m: 0.1,
             encoder_counts_per_rev: 1048576.0,
             force_noise_n: 0.002,
