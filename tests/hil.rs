@@ -729,11 +729,25 @@ fn calibrate_aborts_outside_the_limits_and_ramps_the_voltage_down() {
     );
 }
 
-/// Runs master-node on the udp driver against the master rig `rig` (a device with the
-/// simulated operator in the contact task) and slave-node on the sim driver, no delay, 20 s
-/// of task; `extra` is `--calibration CAL` or `--allow-uncalibrated`. The metrics of the
+/// Runs master-node on the udp driver against a fresh master rig (`teleop plant serve --role
+/// master`, `device.toml`'s device with the simulated operator in the contact task) and
+/// slave-node on the sim driver, no delay, 20 s of task; `extra` is `--calibration CAL` or `--allow-uncalibrated`. The metrics of the
 /// recordings, with the force rendering error against the configured desired impedance.
-fn master_on_a_rig(d: &Path, rig: &str, name: &str, extra: &[&str]) -> Metrics {
+fn master_on_a_rig(d: &Path, name: &str, extra: &[&str]) -> Metrics {
+    // A rig of its own: the operator's task runs once per rig.
+    let (_rig, rig) = plant_serve(
+        d,
+        &format!("device-{name}"),
+        &[
+            "--role",
+            "master",
+            "--scenario",
+            "contact",
+            "--config",
+            "device.toml",
+        ],
+    );
+    let rig = rig.as_str();
     let port = free_tcp_port();
     let ep = format!("tcp/127.0.0.1:{port}");
     let slave_csv = format!("slave-{name}.csv");
@@ -880,20 +894,8 @@ fn calibrate_an_off_nominal_master_over_udp_then_render_force_with_it() {
     assert!(err.contains("master calibration"), "{err}");
 
     // The same device with the operator's hand on it, in the contact task.
-    let (_device, rig) = plant_serve(
-        d,
-        "device",
-        &[
-            "--role",
-            "master",
-            "--scenario",
-            "contact",
-            "--config",
-            "device.toml",
-        ],
-    );
-    let calibrated = master_on_a_rig(d, &rig, "calibrated", &["--calibration", "mcal.json"]);
-    let nominal = master_on_a_rig(d, &rig, "nominal", &["--allow-uncalibrated"]);
+    let calibrated = master_on_a_rig(d, "calibrated", &["--calibration", "mcal.json"]);
+    let nominal = master_on_a_rig(d, "nominal", &["--allow-uncalibrated"]);
     let held = |m: &Metrics| m.force_rendering_error_held_n.unwrap_or(f64::NAN);
     eprintln!(
         "force rendering error, handle held in contact: calibrated {:.4} N, uncalibrated {:.4} N; in contact: {:?} N, {:?} N; reflected force RMS {:?} N",
