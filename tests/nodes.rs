@@ -45,6 +45,8 @@ fn demo_matches_sim(dir: &Path, extra: &[&str], t_total: f64) -> Value {
         ("position_rmse_free_um", 0.15, 0.01),
         ("force_rmse_n", 0.03, 0.01),
         ("chattering_v_per_s", 0.10, 0.0),
+        // The master's model error, held in contact: the law's static term, the same in both.
+        ("force_rendering_error_held_n", 0.05, 0.01),
     ] {
         if s[k].is_null() {
             continue;
