@@ -414,6 +414,22 @@ fn plant_serve_rejects_bad_flags() {
         ),
         "resonance",
     );
+    // --hand-off takes the operator's hand off the master's handle.
+    crate::util::bad_input(
+        &teleop(
+            dir.path(),
+            &[
+                "plant",
+                "serve",
+                "--role",
+                "slave",
+                "--listen",
+                "127.0.0.1:0",
+                "--hand-off",
+            ],
+        ),
+        "--role master",
+    );
 }
 
 /// A node on the udp driver with no model of the rig's own plant refuses to start (exit 2, one
