@@ -202,10 +202,13 @@ fn sim_runs_each_stabilizer_and_a_delay_step() {
         "stiff-contact",
         "--delay",
         "0.1,0.1",
+        // More than 10 s of force feedback before the step (b̄m is traced once a second with
+        // feedback on; the fixed design's guard holds it off at 3 s), and the re-engagement
+        // after the step's 1.5 s gap inside the run.
         "--delay-step",
-        "12,1.6,1.4",
+        "16,1.6,1.4",
         "--duration",
-        "20",
+        "24",
         "--json",
     ];
     let fixed = json(&teleop(
