@@ -19,7 +19,7 @@ use crate::metrics::{self, Metrics, StabilityLimits};
 use crate::plant::Scenario;
 use crate::protocol::{MasterToSlave, SlaveToMaster, Stamp};
 use crate::recording::{self, MasterRecord, RowTiming, SlaveRecord};
-use crate::side::{MasterSide, SlaveSide};
+use crate::side::{MasterSide, MasterSideParams, SlaveSide};
 
 /// What to simulate.
 #[derive(Debug, Clone, PartialEq)]
@@ -117,8 +117,31 @@ pub fn check(cfg: &Config, opts: &SimOptions) -> Result<(), String> {
 /// if the slave never engages, after `duration_s` plus a minute).
 pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimOutput, String> {
     check(cfg, opts)?;
+    run_checked(cfg, ff, opts, &cfg.master_side())
+}
+
+/// [`run`] with the master side's parameters given: `master` must be `cfg.master_side()`
+/// (Llewellyn's analysis and the adaptive table are the costly part of it, a few
+/// milliseconds), so a caller that runs one configuration many times, as `sweep` does,
+/// designs them once.
+pub fn run_with(
+    cfg: &Config,
+    ff: FeedforwardModel,
+    opts: &SimOptions,
+    master: &MasterSideParams,
+) -> Result<SimOutput, String> {
+    check(cfg, opts)?;
+    run_checked(cfg, ff, opts, master)
+}
+
+fn run_checked(
+    cfg: &Config,
+    ff: FeedforwardModel,
+    opts: &SimOptions,
+    master_params: &MasterSideParams,
+) -> Result<SimOutput, String> {
+    // `for_scenario` changes the simulated plants only, not what `master_side` reads.
     let cfg = &cfg.for_scenario(opts.scenario);
-    let started = Instant::now();
     let dt = 1.0 / cfg.slave.control.rate_hz;
     let ratio = (cfg.slave.control.rate_hz / cfg.master.control.rate_hz).round() as usize;
     let dt_m = dt * ratio as f64;
@@ -140,7 +163,7 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
     let compensator = Compensator::new(ff, st.voltage_min_v, st.voltage_max_v, st.voltage_min_v);
     let x0_um = slave_hw.stage().position_m() * 1e6;
     let mut slave = SlaveSide::new(&cfg.slave_side(), compensator, x0_um, dt_m);
-    let mut master = MasterSide::new(&cfg.master_side());
+    let mut master = MasterSide::new(master_params);
     let mut to_slave: DelayLine<MasterToSlave> =
         DelayLine::with_room(cfg.teleop.t1_s, max_t1, cfg.master.control.rate_hz);
     let mut to_master: DelayLine<SlaveToMaster> =
@@ -175,6 +198,9 @@ pub fn run(cfg: &Config, ff: FeedforwardModel, opts: &SimOptions) -> Result<SimO
     let mut k = 0usize;
     // Slave ticks until the next master tick (a counter: no integer division per tick).
     let mut to_master_tick = 0usize;
+    // The wall clock of `realtime_factor` times the loop: the set-up above (the stage's
+    // Everett table, the master's design) and the metrics below are outside it.
+    let started = Instant::now();
     while k < cap_ticks {
         let t = k as f64 * dt;
         if let Some((at, t1, t2)) = step {

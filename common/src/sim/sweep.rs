@@ -32,12 +32,13 @@ use std::collections::BTreeMap;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::{run, SimOptions};
+use super::{run_with, SimOptions};
 use crate::config::Config;
 use crate::controller::FeedforwardModel;
 use crate::hysteresis::{LinearModel, ModifiedPi};
 use crate::metrics::Metrics;
 use crate::plant::Scenario;
+use crate::side::MasterSideParams;
 use crate::stage_identification::startup_model;
 
 /// A run's fields as the file gives them (all optional: the defaults fill them in).
@@ -242,6 +243,12 @@ pub struct SweepResult {
     pub realtime_factor: f64,
 }
 
+/// The key of a configuration's master-side design: all of it (`Debug` prints every field,
+/// and every `f64` so that it reads back exactly).
+fn design_key(cfg: &Config) -> String {
+    format!("{cfg:?}")
+}
+
 /// Runs every run of a sweep in parallel (rayon's pool: `RAYON_NUM_THREADS` or one thread per
 /// core), results in the runs' order. Every run is resolved first, so a bad key fails before
 /// any simulation starts. `done` is called as each run finishes (for a progress display).
@@ -281,6 +288,15 @@ pub fn sweep(
             return Err(format!("{} models for {} runs", m.len(), runs.len()));
         }
     }
+    // The master side's design (Llewellyn's analysis, the adaptive table) once per distinct
+    // configuration, not once per run. The whole configuration is the key: runs that differ
+    // only in seed, scenario or duration share it.
+    let mut designs: BTreeMap<String, MasterSideParams> = BTreeMap::new();
+    for (cfg, _) in &resolved {
+        designs
+            .entry(design_key(cfg))
+            .or_insert_with(|| cfg.master_side());
+    }
     runs.par_iter()
         .zip(resolved.par_iter())
         .enumerate()
@@ -294,7 +310,8 @@ pub fn sweep(
                 }
             };
             let ff = FeedforwardModel::select(cfg.slave.control.feedforward, model, linear);
-            let out = run(cfg, ff, opts).map_err(|e| format!("run {:?}: {e}", r.name))?;
+            let out = run_with(cfg, ff, opts, &designs[&design_key(cfg)])
+                .map_err(|e| format!("run {:?}: {e}", r.name))?;
             let result = SweepResult {
                 run: r.clone(),
                 t1_s: cfg.teleop.t1_s,
