@@ -1,6 +1,19 @@
 //! Range checks shared by the parameter sections' `validate`: each error names the key it
 //! rejects (relative to its section; the configuration adds the section's path).
 
+/// `x.clamp(lo, hi)` for bounds already known to be ordered (`lo <= hi`, not NaN): the same
+/// comparisons and result for every `x` (NaN stays NaN), without `f64::clamp`'s check of the
+/// bounds, which the control loop's per-tick clamps would otherwise pay each time.
+#[inline(always)]
+pub fn clamp_ordered(x: f64, lo: f64, hi: f64) -> f64 {
+    let x = if x < lo { lo } else { x };
+    if x > hi {
+        hi
+    } else {
+        x
+    }
+}
+
 /// Every value is a finite number above zero.
 pub fn positive(items: &[(&str, f64)]) -> Result<(), String> {
     match items.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {

@@ -3,6 +3,7 @@
 //! was really applied (`H_x(v(t − δ))` in `P_est` is the model's output for that voltage).
 
 use super::incremental_pi::IncrementalPi;
+use crate::checks::clamp_ordered;
 use crate::hysteresis::{InverseModel, LinearModel, ModifiedPi};
 
 /// The model the feedforward inverts.
@@ -189,7 +190,7 @@ impl Compensator {
             Kind::Linear(l) => l.invert(x_desired_um),
         };
         let v = if raw.is_finite() {
-            raw.clamp(v_min, v_max)
+            clamp_ordered(raw, v_min, v_max)
         } else {
             self.last_v
         };
@@ -212,13 +213,17 @@ impl Compensator {
             Kind::Linear(l) => l.invert(sp.x_lp_um),
         };
         let v_ff = if raw.is_finite() {
-            raw.clamp(self.v_min, self.v_max)
+            clamp_ordered(raw, self.v_min, self.v_max)
         } else {
             sp.v_ff
         };
         sp.x_ff_um = self.step_model(v_ff);
         sp.v_ff = v_ff;
-        let v = (v_ff + (x_desired_um - sp.x_ff_um) / sp.slope_um_per_v).clamp(v_min, v_max);
+        let v = clamp_ordered(
+            v_ff + (x_desired_um - sp.x_ff_um) / sp.slope_um_per_v,
+            v_min,
+            v_max,
+        );
         self.last_v = v;
         self.last_x_um = sp.x_ff_um + sp.slope_um_per_v * (v - v_ff);
         self.split = Some(sp);

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use super::environment::ContactLaw;
 use super::linear_step::{rk4, Rk4Map};
 use super::preisach::{Preisach, PreisachParams};
+use crate::checks::clamp_ordered;
 
 /// Which family the stage's true hysteresis comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -394,7 +395,8 @@ impl PiezoStage {
     /// Applies a drive voltage (clamped to the amplifier range); returns the applied voltage.
     pub fn set_voltage(&mut self, v: f64) -> f64 {
         let v = if v.is_nan() { self.voltage_v } else { v };
-        let v = v.clamp(self.p.voltage_min_v, self.p.voltage_max_v);
+        // The range is validated ordered.
+        let v = clamp_ordered(v, self.p.voltage_min_v, self.p.voltage_max_v);
         self.voltage_v = v;
         self.x_static_m = self.hysteresis.update(v) * 1e-6;
         v

@@ -156,27 +156,36 @@ impl Everett {
         if alpha <= beta {
             return 0.0;
         }
-        // Grid coordinates clamped to [0, g − 1] (written as comparisons: single min/max
+        self.eval_cells(self.cell(alpha), self.cell(beta))
+    }
+
+    /// The grid cell of an input and the position in it: a pure function of the input, so a
+    /// staircase extremum keeps its cell, and each update locates only the moving input.
+    #[inline(always)]
+    fn cell(&self, v: f64) -> Cell {
+        // Grid coordinate clamped to [0, g − 1] (written as comparisons: single min/max
         // instructions, where `f64::clamp` checks its bounds and minds NaN).
         let max = self.max_index;
-        let coord = |v: f64| {
-            let f = (v - self.lo) * self.per_step;
-            let f = if f > 0.0 { f } else { 0.0 };
-            if f < max {
-                f
-            } else {
-                max
-            }
-        };
-        let (fa, fb) = (coord(alpha), coord(beta));
-        // `fa, fb ∈ [0, g − 1]`, g ≤ 2001: 32-bit conversions are exact, and one instruction
-        // each on the baseline target (64-bit unsigned ones are not).
-        let top = self.top_cell;
-        let (ia, ib) = ((fa as u32).min(top), (fb as u32).min(top));
-        let (ta, tb) = (fa - f64::from(ia), fb - f64::from(ib));
+        let f = (v - self.lo) * self.per_step;
+        let f = if f > 0.0 { f } else { 0.0 };
+        let f = if f < max { f } else { max };
+        // `f ∈ [0, g − 1]`, g ≤ 2001: the 32-bit conversion is exact, and one instruction on
+        // the baseline target (a 64-bit unsigned one is not).
+        let i = (f as u32).min(self.top_cell);
+        Cell {
+            i,
+            t: f - f64::from(i),
+        }
+    }
+
+    /// [`Everett::eval`] on the cells of `α > β`. Inline: it runs once per stage update, on
+    /// the plant's critical path.
+    #[inline(always)]
+    fn eval_cells(&self, a: Cell, b: Cell) -> f64 {
+        let (ta, tb) = (a.t, b.t);
         // The cell's four corners, one bounds check for all of them.
         let g = self.g;
-        let base = ia as usize * g + ib as usize;
+        let base = a.i as usize * g + b.i as usize;
         let t = &self.table[base..base + g + 2];
         let e =
             (1.0 - ta) * ((1.0 - tb) * t[0] + tb * t[1]) + ta * ((1.0 - tb) * t[g] + tb * t[g + 1]);
@@ -188,12 +197,21 @@ impl Everett {
     }
 }
 
+/// An input's cell of the Everett grid (`Everett::cell`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Cell {
+    i: u32,
+    t: f64,
+}
+
 /// One step of the memory staircase: a dominant extremum and the sum of the Everett
 /// contributions of every extremum up to and including it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Extremum {
     at_v: f64,
     completed: f64,
+    /// `at_v`'s grid cell.
+    cell: Cell,
 }
 
 /// Preisach hysteresis state: the memory staircase of dominant extrema and the present input.
@@ -212,6 +230,8 @@ pub struct Preisach {
     /// Alternating extrema `[m0 = lo, M1, m1, M2, …]`; odd length ⇒ the last is a minimum.
     stair: Vec<Extremum>,
     v: f64,
+    /// `v`'s grid cell.
+    v_cell: Cell,
     /// The last extremum's partial contribution at the present input, `±E` between the two:
     /// when the input reverses, that is exactly the contribution of the extremum it leaves.
     partial: f64,
@@ -230,13 +250,16 @@ impl Preisach {
                 rev * p.reversible_skew / (k.exp() - 1.0)
             }
         };
+        let everett = Everett::new(p, lo, hi);
+        let lo_cell = everett.cell(lo);
         let mut stair = Vec::with_capacity(64);
         stair.push(Extremum {
             at_v: lo,
             completed: 0.0,
+            cell: lo_cell,
         });
         Preisach {
-            everett: Everett::new(p, lo, hi),
+            everett,
             lo,
             hi,
             rev_amp_um: rev_scale_um / p.reversible_skew,
@@ -246,6 +269,7 @@ impl Preisach {
             hysteretic_um: p.travel_um * p.hysteretic_fraction,
             stair,
             v: lo,
+            v_cell: lo_cell,
             partial: 0.0,
         }
     }
@@ -276,6 +300,7 @@ impl Preisach {
         self.stair.push(Extremum {
             at_v: self.v,
             completed,
+            cell: self.v_cell,
         });
         debug_assert_eq!(
             self.contribution(self.stair.len() - 1).to_bits(),
@@ -296,6 +321,7 @@ impl Preisach {
             self.push_present();
         }
         self.v = u;
+        self.v_cell = self.everett.cell(u);
         // Wiping-out: passing a previous extremum of the same kind erases that loop.
         let n = |s: &Self| s.stair.len();
         if self.last_is_min() {
@@ -317,12 +343,21 @@ impl Preisach {
         self.reversible_um() + self.hysteretic_um * on
     }
 
+    /// `everett.eval(v, last)` after a minimum, `−everett.eval(last, v)` after a maximum, on
+    /// the cells already known.
     fn partial_now(&self) -> f64 {
-        let last = self.last().at_v;
+        let last = self.last();
+        let e = &self.everett;
         if self.last_is_min() {
-            self.everett.eval(self.v, last)
+            if self.v <= last.at_v {
+                0.0
+            } else {
+                e.eval_cells(self.v_cell, last.cell)
+            }
+        } else if last.at_v <= self.v {
+            -0.0
         } else {
-            -self.everett.eval(last, self.v)
+            -e.eval_cells(last.cell, self.v_cell)
         }
     }
 
@@ -386,6 +421,24 @@ mod tests {
         c.update(55.0);
         let back = c.update(30.0);
         assert!((back - x_at_30).abs() < 1e-9);
+    }
+
+    #[test]
+    fn cached_cells_give_the_evaluations_bit_for_bit() {
+        let mut p = model();
+        for k in 0..20_000 {
+            let t = k as f64 * 1e-3;
+            let v = 50.0 + 55.0 * (0.7 * t).sin() + 0.3 * ((k * 7919 % 113) as f64 - 56.0) / 56.0;
+            p.update(v);
+            let last = p.last().at_v;
+            let want = if p.last_is_min() {
+                p.everett.eval(p.v, last)
+            } else {
+                -p.everett.eval(last, p.v)
+            };
+            assert_eq!(p.partial.to_bits(), want.to_bits(), "step {k}");
+            assert_eq!(p.v_cell, p.everett.cell(p.v));
+        }
     }
 
     #[test]
