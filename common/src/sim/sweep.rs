@@ -290,13 +290,16 @@ pub fn sweep(
     }
     // The master side's design (Llewellyn's analysis, the adaptive table) once per distinct
     // configuration, not once per run. The whole configuration is the key: runs that differ
-    // only in seed, scenario or duration share it.
-    let mut designs: BTreeMap<String, MasterSideParams> = BTreeMap::new();
+    // only in seed, scenario or duration share it. Distinct designs in parallel, as the
+    // identifications above.
+    let mut distinct: BTreeMap<String, &Config> = BTreeMap::new();
     for (cfg, _) in &resolved {
-        designs
-            .entry(design_key(cfg))
-            .or_insert_with(|| cfg.master_side());
+        distinct.entry(design_key(cfg)).or_insert(cfg);
     }
+    let designs: BTreeMap<String, MasterSideParams> = distinct
+        .into_par_iter()
+        .map(|(k, cfg)| (k, cfg.master_side()))
+        .collect();
     runs.par_iter()
         .zip(resolved.par_iter())
         .enumerate()
