@@ -672,6 +672,56 @@ fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
         "free-motion RMSE {} um",
         free.position_rmse_um
     );
+    // The in-process result for the same stage and calibration: the simulator on the stage
+    // `plant serve` served (its `StageVariant`), with the calibration applied as slave-node
+    // applies it and the udp driver's period of sensor age, free motion without delay. The
+    // processes agree with it within 2× + 0.01 µm of RMSE (their loop misses deadlines on a
+    // shared host; the simulator's does not) and both are stable.
+    let inproc = {
+        use teleop_common::calibration::CalibrationFile;
+        use teleop_common::controller::FeedforwardModel;
+        use teleop_common::plant::{Scenario, StageVariant, VariantHysteresis};
+        use teleop_common::sim::{self, SimOptions};
+        let mut cfg = teleop_common::config::Config::default();
+        cfg.slave.stage = cfg
+            .slave
+            .stage
+            .with_variant(&StageVariant {
+                gain_um_per_v: Some(1.3),
+                resonance_hz: Some(400.0),
+                zeta: Some(0.1),
+                hysteresis: Some(VariantHysteresis::BoucWen),
+                sensor_noise_um: None,
+            })
+            .unwrap();
+        let file =
+            CalibrationFile::from_json(&std::fs::read_to_string(d.join("cal.json")).unwrap())
+                .unwrap();
+        let c = file.slave().unwrap();
+        c.apply(&mut cfg.slave.nominal, &mut cfg.slave.control);
+        cfg.teleop.t1_s = 0.0;
+        cfg.teleop.t2_s = 0.0;
+        let opts = SimOptions {
+            scenario: Scenario::FreeMotion,
+            duration_s: 20.0,
+            sensor_age_periods: 1,
+            ..Default::default()
+        };
+        sim::run(&cfg, FeedforwardModel::Pi(c.model().unwrap()), &opts)
+            .unwrap()
+            .metrics
+    };
+    eprintln!(
+        "in-process, same stage and calibration: free-motion RMSE {:.4} um, max {:.3} um, chattering {:.1} V/s, stable {}",
+        inproc.position_rmse_um, inproc.position_max_error_um, inproc.chattering_v_per_s, inproc.stable
+    );
+    assert!(inproc.stable, "{:?}", inproc.unstable_reason);
+    assert!(
+        free.position_rmse_um <= 2.0 * inproc.position_rmse_um + 0.01,
+        "processes {} um against in-process {} um",
+        free.position_rmse_um,
+        inproc.position_rmse_um
+    );
 }
 
 /// `teleop calibrate` stops safely: a stage that reads outside the configured position limits
