@@ -183,8 +183,8 @@ fn run_checked(
 
     let cap_ticks = ((opts.duration_s + 60.0 + rtt_s + max_t1 + max_t2) / dt).round() as usize;
     let expected_rows = ((opts.duration_s + 10.0) / dt_m) as usize;
-    let mut slave_rec = Vec::with_capacity(expected_rows);
-    let mut master_rec = Vec::with_capacity(expected_rows);
+    let mut slave_rec = prefaulted::<SlaveRecord>(expected_rows);
+    let mut master_rec = prefaulted::<MasterRecord>(expected_rows);
     let mut slave_sensors = SlaveSensors {
         x_um: x0_um,
         f_e_n: 0.0,
@@ -305,6 +305,14 @@ fn run_checked(
         delay_limit_s: master.guard().limit_s(),
         over_delay_s: master.guard().over_s(),
     })
+}
+
+/// An empty recording with room for `rows` whose pages are already mapped: its first touch
+/// (a page fault per 4 KiB, ≈ 5 500 for a 60 s run) is set-up, not the loop's time.
+fn prefaulted<T: Copy + Default>(rows: usize) -> Vec<T> {
+    let mut v = vec![T::default(); rows];
+    v.clear();
+    v
 }
 
 /// One master period: the newest slave message, the device, the law, the message to the slave.
