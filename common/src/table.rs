@@ -75,10 +75,18 @@ impl std::fmt::Display for ColumnRef {
 }
 
 fn split(line: &str, csv: bool) -> Vec<&str> {
+    let mut fields = Vec::new();
+    split_into(line, csv, &mut fields);
+    fields
+}
+
+/// [`split`] into a buffer the caller reuses: one allocation for a whole file, not one a line.
+fn split_into<'a>(line: &'a str, csv: bool, fields: &mut Vec<&'a str>) {
+    fields.clear();
     if csv {
-        line.split(',').map(str::trim).collect()
+        fields.extend(line.split(',').map(str::trim));
     } else {
-        line.split_whitespace().collect()
+        fields.extend(line.split_whitespace());
     }
 }
 
@@ -138,8 +146,10 @@ impl Table {
         if !has_header {
             push_row(first_no, &first_fields)?;
         }
+        let mut fields = Vec::with_capacity(width);
         for (no, line) in lines {
-            push_row(no, &split(line, csv))?;
+            split_into(line, csv, &mut fields);
+            push_row(no, &fields)?;
         }
         if columns.first().is_none_or(|c| c.is_empty()) {
             return Err(TableError::Empty);
