@@ -246,45 +246,75 @@ mod tests {
     use crate::shutdown::Shutdown;
     use teleop_common::config::Config;
 
-    /// PROTOCOL.md's order: each answer carries the measurement taken on the command's arrival
-    /// (the previous command's result) and the voltage held from now on for this command (the
-    /// command clamped to the amplifier range); a probe changes nothing.
-    #[test]
-    fn answers_measure_before_applying_and_report_the_clamped_new_command() {
-        let server = UdpSocket::bind("127.0.0.1:0").unwrap();
-        let addr = server.local_addr().unwrap();
-        let shutdown = Shutdown::manual();
-        let stop = shutdown.clone();
-        let role = PlantRole::Slave {
-            params: Config::default().sim_slave(),
-            contact: false,
-            sensor_age_periods: 0,
-        };
-        let h = std::thread::spawn(move || serve(&server, &role, 1, &stop).unwrap());
-        let node = UdpSocket::bind("127.0.0.1:0").unwrap();
-        node.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
-        let mut seq = 0;
-        let mut send = |voltage_v: f64, flags: u8| {
-            seq += 1;
+    /// A slave rig served on a loopback port, and the node's side of it.
+    struct Rig {
+        addr: std::net::SocketAddr,
+        node: UdpSocket,
+        seq: u64,
+        shutdown: Shutdown,
+        server: Option<std::thread::JoinHandle<PlantCounts>>,
+    }
+
+    impl Rig {
+        fn start(sensor_age_periods: usize) -> Rig {
+            let server = UdpSocket::bind("127.0.0.1:0").unwrap();
+            let addr = server.local_addr().unwrap();
+            let shutdown = Shutdown::manual();
+            let stop = shutdown.clone();
+            let role = PlantRole::Slave {
+                params: Config::default().sim_slave(),
+                contact: false,
+                sensor_age_periods,
+            };
+            let server = std::thread::spawn(move || serve(&server, &role, 1, &stop).unwrap());
+            let node = UdpSocket::bind("127.0.0.1:0").unwrap();
+            node.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+            Rig {
+                addr,
+                node,
+                seq: 0,
+                shutdown,
+                server: Some(server),
+            }
+        }
+
+        /// One command and the rig's answer to it.
+        fn send(&mut self, voltage_v: f64, flags: u8) -> hil_packet::SlaveSensorPacket {
+            self.seq += 1;
             let mut b = [0u8; hil_packet::SLAVE_COMMAND_LEN];
             SlaveCommandPacket {
                 flags,
-                seq,
+                seq: self.seq,
                 node_time_ns: 0,
                 voltage_v,
                 period_s: 1e-4,
             }
             .encode(&mut b);
-            node.send_to(&b, addr).unwrap();
+            self.node.send_to(&b, self.addr).unwrap();
             let mut r = [0u8; 64];
-            let (n, _) = node.recv_from(&mut r).unwrap();
+            let (n, _) = self.node.recv_from(&mut r).unwrap();
             hil_packet::SlaveSensorPacket::decode(&r[..n]).unwrap()
-        };
-        let first = send(60.0, 0);
+        }
+
+        fn stop(mut self) {
+            self.shutdown.request();
+            if let Some(h) = self.server.take() {
+                h.join().unwrap();
+            }
+        }
+    }
+
+    /// PROTOCOL.md's order: each answer carries the measurement taken on the command's arrival
+    /// (the previous command's result) and the voltage held from now on for this command (the
+    /// command clamped to the amplifier range); a probe changes nothing.
+    #[test]
+    fn answers_measure_before_applying_and_report_the_clamped_new_command() {
+        let mut rig = Rig::start(0);
+        let first = rig.send(60.0, 0);
         assert_eq!(first.applied_v, 60.0);
         assert!(first.x_um.abs() < 1.0, "measured before 60 V was applied");
         std::thread::sleep(Duration::from_millis(50));
-        let second = send(150.0, 0);
+        let second = rig.send(150.0, 0);
         assert!(
             second.x_um > 30.0,
             "60 V held for 50 ms: {} um",
@@ -293,54 +323,28 @@ mod tests {
         assert_eq!(second.applied_v, 100.0, "the new command, clamped");
         assert!(second.rig_time_ns > first.rig_time_ns);
         std::thread::sleep(Duration::from_millis(5));
-        let probe = send(0.0, FLAG_PROBE);
+        let probe = rig.send(0.0, FLAG_PROBE);
         assert_eq!(probe.applied_v, 100.0, "a probe reports the held voltage");
         assert!(
             probe.x_um > second.x_um,
             "100 V held since the second command"
         );
-        shutdown.request();
-        h.join().unwrap();
+        rig.stop();
     }
 
     /// `--sensor-age-periods 1`: each answer carries the measurement the previous command's
     /// arrival took, so the 60 V step shows one answer later than on a rig without that age.
     #[test]
     fn a_sensor_age_delays_the_reported_position_by_that_many_commands() {
-        let server = UdpSocket::bind("127.0.0.1:0").unwrap();
-        let addr = server.local_addr().unwrap();
-        let shutdown = Shutdown::manual();
-        let stop = shutdown.clone();
-        let role = PlantRole::Slave {
-            params: Config::default().sim_slave(),
-            contact: false,
-            sensor_age_periods: 1,
-        };
-        let h = std::thread::spawn(move || serve(&server, &role, 1, &stop).unwrap());
-        let node = UdpSocket::bind("127.0.0.1:0").unwrap();
-        node.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
-        let mut seq = 0;
+        let mut rig = Rig::start(1);
         let mut send = |voltage_v: f64| {
-            seq += 1;
-            let mut b = [0u8; hil_packet::SLAVE_COMMAND_LEN];
-            SlaveCommandPacket {
-                flags: 0,
-                seq,
-                node_time_ns: 0,
-                voltage_v,
-                period_s: 1e-4,
-            }
-            .encode(&mut b);
-            node.send_to(&b, addr).unwrap();
-            let mut r = [0u8; 64];
-            let (n, _) = node.recv_from(&mut r).unwrap();
+            let x_um = rig.send(voltage_v, 0).x_um;
             std::thread::sleep(Duration::from_millis(50));
-            hil_packet::SlaveSensorPacket::decode(&r[..n]).unwrap().x_um
+            x_um
         };
         let (a, b, c) = (send(60.0), send(60.0), send(60.0));
         assert!(a.abs() < 1.0 && b.abs() < 1.0, "{a} {b}: one command old");
         assert!(c > 30.0, "60 V held since the first command: {c} um");
-        shutdown.request();
-        h.join().unwrap();
+        rig.stop();
     }
 }
