@@ -19,15 +19,17 @@ use teleop_common::metrics::Metrics;
 use teleop_common::recording::parse_slave;
 
 use crate::util::{
-    assert_none_rejected, bin, free_tcp_port, heavy, json, plant_serve, start, teleop, Process,
+    assert_none_rejected, bin, free_tcp_port, heavy, json, plant_serve, start, start_named_pair,
+    start_pair, teleop,
 };
 
 fn s(v: &str) -> String {
     v.to_string()
 }
 
-/// slave-node driving the rig at `rig` through its udp driver, listening on zenoh endpoint `ep`.
-fn udp_slave(dir: &Path, rig: String, ep: &str, extra: &[&str]) -> Process {
+/// slave-node's arguments to drive the rig at `rig` through its udp driver, listening on zenoh
+/// endpoint `ep`.
+fn udp_slave_args(rig: String, ep: &str, extra: &[&str]) -> Vec<String> {
     let mut args = vec![
         s("--driver"),
         s("udp"),
@@ -39,7 +41,7 @@ fn udp_slave(dir: &Path, rig: String, ep: &str, extra: &[&str]) -> Process {
         s("--allow-uncalibrated"),
     ];
     args.extend(extra.iter().map(|a| s(a)));
-    start(dir, "slave", &[], &bin("slave-node"), &args)
+    args
 }
 
 fn close(got: f64, want: f64, rel: f64, abs: f64) -> bool {
@@ -146,8 +148,7 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
     let (_master_plant, master_rig) = plant("master");
     let port = free_tcp_port();
     let ep = format!("tcp/127.0.0.1:{port}");
-    let mut slave = udp_slave(
-        d,
+    let slave_args = udp_slave_args(
         slave_rig,
         &ep,
         &[
@@ -159,14 +160,9 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
             "free-motion",
         ],
     );
-    slave
-        .wait_line("SLAVE READY ", Duration::from_secs(60))
-        .unwrap();
-    let mut master = start(
+    let (mut slave, mut master) = start_pair(
         d,
-        "master",
-        &[],
-        &bin("master-node"),
+        &slave_args,
         &[
             s("--driver"),
             s("udp"),
@@ -328,7 +324,13 @@ fn python_rig_example_drives_the_slave_node() {
         .unwrap()
         .to_string();
     let ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
-    let mut slave = udp_slave(d, addr, &ep, &["--duration", "3"]);
+    let mut slave = start(
+        d,
+        "slave",
+        &[],
+        &bin("slave-node"),
+        &udp_slave_args(addr, &ep, &["--duration", "3"]),
+    );
     assert!(
         slave
             .wait(Duration::from_secs(60))
@@ -583,11 +585,9 @@ fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
         let ep = format!("tcp/127.0.0.1:{port}");
         let slave_csv = format!("slave-{scenario}.csv");
         let master_csv = format!("master-{scenario}.csv");
-        let mut slave = start(
+        let (mut slave, mut master) = start_named_pair(
             d,
-            &format!("slave-{scenario}"),
-            &[],
-            &bin("slave-node"),
+            [&format!("slave-{scenario}"), &format!("master-{scenario}")],
             &[
                 "--driver",
                 "udp",
@@ -604,15 +604,6 @@ fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
                 "--scenario",
                 scenario,
             ],
-        );
-        slave
-            .wait_line("SLAVE READY ", Duration::from_secs(60))
-            .unwrap();
-        let mut master = start(
-            d,
-            &format!("master-{scenario}"),
-            &[],
-            &bin("master-node"),
             &[
                 "--connect",
                 &ep,
@@ -724,6 +715,35 @@ fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
     );
 }
 
+/// Asserts that `teleop calibrate` (its output `out`) aborted: exit 1, its last stderr line
+/// says `aborted` and each of `says`, and of `stem`.json and `stem`.csv in `d` only the
+/// record was written.
+fn assert_calibration_aborted(d: &Path, out: &std::process::Output, stem: &str, says: &[&str]) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    let last = err.trim().lines().last().unwrap_or_default().to_string();
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        last.contains("aborted") && says.iter().all(|s| last.contains(s)),
+        "{last}"
+    );
+    assert!(
+        !d.join(format!("{stem}.json")).exists(),
+        "no calibration from an aborted run"
+    );
+    assert!(d.join(format!("{stem}.csv")).exists(), "the record is kept");
+}
+
+/// The udp driver's parameters for probing the rig at `rig` after an abort: 20 ms of reply
+/// budget (not the control loop's 60 µs), so that a slow answer on a loaded host still counts.
+fn probe_params(rig: &str) -> teleop_common::driver::DriverParams {
+    teleop_common::driver::DriverParams {
+        peer: rig.to_string(),
+        bind: "127.0.0.1:0".into(),
+        reply_budget_us: 20_000,
+        ..Default::default()
+    }
+}
+
 /// `teleop calibrate` stops safely: a stage that reads outside the configured position limits
 /// aborts the experiment (exit 1, one line saying why), the voltage is ramped down to rest
 /// (a probe afterwards finds the amplifier at 0 V), and the record is kept; `--dry-run` prints
@@ -757,29 +777,11 @@ fn calibrate_aborts_outside_the_limits_and_ramps_the_voltage_down() {
             "limits.toml",
         ],
     );
-    let err = String::from_utf8_lossy(&out.stderr);
-    let last = err.trim().lines().last().unwrap_or_default().to_string();
-    assert_eq!(out.status.code(), Some(1), "{err}");
-    assert!(
-        last.contains("aborted")
-            && last.contains("position_max_um")
-            && last.contains("ramped down"),
-        "{last}"
-    );
-    assert!(
-        !d.join("cal.json").exists(),
-        "no calibration from an aborted run"
-    );
-    assert!(d.join("cal.csv").exists(), "the record is kept");
+    assert_calibration_aborted(d, &out, "cal", &["position_max_um", "ramped down"]);
     // The amplifier is back at rest.
-    let params = teleop_common::driver::DriverParams {
-        peer: rig.clone(),
-        bind: "127.0.0.1:0".into(),
-        reply_budget_us: 20_000,
-        ..Default::default()
-    };
     let mut probe =
-        teleop_link::udp_driver::UdpSlaveDriver::open(&params, (0.0, 100.0), 1e-4).unwrap();
+        teleop_link::udp_driver::UdpSlaveDriver::open(&probe_params(&rig), (0.0, 100.0), 1e-4)
+            .unwrap();
     let (_, v) = probe.probe(100).unwrap();
     assert!(v.abs() < 1e-9, "amplifier at {v} V after the abort");
 
@@ -818,25 +820,6 @@ fn master_on_a_rig(d: &Path, name: &str, extra: &[&str]) -> Metrics {
     let ep = format!("tcp/127.0.0.1:{port}");
     let slave_csv = format!("slave-{name}.csv");
     let master_csv = format!("master-{name}.csv");
-    let mut slave = start(
-        d,
-        &format!("slave-{name}"),
-        &[],
-        &bin("slave-node"),
-        &[
-            "--listen",
-            &ep,
-            "--record",
-            &slave_csv,
-            "--delay",
-            "0,0",
-            "--scenario",
-            "contact",
-        ],
-    );
-    slave
-        .wait_line("SLAVE READY ", Duration::from_secs(60))
-        .unwrap();
     let mut args = vec![
         "--driver",
         "udp",
@@ -852,11 +835,19 @@ fn master_on_a_rig(d: &Path, name: &str, extra: &[&str]) -> Metrics {
         &master_csv,
     ];
     args.extend_from_slice(extra);
-    let mut master = start(
+    let (mut slave, mut master) = start_named_pair(
         d,
-        &format!("master-{name}"),
-        &[],
-        &bin("master-node"),
+        [&format!("slave-{name}"), &format!("master-{name}")],
+        &[
+            "--listen",
+            &ep,
+            "--record",
+            &slave_csv,
+            "--delay",
+            "0,0",
+            "--scenario",
+            "contact",
+        ],
         &args,
     );
     assert!(master
@@ -1008,29 +999,11 @@ fn calibrate_master_aborts_past_the_angle_limit_and_ramps_the_torque_to_zero() {
     };
     let a = args(&rig);
     let out = teleop(d, &a.iter().map(String::as_str).collect::<Vec<_>>());
-    let err = String::from_utf8_lossy(&out.stderr);
-    let last = err.trim().lines().last().unwrap_or_default().to_string();
-    assert_eq!(out.status.code(), Some(1), "{err}");
-    assert!(
-        last.contains("aborted")
-            && last.contains("angle_limit_rad")
-            && last.contains("torque ramped to 0"),
-        "{last}"
-    );
-    assert!(
-        !d.join("mcal.json").exists(),
-        "no calibration from an aborted run"
-    );
-    assert!(d.join("mcal.csv").exists(), "the record is kept");
+    assert_calibration_aborted(d, &out, "mcal", &["angle_limit_rad", "torque ramped to 0"]);
     std::thread::sleep(Duration::from_secs(3));
-    let params = teleop_common::driver::DriverParams {
-        peer: rig.clone(),
-        bind: "127.0.0.1:0".into(),
-        reply_budget_us: 20_000,
-        ..Default::default()
-    };
     let mut probe =
-        teleop_link::udp_driver::UdpMasterDriver::open(&params, 1e-3, 1.0, 0.0).unwrap();
+        teleop_link::udp_driver::UdpMasterDriver::open(&probe_params(&rig), 1e-3, 1.0, 0.0)
+            .unwrap();
     let s = probe.probe(100).unwrap();
     // A torque of 0.002 N·m left on would hold the handle at 0.002/0.009 = 0.22 rad.
     assert!(

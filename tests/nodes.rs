@@ -280,7 +280,7 @@ use std::time::Duration;
 use teleop_common::engage::SlaveMode;
 use teleop_common::recording::{parse_master, parse_slave};
 
-use crate::util::{bin, free_tcp_port, start};
+use crate::util::{bin, free_tcp_port, start, start_pair};
 
 fn s(v: &str) -> String {
     v.to_string()
@@ -687,11 +687,8 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
         format!("tcp/127.0.0.1:{}", free_tcp_port()),
         format!("tcp/127.0.0.1:{}", free_tcp_port()),
     );
-    let slave = start(
+    let (slave, mut master) = start_pair(
         d,
-        "slave",
-        &[],
-        &bin("slave-node"),
         &[
             "--listen",
             &slave_ep,
@@ -702,15 +699,6 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
             "--delay",
             "0,0",
         ],
-    );
-    slave
-        .wait_line("SLAVE READY ", Duration::from_secs(60))
-        .unwrap();
-    let mut master = start(
-        d,
-        "master",
-        &[],
-        &bin("master-node"),
         &[
             "--connect",
             &slave_ep,

@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use serde_json::Value;
 
-use crate::util::{bin, free_tcp_port, heavy, start};
+use crate::util::{bin, free_tcp_port, heavy, start, start_pair};
 
 fn have_zenoh_python(test: &str) -> bool {
     let ok = Command::new("python3")
@@ -113,21 +113,9 @@ fn the_python_client_decodes_both_streams_of_running_nodes() {
         format!("tcp/127.0.0.1:{}", free_tcp_port()),
         format!("tcp/127.0.0.1:{}", free_tcp_port()),
     );
-    let slave = start(
+    let (slave, master) = start_pair(
         dir.path(),
-        "slave",
-        &[],
-        &bin("slave-node"),
         &["--listen", &s_ep],
-    );
-    slave
-        .wait_line("SLAVE READY ", Duration::from_secs(60))
-        .unwrap();
-    let master = start(
-        dir.path(),
-        "master",
-        &[],
-        &bin("master-node"),
         &["--listen", &m_ep, "--connect", &s_ep, "--duration", "30"],
     );
     master

@@ -20,7 +20,7 @@ use teleop_link::launch::free_port;
 use teleop_link::zenoh_link::{zenoh_config, zenoh_config_as, LinkSpec, Role};
 use zenoh::Wait;
 
-use crate::util::{bin, heavy, json, ok, start, teleop};
+use crate::util::{bin, heavy, json, ok, start_pair, teleop};
 
 const PAIR: &str = "sec";
 
@@ -174,11 +174,8 @@ fn the_secure_link_admits_only_the_pair_and_each_role_does_only_its_part() {
         format!("quic/127.0.0.1:{}", free_port(true).unwrap()),
         format!("quic/127.0.0.1:{}", free_port(true).unwrap()),
     );
-    let slave = start(
+    let (slave, mut master) = start_pair(
         d,
-        "slave",
-        &[],
-        &bin("slave-node"),
         &[
             "--secure",
             &c,
@@ -193,15 +190,6 @@ fn the_secure_link_admits_only_the_pair_and_each_role_does_only_its_part() {
             "--delay",
             "0,0",
         ],
-    );
-    slave
-        .wait_line("SLAVE READY ", Duration::from_secs(60))
-        .unwrap();
-    let mut master = start(
-        d,
-        "master",
-        &[],
-        &bin("master-node"),
         &[
             "--secure",
             &c,

@@ -122,3 +122,29 @@ pub fn assert_none_rejected(counts: &serde_json::Value, keys: &[&str], what: &st
         assert_eq!(counts[*k], 0, "{what} rejected {k}: {counts}");
     }
 }
+
+/// Starts slave-node (`slave` args) as `names[0]`, waits up to 60 s for its `SLAVE READY `
+/// line, then starts master-node (`master` args) as `names[1]`: the start-up every two-node
+/// test shares. The master is not waited for.
+pub fn start_named_pair<S: AsRef<str>, M: AsRef<str>>(
+    dir: &Path,
+    names: [&str; 2],
+    slave: &[S],
+    master: &[M],
+) -> (Process, Process) {
+    let s = start(dir, names[0], &[], &bin("slave-node"), slave);
+    s.wait_line("SLAVE READY ", std::time::Duration::from_secs(60))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let m = start(dir, names[1], &[], &bin("master-node"), master);
+    (s, m)
+}
+
+/// [`start_named_pair`] with the processes named `slave` and `master` (logs `slave.log`,
+/// `master.log`).
+pub fn start_pair<S: AsRef<str>, M: AsRef<str>>(
+    dir: &Path,
+    slave: &[S],
+    master: &[M],
+) -> (Process, Process) {
+    start_named_pair(dir, ["slave", "master"], slave, master)
+}

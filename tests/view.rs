@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use teleop_common::recording::{parse_master, parse_slave};
 
-use crate::util::{bin, free_tcp_port, heavy, start};
+use crate::util::{bin, free_tcp_port, heavy, start, start_pair};
 
 /// Whether `python3` can import `module`.
 fn python_has(module: &str) -> bool {
@@ -34,11 +34,9 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
     let d = dir.path();
     let slave_ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
     let master_ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
-    let mut slave = start(
+    // In peer mode each node serves what it publishes: the view connects to both.
+    let (mut slave, mut master) = start_pair(
         d,
-        "slave",
-        &[],
-        &bin("slave-node"),
         &[
             "--listen",
             &slave_ep,
@@ -49,16 +47,6 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
             "--delay",
             "0,0",
         ],
-    );
-    slave
-        .wait_line("SLAVE READY ", Duration::from_secs(60))
-        .unwrap();
-    // In peer mode each node serves what it publishes: the view connects to both.
-    let mut master = start(
-        d,
-        "master",
-        &[],
-        &bin("master-node"),
         &[
             "--connect",
             &slave_ep,
