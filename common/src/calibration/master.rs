@@ -7,7 +7,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{fit_segment_in, median, prbs15, spread_pct, Segment};
+use super::{
+    fit_segment_in, median, phase_at, plan_end_s, plan_ticks, prbs15, spread_pct, Segment, Timed,
+};
 use crate::checks;
 use crate::controller::MasterModel;
 
@@ -134,6 +136,12 @@ pub struct MasterPhase {
     pub amplitude_n_m: f64,
 }
 
+impl Timed for MasterPhase {
+    fn start_and_duration_s(&self) -> (f64, f64) {
+        (self.start_s, self.duration_s)
+    }
+}
+
 /// The master experiment: every phase and the torque at every control period.
 #[derive(Debug, Clone)]
 pub struct MasterPlan {
@@ -186,22 +194,17 @@ impl MasterPlan {
     }
 
     pub fn duration_s(&self) -> f64 {
-        self.phases.last().map_or(0.0, |p| p.start_s + p.duration_s)
+        plan_end_s(&self.phases)
     }
 
     /// Control periods of the whole plan (it ends with a command of no torque).
     pub fn ticks(&self) -> usize {
-        (self.duration_s() * self.rate_hz).ceil() as usize + 1
+        plan_ticks(self.duration_s(), self.rate_hz)
     }
 
     /// The phase (index) and the torque of control period `k` (N·m).
     pub fn command(&self, k: usize) -> (usize, f64) {
-        let t = k as f64 / self.rate_hz;
-        let i = self
-            .phases
-            .iter()
-            .rposition(|p| p.start_s <= t + 1e-12)
-            .unwrap_or(0);
+        let (i, t) = phase_at(&self.phases, self.rate_hz, k);
         let ph = &self.phases[i];
         if ph.kind != MasterPhaseKind::Excite || t >= ph.start_s + ph.duration_s - 1e-12 {
             return (i, 0.0);
