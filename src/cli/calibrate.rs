@@ -10,18 +10,19 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 use teleop_common::calibration::master::{
-    analyse_master, check_master_reply, check_still, MasterPhaseKind, MasterPlan, MasterReply,
-    MasterRow,
+    analyse_master, check_master_reply, check_still, MasterCalibration, MasterPhaseKind,
+    MasterPlan, MasterReply, MasterRow,
 };
 use teleop_common::calibration::{
     analyse, check_reply, ramp_toward, AnalysisInputs, CalibrationFile, Plan, Reply, Row,
+    SlaveCalibration,
 };
 use teleop_common::config::Config;
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::hysteresis::IdentifyOptions;
 use teleop_link::node::load_config;
 use teleop_link::rt::{monotonic_ns, LoopTimer, Overrun};
-use teleop_link::udp_driver::{UdpMasterDriver, UdpSlaveDriver};
+use teleop_link::udp_driver::{RigCounts, UdpMasterDriver, UdpSlaveDriver};
 
 use super::io::{print_json, write_atomic};
 use super::plant::RoleArg;
@@ -55,6 +56,21 @@ pub struct CalibrateArgs {
     pub json: bool,
 }
 
+impl CalibrateArgs {
+    /// `--rig`, `--output` and the record (`--record`, else beside the output as .csv): what
+    /// a run on the rig needs, for either role.
+    fn rig_output_record(&self) -> Result<(&str, &Path, PathBuf), CliError> {
+        let (Some(rig), Some(output)) = (&self.rig, &self.output) else {
+            return Err(CliError::bad_input("--rig and --output are needed"));
+        };
+        let record = self
+            .record
+            .clone()
+            .unwrap_or_else(|| output.with_extension("csv"));
+        Ok((rig, output, record))
+    }
+}
+
 pub fn calibrate_cmd(a: &CalibrateArgs) -> CliResult {
     if a.role == RoleArg::Master {
         return calibrate_master(a);
@@ -75,13 +91,7 @@ pub fn calibrate_cmd(a: &CalibrateArgs) -> CliResult {
         print!("{}", plan_text(&plan, rate));
         return Ok(());
     }
-    let (Some(rig), Some(output)) = (&a.rig, &a.output) else {
-        return Err(CliError::bad_input("--rig and --output are needed"));
-    };
-    let record = a
-        .record
-        .clone()
-        .unwrap_or_else(|| output.with_extension("csv"));
+    let (rig, output, record) = a.rig_output_record()?;
     let mut d = UdpSlaveDriver::open(&cfg.slave.driver, range, dt)
         .map_err(|e| CliError::bad_input(format!("udp driver: {e}")))?;
     let (first, v0) = d
@@ -127,56 +137,81 @@ pub fn calibrate_cmd(a: &CalibrateArgs) -> CliResult {
     };
     let cal = analyse(&plan, &run.rows, &inputs, rig, range)
         .map_err(|e| CliError::failure(format!("calibrate: {e}")))?;
-    let file = CalibrationFile::new(cal);
+    let summary = slave_summary(&cal);
+    write_and_report(
+        a.json,
+        output,
+        &CalibrationFile::new(cal),
+        &summary,
+        d.counts(),
+    )
+}
+
+/// The slave calibration as `teleop calibrate` prints it without `--json`.
+fn slave_summary(s: &SlaveCalibration) -> String {
+    let mut out = String::new();
+    let f = &s.stage;
+    let _ = writeln!(
+        out,
+        "stage: mean gain {:.4} um/V (PI model: RMS {:.2} %, max {:.2} % of {:.1} um), small-signal gain {:.4} um/V, resonance {:.1} Hz, ζ {:.4}, sensor age {} period(s), noise {:.2} nm",
+        f.gain_um_per_v,
+        f.model_rms_pct,
+        f.model_max_pct,
+        f.travel_um,
+        f.small_signal_gain_um_per_v,
+        f.resonance_hz,
+        f.damping_ratio,
+        f.sensor_age_periods,
+        f.sensor_noise_um * 1e3
+    );
+    let _ = writeln!(
+        out,
+        "  fit {:.1} % (worst point); across the points resonance ±{:.1} %, ζ ±{:.1} %, small-signal gain ±{:.1} %; confidence {:.2}",
+        f.fit_pct,
+        f.resonance_spread_pct,
+        f.damping_spread_pct,
+        f.small_signal_gain_spread_pct,
+        f.confidence
+    );
+    let _ = writeln!(
+        out,
+        "nominal: m̂ {:.5} kg ({} × identified), b̂ {:.2} N·s/m, k̂ {} N/m; perturbation filter {} Hz",
+        s.nominal.mass_kg,
+        s.control.mass_fraction,
+        s.nominal.damping_n_s_per_m,
+        s.nominal.stiffness_n_per_m,
+        s.control.perturbation_filter_hz
+    );
+    let m = &s.margins;
+    let _ = writeln!(
+        out,
+        "margins (sensor age {}): gain {:.3}x … {:.3}x (the stage sits at {:.3}x), resonance {:.0} %, damping {:.0} %",
+        m.sensor_age_periods,
+        m.gain_margin_low,
+        m.gain_margin_high,
+        m.small_signal_gain_ratio,
+        m.resonance_margin_pct,
+        m.damping_margin_pct
+    );
+    out
+}
+
+/// Writes the calibration `file` to `output`, then prints it (as JSON with `--json`, else
+/// `summary` and the path) and the rig's packet counts: how both roles end.
+fn write_and_report(
+    json: bool,
+    output: &Path,
+    file: &CalibrationFile,
+    summary: &str,
+    c: RigCounts,
+) -> CliResult {
     write_atomic(output, file.to_json().as_bytes())?;
-    let Some(s) = &file.slave else {
-        return Err(CliError::failure("calibrate: no slave part"));
-    };
-    if a.json {
-        print_json(&serde_json::to_value(&file).unwrap_or_default());
+    if json {
+        print_json(&serde_json::to_value(file).unwrap_or_default());
     } else {
-        let f = &s.stage;
-        println!(
-            "stage: mean gain {:.4} um/V (PI model: RMS {:.2} %, max {:.2} % of {:.1} um), small-signal gain {:.4} um/V, resonance {:.1} Hz, ζ {:.4}, sensor age {} period(s), noise {:.2} nm",
-            f.gain_um_per_v,
-            f.model_rms_pct,
-            f.model_max_pct,
-            f.travel_um,
-            f.small_signal_gain_um_per_v,
-            f.resonance_hz,
-            f.damping_ratio,
-            f.sensor_age_periods,
-            f.sensor_noise_um * 1e3
-        );
-        println!(
-            "  fit {:.1} % (worst point); across the points resonance ±{:.1} %, ζ ±{:.1} %, small-signal gain ±{:.1} %; confidence {:.2}",
-            f.fit_pct,
-            f.resonance_spread_pct,
-            f.damping_spread_pct,
-            f.small_signal_gain_spread_pct,
-            f.confidence
-        );
-        println!(
-            "nominal: m̂ {:.5} kg ({} × identified), b̂ {:.2} N·s/m, k̂ {} N/m; perturbation filter {} Hz",
-            s.nominal.mass_kg,
-            s.control.mass_fraction,
-            s.nominal.damping_n_s_per_m,
-            s.nominal.stiffness_n_per_m,
-            s.control.perturbation_filter_hz
-        );
-        let m = &s.margins;
-        println!(
-            "margins (sensor age {}): gain {:.3}x … {:.3}x (the stage sits at {:.3}x), resonance {:.0} %, damping {:.0} %",
-            m.sensor_age_periods,
-            m.gain_margin_low,
-            m.gain_margin_high,
-            m.small_signal_gain_ratio,
-            m.resonance_margin_pct,
-            m.damping_margin_pct
-        );
+        print!("{summary}");
         println!("wrote {}", output.display());
     }
-    let c = d.counts();
     eprintln!(
         "calibrate: {} commands, {} replies, {} missing, {} late",
         c.commands, c.replies, c.missing, c.late
@@ -374,13 +409,7 @@ fn calibrate_master(a: &CalibrateArgs) -> CliResult {
         print!("{}", master_plan_text(&plan, rate));
         return Ok(());
     }
-    let (Some(rig), Some(output)) = (&a.rig, &a.output) else {
-        return Err(CliError::bad_input("--rig and --output are needed"));
-    };
-    let record = a
-        .record
-        .clone()
-        .unwrap_or_else(|| output.with_extension("csv"));
+    let (rig, output, record) = a.rig_output_record()?;
     let mut d = UdpMasterDriver::open(&cfg.master.driver, dt, cfg.teleop.kp_um_per_rad, 0.0)
         .map_err(|e| CliError::bad_input(format!("udp driver: {e}")))?;
     let first = d
@@ -410,49 +439,50 @@ fn calibrate_master(a: &CalibrateArgs) -> CliResult {
     eprintln!("calibrate: fitting the device's inertia, damping and stiffness");
     let cal = analyse_master(&plan, &run.rows, p, cfg.master.nominal.lever_arm_m, rig)
         .map_err(|e| CliError::failure(format!("calibrate: {e}")))?;
-    let file = CalibrationFile::new_master(cal);
-    write_atomic(output, file.to_json().as_bytes())?;
-    let Some(m) = &file.master else {
-        return Err(CliError::failure("calibrate: no master part"));
-    };
-    if a.json {
-        print_json(&serde_json::to_value(&file).unwrap_or_default());
-    } else {
-        let f = &m.device;
-        println!(
-            "device: Ĵ {:.4e} kg·m² (±{:.1} %), b̂ {:.4e} N·m·s/rad (±{:.1} %), k̂ {:.4e} N·m/rad (±{:.1} %): resonance {:.3} Hz, ζ {:.3}, sensor age {} period(s)",
-            f.inertia_kg_m2,
-            f.inertia_spread_pct,
-            f.damping_n_m_s_per_rad,
-            f.damping_spread_pct,
-            f.stiffness_n_m_per_rad,
-            f.stiffness_spread_pct,
-            f.resonance_hz,
-            f.damping_ratio,
-            f.sensor_age_periods
-        );
-        println!(
-            "  fit {:.2} % (worst burst, NRMSE), VAF {:.3} %; confidence {:.2}; encoder noise {:.2e} rad (step {:.2e} rad), load cell noise {:.4} N (offset {:.4} N)",
-            f.fit_pct,
-            f.vaf_pct,
-            f.confidence,
-            f.encoder_noise_rad,
-            f.encoder_step_rad,
-            f.force_noise_n,
-            f.force_offset_n
-        );
-        println!(
-            "nominal: [master.nominal] = these Ĵ, b̂, k̂ with lever arm {} m (configured); the desired impedance and the stabiliser stay the configured design",
-            m.nominal.lever_arm_m
-        );
-        println!("wrote {}", output.display());
-    }
-    let c = d.counts();
-    eprintln!(
-        "calibrate: {} commands, {} replies, {} missing, {} late",
-        c.commands, c.replies, c.missing, c.late
+    let summary = master_summary(&cal);
+    write_and_report(
+        a.json,
+        output,
+        &CalibrationFile::new_master(cal),
+        &summary,
+        d.counts(),
+    )
+}
+
+/// The master calibration as `teleop calibrate --role master` prints it without `--json`.
+fn master_summary(m: &MasterCalibration) -> String {
+    let mut out = String::new();
+    let f = &m.device;
+    let _ = writeln!(
+        out,
+        "device: Ĵ {:.4e} kg·m² (±{:.1} %), b̂ {:.4e} N·m·s/rad (±{:.1} %), k̂ {:.4e} N·m/rad (±{:.1} %): resonance {:.3} Hz, ζ {:.3}, sensor age {} period(s)",
+        f.inertia_kg_m2,
+        f.inertia_spread_pct,
+        f.damping_n_m_s_per_rad,
+        f.damping_spread_pct,
+        f.stiffness_n_m_per_rad,
+        f.stiffness_spread_pct,
+        f.resonance_hz,
+        f.damping_ratio,
+        f.sensor_age_periods
     );
-    Ok(())
+    let _ = writeln!(
+        out,
+        "  fit {:.2} % (worst burst, NRMSE), VAF {:.3} %; confidence {:.2}; encoder noise {:.2e} rad (step {:.2e} rad), load cell noise {:.4} N (offset {:.4} N)",
+        f.fit_pct,
+        f.vaf_pct,
+        f.confidence,
+        f.encoder_noise_rad,
+        f.encoder_step_rad,
+        f.force_noise_n,
+        f.force_offset_n
+    );
+    let _ = writeln!(
+        out,
+        "nominal: [master.nominal] = these Ĵ, b̂, k̂ with lever arm {} m (configured); the desired impedance and the stabiliser stay the configured design",
+        m.nominal.lever_arm_m
+    );
+    out
 }
 
 /// The master plan as `--dry-run` prints it.
