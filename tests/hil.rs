@@ -16,11 +16,11 @@ use std::time::Duration;
 use serde_json::Value;
 use teleop_common::engage::SlaveMode;
 use teleop_common::metrics::Metrics;
-use teleop_common::recording::parse_slave;
+use teleop_common::recording::{parse_slave, MasterRecord, SlaveRecord};
 
 use crate::util::{
     assert_none_rejected, bin, free_tcp_port, heavy, json, plant_serve, start, start_named_pair,
-    start_pair, teleop,
+    start_pair, teleop, Process,
 };
 
 fn s(v: &str) -> String {
@@ -585,7 +585,7 @@ fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
         let ep = format!("tcp/127.0.0.1:{port}");
         let slave_csv = format!("slave-{scenario}.csv");
         let master_csv = format!("master-{scenario}.csv");
-        let (mut slave, mut master) = start_named_pair(
+        let (slave, master) = start_named_pair(
             d,
             [&format!("slave-{scenario}"), &format!("master-{scenario}")],
             &[
@@ -617,16 +617,7 @@ fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
                 &master_csv,
             ],
         );
-        assert!(master
-            .wait(Duration::from_secs(120))
-            .expect("exits in time")
-            .success());
-        assert!(slave.stop(Duration::from_secs(15)).unwrap().success());
-        let s = parse_slave(&std::fs::read_to_string(d.join(&slave_csv)).unwrap()).unwrap();
-        let mm = teleop_common::recording::parse_master(
-            &std::fs::read_to_string(d.join(&master_csv)).unwrap(),
-        )
-        .unwrap();
+        let (s, mm) = finish_and_read(d, (slave, &slave_csv), (master, &master_csv));
         let wall = (scenario == "contact").then_some(
             teleop_common::config::Config::default()
                 .environment
@@ -797,6 +788,26 @@ fn calibrate_aborts_outside_the_limits_and_ramps_the_voltage_down() {
     );
 }
 
+/// Waits up to 120 s for the master's task to end, stops the slave (15 s), then reads both
+/// recordings (`slave_csv`, `master_csv` in `d`): how the runs on a calibrated rig end.
+fn finish_and_read(
+    d: &Path,
+    (mut slave, slave_csv): (Process, &str),
+    (mut master, master_csv): (Process, &str),
+) -> (Vec<SlaveRecord>, Vec<MasterRecord>) {
+    assert!(master
+        .wait(Duration::from_secs(120))
+        .expect("exits in time")
+        .success());
+    assert!(slave.stop(Duration::from_secs(15)).unwrap().success());
+    let s = parse_slave(&std::fs::read_to_string(d.join(slave_csv)).unwrap()).unwrap();
+    let m = teleop_common::recording::parse_master(
+        &std::fs::read_to_string(d.join(master_csv)).unwrap(),
+    )
+    .unwrap();
+    (s, m)
+}
+
 /// Runs master-node on the udp driver against a fresh master rig (`teleop plant serve --role
 /// master`, `device.toml`'s device with the simulated operator in the contact task) and
 /// slave-node on the sim driver, no delay, 20 s of task; `extra` is `--calibration CAL` or `--allow-uncalibrated`. The metrics of the
@@ -835,7 +846,7 @@ fn master_on_a_rig(d: &Path, name: &str, extra: &[&str]) -> Metrics {
         &master_csv,
     ];
     args.extend_from_slice(extra);
-    let (mut slave, mut master) = start_named_pair(
+    let (slave, master) = start_named_pair(
         d,
         [&format!("slave-{name}"), &format!("master-{name}")],
         &[
@@ -850,16 +861,7 @@ fn master_on_a_rig(d: &Path, name: &str, extra: &[&str]) -> Metrics {
         ],
         &args,
     );
-    assert!(master
-        .wait(Duration::from_secs(120))
-        .expect("exits in time")
-        .success());
-    assert!(slave.stop(Duration::from_secs(15)).unwrap().success());
-    let s = parse_slave(&std::fs::read_to_string(d.join(&slave_csv)).unwrap()).unwrap();
-    let m = teleop_common::recording::parse_master(
-        &std::fs::read_to_string(d.join(&master_csv)).unwrap(),
-    )
-    .unwrap();
+    let (s, m) = finish_and_read(d, (slave, &slave_csv), (master, &master_csv));
     let cfg = teleop_common::config::Config::default();
     teleop_common::sim::metrics_of_config(
         &cfg,

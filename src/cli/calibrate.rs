@@ -138,13 +138,8 @@ pub fn calibrate_cmd(a: &CalibrateArgs) -> CliResult {
     let cal = analyse(&plan, &run.rows, &inputs, rig, range)
         .map_err(|e| CliError::failure(format!("calibrate: {e}")))?;
     let summary = slave_summary(&cal);
-    write_and_report(
-        a.json,
-        output,
-        &CalibrationFile::new(cal),
-        &summary,
-        d.counts(),
-    )
+    let file = CalibrationFile::new(cal);
+    write_and_report(a.json, output, &file, &summary, d.counts())
 }
 
 /// The slave calibration as `teleop calibrate` prints it without `--json`.
@@ -440,13 +435,8 @@ fn calibrate_master(a: &CalibrateArgs) -> CliResult {
     let cal = analyse_master(&plan, &run.rows, p, cfg.master.nominal.lever_arm_m, rig)
         .map_err(|e| CliError::failure(format!("calibrate: {e}")))?;
     let summary = master_summary(&cal);
-    write_and_report(
-        a.json,
-        output,
-        &CalibrationFile::new_master(cal),
-        &summary,
-        d.counts(),
-    )
+    let file = CalibrationFile::new_master(cal);
+    write_and_report(a.json, output, &file, &summary, d.counts())
 }
 
 /// The master calibration as `teleop calibrate --role master` prints it without `--json`.
