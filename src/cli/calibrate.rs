@@ -142,6 +142,29 @@ pub fn calibrate_cmd(a: &CalibrateArgs) -> CliResult {
     write_and_report(a.json, output, &file, &summary, d.counts())
 }
 
+/// Writes the calibration `file` to `output`, then prints it (as JSON with `--json`, else
+/// `summary` and the path) and the rig's packet counts: how both roles end.
+fn write_and_report(
+    json: bool,
+    output: &Path,
+    file: &CalibrationFile,
+    summary: &str,
+    c: RigCounts,
+) -> CliResult {
+    write_atomic(output, file.to_json().as_bytes())?;
+    if json {
+        print_json(&serde_json::to_value(file).unwrap_or_default());
+    } else {
+        print!("{summary}");
+        println!("wrote {}", output.display());
+    }
+    eprintln!(
+        "calibrate: {} commands, {} replies, {} missing, {} late",
+        c.commands, c.replies, c.missing, c.late
+    );
+    Ok(())
+}
+
 /// The slave calibration as `teleop calibrate` prints it without `--json`.
 fn slave_summary(s: &SlaveCalibration) -> String {
     let mut out = String::new();
@@ -191,27 +214,40 @@ fn slave_summary(s: &SlaveCalibration) -> String {
     out
 }
 
-/// Writes the calibration `file` to `output`, then prints it (as JSON with `--json`, else
-/// `summary` and the path) and the rig's packet counts: how both roles end.
-fn write_and_report(
-    json: bool,
-    output: &Path,
-    file: &CalibrationFile,
-    summary: &str,
-    c: RigCounts,
-) -> CliResult {
-    write_atomic(output, file.to_json().as_bytes())?;
-    if json {
-        print_json(&serde_json::to_value(file).unwrap_or_default());
-    } else {
-        print!("{summary}");
-        println!("wrote {}", output.display());
-    }
-    eprintln!(
-        "calibrate: {} commands, {} replies, {} missing, {} late",
-        c.commands, c.replies, c.missing, c.late
+/// The master calibration as `teleop calibrate --role master` prints it without `--json`.
+fn master_summary(m: &MasterCalibration) -> String {
+    let mut out = String::new();
+    let f = &m.device;
+    let _ = writeln!(
+        out,
+        "device: Ĵ {:.4e} kg·m² (±{:.1} %), b̂ {:.4e} N·m·s/rad (±{:.1} %), k̂ {:.4e} N·m/rad (±{:.1} %): resonance {:.3} Hz, ζ {:.3}, sensor age {} period(s)",
+        f.inertia_kg_m2,
+        f.inertia_spread_pct,
+        f.damping_n_m_s_per_rad,
+        f.damping_spread_pct,
+        f.stiffness_n_m_per_rad,
+        f.stiffness_spread_pct,
+        f.resonance_hz,
+        f.damping_ratio,
+        f.sensor_age_periods
     );
-    Ok(())
+    let _ = writeln!(
+        out,
+        "  fit {:.2} % (worst burst, NRMSE), VAF {:.3} %; confidence {:.2}; encoder noise {:.2e} rad (step {:.2e} rad), load cell noise {:.4} N (offset {:.4} N)",
+        f.fit_pct,
+        f.vaf_pct,
+        f.confidence,
+        f.encoder_noise_rad,
+        f.encoder_step_rad,
+        f.force_noise_n,
+        f.force_offset_n
+    );
+    let _ = writeln!(
+        out,
+        "nominal: [master.nominal] = these Ĵ, b̂, k̂ with lever arm {} m (configured); the desired impedance and the stabiliser stay the configured design",
+        m.nominal.lever_arm_m
+    );
+    out
 }
 
 fn kind_name(plan: &Plan, phase: usize) -> &'static str {
@@ -437,42 +473,6 @@ fn calibrate_master(a: &CalibrateArgs) -> CliResult {
     let summary = master_summary(&cal);
     let file = CalibrationFile::new_master(cal);
     write_and_report(a.json, output, &file, &summary, d.counts())
-}
-
-/// The master calibration as `teleop calibrate --role master` prints it without `--json`.
-fn master_summary(m: &MasterCalibration) -> String {
-    let mut out = String::new();
-    let f = &m.device;
-    let _ = writeln!(
-        out,
-        "device: Ĵ {:.4e} kg·m² (±{:.1} %), b̂ {:.4e} N·m·s/rad (±{:.1} %), k̂ {:.4e} N·m/rad (±{:.1} %): resonance {:.3} Hz, ζ {:.3}, sensor age {} period(s)",
-        f.inertia_kg_m2,
-        f.inertia_spread_pct,
-        f.damping_n_m_s_per_rad,
-        f.damping_spread_pct,
-        f.stiffness_n_m_per_rad,
-        f.stiffness_spread_pct,
-        f.resonance_hz,
-        f.damping_ratio,
-        f.sensor_age_periods
-    );
-    let _ = writeln!(
-        out,
-        "  fit {:.2} % (worst burst, NRMSE), VAF {:.3} %; confidence {:.2}; encoder noise {:.2e} rad (step {:.2e} rad), load cell noise {:.4} N (offset {:.4} N)",
-        f.fit_pct,
-        f.vaf_pct,
-        f.confidence,
-        f.encoder_noise_rad,
-        f.encoder_step_rad,
-        f.force_noise_n,
-        f.force_offset_n
-    );
-    let _ = writeln!(
-        out,
-        "nominal: [master.nominal] = these Ĵ, b̂, k̂ with lever arm {} m (configured); the desired impedance and the stabiliser stay the configured design",
-        m.nominal.lever_arm_m
-    );
-    out
 }
 
 /// The master plan as `--dry-run` prints it.
