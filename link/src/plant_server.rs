@@ -252,7 +252,7 @@ mod tests {
         node: UdpSocket,
         seq: u64,
         shutdown: Shutdown,
-        server: Option<std::thread::JoinHandle<PlantCounts>>,
+        server: std::thread::JoinHandle<PlantCounts>,
     }
 
     impl Rig {
@@ -274,7 +274,7 @@ mod tests {
                 node,
                 seq: 0,
                 shutdown,
-                server: Some(server),
+                server,
             }
         }
 
@@ -296,11 +296,9 @@ mod tests {
             hil_packet::SlaveSensorPacket::decode(&r[..n]).unwrap()
         }
 
-        fn stop(mut self) {
+        fn stop(self) {
             self.shutdown.request();
-            if let Some(h) = self.server.take() {
-                h.join().unwrap();
-            }
+            self.server.join().unwrap();
         }
     }
 
