@@ -3,6 +3,8 @@
 
 use std::fmt::Write as _;
 
+use rayon::prelude::*;
+
 /// A parsed table: column names (generated `col1…` when the file has no header) and columns.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Table {
@@ -80,28 +82,181 @@ fn split(line: &str, csv: bool) -> Vec<&str> {
     fields
 }
 
+/// `str::trim`, with the common case (a printable ASCII character at each end, so nothing to
+/// trim) decided from two bytes.
+#[inline]
+fn trim(s: &str) -> &str {
+    let b = s.as_bytes();
+    match (b.first(), b.last()) {
+        (Some(f), Some(l)) if f.is_ascii_graphic() && l.is_ascii_graphic() => s,
+        _ => s.trim(),
+    }
+}
+
 /// [`split`] into a buffer the caller reuses: one allocation for a whole file, not one a line.
 fn split_into<'a>(line: &'a str, csv: bool, fields: &mut Vec<&'a str>) {
     fields.clear();
     if csv {
-        fields.extend(line.split(',').map(str::trim));
+        // A byte scan: fields are short, where `str::split`'s searcher costs more than it finds.
+        let mut rest = line;
+        while let Some(i) = rest.bytes().position(|b| b == b',') {
+            fields.push(trim(&rest[..i]));
+            rest = &rest[i + 1..];
+        }
+        fields.push(trim(rest));
     } else {
         fields.extend(line.split_whitespace());
+    }
+}
+
+/// Below this many bytes a chunk is not worth a thread.
+const MIN_CHUNK_BYTES: usize = 256 * 1024;
+
+/// `text` cut into at most `parts` pieces of about equal length (none much shorter than
+/// `min_chunk_bytes`), each ending after a newline
+/// (the last at the end of the text), so every line lies whole in one piece.
+fn chunks(text: &str, parts: usize, min_chunk_bytes: usize) -> Vec<&str> {
+    let parts = parts.clamp(1, (text.len() / min_chunk_bytes.max(1)).max(1));
+    let mut out = Vec::with_capacity(parts);
+    let mut start = 0;
+    for i in 1..parts {
+        let target = (text.len() * i / parts).max(start);
+        let end = match text.as_bytes()[target..].iter().position(|&b| b == b'\n') {
+            Some(k) => target + k + 1,
+            None => text.len(),
+        };
+        out.push(&text[start..end]);
+        start = end;
+    }
+    out.push(&text[start..]);
+    out
+}
+
+/// The data rows' format: separator, and the column names errors are reported with.
+struct Rows<'a> {
+    csv: bool,
+    names: &'a [String],
+}
+
+impl Rows<'_> {
+    /// The rows of `chunk` (whole lines), numbered from 1 within it.
+    fn parse(&self, chunk: &str) -> Result<Vec<Vec<f64>>, TableError> {
+        let mut columns = vec![Vec::new(); self.names.len()];
+        let mut fields = Vec::with_capacity(self.names.len());
+        // Lines by a byte scan, as in `split_into`; a `\r` before the `\n` goes with the trim.
+        let mut rest = chunk;
+        let mut line_no = 0;
+        while !rest.is_empty() {
+            let (line, next) = match rest.bytes().position(|b| b == b'\n') {
+                Some(i) => (&rest[..i], &rest[i + 1..]),
+                None => (rest, ""),
+            };
+            rest = next;
+            line_no += 1;
+            let line = trim(line);
+            if line.is_empty() || line.starts_with('#') {
+                continue;
+            }
+            split_into(line, self.csv, &mut fields);
+            self.push(&mut columns, line_no, &fields)?;
+        }
+        Ok(columns)
+    }
+
+    fn push(
+        &self,
+        columns: &mut [Vec<f64>],
+        line: usize,
+        fields: &[&str],
+    ) -> Result<(), TableError> {
+        let width = self.names.len();
+        if fields.len() != width {
+            return Err(TableError::FieldCount {
+                line,
+                found: fields.len(),
+                expected: width,
+            });
+        }
+        for (c, f) in fields.iter().enumerate() {
+            let v: f64 = f.parse().map_err(|_| TableError::NotANumber {
+                line,
+                column: c + 1,
+                name: self.names[c].clone(),
+                text: f.to_string(),
+            })?;
+            if !v.is_finite() {
+                return Err(TableError::NotFinite {
+                    line,
+                    column: c + 1,
+                    name: self.names[c].clone(),
+                });
+            }
+            columns[c].push(v);
+        }
+        Ok(())
+    }
+}
+
+impl TableError {
+    /// A chunk's error with its line number moved past `lines` earlier lines.
+    fn after_line(self, lines: usize) -> TableError {
+        match self {
+            TableError::FieldCount {
+                line,
+                found,
+                expected,
+            } => TableError::FieldCount {
+                line: line + lines,
+                found,
+                expected,
+            },
+            TableError::NotANumber {
+                line,
+                column,
+                name,
+                text,
+            } => TableError::NotANumber {
+                line: line + lines,
+                column,
+                name,
+                text,
+            },
+            TableError::NotFinite { line, column, name } => TableError::NotFinite {
+                line: line + lines,
+                column,
+                name,
+            },
+            other => other,
+        }
     }
 }
 
 impl Table {
     /// Parses CSV (comma-separated, optional header) or whitespace-separated numbers. Blank
     /// lines and lines starting with `#` are skipped. Every cell must be a finite number.
+    /// A long file's rows are parsed in chunks in parallel (rayon's pool); the columns and the
+    /// error reported (the first bad line's) are the serial ones.
     pub fn parse(text: &str) -> Result<Table, TableError> {
-        let mut lines = text
-            .lines()
-            .enumerate()
-            .map(|(i, l)| (i + 1, l.trim()))
-            .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'));
-        let Some((first_no, first)) = lines.next() else {
+        Table::parse_in(text, rayon::current_num_threads(), MIN_CHUNK_BYTES)
+    }
+
+    /// [`Table::parse`] with the rows in at most `parts` chunks of at least `min_chunk_bytes`.
+    fn parse_in(text: &str, parts: usize, min_chunk_bytes: usize) -> Result<Table, TableError> {
+        // The first data line, and the text after it.
+        let mut offset = 0;
+        let mut first = None;
+        for (i, piece) in text.split_inclusive('\n').enumerate() {
+            offset += piece.len();
+            let l = trim(piece);
+            if !l.is_empty() && !l.starts_with('#') {
+                first = Some((i + 1, l));
+                break;
+            }
+        }
+        let Some((first_no, first)) = first else {
             return Err(TableError::Empty);
         };
+        let rest = &text[offset..];
         let csv = first.contains(',');
         let first_fields = split(first, csv);
         let has_header = first_fields.iter().any(|f| f.parse::<f64>().is_err());
@@ -116,40 +271,31 @@ impl Table {
                 return Err(TableError::DuplicateName(n.clone()));
             }
         }
+        let rows = Rows { csv, names: &names };
         let mut columns = vec![Vec::new(); width];
-        let mut push_row = |line: usize, fields: &[&str]| -> Result<(), TableError> {
-            if fields.len() != width {
-                return Err(TableError::FieldCount {
-                    line,
-                    found: fields.len(),
-                    expected: width,
-                });
-            }
-            for (c, f) in fields.iter().enumerate() {
-                let v: f64 = f.parse().map_err(|_| TableError::NotANumber {
-                    line,
-                    column: c + 1,
-                    name: names[c].clone(),
-                    text: f.to_string(),
-                })?;
-                if !v.is_finite() {
-                    return Err(TableError::NotFinite {
-                        line,
-                        column: c + 1,
-                        name: names[c].clone(),
-                    });
-                }
-                columns[c].push(v);
-            }
-            Ok(())
-        };
         if !has_header {
-            push_row(first_no, &first_fields)?;
+            rows.push(&mut columns, first_no, &first_fields)?;
         }
-        let mut fields = Vec::with_capacity(width);
-        for (no, line) in lines {
-            split_into(line, csv, &mut fields);
-            push_row(no, &fields)?;
+        let chunks = chunks(rest, parts, min_chunk_bytes);
+        let parsed: Vec<Result<Vec<Vec<f64>>, TableError>> =
+            chunks.par_iter().map(|chunk| rows.parse(chunk)).collect();
+        // Chunk-relative line numbers become the file's: the lines before a chunk are the
+        // first data line's and the newlines of the chunks before it.
+        let mut line_before = first_no;
+        for (chunk, part) in chunks.iter().zip(parsed) {
+            match part {
+                Ok(part) => {
+                    for (col, mut values) in columns.iter_mut().zip(part) {
+                        if col.is_empty() {
+                            *col = values;
+                        } else {
+                            col.append(&mut values);
+                        }
+                    }
+                }
+                Err(e) => return Err(e.after_line(line_before)),
+            }
+            line_before += chunk.bytes().filter(|&b| b == b'\n').count();
         }
         if columns.first().is_none_or(|c| c.is_empty()) {
             return Err(TableError::Empty);
@@ -255,6 +401,76 @@ mod tests {
         assert!(t.column(&ColumnRef::Index(5)).is_err());
         assert!(matches!(Table::parse("# only\n\n"), Err(TableError::Empty)));
         assert!(matches!(Table::parse("a,b\n"), Err(TableError::Empty)));
+    }
+
+    #[test]
+    fn chunked_parse_is_the_serial_one_rows_and_errors() {
+        // Comments, blank lines, CRLF and a missing final newline across chunk boundaries.
+        let mut good = String::from("# rig 3\nt,voltage,displacement\n");
+        for k in 0..400 {
+            good.push_str(&format!("{},{},{}\r\n", k, k * 2, -(k as f64) / 3.0));
+            if k % 37 == 0 {
+                good.push_str("\n# note\n  \n");
+            }
+        }
+        good.push_str("400,800,-1");
+        let bad_late = good.replace("397,794,", "397,79x,");
+        let bad_early = good.replace("\n3,6,-1\r\n", "\n3,6\r\n");
+        let bad_both = bad_early.replace("250,500,", "250,inf,");
+        let plain = good
+            .replace(',', " \t")
+            .replace("t \tvoltage \tdisplacement\r\n", "");
+        for text in [&good, &bad_late, &bad_early, &bad_both, &plain] {
+            let serial = Table::parse_in(text, 1, 1);
+            for parts in [2, 3, 7, 64] {
+                let chunked = Table::parse_in(text, parts, 1);
+                assert_eq!(chunked, serial, "{parts} chunks");
+            }
+        }
+        assert_eq!(Table::parse_in(&good, 1, 1).unwrap().rows(), 401);
+        let e = Table::parse_in(&bad_late, 7, 1).unwrap_err().to_string();
+        assert!(e.starts_with("line ") && e.contains("\"79x\""), "{e}");
+        let e = Table::parse_in(&bad_both, 7, 1).unwrap_err();
+        assert!(matches!(e, TableError::FieldCount { found: 2, .. }), "{e}");
+    }
+
+    #[test]
+    fn chunks_end_after_a_newline_and_cover_the_text() {
+        let text = "a\nbb\nccc\ndddd\n\ne";
+        for parts in 1..12 {
+            let c = chunks(text, parts, 1);
+            assert_eq!(c.concat(), text);
+            assert!(c.len() <= parts);
+            // Every piece ends after a newline or at the text's end: no line is cut.
+            let mut end = 0;
+            for p in &c {
+                end += p.len();
+                assert!(
+                    p.is_empty() || p.ends_with('\n') || end == text.len(),
+                    "{c:?}"
+                );
+            }
+        }
+        assert_eq!(chunks(text, 8, 1000).len(), 1);
+    }
+
+    #[test]
+    fn trim_is_str_trim() {
+        for s in [
+            "",
+            " ",
+            "1",
+            " 1",
+            "1 ",
+            "\x0b1\x0c",
+            "1\r",
+            "\u{a0}1",
+            "1\u{2003}",
+            "a b",
+            "#",
+        ] {
+            assert_eq!(trim(s), s.trim(), "{s:?}");
+        }
     }
 
     #[test]

@@ -154,3 +154,27 @@ fn validation_picks_the_extended_class_only_where_it_predicts_better() {
         "held-out RMS {e_ext:.3} % with Duhem operators, {e_pi:.3} % without"
     );
 }
+
+#[test]
+fn the_result_does_not_depend_on_the_number_of_threads() {
+    // The search scores its candidates and refines its folds in parallel; the pooled sums are
+    // taken in the serial order, so one thread and four give the same model bit for bit.
+    let truth = pi_truth();
+    let input = triangle(12.0, |t| 100.0 - 4.0 * t);
+    let output: Vec<f64> = truth
+        .predict(&input, &mut truth.rest_state(0.0))
+        .iter()
+        .enumerate()
+        .map(|(k, x)| x + noise(k, 0.05))
+        .collect();
+    let on = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| format!("{:?}", identify(&input, &output, opts(8, ClassChoice::Auto))))
+    };
+    let one = on(1);
+    assert!(one.starts_with("Ok("), "{one}");
+    assert_eq!(one, on(4));
+}

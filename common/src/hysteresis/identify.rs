@@ -23,8 +23,10 @@
 //! its range, where it matters, so a record that starts mid-range is not predicted from rest.
 //! Records longer than [`MAX_ROWS`] samples are thinned for the search and the play weights;
 //! the play states follow every sample, and the dead-zone weights, the offsets and the figures
-//! use every sample.
+//! use every sample. The search's candidates and folds run on rayon's pool and are pooled in
+//! the serial order, so the result does not depend on the number of threads.
 
+use rayon::prelude::*;
 use serde::Serialize;
 
 use super::design::{self, DeadZonePart, Design, Method, PlayPart};
@@ -352,7 +354,7 @@ pub fn identify(
         ClassChoice::Auto => &[false, true],
     };
     let searched: Vec<(Settings, Option<Validation>)> = classes
-        .iter()
+        .par_iter()
         .map(|&extended| search_class(&rec, &design, extended, opts.refine_rounds))
         .collect();
     let (chosen, alternative) = match searched.as_slice() {
@@ -495,9 +497,14 @@ impl Score {
 /// is kept only when validation says it helps).
 fn search(rec: &Record, design: &Design, extended: bool, max_rounds: usize) -> (Settings, Score) {
     let folds = design.segments.len();
-    let mut plain: Vec<(Settings, Score)> = Vec::new();
-    for method in [Method::Kuhnen, Method::Direct] {
-        for &lambda_play in &LAMBDA_PLAY {
+    let candidates: Vec<(Method, f64)> = [Method::Kuhnen, Method::Direct]
+        .into_iter()
+        .flat_map(|method| LAMBDA_PLAY.iter().map(move |&l| (method, l)))
+        .collect();
+    // Candidates are independent (warm starts stay within one): scored in parallel, kept in order.
+    let plain: Vec<(Settings, Score)> = candidates
+        .par_iter()
+        .flat_map_iter(|&(method, lambda_play)| {
             let mut scores = vec![Score::default(); LAMBDA_DZ.len()];
             // The folds' problems are neighbours: each starts from the last one's positive set.
             let mut warm_play = None;
@@ -518,41 +525,55 @@ fn search(rec: &Record, design: &Design, extended: bool, max_rounds: usize) -> (
                     score.add(design.held_out(f, &p, &dz));
                 }
             }
-            for (score, &lambda_dz) in scores.into_iter().zip(&LAMBDA_DZ) {
-                let s = Settings {
-                    extended,
-                    method,
-                    lambda_play,
-                    lambda_dz,
-                    rounds: 0,
-                };
-                plain.push((s, score));
-            }
-        }
-    }
+            scores
+                .into_iter()
+                .zip(&LAMBDA_DZ)
+                .map(move |(score, &lambda_dz)| {
+                    let s = Settings {
+                        extended,
+                        method,
+                        lambda_play,
+                        lambda_dz,
+                        rounds: 0,
+                    };
+                    (s, score)
+                })
+        })
+        .collect();
     let (s, _) = plain
         .iter()
         .min_by(|a, b| a.1.rms().total_cmp(&b.1.rms()))
         .expect("candidates")
         .clone();
-    // Validation after each round of every fold's refinement.
-    let mut per_round = vec![Score::default(); max_rounds + 1];
-    for f in 0..folds {
-        let mut now = State::plain(rec, design, Some(f), s);
-        per_round[0].add(design.held_out(f, &now.p, &now.fit.dz));
-        let mut converged = false;
-        let mut warm = None;
-        for score in per_round.iter_mut().skip(1) {
-            if !converged {
-                match refine(rec, design, Some(f), s, &now, &mut warm) {
-                    Some(next) => {
-                        converged = next.sse > CONVERGED * now.sse;
-                        now = next;
+    // Validation after each round of every fold's refinement; the folds refine in parallel and
+    // are pooled in fold order, so the sums are the serial ones.
+    let held_out: Vec<Vec<(f64, usize, f64)>> = (0..folds)
+        .into_par_iter()
+        .map(|f| {
+            let mut now = State::plain(rec, design, Some(f), s);
+            let mut rounds = Vec::with_capacity(max_rounds + 1);
+            rounds.push(design.held_out(f, &now.p, &now.fit.dz));
+            let mut converged = false;
+            let mut warm = None;
+            for _ in 0..max_rounds {
+                if !converged {
+                    match refine(rec, design, Some(f), s, &now, &mut warm) {
+                        Some(next) => {
+                            converged = next.sse > CONVERGED * now.sse;
+                            now = next;
+                        }
+                        None => converged = true,
                     }
-                    None => converged = true,
                 }
+                rounds.push(design.held_out(f, &now.p, &now.fit.dz));
             }
-            score.add(design.held_out(f, &now.p, &now.fit.dz));
+            rounds
+        })
+        .collect();
+    let mut per_round = vec![Score::default(); max_rounds + 1];
+    for fold in held_out {
+        for (score, h) in per_round.iter_mut().zip(fold) {
+            score.add(h);
         }
     }
     let best_round = per_round
