@@ -277,12 +277,19 @@ impl Table {
             rows.push(&mut columns, first_no, &first_fields)?;
         }
         let chunks = chunks(rest, parts, min_chunk_bytes);
-        let parsed: Vec<Result<Vec<Vec<f64>>, TableError>> =
-            chunks.par_iter().map(|chunk| rows.parse(chunk)).collect();
+        let parsed: Vec<(Result<Vec<Vec<f64>>, TableError>, usize)> = chunks
+            .par_iter()
+            .map(|chunk| {
+                (
+                    rows.parse(chunk),
+                    chunk.bytes().filter(|&b| b == b'\n').count(),
+                )
+            })
+            .collect();
         // Chunk-relative line numbers become the file's: the lines before a chunk are the
         // first data line's and the newlines of the chunks before it.
         let mut line_before = first_no;
-        for (chunk, part) in chunks.iter().zip(parsed) {
+        for (part, newlines) in parsed {
             match part {
                 Ok(part) => {
                     for (col, mut values) in columns.iter_mut().zip(part) {
@@ -295,7 +302,7 @@ impl Table {
                 }
                 Err(e) => return Err(e.after_line(line_before)),
             }
-            line_before += chunk.bytes().filter(|&b| b == b'\n').count();
+            line_before += newlines;
         }
         if columns.first().is_none_or(|c| c.is_empty()) {
             return Err(TableError::Empty);

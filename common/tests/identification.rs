@@ -172,7 +172,12 @@ fn the_result_does_not_depend_on_the_number_of_threads() {
             .num_threads(threads)
             .build()
             .unwrap();
-        pool.install(|| format!("{:?}", identify(&input, &output, opts(8, ClassChoice::Auto))))
+        pool.install(|| {
+            format!(
+                "{:?}",
+                identify(&input, &output, opts(8, ClassChoice::Auto))
+            )
+        })
     };
     let one = on(1);
     assert!(one.starts_with("Ok("), "{one}");
