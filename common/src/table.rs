@@ -132,6 +132,9 @@ fn chunks(text: &str, parts: usize, min_chunk_bytes: usize) -> Vec<&str> {
     out
 }
 
+/// A chunk's columns, or its first bad line's error (line numbers from 1 within the chunk).
+type ChunkRows = Result<Vec<Vec<f64>>, TableError>;
+
 /// The data rows' format: separator, and the column names errors are reported with.
 struct Rows<'a> {
     csv: bool,
@@ -140,7 +143,7 @@ struct Rows<'a> {
 
 impl Rows<'_> {
     /// The rows of `chunk` (whole lines), numbered from 1 within it.
-    fn parse(&self, chunk: &str) -> Result<Vec<Vec<f64>>, TableError> {
+    fn parse(&self, chunk: &str) -> ChunkRows {
         let mut columns = vec![Vec::new(); self.names.len()];
         let mut fields = Vec::with_capacity(self.names.len());
         // Lines by a byte scan, as in `split_into`; a `\r` before the `\n` goes with the trim.
@@ -277,7 +280,7 @@ impl Table {
             rows.push(&mut columns, first_no, &first_fields)?;
         }
         let chunks = chunks(rest, parts, min_chunk_bytes);
-        let parsed: Vec<(Result<Vec<Vec<f64>>, TableError>, usize)> = chunks
+        let parsed: Vec<(ChunkRows, usize)> = chunks
             .par_iter()
             .map(|chunk| {
                 (
