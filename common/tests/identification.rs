@@ -34,6 +34,16 @@ fn noise(k: usize, amp: f64) -> f64 {
     amp * ((k as f64 * 12.9898).sin() * 43_758.545).fract()
 }
 
+/// `truth`'s output from rest at 0 under `input`, with the ±`amp` disturbance added.
+fn measured(truth: &ModifiedPi, input: &[f64], amp: f64) -> Vec<f64> {
+    truth
+        .predict(input, &mut truth.rest_state(0.0))
+        .iter()
+        .enumerate()
+        .map(|(k, x)| x + noise(k, amp))
+        .collect()
+}
+
 fn opts(n: usize, class: ClassChoice) -> IdentifyOptions {
     IdentifyOptions {
         n_play: n,
@@ -45,15 +55,9 @@ fn opts(n: usize, class: ClassChoice) -> IdentifyOptions {
 
 #[test]
 fn the_reported_fit_is_the_models_own_prediction_also_for_thinned_records() {
-    let truth = pi_truth();
     // 20 000 samples: longer than the search works on, so the record is thinned.
     let input = triangle(20.0, |t| 100.0 - 3.0 * t);
-    let clean = truth.predict(&input, &mut truth.rest_state(0.0));
-    let output: Vec<f64> = clean
-        .iter()
-        .enumerate()
-        .map(|(k, x)| x + noise(k, 0.05))
-        .collect();
+    let output = measured(&pi_truth(), &input, 0.05);
     for class in [ClassChoice::Pi, ClassChoice::Extended] {
         let id = identify(&input, &output, opts(8, class)).unwrap();
         let again = FitReport::new(&output, &id.predict(&input), None);
@@ -110,13 +114,7 @@ fn a_record_that_starts_mid_range_starts_from_a_state_consistent_with_its_first_
 fn validation_picks_the_extended_class_only_where_it_predicts_better() {
     let input = triangle(12.0, |t| 100.0 - 4.0 * t);
     // A PI stage: the modified PI model is kept.
-    let truth = pi_truth();
-    let output: Vec<f64> = truth
-        .predict(&input, &mut truth.rest_state(0.0))
-        .iter()
-        .enumerate()
-        .map(|(k, x)| x + noise(k, 0.02))
-        .collect();
+    let output = measured(&pi_truth(), &input, 0.02);
     let id = identify(&input, &output, opts(8, ClassChoice::Auto)).unwrap();
     assert_eq!(id.choice.class, ModelClass::Pi, "{:?}", id.choice);
     let alt = id.alternative.expect("both classes are searched");
@@ -126,12 +124,7 @@ fn validation_picks_the_extended_class_only_where_it_predicts_better() {
     // extended class predicts the held-out segments several times better.
     let d = DuhemSuperposition::new(vec![0.025], vec![-0.3], vec![-0.12]).unwrap();
     let truth = pi_truth().with_duhem(d).unwrap();
-    let output: Vec<f64> = truth
-        .predict(&input, &mut truth.rest_state(0.0))
-        .iter()
-        .enumerate()
-        .map(|(k, x)| x + noise(k, 0.02))
-        .collect();
+    let output = measured(&truth, &input, 0.02);
     let id = identify(&input, &output, opts(8, ClassChoice::Auto)).unwrap();
     assert_eq!(id.choice.class, ModelClass::PiDuhem, "{:?}", id.choice);
     assert!(id.model.duhem().is_some());
@@ -159,14 +152,8 @@ fn validation_picks_the_extended_class_only_where_it_predicts_better() {
 fn the_result_does_not_depend_on_the_number_of_threads() {
     // The search scores its candidates and refines its folds in parallel; the pooled sums are
     // taken in the serial order, so one thread and four give the same model bit for bit.
-    let truth = pi_truth();
     let input = triangle(12.0, |t| 100.0 - 4.0 * t);
-    let output: Vec<f64> = truth
-        .predict(&input, &mut truth.rest_state(0.0))
-        .iter()
-        .enumerate()
-        .map(|(k, x)| x + noise(k, 0.05))
-        .collect();
+    let output = measured(&pi_truth(), &input, 0.05);
     let on = |threads: usize| {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
