@@ -37,7 +37,10 @@ fn bench(c: &mut Criterion) {
             identify(
                 black_box(&rec.voltage_v),
                 black_box(&rec.displacement_um),
-                IdentifyOptions::default(),
+                IdentifyOptions {
+                    parallel: true,
+                    ..IdentifyOptions::default()
+                },
             )
             .unwrap()
         })

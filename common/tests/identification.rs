@@ -150,8 +150,9 @@ fn validation_picks_the_extended_class_only_where_it_predicts_better() {
 
 #[test]
 fn the_result_does_not_depend_on_the_number_of_threads() {
-    // The search scores its candidates and refines its folds in parallel; the pooled sums are
-    // taken in the serial order, so one thread and four give the same model bit for bit.
+    // In parallel the search scores its candidates and refines its folds on the pool; the
+    // pooled sums are taken in the serial order, so one thread and four give the same model
+    // bit for bit, and the same as the default (one thread of its own).
     let input = triangle(12.0, |t| 100.0 - 4.0 * t);
     let output = measured(&pi_truth(), &input, 0.05);
     let on = |threads: usize| {
@@ -159,14 +160,15 @@ fn the_result_does_not_depend_on_the_number_of_threads() {
             .num_threads(threads)
             .build()
             .unwrap();
-        pool.install(|| {
-            format!(
-                "{:?}",
-                identify(&input, &output, opts(8, ClassChoice::Auto))
-            )
-        })
+        let parallel = IdentifyOptions {
+            parallel: true,
+            ..opts(8, ClassChoice::Auto)
+        };
+        pool.install(|| format!("{:?}", identify(&input, &output, parallel)))
     };
     let one = on(1);
     assert!(one.starts_with("Ok("), "{one}");
     assert_eq!(one, on(4));
+    let serial = identify(&input, &output, opts(8, ClassChoice::Auto));
+    assert_eq!(one, format!("{serial:?}"));
 }

@@ -313,6 +313,8 @@ pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
         n_dead_zone: a.m,
         folds: a.folds,
         class: a.class.into(),
+        // A command of its own: every core (`RAYON_NUM_THREADS` to limit).
+        parallel: true,
         ..IdentifyOptions::default()
     };
     let id = identify_columns(v, x, opts, &a.input)?;

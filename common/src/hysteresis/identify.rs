@@ -23,8 +23,9 @@
 //! its range, where it matters, so a record that starts mid-range is not predicted from rest.
 //! Records longer than [`MAX_ROWS`] samples are thinned for the search and the play weights;
 //! the play states follow every sample, and the dead-zone weights, the offsets and the figures
-//! use every sample. The search's candidates and folds run on rayon's pool and are pooled in
-//! the serial order, so the result does not depend on the number of threads.
+//! use every sample. With [`IdentifyOptions::parallel`] the search's candidates and folds run
+//! on rayon's pool; they are pooled in the serial order, so the result does not depend on the
+//! number of threads.
 
 use rayon::prelude::*;
 use serde::Serialize;
@@ -68,6 +69,10 @@ pub struct IdentifyOptions {
     pub folds: usize,
     /// Model class, or the one validation prefers.
     pub class: ClassChoice,
+    /// Whether the search may use every core of rayon's pool. Off (the default), it runs on
+    /// one thread: the start-up identification of a node, calibration and the simulator share
+    /// the machine with real-time loops. The result is the same either way.
+    pub parallel: bool,
 }
 
 impl Default for IdentifyOptions {
@@ -78,6 +83,7 @@ impl Default for IdentifyOptions {
             refine_rounds: 8,
             folds: 5,
             class: ClassChoice::Auto,
+            parallel: false,
         }
     }
 }
@@ -286,6 +292,21 @@ struct Fit {
 
 /// Identifies a modified PI model from `input` (V) and `output` (µm) sampled together.
 pub fn identify(
+    input: &[f64],
+    output: &[f64],
+    opts: IdentifyOptions,
+) -> Result<Identified, IdentifyError> {
+    if !opts.parallel {
+        // A pool of one thread of its own, so the search never takes a second core.
+        if let Ok(one) = rayon::ThreadPoolBuilder::new().num_threads(1).build() {
+            return one.install(|| identify_on_pool(input, output, opts));
+        }
+    }
+    identify_on_pool(input, output, opts)
+}
+
+/// [`identify`] on the current rayon pool.
+fn identify_on_pool(
     input: &[f64],
     output: &[f64],
     opts: IdentifyOptions,
