@@ -113,8 +113,8 @@ fn split_into<'a>(line: &'a str, csv: bool, fields: &mut Vec<&'a str>) {
 const MIN_CHUNK_BYTES: usize = 256 * 1024;
 
 /// `text` cut into at most `parts` pieces of about equal length (none much shorter than
-/// `min_chunk_bytes`), each ending after a newline
-/// (the last at the end of the text), so every line lies whole in one piece.
+/// `min_chunk_bytes`), each ending after a newline (the last at the end of the text), so every
+/// line lies whole in one piece.
 fn chunks(text: &str, parts: usize, min_chunk_bytes: usize) -> Vec<&str> {
     let parts = parts.clamp(1, (text.len() / min_chunk_bytes.max(1)).max(1));
     let mut out = Vec::with_capacity(parts);
@@ -202,35 +202,14 @@ impl Rows<'_> {
 
 impl TableError {
     /// A chunk's error with its line number moved past `lines` earlier lines.
-    fn after_line(self, lines: usize) -> TableError {
-        match self {
-            TableError::FieldCount {
-                line,
-                found,
-                expected,
-            } => TableError::FieldCount {
-                line: line + lines,
-                found,
-                expected,
-            },
-            TableError::NotANumber {
-                line,
-                column,
-                name,
-                text,
-            } => TableError::NotANumber {
-                line: line + lines,
-                column,
-                name,
-                text,
-            },
-            TableError::NotFinite { line, column, name } => TableError::NotFinite {
-                line: line + lines,
-                column,
-                name,
-            },
-            other => other,
+    fn after_line(mut self, lines: usize) -> TableError {
+        if let TableError::FieldCount { line, .. }
+        | TableError::NotANumber { line, .. }
+        | TableError::NotFinite { line, .. } = &mut self
+        {
+            *line += lines;
         }
+        self
     }
 }
 
