@@ -331,12 +331,11 @@ fn python_rig_example_drives_the_slave_node() {
         &bin("slave-node"),
         &udp_slave_args(addr, &ep, &["--duration", "3"]),
     );
+    let status = slave.wait(Duration::from_secs(60)).expect("exits in time");
     assert!(
-        slave
-            .wait(Duration::from_secs(60))
-            .expect("exits in time")
-            .success(),
-        "slave-node failed with the Python rig"
+        status.success(),
+        "slave-node failed with the Python rig ({status}); its log:\n{}",
+        crate::util::log_tail(slave.log())
     );
     let summary = slave
         .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))

@@ -3,12 +3,12 @@
 
 use std::fs;
 
-use crate::util::{bad_input, heavy, json, ok, teleop};
+use crate::util::{bad_input, cpu_bound, json, ok, teleop};
 
 #[test]
 fn generate_identify_predict_invert_drive_pipeline() {
-    // `teleop identify` takes every core: not beside the real-time (heavy) tests' loops.
-    let _g = heavy();
+    // `teleop identify` takes every core: never beside the real-time (heavy) tests' loops.
+    let _g = cpu_bound();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     ok(&teleop(
@@ -135,7 +135,7 @@ fn generate_identify_predict_invert_drive_pipeline() {
 /// puts the stage on the desired path.
 #[test]
 fn bouc_wen_stage_gets_the_extended_class_end_to_end() {
-    let _g = heavy();
+    let _g = cpu_bound();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let rep = json(&teleop(
@@ -266,7 +266,7 @@ fn bouc_wen_stage_gets_the_extended_class_end_to_end() {
 
 #[test]
 fn whitespace_files_use_one_based_column_indices() {
-    let _g = heavy();
+    let _g = cpu_bound();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     ok(&teleop(
@@ -318,7 +318,7 @@ fn whitespace_files_use_one_based_column_indices() {
 
 #[test]
 fn bad_input_is_one_line_exit_2_and_writes_nothing() {
-    let _g = heavy();
+    let _g = cpu_bound();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     fs::write(

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use serde_json::Value;
 
-use crate::util::{bin, free_tcp_port, heavy, json, start};
+use crate::util::{bin, cpu_bound, free_tcp_port, heavy, json, start};
 
 /// Whether python3 with the `mcap` package is here; prints the skip otherwise.
 fn have_mcap(test: &str) -> bool {
@@ -249,6 +249,7 @@ fn the_simulators_mcap_has_both_sides_on_the_simulated_clock() {
     if !have_mcap(test) {
         return;
     }
+    let _g = cpu_bound();
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("sim.mcap");
     let f = file.display().to_string();

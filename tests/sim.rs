@@ -4,10 +4,11 @@
 
 use std::fs;
 
-use crate::util::{bad_input, json, ok, teleop};
+use crate::util::{bad_input, cpu_bound, json, ok, teleop};
 
 #[test]
 fn shipped_gains_pass_llewellyn_at_the_papers_delay_for_kf_1_and_100() {
+    let _g = cpu_bound();
     let dir = tempfile::tempdir().unwrap();
     for kf in ["1", "100"] {
         let j = json(&teleop(
@@ -74,6 +75,7 @@ fn shipped_gains_pass_llewellyn_at_the_papers_delay_for_kf_1_and_100() {
 
 #[test]
 fn sim_is_deterministic_and_writes_recording_and_figures() {
+    let _g = cpu_bound();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let args = [
@@ -126,6 +128,7 @@ fn sim_is_deterministic_and_writes_recording_and_figures() {
 
 #[test]
 fn a_sweep_file_gives_the_runs_of_sim_one_by_one_and_names_bad_keys() {
+    let _g = cpu_bound();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     fs::write(
@@ -194,6 +197,7 @@ fn a_sweep_file_gives_the_runs_of_sim_one_by_one_and_names_bad_keys() {
 /// with the delay step, and bad values are refused.
 #[test]
 fn sim_runs_each_stabilizer_and_a_delay_step() {
+    let _g = cpu_bound();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let base = [
@@ -245,6 +249,7 @@ fn sim_runs_each_stabilizer_and_a_delay_step() {
 /// without it, and bad values are refused.
 #[test]
 fn sim_jitter_varies_the_measured_round_trip_deterministically() {
+    let _g = cpu_bound();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let run = |out: &str| {

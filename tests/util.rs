@@ -2,13 +2,30 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
-use std::sync::{Mutex, MutexGuard};
+use std::sync::{RwLock, RwLockReadGuard, RwLockWriteGuard};
 
-/// Serialises the tests that run the real-time nodes: on a 2-core machine two 10 kHz loops
-/// side by side would measure each other, not the system.
-pub fn heavy() -> MutexGuard<'static, ()> {
-    static HEAVY: Mutex<()> = Mutex::new(());
-    HEAVY.lock().unwrap_or_else(|e| e.into_inner())
+/// Who may run beside whom on a 2-core machine: a test of the real-time nodes or rigs runs
+/// alone (two 10 kHz loops side by side would measure each other, not the system), and the
+/// CPU-bound tests (`teleop sim`, sweeps, identification) run among themselves, never beside
+/// one. Tests that take neither are short and light (flag checks, source scans).
+static CORES: RwLock<()> = RwLock::new(());
+
+/// For a test of the real-time nodes, rigs or netem: nothing else that needs a core runs.
+pub fn heavy() -> RwLockWriteGuard<'static, ()> {
+    CORES.write().unwrap_or_else(|e| e.into_inner())
+}
+
+/// For a CPU-bound test without real-time loops: it runs beside other such tests only.
+pub fn cpu_bound() -> RwLockReadGuard<'static, ()> {
+    CORES.read().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The last 40 lines of a process's log, for a failure message.
+pub fn log_tail(path: &Path) -> String {
+    let text =
+        std::fs::read_to_string(path).unwrap_or_else(|e| format!("({}: {e})", path.display()));
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(40)..].join("\n")
 }
 
 /// Path of the `teleop` binary built for this test run.
