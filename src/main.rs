@@ -53,6 +53,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    tune_heap();
     let cli: Cli = match teleop_common::exit::parse_args("teleop", std::env::args_os()) {
         Ok(cli) => cli,
         Err(code) => return ExitCode::from(code),
@@ -73,3 +74,22 @@ fn main() -> ExitCode {
     };
     ExitCode::from(teleop_common::exit::report("teleop", result))
 }
+
+/// The batch commands allocate and drop buffers of megabytes (a record's text, its columns, the
+/// design's Grams). glibc maps each such buffer fresh and unmaps it when dropped, so every one
+/// of its pages is faulted in anew (several µs each in a VM). A 16 MiB top pad serves them from
+/// the heap instead, where a dropped buffer's pages are reused by the next. The pad is address
+/// space, not memory: a page is resident only once touched. `teleop identify` on a
+/// 100 000-sample record: about 0.9× the time (BENCHMARKS.md, "Identification on both cores").
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn tune_heap() {
+    // SAFETY: `mallopt` only sets a parameter of glibc's allocator (under its own lock), here
+    // before any other thread exists; an unknown parameter would return 0 and change nothing.
+    #[allow(unsafe_code)]
+    unsafe {
+        libc::mallopt(libc::M_TOP_PAD, 16 << 20);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn tune_heap() {}
