@@ -40,6 +40,13 @@ pub struct RigCounts {
     pub rtt_p99_us: f64,
 }
 
+/// How long a probe waits for its answer. A probe comes before the loop, to a rig that has been
+/// idle: waking it (and its vCPU, in a VM) takes far longer than a control period's reply
+/// budget, so every probe was late for that budget on a slow host, and the node or calibration
+/// gave up on a rig that was there. The attempts of a rig that is absent take as long as
+/// before, when each waited one budget and then slept 10 ms.
+pub const PROBE_WAIT: Duration = Duration::from_millis(10);
+
 struct Exchange {
     socket: UdpSocket,
     peer: SocketAddr,
@@ -128,6 +135,11 @@ impl Exchange {
         }
     }
 
+    /// The error of a rig that answered no probe.
+    fn silent(&self) -> DriverError {
+        DriverError::Failed(format!("the rig at {} does not answer", self.peer))
+    }
+
     /// The reading the last command's reply carried, once.
     fn reply<T>(&self, pending: &mut Option<T>) -> Result<T, DriverError> {
         pending.take().ok_or_else(|| {
@@ -190,23 +202,19 @@ impl UdpSlaveDriver {
 
     /// Asks the rig for its state without driving it; returns the sensors and the voltage the
     /// amplifier applies now.
+    /// Each of the `attempts` waits up to [`PROBE_WAIT`] for its answer.
     pub fn probe(&mut self, attempts: u32) -> Result<(SlaveSensors, f64), DriverError> {
-        for _ in 0..attempts {
-            if let Some(r) = self.exchange(0.0, FLAG_PROBE) {
-                return Ok((
-                    SlaveSensors {
-                        x_um: r.x_um,
-                        f_e_n: r.f_e_n,
-                    },
-                    r.applied_v,
-                ));
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        Err(DriverError::Failed(format!(
-            "the rig at {} does not answer",
-            self.x.peer
-        )))
+        let budget = std::mem::replace(&mut self.x.budget, PROBE_WAIT);
+        let answer = (0..attempts).find_map(|_| self.exchange(0.0, FLAG_PROBE));
+        self.x.budget = budget;
+        let r = answer.ok_or_else(|| self.x.silent())?;
+        Ok((
+            SlaveSensors {
+                x_um: r.x_um,
+                f_e_n: r.f_e_n,
+            },
+            r.applied_v,
+        ))
     }
 
     fn exchange(&mut self, voltage_v: f64, flags: u8) -> Option<hil_packet::SlaveSensorPacket> {
@@ -300,18 +308,12 @@ impl UdpMasterDriver {
         })
     }
 
-    /// Waits until the rig answers a probe.
+    /// Waits until the rig answers a probe: each of the `attempts` waits up to [`PROBE_WAIT`].
     pub fn probe(&mut self, attempts: u32) -> Result<MasterSensors, DriverError> {
-        for _ in 0..attempts {
-            if let Some(s) = self.exchange(0.0, FLAG_PROBE) {
-                return Ok(s);
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        Err(DriverError::Failed(format!(
-            "the rig at {} does not answer",
-            self.x.peer
-        )))
+        let budget = std::mem::replace(&mut self.x.budget, PROBE_WAIT);
+        let answer = (0..attempts).find_map(|_| self.exchange(0.0, FLAG_PROBE));
+        self.x.budget = budget;
+        answer.ok_or_else(|| self.x.silent())
     }
 
     /// One command outside a node's loop (`teleop calibrate --role master`): sends the torque
@@ -427,6 +429,31 @@ mod tests {
         let mut b = [0u8; hil_packet::SLAVE_SENSORS_LEN];
         s.encode(&mut b);
         b.to_vec()
+    }
+
+    #[test]
+    fn a_probe_waits_for_a_rig_slower_than_the_budget_and_the_loop_does_not() {
+        // Every answer 2 ms late: an idle rig's wake-up, many times the 60 µs budget.
+        let (addr, h) = fake_rig(|_, good| {
+            std::thread::sleep(Duration::from_millis(2));
+            vec![enc(good)]
+        });
+        let params = DriverParams {
+            peer: addr,
+            bind: "127.0.0.1:0".into(),
+            reply_budget_us: 60,
+            ..DriverParams::default()
+        };
+        let mut d = UdpSlaveDriver::open(&params, (0.0, 100.0), 1e-4).unwrap();
+        let (first, _) = d.probe(3).expect("the probe waits out the rig");
+        assert_eq!(first.x_um, 1.0, "the first probe's own answer");
+        // The loop's exchanges keep the budget: the same rig is missing there.
+        d.write(10.0).unwrap();
+        assert!(matches!(d.read(1e-4), Err(DriverError::Missed(_))));
+        let c = d.counts();
+        assert_eq!((c.commands, c.replies, c.missing), (2, 1, 1), "{c:?}");
+        drop(d);
+        h.join().unwrap();
     }
 
     #[test]
