@@ -346,11 +346,17 @@ fn python_rig_example_drives_the_slave_node() {
         .wait_line("RIG SUMMARY ", Duration::from_secs(5))
         .unwrap();
     let d = &summary["driver_stats"];
-    let (cmds, replies) = (
-        d["commands"].as_f64().unwrap(),
-        d["replies"].as_f64().unwrap(),
+    let count = |k: &str| d[k].as_u64().unwrap_or_else(|| panic!("no {k}: {d}"));
+    let (cmds, replies, missing) = (count("commands"), count("replies"), count("missing"));
+    // The share answered within the 60 us budget is how fast Python runs on the host (from
+    // 40 % in a CI run on a slow host to all of them): the example's part is that its answers
+    // drive the loop, every command accounted for, none of its packets refused.
+    assert!(cmds > 10_000 && replies >= 2_000, "{d}");
+    assert_eq!(
+        replies + missing,
+        cmds,
+        "every command answered in time or missing: {d}"
     );
-    assert!(cmds > 10_000.0 && replies > 0.8 * cmds, "{d}");
     assert_eq!(rig_summary["rejected"], 0, "{rig_summary}");
     assert!(
         rig_summary["probes"].as_u64().unwrap() >= 1,
