@@ -425,6 +425,17 @@ mod tests {
         (addr, h)
     }
 
+    /// A slave driver of the rig at `addr`, 0–100 V at 10 kHz, with a reply budget of `budget_us`.
+    fn driver_of(addr: String, budget_us: u64) -> UdpSlaveDriver {
+        let params = DriverParams {
+            peer: addr,
+            bind: "127.0.0.1:0".into(),
+            reply_budget_us: budget_us,
+            ..DriverParams::default()
+        };
+        UdpSlaveDriver::open(&params, (0.0, 100.0), 1e-4).unwrap()
+    }
+
     fn enc(s: &hil_packet::SlaveSensorPacket) -> Vec<u8> {
         let mut b = [0u8; hil_packet::SLAVE_SENSORS_LEN];
         s.encode(&mut b);
@@ -438,13 +449,7 @@ mod tests {
             std::thread::sleep(Duration::from_millis(2));
             vec![enc(good)]
         });
-        let params = DriverParams {
-            peer: addr,
-            bind: "127.0.0.1:0".into(),
-            reply_budget_us: 60,
-            ..DriverParams::default()
-        };
-        let mut d = UdpSlaveDriver::open(&params, (0.0, 100.0), 1e-4).unwrap();
+        let mut d = driver_of(addr, 60);
         let (first, _) = d.probe(3).expect("the probe waits out the rig");
         assert_eq!(first.x_um, 1.0, "the first probe's own answer");
         // The loop's exchanges keep the budget: the same rig is missing there.
@@ -476,13 +481,7 @@ mod tests {
             ],
             _ => vec![enc(good)],
         });
-        let params = DriverParams {
-            peer: addr,
-            bind: "127.0.0.1:0".into(),
-            reply_budget_us: 20_000,
-            ..DriverParams::default()
-        };
-        let mut d = UdpSlaveDriver::open(&params, (0.0, 100.0), 1e-4).unwrap();
+        let mut d = driver_of(addr, 20_000);
         assert_eq!(d.write(10.0).unwrap(), 10.0);
         assert_eq!(d.read(1e-4).unwrap().x_um, 1.0);
         d.write(20.0).unwrap();
