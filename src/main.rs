@@ -79,8 +79,9 @@ fn main() -> ExitCode {
 /// design's Grams). glibc maps each such buffer fresh and unmaps it when dropped, so every one
 /// of its pages is faulted in anew (several µs each in a VM). A 16 MiB top pad serves them from
 /// the heap instead, where a dropped buffer's pages are reused by the next. The pad is address
-/// space, not memory: a page is resident only once touched. `teleop identify` on a
-/// 100 000-sample record: about 0.9× the time (BENCHMARKS.md, "Identification on both cores").
+/// space until touched, and the heap keeps at most the pad of freed pages at its top (a
+/// long-running command may hold up to 16 MiB more). `teleop identify` on a 100 000-sample
+/// record: 0.92× the time (BENCHMARKS.md, "The heap's top pad").
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn tune_heap() {
     // SAFETY: `mallopt` only sets a parameter of glibc's allocator (under its own lock), here
