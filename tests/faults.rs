@@ -130,12 +130,10 @@ fn wait_task(d: &Path, name: &str, task_s: f64) {
 /// Waits for a master to finish its task and returns its summary.
 fn finish_master(p: &mut Process) -> Value {
     let Some(status) = p.wait(Duration::from_secs(180)) else {
-        let log = std::fs::read_to_string(p.log()).unwrap_or_default();
-        let tail: Vec<&str> = log.lines().rev().take(15).collect();
         panic!(
             "{} did not finish in 180 s; its log ends:\n{}",
             p.name,
-            tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+            crate::util::log_tail(p.log(), 15)
         );
     };
     assert!(status.success(), "{}: {status}", p.name);

@@ -335,7 +335,7 @@ fn python_rig_example_drives_the_slave_node() {
     assert!(
         status.success(),
         "slave-node failed with the Python rig ({status}); its log:\n{}",
-        crate::util::log_tail(slave.log())
+        crate::util::log_tail(slave.log(), 40)
     );
     let summary = slave
         .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))

@@ -20,12 +20,12 @@ pub fn cpu_bound() -> RwLockReadGuard<'static, ()> {
     CORES.read().unwrap_or_else(|e| e.into_inner())
 }
 
-/// The last 40 lines of a process's log, for a failure message.
-pub fn log_tail(path: &Path) -> String {
+/// The last `n` lines of a process's log, for a failure message.
+pub fn log_tail(path: &Path, n: usize) -> String {
     let text =
         std::fs::read_to_string(path).unwrap_or_else(|e| format!("({}: {e})", path.display()));
     let lines: Vec<&str> = text.lines().collect();
-    lines[lines.len().saturating_sub(40)..].join("\n")
+    lines[lines.len().saturating_sub(n)..].join("\n")
 }
 
 /// Path of the `teleop` binary built for this test run.

@@ -81,18 +81,25 @@ impl Exchange {
         })
     }
 
-    /// Sends one command and waits for its answer until the budget is used up.
+    /// Sends one command (its `flags` as in the packet) and waits for its answer until the
+    /// budget is used up: the loop's reply budget, or [`PROBE_WAIT`] for a probe.
     fn round_trip<T>(
         &mut self,
         packet: &[u8],
+        flags: u8,
         decode: impl Fn(&[u8]) -> Result<(u64, T), PacketError>,
     ) -> Option<T> {
+        let budget = if flags & FLAG_PROBE != 0 {
+            PROBE_WAIT
+        } else {
+            self.budget
+        };
         let sent = monotonic_ns();
         self.counts.commands += 1;
         if self.socket.send_to(packet, self.peer).is_err() {
             self.counts.send_errors += 1;
         }
-        let deadline = sent + self.budget.as_nanos() as u64;
+        let deadline = sent + budget.as_nanos() as u64;
         loop {
             let now = monotonic_ns();
             if now >= deadline {
@@ -201,13 +208,11 @@ impl UdpSlaveDriver {
     }
 
     /// Asks the rig for its state without driving it; returns the sensors and the voltage the
-    /// amplifier applies now.
-    /// Each of the `attempts` waits up to [`PROBE_WAIT`] for its answer.
+    /// amplifier applies now. Each of the `attempts` waits up to [`PROBE_WAIT`] for its answer.
     pub fn probe(&mut self, attempts: u32) -> Result<(SlaveSensors, f64), DriverError> {
-        let budget = std::mem::replace(&mut self.x.budget, PROBE_WAIT);
-        let answer = (0..attempts).find_map(|_| self.exchange(0.0, FLAG_PROBE));
-        self.x.budget = budget;
-        let r = answer.ok_or_else(|| self.x.silent())?;
+        let r = (0..attempts)
+            .find_map(|_| self.exchange(0.0, FLAG_PROBE))
+            .ok_or_else(|| self.x.silent())?;
         Ok((
             SlaveSensors {
                 x_um: r.x_um,
@@ -228,7 +233,7 @@ impl UdpSlaveDriver {
         };
         let mut b = [0u8; hil_packet::SLAVE_COMMAND_LEN];
         cmd.encode(&mut b);
-        self.x.round_trip(&b, |bytes| {
+        self.x.round_trip(&b, flags, |bytes| {
             hil_packet::SlaveSensorPacket::decode(bytes).map(|s| (s.seq, s))
         })
     }
@@ -310,10 +315,9 @@ impl UdpMasterDriver {
 
     /// Waits until the rig answers a probe: each of the `attempts` waits up to [`PROBE_WAIT`].
     pub fn probe(&mut self, attempts: u32) -> Result<MasterSensors, DriverError> {
-        let budget = std::mem::replace(&mut self.x.budget, PROBE_WAIT);
-        let answer = (0..attempts).find_map(|_| self.exchange(0.0, FLAG_PROBE));
-        self.x.budget = budget;
-        answer.ok_or_else(|| self.x.silent())
+        (0..attempts)
+            .find_map(|_| self.exchange(0.0, FLAG_PROBE))
+            .ok_or_else(|| self.x.silent())
     }
 
     /// One command outside a node's loop (`teleop calibrate --role master`): sends the torque
@@ -336,7 +340,7 @@ impl UdpMasterDriver {
         };
         let mut b = [0u8; hil_packet::MASTER_COMMAND_LEN];
         cmd.encode(&mut b);
-        let reply = self.x.round_trip(&b, |bytes| {
+        let reply = self.x.round_trip(&b, flags, |bytes| {
             hil_packet::MasterSensorPacket::decode(bytes).map(|s| (s.seq, s))
         })?;
         self.last_rig_time_ns = reply.rig_time_ns;
