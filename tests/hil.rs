@@ -366,6 +366,7 @@ fn python_rig_example_drives_the_slave_node() {
 
 #[test]
 fn plant_serve_rejects_bad_flags() {
+    let _g = crate::util::cpu_bound(); // short, but it starts processes
     let dir = tempfile::tempdir().unwrap();
     crate::util::bad_input(
         &teleop(
@@ -444,6 +445,7 @@ fn plant_serve_rejects_bad_flags() {
 /// (used by the tests above, whose rigs are the built-in plants).
 #[test]
 fn a_node_on_the_udp_driver_without_a_model_refuses_to_start() {
+    let _g = crate::util::cpu_bound(); // short, but it starts processes
     let dir = tempfile::tempdir().unwrap();
     let run = |name: &str, args: &[&str]| {
         std::process::Command::new(bin(name))

@@ -44,6 +44,7 @@ fn netem(args: &[&str]) -> (i32, String, String) {
 
 #[test]
 fn ready_line_relay_ctl_and_sigterm() {
+    let _g = crate::util::cpu_bound(); // short, but it starts processes
     let dir = tempfile::tempdir().unwrap();
     let echo = tcp_echo();
     let link = format!("t1@tcp/127.0.0.1:0=tcp/{echo}");
@@ -107,6 +108,7 @@ fn ready_line_relay_ctl_and_sigterm() {
 
 #[test]
 fn bad_arguments_give_one_line_and_exit_2() {
+    let _g = crate::util::cpu_bound(); // short, but it starts processes
     for (args, needle) in [
         (vec!["--link", "tcp/127.0.0.1=tcp/127.0.0.1:9"], "--link"),
         (
@@ -158,6 +160,7 @@ fn bad_arguments_give_one_line_and_exit_2() {
 
 #[test]
 fn port_in_use_is_a_clear_runtime_error() {
+    let _g = crate::util::cpu_bound(); // short, but it starts processes
     let taken = TcpListener::bind("127.0.0.1:0").unwrap();
     let a = taken.local_addr().unwrap();
     let link = format!("tcp/{a}=tcp/127.0.0.1:9");

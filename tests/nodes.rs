@@ -255,6 +255,7 @@ fn demo_steps_netems_delays_mid_run_and_adaptive_follows() {
 
 #[test]
 fn demo_rejects_bad_flags_with_one_line() {
+    let _g = crate::util::cpu_bound(); // short, but it starts processes
     let dir = tempfile::tempdir().unwrap();
     crate::util::bad_input(
         &teleop(dir.path(), &["demo", "--insecure", "--loss", "0.1"]),

@@ -393,6 +393,7 @@ fn the_secure_link_admits_only_the_pair_and_each_role_does_only_its_part() {
 
 #[test]
 fn a_secure_node_refuses_plain_endpoints_and_a_missing_folder() {
+    let _g = crate::util::cpu_bound(); // short, but it starts processes
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let certs = d.join("certs").display().to_string();
