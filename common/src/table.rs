@@ -132,8 +132,9 @@ fn chunks(text: &str, parts: usize, min_chunk_bytes: usize) -> Vec<&str> {
     out
 }
 
-/// A chunk's columns, or its first bad line's error (line numbers from 1 within the chunk).
-type ChunkRows = Result<Vec<Vec<f64>>, TableError>;
+/// A chunk's columns and its number of lines, or its first bad line's error (line numbers
+/// from 1 within the chunk).
+type ChunkRows = Result<(Vec<Vec<f64>>, usize), TableError>;
 
 /// The data rows' format: separator, and the column names errors are reported with.
 struct Rows<'a> {
@@ -142,7 +143,8 @@ struct Rows<'a> {
 }
 
 impl Rows<'_> {
-    /// The rows of `chunk` (whole lines), numbered from 1 within it.
+    /// The rows of `chunk` (whole lines), numbered from 1 within it, and how many lines it has
+    /// (its newlines, for a chunk that ends with one).
     fn parse(&self, chunk: &str) -> ChunkRows {
         let mut columns = vec![Vec::new(); self.names.len()];
         let mut fields = Vec::with_capacity(self.names.len());
@@ -163,7 +165,7 @@ impl Rows<'_> {
             split_into(line, self.csv, &mut fields);
             self.push(&mut columns, line_no, &fields)?;
         }
-        Ok(columns)
+        Ok((columns, line_no))
     }
 
     fn push(
@@ -259,21 +261,14 @@ impl Table {
             rows.push(&mut columns, first_no, &first_fields)?;
         }
         let chunks = chunks(rest, parts, min_chunk_bytes);
-        let parsed: Vec<(ChunkRows, usize)> = chunks
-            .par_iter()
-            .map(|chunk| {
-                (
-                    rows.parse(chunk),
-                    chunk.bytes().filter(|&b| b == b'\n').count(),
-                )
-            })
-            .collect();
+        let parsed: Vec<ChunkRows> = chunks.par_iter().map(|chunk| rows.parse(chunk)).collect();
         // Chunk-relative line numbers become the file's: the lines before a chunk are the
-        // first data line's and the newlines of the chunks before it.
+        // first data line's and the lines of the chunks before it (each ends with a newline).
         let mut line_before = first_no;
-        for (part, newlines) in parsed {
+        for part in parsed {
             match part {
-                Ok(part) => {
+                Ok((part, lines)) => {
+                    line_before += lines;
                     for (col, mut values) in columns.iter_mut().zip(part) {
                         if col.is_empty() {
                             *col = values;
@@ -284,7 +279,6 @@ impl Table {
                 }
                 Err(e) => return Err(e.after_line(line_before)),
             }
-            line_before += newlines;
         }
         if columns.first().is_none_or(|c| c.is_empty()) {
             return Err(TableError::Empty);
@@ -418,7 +412,12 @@ mod tests {
         }
         assert_eq!(Table::parse_in(&good, 1, 1).unwrap().rows(), 401);
         let e = Table::parse_in(&bad_late, 7, 1).unwrap_err().to_string();
-        assert!(e.starts_with("line ") && e.contains("\"79x\""), "{e}");
+        let line = bad_late[..bad_late.find("397,79x").unwrap()]
+            .matches('\n')
+            .count()
+            + 1;
+        assert!(e.starts_with(&format!("line {line},")), "line {line}: {e}");
+        assert!(e.contains("\"79x\""), "{e}");
         let e = Table::parse_in(&bad_both, 7, 1).unwrap_err();
         assert!(matches!(e, TableError::FieldCount { found: 2, .. }), "{e}");
     }

@@ -297,7 +297,9 @@ pub fn identify(
     opts: IdentifyOptions,
 ) -> Result<Identified, IdentifyError> {
     if !opts.parallel {
-        // A pool of one thread of its own, so the search never takes a second core.
+        // A pool of one thread of its own, so the search never takes a second core. If no
+        // thread can be spawned, the caller's pool gives the same model (tests/identification:
+        // serial and parallel agree), only not confined to one core.
         if let Ok(one) = rayon::ThreadPoolBuilder::new().num_threads(1).build() {
             return one.install(|| identify_on_pool(input, output, opts));
         }
