@@ -422,6 +422,25 @@ fn plant_serve_rejects_bad_flags() {
         ),
         "resonance",
     );
+    // The fault flags are checked before the READY line: a supervisor waiting for it is never
+    // told the plant is up when it is about to exit.
+    for flag in ["--garbage-from=-1", "--garbage-for=nan"] {
+        let out = teleop(
+            dir.path(),
+            &[
+                "plant",
+                "serve",
+                "--role",
+                "slave",
+                "--listen",
+                "127.0.0.1:0",
+                flag,
+            ],
+        );
+        crate::util::bad_input(&out, &flag[..flag.find('=').unwrap()]);
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(!stdout.contains("READY"), "{flag}: {stdout}");
+    }
     // --hand-off takes the operator's hand off the master's handle.
     crate::util::bad_input(
         &teleop(

@@ -90,6 +90,19 @@ fn demo_matches_sim(dir: &Path, extra: &[&str], t_total: f64) -> Value {
             "{side}: {ticks} of {all} control ticks allocated ({a})"
         );
     }
+    // Nor do they touch fresh memory once running: the recorder's ring is written through
+    // before the first tick (without that, a 20 s demo's loops took 834 and 948 faults).
+    for side in ["master", "slave"] {
+        let faults = j[side]["page_faults"]["minor"]
+            .as_u64()
+            .expect("the node counts its loop's page faults");
+        let ticks = j[side]["loop_timing"]["ticks"].as_u64().unwrap_or(0);
+        eprintln!("{side}: {faults} page faults in {ticks} control ticks");
+        assert!(
+            faults <= ticks / 1000 + 50,
+            "{side}: {faults} page faults in {ticks} control ticks"
+        );
+    }
     // Every message that arrived was well formed.
     for side in ["master", "slave"] {
         let rx = &j[side]["rx"];
@@ -274,6 +287,87 @@ fn demo_rejects_bad_flags_with_one_line() {
         &teleop(dir.path(), &["demo", "--duration=-3"]),
         "--duration",
     );
+    // netem's settings and the viewer's address are checked before any process starts (no
+    // timeout waiting for a READY line, no run folder with logs).
+    for (args, needle) in [
+        (
+            &["--netem-set", "nosuch=1"][..],
+            "--netem-set nosuch=1: unknown key",
+        ),
+        (&["--netem-set", "loss=2"][..], "up.loss: probability"),
+        (&["--netem-set", "jitter_dist=weird"][..], "jitter_dist"),
+        (&["--netem-set", "duplicate=0.1"][..], "UDP datagrams only"),
+        (
+            &["--view", "--view-ws", "foo"][..],
+            "--view-ws foo: HOST:PORT",
+        ),
+        (&["--view-ws", "foo:99999"][..], "--view-ws foo:99999"),
+    ] {
+        let run = dir.path().join("run");
+        let run_s = run.display().to_string();
+        let mut all = vec!["demo", "--insecure", "--duration", "1", "--out", &run_s];
+        all.extend(args);
+        let started = std::time::Instant::now();
+        let out = teleop(dir.path(), &all);
+        crate::util::bad_input(&out, needle);
+        assert!(
+            started.elapsed() < std::time::Duration::from_secs(10),
+            "{args:?}: took {:?}",
+            started.elapsed()
+        );
+        assert!(
+            !run.join("slave.log").exists(),
+            "{args:?}: slave-node started"
+        );
+        assert!(
+            String::from_utf8_lossy(&out.stdout).trim().is_empty(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stdout)
+        );
+    }
+}
+
+/// A node whose recording cannot be created refuses to start: exit 2, one line naming the
+/// file, and no READY line before it (a supervisor waiting for READY is never misled).
+#[test]
+fn a_node_with_a_bad_record_path_refuses_before_ready() {
+    let _g = crate::util::cpu_bound(); // short, but it starts processes
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::create_dir(d.join("folder")).unwrap();
+    std::fs::write(d.join("file"), "").unwrap();
+    for node in ["master-node", "slave-node"] {
+        for (record, needle) in [
+            (
+                "/nonexistent/r.csv",
+                "--record /nonexistent/r.csv: folder /nonexistent",
+            ),
+            ("folder", "--record folder: is a folder"),
+            ("file/r.mcap", "--record file/r.mcap: file is not a folder"),
+        ] {
+            let out = std::process::Command::new(bin(node))
+                .args([
+                    "--record",
+                    "ok.csv",
+                    "--record",
+                    record,
+                    "--duration",
+                    "0.5",
+                    "--listen",
+                    "tcp/127.0.0.1:0",
+                ])
+                .current_dir(d)
+                .output()
+                .unwrap();
+            crate::util::bad_input(&out, needle);
+            let stdout = String::from_utf8_lossy(&out.stdout);
+            assert!(!stdout.contains("READY"), "{node} {record}: {stdout}");
+            assert!(
+                !d.join("ok.csv").exists(),
+                "{node} {record}: recorded anyway"
+            );
+        }
+    }
 }
 
 use std::time::Duration;

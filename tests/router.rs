@@ -276,3 +276,41 @@ fn a_pair_through_a_secure_router_engages() {
         );
     }
 }
+
+/// A `--zenoh-config` file that is not a Zenoh configuration is refused in one line naming
+/// the file and what the parser said (where, and what is wrong), without the parser's
+/// diagram or Zenoh's source location, by the router and both nodes, before any READY line.
+#[test]
+fn a_bad_zenoh_config_file_is_refused_in_one_line() {
+    let _g = crate::util::cpu_bound(); // short, but it starts processes
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("garbage.json5"), "{ garbage").unwrap();
+    std::fs::write(d.join("type.json5"), "{ mode: 5 }").unwrap();
+    for (file, needle) in [
+        ("garbage.json5", "line 1, column "),
+        ("type.json5", "line 1, column 9: invalid type: integer `5`"),
+    ] {
+        let head = format!("--zenoh-config {file}: not a Zenoh configuration: ");
+        for (program, args) in [
+            ("teleop", &["router", "--listen", "tcp/127.0.0.1:0"][..]),
+            ("master-node", &["--listen", "tcp/127.0.0.1:0"][..]),
+            ("slave-node", &["--listen", "tcp/127.0.0.1:0"][..]),
+        ] {
+            let out = std::process::Command::new(bin(program))
+                .args(args)
+                .args(["--zenoh-config", file, "--duration", "0.5"])
+                .current_dir(d)
+                .output()
+                .unwrap();
+            let err = crate::util::bad_input(&out, &head);
+            assert!(err.contains(needle), "{program} {file}: {err}");
+            assert!(
+                !err.contains(".rs:") && !err.contains("-->") && !err.contains("Message {"),
+                "{program} {file}: {err}"
+            );
+            let stdout = String::from_utf8_lossy(&out.stdout);
+            assert!(!stdout.contains("READY"), "{program} {file}: {stdout}");
+        }
+    }
+}

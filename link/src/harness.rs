@@ -24,7 +24,9 @@ use crate::node::announce;
 use crate::peer::PeerStream;
 use crate::reading_guard::HardwareReport;
 use crate::recorder::{self, RecordSink, RecordingSummary, Row, RunInfo};
-use crate::rt::{monotonic_ns, setup_thread, LatenessSummary, LoopTimer, Overrun, ThreadSetup};
+use crate::rt::{
+    monotonic_ns, setup_thread, LatenessSummary, LoopTimer, Overrun, PageFaults, ThreadSetup,
+};
 use crate::shutdown::Shutdown;
 use crate::zenoh_link::{Link, LinkError, LinkSpec, TxCounts};
 
@@ -140,6 +142,8 @@ pub struct LoopReport {
     pub recording: Option<RecordingSummary>,
     /// Allocations on the control thread (where the binary counts them: `alloc_count`).
     pub allocations: Option<LoopAllocations>,
+    /// Page faults the control thread took from its first tick to its last.
+    pub page_faults: PageFaults,
 }
 
 /// The control thread's allocations: ticks whose body allocated, and all calls (start-up and
@@ -178,13 +182,6 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
         _ => CliError::failure(format!("zenoh link: {e}")),
     })?;
     let (driver, timing) = body.driver();
-    announce(
-        role,
-        "READY",
-        &serde_json::json!({"listen": frame.link.listen, "connect": frame.link.connect,
-            "router": frame.link.params.router,
-            "pair": frame.link.params.pair, "driver": driver}),
-    );
     let (mut sink, recorder) = if frame.record.is_empty() {
         (RecordSink::none(), None)
     } else {
@@ -196,6 +193,14 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
             recorder::start::<B::Row>(frame.record, 1 << 16, run).map_err(CliError::bad_input)?;
         (s, Some(r))
     };
+    // READY once the recording files are open too: a bad --record path never follows it.
+    announce(
+        role,
+        "READY",
+        &serde_json::json!({"listen": frame.link.listen, "connect": frame.link.connect,
+            "router": frame.link.params.router,
+            "pair": frame.link.params.pair, "driver": driver}),
+    );
     let rtt = RttCell::default();
     let monitor = Monitor::start(
         role,
@@ -228,6 +233,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
             let mut alloc_ticks = 0u64;
             let t0 = monotonic_ns();
             sink.set_origin(t0);
+            let faults_before = PageFaults::of_this_thread();
             while !(stop.requested() || end_ns.is_some_and(|e| monotonic_ns() >= e)) {
                 let tick = timer.wait();
                 let allocs_before = crate::alloc_count::this_thread_allocations();
@@ -261,6 +267,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                     }
                 }
             }
+            let page_faults = PageFaults::of_this_thread().since(faults_before);
             // The loop's end of the ring goes, so the writer drains what is queued and stops.
             drop(sink);
             let hw = body.hardware();
@@ -287,6 +294,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                     ticks: alloc_ticks,
                     calls: crate::alloc_count::this_thread_allocations(),
                 }),
+                page_faults,
             };
             (report, body, failure)
         })

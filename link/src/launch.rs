@@ -118,19 +118,33 @@ impl Process {
     }
 
     /// The JSON after the first stdout line that starts with `prefix` (e.g. `"SLAVE READY "`),
-    /// waiting at most `timeout`; the error names the process and its log.
+    /// waiting at most `timeout`; the error names the process and its log, and, when the
+    /// process exited (closed its stdout) without the line, the last line of its log (its
+    /// error) at once rather than after the timeout.
     pub fn wait_line(&self, prefix: &str, timeout: Duration) -> CliResult<serde_json::Value> {
         let deadline = Instant::now() + timeout;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
-            let Ok(line) = self.lines.recv_timeout(left) else {
-                return Err(CliError::failure(format!(
-                    "{} did not report {:?} within {:.0} s (see {})",
-                    self.name,
-                    prefix.trim(),
-                    timeout.as_secs_f64(),
-                    self.log.display()
-                )));
+            let line = match self.lines.recv_timeout(left) {
+                Ok(line) => line,
+                Err(mpsc::RecvTimeoutError::Timeout) => {
+                    return Err(CliError::failure(format!(
+                        "{} did not report {:?} within {:.0} s (see {})",
+                        self.name,
+                        prefix.trim(),
+                        timeout.as_secs_f64(),
+                        self.log.display()
+                    )))
+                }
+                Err(mpsc::RecvTimeoutError::Disconnected) => {
+                    return Err(CliError::failure(format!(
+                        "{} did not report {:?}: it exited{} (see {})",
+                        self.name,
+                        prefix.trim(),
+                        last_log_line(&self.log).map_or(String::new(), |l| format!(": {l}")),
+                        self.log.display()
+                    )))
+                }
             };
             if let Some(rest) = line.strip_prefix(prefix) {
                 return serde_json::from_str(rest.trim()).map_err(|e| {
@@ -200,6 +214,21 @@ impl Drop for Process {
     }
 }
 
+/// The longest log line [`Process::wait_line`] quotes (characters).
+const LOG_LINE_MAX: usize = 400;
+
+/// The last non-empty line of a log, trimmed and shortened to [`LOG_LINE_MAX`] characters.
+fn last_log_line(log: &Path) -> Option<String> {
+    let text = std::fs::read(log).ok()?;
+    let text = String::from_utf8_lossy(&text);
+    let line = text.lines().map(str::trim).rfind(|l| !l.is_empty())?;
+    Some(if line.chars().count() > LOG_LINE_MAX {
+        format!("{}…", line.chars().take(LOG_LINE_MAX).collect::<String>())
+    } else {
+        line.to_string()
+    })
+}
+
 /// A loopback port that was free a moment ago (bound, read back, released), for TCP or UDP.
 pub fn free_port(udp: bool) -> CliResult<u16> {
     let port = if udp {
@@ -242,5 +271,35 @@ mod tests {
             .wait_line("X SUMMARY ", Duration::from_millis(50))
             .unwrap_err();
         assert!(e.message.contains("x did not report"), "{}", e.message);
+    }
+
+    /// A process that exits before its READY line is reported at once, with its last words,
+    /// not after the whole timeout.
+    #[test]
+    fn a_process_that_exits_before_ready_is_reported_at_once_with_its_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = Launch::new("sh")
+            .args([
+                "-c",
+                "echo noise; echo starting >&2; echo 'x: error: --bad 1: no good' >&2; exit 2",
+            ])
+            .start("x", dir.path().join("x.log"))
+            .unwrap();
+        let started = Instant::now();
+        let e = p
+            .wait_line("X READY ", Duration::from_secs(60))
+            .unwrap_err();
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "waited for the timeout"
+        );
+        assert!(
+            e.message.starts_with(
+                "x did not report \"X READY\": it exited: x: error: --bad 1: no good (see "
+            ),
+            "{}",
+            e.message
+        );
+        assert!(!e.message.contains('\n'), "{}", e.message);
     }
 }

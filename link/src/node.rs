@@ -179,13 +179,13 @@ impl NodeArgs {
             cfg.link.pair = pair.clone();
         }
         if let Some(z) = &self.zenoh_config {
-            if !z.is_file() {
-                return Err(CliError::bad_input(format!(
-                    "--zenoh-config {}: no such file",
-                    z.display()
-                )));
-            }
+            // Read here, so a file that is not one is refused before anything starts.
+            crate::zenoh_link::load_config_file(z)
+                .map_err(|e| CliError::bad_input(format!("--zenoh-config {e}")))?;
             cfg.link.zenoh_config = z.display().to_string();
+        }
+        for r in &self.record {
+            check_record_path(r)?;
         }
         if let Some(d) = &self.secure {
             cfg.link.security.dir = certs_folder(d, &cfg.link.pair)?;
@@ -291,6 +291,30 @@ impl PairArgs {
             self.connect.clone()
         };
         Ok((cfg, connect))
+    }
+}
+
+/// `--record FILE`: a file the node can create, checked before it starts (the recorder opens
+/// it only once the link is up).
+pub fn check_record_path(path: &Path) -> CliResult {
+    check_output_path("--record", path)
+}
+
+/// An output file given by `flag`, checked before any work: its folder exists, and it is not
+/// a folder itself (a run that fails at its last file would have replaced the others).
+pub fn check_output_path(flag: &str, path: &Path) -> CliResult {
+    let bad = |why: String| CliError::bad_input(format!("{flag} {}: {why}", path.display()));
+    if path.is_dir() {
+        return Err(bad("is a folder, not a file".into()));
+    }
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    match std::fs::metadata(dir) {
+        Ok(m) if m.is_dir() => Ok(()),
+        Ok(_) => Err(bad(format!("{} is not a folder", dir.display()))),
+        Err(e) => Err(bad(format!("folder {}: {e}", dir.display()))),
     }
 }
 

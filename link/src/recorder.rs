@@ -98,7 +98,8 @@ pub fn start<R: Row>(
             Output::csv(out, &shown)
         });
     }
-    let (producer, consumer) = rtrb::RingBuffer::<R>::new(capacity.max(1024));
+    let (mut producer, mut consumer) = rtrb::RingBuffer::<R>::new(capacity.max(1024));
+    prefault(&mut producer, &mut consumer);
     let stop = Arc::new(AtomicBool::new(false));
     let dropped = Arc::new(AtomicU64::new(0));
     let origin_ns = Arc::new(AtomicU64::new(0));
@@ -120,6 +121,14 @@ pub fn start<R: Row>(
             dropped,
         },
     ))
+}
+
+/// Fills the ring once and empties it: every slot is written, so its pages are mapped before
+/// the loop runs. Otherwise the loop's pushes touch the ring's pages for the first time for as
+/// long as it takes to go round once (65 s at 1 kHz), a page fault every few dozen rows.
+fn prefault<R: Row>(producer: &mut rtrb::Producer<R>, consumer: &mut rtrb::Consumer<R>) {
+    while producer.push(R::default()).is_ok() {}
+    while consumer.pop().is_ok() {}
 }
 
 /// What the writer thread did.

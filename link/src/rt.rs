@@ -36,6 +36,41 @@ pub fn thread_cpu_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// Page faults the calling thread has taken (`getrusage(RUSAGE_THREAD)`): a first touch of
+/// memory is a minor fault, some µs in a VM, so a loop should take none once running.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
+pub struct PageFaults {
+    pub minor: u64,
+    pub major: u64,
+}
+
+impl PageFaults {
+    /// The calling thread's faults so far (zero where the kernel cannot tell).
+    pub fn of_this_thread() -> PageFaults {
+        // SAFETY: `rusage` is plain integers; zeroed is a valid value.
+        #[allow(unsafe_code)]
+        let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+        // SAFETY: getrusage writes one rusage into the valid, exclusively borrowed `ru`.
+        #[allow(unsafe_code)]
+        let ok = unsafe { libc::getrusage(libc::RUSAGE_THREAD, &mut ru) } == 0;
+        if !ok {
+            return PageFaults::default();
+        }
+        PageFaults {
+            minor: ru.ru_minflt as u64,
+            major: ru.ru_majflt as u64,
+        }
+    }
+
+    /// The faults since `earlier`.
+    pub fn since(self, earlier: PageFaults) -> PageFaults {
+        PageFaults {
+            minor: self.minor.saturating_sub(earlier.minor),
+            major: self.major.saturating_sub(earlier.major),
+        }
+    }
+}
+
 /// Sleeps until the absolute monotonic time `t_ns`.
 fn sleep_until(t_ns: u64) {
     let ts = libc::timespec {

@@ -65,7 +65,8 @@ pub struct LinkSpec {
 pub enum LinkError {
     #[error("zenoh configuration key {key}: {reason}")]
     Config { key: String, reason: String },
-    #[error("zenoh configuration file {path}: {reason}")]
+    /// A Zenoh configuration file that cannot be read or is not one (one line).
+    #[error("{path}: {reason}")]
     ConfigFile { path: String, reason: String },
     #[error("zenoh: {0}")]
     Zenoh(String),
@@ -112,10 +113,7 @@ pub fn zenoh_config_as(spec: &LinkSpec, identity: &str) -> Result<Config, LinkEr
     let mut c = if p.zenoh_config.is_empty() {
         Config::default()
     } else {
-        Config::from_file(&p.zenoh_config).map_err(|e| LinkError::ConfigFile {
-            path: p.zenoh_config.clone(),
-            reason: e.to_string(),
-        })?
+        load_config_file(std::path::Path::new(&p.zenoh_config))?
     };
     let unset = |c: &Config, key: &str| c.get_json(key).map(|v| v == "null").unwrap_or(true);
     let set = |c: &mut Config, key: &str, value: String| {
@@ -166,6 +164,118 @@ pub fn zenoh_config_as(spec: &LinkSpec, identity: &str) -> Result<Config, LinkEr
         }
     }
     Ok(c)
+}
+
+/// Reads a Zenoh configuration file (JSON5, JSON or YAML, by its extension, as
+/// `zenoh::Config::from_file`). The error ([`LinkError::ConfigFile`]) is one line naming the
+/// file: what reading it said, or `not a Zenoh configuration:` and the parser's message
+/// (where in the file, what is wrong), without Zenoh's own source location.
+pub fn load_config_file(path: &std::path::Path) -> Result<Config, LinkError> {
+    let fail = |reason: String| LinkError::ConfigFile {
+        path: path.display().to_string(),
+        reason,
+    };
+    std::fs::read(path).map_err(|e| fail(e.to_string()))?;
+    // Zenoh's loader panics on an extension that is not UTF-8.
+    if path.extension().is_some_and(|e| e.to_str().is_none()) {
+        return Err(fail(
+            "not a Zenoh configuration: the name must end in .json5, .json or .yaml".into(),
+        ));
+    }
+    Config::from_file(path).map_err(|e| {
+        fail(format!(
+            "not a Zenoh configuration: {}",
+            parser_message(&e.to_string())
+        ))
+    })
+}
+
+/// The longest parser message [`load_config_file`] quotes (characters).
+const PARSER_MESSAGE_MAX: usize = 300;
+
+/// Zenoh's message about a configuration file in one line: its source locations
+/// (` at …/lib.rs:1486.`) dropped, a JSON5 parser diagram (` --> 1:3`, `= expected …`) or a
+/// debug-printed serde error (`Message { msg: "…", location: Some(Location { line: 1,
+/// column: 9 }) }`) as `line L, column C: what`, anything else with its lines joined.
+fn parser_message(raw: &str) -> String {
+    let text = strip_source_locations(raw);
+    let lines: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
+    let at = |line: &str, column: &str, what: &str| format!("line {line}, column {column}: {what}");
+    // The JSON5 parser's diagram.
+    let arrow = lines.iter().find_map(|l| l.strip_prefix("-->"));
+    let what = lines.iter().rev().find_map(|l| l.strip_prefix("= "));
+    let msg = match (arrow.and_then(|a| a.trim().split_once(':')), what) {
+        (Some((line, column)), Some(what)) => at(line, column, what.trim()),
+        _ => match debug_message(&text) {
+            Some((what, Some((line, column)))) => at(&line, &column, &what),
+            Some((what, None)) => what,
+            None => lines.join(" "),
+        },
+    };
+    let msg = msg.split_whitespace().collect::<Vec<_>>().join(" ");
+    if msg.chars().count() > PARSER_MESSAGE_MAX {
+        let cut: String = msg.chars().take(PARSER_MESSAGE_MAX).collect();
+        format!("{cut}…")
+    } else {
+        msg
+    }
+}
+
+/// `text` without the ` at FILE.rs:LINE.` source locations Zenoh's errors append.
+fn strip_source_locations(text: &str) -> String {
+    let is_location = |tok: &str| {
+        let t = tok.strip_suffix('.').unwrap_or(tok);
+        t.rsplit_once(':').is_some_and(|(file, line)| {
+            file.ends_with(".rs") && !line.is_empty() && line.bytes().all(|b| b.is_ascii_digit())
+        })
+    };
+    let mut out = String::new();
+    let mut rest = text;
+    while let Some(i) = rest.find(" at ") {
+        let after = &rest[i + 4..];
+        let end = after.find(char::is_whitespace).unwrap_or(after.len());
+        if is_location(&after[..end]) {
+            out.push_str(&rest[..i]);
+            rest = &after[end..];
+        } else {
+            out.push_str(&rest[..i + 4]);
+            rest = after;
+        }
+    }
+    out.push_str(rest);
+    out
+}
+
+/// The message and location of a debug-printed serde error: `msg: "…"` (JSON5) or
+/// `Error("…"` (YAML), a Rust string literal, and `line: L, column: C`, if `text` has them.
+fn debug_message(text: &str) -> Option<(String, Option<(String, String)>)> {
+    let start = ["msg: \"", "Error(\""]
+        .iter()
+        .find_map(|open| Some(text.find(open)? + open.len()))?;
+    let mut what = String::new();
+    let mut chars = text[start..].chars();
+    loop {
+        match chars.next()? {
+            '"' => break,
+            '\\' => match chars.next()? {
+                'n' => what.push(' '),
+                't' => what.push(' '),
+                c => what.push(c),
+            },
+            c => what.push(c),
+        }
+    }
+    let number_after = |key: &str| -> Option<String> {
+        let i = text.find(key)? + key.len();
+        let digits: String = text[i..].chars().take_while(char::is_ascii_digit).collect();
+        (!digits.is_empty()).then_some(digits)
+    };
+    let location = number_after("line: ").zip(number_after("column: "));
+    Some((what, location))
 }
 
 /// How the publisher thread waits for the control loop's next message.
@@ -509,5 +619,59 @@ mod tests {
                 .get_json("transport/unicast/open_timeout")
                 .unwrap()
         );
+    }
+
+    /// A Zenoh configuration file that is not one is refused in one line naming the file and
+    /// where the parser stopped, without Zenoh's source location.
+    #[test]
+    fn a_bad_zenoh_configuration_file_is_one_line() {
+        let dir = tempfile::tempdir().unwrap();
+        for (name, text, wanted) in [
+            ("garbage.json5", "{ garbage", "line 1, column "),
+            ("type.json5", "{ mode: 5 }", "line 1, column "),
+            ("empty.json5", "", "Empty config file"),
+            ("type.yaml", "mode: 5", "line 1, column 7: mode: "),
+            ("conf.toml", "mode = 1", ".toml"),
+        ] {
+            let path = dir.path().join(name);
+            std::fs::write(&path, text).unwrap();
+            let e = load_config_file(&path).unwrap_err().to_string();
+            let head = format!("{}: not a Zenoh configuration: ", path.display());
+            assert!(e.starts_with(&head), "{e}");
+            assert!(e.contains(wanted), "{e}");
+            assert!(!e.contains('\n') && !e.contains(".rs:"), "{e}");
+            assert!(!e.contains("Message {") && !e.contains("-->"), "{e}");
+        }
+        let missing = dir.path().join("missing.json5");
+        let e = load_config_file(&missing).unwrap_err().to_string();
+        assert!(e.starts_with(&format!("{}: ", missing.display())), "{e}");
+        assert!(!e.contains("not a Zenoh configuration"), "{e}");
+        let good = dir.path().join("good.json5");
+        std::fs::write(&good, "{ mode: \"peer\" }").unwrap();
+        load_config_file(&good).unwrap();
+    }
+
+    #[test]
+    fn parser_messages_become_one_line() {
+        let diagram = " --> 1:3\n  |\n1 | { garbage\n  |   ^---\n  |\n  = expected identifier or string at /root/.cargo/registry/src/x/zenoh-config-1.10.2/src/lib.rs:1486.";
+        assert_eq!(
+            parser_message(diagram),
+            "line 1, column 3: expected identifier or string"
+        );
+        let debug = "JSON error: Message { msg: \"invalid type: integer `5`, expected a \\\"string\\\"\", location: Some(Location { line: 1, column: 9 }) } at /root/.cargo/registry/src/x/zenoh-config-1.10.2/src/lib.rs:1484.";
+        assert_eq!(
+            parser_message(debug),
+            "line 1, column 9: invalid type: integer `5`, expected a \"string\""
+        );
+        assert_eq!(
+            parser_message("Unsupported file type '.toml' at src/lib.rs:1503. - Caused by x"),
+            "Unsupported file type '.toml' - Caused by x"
+        );
+        let yaml = "YAML error: Error(\"mode: unknown variant `5`\", line: 1, column: 7) at src/lib.rs:1490.";
+        assert_eq!(
+            parser_message(yaml),
+            "line 1, column 7: mode: unknown variant `5`"
+        );
+        assert_eq!(parser_message("looked at it\ntwice"), "looked at it twice");
     }
 }

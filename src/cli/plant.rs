@@ -87,11 +87,6 @@ pub enum HysteresisArg {
 pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
     let PlantCmd::Serve(a) = cmd;
     let cfg = load_config(a.config.as_deref())?;
-    let socket = UdpSocket::bind(&a.listen)
-        .map_err(|e| CliError::bad_input(format!("--listen {}: {e}", a.listen)))?;
-    let addr = socket
-        .local_addr()
-        .map_err(|e| CliError::failure(e.to_string()))?;
     let scenario: Scenario = a.scenario.into();
     let variant = StageVariant {
         gain_um_per_v: a.gain,
@@ -104,6 +99,16 @@ pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
         }),
         sensor_noise_um: a.sensor_noise,
     };
+    for (flag, v) in [
+        ("--garbage-from", a.garbage_from.unwrap_or(0.0)),
+        ("--garbage-for", a.garbage_for),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(CliError::bad_input(format!(
+                "{flag} {v}: a number of seconds, 0 or more"
+            )));
+        }
+    }
     if a.sensor_age_periods > 100 {
         return Err(CliError::bad_input(format!(
             "--sensor-age-periods {}: at most 100",
@@ -138,6 +143,12 @@ pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
             hand_off: a.hand_off,
         },
     };
+    // Every flag is checked: only now is anything bound or announced.
+    let socket = UdpSocket::bind(&a.listen)
+        .map_err(|e| CliError::bad_input(format!("--listen {}: {e}", a.listen)))?;
+    let addr = socket
+        .local_addr()
+        .map_err(|e| CliError::failure(e.to_string()))?;
     // The plant answers within the node's budget only if it is scheduled promptly: same
     // thread setup as the nodes' loops (timer slack, and SCHED_FIFO if the config asks).
     let setup = teleop_link::rt::setup_thread(cfg.link.timer_slack_ns, cfg.link.rt_priority);
@@ -158,16 +169,6 @@ pub fn plant_cmd(cmd: &PlantCmd) -> CliResult {
         "READY",
         &json!({"role": name, "listen": addr.to_string()}),
     );
-    for (flag, v) in [
-        ("--garbage-from", a.garbage_from.unwrap_or(0.0)),
-        ("--garbage-for", a.garbage_for),
-    ] {
-        if !(v.is_finite() && v >= 0.0) {
-            return Err(CliError::bad_input(format!(
-                "{flag} {v}: a number of seconds, 0 or more"
-            )));
-        }
-    }
     let faults = teleop_link::plant_server::Faults {
         garbage_from_s: a.garbage_from,
         garbage_for_s: a.garbage_for,

@@ -47,8 +47,8 @@ pub struct RouterArgs {
 /// The router's Zenoh configuration: router mode, these endpoints, scouting off.
 fn router_config(a: &RouterArgs) -> CliResult<zenoh::Config> {
     let mut c = match &a.zenoh_config {
-        Some(p) => zenoh::Config::from_file(p)
-            .map_err(|e| CliError::bad_input(format!("--zenoh-config {}: {e}", p.display())))?,
+        Some(p) => teleop_link::zenoh_link::load_config_file(p)
+            .map_err(|e| CliError::bad_input(format!("--zenoh-config {e}")))?,
         None => zenoh::Config::default(),
     };
     let mut cfg = load_config(a.config.as_deref())?;
@@ -105,13 +105,10 @@ fn router_config(a: &RouterArgs) -> CliResult<zenoh::Config> {
 }
 
 pub fn router_cmd(a: &RouterArgs) -> CliResult {
-    if let Some(d) = a.duration {
-        if !(d.is_finite() && d > 0.0) {
-            return Err(CliError::bad_input(format!(
-                "--duration {d}: must be a positive number of seconds"
-            )));
-        }
-    }
+    let end = a
+        .duration
+        .map(|d| super::io::seconds("--duration", d, super::io::SERVICE_MAX_S))
+        .transpose()?;
     for e in &a.listen {
         teleop_common::config::check_endpoint(e)
             .map_err(|m| CliError::bad_input(format!("--listen {m}")))?;
@@ -125,7 +122,6 @@ pub fn router_cmd(a: &RouterArgs) -> CliResult {
     let zid = session.zid().to_string();
     announce("router", "READY", &json!({"listen": a.listen, "zid": zid}));
     let started = Instant::now();
-    let end = a.duration.map(Duration::from_secs_f64);
     while !shutdown.requested() && end.is_none_or(|d| started.elapsed() < d) {
         std::thread::sleep(Duration::from_millis(50));
     }
