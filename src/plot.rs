@@ -84,14 +84,7 @@ fn bounds(series: &[Series]) -> ((f64, f64), (f64, f64)) {
 /// written atomically (a temporary file renamed over the target).
 pub fn write_png(path: &Path, panels: &[Panel], cols: usize, width: u32, height: u32) -> CliResult {
     ensure_font()?;
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => std::path::PathBuf::from("."),
-    };
-    let tmp = tempfile::Builder::new()
-        .suffix(".png")
-        .tempfile_in(&dir)
-        .map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))?;
+    let tmp = crate::cli::io::Staged::new(path, ".png")?;
     let draw_err =
         |e: String| CliError::failure(format!("{}: drawing failed: {e}", path.display()));
     {
@@ -138,9 +131,7 @@ pub fn write_png(path: &Path, panels: &[Panel], cols: usize, width: u32, height:
         }
         root.present().map_err(|e| draw_err(e.to_string()))?;
     }
-    tmp.persist(path)
-        .map_err(|e| CliError::bad_input(format!("{}: {}", path.display(), e.error)))?;
-    Ok(())
+    tmp.commit()
 }
 
 /// Keeps at most `n` points of a long series (every k-th), for readable, small PNGs.

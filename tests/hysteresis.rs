@@ -436,3 +436,128 @@ fn bad_input_is_one_line_exit_2_and_writes_nothing() {
         "nonexistent-dir",
     );
 }
+
+/// An output that is one of the inputs is refused before any work, by any name; outputs keep
+/// an existing file's permissions and write through a symbolic link; values no stage has are
+/// refused rather than fitted to infinities.
+#[test]
+fn outputs_never_replace_inputs_and_keep_what_the_file_was() {
+    use std::os::unix::fs::PermissionsExt;
+    let _g = cpu_bound();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = |args: &[&str]| teleop(d, args);
+    ok(&out(&[
+        "generate",
+        "sawtooth",
+        "--output",
+        "saw.csv",
+        "--seconds",
+        "3",
+    ]));
+    let saw = fs::read_to_string(d.join("saw.csv")).unwrap();
+    ok(&out(&[
+        "identify", "--input", "saw.csv", "--output", "m.json",
+    ]));
+    let model = fs::read_to_string(d.join("m.json")).unwrap();
+    std::os::unix::fs::symlink("saw.csv", d.join("alias.csv")).unwrap();
+    for (args, needle) in [
+        (
+            vec!["identify", "--input", "saw.csv", "--output", "alias.csv"],
+            "--output alias.csv: the same file as --input saw.csv",
+        ),
+        (
+            vec![
+                "hysteresis",
+                "predict",
+                "--model",
+                "m.json",
+                "--input",
+                "saw.csv",
+                "--output",
+                "m.json",
+            ],
+            "the same file as --model m.json",
+        ),
+        (
+            vec![
+                "hysteresis",
+                "invert",
+                "--model",
+                "m.json",
+                "--input",
+                "saw.csv",
+                "--output",
+                "saw.csv",
+            ],
+            "the same file as --input saw.csv",
+        ),
+        (
+            vec![
+                "generate", "drive", "--input", "saw.csv", "--output", "saw.csv",
+            ],
+            "the same file as --input saw.csv",
+        ),
+    ] {
+        bad_input(&out(&args), needle);
+    }
+    assert_eq!(fs::read_to_string(d.join("saw.csv")).unwrap(), saw);
+    assert_eq!(fs::read_to_string(d.join("m.json")).unwrap(), model);
+
+    // Rewritten in place: the permissions stay, a link stays a link to the new contents.
+    fs::write(d.join("m.json"), "old").unwrap();
+    fs::set_permissions(d.join("m.json"), fs::Permissions::from_mode(0o640)).unwrap();
+    std::os::unix::fs::symlink("m.json", d.join("current.json")).unwrap();
+    ok(&out(&[
+        "identify",
+        "--input",
+        "saw.csv",
+        "--output",
+        "current.json",
+    ]));
+    let meta = fs::symlink_metadata(d.join("current.json")).unwrap();
+    assert!(meta.file_type().is_symlink(), "the link was replaced");
+    let mode = fs::metadata(d.join("m.json")).unwrap().permissions().mode();
+    assert_eq!(mode & 0o777, 0o640);
+    assert_eq!(fs::read_to_string(d.join("m.json")).unwrap(), model);
+
+    // A byte-order mark (a spreadsheet's export) does not rename the first column.
+    fs::write(d.join("bom.csv"), format!("\u{feff}{saw}")).unwrap();
+    ok(&out(&[
+        "generate",
+        "drive",
+        "--input",
+        "bom.csv",
+        "--output",
+        "drive.csv",
+    ]));
+    // Values no stage has, and a time span no run needs, are refused with what is wrong.
+    let huge: String = saw
+        .lines()
+        .enumerate()
+        .map(|(i, l)| match i {
+            0 => format!("{l}\n"),
+            _ => {
+                let c: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+                format!("{},{},{}\n", c[0], c[1] * 1e300, c[2])
+            }
+        })
+        .collect();
+    fs::write(d.join("huge.csv"), huge).unwrap();
+    bad_input(
+        &out(&["identify", "--input", "huge.csv", "--output", "h.json"]),
+        "beyond ±1e9, where the fit",
+    );
+    fs::write(d.join("gap.csv"), "t,voltage\n0,1\n1e9,2\n").unwrap();
+    bad_input(
+        &out(&[
+            "generate", "drive", "--input", "gap.csv", "--output", "g.csv",
+        ]),
+        "spans 1000000000 s; at most 100000 s",
+    );
+    bad_input(
+        &out(&["hysteresis", "report", "--train-seconds", "0"]),
+        "--train-seconds 0",
+    );
+    assert!(!d.join("h.json").exists() && !d.join("g.csv").exists());
+}

@@ -71,6 +71,44 @@ fn shipped_gains_pass_llewellyn_at_the_papers_delay_for_kf_1_and_100() {
         &teleop(dir.path(), &["stability", "--config", "bad.toml"]),
         "bad.toml",
     );
+    // The flags get the checks the config's impedances get, and errors name what was typed
+    // and where it came from.
+    for (flag, needle) in [
+        ("--jm=-1", "--jm -1: must be positive"),
+        ("--ms=0", "--ms 0: must be positive"),
+        ("--bs=-1", "--bs -1: must not be negative"),
+        ("--kp=-1", "--kp -1: must be a positive number of µm/rad"),
+    ] {
+        bad_input(&teleop(dir.path(), &["stability", flag]), needle);
+    }
+    for (name, text, needle) in [
+        (
+            "band.toml",
+            "[analysis]\nomega_min_rad_s = 10\nomega_max_rad_s = 1\n",
+            "from [analysis] omega_min_rad_s",
+        ),
+        (
+            "dense.toml",
+            "[analysis]\npoints_per_decade = 100000000000\n",
+            "points_per_decade = 100000000000: must be within 10 … 100000",
+        ),
+        (
+            "stiff.toml",
+            "[slave.nominal]\nstiffness_n_per_m = 1e300\n",
+            "slave.nominal.stiffness_n_per_m = 1e300: beyond",
+        ),
+        (
+            "long.toml",
+            "[identification]\nrecord_s = 1e9\n",
+            "identification.record_s = 1000000000: at most 1000 s",
+        ),
+    ] {
+        fs::write(dir.path().join(name), text).unwrap();
+        bad_input(
+            &teleop(dir.path(), &["stability", "--config", name]),
+            needle,
+        );
+    }
 }
 
 #[test]
@@ -124,6 +162,24 @@ fn sim_is_deterministic_and_writes_recording_and_figures() {
     bad_input(&teleop(d, &["sim", "--duration", "0"]), "--duration");
     bad_input(&teleop(d, &["sim", "--delay", "1,2,3"]), "--delay");
     bad_input(&teleop(d, &["sim", "--model", "nope.json"]), "nope.json");
+    // An output that cannot be written is refused before the run: the recording from before
+    // is still there.
+    bad_input(
+        &teleop(
+            d,
+            &[
+                "sim",
+                "--duration",
+                "1",
+                "--record",
+                "rec.csv",
+                "--plot",
+                "no-such-folder/fig.png",
+            ],
+        ),
+        "--plot no-such-folder/fig.png: folder no-such-folder: No such file",
+    );
+    assert_eq!(fs::read_to_string(d.join("rec.csv")).unwrap(), rec);
 }
 
 #[test]

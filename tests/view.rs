@@ -282,3 +282,45 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
         xs.iter().cloned().fold(f64::MIN, f64::max) - xs.iter().cloned().fold(f64::MAX, f64::min);
     assert!(span > 1.0, "the stage moved only {span} um while viewed");
 }
+
+/// The services' durations are bounded, so no clock arithmetic on them can overflow: a
+/// value past the bound is a one-line error before anything starts, not a panic after READY.
+#[test]
+fn services_refuse_durations_past_their_bound_before_starting() {
+    let _g = crate::util::cpu_bound(); // short, but it starts processes
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let conn = ["--insecure", "--connect", "tcp/127.0.0.1:9"];
+    for (args, needle) in [
+        (
+            vec!["estop", "--timeout", "1e20"],
+            "--timeout 1e20: must be a positive",
+        ),
+        (
+            vec!["view", "--ws", "127.0.0.1:0", "--duration", "1e300"],
+            "--duration 1e300: must be a positive number of seconds up to 1000000000",
+        ),
+        (
+            vec!["view", "--ws", "127.0.0.1:0", "--link-period", "1e300"],
+            "--link-period 1e300",
+        ),
+    ] {
+        let mut all = args.clone();
+        all.extend(conn);
+        let out = crate::util::teleop(d, &all);
+        assert!(!String::from_utf8_lossy(&out.stdout).contains("READY"));
+        crate::util::bad_input(&out, needle);
+    }
+    let out = crate::util::teleop(
+        d,
+        &[
+            "router",
+            "--listen",
+            "tcp/127.0.0.1:0",
+            "--duration",
+            "1e300",
+        ],
+    );
+    assert!(!String::from_utf8_lossy(&out.stdout).contains("READY"));
+    crate::util::bad_input(&out, "--duration 1e300");
+}

@@ -38,6 +38,12 @@ impl Default for IdentificationParams {
 impl IdentificationParams {
     pub fn validate(&self) -> Result<(), String> {
         crate::checks::positive(&[("record_s", self.record_s)])?;
+        if self.record_s > 1000.0 {
+            return Err(format!(
+                "record_s = {}: at most 1000 s (the paper's record is a few sawtooth periods)",
+                self.record_s
+            ));
+        }
         if self.n_play == 0 || self.n_dead_zone == 0 {
             return Err("n_play and n_dead_zone must be at least 1".into());
         }

@@ -226,6 +226,8 @@ impl Table {
 
     /// [`Table::parse`] with the rows in at most `parts` chunks of at least `min_chunk_bytes`.
     fn parse_in(text: &str, parts: usize, min_chunk_bytes: usize) -> Result<Table, TableError> {
+        // A byte-order mark (spreadsheet exports) is not part of the first column's name.
+        let text = text.strip_prefix('\u{feff}').unwrap_or(text);
         // The first data line, and the text after it.
         let mut offset = 0;
         let mut first = None;
@@ -459,6 +461,13 @@ mod tests {
         ] {
             assert_eq!(trim(s), s.trim(), "{s:?}");
         }
+    }
+
+    #[test]
+    fn a_byte_order_mark_is_not_part_of_the_first_name() {
+        let t = Table::parse("\u{feff}t,voltage\r\n0,1\r\n1,2\r\n").unwrap();
+        assert_eq!(t.names, ["t", "voltage"]);
+        assert_eq!(t.column(&"t".parse().unwrap()).unwrap(), [0.0, 1.0]);
     }
 
     #[test]

@@ -67,6 +67,9 @@ impl CalibrateArgs {
             .record
             .clone()
             .unwrap_or_else(|| output.with_extension("csv"));
+        // Before the rig is driven for the whole plan.
+        teleop_link::node::check_output_path("--output", output)?;
+        teleop_link::node::check_output_path("--record", &record)?;
         Ok((rig, output, record))
     }
 }

@@ -36,12 +36,7 @@ pub struct EstopArgs {
 }
 
 pub fn estop_cmd(a: &EstopArgs) -> CliResult {
-    if !(a.timeout.is_finite() && a.timeout > 0.0) {
-        return Err(CliError::bad_input(format!(
-            "--timeout {}: a positive number of seconds",
-            a.timeout
-        )));
-    }
+    let timeout = super::io::seconds("--timeout", a.timeout, super::io::SERVICE_MAX_S)?;
     let (cfg, connect) = a.to.config()?;
     let spec = LinkSpec {
         role: Role::Master,
@@ -80,7 +75,7 @@ pub fn estop_cmd(a: &EstopArgs) -> CliResult {
     let done = |m: u8| (m == SlaveMode::EStop.code()) != a.release;
     let session_id = teleop_link::stamp::Stamper::new_session().session();
     let started = Instant::now();
-    let deadline = started + Duration::from_secs_f64(a.timeout);
+    let deadline = started + timeout;
     let mut sent = 0u64;
     let confirmed = loop {
         // Repeated until confirmed: a command lost on the way is sent again 20 ms later.

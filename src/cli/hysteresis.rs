@@ -20,7 +20,9 @@ use teleop_common::table::{ColumnRef, Table};
 use teleop_common::exit::{CliError, CliResult};
 use teleop_link::node::load_config;
 
-use super::io::{column, print_json, read_table, read_text, write_atomic};
+use super::io::{
+    column, print_json, read_table, read_text, refuse_output_over_input, write_atomic,
+};
 
 #[derive(Debug, Subcommand)]
 pub enum GenerateCmd {
@@ -221,13 +223,9 @@ fn record_table(rec: &StageRecord) -> Table {
     }
 }
 
-fn positive_seconds(s: Option<f64>, default: f64) -> CliResult<f64> {
+fn positive_seconds(flag: &str, s: Option<f64>, default: f64) -> CliResult<f64> {
     let s = s.unwrap_or(default);
-    if !(s.is_finite() && s > 0.0 && s <= 1e5) {
-        return Err(CliError::bad_input(format!(
-            "--seconds {s}: must be a positive number of seconds up to 100000"
-        )));
-    }
+    super::io::seconds(flag, s, 1e5)?;
     Ok(s)
 }
 
@@ -236,7 +234,7 @@ pub fn generate(cmd: &GenerateCmd) -> CliResult {
         GenerateCmd::Sawtooth(a) => (
             identification_record(
                 &a.stage.params()?,
-                positive_seconds(a.seconds, 10.0)?,
+                positive_seconds("--seconds", a.seconds, 10.0)?,
                 a.seed,
             ),
             &a.output,
@@ -244,12 +242,13 @@ pub fn generate(cmd: &GenerateCmd) -> CliResult {
         GenerateCmd::Multisine(a) => (
             validation_record(
                 &a.stage.params()?,
-                positive_seconds(a.seconds, 20.0)?,
+                positive_seconds("--seconds", a.seconds, 20.0)?,
                 a.seed,
             ),
             &a.output,
         ),
         GenerateCmd::Drive(a) => {
+            refuse_output_over_input(("--output", &a.output), &[("--input", &a.input)])?;
             let table = read_table(&a.input)?;
             let t = column(&table, &a.time_col, &a.input)?;
             let v = column(&table, &a.input_col, &a.input)?;
@@ -258,6 +257,14 @@ pub fn generate(cmd: &GenerateCmd) -> CliResult {
                     "{}: time column is not increasing at data row {}",
                     a.input.display(),
                     k + 2
+                )));
+            }
+            // Every gap is integrated: as `generate sawtooth`, at most 100000 s.
+            let span_s = t.last().copied().unwrap_or(0.0) - t.first().copied().unwrap_or(0.0);
+            if span_s > 1e5 {
+                return Err(CliError::bad_input(format!(
+                    "{}: the time column spans {span_s} s; at most 100000 s",
+                    a.input.display()
                 )));
             }
             (replay_voltage(&a.stage.params()?, t, v, a.seed), &a.output)
@@ -305,6 +312,7 @@ pub fn identify_columns(
 }
 
 pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
+    refuse_output_over_input(("--output", &a.output), &[("--input", &a.input)])?;
     let table = read_table(&a.input)?;
     let v = column(&table, &a.input_col, &a.input)?;
     let x = column(&table, &a.output_col, &a.input)?;
@@ -403,6 +411,8 @@ pub fn load_model(path: &Path) -> CliResult<ModifiedPi> {
 pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
     match cmd {
         HysteresisCmd::Predict(a) => {
+            let inputs = [("--model", a.model.as_path()), ("--input", &a.input)];
+            refuse_output_over_input(("--output", &a.output), &inputs)?;
             let model = load_model(&a.model)?;
             let table = read_table(&a.input)?;
             let v = column(&table, &a.input_col, &a.input)?;
@@ -433,6 +443,8 @@ pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
             Ok(())
         }
         HysteresisCmd::Invert(a) => {
+            let inputs = [("--model", a.model.as_path()), ("--input", &a.input)];
+            refuse_output_over_input(("--output", &a.output), &inputs)?;
             let model = load_model(&a.model)?;
             let table = read_table(&a.input)?;
             let x = column(&table, &a.input_col, &a.input)?;
@@ -481,8 +493,8 @@ pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
 /// modified PI model and for the extended class, and which of the two validation selects.
 pub fn report(a: &ReportArgs) -> CliResult {
     let params = a.stage.params()?;
-    let train_s = positive_seconds(Some(a.train_seconds), 10.0)?;
-    let test_s = positive_seconds(Some(a.test_seconds), 20.0)?;
+    let train_s = positive_seconds("--train-seconds", Some(a.train_seconds), 10.0)?;
+    let test_s = positive_seconds("--test-seconds", Some(a.test_seconds), 20.0)?;
     let t0 = std::time::Instant::now();
     let evaluate = |class| {
         let opts = IdentifyOptions {

@@ -2,7 +2,8 @@
 //! file and are bad input, exit code 2).
 
 use std::io::Write;
-use std::path::Path;
+use std::os::unix::fs::PermissionsExt;
+use std::path::{Path, PathBuf};
 
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::table::{ColumnRef, Table};
@@ -26,20 +27,124 @@ pub fn column<'a>(table: &'a Table, col: &ColumnRef, path: &Path) -> CliResult<&
         .map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))
 }
 
-/// Writes `contents` to `path` atomically: a temporary file in the same directory, renamed
-/// over the target only when complete, so a failure never leaves a half-written file.
+/// A temporary file beside an output's target, renamed over it by [`Staged::commit`] only
+/// when complete, so a failure never leaves a half-written file or loses the old one. An
+/// existing file keeps its permissions (a new one gets the umask's, as `File::create` does),
+/// and a symbolic link is followed: the file it points to is replaced, not the link.
+pub struct Staged {
+    tmp: tempfile::NamedTempFile,
+    target: PathBuf,
+    shown: PathBuf,
+}
+
+impl Staged {
+    /// Stages a new version of `path`; `suffix` ends the temporary file's name (an encoder
+    /// that goes by the extension needs it).
+    pub fn new(path: &Path, suffix: &str) -> CliResult<Staged> {
+        let fail = |e| io_error(path, e);
+        let is_link = std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink());
+        let target = if is_link {
+            std::fs::canonicalize(path).map_err(fail)?
+        } else {
+            path.to_path_buf()
+        };
+        let dir = match target.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        let tmp = tempfile::Builder::new()
+            .suffix(suffix)
+            .permissions(std::fs::Permissions::from_mode(0o666))
+            .tempfile_in(dir)
+            .map_err(fail)?;
+        if let Ok(m) = std::fs::metadata(&target) {
+            tmp.as_file()
+                .set_permissions(m.permissions())
+                .map_err(fail)?;
+        }
+        Ok(Staged {
+            tmp,
+            target,
+            shown: path.to_path_buf(),
+        })
+    }
+
+    /// Where to write the new contents.
+    pub fn path(&self) -> &Path {
+        self.tmp.path()
+    }
+
+    /// Syncs the new contents and renames them over the target.
+    pub fn commit(self) -> CliResult {
+        let fail = |e| io_error(&self.shown, e);
+        self.tmp.as_file().sync_all().map_err(fail)?;
+        let shown = self.shown.clone();
+        self.tmp
+            .persist(&self.target)
+            .map_err(|e| io_error(&shown, e.error))?;
+        Ok(())
+    }
+}
+
+/// `path: error`, bad input, without the temporary file's name that tempfile's messages carry.
+fn io_error(path: &Path, e: std::io::Error) -> CliError {
+    let e = e
+        .raw_os_error()
+        .map_or(e, std::io::Error::from_raw_os_error);
+    CliError::bad_input(format!("{}: {e}", path.display()))
+}
+
+/// Writes `contents` to `path` atomically (see [`Staged`]).
 pub fn write_atomic(path: &Path, contents: &[u8]) -> CliResult {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
+    let mut staged = Staged::new(path, "")?;
+    staged
+        .tmp
+        .write_all(contents)
+        .map_err(|e| io_error(path, e))?;
+    staged.commit()
+}
+
+/// Refuses an output that is one of the inputs (the same file by any name: device and inode),
+/// before any work: writing it would replace what is being read.
+pub fn refuse_output_over_input(output: (&str, &Path), inputs: &[(&str, &Path)]) -> CliResult {
+    use std::os::unix::fs::MetadataExt;
+    let Ok(out) = std::fs::metadata(output.1) else {
+        return Ok(()); // not there yet: it cannot be an input
     };
-    let fail = |e: std::io::Error| CliError::bad_input(format!("{}: {e}", path.display()));
-    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(fail)?;
-    tmp.write_all(contents).map_err(fail)?;
-    tmp.as_file().sync_all().map_err(fail)?;
-    tmp.persist(path).map_err(|e| fail(e.error))?;
+    for (flag, path) in inputs {
+        if let Ok(m) = std::fs::metadata(path) {
+            if (m.dev(), m.ino()) == (out.dev(), out.ino()) {
+                return Err(CliError::bad_input(format!(
+                    "{} {}: the same file as {flag} {}; writing it would replace the input",
+                    output.0,
+                    output.1.display(),
+                    path.display()
+                )));
+            }
+        }
+    }
     Ok(())
 }
+
+/// A flag's number of seconds, checked: positive, finite and at most `max_s`.
+pub fn seconds(flag: &str, s: f64, max_s: f64) -> CliResult<std::time::Duration> {
+    if !(s.is_finite() && s > 0.0 && s <= max_s) {
+        // As typed, near enough: 1e300, not its 301 digits.
+        let shown = if s.abs() >= 1e9 {
+            format!("{s:e}")
+        } else {
+            s.to_string()
+        };
+        return Err(CliError::bad_input(format!(
+            "{flag} {shown}: must be a positive number of seconds up to {max_s}"
+        )));
+    }
+    Ok(std::time::Duration::from_secs_f64(s))
+}
+
+/// The longest `--duration` of a service (s): about 31 years; without the flag it runs until
+/// stopped.
+pub const SERVICE_MAX_S: f64 = 1e9;
 
 /// Prints one JSON object on stdout.
 pub fn print_json(value: &serde_json::Value) {

@@ -213,6 +213,11 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
     if let Some(path) = &a.sweep {
         return sweep_cmd(a, path);
     }
+    for (flag, path) in [("--record", &a.record), ("--plot", &a.plot)] {
+        if let Some(p) = path {
+            teleop_link::node::check_output_path(flag, p)?;
+        }
+    }
     let cfg = a.run.config()?;
     let mut opts = a.run.options()?;
     opts.sensor_age_periods = usize::from(a.sensor_age_periods);

@@ -105,15 +105,26 @@ pub fn stability(a: &StabilityArgs) -> CliResult {
     set(&mut p.t1, a.t1);
     set(&mut p.t2, a.t2);
     if let Some(kp_um) = a.kp {
+        // Checked as typed (µm/rad), not as the m/rad it becomes.
+        if !(kp_um.is_finite() && kp_um > 0.0) {
+            return Err(CliError::bad_input(format!(
+                "--kp {kp_um}: must be a positive number of µm/rad"
+            )));
+        }
         p.kp = kp_um * 1e-6;
     }
     p.validate().map_err(CliError::bad_input)?;
     let (band_lo, band_hi) = cfg.analysis_band();
     let w_lo = a.omega_min.unwrap_or(band_lo);
     let w_hi = a.omega_max.unwrap_or(band_hi);
-    if !(w_lo.is_finite() && w_lo > 0.0 && w_hi.is_finite() && w_hi > w_lo) {
+    if !(w_lo >= 1e-6 && w_hi <= 1e9 && w_hi > w_lo) {
+        let from = if a.omega_min.is_some() || a.omega_max.is_some() {
+            "--omega-min / --omega-max"
+        } else {
+            "[analysis] omega_min_rad_s / omega_max_rad_s (0: the slave loop's Nyquist frequency)"
+        };
         return Err(CliError::bad_input(format!(
-            "--omega-min {w_lo} / --omega-max {w_hi}: need 0 < omega-min < omega-max"
+            "band {w_lo} … {w_hi} rad/s from {from}: need 1e-6 ≤ ω_min < ω_max ≤ 1e9"
         )));
     }
     let per_decade = cfg.analysis.points_per_decade;
@@ -295,8 +306,12 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
         .sensor_age
         .unwrap_or_else(|| cal.as_ref().map_or(0, |c| c.margins.sensor_age_periods));
     if age > 100 {
+        let from = match (&a.sensor_age, &a.calibration) {
+            (None, Some(p)) => format!("{}: margins.sensor_age_periods", p.display()),
+            _ => "--sensor-age".to_string(),
+        };
         return Err(CliError::bad_input(format!(
-            "--sensor-age {age}: at most 100 periods"
+            "{from} {age}: at most 100 periods"
         )));
     }
     let st = &cfg.slave.stage;

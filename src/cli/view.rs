@@ -210,19 +210,11 @@ struct Counts {
 }
 
 fn check_args(a: &ViewArgs) -> CliResult<(String, u16)> {
+    // Bounded, so the `Duration`s made of them later cannot overflow.
     if let Some(d) = a.duration {
-        if !(d.is_finite() && d > 0.0) {
-            return Err(CliError::bad_input(format!(
-                "--duration {d}: a positive number of seconds"
-            )));
-        }
+        super::io::seconds("--duration", d, super::io::SERVICE_MAX_S)?;
     }
-    if !(a.link_period.is_finite() && a.link_period > 0.0) {
-        return Err(CliError::bad_input(format!(
-            "--link-period {}: a positive number of seconds",
-            a.link_period
-        )));
-    }
+    super::io::seconds("--link-period", a.link_period, 3600.0)?;
     let bad = || CliError::bad_input(format!("--ws {}: HOST:PORT, e.g. 127.0.0.1:8765", a.ws));
     let (host, port) = a.ws.rsplit_once(':').ok_or_else(bad)?;
     let port: u16 = port.parse().map_err(|_| bad())?;

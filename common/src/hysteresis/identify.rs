@@ -195,11 +195,21 @@ pub enum IdentifyError {
     },
     #[error("{what} sample {index} is not a finite number")]
     NonFinite { what: &'static str, index: usize },
+    #[error("{what} sample {index} is {value:e}: beyond ±{MAX_MAGNITUDE:e}, where the fit's sums of squares overflow (volts and µm expected)")]
+    TooLarge {
+        what: &'static str,
+        index: usize,
+        value: f64,
+    },
     #[error("the {what} is constant: nothing to identify")]
     Constant { what: &'static str },
     #[error("n and m must be at least 1 (got n = {n}, m = {m})")]
     BadOrder { n: usize, m: usize },
 }
+
+/// The largest sample magnitude identification takes: squares of a million samples of it
+/// stay far from overflow (a stage's record is in volts and µm, at most thousands).
+pub const MAX_MAGNITUDE: f64 = 1e9;
 
 /// Cross-validation figures: the held-out segments' errors pooled over the folds, in the
 /// output's units and in % of the record's output range.
@@ -334,6 +344,10 @@ fn identify_on_pool(
     for (what, xs) in [("input", input), ("output", output)] {
         if let Some(index) = xs.iter().position(|v| !v.is_finite()) {
             return Err(IdentifyError::NonFinite { what, index });
+        }
+        if let Some(index) = xs.iter().position(|v| v.abs() > MAX_MAGNITUDE) {
+            let value = xs[index];
+            return Err(IdentifyError::TooLarge { what, index, value });
         }
     }
     let v_min = input.iter().copied().fold(f64::INFINITY, f64::min);

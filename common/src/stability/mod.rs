@@ -52,10 +52,17 @@ impl AnalysisParams {
     pub fn validate(&self) -> Result<(), String> {
         crate::checks::positive(&[("omega_min_rad_s", self.omega_min_rad_s)])?;
         crate::checks::non_negative(&[("omega_max_rad_s", self.omega_max_rad_s)])?;
-        if self.points_per_decade < 10 {
+        // Bounded above too: the sweep holds every point (10⁵ a decade is already ~10 MB).
+        if !(10..=100_000).contains(&self.points_per_decade) {
             return Err(format!(
-                "points_per_decade = {}: must be at least 10",
+                "points_per_decade = {}: must be within 10 … 100000",
                 self.points_per_decade
+            ));
+        }
+        if self.omega_min_rad_s < 1e-6 || self.omega_max_rad_s > 1e9 {
+            return Err(format!(
+                "omega_min_rad_s = {}, omega_max_rad_s = {}: the band must lie within 1e-6 … 1e9 rad/s",
+                self.omega_min_rad_s, self.omega_max_rad_s
             ));
         }
         Ok(())
@@ -114,12 +121,26 @@ impl TwoPort {
                 return Err(format!("--{k} {v}: not a finite number"));
             }
         }
-        for (k, v) in [("lm", self.lm), ("kp", self.kp)] {
+        // As `[master.impedance]` and `[slave.impedance]` require of the same values.
+        for (k, v) in [
+            ("jm", self.jm),
+            ("ms", self.ms),
+            ("lm", self.lm),
+            ("kp", self.kp),
+        ] {
             if v <= 0.0 {
                 return Err(format!("--{k} {v}: must be positive"));
             }
         }
-        for (k, v) in [("t1", self.t1), ("t2", self.t2), ("kf", self.kf)] {
+        for (k, v) in [
+            ("bm", self.bm),
+            ("km", self.km),
+            ("bs", self.bs),
+            ("ks", self.ks),
+            ("t1", self.t1),
+            ("t2", self.t2),
+            ("kf", self.kf),
+        ] {
             if v < 0.0 {
                 return Err(format!("--{k} {v}: must not be negative"));
             }
