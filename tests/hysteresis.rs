@@ -560,4 +560,40 @@ fn outputs_never_replace_inputs_and_keep_what_the_file_was() {
         "--train-seconds 0",
     );
     assert!(!d.join("h.json").exists() && !d.join("g.csv").exists());
+    bad_input(
+        &out(&[
+            "identify",
+            "--input",
+            "saw.csv",
+            "--output",
+            "h.json",
+            "--input-col",
+            "3",
+        ]),
+        "--input-col 3 and --output-col \"displacement\" are the same column",
+    );
+    let mut m: serde_json::Value = serde_json::from_str(&model).unwrap();
+    m["input_offset"] = serde_json::json!(1e308);
+    fs::write(d.join("far.json"), m.to_string()).unwrap();
+    bad_input(
+        &out(&[
+            "hysteresis",
+            "predict",
+            "--model",
+            "far.json",
+            "--input",
+            "saw.csv",
+            "--output",
+            "p.csv",
+        ]),
+        "input_offset = 1e308: must be a finite number within ±1e9",
+    );
+    // Folds the record cannot hold are said to be dropped, not dropped silently.
+    let text = ok(&out(&[
+        "identify", "--input", "saw.csv", "--output", "f.json", "--folds", "100000",
+    ]));
+    assert!(
+        text.contains("no validation: the record is too short for 100000 folds"),
+        "{text}"
+    );
 }

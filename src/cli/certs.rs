@@ -40,6 +40,9 @@ pub fn certs_cmd(a: &CertsArgs) -> CliResult {
     };
     link.validate()
         .map_err(|e| CliError::bad_input(format!("--pair: {e}")))?;
+    for h in &a.hosts {
+        check_host(h)?;
+    }
     let certs = security::generate(&a.pair, &a.hosts, a.days)
         .map_err(|e| CliError::bad_input(format!("--host: {e}")))?;
     let written = security::write(&a.output, &certs, a.force)?;
@@ -65,4 +68,45 @@ pub fn certs_cmd(a: &CertsArgs) -> CliResult {
         );
     }
     Ok(())
+}
+
+/// A `--host` a certificate can name: an IP address, or a DNS name (labels of letters, digits
+/// and hyphens, 1–63 characters, not starting or ending with a hyphen; `*.` first allowed).
+fn check_host(h: &str) -> CliResult {
+    if h.parse::<std::net::IpAddr>().is_ok() {
+        return Ok(());
+    }
+    let name = h.strip_prefix("*.").unwrap_or(h);
+    let label_ok = |l: &str| {
+        (1..=63).contains(&l.len())
+            && l.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-')
+            && !l.starts_with('-')
+            && !l.ends_with('-')
+    };
+    if h.len() <= 253 && name.split('.').all(label_ok) {
+        Ok(())
+    } else {
+        Err(CliError::bad_input(format!(
+            "--host {h:?}: not an IP address or a DNS name (letters, digits, hyphens and dots)"
+        )))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn hosts_are_ip_addresses_or_dns_names() {
+        for h in [
+            "localhost",
+            "10.0.0.2",
+            "::1",
+            "stage-1.lab.example",
+            "*.lab.example",
+        ] {
+            assert!(super::check_host(h).is_ok(), "{h}");
+        }
+        for h in ["", "bad host!", "-x.lab", "a..b", "x_y.lab", "*"] {
+            assert!(super::check_host(h).is_err(), "{h:?}");
+        }
+    }
 }

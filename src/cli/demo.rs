@@ -189,15 +189,14 @@ impl<'a> Plan<'a> {
         // What the children would refuse is refused here, before any of them starts.
         check_netem_settings(a, transport, &cfg)?;
         check_view_ws(&a.view_ws)?;
-        let out = a.out.clone().unwrap_or_else(|| {
-            let secs = std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_secs())
-                .unwrap_or(0);
-            PathBuf::from(format!("runs/demo-{secs}"))
-        });
-        std::fs::create_dir_all(&out)
-            .map_err(|e| CliError::bad_input(format!("{}: {e}", out.display())))?;
+        let out = match &a.out {
+            Some(out) => {
+                std::fs::create_dir_all(out)
+                    .map_err(|e| CliError::bad_input(format!("{}: {e}", out.display())))?;
+                out.clone()
+            }
+            None => new_run_folder(Path::new("runs"))?,
+        };
         // The secure link: this run's own CA and certificates, which the nodes load.
         let certs = (transport == Transport::Quic).then(|| out.join("certs"));
         if let Some(dir) = &certs {
@@ -847,4 +846,48 @@ pub fn report(plan: &Plan, s: &Summaries, m: &Measured, sim: &Simulated) -> Valu
         ),
     }
     j
+}
+
+/// A run folder of its own under `parent`: `demo-<unix time>`, or `demo-<unix time>-N` when a
+/// demo started in the same second has that one (`create_dir` decides, so two demos never
+/// share a folder and overwrite each other's logs).
+fn new_run_folder(parent: &Path) -> CliResult<PathBuf> {
+    std::fs::create_dir_all(parent)
+        .map_err(|e| CliError::bad_input(format!("{}: {e}", parent.display())))?;
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    for n in 1..=1000 {
+        let name = match n {
+            1 => format!("demo-{secs}"),
+            _ => format!("demo-{secs}-{n}"),
+        };
+        let dir = parent.join(name);
+        match std::fs::create_dir(&dir) {
+            Ok(()) => return Ok(dir),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(CliError::bad_input(format!("{}: {e}", dir.display()))),
+        }
+    }
+    Err(CliError::failure(format!(
+        "{}: no free demo-{secs}-N folder in 1000 tries",
+        parent.display()
+    )))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn demos_started_in_one_second_get_folders_of_their_own() {
+        let d = tempfile::tempdir().unwrap();
+        let parent = d.path().join("runs");
+        let folders: Vec<PathBuf> = (0..3).map(|_| new_run_folder(&parent).unwrap()).collect();
+        for (i, f) in folders.iter().enumerate() {
+            assert!(f.is_dir(), "{f:?}");
+            assert!(!folders[..i].contains(f), "{folders:?}");
+        }
+    }
 }

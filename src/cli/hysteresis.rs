@@ -316,6 +316,15 @@ pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
     let table = read_table(&a.input)?;
     let v = column(&table, &a.input_col, &a.input)?;
     let x = column(&table, &a.output_col, &a.input)?;
+    // One column as both would fit the identity exactly and say nothing.
+    if table.index_of(&a.input_col).ok() == table.index_of(&a.output_col).ok() {
+        return Err(CliError::bad_input(format!(
+            "--input-col {} and --output-col {} are the same column of {}",
+            a.input_col,
+            a.output_col,
+            a.input.display()
+        )));
+    }
     let opts = IdentifyOptions {
         n_play: a.n,
         n_dead_zone: a.m,
@@ -368,11 +377,18 @@ pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
             a.input.display()
         );
         println!("  fit on the record:  {}", fit_text(&id.fit, "um"));
-        if let Some(val) = &id.validation {
-            println!(
+        match &id.validation {
+            Some(val) => println!(
                 "  validation, {} held-out segments (offset removed): RMS {:.3} um ({:.2} % of range), max {:.3} um ({:.2} %)",
                 val.folds, val.rms, val.rms_pct, val.max, val.max_pct
-            );
+            ),
+            // Said, not left out: the user asked for folds and should know none were held out.
+            None if a.folds >= 2 => println!(
+                "  no validation: the record is too short for {} folds of {} samples each; the search's default settings were used",
+                a.folds,
+                2 * 4 * (a.n + a.m)
+            ),
+            None => {}
         }
         println!(
             "  chosen by validation: first step {}, penalties {:e} (play) and {:e} (dead-zone), {} refinement rounds",

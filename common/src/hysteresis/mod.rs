@@ -54,7 +54,7 @@ pub enum ModelError {
         index: usize,
         sum: f64,
     },
-    #[error("{key} = {value} is not finite")]
+    #[error("{key} = {value:e}: must be a finite number within ±1e9 (volts or µm)")]
     BadOffset { key: &'static str, value: f64 },
     #[error("inverse.{key} in the file does not match the inverse of the forward model (file {file}, computed {computed})")]
     InverseMismatch {

@@ -87,7 +87,8 @@ impl ModifiedPi {
             ("play_offset", play_offset),
             ("output_offset", output_offset),
         ] {
-            if !value.is_finite() {
+            // As identification's samples: beyond it a model's sums overflow.
+            if !(value.is_finite() && value.abs() <= super::identify::MAX_MAGNITUDE) {
                 return Err(ModelError::BadOffset { key, value });
             }
         }
