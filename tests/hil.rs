@@ -406,25 +406,9 @@ fn plant_serve_rejects_bad_flags() {
         ),
         "--role slave",
     );
-    crate::util::bad_input(
-        &teleop(
-            dir.path(),
-            &[
-                "plant",
-                "serve",
-                "--role",
-                "slave",
-                "--listen",
-                "127.0.0.1:0",
-                "--resonance",
-                "0",
-            ],
-        ),
-        "resonance",
-    );
-    // The fault flags are checked before the READY line: a supervisor waiting for it is never
-    // told the plant is up when it is about to exit.
-    for flag in ["--garbage-from=-1", "--garbage-for=nan"] {
+    // Every flag is checked before the READY line: a supervisor waiting for it is never told
+    // the plant is up when it is about to exit.
+    for flag in ["--resonance=0", "--garbage-from=-1", "--garbage-for=nan"] {
         let out = teleop(
             dir.path(),
             &[
@@ -437,7 +421,7 @@ fn plant_serve_rejects_bad_flags() {
                 flag,
             ],
         );
-        crate::util::bad_input(&out, &flag[..flag.find('=').unwrap()]);
+        crate::util::bad_input(&out, &flag[2..flag.find('=').unwrap()]);
         let stdout = String::from_utf8_lossy(&out.stdout);
         assert!(!stdout.contains("READY"), "{flag}: {stdout}");
     }
