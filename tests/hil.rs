@@ -218,6 +218,14 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
         summary["hardware_losses"].as_u64().unwrap() >= 1,
         "{summary}"
     );
+    // A period without an answer is not an allocation either (its error was a formatted
+    // string once: one allocation per missed period).
+    let missed = summary["missed_readings"].as_u64().unwrap_or(0);
+    let allocating = summary["allocations"]["ticks"].as_u64().unwrap_or(u64::MAX);
+    assert!(
+        missed >= 100 && allocating <= 20,
+        "{allocating} allocating ticks, {missed} missed readings: {summary}"
+    );
 
     // The node went safe after exactly `max_missed_periods` (100) periods without an answer.
     let log = std::fs::read_to_string(d.join("slave.log")).unwrap();
@@ -1030,4 +1038,50 @@ fn calibrate_master_aborts_past_the_angle_limit_and_ramps_the_torque_to_zero() {
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("does not answer"), "{err}");
     assert!(!d.join("mcal.json").exists());
+}
+
+/// A node asked to stop while it waits for a silent rig stops then, not after its thousand
+/// probes (ten seconds): SIGTERM ends the wait with a line saying so.
+#[test]
+fn a_node_waiting_for_its_rig_stops_when_told() {
+    let _g = crate::util::cpu_bound(); // short, but it starts processes
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    for node in ["master-node", "slave-node"] {
+        let args = [
+            "--driver",
+            "udp",
+            "--rig",
+            "127.0.0.1:9",
+            "--allow-uncalibrated",
+            "--duration",
+            "30",
+        ];
+        let mut p = crate::util::start(d, node, &[], &bin(node), &args);
+        // Until it is probing (its log says so), then the signal.
+        let log = p.log().to_path_buf();
+        let t0 = std::time::Instant::now();
+        while !std::fs::read_to_string(&log)
+            .unwrap_or_default()
+            .contains("waiting for the rig")
+        {
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "{node} never probed"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let asked = std::time::Instant::now();
+        let status = p.stop(Duration::from_secs(8)).expect("exits");
+        let took = asked.elapsed();
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        assert!(
+            took < Duration::from_secs(3),
+            "{node} took {took:?} to stop ({status}): {text}"
+        );
+        assert!(
+            text.contains("stopped while waiting for the rig at 127.0.0.1:9"),
+            "{node}: {text}"
+        );
+    }
 }

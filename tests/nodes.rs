@@ -178,9 +178,13 @@ fn demo_over_tcp_with_the_papers_delay_and_kf_100_matches_the_simulator() {
 fn demo_over_udp_with_5_percent_loss_matches_the_simulator() {
     let _g = heavy();
     let dir = tempfile::tempdir().unwrap();
+    // With the nodes' memory locked (`link.lock_memory`), as a deployment would run them.
+    std::fs::write(dir.path().join("locked.toml"), "[link]\nlock_memory = true\n").unwrap();
     let j = demo_matches_sim(
         dir.path(),
         &[
+            "--config",
+            "locked.toml",
             "--delay",
             "0.8,0.7",
             "--insecure",
@@ -191,6 +195,18 @@ fn demo_over_udp_with_5_percent_loss_matches_the_simulator() {
         ],
         1.5,
     );
+    // Granted to root (CI); otherwise refused, said in the log, and the run goes on unlocked.
+    let root = std::fs::read_to_string("/proc/self/status")
+        .unwrap_or_default()
+        .lines()
+        .any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"));
+    for side in ["master", "slave"] {
+        assert_eq!(
+            j[side]["thread"]["memory_locked"], root,
+            "{side}: {}",
+            j[side]["thread"]
+        );
+    }
     let up = &j["netem"]["links"][0]["up"];
     let (lost, seen) = (
         up["dropped_loss"].as_f64().unwrap(),

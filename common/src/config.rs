@@ -158,6 +158,10 @@ pub struct LinkParams {
     pub master_spin_us: u64,
     pub slave_spin_us: u64,
     pub rt_priority: i32,
+    /// Lock the node's memory (`mlockall(MCL_CURRENT | MCL_FUTURE)`) before its loop starts, so
+    /// no page of it is ever paged out and faulted back in mid-tick; needs root or
+    /// `CAP_IPC_LOCK` (or a large enough `ulimit -l`). A refusal is reported, not an error.
+    pub lock_memory: bool,
     /// The publisher thread spins this long either side of the next message's due time
     /// (µs; 0: it parks and the loop wakes it), so the hand-off adds no thread wake-up.
     pub publisher_spin_us: u64,
@@ -215,6 +219,7 @@ impl Default for LinkParams {
             master_spin_us: 60,
             slave_spin_us: 60,
             rt_priority: 0,
+            lock_memory: false,
             publisher_spin_us: 50,
             shared_host_spin_cap_us: 20,
             security: SecurityParams::default(),

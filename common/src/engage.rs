@@ -193,9 +193,17 @@ impl SlaveEngage {
         let p = &self.p;
         match (self.mode, streams_live, target_um) {
             (SlaveMode::EStop, _, _) => self.setpoint_um = x_um,
-            (SlaveMode::Engaged, true, Some(t)) => self.setpoint_um = t,
+            // Within the range it engaged in: followed. Outside it (the master past the
+            // stage's travel, or one message with an absurd angle) the law would wind up on
+            // an error it cannot close: safe, as for a lost stream; aligning again once the
+            // master maps back into the range.
+            (SlaveMode::Engaged, true, Some(t))
+                if (p.range_min_um..=p.range_max_um).contains(&t) =>
+            {
+                self.setpoint_um = t
+            }
             (SlaveMode::Engaged, _, _) => {
-                // Stream lost: freeze where the stage is.
+                // Stream lost (or the target out of range): freeze where the stage is.
                 self.mode = SlaveMode::Safe;
                 self.setpoint_um = x_um;
             }
@@ -301,6 +309,36 @@ mod tests {
             let d = e.step(1e-4, true, Some(150.0), 50.0);
             assert_ne!(d.mode, SlaveMode::Engaged);
             assert!(d.setpoint_um <= 98.0);
+        }
+    }
+
+    /// One message with an absurd angle (a master far past the stage's travel) does not move
+    /// the setpoint: the slave goes safe where the stage is, and comes back through aligning.
+    #[test]
+    fn an_engaged_target_out_of_range_goes_safe_where_the_stage_is() {
+        let mut e = SlaveEngage::new(
+            EngageParams {
+                settle_s: 0.0,
+                ..EngageParams::default()
+            },
+            20.0,
+        );
+        e.step(1e-4, true, Some(20.0), 20.0);
+        assert_eq!(e.mode(), SlaveMode::Engaged);
+        for t in [1e10, 98.5, 1.0, f64::INFINITY] {
+            let d = e.step(1e-4, true, Some(t), 20.0);
+            assert_eq!(
+                (d.mode, d.setpoint_um),
+                (SlaveMode::Safe, 20.0),
+                "target {t}"
+            );
+            // Back in range where the stage is: aligned at once (nothing to travel).
+            let d = e.step(1e-4, true, Some(20.0), 20.0);
+            assert_eq!(
+                (d.mode, d.setpoint_um),
+                (SlaveMode::Engaged, 20.0),
+                "target {t}"
+            );
         }
     }
 

@@ -309,12 +309,12 @@ pub struct Sequencer {
     last: u64,
 }
 
-/// A sequence number this far below the last accepted one means the peer restarted.
-const RESTART_GAP: u64 = 100_000;
-
 impl Sequencer {
+    /// Within one peer session numbers only rise: a restarted peer is a new session, and the
+    /// receiver resets for it ([`Sequencer::reset`]). So an older number is never taken for a
+    /// restart (that would replay a stale message).
     pub fn accept(&mut self, seq: u64) -> bool {
-        if seq > self.last || seq + RESTART_GAP < self.last {
+        if seq > self.last {
             self.last = seq;
             true
         } else {
@@ -327,14 +327,19 @@ impl Sequencer {
     }
 }
 
-/// Round trip from an echoed stamp, on the receiver's clock (`None` before the first echo).
-pub fn round_trip_ns(now_ns: u64, stamp: &Stamp) -> Option<u64> {
+/// Round trip from an echoed stamp, on the receiver's clock: `None` before the first echo;
+/// `Some(Err(ImplausibleEcho))` for an echo no honest peer sends: a send time of ours that is
+/// still to come, or a hold longer than the time since it (the round trip would come out 0).
+pub fn round_trip_ns(now_ns: u64, stamp: &Stamp) -> Option<Result<u64, ImplausibleEcho>> {
     (stamp.echo_ns != 0).then(|| {
-        now_ns
-            .saturating_sub(stamp.echo_ns)
-            .saturating_sub(stamp.echo_hold_ns)
+        let since = now_ns.checked_sub(stamp.echo_ns).ok_or(ImplausibleEcho)?;
+        since.checked_sub(stamp.echo_hold_ns).ok_or(ImplausibleEcho)
     })
 }
+
+/// An echoed stamp that cannot be an honest echo of one of our messages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ImplausibleEcho;
 
 #[cfg(test)]
 mod tests {
@@ -480,8 +485,16 @@ mod tests {
         assert!(!s.accept(3) && !s.accept(2));
         assert!(s.accept(4));
         assert!(s.accept(200_000));
-        assert!(s.accept(1), "a peer that restarted is followed again");
-        assert!(!s.accept(1));
+        assert!(!s.accept(1), "an old number is stale, not a restart");
+        assert!(
+            s.accept(u64::MAX) && !s.accept(u64::MAX),
+            "no overflow at the top"
+        );
+        s.reset();
+        assert!(
+            s.accept(1),
+            "a peer that restarted (a new session) is followed again"
+        );
     }
 
     #[test]
@@ -492,8 +505,15 @@ mod tests {
             echo_ns: 1_000,
             echo_hold_ns: 200,
         };
-        assert_eq!(round_trip_ns(2_000, &st), Some(800));
+        assert_eq!(round_trip_ns(2_000, &st), Some(Ok(800)));
         assert_eq!(round_trip_ns(2_000, &Stamp::default()), None);
+        // Forged: our send time in the future, or a hold that would make the trip 0.
+        assert_eq!(round_trip_ns(900, &st), Some(Err(ImplausibleEcho)));
+        let held = Stamp {
+            echo_hold_ns: 1e18 as u64,
+            ..st
+        };
+        assert_eq!(round_trip_ns(2_000, &held), Some(Err(ImplausibleEcho)));
     }
 
     proptest! {

@@ -135,6 +135,8 @@ pub struct LoopReport {
     /// Accepted peer messages, and those dropped as stale or out of order.
     pub accepted: u64,
     pub out_of_order: u64,
+    /// Peer messages dropped for an implausible echo (`PeerStream::bad_echo`).
+    pub bad_echo: u64,
     pub hardware_losses: u64,
     pub missed_readings: u64,
     pub driver_stats: Option<serde_json::Value>,
@@ -224,7 +226,16 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
         .name(format!("{role}-control"))
         .spawn(move || {
             let mut body = body;
-            let thread = setup_thread(lp.timer_slack_ns, lp.rt_priority);
+            let mut thread = setup_thread(lp.timer_slack_ns, lp.rt_priority);
+            if lp.lock_memory {
+                // Before the first tick; MCL_FUTURE covers what is mapped later.
+                match crate::rt::lock_memory() {
+                    Ok(()) => thread.memory_locked = true,
+                    Err(e) => {
+                        tracing::warn!("link.lock_memory: mlockall refused ({e}); running unlocked")
+                    }
+                }
+            }
             let mut timer = LoopTimer::with_overrun(dt, spin_us, Overrun::for_driver(timing));
             let mut stream = PeerStream::new(rtt);
             let mut failure = None;
@@ -285,6 +296,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                 estop_rx,
                 accepted: stream.accepted,
                 out_of_order: stream.out_of_order,
+                bad_echo: stream.bad_echo,
                 hardware_losses: hw.losses,
                 missed_readings: hw.missed_readings,
                 driver_stats: hw.stats,

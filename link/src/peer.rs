@@ -2,7 +2,7 @@
 //! duplicated and reordered ones are dropped, never replayed), round-trip stamps for the
 //! messages sent back, and freshness judged on the receiver's steady clock.
 
-use teleop_common::protocol::{Message, Sequencer, Stamp};
+use teleop_common::protocol::{round_trip_ns, Message, Sequencer, Stamp};
 
 use crate::monitor::RttCell;
 use crate::stamp::Stamper;
@@ -17,6 +17,9 @@ pub struct PeerStream {
     rtt: RttCell,
     pub accepted: u64,
     pub out_of_order: u64,
+    /// Messages dropped for an echo no honest peer sends (a send time of ours still to come,
+    /// or a hold longer than the round trip): they would have measured a round trip of 0.
+    pub bad_echo: u64,
 }
 
 impl PeerStream {
@@ -30,6 +33,7 @@ impl PeerStream {
             rtt,
             accepted: 0,
             out_of_order: 0,
+            bad_echo: 0,
         }
     }
 
@@ -46,6 +50,10 @@ impl PeerStream {
         if self.session != Some(r.msg.session()) {
             self.session = Some(r.msg.session());
             self.seq.reset();
+        }
+        if let Some(Err(_)) = round_trip_ns(r.rx_ns, &stamp) {
+            self.bad_echo += 1;
+            return None;
         }
         if !self.seq.accept(stamp.seq) {
             self.out_of_order += 1;

@@ -148,7 +148,7 @@ mod tests {
     fn reuse_then_lose_then_recover() {
         let mut g = ReadingGuard::new(2);
         let mut last = 0;
-        let miss = || Err(DriverError::Missed("x".into()));
+        let miss = || Err(DriverError::Missed("x"));
         assert_eq!(
             g.judge(Ok(1), 1, &mut last),
             Ok(Reading::Fresh {

@@ -95,6 +95,8 @@ fn sleep_until(t_ns: u64) {
 pub struct ThreadSetup {
     pub timer_slack_ns: Option<u64>,
     pub sched_fifo_priority: Option<i32>,
+    /// Whether the process's memory is locked (`link.lock_memory`).
+    pub memory_locked: bool,
 }
 
 /// Lowers the thread's timer slack and, if `rt_priority > 0`, asks for SCHED_FIFO. Refusals
@@ -125,6 +127,21 @@ pub fn setup_thread(timer_slack_ns: u64, rt_priority: i32) -> ThreadSetup {
     ThreadSetup {
         timer_slack_ns: slack_ok.then_some(timer_slack_ns.max(1)),
         sched_fifo_priority: fifo,
+        memory_locked: false,
+    }
+}
+
+/// Locks every page the process has and will map (`mlockall(MCL_CURRENT | MCL_FUTURE)`): none
+/// is paged out, so none faults back in. The error is the system's (no privilege: `EPERM`;
+/// over `RLIMIT_MEMLOCK`: `ENOMEM`).
+pub fn lock_memory() -> Result<(), std::io::Error> {
+    // SAFETY: mlockall takes flags only and changes no memory the program sees.
+    #[allow(unsafe_code)]
+    let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
     }
 }
 

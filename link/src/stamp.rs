@@ -30,7 +30,9 @@ impl Stamper {
     pub fn received(&mut self, stamp: &Stamp, rx_ns: u64) {
         self.peer_sent_ns = stamp.sent_ns;
         self.peer_rx_ns = rx_ns;
-        if let Some(rtt) = round_trip_ns(rx_ns, stamp) {
+        // An implausible echo is counted and dropped by the stream before this; here it
+        // would only leave the last round trip as it was.
+        if let Some(Ok(rtt)) = round_trip_ns(rx_ns, stamp) {
             self.last_rtt_ns = Some(rtt);
         }
     }

@@ -142,19 +142,23 @@ impl Exchange {
         }
     }
 
-    /// The error of a rig that answered no probe.
-    fn silent(&self) -> DriverError {
-        DriverError::Failed(format!("the rig at {} does not answer", self.peer))
+    /// The error of a rig that answered no probe, or of probes stopped (`going` false).
+    fn silent_or_stopped(&self, going: bool) -> DriverError {
+        if going {
+            DriverError::Failed(format!("the rig at {} does not answer", self.peer))
+        } else {
+            DriverError::Failed(format!(
+                "stopped while waiting for the rig at {}",
+                self.peer
+            ))
+        }
     }
 
     /// The reading the last command's reply carried, once.
     fn reply<T>(&self, pending: &mut Option<T>) -> Result<T, DriverError> {
-        pending.take().ok_or_else(|| {
-            DriverError::Missed(format!(
-                "no answer to command {} within the budget",
-                self.seq
-            ))
-        })
+        pending.take().ok_or(DriverError::Missed(
+            "no answer to the command within the budget",
+        ))
     }
 
     fn counts(&self) -> RigCounts {
@@ -210,9 +214,20 @@ impl UdpSlaveDriver {
     /// Asks the rig for its state without driving it; returns the sensors and the voltage the
     /// amplifier applies now. Each of the `attempts` waits up to [`PROBE_WAIT`] for its answer.
     pub fn probe(&mut self, attempts: u32) -> Result<(SlaveSensors, f64), DriverError> {
+        self.probe_while(attempts, || true)
+    }
+
+    /// [`Self::probe`], giving up as soon as `go_on` says so (a node asked to stop while it
+    /// waits: up to 1000 probes are ten seconds).
+    pub fn probe_while(
+        &mut self,
+        attempts: u32,
+        go_on: impl Fn() -> bool,
+    ) -> Result<(SlaveSensors, f64), DriverError> {
         let r = (0..attempts)
+            .take_while(|_| go_on())
             .find_map(|_| self.exchange(0.0, FLAG_PROBE))
-            .ok_or_else(|| self.x.silent())?;
+            .ok_or_else(|| self.x.silent_or_stopped(go_on()))?;
         Ok((
             SlaveSensors {
                 x_um: r.x_um,
@@ -315,9 +330,19 @@ impl UdpMasterDriver {
 
     /// Waits until the rig answers a probe: each of the `attempts` waits up to [`PROBE_WAIT`].
     pub fn probe(&mut self, attempts: u32) -> Result<MasterSensors, DriverError> {
+        self.probe_while(attempts, || true)
+    }
+
+    /// [`Self::probe`], giving up as soon as `go_on` says so.
+    pub fn probe_while(
+        &mut self,
+        attempts: u32,
+        go_on: impl Fn() -> bool,
+    ) -> Result<MasterSensors, DriverError> {
         (0..attempts)
+            .take_while(|_| go_on())
             .find_map(|_| self.exchange(0.0, FLAG_PROBE))
-            .ok_or_else(|| self.x.silent())
+            .ok_or_else(|| self.x.silent_or_stopped(go_on()))
     }
 
     /// One command outside a node's loop (`teleop calibrate --role master`): sends the torque

@@ -116,7 +116,7 @@ fn run_cli(args: &MasterArgs) -> CliResult {
             .map_err(|e| CliError::bad_input(format!("udp driver: {e}")))?;
             tracing::info!("waiting for the rig at {}", cfg.master.driver.peer);
             let first = d
-                .probe(1000)
+                .probe_while(1000, || !shutdown.requested())
                 .map_err(|e| CliError::failure(format!("udp driver: {e}")))?;
             (Box::new(d), first)
         }

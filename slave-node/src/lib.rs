@@ -142,7 +142,7 @@ fn run_cli(args: &SlaveArgs) -> CliResult {
                 .map_err(|e| CliError::bad_input(format!("udp driver: {e}")))?;
             tracing::info!("waiting for the rig at {}", cfg.slave.driver.peer);
             let (first, v0) = d
-                .probe(1000)
+                .probe_while(1000, || !shutdown.requested())
                 .map_err(|e| CliError::failure(format!("udp driver: {e}")))?;
             tracing::info!(
                 "rig answers: stage at {:.3} um, amplifier at {:.2} V",

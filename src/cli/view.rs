@@ -189,7 +189,7 @@ impl Echoes {
                 echo_ns,
                 echo_hold_ns,
             };
-            round_trip_ns(rx, &stamp)
+            round_trip_ns(rx, &stamp).and_then(Result::ok)
         });
         if rtt.is_some() {
             self.rtt_ns = rtt;

@@ -32,9 +32,10 @@ pub struct SlaveSensors {
 /// Why a driver could not deliver a reading or take a command.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DriverError {
-    /// No (valid) reading this period; the node may reuse the last good one for a while.
+    /// No (valid) reading this period; the node may reuse the last good one for a while. The
+    /// reason is static: a miss happens in the loop, which does not allocate.
     #[error("no reading from the hardware this period ({0})")]
-    Missed(String),
+    Missed(&'static str),
     /// The hardware is gone.
     #[error("hardware failure: {0}")]
     Failed(String),
