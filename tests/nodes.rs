@@ -179,7 +179,11 @@ fn demo_over_udp_with_5_percent_loss_matches_the_simulator() {
     let _g = heavy();
     let dir = tempfile::tempdir().unwrap();
     // With the nodes' memory locked (`link.lock_memory`), as a deployment would run them.
-    std::fs::write(dir.path().join("locked.toml"), "[link]\nlock_memory = true\n").unwrap();
+    std::fs::write(
+        dir.path().join("locked.toml"),
+        "[link]\nlock_memory = true\n",
+    )
+    .unwrap();
     let j = demo_matches_sim(
         dir.path(),
         &[
