@@ -519,6 +519,18 @@ fn outputs_never_replace_inputs_and_keep_what_the_file_was() {
     assert!(meta.file_type().is_symlink(), "the link was replaced");
     let mode = fs::metadata(d.join("m.json")).unwrap().permissions().mode();
     assert_eq!(mode & 0o777, 0o640);
+    // A dangling link names the file to create.
+    std::os::unix::fs::symlink("fresh.json", d.join("next.json")).unwrap();
+    ok(&out(&[
+        "identify",
+        "--input",
+        "saw.csv",
+        "--output",
+        "next.json",
+    ]));
+    assert_eq!(fs::read_to_string(d.join("fresh.json")).unwrap(), model);
+    let next = fs::symlink_metadata(d.join("next.json")).unwrap();
+    assert!(next.file_type().is_symlink());
     assert_eq!(fs::read_to_string(d.join("m.json")).unwrap(), model);
 
     // A byte-order mark (a spreadsheet's export) does not rename the first column.

@@ -44,7 +44,14 @@ impl Staged {
         let fail = |e| io_error(path, e);
         let is_link = std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink());
         let target = if is_link {
-            std::fs::canonicalize(path).map_err(fail)?
+            // A dangling link names the file to create: one hop, relative to the link's folder.
+            match std::fs::canonicalize(path) {
+                Ok(t) => t,
+                Err(_) => {
+                    let t = std::fs::read_link(path).map_err(fail)?;
+                    path.parent().unwrap_or(Path::new(".")).join(t)
+                }
+            }
         } else {
             path.to_path_buf()
         };
