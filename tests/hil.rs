@@ -1085,3 +1085,91 @@ fn a_node_waiting_for_its_rig_stops_when_told() {
         );
     }
 }
+
+/// `teleop plant serve` serves one node: a valid command from a second address is dropped
+/// unanswered and counted (`rejected_sender`), so is a replayed older sequence number
+/// (`rejected_stale`), neither reaches the plant; once the first node has been silent for the
+/// plant's `PEER_IDLE`, another (a restarted node, counting from 1 again) is served.
+#[test]
+fn plant_serve_serves_one_peer_and_drops_other_senders_and_stale_commands() {
+    use std::net::UdpSocket;
+    use teleop_common::hil_packet::{
+        SlaveCommandPacket, SlaveSensorPacket, FLAG_PROBE, SLAVE_COMMAND_LEN,
+    };
+    let _g = crate::util::cpu_bound();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (mut plant, rig) = plant_serve(
+        d,
+        "plant",
+        &["--role", "slave", "--scenario", "free-motion"],
+    );
+    let node = |wait_ms: u64| {
+        let s = UdpSocket::bind("127.0.0.1:0").unwrap();
+        s.set_read_timeout(Some(Duration::from_millis(wait_ms)))
+            .unwrap();
+        s
+    };
+    // The answer to one command, or None when none comes within the socket's timeout.
+    let send = |s: &UdpSocket, seq: u64, voltage_v: f64, flags: u8| {
+        let mut b = [0u8; SLAVE_COMMAND_LEN];
+        SlaveCommandPacket {
+            flags,
+            seq,
+            node_time_ns: 0,
+            voltage_v,
+            period_s: 1e-4,
+        }
+        .encode(&mut b);
+        s.send_to(&b, &rig).unwrap();
+        let mut r = [0u8; 128];
+        let (n, _) = s.recv_from(&mut r).ok()?;
+        Some(SlaveSensorPacket::decode(&r[..n]).unwrap())
+    };
+    let a = node(2000);
+    let b = node(300);
+    assert_eq!(send(&a, 1, 60.0, 0).unwrap().applied_v, 60.0);
+    assert!(
+        send(&b, 1, 5.0, 0).is_none(),
+        "a second sender is not answered"
+    );
+    let p = send(&a, 2, 0.0, FLAG_PROBE).unwrap();
+    assert_eq!(p.applied_v, 60.0, "the second sender's 5 V was not applied");
+    assert_eq!(send(&a, 3, 10.0, 0).unwrap().applied_v, 10.0);
+    // A replay of an older sequence number (from the peer's own address) is not answered...
+    let mut old = [0u8; SLAVE_COMMAND_LEN];
+    SlaveCommandPacket {
+        flags: 0,
+        seq: 2,
+        node_time_ns: 0,
+        voltage_v: 90.0,
+        period_s: 1e-4,
+    }
+    .encode(&mut old);
+    a.send_to(&old, &rig).unwrap();
+    // ...and not applied: the next probe finds 10 V held.
+    let p = send(&a, 4, 0.0, FLAG_PROBE).unwrap();
+    assert_eq!(
+        (p.seq, p.applied_v),
+        (4, 10.0),
+        "the replayed 90 V was not applied"
+    );
+    // The first node goes silent: past the idle time a new node (seq from 1) is served.
+    std::thread::sleep(teleop_link::plant_server::PEER_IDLE + Duration::from_millis(200));
+    let p = send(&b, 1, 0.0, FLAG_PROBE).expect("a new node after the silence is served");
+    assert_eq!((p.seq, p.applied_v), (1, 10.0));
+    assert_eq!(send(&b, 2, 20.0, 0).unwrap().applied_v, 20.0);
+    assert!(
+        send(&node(300), 1, 0.0, FLAG_PROBE).is_none(),
+        "now the new node is the peer"
+    );
+    assert!(plant.stop(Duration::from_secs(10)).unwrap().success());
+    let c = plant
+        .wait_line("PLANT SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    assert_eq!(c["rejected_sender"], 2, "{c}");
+    assert_eq!(c["rejected_stale"], 1, "{c}");
+    assert_eq!(c["peers"], 2, "{c}");
+    assert_eq!(c["commands"], 6, "{c}");
+    assert_eq!(c["replies"], 6, "{c}");
+}

@@ -171,3 +171,109 @@ fn port_in_use_is_a_clear_runtime_error() {
         "{err}"
     );
 }
+
+/// A control client that announces a 60 000-byte body, sends one byte and holds: `netem ctl
+/// stats` from another client still answers at once, and SIGTERM ends netem promptly while
+/// that client is still connected.
+#[test]
+fn a_stuck_control_client_blocks_neither_the_api_nor_sigterm() {
+    let _g = crate::util::cpu_bound();
+    let dir = tempfile::tempdir().unwrap();
+    let echo = tcp_echo();
+    let link = format!("t1@tcp/127.0.0.1:0=tcp/{echo}");
+    let args = ["--link", &link, "--control", "127.0.0.1:0", "--seed", "7"];
+    let mut p = start(dir.path(), "netem", &[], &bin("netem"), &args);
+    let line = p
+        .wait_line("NETEM READY ", Duration::from_secs(10))
+        .unwrap();
+    let ready: Ready = serde_json::from_value(line).expect("a READY line");
+    let control = ready.control.clone().unwrap();
+    let mut stuck = TcpStream::connect(&control).unwrap();
+    stuck
+        .write_all(b"PATCH /settings HTTP/1.1\r\nHost: x\r\nContent-Length: 60000\r\n\r\n{")
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(200));
+    let t = Instant::now();
+    let (code, out, err) = netem(&["ctl", "--control", &control, "stats"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("\"links\""), "{out}");
+    assert!(t.elapsed() < Duration::from_secs(3), "{:?}", t.elapsed());
+    let t = Instant::now();
+    let status = p
+        .stop(Duration::from_secs(10))
+        .expect("exits after SIGTERM");
+    assert_eq!(status.code(), Some(0));
+    assert!(
+        t.elapsed() < Duration::from_secs(2),
+        "SIGTERM took {:?} with a stuck client",
+        t.elapsed()
+    );
+    drop(stuck);
+}
+
+/// A UDP flood into a 20 s delay with no rate limit: what netem holds stays within
+/// `queue_bytes` (each datagram costing its size + 64 bytes), the rest is dropped and counted
+/// in `dropped_queue`.
+#[test]
+fn a_udp_flood_into_a_long_delay_is_bounded_by_queue_bytes() {
+    let _g = crate::util::cpu_bound();
+    let dir = tempfile::tempdir().unwrap();
+    let sink = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let link = format!("u@udp/127.0.0.1:0=udp/{}", sink.local_addr().unwrap());
+    let args = [
+        "--link",
+        &link,
+        "--control",
+        "127.0.0.1:0",
+        "--set",
+        "delay_ms=20000",
+        "--set",
+        "queue_bytes=200000",
+    ];
+    let mut p = start(dir.path(), "netem", &[], &bin("netem"), &args);
+    let line = p
+        .wait_line("NETEM READY ", Duration::from_secs(10))
+        .unwrap();
+    let ready: Ready = serde_json::from_value(line).expect("a READY line");
+    let control = ready.control.clone().unwrap();
+    let listen = ready.links[0]
+        .listen
+        .strip_prefix("udp/")
+        .unwrap()
+        .to_string();
+    let flood = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let n = 5000u64;
+    for _ in 0..n {
+        flood.send_to(&[7u8; 1000], &listen).unwrap();
+    }
+    let stats = || {
+        let (code, out, err) = netem(&["ctl", "--control", &control, "stats"]);
+        assert_eq!(code, 0, "{err}");
+        serde_json::from_str::<serde_json::Value>(&out).unwrap()["links"][0]["up"].clone()
+    };
+    // Until netem has read all that reached it (the kernel may drop some of a flood).
+    let t = Instant::now();
+    let mut up = stats();
+    loop {
+        std::thread::sleep(Duration::from_millis(200));
+        let next = stats();
+        let done = next["packets_in"] == up["packets_in"];
+        up = next;
+        if done || t.elapsed() > Duration::from_secs(10) {
+            break;
+        }
+    }
+    let (arrived, queued, dropped) = (
+        up["packets_in"].as_u64().unwrap(),
+        up["queued"].as_u64().unwrap(),
+        up["dropped_queue"].as_u64().unwrap(),
+    );
+    assert!(arrived > 1000, "{up}");
+    assert!(queued <= 200_000 / 1064, "{up}");
+    assert_eq!(queued + dropped, arrived, "{up}");
+    assert!(dropped >= arrived - 200_000 / 1064, "{up}");
+    let status = p
+        .stop(Duration::from_secs(10))
+        .expect("exits after SIGTERM");
+    assert_eq!(status.code(), Some(0));
+}

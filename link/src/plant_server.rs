@@ -3,6 +3,16 @@
 //! previous one (under the previous command: the amplifier holds its output), then measures,
 //! answers, and applies the new command. The plant thus evolves on this process's own clock,
 //! as a real rig does, whatever the node's timing.
+//!
+//! The rig serves one node at a time, its *peer*: the sender of the first valid command, and
+//! then of every command it accepts. A valid command from another address is dropped unanswered
+//! and counted (`rejected_sender`), and so is one of the peer's whose sequence number is not
+//! newer than the last one applied (`rejected_stale`: a replay, a network duplicate, a command
+//! overtaken by a newer one). Once the peer has sent no accepted command for [`PEER_IDLE`], the
+//! next valid command, from any address and with any sequence number, starts a new peer: a node
+//! that restarts (on the same port or another, its sequence numbers from 1 again) is served after
+//! at most that long, well within its probes' patience (each node probes for up to 10 s,
+//! `teleop calibrate` for 3 s). `peers` counts the peers served.
 
 use std::net::{SocketAddr, UdpSocket};
 use std::time::Duration;
@@ -53,6 +63,59 @@ pub struct PlantCounts {
     pub longest_gap_s: f64,
     /// Replies turned into garbage on purpose (`Faults`).
     pub garbage: u64,
+    /// Valid commands from an address other than the peer's, dropped unanswered.
+    pub rejected_sender: u64,
+    /// The peer's commands whose sequence number was not newer than the last accepted one,
+    /// dropped unanswered.
+    pub rejected_stale: u64,
+    /// Peers served: 1 for one node's run, one more per restart or takeover.
+    pub peers: u64,
+}
+
+/// How long the peer must have been silent (no accepted command) before another sender, or the
+/// same one starting its sequence numbers over, becomes the peer.
+pub const PEER_IDLE: Duration = Duration::from_millis(500);
+
+/// The node the rig serves.
+#[derive(Debug, Clone, Copy)]
+struct Peer {
+    addr: SocketAddr,
+    last_seq: u64,
+    last_ns: u64,
+}
+
+/// What to do with a valid command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Admission {
+    /// The first command of a new peer.
+    NewPeer,
+    Accept,
+    OtherSender,
+    Stale,
+}
+
+/// Decides on a valid command `seq` from `from` at `now_ns`, updating the peer when accepted.
+fn admit(peer: &mut Option<Peer>, from: SocketAddr, seq: u64, now_ns: u64) -> Admission {
+    if let Some(p) = peer.as_mut() {
+        let live = now_ns.saturating_sub(p.last_ns) < PEER_IDLE.as_nanos() as u64;
+        if live {
+            if from != p.addr {
+                return Admission::OtherSender;
+            }
+            if seq <= p.last_seq {
+                return Admission::Stale;
+            }
+            p.last_seq = seq;
+            p.last_ns = now_ns;
+            return Admission::Accept;
+        }
+    }
+    *peer = Some(Peer {
+        addr: from,
+        last_seq: seq,
+        last_ns: now_ns,
+    });
+    Admission::NewPeer
 }
 
 impl PlantCounts {
@@ -62,6 +125,25 @@ impl PlantCounts {
             PacketError::Version(_) => self.rejected_version += 1,
             PacketError::Kind { .. } => self.rejected_kind += 1,
             PacketError::NonFinite => self.rejected_non_finite += 1,
+        }
+    }
+
+    /// [`admit`], counting a refusal or a new peer; true when the command is to be served.
+    fn admitted(&mut self, peer: &mut Option<Peer>, from: SocketAddr, seq: u64, now: u64) -> bool {
+        match admit(peer, from, seq, now) {
+            Admission::NewPeer => {
+                self.peers += 1;
+                true
+            }
+            Admission::Accept => true,
+            Admission::OtherSender => {
+                self.rejected_sender += 1;
+                false
+            }
+            Admission::Stale => {
+                self.rejected_stale += 1;
+                false
+            }
         }
     }
 }
@@ -127,6 +209,7 @@ pub fn serve_with(
     // The last `age + 1` measurements, oldest first.
     let mut aged: std::collections::VecDeque<teleop_common::driver::SlaveSensors> =
         std::collections::VecDeque::with_capacity(age + 1);
+    let mut peer: Option<Peer> = None;
     while !shutdown.requested() {
         let (n, from): (usize, SocketAddr) = match socket.recv_from(&mut buf) {
             Ok(r) => r,
@@ -148,6 +231,7 @@ pub fn serve_with(
         let bytes = &buf[..n];
         let reply: Option<Vec<u8>> = match &mut plant {
             Plant::Slave(p) => match SlaveCommandPacket::decode(bytes) {
+                Ok(cmd) if !counts.admitted(&mut peer, from, cmd.seq, now) => None,
                 Ok(cmd) => {
                     counts.commands += 1;
                     last_ns = Some(now);
@@ -181,6 +265,7 @@ pub fn serve_with(
                 }
             },
             Plant::Master(p) => match MasterCommandPacket::decode(bytes) {
+                Ok(cmd) if !counts.admitted(&mut peer, from, cmd.seq, now) => None,
                 Ok(cmd) => {
                     counts.commands += 1;
                     last_ns = Some(now);
@@ -344,5 +429,36 @@ mod tests {
         assert!(a.abs() < 1.0 && b.abs() < 1.0, "{a} {b}: one command old");
         assert!(c > 30.0, "60 V held since the first command: {c} um");
         rig.stop();
+    }
+
+    /// One peer at a time: another sender is refused while the peer is live, a sequence number
+    /// that is not newer is refused, and after [`PEER_IDLE`] of silence anyone (a restarted node
+    /// counting from 1 again) becomes the peer.
+    #[test]
+    fn admission_serves_one_peer_newer_commands_and_a_restart_after_silence() {
+        let a: SocketAddr = "127.0.0.1:1000".parse().unwrap();
+        let b: SocketAddr = "127.0.0.1:2000".parse().unwrap();
+        let idle = PEER_IDLE.as_nanos() as u64;
+        let mut peer = None;
+        let t0 = 1_000_000;
+        assert_eq!(admit(&mut peer, a, 1, t0), Admission::NewPeer);
+        assert_eq!(admit(&mut peer, b, 1, t0 + 1), Admission::OtherSender);
+        assert_eq!(admit(&mut peer, a, 3, t0 + 2), Admission::Accept);
+        assert_eq!(admit(&mut peer, a, 2, t0 + 3), Admission::Stale);
+        assert_eq!(admit(&mut peer, a, 3, t0 + 4), Admission::Stale);
+        // Refused packets do not keep the peer alive; accepted ones do.
+        assert_eq!(admit(&mut peer, a, 4, t0 + idle - 1), Admission::Accept);
+        assert_eq!(
+            admit(&mut peer, b, 9, t0 + 2 * idle - 2),
+            Admission::OtherSender
+        );
+        // Silent for PEER_IDLE: the same address starting over is a new peer...
+        let t1 = t0 + 2 * idle;
+        assert_eq!(admit(&mut peer, a, 1, t1), Admission::NewPeer);
+        assert_eq!(admit(&mut peer, a, 2, t1 + 1), Admission::Accept);
+        // ...and so is another address.
+        let t2 = t1 + 1 + idle;
+        assert_eq!(admit(&mut peer, b, 7, t2), Admission::NewPeer);
+        assert_eq!(admit(&mut peer, a, 8, t2 + 1), Admission::OtherSender);
     }
 }

@@ -9,21 +9,40 @@
 //! | GET | `/stats` | per link and direction counters and delay percentiles |
 //! | DELETE | `/stats` | reset counters and delay windows |
 
-use std::io::Read;
-use std::net::{SocketAddr, TcpListener};
+//!
+//! The server is a small HTTP/1.1 one (one request per connection, answered
+//! with `Connection: close`) built so that no client can stall it: each
+//! connection is handled on its own short-lived thread, at most
+//! [`MAX_HANDLERS`] at a time (beyond that: 503 at once); a request's head and
+//! body must arrive within [`REQUEST_DEADLINE`] (else 408 and the connection
+//! is closed); heads over [`MAX_HEAD`] get 431, bodies over [`MAX_BODY`] 413,
+//! chunked bodies 411. Each refusal is counted in `GET /stats` → `control`.
+//! Shutdown never waits for a handler: the accept loop polls the stop flag,
+//! and a handler ends by its deadline at the latest.
+
+use std::io::{ErrorKind, Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
-use tiny_http::{Header, Method, Response, Server};
 
 use crate::settings::Settings;
-use crate::stats::Stats;
+use crate::stats::{ControlReject, Stats};
 use crate::{spawn_named, Inner, Ready};
 
 /// Request bodies above this are refused (settings are tiny).
-const MAX_BODY: u64 = 64 * 1024;
+pub const MAX_BODY: u64 = 64 * 1024;
+/// Request line + headers above this are refused.
+pub const MAX_HEAD: usize = 16 * 1024;
+/// The whole request (head and body) must arrive within this.
+pub const REQUEST_DEADLINE: Duration = Duration::from_secs(3);
+/// Connections handled at once; more are answered 503 right away.
+pub const MAX_HANDLERS: usize = 16;
+/// How often the accept loop looks at the stop flag.
+const ACCEPT_POLL: Duration = Duration::from_millis(10);
 
 pub(crate) struct Bound {
     pub addr: SocketAddr,
@@ -38,29 +57,274 @@ pub(crate) fn bind(addr: SocketAddr) -> std::io::Result<Bound> {
     })
 }
 
+/// Decrements the handler count when a handler ends (or fails to start).
+struct Slot(Arc<AtomicUsize>);
+impl Drop for Slot {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
 pub(crate) fn spawn(inner: Arc<Inner>, b: Bound, ready: Ready) -> std::io::Result<JoinHandle<()>> {
-    let server = Server::from_listener(b.listener, None).map_err(std::io::Error::other)?;
+    b.listener.set_nonblocking(true)?;
+    let listener = b.listener;
+    let ready = Arc::new(ready);
     spawn_named("netem-control".into(), move || {
+        let active = Arc::new(AtomicUsize::new(0));
         while !inner.stopped() {
-            match server.recv_timeout(Duration::from_millis(100)) {
-                Ok(Some(req)) => handle(&inner, &ready, req),
-                Ok(None) => {}
-                Err(e) => {
-                    tracing::warn!("control API: {e}");
-                    std::thread::sleep(Duration::from_millis(10));
+            let (stream, peer) = match listener.accept() {
+                Ok(c) => c,
+                Err(e) if e.kind() == ErrorKind::WouldBlock => {
+                    std::thread::sleep(ACCEPT_POLL);
+                    continue;
                 }
+                Err(e) if e.kind() == ErrorKind::Interrupted => continue,
+                Err(e) => {
+                    // E.g. out of file descriptors: back off, keep serving.
+                    tracing::warn!("control API: accept: {e}");
+                    std::thread::sleep(Duration::from_millis(50));
+                    continue;
+                }
+            };
+            let _ = stream.set_nonblocking(false);
+            let _ = stream.set_nodelay(true);
+            let _ = stream.set_write_timeout(Some(REQUEST_DEADLINE));
+            if active.fetch_add(1, Ordering::AcqRel) >= MAX_HANDLERS {
+                let _slot = Slot(active.clone());
+                inner.control.rejected(ControlReject::Busy);
+                tracing::debug!("control API: busy, refusing {peer}");
+                let _ = stream.set_write_timeout(Some(Duration::from_millis(100)));
+                write_response(
+                    &stream,
+                    503,
+                    &error("", "busy: too many control connections, retry"),
+                );
+                continue;
+            }
+            let slot = Slot(active.clone());
+            let (inner2, ready2) = (inner.clone(), ready.clone());
+            let r = spawn_named("netem-control-conn".into(), move || {
+                let _slot = slot;
+                serve_connection(&inner2, &ready2, stream, peer);
+            });
+            if let Err(e) = r {
+                // The closure (stream and slot) was dropped: the client sees a close.
+                tracing::warn!("control API: cannot start a handler: {e}");
+                inner.control.rejected(ControlReject::Busy);
             }
         }
     })
 }
 
-fn respond(req: tiny_http::Request, code: u16, body: &Value) {
-    let text = serde_json::to_string_pretty(body).unwrap_or_else(|_| "{}".into()) + "\n";
-    let mut resp = Response::from_string(text).with_status_code(code);
-    if let Ok(h) = Header::from_bytes("Content-Type", "application/json") {
-        resp.add_header(h);
+/// A request as read off the wire.
+#[derive(Debug)]
+struct Request {
+    method: String,
+    path: String,
+    body: Vec<u8>,
+}
+
+/// Why a request could not be read: the status to answer (None: just close).
+#[derive(Debug)]
+struct ReadError {
+    why: Option<ControlReject>,
+    status: Option<u16>,
+    msg: String,
+}
+
+impl ReadError {
+    fn new(why: ControlReject, status: u16, msg: impl Into<String>) -> Self {
+        Self {
+            why: Some(why),
+            status: Some(status),
+            msg: msg.into(),
+        }
     }
-    if let Err(e) = req.respond(resp) {
+    /// The client went away before sending a whole request (not counted).
+    fn closed() -> Self {
+        Self {
+            why: None,
+            status: None,
+            msg: String::new(),
+        }
+    }
+}
+
+/// Reads into `buf` (appending up to `max` more bytes) before `deadline`; 0 = EOF.
+fn read_some(
+    s: &mut TcpStream,
+    buf: &mut Vec<u8>,
+    max: usize,
+    deadline: Instant,
+) -> Result<usize, ReadError> {
+    let timeout = || ReadError::new(ControlReject::Timeout, 408, "request not complete in time");
+    let mut chunk = [0u8; 4096];
+    let want = max.min(chunk.len());
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(timeout());
+        }
+        if s.set_read_timeout(Some(left)).is_err() {
+            return Err(ReadError::closed());
+        }
+        match s.read(&mut chunk[..want]) {
+            Ok(n) => {
+                buf.extend_from_slice(&chunk[..n]);
+                return Ok(n);
+            }
+            Err(e) if e.kind() == ErrorKind::Interrupted => {}
+            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {
+                return Err(timeout())
+            }
+            Err(_) => return Err(ReadError::closed()),
+        }
+    }
+}
+
+/// Reads one request (head and `Content-Length` body) before `deadline`.
+fn read_request(s: &mut TcpStream, deadline: Instant) -> Result<Request, ReadError> {
+    let mut buf = Vec::with_capacity(1024);
+    let head_end = loop {
+        if let Some(i) = find(&buf, b"\r\n\r\n") {
+            break i;
+        }
+        if buf.len() > MAX_HEAD {
+            return Err(ReadError::new(
+                ControlReject::TooLarge,
+                431,
+                format!("request head over {MAX_HEAD} bytes"),
+            ));
+        }
+        let room = MAX_HEAD + 4 - buf.len();
+        if read_some(s, &mut buf, room, deadline)? == 0 {
+            return Err(if buf.is_empty() {
+                ReadError::closed()
+            } else {
+                ReadError::new(
+                    ControlReject::Malformed,
+                    400,
+                    "connection closed mid-request",
+                )
+            });
+        }
+    };
+    let bad = |m: &str| ReadError::new(ControlReject::Malformed, 400, m);
+    let head =
+        std::str::from_utf8(&buf[..head_end]).map_err(|_| bad("request head is not UTF-8"))?;
+    let mut lines = head.split("\r\n");
+    let mut first = lines.next().unwrap_or("").split(' ');
+    let (Some(method), Some(target), Some(version), None) =
+        (first.next(), first.next(), first.next(), first.next())
+    else {
+        return Err(bad("malformed request line"));
+    };
+    if method.is_empty() || !version.starts_with("HTTP/1.") || !target.starts_with('/') {
+        return Err(bad("malformed request line"));
+    }
+    let (method, path) = (method.to_string(), target.to_string());
+    let mut length: Option<u64> = None;
+    let mut expect_continue = false;
+    for line in lines {
+        let Some((name, value)) = line.split_once(':') else {
+            return Err(bad("malformed header line"));
+        };
+        let value = value.trim();
+        if name.eq_ignore_ascii_case("content-length") {
+            let n: u64 = value.parse().map_err(|_| bad("bad Content-Length"))?;
+            if length.is_some_and(|l| l != n) {
+                return Err(bad("conflicting Content-Length headers"));
+            }
+            length = Some(n);
+        } else if name.eq_ignore_ascii_case("transfer-encoding")
+            && !value.eq_ignore_ascii_case("identity")
+        {
+            return Err(ReadError::new(
+                ControlReject::Malformed,
+                411,
+                "chunked bodies are not supported: send Content-Length",
+            ));
+        } else if name.eq_ignore_ascii_case("expect") && value.eq_ignore_ascii_case("100-continue")
+        {
+            expect_continue = true;
+        }
+    }
+    let length = length.unwrap_or(0);
+    if length > MAX_BODY {
+        return Err(ReadError::new(
+            ControlReject::TooLarge,
+            413,
+            format!("body of {length} bytes, at most {MAX_BODY}"),
+        ));
+    }
+    if expect_continue && length > 0 {
+        let _ = s.write_all(b"HTTP/1.1 100 Continue\r\n\r\n");
+    }
+    let length = length as usize;
+    let mut body = buf.split_off(head_end + 4);
+    body.truncate(length);
+    while body.len() < length {
+        let room = length - body.len();
+        if read_some(s, &mut body, room, deadline)? == 0 {
+            return Err(bad("connection closed before the whole body"));
+        }
+    }
+    Ok(Request { method, path, body })
+}
+
+fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
+    hay.windows(needle.len()).position(|w| w == needle)
+}
+
+fn serve_connection(inner: &Inner, ready: &Ready, mut s: TcpStream, peer: SocketAddr) {
+    let deadline = Instant::now() + REQUEST_DEADLINE;
+    match read_request(&mut s, deadline) {
+        Ok(req) => {
+            inner.control.request();
+            let (code, body) = handle(inner, ready, &req);
+            write_response(&s, code, &body);
+        }
+        Err(e) => {
+            if let Some(why) = e.why {
+                inner.control.rejected(why);
+                tracing::debug!("control API: {peer}: {}", e.msg);
+            }
+            if let Some(code) = e.status {
+                let _ = s.set_write_timeout(Some(Duration::from_millis(200)));
+                write_response(&s, code, &error("", &e.msg));
+            }
+        }
+    }
+    let _ = s.shutdown(std::net::Shutdown::Write);
+}
+
+fn reason(code: u16) -> &'static str {
+    match code {
+        200 => "OK",
+        400 => "Bad Request",
+        404 => "Not Found",
+        405 => "Method Not Allowed",
+        408 => "Request Timeout",
+        411 => "Length Required",
+        413 => "Payload Too Large",
+        431 => "Request Header Fields Too Large",
+        503 => "Service Unavailable",
+        _ => "",
+    }
+}
+
+fn write_response(mut s: &TcpStream, code: u16, body: &Value) {
+    let text = serde_json::to_string_pretty(body).unwrap_or_else(|_| "{}".into()) + "\n";
+    let head = format!(
+        "HTTP/1.1 {code} {}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+        reason(code),
+        text.len()
+    );
+    if let Err(e) = s
+        .write_all(head.as_bytes())
+        .and_then(|_| s.write_all(text.as_bytes()))
+        .and_then(|_| s.flush())
+    {
         tracing::debug!("control API: response not sent: {e}");
     }
 }
@@ -69,66 +333,51 @@ fn error(key: &str, msg: &str) -> Value {
     json!({ "error": if key.is_empty() { msg.to_string() } else { format!("{key}: {msg}") }, "key": key })
 }
 
-fn handle(inner: &Inner, ready: &Ready, mut req: tiny_http::Request) {
+fn handle(inner: &Inner, ready: &Ready, req: &Request) -> (u16, Value) {
     let path = req
-        .url()
+        .path
         .split('?')
         .next()
         .unwrap_or("")
         .trim_end_matches('/');
-    let path = if path.is_empty() { "/" } else { path }.to_string();
-    let method = req.method().clone();
+    let path = if path.is_empty() { "/" } else { path };
+    let method = req.method.as_str();
     tracing::debug!("control API: {method} {path}");
-    match (&method, path.as_str()) {
-        (Method::Get, "/") => respond(req, 200, &serde_json::to_value(ready).unwrap_or_default()),
-        (Method::Get, "/settings") => respond(
-            req,
+    match (method, path) {
+        ("GET", "/") => (200, serde_json::to_value(ready).unwrap_or_default()),
+        ("GET", "/settings") => (
             200,
-            &serde_json::to_value(inner.settings()).unwrap_or_default(),
+            serde_json::to_value(inner.settings()).unwrap_or_default(),
         ),
-        (Method::Patch | Method::Put | Method::Post, "/settings") => {
-            let mut body = String::new();
-            if let Err(e) = req.as_reader().take(MAX_BODY).read_to_string(&mut body) {
-                return respond(req, 400, &error("", &format!("cannot read body: {e}")));
-            }
-            let patch: Value = match serde_json::from_str(&body) {
+        ("PATCH" | "PUT" | "POST", "/settings") => {
+            let patch: Value = match serde_json::from_slice(&req.body) {
                 Ok(v) => v,
-                Err(e) => return respond(req, 400, &error("", &format!("invalid JSON: {e}"))),
+                Err(e) => return (400, error("", &format!("invalid JSON: {e}"))),
             };
             match inner.update(&patch) {
-                Ok(warnings) => respond(
-                    req,
+                Ok(warnings) => (
                     200,
-                    &json!({ "settings": inner.settings(), "warnings": warnings }),
+                    json!({ "settings": inner.settings(), "warnings": warnings }),
                 ),
-                Err(e) => respond(req, 400, &error(&e.key, &e.msg)),
+                Err(e) => (400, error(&e.key, &e.msg)),
             }
         }
-        (Method::Delete, "/settings") => {
+        ("DELETE", "/settings") => {
             let v = serde_json::to_value(Settings::default()).unwrap_or_default();
             match inner.update(&v) {
-                Ok(w) => respond(
-                    req,
-                    200,
-                    &json!({ "settings": inner.settings(), "warnings": w }),
-                ),
-                Err(e) => respond(req, 400, &error(&e.key, &e.msg)),
+                Ok(w) => (200, json!({ "settings": inner.settings(), "warnings": w })),
+                Err(e) => (400, error(&e.key, &e.msg)),
             }
         }
-        (Method::Get, "/stats") => respond(
-            req,
-            200,
-            &serde_json::to_value(inner.stats()).unwrap_or_default(),
-        ),
-        (Method::Delete, "/stats") => {
+        ("GET", "/stats") => (200, serde_json::to_value(inner.stats()).unwrap_or_default()),
+        ("DELETE", "/stats") => {
             inner.reset_stats();
-            respond(req, 200, &json!({ "reset": true }))
+            (200, json!({ "reset": true }))
         }
-        (_, "/" | "/settings" | "/stats") => respond(req, 405, &error("", "method not allowed")),
-        _ => respond(
-            req,
+        (_, "/" | "/settings" | "/stats") => (405, error("", "method not allowed")),
+        _ => (
             404,
-            &error(
+            error(
                 "",
                 "not found (try GET /settings, PATCH /settings, GET /stats)",
             ),

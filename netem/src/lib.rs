@@ -134,6 +134,7 @@ pub(crate) struct Inner {
     pub release: release::ReleaseTiming,
     pub started: Instant,
     pub links: Vec<LinkInfo>,
+    pub control: stats::ControlCounters,
 }
 
 pub(crate) struct LinkInfo {
@@ -210,10 +211,12 @@ impl Inner {
                     down: l.counters.down.snapshot(),
                 })
                 .collect(),
+            control: self.control.snapshot(),
         }
     }
 
     pub fn reset_stats(&self) {
+        self.control.reset();
         for l in &self.links {
             l.counters.up.reset();
             l.counters.down.reset();
@@ -308,6 +311,7 @@ impl Netem {
             },
             started: Instant::now(),
             links,
+            control: Default::default(),
         });
         let control_addr = control.as_ref().map(|c| c.addr);
         let ready = Ready {

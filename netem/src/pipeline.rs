@@ -14,10 +14,18 @@
 //! 3. delay + jitter (optionally AR(1)-correlated), clamped at >= 0;
 //! 4. datagrams: `reorder` → skip the delay; `duplicate` → a second copy with
 //!    an independent jitter sample; streams: release = max(previous release, T)
-//!    so bytes are never reordered.
+//!    so bytes are never reordered;
+//! 5. datagrams: everything held for later release (rate queue and delay line
+//!    together, each datagram costing its size + [`DATAGRAM_OVERHEAD`]) stays
+//!    within `queue_bytes`, rate limit or not: a datagram that does not fit is
+//!    dropped ([`DropCause::Queue`]; a duplicate that does not fit is not sent).
+//!    Like Linux netem's `limit`, this bounds the memory a flood can take.
 //!
 //! A fixed number of random draws is consumed per packet whatever the
 //! settings, so changing one knob does not reshuffle the others' decisions.
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -39,7 +47,8 @@ pub enum DropCause {
     Loss,
     /// Partition switch.
     Blackhole,
-    /// Rate limiter queue full.
+    /// Queue full: the rate limiter's FIFO, or all datagrams held (delay line
+    /// included) would exceed `queue_bytes`.
     Queue,
 }
 
@@ -65,6 +74,11 @@ const PARETO_ALPHA: f64 = 3.0;
 /// Cap on standardized jitter samples so a Pareto draw cannot stall a link for hours.
 const MAX_Z: f64 = 30.0;
 
+/// What a held datagram costs against `queue_bytes` on top of its payload: the
+/// release queue's bookkeeping, so that even empty datagrams cannot pile up
+/// without bound.
+pub const DATAGRAM_OVERHEAD: u64 = 64;
+
 /// The per-direction impairment state machine.
 #[derive(Debug, Clone)]
 pub struct Pipeline {
@@ -77,6 +91,11 @@ pub struct Pipeline {
     last_release: Nanos,
     /// Rate limiter: when the bottleneck finishes its current backlog.
     link_free_at: Nanos,
+    /// Datagram mode: (release time, cost) of every datagram still held,
+    /// earliest first; at most `queue_bytes / DATAGRAM_OVERHEAD` entries.
+    held: BinaryHeap<Reverse<(Nanos, u64)>>,
+    /// Sum of the costs in `held`.
+    held_bytes: u64,
 }
 
 /// The fixed set of uniform draws made for every packet.
@@ -103,7 +122,40 @@ impl Pipeline {
             jitter_z: 0.0,
             last_release: 0,
             link_free_at: 0,
+            held: BinaryHeap::new(),
+            held_bytes: 0,
         }
+    }
+
+    /// Bytes (with [`DATAGRAM_OVERHEAD`] each) of the datagrams held at the
+    /// last decision: what counts against `queue_bytes`.
+    pub fn held_bytes(&self) -> u64 {
+        self.held_bytes
+    }
+
+    /// Forgets the datagrams released by `now`.
+    fn expire(&mut self, now: Nanos) {
+        while let Some(&Reverse((at, cost))) = self.held.peek() {
+            if at > now {
+                break;
+            }
+            self.held.pop();
+            self.held_bytes = self.held_bytes.saturating_sub(cost);
+        }
+    }
+
+    /// Holds a datagram of `cost` until `at` if it fits in `limit`; one due at
+    /// `now` is sent at once and holds nothing.
+    fn hold(&mut self, now: Nanos, at: Nanos, cost: u64, limit: u64) -> bool {
+        if at <= now {
+            return true;
+        }
+        if self.held_bytes.saturating_add(cost) > limit {
+            return false;
+        }
+        self.held.push(Reverse((at, cost)));
+        self.held_bytes += cost;
+        true
     }
 
     pub fn mode(&self) -> Mode {
@@ -160,41 +212,51 @@ impl Pipeline {
         }
 
         let mut base = arrival;
+        let mut link_free_at = self.link_free_at;
         if s.rate_kbit > 0.0 {
-            let bytes_per_ns = s.rate_kbit * 1000.0 / 8.0 / 1e9;
+            let bytes_per_ns = bytes_per_ns(s.rate_kbit);
             let start = self.link_free_at.max(arrival);
             let backlog = (start - arrival) as f64 * bytes_per_ns;
             if dgram && backlog + size as f64 > s.queue_bytes as f64 {
                 return Decision::Drop(DropCause::Queue);
             }
-            self.link_free_at = start + (size as f64 / bytes_per_ns).round() as Nanos;
-            base = self.link_free_at;
+            link_free_at = start.saturating_add(ns_for(size as f64, bytes_per_ns));
+            base = link_free_at;
         }
 
-        let mut at = base + delay;
+        let mut at = base.saturating_add(delay);
         let mut reordered = false;
-        match self.mode {
+        let decision = match self.mode {
             Mode::Datagram => {
                 if d.reorder < s.reorder && delay > 0 {
                     at = base;
                     reordered = true;
                 }
-                if d.dup < s.duplicate {
-                    let z2 = standardized(s.jitter_dist, d.dup_jitter);
-                    let dup_at = base + delay_ns(s, z2);
-                    return Decision::Duplicate {
+                self.expire(arrival);
+                let cost = (size as u64).saturating_add(DATAGRAM_OVERHEAD);
+                if !self.hold(arrival, at, cost, s.queue_bytes) {
+                    return Decision::Drop(DropCause::Queue);
+                }
+                let dup_at =
+                    base.saturating_add(delay_ns(s, standardized(s.jitter_dist, d.dup_jitter)));
+                if d.dup < s.duplicate && self.hold(arrival, dup_at, cost, s.queue_bytes) {
+                    Decision::Duplicate {
                         at,
                         dup_at,
                         reordered,
-                    };
+                    }
+                } else {
+                    Decision::Deliver { at, reordered }
                 }
             }
             Mode::Stream => {
                 at = at.max(self.last_release);
                 self.last_release = at;
+                Decision::Deliver { at, reordered }
             }
-        }
-        Decision::Deliver { at, reordered }
+        };
+        self.link_free_at = link_free_at;
+        decision
     }
 
     /// Stream mode back-pressure: how long the reader should wait at `now`
@@ -203,8 +265,7 @@ impl Pipeline {
         if s.rate_kbit <= 0.0 {
             return 0;
         }
-        let bytes_per_ns = s.rate_kbit * 1000.0 / 8.0 / 1e9;
-        let allowed = (s.queue_bytes as f64 / bytes_per_ns) as Nanos;
+        let allowed = ns_for(s.queue_bytes as f64, bytes_per_ns(s.rate_kbit));
         self.link_free_at
             .saturating_sub(now)
             .saturating_sub(allowed)
@@ -214,6 +275,24 @@ impl Pipeline {
 /// RNG stream id for (link index, connection/session index, direction).
 pub fn stream_id(link: usize, conn: u64, up: bool) -> u64 {
     ((link as u64) << 48) ^ (conn << 1) ^ u64::from(!up)
+}
+
+/// A rate in kbit/s (1 kbit = 1000 bit) as bytes per ns.
+fn bytes_per_ns(rate_kbit: f64) -> f64 {
+    rate_kbit * 1000.0 / 8.0 / 1e9
+}
+
+/// Time to serialize `bytes` at `bytes_per_ns`, saturating at `Nanos::MAX`
+/// (the settings keep the rate >= 1 kbit/s, so that stays far off; an absurd
+/// rate here must not wrap to "no limit").
+fn ns_for(bytes: f64, bytes_per_ns: f64) -> Nanos {
+    let ns = (bytes / bytes_per_ns).round();
+    if ns.is_nan() {
+        Nanos::MAX
+    } else {
+        // `as` saturates: +inf and anything above u64::MAX become Nanos::MAX.
+        ns as Nanos
+    }
 }
 
 /// Delay in ns for a standardized jitter value `z`.
@@ -651,5 +730,118 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Without a rate limit, a flood into a long delay is bounded by
+    /// `queue_bytes` (size + overhead per datagram), the excess dropped as
+    /// `Queue`; once the held datagrams are released, new ones fit again.
+    #[test]
+    fn hold_limit_applies_without_a_rate_limit() {
+        let s = DirSettings {
+            delay_ms: 20_000.0,
+            queue_bytes: 100_000,
+            ..dir()
+        };
+        let mut p = Pipeline::new(Mode::Datagram, 1, 0);
+        // 1000-byte datagrams every µs for 10 ms: 10 000 datagrams, ~10 MB.
+        let ds = run(&mut p, &s, 10_000, 1000, 1000);
+        let cost = 1000 + DATAGRAM_OVERHEAD;
+        let kept = ds
+            .iter()
+            .filter(|d| matches!(d, Decision::Deliver { .. }))
+            .count() as u64;
+        let dropped = ds
+            .iter()
+            .filter(|d| matches!(d, Decision::Drop(DropCause::Queue)))
+            .count() as u64;
+        assert_eq!(kept, 100_000 / cost, "kept {kept}");
+        assert_eq!(kept + dropped, 10_000);
+        assert!(p.held_bytes() <= s.queue_bytes);
+        assert!(p.held.len() as u64 <= s.queue_bytes / DATAGRAM_OVERHEAD);
+        // Empty datagrams cost their overhead: they cannot pile up either.
+        let mut e = Pipeline::new(Mode::Datagram, 1, 0);
+        let kept0 = run(&mut e, &s, 10_000, 1, 0)
+            .iter()
+            .filter(|d| matches!(d, Decision::Deliver { .. }))
+            .count() as u64;
+        assert_eq!(kept0, 100_000 / DATAGRAM_OVERHEAD);
+        // 20 s later the first ones are gone: room again.
+        let later = 20_000 * MS + 5 * MS;
+        assert!(matches!(
+            p.decide(&s, later, 1000),
+            Decision::Deliver { .. }
+        ));
+        // Zero delay holds nothing: a flood of due datagrams is never dropped.
+        let z = DirSettings {
+            queue_bytes: 1,
+            ..dir()
+        };
+        let mut q = Pipeline::new(Mode::Datagram, 1, 0);
+        assert!(run(&mut q, &z, 1000, 0, 1000)
+            .iter()
+            .all(|d| matches!(d, Decision::Deliver { .. })));
+        // A duplicate that does not fit is simply not sent.
+        let d = DirSettings {
+            delay_ms: 1000.0,
+            duplicate: 1.0,
+            queue_bytes: 3 * cost,
+            ..dir()
+        };
+        let mut q = Pipeline::new(Mode::Datagram, 1, 0);
+        let ds = run(&mut q, &d, 3, 1000, 1000);
+        assert!(matches!(ds[0], Decision::Duplicate { .. }), "{ds:?}");
+        assert!(matches!(ds[1], Decision::Deliver { .. }), "{ds:?}");
+        assert_eq!(ds[2], Decision::Drop(DropCause::Queue));
+    }
+
+    /// The pacing arithmetic saturates: a rate far below the validated minimum
+    /// (which used to overflow `start + serialization` and turn the limiter
+    /// off, or panic with overflow checks) neither panics nor wraps, and the
+    /// hold limit still bounds what is queued.
+    #[test]
+    fn pacing_saturates_at_absurd_rates_and_is_exact_at_the_minimum() {
+        let s = DirSettings {
+            rate_kbit: 1e-300,
+            queue_bytes: 10_000,
+            ..dir()
+        };
+        let mut p = Pipeline::new(Mode::Datagram, 1, 0);
+        let ds = run(&mut p, &s, 1000, MS, 1000);
+        match ds[0] {
+            Decision::Deliver { at, .. } => assert_eq!(at, Nanos::MAX),
+            other => panic!("{other:?}"),
+        }
+        let kept = ds
+            .iter()
+            .filter(|d| matches!(d, Decision::Deliver { .. }))
+            .count();
+        assert!(kept <= 10, "kept {kept}");
+        assert!(p.held_bytes() <= s.queue_bytes);
+        // Streams: no wrap either.
+        let mut t = Pipeline::new(Mode::Stream, 1, 0);
+        assert!(matches!(t.decide(&s, 0, 1000), Decision::Deliver { .. }));
+        let _ = t.backpressure_wait(&s, 0);
+        let huge = DirSettings {
+            delay_ms: 60_000.0,
+            jitter_ms: 60_000.0,
+            jitter_dist: JitterDist::Pareto,
+            ..s
+        };
+        let _ = t.decide(&huge, Nanos::MAX - 5, 1000);
+        // At the minimum rate, 1 kbit/s = 125 B/s: 125 bytes take exactly 1 s.
+        let m = DirSettings {
+            rate_kbit: crate::settings::MIN_RATE_KBIT,
+            ..dir()
+        };
+        let mut p = Pipeline::new(Mode::Datagram, 1, 0);
+        assert_eq!(
+            p.decide(&m, 0, 125),
+            Decision::Deliver {
+                at: 1_000_000_000,
+                reordered: false
+            }
+        );
+        assert_eq!(ns_for(1.0, 0.0), Nanos::MAX);
+        assert_eq!(ns_for(0.0, 0.0), Nanos::MAX);
     }
 }

@@ -230,6 +230,11 @@ impl<S: Sink> Releaser<S> {
     pub fn pending_bytes(&self) -> usize {
         self.shared.pending_bytes.load(Ordering::Acquire)
     }
+
+    /// Packets waiting for release.
+    pub fn pending(&self) -> usize {
+        self.shared.pending.load(Ordering::Acquire)
+    }
 }
 
 /// Cap on the wake-up latency estimate, so a loaded machine cannot turn the

@@ -45,10 +45,13 @@ pub struct DirSettings {
     /// UDP only: probability that a datagram skips the delay (sent at once, so it
     /// overtakes those still delayed), like Linux netem `reorder`.
     pub reorder: f64,
-    /// Bottleneck rate, kbit/s (1 kbit = 1000 bit). 0 = unlimited.
+    /// Bottleneck rate, kbit/s (1 kbit = 1000 bit): 0 = unlimited, else in
+    /// [1, 1e8].
     pub rate_kbit: f64,
-    /// Rate-limiter queue size, bytes: UDP datagrams beyond it are dropped,
-    /// TCP reading pauses (back-pressure).
+    /// Queue size, bytes, in [1, 64 MiB]. UDP: bound on everything held for one
+    /// direction of a link (rate queue and delay line, each datagram counting its
+    /// size + 64 bytes), rate limit or not; datagrams beyond it are dropped
+    /// (`dropped_queue`). TCP: the rate queue; reading pauses (back-pressure).
     pub queue_bytes: u64,
     /// Partition: UDP datagrams are dropped; TCP data is held (not read, not
     /// sent) until healed.
@@ -136,11 +139,21 @@ Keys (prefix `up.` or `down.`; no prefix = both directions):
   ge_loss_good=P        UDP only: loss prob. in good state (netem 1-k, default 0)
   duplicate=P           UDP only: duplication probability, [0, 1]
   reorder=P             UDP only: probability a datagram skips the delay, [0, 1]
-  rate_kbit=F           bottleneck rate, kbit/s (0 = unlimited)
-  queue_bytes=N         rate queue size, bytes (UDP drops / TCP back-pressure)
+  rate_kbit=F           bottleneck rate, kbit/s (0 = unlimited, else [1, 1e8])
+  queue_bytes=N         queue size, bytes, [1, 67108864] (default 1000000): UDP
+                        drops what would exceed it (delay line included, +64 B
+                        per datagram); TCP rate queue back-pressure
   blackhole=BOOL        partition: UDP dropped, TCP stalled until false
   udp_idle_timeout_s=F  (no prefix) idle UDP client mapping expiry, s
 TCP is a byte stream: loss, ge_*, duplicate and reorder never apply to it.";
+
+/// Slowest rate limit, kbit/s (a 64 KiB datagram then takes ~9 min to pass;
+/// anything slower is a partition: use `blackhole`).
+pub const MIN_RATE_KBIT: f64 = 1.0;
+/// Fastest rate limit, kbit/s (100 Gbit/s).
+pub const MAX_RATE_KBIT: f64 = 100_000_000.0;
+/// Largest `queue_bytes`: what one direction of a link may hold (64 MiB).
+pub const MAX_QUEUE_BYTES: u64 = 64 << 20;
 
 /// A settings error that names the offending key and value.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -277,7 +290,16 @@ fn validate_dir(dir: &str, d: &DirSettings) -> Result<(), SettingsError> {
     };
     nonneg("delay_ms", d.delay_ms, 60_000.0, "ms")?;
     nonneg("jitter_ms", d.jitter_ms, 60_000.0, "ms")?;
-    nonneg("rate_kbit", d.rate_kbit, 100_000_000.0, "kbit/s")?;
+    nonneg("rate_kbit", d.rate_kbit, MAX_RATE_KBIT, "kbit/s")?;
+    if d.rate_kbit > 0.0 && d.rate_kbit < MIN_RATE_KBIT {
+        return Err(SettingsError::new(
+            key("rate_kbit"),
+            format!(
+                "must be 0 (unlimited) or in [{MIN_RATE_KBIT}, {MAX_RATE_KBIT}] kbit/s, got {:?}",
+                d.rate_kbit
+            ),
+        ));
+    }
     if !(d.jitter_correlation.is_finite() && (0.0..1.0).contains(&d.jitter_correlation)) {
         return Err(SettingsError::new(
             key("jitter_correlation"),
@@ -306,8 +328,14 @@ fn validate_dir(dir: &str, d: &DirSettings) -> Result<(), SettingsError> {
             "must be > 0 when ge_p > 0 (the bad state would never end)",
         ));
     }
-    if d.queue_bytes == 0 {
-        return Err(SettingsError::new(key("queue_bytes"), "must be >= 1 byte"));
+    if !(1..=MAX_QUEUE_BYTES).contains(&d.queue_bytes) {
+        return Err(SettingsError::new(
+            key("queue_bytes"),
+            format!(
+                "must be in [1, {MAX_QUEUE_BYTES}] bytes, got {}",
+                d.queue_bytes
+            ),
+        ));
     }
     Ok(())
 }
@@ -459,6 +487,57 @@ mod tests {
             .unwrap_err();
         assert_eq!(e.key, "down.loss");
         assert!(e.msg.contains("1.5"));
+    }
+
+    #[test]
+    fn rate_and_queue_bounds_are_validated_with_clear_messages() {
+        for (rate, ok) in [
+            (0.0, true),
+            (1.0, true),
+            (1e8, true),
+            (1e-300, false),
+            (0.5, false),
+            (1.0e8 + 1.0, false),
+            (-1.0, false),
+        ] {
+            let s = Settings::default()
+                .patched(&json!({"up": {"rate_kbit": rate}}))
+                .unwrap();
+            assert_eq!(s.validate(UDP).is_ok(), ok, "rate_kbit {rate}");
+        }
+        let e = Settings::default()
+            .patched(&json!({"down": {"rate_kbit": 1e-300}}))
+            .unwrap()
+            .validate(UDP)
+            .unwrap_err();
+        assert_eq!(e.key, "down.rate_kbit");
+        assert!(
+            e.msg.contains("0 (unlimited) or in [1, 100000000] kbit/s") && e.msg.contains("1e-300"),
+            "{e}"
+        );
+        for (q, ok) in [
+            (1u64, true),
+            (MAX_QUEUE_BYTES, true),
+            (0, false),
+            (MAX_QUEUE_BYTES + 1, false),
+            (u64::MAX, false),
+        ] {
+            let s = Settings::default()
+                .patched(&json!({"up": {"queue_bytes": q}}))
+                .unwrap();
+            assert_eq!(s.validate(UDP).is_ok(), ok, "queue_bytes {q}");
+        }
+        let e = Settings::default()
+            .patched(&json!({"up": {"queue_bytes": u64::MAX}}))
+            .unwrap()
+            .validate(UDP)
+            .unwrap_err();
+        assert_eq!(e.key, "up.queue_bytes");
+        assert!(e.msg.contains("[1, 67108864] bytes"), "{e}");
+        assert!(
+            Settings::default().validate(UDP).is_ok(),
+            "the defaults are valid"
+        );
     }
 
     #[test]

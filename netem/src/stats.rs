@@ -216,12 +216,92 @@ pub struct LinkStats {
     pub down: DirStats,
 }
 
+/// Live counters of the HTTP control API.
+#[derive(Debug, Default)]
+pub struct ControlCounters {
+    requests: AtomicU64,
+    rejected_malformed: AtomicU64,
+    rejected_too_large: AtomicU64,
+    rejected_timeout: AtomicU64,
+    rejected_busy: AtomicU64,
+}
+
+/// Why the control API refused a connection or request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ControlReject {
+    /// Not HTTP/1.x as the API speaks it (bad request line or header, chunked body).
+    Malformed,
+    /// Head or body over its limit.
+    TooLarge,
+    /// The whole request did not arrive within the deadline.
+    Timeout,
+    /// Every handler slot was taken.
+    Busy,
+}
+
+impl ControlCounters {
+    /// A request read completely (whatever the answer).
+    pub fn request(&self) {
+        self.requests.fetch_add(1, Relaxed);
+    }
+
+    pub fn rejected(&self, why: ControlReject) {
+        match why {
+            ControlReject::Malformed => &self.rejected_malformed,
+            ControlReject::TooLarge => &self.rejected_too_large,
+            ControlReject::Timeout => &self.rejected_timeout,
+            ControlReject::Busy => &self.rejected_busy,
+        }
+        .fetch_add(1, Relaxed);
+    }
+
+    pub fn snapshot(&self) -> ControlStats {
+        ControlStats {
+            requests: self.requests.load(Relaxed),
+            rejected_malformed: self.rejected_malformed.load(Relaxed),
+            rejected_too_large: self.rejected_too_large.load(Relaxed),
+            rejected_timeout: self.rejected_timeout.load(Relaxed),
+            rejected_busy: self.rejected_busy.load(Relaxed),
+        }
+    }
+
+    pub fn reset(&self) {
+        for c in [
+            &self.requests,
+            &self.rejected_malformed,
+            &self.rejected_too_large,
+            &self.rejected_timeout,
+            &self.rejected_busy,
+        ] {
+            c.store(0, Relaxed);
+        }
+    }
+}
+
+/// Snapshot of the control API's counters.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ControlStats {
+    /// Requests read completely and answered.
+    pub requests: u64,
+    /// Connections refused for a malformed request (HTTP 400/411, or no answer).
+    pub rejected_malformed: u64,
+    /// Requests with a head or body over the limit (HTTP 431/413).
+    pub rejected_too_large: u64,
+    /// Requests not complete within the deadline (HTTP 408, connection closed).
+    pub rejected_timeout: u64,
+    /// Connections refused because every handler was busy (HTTP 503).
+    pub rejected_busy: u64,
+}
+
 /// Snapshot of the whole proxy (`GET /stats`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Stats {
     pub uptime_s: f64,
     pub seed: u64,
     pub links: Vec<LinkStats>,
+    /// The control API's own counters (hostile or broken clients show here).
+    #[serde(default)]
+    pub control: ControlStats,
 }
 
 #[cfg(test)]

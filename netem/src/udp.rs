@@ -10,7 +10,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use crate::endpoint::LinkSpec;
-use crate::pipeline::{stream_id, Decision, Mode, Pipeline};
+use crate::pipeline::{stream_id, Decision, DropCause, Mode, Pipeline, DATAGRAM_OVERHEAD};
 use crate::release::{Job, Releaser, Sink};
 use crate::rxtime::{Receiver, Rx};
 use crate::stats::DirCounters;
@@ -61,11 +61,26 @@ impl Session {
     }
 }
 
+/// Floor of the release-queue backstop, bytes (see [`release_queue_full`]).
+const BACKSTOP_MIN: u64 = 1 << 20;
+
+/// Whether the release queue of `rel` would pass twice `queue_bytes` (at
+/// least [`BACKSTOP_MIN`]; the same cost as the pipeline's: size +
+/// [`DATAGRAM_OVERHEAD`] per datagram). The pipeline keeps what it schedules
+/// within `queue_bytes`; this backstop only bites when the release thread
+/// falls behind (an overloaded host), so the queue stays bounded even then.
+fn release_queue_full<S: Sink>(rel: &Releaser<S>, queue_bytes: u64, len: usize) -> bool {
+    let held = rel.pending_bytes() as u64 + rel.pending() as u64 * DATAGRAM_OVERHEAD;
+    let limit = queue_bytes.saturating_mul(2).max(BACKSTOP_MIN);
+    held + len as u64 + DATAGRAM_OVERHEAD > limit
+}
+
 /// Applies a decision: counts drops/duplicates and submits the send job(s).
 pub(crate) fn dispatch<S: Sink>(
     d: Decision,
     c: &DirCounters,
     rel: &Releaser<S>,
+    queue_bytes: u64,
     arrival: Nanos,
     data: &[u8],
     route: S::Route,
@@ -78,6 +93,10 @@ pub(crate) fn dispatch<S: Sink>(
         data: data.to_vec(),
         route,
     };
+    if !matches!(d, Decision::Drop(_)) && release_queue_full(rel, queue_bytes, data.len()) {
+        c.dropped(DropCause::Queue);
+        return;
+    }
     match d {
         Decision::Drop(cause) => c.dropped(cause),
         Decision::Deliver { at, reordered } => {
@@ -94,9 +113,11 @@ pub(crate) fn dispatch<S: Sink>(
             if reordered {
                 c.reordered();
             }
-            c.duplicated();
             rel.submit(job(at, route.clone()));
-            rel.submit(job(dup_at, route));
+            if !release_queue_full(rel, queue_bytes, data.len()) {
+                c.duplicated();
+                rel.submit(job(dup_at, route));
+            }
         }
     }
 }
@@ -212,8 +233,17 @@ fn listen_loop(
             }
         };
         sess.touch(now);
-        let d = up_pipe.decide(&inner.dir(true), now, n);
-        dispatch(d, &counters.up, up_rel, now, &buf[..n], sess.sock.clone());
+        let s = inner.dir(true);
+        let d = up_pipe.decide(&s, now, n);
+        dispatch(
+            d,
+            &counters.up,
+            up_rel,
+            s.queue_bytes,
+            now,
+            &buf[..n],
+            sess.sock.clone(),
+        );
     }
     threads
 }
@@ -300,7 +330,15 @@ fn session_loop(
                     Ok(mut p) => p.decide(&s, now, n),
                     Err(p) => p.into_inner().decide(&s, now, n),
                 };
-                dispatch(d, &link.counters.down, rel, now, &buf[..n], client);
+                dispatch(
+                    d,
+                    &link.counters.down,
+                    rel,
+                    s.queue_bytes,
+                    now,
+                    &buf[..n],
+                    client,
+                );
             }
             Err(e)
                 if matches!(

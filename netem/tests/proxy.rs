@@ -536,3 +536,114 @@ fn mixed_links_warn_about_udp_only_keys() {
     assert_eq!(p.ready().links[1].name, "b");
     p.shutdown();
 }
+
+/// Raw HTTP: sends `req`, returns the status code of the answer (None: closed without one).
+fn raw_status(addr: SocketAddr, req: &[u8]) -> Option<u16> {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let _ = s.write_all(req);
+    let mut out = Vec::new();
+    let _ = s.read_to_end(&mut out);
+    let text = String::from_utf8_lossy(&out);
+    text.strip_prefix("HTTP/1.1 ")?.get(..3)?.parse().ok()
+}
+
+/// A client that sends a head announcing a 60 000-byte body, one byte of it, and holds: it
+/// does not stall other clients, it is cut off (408, counted) at the deadline, and shutdown
+/// does not wait for it. Malformed, oversized and chunked requests are refused and counted;
+/// past `MAX_HANDLERS` stuck connections the next one is told 503 at once.
+#[test]
+fn control_api_is_not_stalled_by_slow_or_hostile_clients() {
+    let _serial = serial();
+    let p = proxy("tcp", tcp_echo(), json!({}), true);
+    let addr = p.control_addr().unwrap();
+    let api = Client::new(addr.to_string());
+    let stuck = |body: &[u8]| {
+        let mut s = TcpStream::connect(addr).unwrap();
+        s.write_all(b"PATCH /settings HTTP/1.1\r\nHost: x\r\nContent-Length: 60000\r\n\r\n")
+            .unwrap();
+        s.write_all(body).unwrap();
+        s
+    };
+    let mut slow = stuck(b"{");
+    thread::sleep(Duration::from_millis(100));
+    let t = Instant::now();
+    api.stats().expect("GET /stats while a client is stuck");
+    api.patch(&json!({"up": {"delay_ms": 1}})).unwrap();
+    assert!(t.elapsed() < Duration::from_secs(1), "{:?}", t.elapsed());
+
+    assert_eq!(raw_status(addr, b"NONSENSE\r\n\r\n"), Some(400));
+    assert_eq!(
+        raw_status(addr, b"GET /stats HTTP/1.1\r\nbroken header\r\n\r\n"),
+        Some(400)
+    );
+    assert_eq!(
+        raw_status(
+            addr,
+            b"PATCH /settings HTTP/1.1\r\nContent-Length: 99999999999\r\n\r\n"
+        ),
+        Some(413)
+    );
+    assert_eq!(
+        raw_status(
+            addr,
+            b"PATCH /settings HTTP/1.1\r\nTransfer-Encoding: chunked\r\n\r\n"
+        ),
+        Some(411)
+    );
+    let mut big = b"GET /stats HTTP/1.1\r\nX: ".to_vec();
+    big.extend(std::iter::repeat_n(b'a', netem::control::MAX_HEAD + 10));
+    assert_eq!(raw_status(addr, &big), Some(431));
+    // Expect: 100-continue is honoured (curl sends it for larger bodies).
+    {
+        let mut s = TcpStream::connect(addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let body = br#"{"down": {"delay_ms": 2}}"#;
+        write!(
+            s,
+            "PATCH /settings HTTP/1.1\r\nExpect: 100-continue\r\nContent-Length: {}\r\n\r\n",
+            body.len()
+        )
+        .unwrap();
+        let mut b = [0u8; 25];
+        s.read_exact(&mut b).unwrap();
+        assert_eq!(&b, b"HTTP/1.1 100 Continue\r\n\r\n");
+        s.write_all(body).unwrap();
+        let mut out = String::new();
+        s.read_to_string(&mut out).unwrap();
+        assert!(out.starts_with("HTTP/1.1 200"), "{out}");
+        assert_eq!(p.settings().down.delay_ms, 2.0);
+    }
+
+    // The stuck client is cut off at the deadline with a 408.
+    slow.set_read_timeout(Some(netem::control::REQUEST_DEADLINE * 2))
+        .unwrap();
+    let mut out = Vec::new();
+    let _ = slow.read_to_end(&mut out);
+    assert!(
+        String::from_utf8_lossy(&out).starts_with("HTTP/1.1 408"),
+        "{}",
+        String::from_utf8_lossy(&out)
+    );
+
+    // Fill every handler slot: the next connection is refused at once, not queued.
+    let hogs: Vec<TcpStream> = (0..netem::control::MAX_HANDLERS)
+        .map(|_| stuck(b""))
+        .collect();
+    thread::sleep(Duration::from_millis(200));
+    let t = Instant::now();
+    assert_eq!(raw_status(addr, b"GET /stats HTTP/1.1\r\n\r\n"), Some(503));
+    assert!(t.elapsed() < Duration::from_secs(1));
+
+    let c = p.stats().control;
+    assert_eq!(c.rejected_malformed, 3, "{c:?}");
+    assert_eq!(c.rejected_too_large, 2, "{c:?}");
+    assert_eq!(c.rejected_timeout, 1, "{c:?}");
+    assert_eq!(c.rejected_busy, 1, "{c:?}");
+    assert!(c.requests >= 3, "{c:?}");
+    // Shutdown does not wait for the stuck clients.
+    let t = Instant::now();
+    p.shutdown();
+    assert!(t.elapsed() < Duration::from_secs(1), "{:?}", t.elapsed());
+    drop(hogs);
+}
