@@ -28,6 +28,15 @@ fn tcp_echo() -> SocketAddr {
     a
 }
 
+/// `netem args…` started in `dir`, and its READY line.
+fn start_netem(dir: &std::path::Path, args: &[&str]) -> (crate::util::Process, Ready) {
+    let p = start(dir, "netem", &[], &bin("netem"), args);
+    let line = p
+        .wait_line("NETEM READY ", Duration::from_secs(10))
+        .unwrap();
+    (p, serde_json::from_value(line).expect("a READY line"))
+}
+
 /// `netem args…` to completion: (exit code, stdout, stderr).
 fn netem(args: &[&str]) -> (i32, String, String) {
     let o = std::process::Command::new(bin("netem"))
@@ -58,11 +67,7 @@ fn ready_line_relay_ctl_and_sigterm() {
         "--seed",
         "7",
     ];
-    let mut p = start(dir.path(), "netem", &[], &bin("netem"), &args);
-    let line = p
-        .wait_line("NETEM READY ", Duration::from_secs(10))
-        .unwrap();
-    let ready: Ready = serde_json::from_value(line).expect("a READY line");
+    let (mut p, ready) = start_netem(dir.path(), &args);
     assert_eq!(ready.seed, 7);
     assert_eq!(ready.links.len(), 1);
     assert_eq!(ready.links[0].name, "t1");
@@ -182,11 +187,7 @@ fn a_stuck_control_client_blocks_neither_the_api_nor_sigterm() {
     let echo = tcp_echo();
     let link = format!("t1@tcp/127.0.0.1:0=tcp/{echo}");
     let args = ["--link", &link, "--control", "127.0.0.1:0", "--seed", "7"];
-    let mut p = start(dir.path(), "netem", &[], &bin("netem"), &args);
-    let line = p
-        .wait_line("NETEM READY ", Duration::from_secs(10))
-        .unwrap();
-    let ready: Ready = serde_json::from_value(line).expect("a READY line");
+    let (mut p, ready) = start_netem(dir.path(), &args);
     let control = ready.control.clone().unwrap();
     let mut stuck = TcpStream::connect(&control).unwrap();
     stuck
@@ -230,11 +231,7 @@ fn a_udp_flood_into_a_long_delay_is_bounded_by_queue_bytes() {
         "--set",
         "queue_bytes=200000",
     ];
-    let mut p = start(dir.path(), "netem", &[], &bin("netem"), &args);
-    let line = p
-        .wait_line("NETEM READY ", Duration::from_secs(10))
-        .unwrap();
-    let ready: Ready = serde_json::from_value(line).expect("a READY line");
+    let (mut p, ready) = start_netem(dir.path(), &args);
     let control = ready.control.clone().unwrap();
     let listen = ready.links[0]
         .listen

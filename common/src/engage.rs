@@ -312,10 +312,8 @@ mod tests {
         }
     }
 
-    /// One message with an absurd angle (a master far past the stage's travel) does not move
-    /// the setpoint: the slave goes safe where the stage is, and comes back through aligning.
-    #[test]
-    fn an_engaged_target_out_of_range_goes_safe_where_the_stage_is() {
+    /// Engaged at 20 µm, with no settling time.
+    fn engaged_at_20_um() -> SlaveEngage {
         let mut e = SlaveEngage::new(
             EngageParams {
                 settle_s: 0.0,
@@ -325,6 +323,14 @@ mod tests {
         );
         e.step(1e-4, true, Some(20.0), 20.0);
         assert_eq!(e.mode(), SlaveMode::Engaged);
+        e
+    }
+
+    /// One message with an absurd angle (a master far past the stage's travel) does not move
+    /// the setpoint: the slave goes safe where the stage is, and comes back through aligning.
+    #[test]
+    fn an_engaged_target_out_of_range_goes_safe_where_the_stage_is() {
+        let mut e = engaged_at_20_um();
         for t in [1e10, 98.5, 1.0, f64::INFINITY] {
             let d = e.step(1e-4, true, Some(t), 20.0);
             assert_eq!(
@@ -344,15 +350,7 @@ mod tests {
 
     #[test]
     fn stale_stream_goes_safe_and_comes_back_through_aligning() {
-        let mut e = SlaveEngage::new(
-            EngageParams {
-                settle_s: 0.0,
-                ..EngageParams::default()
-            },
-            20.0,
-        );
-        e.step(1e-4, true, Some(20.0), 20.0);
-        assert_eq!(e.mode(), SlaveMode::Engaged);
+        let mut e = engaged_at_20_um();
         let d = e.step(1e-4, false, Some(30.0), 21.0);
         assert_eq!((d.mode, d.setpoint_um), (SlaveMode::Safe, 21.0));
         assert_eq!(e.step(1e-4, false, Some(30.0), 21.0).mode, SlaveMode::Safe);
