@@ -5,12 +5,8 @@ use std::fs;
 
 use crate::util::{bad_input, cpu_bound, json, ok, teleop};
 
-#[test]
-fn generate_identify_predict_invert_drive_pipeline() {
-    // `teleop identify` takes every core: never beside the real-time (heavy) tests' loops.
-    let _g = cpu_bound();
-    let dir = tempfile::tempdir().unwrap();
-    let d = dir.path();
+/// `teleop generate sawtooth` of `seconds` into `d/saw.csv`.
+fn sawtooth(d: &std::path::Path, seconds: &str) {
     ok(&teleop(
         d,
         &[
@@ -19,9 +15,18 @@ fn generate_identify_predict_invert_drive_pipeline() {
             "--output",
             "saw.csv",
             "--seconds",
-            "6",
+            seconds,
         ],
     ));
+}
+
+#[test]
+fn generate_identify_predict_invert_drive_pipeline() {
+    // `teleop identify` takes every core: never beside the real-time (heavy) tests' loops.
+    let _g = cpu_bound();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    sawtooth(d, "6");
     let csv = fs::read_to_string(d.join("saw.csv")).unwrap();
     assert!(csv.starts_with("t,voltage,displacement\n"));
     assert_eq!(csv.lines().count(), 6002);
@@ -269,17 +274,7 @@ fn whitespace_files_use_one_based_column_indices() {
     let _g = cpu_bound();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    ok(&teleop(
-        d,
-        &[
-            "generate",
-            "sawtooth",
-            "--output",
-            "saw.csv",
-            "--seconds",
-            "4",
-        ],
-    ));
+    sawtooth(d, "4");
     let csv = fs::read_to_string(d.join("saw.csv")).unwrap();
     let dat: String = csv
         .lines()
@@ -368,14 +363,7 @@ fn bad_input_is_one_line_exit_2_and_writes_nothing() {
     assert!(!d.join("m.json").exists());
 
     // A model that violates the invertibility condition is refused on load.
-    ok(&out(&[
-        "generate",
-        "sawtooth",
-        "--output",
-        "saw.csv",
-        "--seconds",
-        "3",
-    ]));
+    sawtooth(d, "3");
     ok(&out(&[
         "identify", "--input", "saw.csv", "--output", "m.json",
     ]));
@@ -447,14 +435,7 @@ fn outputs_never_replace_inputs_and_keep_what_the_file_was() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let out = |args: &[&str]| teleop(d, args);
-    ok(&out(&[
-        "generate",
-        "sawtooth",
-        "--output",
-        "saw.csv",
-        "--seconds",
-        "3",
-    ]));
+    sawtooth(d, "3");
     let saw = fs::read_to_string(d.join("saw.csv")).unwrap();
     ok(&out(&[
         "identify", "--input", "saw.csv", "--output", "m.json",

@@ -211,17 +211,42 @@ fn build_config(a: &RunArgs) -> Result<Config, SettingsError> {
             format!("{} out of range 0..=1000 µs", a.spin_us),
         ));
     }
-    let mut patch = match &a.settings {
+    let kinds = LinkKinds {
+        tcp: links.iter().any(|l| l.proto() == Proto::Tcp),
+        udp: links.iter().any(|l| l.proto() == Proto::Udp),
+    };
+    let delays = [a.delay_ms, a.up_delay_ms, a.down_delay_ms];
+    let settings = run_settings(a.settings.as_deref(), &a.sets, delays, kinds)?;
+    Ok(Config {
+        links,
+        control,
+        settings,
+        seed: a.seed,
+        spin: Duration::from_micros(a.spin_us),
+        rt_priority: a.rt_priority,
+    })
+}
+
+/// The settings a run starts with, checked for the kinds of link it relays: `--settings FILE`,
+/// then each `--set` in order, then `--delay-ms`, `--up-delay-ms`, `--down-delay-ms`. `teleop
+/// demo` checks the flags it will start netem with through this, before starting anything.
+pub fn run_settings(
+    settings_file: Option<&std::path::Path>,
+    sets: &[String],
+    [delay_ms, up_delay_ms, down_delay_ms]: [Option<f64>; 3],
+    kinds: LinkKinds,
+) -> Result<Settings, SettingsError> {
+    let mut patch = match settings_file {
         Some(f) => settings::load_toml_patch(f)?,
         None => json!({}),
     };
-    for s in &a.sets {
+    for s in sets {
         settings::merge(&mut patch, &settings::parse_assignment(s)?);
     }
     for (flag, dirs, v) in [
-        ("--delay-ms", &["up", "down"][..], a.delay_ms),
-        ("--up-delay-ms", &["up"][..], a.up_delay_ms),
-        ("--down-delay-ms", &["down"][..], a.down_delay_ms),
+        ("--delay-ms", &["up", "down"][..], delay_ms),
+        ("--up-delay-ms", &["up"][..], up_delay_ms),
+        ("--down-delay-ms", &["down"][..], down_delay_ms),
     ] {
         let Some(v) = v else { continue };
         if !(v.is_finite() && (0.0..=60_000.0).contains(&v)) {
@@ -235,19 +260,8 @@ fn build_config(a: &RunArgs) -> Result<Config, SettingsError> {
         }
     }
     let settings = Settings::default().patched(&patch)?;
-    let kinds = LinkKinds {
-        tcp: links.iter().any(|l| l.proto() == Proto::Tcp),
-        udp: links.iter().any(|l| l.proto() == Proto::Udp),
-    };
     settings.validate(kinds)?;
-    Ok(Config {
-        links,
-        control,
-        settings,
-        seed: a.seed,
-        spin: Duration::from_micros(a.spin_us),
-        rt_priority: a.rt_priority,
-    })
+    Ok(settings)
 }
 
 fn init_logging() {

@@ -188,7 +188,7 @@ impl<'a> Plan<'a> {
         }
         // What the children would refuse is refused here, before any of them starts.
         check_netem_settings(a, transport, &cfg)?;
-        check_view_ws(&a.view_ws)?;
+        super::view::ws_address("--view-ws", &a.view_ws)?;
         let out = match &a.out {
             Some(out) => {
                 std::fs::create_dir_all(out)
@@ -268,38 +268,24 @@ impl<'a> Plan<'a> {
 /// delays, in netem's order), checked by netem's own parser and range checks for the link
 /// netem will relay.
 fn check_netem_settings(a: &DemoArgs, transport: Transport, cfg: &Config) -> CliResult {
-    use netem::settings::{merge, parse_assignment};
-    let mut patch = json!({});
     let loss = a.loss.map(|l| (format!("loss={l}"), "--loss"));
-    let sets = a.netem_set.iter().map(|s| (s.clone(), "--netem-set"));
-    for (s, flag) in loss.into_iter().chain(sets) {
-        let p = parse_assignment(&s)
+    let sets: Vec<(String, &str)> = loss
+        .into_iter()
+        .chain(a.netem_set.iter().map(|s| (s.clone(), "--netem-set")))
+        .collect();
+    // Each assignment on its own first, so the error names the flag that gave it.
+    for (s, flag) in &sets {
+        netem::settings::parse_assignment(s)
             .map_err(|e| CliError::bad_input(format!("{flag} {s}: {}", e.msg)))?;
-        merge(&mut patch, &p);
     }
     let t = &cfg.teleop;
-    merge(
-        &mut patch,
-        &json!({"up": {"delay_ms": t.t1_s * 1e3}, "down": {"delay_ms": t.t2_s * 1e3}}),
-    );
-    let bad = |e: netem::SettingsError| CliError::bad_input(format!("--netem-set: {e}"));
-    let settings = netem::Settings::default().patched(&patch).map_err(bad)?;
+    let delays = [None, Some(t.t1_s * 1e3), Some(t.t2_s * 1e3)];
     // QUIC's datagrams go over netem's UDP relay.
     let tcp = transport == Transport::Tcp;
-    settings
-        .validate(netem::LinkKinds { tcp, udp: !tcp })
-        .map_err(bad)?;
-    Ok(())
-}
-
-/// `--view-ws HOST:PORT`, checked as `teleop view --ws` checks it.
-fn check_view_ws(ws: &str) -> CliResult {
-    let bad = || CliError::bad_input(format!("--view-ws {ws}: HOST:PORT, e.g. 127.0.0.1:8765"));
-    let (host, port) = ws.rsplit_once(':').ok_or_else(bad)?;
-    port.parse::<u16>().map_err(|_| bad())?;
-    if host.is_empty() {
-        return Err(bad());
-    }
+    let kinds = netem::LinkKinds { tcp, udp: !tcp };
+    let sets: Vec<String> = sets.into_iter().map(|(s, _)| s).collect();
+    netem::cli::run_settings(None, &sets, delays, kinds)
+        .map_err(|e| CliError::bad_input(format!("--netem-set: {e}")))?;
     Ok(())
 }
 

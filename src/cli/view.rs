@@ -215,8 +215,14 @@ fn check_args(a: &ViewArgs) -> CliResult<(String, u16)> {
         super::io::seconds("--duration", d, super::io::SERVICE_MAX_S)?;
     }
     super::io::seconds("--link-period", a.link_period, 3600.0)?;
-    let bad = || CliError::bad_input(format!("--ws {}: HOST:PORT, e.g. 127.0.0.1:8765", a.ws));
-    let (host, port) = a.ws.rsplit_once(':').ok_or_else(bad)?;
+    ws_address("--ws", &a.ws)
+}
+
+/// A WebSocket address `HOST:PORT` given by `flag` (also `teleop demo --view-ws`): the host
+/// (brackets of an IPv6 address taken off) and the port.
+pub fn ws_address(flag: &str, ws: &str) -> CliResult<(String, u16)> {
+    let bad = || CliError::bad_input(format!("{flag} {ws}: HOST:PORT, e.g. 127.0.0.1:8765"));
+    let (host, port) = ws.rsplit_once(':').ok_or_else(bad)?;
     let port: u16 = port.parse().map_err(|_| bad())?;
     if host.is_empty() {
         return Err(bad());
