@@ -2,13 +2,19 @@
 //! reference external plant) and against the dependency-free Python rig of `examples/`, a rig
 //! that stops answering mid-run, and the five-process demo against the `sim` driver.
 //!
-//! Tolerance of udp against sim (stated once): position RMSE overall and in contact within
-//! 2 % + 0.01 µm, in free motion within 50 % + 0.01 µm, force RMSE within 4 % + 0.01 N, both
-//! stable. Measured (2026-12-15, two runs): +0.4/+0.6 %, −0.2/+0.1 %, +6/+13 % and
-//! −0.5/−0.2 % in this test; in 60 s demos on a loaded host the free-motion RMSE was up to +28 %
-//! (replies that miss their budget reuse the previous reading) and the others within 1.3 %. The
-//! udp path adds one period of sensor age and the plant's own clock, so its figures differ more
-//! than the sim driver's do.
+//! Tolerance of udp against sim (stated once): position RMSE in contact within 2 % + 0.01 µm,
+//! force RMSE within 4 % + 0.01 N, position RMSE in free motion within 50 % + 0.1 µm, both
+//! stable. The overall position RMSE is not compared: it mixes the two phases by how many rows
+//! each got, and that moves with the start-up and with the periods a loaded host skips (run
+//! beside a second demo: −4 % overall; a udp demo under that load skipped 22 % of the slave's
+//! periods, the sim driver's none). The
+//! free-motion RMSE (0.02–0.08 µm) is set by a few dozen rows: the release from the wall (the
+//! error decays from about 1 µm as the stage crosses the wall's position) and, over udp, the
+//! replies that miss their budget, so it moves both ways with the host's timing: udp against
+//! sim 0.060/0.057, 0.061/0.058, 0.078/0.058 µm here (2026-12-18), 0.017/0.058 µm in one CI run.
+//! A broken path (units, stale or lost readings) is off by micrometres. Measured in contact and
+//! for the force: within 0.2 % and 0.4 % in the first three of those runs. The udp path adds one period of sensor
+//! age and the plant's own clock, so its figures differ more than the sim driver's do.
 
 use std::path::Path;
 use std::time::Duration;
@@ -86,10 +92,10 @@ fn udp_driver_against_plant_servers_matches_the_sim_driver() {
         udp["unstable_reason"]
     );
     let f = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    let mut off = Vec::new();
     for (k, rel, abs) in [
-        ("position_rmse_um", 0.02, 0.01),
-        ("position_rmse_free_um", 0.50, 0.01),
         ("position_rmse_contact_um", 0.02, 0.01),
+        ("position_rmse_free_um", 0.50, 0.1),
         ("force_rmse_n", 0.04, 0.01),
     ] {
         eprintln!(
@@ -98,13 +104,18 @@ fn udp_driver_against_plant_servers_matches_the_sim_driver() {
             sim[k],
             100.0 * (f(&udp, k) / f(&sim, k) - 1.0)
         );
-        assert!(
-            close(f(&udp, k), f(&sim, k), rel, abs),
-            "{k}: udp {} vs sim {}",
-            udp[k],
-            sim[k]
-        );
+        if !close(f(&udp, k), f(&sim, k), rel, abs) {
+            off.push(format!("{k}: udp {} vs sim {}", udp[k], sim[k]));
+        }
     }
+    let skipped = |v: &Value| v["slave"]["skipped_periods"].clone();
+    assert!(
+        off.is_empty(),
+        "{} (slave periods skipped: udp {}, sim {})",
+        off.join("; "),
+        skipped(&udp),
+        skipped(&sim)
+    );
     // Both plants really ran as separate processes behind the drivers. (On a busy 2-core
     // machine a tenth of the slave's replies miss their 60 µs budget; the node reuses the
     // previous reading then, which is what the tolerance above absorbs.)
