@@ -877,8 +877,14 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
             };
             let mut kind = good.clone();
             kind[2] = 7;
+            // A NaN, or (every other one) a negative cumulative energy: out of its range.
             let mut nan = good.clone();
-            nan[35..43].copy_from_slice(&f64::NAN.to_le_bytes());
+            let (at, bad) = match (k % 2, key.ends_with("master_to_slave")) {
+                (0, _) => (35, f64::NAN),
+                (_, true) => (84, -1.0),
+                (_, false) => (68, -1.0),
+            };
+            nan[at..at + 8].copy_from_slice(&bad.to_le_bytes());
             let stamp = Stamp {
                 seq: 1_000_000 + k,
                 ..Stamp::default()

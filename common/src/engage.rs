@@ -71,6 +71,12 @@ pub struct EngageParams {
     /// partition heals, a TCP link first delivers the messages it held: this lets that burst
     /// of old positions pass before the slave picks its target.
     pub settle_s: f64,
+    /// A master reference faster than this (µm/s at the stage) is not followed, as a target out
+    /// of range is not: no hand moves the master so fast.
+    pub max_reference_speed_um_s: f64,
+    /// Nor one accelerating faster than this (µm/s²; the slave rebuilds it from the message's
+    /// velocity, forces and damping, eq. 46).
+    pub max_reference_accel_um_s2: f64,
 }
 
 impl Default for EngageParams {
@@ -82,6 +88,8 @@ impl Default for EngageParams {
             range_max_um: 98.0,
             stale_timeout_s: 0.25,
             settle_s: 0.5,
+            max_reference_speed_um_s: 10_000.0,
+            max_reference_accel_um_s2: 1.0e6,
         }
     }
 }
@@ -92,6 +100,8 @@ impl EngageParams {
             ("align_tolerance_um", self.align_tolerance_um),
             ("align_speed_um_s", self.align_speed_um_s),
             ("stale_timeout_s", self.stale_timeout_s),
+            ("max_reference_speed_um_s", self.max_reference_speed_um_s),
+            ("max_reference_accel_um_s2", self.max_reference_accel_um_s2),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(format!("{k} = {v}: must be a positive number"));

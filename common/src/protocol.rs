@@ -121,8 +121,9 @@ pub enum DecodeError {
     Kind { got: u8, expected: u8 },
     #[error("malformed message")]
     Malformed,
-    /// A float that is not finite, or a code out of its range (an E-stop's action).
-    #[error("a field is not a finite number (or a code is out of range)")]
+    /// A float that is not finite, or a value out of its range (a negative damping or
+    /// cumulative energy, an E-stop's action code).
+    #[error("a field is not a finite number, or is out of its range")]
     NonFinite,
 }
 
@@ -241,6 +242,10 @@ impl Message for MasterToSlave {
         ]
         .iter()
         .all(|v| v.is_finite())
+            // A damping, and energies summed from zero, are never negative.
+            && [self.damping_n_m_s_per_rad, self.energy_in_j, self.energy_out_j]
+                .iter()
+                .all(|v| *v >= 0.0)
     }
 }
 
@@ -272,6 +277,8 @@ impl Message for SlaveToMaster {
         ]
         .iter()
         .all(|v| v.is_finite())
+            && self.energy_in_j >= 0.0
+            && self.energy_out_j >= 0.0
     }
 }
 
@@ -448,6 +455,29 @@ mod tests {
         let mut nan = b.clone();
         nan[35..43].copy_from_slice(&f64::NAN.to_le_bytes());
         assert_eq!(MasterToSlave::decode(&nan), Err(DecodeError::NonFinite));
+        // A negative damping or cumulative energy (offsets 76, 84, 92): no master sends one.
+        for at in [76, 84, 92] {
+            let mut neg = b.clone();
+            neg[at..at + 8].copy_from_slice(&(-0.5f64).to_le_bytes());
+            assert_eq!(
+                MasterToSlave::decode(&neg),
+                Err(DecodeError::NonFinite),
+                "{at}"
+            );
+        }
+        let s = SlaveToMaster {
+            energy_in_j: 1.0,
+            ..SlaveToMaster::new(Stamp::default())
+        };
+        for at in [68, 76] {
+            let mut neg = s.encode();
+            neg[at..at + 8].copy_from_slice(&(-0.5f64).to_le_bytes());
+            assert_eq!(
+                SlaveToMaster::decode(&neg),
+                Err(DecodeError::NonFinite),
+                "{at}"
+            );
+        }
     }
 
     /// A version-2 peer's messages (76 and 68 bytes, version 2) are refused for their version,

@@ -74,6 +74,34 @@ pub enum LinkError {
     Thread(std::io::Error),
 }
 
+/// Room for the first bytes of a payload: one more than the longest message, so a payload
+/// longer than its kind still decodes as too long.
+const PAYLOAD_HEAD: usize = 128;
+const _: () = assert!(
+    teleop_common::protocol::MASTER_TO_SLAVE_LEN < PAYLOAD_HEAD
+        && teleop_common::protocol::SLAVE_TO_MASTER_LEN < PAYLOAD_HEAD
+        && teleop_common::protocol::ESTOP_LEN < PAYLOAD_HEAD
+);
+
+/// The first `M::LEN + 1` bytes (at most) of a payload, read into `buf` on the receive thread:
+/// no allocation, however long or fragmented the payload (a whole one is never copied out).
+fn payload_head<'b, M: Message>(
+    payload: &zenoh::bytes::ZBytes,
+    buf: &'b mut [u8; PAYLOAD_HEAD],
+) -> &'b [u8] {
+    use std::io::Read;
+    let want = (M::LEN + 1).min(PAYLOAD_HEAD);
+    let mut reader = payload.reader();
+    let mut n = 0;
+    while n < want {
+        match reader.read(&mut buf[n..want]) {
+            Ok(0) | Err(_) => break,
+            Ok(k) => n += k,
+        }
+    }
+    &buf[..n]
+}
+
 fn json_list(v: &[String]) -> String {
     serde_json::to_string(v).unwrap_or_else(|_| "[]".into())
 }
@@ -374,9 +402,9 @@ where
             .declare_subscriber(p.key(role.peer().stream_leaf()))
             .callback(move |sample| {
                 let rx = monotonic_ns();
-                let bytes = sample.payload().to_bytes();
                 // Rejections are counted in the inbox; the loop never sees them.
-                let _ = writer.deliver(&bytes, rx);
+                let mut buf = [0u8; PAYLOAD_HEAD];
+                let _ = writer.deliver(payload_head::<In>(sample.payload(), &mut buf), rx);
             })
             .wait()
             .map_err(z)?;
@@ -388,7 +416,9 @@ where
             let sub = session
                 .declare_subscriber(p.key("estop"))
                 .callback(move |sample| {
-                    let _ = writer.deliver(&sample.payload().to_bytes(), monotonic_ns());
+                    let mut buf = [0u8; PAYLOAD_HEAD];
+                    let head = payload_head::<EstopCommand>(sample.payload(), &mut buf);
+                    let _ = writer.deliver(head, monotonic_ns());
                 })
                 .wait()
                 .map_err(z)?;
@@ -567,6 +597,34 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+    use teleop_common::protocol::{MasterToSlave, Stamp};
+    use zenoh::bytes::ZBytes;
+
+    /// What the receive callback hands the inbox: the message itself, or a prefix that is
+    /// still the wrong length, whatever the payload's size or number of slices.
+    #[test]
+    fn a_payload_head_is_the_message_or_a_wrong_length_prefix() {
+        let msg = MasterToSlave::new(Stamp::default()).encode();
+        let mut buf = [0u8; PAYLOAD_HEAD];
+        let head = |z: &ZBytes, buf: &mut [u8; PAYLOAD_HEAD]| {
+            payload_head::<MasterToSlave>(z, buf).to_vec()
+        };
+        assert_eq!(head(&ZBytes::from(msg.clone()), &mut buf), msg);
+        // In three slices (as a fragmented payload arrives).
+        let mut w = ZBytes::writer();
+        for part in [&msg[..10], &msg[10..50], &msg[50..]] {
+            w.append(ZBytes::from(part.to_vec()));
+        }
+        let z = w.finish();
+        assert!(z.slices().count() > 1);
+        assert_eq!(head(&z, &mut buf), msg);
+        // 1 MiB: read no further than one byte past the message's length.
+        let big = ZBytes::from(vec![3u8; 1 << 20]);
+        assert_eq!(head(&big, &mut buf).len(), MasterToSlave::LEN + 1);
+        assert!(MasterToSlave::decode(&head(&big, &mut buf)).is_err());
+        assert_eq!(head(&ZBytes::from(vec![3u8, 0]), &mut buf), vec![3, 0]);
+        assert!(head(&ZBytes::new(), &mut buf).is_empty());
+    }
 
     fn spec(params: LinkParams) -> LinkSpec {
         LinkSpec {
