@@ -51,6 +51,12 @@ use timing::Clock;
 /// Prefix of the single start-up line printed on stdout by the CLI.
 pub const READY_PREFIX: &str = "NETEM READY ";
 
+/// TCP connections, or UDP client mappings, a link keeps open at once. A pair of nodes needs
+/// one or two; each costs threads (four a TCP connection, one a UDP mapping), so past this a
+/// new client is refused (a TCP connection closed, a new UDP source's datagrams dropped) and
+/// counted (`connections_rejected`) rather than served.
+pub const MAX_CONNECTIONS: usize = 64;
+
 /// Everything needed to start a proxy.
 #[derive(Debug, Clone)]
 pub struct Config {
@@ -207,6 +213,7 @@ impl Inner {
                     connections_total: l.counters.connections_total.load(Ordering::Relaxed),
                     connections_active: l.counters.connections_active.load(Ordering::Relaxed).max(0)
                         as u64,
+                    connections_rejected: l.counters.connections_rejected.load(Ordering::Relaxed),
                     up: l.counters.up.snapshot(),
                     down: l.counters.down.snapshot(),
                 })

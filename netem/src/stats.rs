@@ -190,6 +190,7 @@ pub struct LinkCounters {
     pub down: DirCounters,
     pub connections_total: AtomicU64,
     pub connections_active: AtomicI64,
+    pub connections_rejected: AtomicU64,
 }
 
 impl LinkCounters {
@@ -212,6 +213,10 @@ pub struct LinkStats {
     /// TCP connections or UDP client mappings: ever created / open now.
     pub connections_total: u64,
     pub connections_active: u64,
+    /// While the link had `MAX_CONNECTIONS` open: TCP connections closed at once, datagrams
+    /// from a UDP source without a mapping dropped.
+    #[serde(default)]
+    pub connections_rejected: u64,
     pub up: DirStats,
     pub down: DirStats,
 }

@@ -116,6 +116,17 @@ pub(crate) fn spawn(
                     continue;
                 }
             };
+            if conns.len() >= crate::MAX_CONNECTIONS {
+                let rejected = &inner.links[idx].counters.connections_rejected;
+                if rejected.fetch_add(1, Ordering::Relaxed) == 0 {
+                    tracing::warn!(
+                        "link {name}: {} connections open, refusing more (counted in connections_rejected)",
+                        crate::MAX_CONNECTIONS
+                    );
+                }
+                let _ = client.shutdown(Shutdown::Both);
+                continue;
+            }
             let (inner2, conn) = (inner.clone(), n);
             n += 1;
             match spawn_named(format!("netem-{name}-c{conn}"), move || {

@@ -22,7 +22,7 @@ const MAX_DATAGRAM: usize = 65_536;
 /// Socket read timeout: how often threads look at `stop` / idle expiry.
 const POLL: Duration = Duration::from_millis(100);
 /// Cap on simultaneous client mappings per link.
-const MAX_SESSIONS: usize = 4096;
+const MAX_SESSIONS: usize = crate::MAX_CONNECTIONS;
 
 pub(crate) fn bind(spec: &LinkSpec) -> io::Result<UdpSocket> {
     let s = UdpSocket::bind(spec.listen.addr)?;
@@ -215,7 +215,9 @@ fn listen_loop(
                     sessions.retain(|_, s| !s.closed.load(Ordering::Relaxed));
                 }
                 if sessions.len() >= MAX_SESSIONS {
-                    counters.up.send_error();
+                    counters
+                        .connections_rejected
+                        .fetch_add(1, Ordering::Relaxed);
                     continue;
                 }
                 match new_session(inner, idx, src, now, &down_pipe, down_rel) {

@@ -391,6 +391,78 @@ fn udp_round_trip_delay_and_per_client_mapping() {
     assert_eq!((st.connections_total, st.connections_active), (2, 2));
 }
 
+/// Past `MAX_CONNECTIONS` open at once, a new TCP client is closed at once and a new UDP
+/// source's datagrams are dropped, each counted; the clients already served go on.
+#[test]
+fn clients_past_the_connection_cap_are_refused_and_counted() {
+    let _serial = serial();
+    const EXTRA: usize = 5;
+    let n = netem::MAX_CONNECTIONS;
+    let p = proxy("tcp", tcp_echo(), json!({}), false);
+    let mut held: Vec<TcpStream> = (0..n)
+        .map(|_| {
+            let mut c = TcpStream::connect(p.listen_addr(0)).unwrap();
+            c.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+            tcp_rtts(&mut c, 1);
+            c
+        })
+        .collect();
+    for _ in 0..EXTRA {
+        let mut c = TcpStream::connect(p.listen_addr(0)).unwrap();
+        c.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let _ = c.write_all(b"x");
+        let mut b = [0u8; 1];
+        assert!(
+            matches!(c.read(&mut b), Ok(0) | Err(_)),
+            "a client past the cap was served"
+        );
+    }
+    let st = &p.stats().links[0];
+    assert_eq!(
+        (st.connections_active, st.connections_rejected),
+        (n as u64, EXTRA as u64)
+    );
+    assert!(
+        tcp_rtts(&mut held[0], 3).len() == 3,
+        "a held client was cut off"
+    );
+    // Once one closes, the next client is served.
+    drop(held.pop());
+    assert!(wait_for(
+        || p.stats().links[0].connections_active < n as u64,
+        Duration::from_secs(3)
+    ));
+    let mut c = TcpStream::connect(p.listen_addr(0)).unwrap();
+    c.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    tcp_rtts(&mut c, 1);
+    drop(p);
+
+    let p = proxy("udp", udp_echo(), json!({}), false);
+    let sockets: Vec<UdpSocket> = (0..n + EXTRA)
+        .map(|_| {
+            let c = UdpSocket::bind("127.0.0.1:0").unwrap();
+            c.connect(p.listen_addr(0)).unwrap();
+            c.set_read_timeout(Some(Duration::from_millis(500)))
+                .unwrap();
+            c
+        })
+        .collect();
+    let answered = sockets
+        .iter()
+        .filter(|c| {
+            c.send(b"ping").unwrap();
+            let mut b = [0u8; 8];
+            c.recv(&mut b).is_ok()
+        })
+        .count();
+    let st = &p.stats().links[0];
+    assert_eq!(answered, n, "{st:?}");
+    assert_eq!(
+        (st.connections_active, st.connections_rejected),
+        (n as u64, EXTRA as u64)
+    );
+}
+
 #[test]
 fn udp_idle_mapping_expires() {
     let _serial = serial();
