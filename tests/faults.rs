@@ -252,6 +252,11 @@ fn check(rows: &[SlaveRecord], summary: &Value, who: &str) -> Figures {
         }
     }
     counters_add_up(summary, who);
+    // Whatever the network did, the master's reference stayed one a hand gives.
+    assert_eq!(
+        summary["implausible_reference_periods"], 0,
+        "{who}: {summary}"
+    );
     f
 }
 
@@ -460,7 +465,11 @@ fn impaired_udp(row: &str, base: &[&str], sets: &[&str]) {
             metrics.position_rmse_um
         ),
     );
-    assert_eq!(f.safe_entries, 0, "{row}: the slave went safe");
+    assert_eq!(
+        f.safe_entries, 0,
+        "{row}: the slave went safe (worst stream age at safe {:.4} s; periods with an implausible master reference {})",
+        f.worst_safe_age_s, inc.summary["implausible_reference_periods"]
+    );
 }
 
 #[test]

@@ -64,6 +64,12 @@ fn demo_matches_sim(dir: &Path, extra: &[&str], t_total: f64) -> Value {
             s[k]
         );
     }
+    // No honest master's reference is past the slave's plausibility bounds.
+    assert_eq!(
+        j["slave"]["implausible_reference_periods"], 0,
+        "{}",
+        j["slave"]
+    );
     // Every process stopped through its normal path, and the recordings are whole.
     for (who, code) in j["exit_codes"].as_object().expect("exit codes") {
         assert_eq!(code, 0, "{who} exited with {code}");

@@ -78,6 +78,8 @@ pub struct SlaveSide {
     /// `engage.max_reference_speed_um_s` and `…_accel_um_s2`, in m/s and m/s².
     max_reference_speed_m_s: f64,
     max_reference_accel_m_s2: f64,
+    /// Periods whose master reference was past those bounds (not followed).
+    implausible_periods: u64,
 }
 
 /// What one slave period decided.
@@ -153,6 +155,7 @@ impl SlaveSide {
             tdpa_active: false,
             max_reference_speed_m_s: p.engage.max_reference_speed_um_s * 1e-6,
             max_reference_accel_m_s2: p.engage.max_reference_accel_um_s2 * 1e-6,
+            implausible_periods: 0,
         }
     }
 
@@ -196,6 +199,12 @@ impl SlaveSide {
         self.prev_setpoint_um = x_um;
     }
 
+    /// Periods whose master reference was faster, or accelerated faster, than the engage
+    /// bounds allow, and was therefore not followed.
+    pub fn implausible_reference_periods(&self) -> u64 {
+        self.implausible_periods
+    }
+
     /// Whether any master message has arrived.
     pub fn has_master(&self) -> bool {
         self.has_master
@@ -209,6 +218,9 @@ impl SlaveSide {
         // is no target: engaged, the slave goes safe, as for a target out of range.
         let plausible = master_ref.v_m_s.abs() <= self.max_reference_speed_m_s
             && master_ref.a_m_s2.abs() <= self.max_reference_accel_m_s2;
+        if self.has_master && !plausible {
+            self.implausible_periods += 1;
+        }
         let target = (self.has_master && plausible).then_some(master_ref.x_m * 1e6);
         let d = self.engage.step(dt_s, streams_live, target, s.x_um);
         let changed = d.mode != self.last_mode;
@@ -572,89 +584,5 @@ impl MasterSide {
         msg.energy_in_j = e.in_j;
         msg.energy_out_j = e.out_j;
         msg.stabilizer = self.stabilizer.code();
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::config::Config;
-    use crate::controller::FeedforwardModel;
-    use crate::hysteresis::LinearModel;
-    use crate::protocol::Stamp;
-
-    /// A slave engaged at 20 µm on a stage that follows its reference exactly (a linear
-    /// feedforward: 1 µm per volt), and the master message that holds it there.
-    fn engaged_at_20_um() -> (SlaveSide, MasterToSlave, SlaveSensors) {
-        let mut cfg = Config::default();
-        cfg.engage.settle_s = 0.0;
-        let linear = LinearModel {
-            gain: 1.0,
-            offset: 0.0,
-        };
-        let comp = Compensator::new(FeedforwardModel::Linear(linear), 0.0, 100.0, 20.0);
-        let mut side = SlaveSide::new(&cfg.slave_side(), comp, 20.0, 1e-3);
-        let mut m = MasterToSlave::new(Stamp::default());
-        m.theta_rad = (20.0 - cfg.teleop.slave_offset_um) / cfg.teleop.kp_um_per_rad;
-        m.damping_n_m_s_per_rad = cfg.master.impedance.damping_n_m_s_per_rad;
-        m.flags = FLAG_SLAVE_STREAM_LIVE;
-        let s = SlaveSensors {
-            x_um: 20.0,
-            f_e_n: 0.0,
-        };
-        side.on_master(&m);
-        for _ in 0..10 {
-            side.step(1e-4, &s, true);
-        }
-        assert_eq!(side.step(1e-4, &s, true).mode, SlaveMode::Engaged);
-        (side, m, s)
-    }
-
-    /// One master message asking for a rate no hand gives (an absurd velocity, hand force or
-    /// damping, each finite) does not drive the amplifier to its rail: the slave goes safe
-    /// where the stage is, its voltage slew-limited, and engages again on the next good one.
-    #[test]
-    fn an_absurd_reference_rate_sends_the_slave_safe_not_to_the_rail() {
-        type Edit = fn(&mut MasterToSlave);
-        let edits: [(&str, Edit); 4] = [
-            ("velocity", |m| m.theta_dot_rad_s = 1e6),
-            ("hand force", |m| m.f_h_n = 1e9),
-            ("damping", |m| {
-                m.damping_n_m_s_per_rad = 1e300;
-                m.theta_dot_rad_s = 0.01;
-            }),
-            ("echoed force", |m| m.f_e_d_echo_n = -1e9),
-        ];
-        for (what, edit) in edits {
-            let (mut side, good, s) = engaged_at_20_um();
-            let v0 = side.step(1e-4, &s, true).out.voltage_v;
-            let mut bad = good;
-            edit(&mut bad);
-            side.on_master(&bad);
-            let slew = Config::default().slave.control.safe_slew_v_per_s * 1e-4;
-            for k in 0..5 {
-                let t = side.step(1e-4, &s, true);
-                assert_eq!(t.mode, SlaveMode::Safe, "{what}, step {k}");
-                let dv = t.out.voltage_v - v0;
-                assert!(
-                    dv.abs() <= (k + 1) as f64 * slew + 1e-9,
-                    "{what}, step {k}: {} V from {v0} V",
-                    t.out.voltage_v
-                );
-            }
-            side.on_master(&good);
-            let engaged = (0..100).any(|_| side.step(1e-4, &s, true).mode == SlaveMode::Engaged);
-            assert!(engaged, "{what}: never engaged again");
-        }
-    }
-
-    /// The bounds leave an honest reference alone: the ones a hand gives are followed.
-    #[test]
-    fn a_fast_hand_is_still_followed() {
-        let (mut side, mut m, s) = engaged_at_20_um();
-        m.theta_dot_rad_s = 10.0;
-        m.f_h_n = 50.0;
-        side.on_master(&m);
-        assert_eq!(side.step(1e-4, &s, true).mode, SlaveMode::Engaged);
     }
 }

@@ -7,9 +7,15 @@ use teleop_common::controller::{
     Compensator, FeedforwardModel, MasterController, MasterImpedance, MasterInputs,
     SlaveController, SlaveInputs, SlaveReference, Switching,
 };
-use teleop_common::hysteresis::{DeadZoneSuperposition, ModifiedPi, PlaySuperposition, Units};
+use teleop_common::driver::SlaveSensors;
+use teleop_common::engage::SlaveMode;
+use teleop_common::hysteresis::{
+    DeadZoneSuperposition, LinearModel, ModifiedPi, PlaySuperposition, Units,
+};
 use teleop_common::metrics::Metrics;
 use teleop_common::plant::{MasterDeviceParams, Scenario};
+use teleop_common::protocol::{MasterToSlave, Stamp, FLAG_SLAVE_STREAM_LIVE};
+use teleop_common::side::SlaveSide;
 use teleop_common::sim::{self, SimOptions, SimOutput};
 use teleop_common::stability::analyze;
 use teleop_common::stage_identification::startup_model;
@@ -362,7 +368,7 @@ fn one_period_of_sensor_age_needs_the_reduced_nominal_mass() {
             cfg.slave.stage.bouc_wen.gain_um_per_v = 1.0;
             cfg.slave.stage.bouc_wen.alpha = 0.0;
             cfg.slave.stage.bouc_wen.gamma_per_v = 0.0;
-            FeedforwardModel::Linear(teleop_common::hysteresis::LinearModel {
+            FeedforwardModel::Linear(LinearModel {
                 gain: 1.0,
                 offset: 0.0,
             })
@@ -794,7 +800,6 @@ fn tdpa_keeps_its_goal_with_ten_percent_loss() {
 /// velocity), and `tdpa` stays stable across the re-engagement.
 #[test]
 fn a_stale_stream_makes_the_simulated_slave_hold_where_it_is_and_engage_again() {
-    use teleop_common::engage::SlaveMode;
     use teleop_common::stability::StabilizerKind;
     let mut cfg = Config::default();
     cfg.teleop.t1_s = 0.1;
@@ -888,4 +893,86 @@ fn the_master_models_error_shows_in_force_rendering_and_a_calibration_removes_it
     assert!(held(&off) > 10.0 * held(&exact));
     assert!(held(&fixed) < 0.03, "{fixed:?}");
     assert!(all(&fixed) < 1.5 * all(&exact), "{fixed:?}");
+}
+
+// ---------- the slave side against what arrives from the network ----------
+
+/// A slave engaged at 20 µm on a stage that follows its reference exactly (a linear
+/// feedforward: 1 µm per volt), and the master message that holds it there.
+fn engaged_at_20_um() -> (SlaveSide, MasterToSlave, SlaveSensors) {
+    let mut cfg = Config::default();
+    cfg.engage.settle_s = 0.0;
+    let linear = LinearModel {
+        gain: 1.0,
+        offset: 0.0,
+    };
+    let comp = Compensator::new(FeedforwardModel::Linear(linear), 0.0, 100.0, 20.0);
+    let mut side = SlaveSide::new(&cfg.slave_side(), comp, 20.0, 1e-3);
+    let mut m = MasterToSlave::new(Stamp::default());
+    m.theta_rad = (20.0 - cfg.teleop.slave_offset_um) / cfg.teleop.kp_um_per_rad;
+    m.damping_n_m_s_per_rad = cfg.master.impedance.damping_n_m_s_per_rad;
+    m.flags = FLAG_SLAVE_STREAM_LIVE;
+    let s = SlaveSensors {
+        x_um: 20.0,
+        f_e_n: 0.0,
+    };
+    side.on_master(&m);
+    for _ in 0..10 {
+        side.step(1e-4, &s, true);
+    }
+    assert_eq!(side.step(1e-4, &s, true).mode, SlaveMode::Engaged);
+    (side, m, s)
+}
+
+/// One master message asking for a rate no hand gives (an absurd velocity, hand force or
+/// damping, each finite) does not drive the amplifier to its rail: the slave goes safe
+/// where the stage is, its voltage slew-limited, and engages again on the next good one.
+#[test]
+fn an_absurd_reference_rate_sends_the_slave_safe_not_to_the_rail() {
+    type Edit = fn(&mut MasterToSlave);
+    let edits: [(&str, Edit); 4] = [
+        ("velocity", |m| m.theta_dot_rad_s = 1e6),
+        ("hand force", |m| m.f_h_n = 1e9),
+        ("damping", |m| {
+            m.damping_n_m_s_per_rad = 1e300;
+            m.theta_dot_rad_s = 0.01;
+        }),
+        ("echoed force", |m| m.f_e_d_echo_n = -1e9),
+    ];
+    for (what, edit) in edits {
+        let (mut side, good, s) = engaged_at_20_um();
+        let v0 = side.step(1e-4, &s, true).out.voltage_v;
+        let mut bad = good;
+        edit(&mut bad);
+        side.on_master(&bad);
+        let slew = Config::default().slave.control.safe_slew_v_per_s * 1e-4;
+        for k in 0..5 {
+            let t = side.step(1e-4, &s, true);
+            assert_eq!(t.mode, SlaveMode::Safe, "{what}, step {k}");
+            let dv = t.out.voltage_v - v0;
+            assert!(
+                dv.abs() <= (k + 1) as f64 * slew + 1e-9,
+                "{what}, step {k}: {} V from {v0} V",
+                t.out.voltage_v
+            );
+        }
+        assert!(
+            side.implausible_reference_periods() >= 1,
+            "{what}: not counted"
+        );
+        side.on_master(&good);
+        let engaged = (0..100).any(|_| side.step(1e-4, &s, true).mode == SlaveMode::Engaged);
+        assert!(engaged, "{what}: never engaged again");
+    }
+}
+
+/// The bounds leave an honest reference alone: the ones a hand gives are followed.
+#[test]
+fn a_fast_hand_is_still_followed() {
+    let (mut side, mut m, s) = engaged_at_20_um();
+    m.theta_dot_rad_s = 10.0;
+    m.f_h_n = 50.0;
+    side.on_master(&m);
+    assert_eq!(side.step(1e-4, &s, true).mode, SlaveMode::Engaged);
+    assert_eq!(side.implausible_reference_periods(), 0);
 }

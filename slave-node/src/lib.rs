@@ -64,6 +64,9 @@ pub struct SlaveSummary {
     /// period that latched it (s).
     pub estops: u64,
     pub estop_reaction_max_s: Option<f64>,
+    /// Control periods whose master reference was past `engage.max_reference_speed_um_s` or
+    /// `max_reference_accel_um_s2` (not followed: safe, as a target out of range).
+    pub implausible_reference_periods: u64,
 }
 
 pub fn main() -> ExitCode {
@@ -310,9 +313,15 @@ impl NodeBody for SlaveBody {
                         tracing::info!("the rig answers again; re-aligning");
                     }
                 }
+                let implausible = self.side.implausible_reference_periods();
                 let tick = self.side.step(t.dt_s, &self.hw.last(), live);
                 if tick.changed && tick.mode == SlaveMode::Safe {
                     self.safe_entries += 1;
+                    if self.side.implausible_reference_periods() > implausible {
+                        tracing::warn!(
+                            "the master's reference is faster than engage.max_reference_speed_um_s or accelerates past max_reference_accel_um_s2: safe where the stage is"
+                        );
+                    }
                 }
                 if tick.changed && tick.mode == SlaveMode::EStop {
                     self.estops += 1;
@@ -364,6 +373,7 @@ impl NodeBody for SlaveBody {
             safe_entries: self.safe_entries,
             estops: self.estops,
             estop_reaction_max_s: self.estop_reaction_max_s,
+            implausible_reference_periods: self.side.implausible_reference_periods(),
         }
     }
 }
