@@ -3,7 +3,7 @@
 
 use std::fs;
 
-use crate::util::{bad_input, cpu_bound, json, ok, teleop};
+use crate::util::{bad_input, bin, cpu_bound, json, ok, teleop};
 
 /// `teleop generate sawtooth` of `seconds` into `d/saw.csv`.
 fn sawtooth(d: &std::path::Path, seconds: &str) {
@@ -369,6 +369,32 @@ fn bad_input_is_one_line_exit_2_and_writes_nothing() {
     ]));
     let mut model: serde_json::Value =
         serde_json::from_str(&fs::read_to_string(d.join("m.json")).unwrap()).unwrap();
+    // Millimetres: evaluated as given by predict, refused where it would drive a stage.
+    let mut mm = model.clone();
+    mm["units"]["output"] = serde_json::json!("mm");
+    fs::write(d.join("mm.json"), mm.to_string()).unwrap();
+    ok(&out(&[
+        "hysteresis",
+        "predict",
+        "--model",
+        "mm.json",
+        "--input",
+        "saw.csv",
+        "--output",
+        "mm-pred.csv",
+    ]));
+    let e = bad_input(
+        &out(&["sim", "--model", "mm.json", "--duration", "1"]),
+        "mm.json",
+    );
+    assert!(e.contains("\"V\" -> \"mm\""), "{e}");
+    let slave = std::process::Command::new(bin("slave-node"))
+        .args(["--model", "mm.json", "--duration", "1"])
+        .current_dir(d)
+        .output()
+        .unwrap();
+    let e = bad_input(&slave, "mm.json");
+    assert!(e.contains("volts to micrometres"), "{e}");
     model["play"]["weights"][0] = serde_json::json!(-1.0);
     fs::write(d.join("bad.json"), model.to_string()).unwrap();
     fs::write(d.join("pred.csv"), "keep me").unwrap();

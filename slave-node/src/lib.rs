@@ -104,9 +104,15 @@ fn run_cli(args: &SlaveArgs) -> CliResult {
                 cfg.slave.nominal.stiffness_n_per_m,
                 cfg.slave.control.perturbation_filter_hz
             );
-            cal.model().map_err(bad)?
+            let m = cal.model().map_err(bad)?;
+            m.units()
+                .check_stage()
+                .map_err(|e| bad(format!("slave.model: {e}")))?;
+            m
         }
         (Some(p), None) => ModifiedPi::from_json(&read(p)?)
+            .map_err(|e| e.to_string())
+            .and_then(|m| m.units().check_stage().map(|()| m))
             .map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))?,
         (None, None) => {
             tracing::info!(

@@ -187,7 +187,13 @@ impl RunArgs {
         let (identified, linear) = startup_model(&cfg.slave.stage, &cfg.identification)
             .map_err(|e| CliError::failure(format!("start-up identification: {e}")))?;
         let model = match &self.model {
-            Some(p) => load_model(p)?,
+            Some(p) => {
+                let m = load_model(p)?;
+                m.units()
+                    .check_stage()
+                    .map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))?;
+                m
+            }
             None => identified,
         };
         Ok((model, linear))

@@ -22,11 +22,27 @@ pub const MODEL_FORMAT: &str = "teleop/modified-pi";
 /// writes for those, so older builds read them), 2 with them.
 pub const MODEL_VERSION: u32 = 2;
 
-/// Physical units of the model's input and output (informational, carried in the file).
+/// Physical units of the model's input and output, carried in the file. The tools that only
+/// evaluate a model (`teleop hysteresis predict|invert`) take them as they are; a model that
+/// drives a stage must be [`Units::check_stage`]'s volts to micrometres.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Units {
     pub input: String,
     pub output: String,
+}
+
+impl Units {
+    /// Volts to micrometres (`"V"` to `"um"` or `"µm"`), what a stage's feedforward computes
+    /// with; otherwise why not, in one line.
+    pub fn check_stage(&self) -> Result<(), String> {
+        if self.input == "V" && matches!(self.output.as_str(), "um" | "µm") {
+            return Ok(());
+        }
+        Err(format!(
+            "units {:?} -> {:?}: a stage's feedforward needs a model from volts to micrometres (\"V\" -> \"um\"); identify it from a record in those units",
+            self.input, self.output
+        ))
+    }
 }
 
 impl Default for Units {
@@ -495,6 +511,23 @@ mod tests {
 
     fn load_err(text: &str) -> String {
         ModifiedPi::from_json(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn a_stage_model_maps_volts_to_micrometres() {
+        let u = |i: &str, o: &str| Units {
+            input: i.into(),
+            output: o.into(),
+        };
+        assert!(Units::default().check_stage().is_ok());
+        assert!(u("V", "µm").check_stage().is_ok());
+        for (i, o) in [("V", "mm"), ("kV", "um"), ("", "")] {
+            let e = u(i, o).check_stage().unwrap_err();
+            assert!(
+                e.contains(&format!("{i:?} -> {o:?}")) && !e.contains('\n'),
+                "{e}"
+            );
+        }
     }
 
     #[test]
