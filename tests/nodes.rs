@@ -975,3 +975,128 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
         "the master took a rogue force"
     );
 }
+
+/// E-stop commands from three senders on the slave's key: a release sender heard before a
+/// stop does not lift it, however long it repeats; a release started after the stop does.
+#[test]
+fn a_release_heard_before_a_stop_does_not_lift_it() {
+    use teleop_common::protocol::{EstopCommand, Message, Stamp, ESTOP_RELEASE, ESTOP_STOP};
+    use teleop_link::zenoh_link::{zenoh_config, LinkSpec, Role};
+    use zenoh::Wait;
+
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let slave_ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
+    let (slave, mut master) = start_pair(
+        d,
+        &[
+            "--listen",
+            &slave_ep,
+            "--record",
+            "slave.csv",
+            "--scenario",
+            "free-motion",
+            "--delay",
+            "0,0",
+        ],
+        &[
+            "--connect",
+            &slave_ep,
+            "--duration",
+            "6",
+            "--scenario",
+            "free-motion",
+            "--delay",
+            "0,0",
+        ],
+    );
+    let mode = || {
+        std::fs::read_to_string(d.join("slave.csv"))
+            .ok()
+            .and_then(|t| parse_slave(&t).ok())
+            .and_then(|rows| rows.last().map(|r| r.mode))
+    };
+    let is = |m: SlaveMode| {
+        (0..300).any(|_| {
+            std::thread::sleep(Duration::from_millis(20));
+            mode() == Some(m.code())
+        })
+    };
+    assert!(is(SlaveMode::Engaged), "the slave never engaged");
+    let spec = LinkSpec {
+        role: Role::Master,
+        params: teleop_common::config::LinkParams::default(),
+        listen: vec![],
+        connect: vec![slave_ep.clone()],
+        peer_timeout_s: 0.25,
+    };
+    let session = zenoh::open(zenoh_config(&spec).unwrap()).wait().unwrap();
+    let key = spec.params.key("estop");
+    let send = |action: u8, sender: u64, n: u64| {
+        for seq in 0..n {
+            let mut e = EstopCommand::stamped(
+                Stamp {
+                    seq,
+                    ..Stamp::default()
+                },
+                sender,
+            );
+            e.action = action;
+            session.put(&key, e.encode()).wait().unwrap();
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    // Sender 11 releases (nothing latched), then 22 stops: 11's repeats stay without effect.
+    send(ESTOP_RELEASE, 11, 3);
+    send(ESTOP_STOP, 22, 3);
+    assert!(is(SlaveMode::EStop), "the stop did not latch");
+    let stale_from_ns = teleop_link::rt::monotonic_ns();
+    send(ESTOP_RELEASE, 11, 25);
+    // A release sender first heard now lifts it.
+    let fresh_at_ns = teleop_link::rt::monotonic_ns();
+    send(ESTOP_RELEASE, 33, 3);
+    let lifted = (0..300).any(|_| {
+        std::thread::sleep(Duration::from_millis(20));
+        mode().is_some_and(|m| m != SlaveMode::EStop.code())
+    });
+    assert!(lifted, "the new release did not lift the stop");
+    drop(session);
+    assert!(master
+        .wait(Duration::from_secs(60))
+        .expect("master exits")
+        .success());
+    let mut slave = slave;
+    assert!(slave
+        .stop(Duration::from_secs(15))
+        .expect("slave exits")
+        .success());
+    let summary = slave
+        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    assert_eq!(summary["estops"], 1, "{summary}");
+    // On the slave's own clock (the same monotonic clock, from `clock_origin_ns`): latched
+    // through all of sender 11's releases, lifted after sender 33's.
+    let origin_ns = summary["clock_origin_ns"].as_u64().unwrap();
+    let rows = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
+    let at_ns = |r: &teleop_common::recording::SlaveRecord| origin_ns + (r.t_s * 1e9) as u64;
+    let during: Vec<_> = rows
+        .iter()
+        .filter(|r| (stale_from_ns..fresh_at_ns).contains(&at_ns(r)))
+        .collect();
+    assert!(
+        during.len() > 300,
+        "{} rows while 11 released",
+        during.len()
+    );
+    assert!(
+        during.iter().all(|r| r.mode == SlaveMode::EStop.code()),
+        "a release heard before the stop lifted it"
+    );
+    assert!(rows
+        .iter()
+        .any(|r| at_ns(r) > fresh_at_ns && r.mode != SlaveMode::EStop.code()));
+    // Each of the 25 counted (two within one control period would reach the loop as one).
+    let stale = summary["stale_releases"].as_u64().unwrap_or(0);
+    assert!((20..=25).contains(&stale), "{summary}");
+}

@@ -246,6 +246,65 @@ impl SlaveEngage {
     }
 }
 
+/// Senders whose first command time is remembered (the newest ones).
+const ESTOP_SENDERS: usize = 8;
+
+/// Which emergency-stop commands act. Any sender may stop or release (`teleop estop`, each run
+/// its own session), and a sender repeats its command until the slave confirms it. A stop always
+/// latches. A release lifts the latch only if its sender was first heard after the newest stop
+/// sender was (or after a stop the master's button asserted): so a release already under way
+/// when someone else stops, or one the network delayed past a newer stop, cannot lift that
+/// stop; releasing it takes a release started after it. The newest eight senders are
+/// remembered: past that many at once, a forgotten one counts as new. Pure; no allocation.
+#[derive(Debug, Clone, Default)]
+pub struct EstopArbiter {
+    /// `(session, first heard ns)` of the newest senders.
+    first_heard: [(u64, u64); ESTOP_SENDERS],
+    next: usize,
+    /// When the newest stop's sender was first heard (or the button asserted a stop), ns.
+    newest_stop_ns: Option<u64>,
+}
+
+/// What to do with one E-stop command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EstopVerdict {
+    Latch,
+    Release,
+    /// A release from a sender first heard before the newest stop: not acted on.
+    StaleRelease,
+}
+
+impl EstopArbiter {
+    /// `stop`: the command's action; `session` its sender; `rx_ns` when it arrived.
+    pub fn decide(&mut self, stop: bool, session: u64, rx_ns: u64) -> EstopVerdict {
+        let first = self.first_heard(session, rx_ns);
+        if stop {
+            self.newest_stop_ns = Some(self.newest_stop_ns.map_or(first, |t| t.max(first)));
+            EstopVerdict::Latch
+        } else if self.newest_stop_ns.is_some_and(|t| first <= t) {
+            EstopVerdict::StaleRelease
+        } else {
+            EstopVerdict::Release
+        }
+    }
+
+    /// A stop not from a command (the master's button) was asserted at `now_ns`.
+    pub fn stop_asserted(&mut self, now_ns: u64) {
+        self.newest_stop_ns = Some(self.newest_stop_ns.map_or(now_ns, |t| t.max(now_ns)));
+    }
+
+    fn first_heard(&mut self, session: u64, rx_ns: u64) -> u64 {
+        // Empty slots read as session 0 heard at 0: a sender without a session (no honest one)
+        // is as old as can be, so its releases never lift a stop.
+        if let Some(&(_, t)) = self.first_heard.iter().find(|(s, _)| *s == session) {
+            return t;
+        }
+        self.first_heard[self.next] = (session, rx_ns);
+        self.next = (self.next + 1) % ESTOP_SENDERS;
+        rx_ns
+    }
+}
+
 /// The master's force-feedback gain: ramps to 1 while the slave stream is fresh and the slave
 /// is engaged, back to 0 otherwise, over `fade_s` (no step in the reflected force).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -279,6 +338,53 @@ impl ForceFade {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A stop then a release started after it: released. A release under way before a newer
+    /// stop (or delayed past it) does not lift it; a release started afterwards does.
+    #[test]
+    fn a_release_lifts_only_stops_older_than_its_sender() {
+        use EstopVerdict::*;
+        let mut a = EstopArbiter::default();
+        assert_eq!(a.decide(false, 5, 10), Release, "nothing latched yet");
+        assert_eq!(a.decide(true, 1, 100), Latch);
+        assert_eq!(a.decide(true, 1, 120), Latch, "the stop's repeats");
+        assert_eq!(a.decide(false, 2, 200), Release);
+        // Release 3 starts, then operator 4 stops: 3's repeats (and a late one) stay stale.
+        assert_eq!(a.decide(false, 3, 300), Release);
+        assert_eq!(a.decide(true, 4, 310), Latch);
+        for t in [320, 340, 5_000] {
+            assert_eq!(a.decide(false, 3, t), StaleRelease);
+        }
+        assert_eq!(
+            a.decide(false, 6, 6_000),
+            Release,
+            "a release started after the stop"
+        );
+        // The stop's own late repeats latch again (stop wins); a new release lifts them.
+        assert_eq!(a.decide(true, 4, 6_010), Latch);
+        assert_eq!(
+            a.decide(false, 6, 6_020),
+            Release,
+            "6 was first heard after 4"
+        );
+        // The master's button.
+        a.stop_asserted(7_000);
+        assert_eq!(a.decide(false, 6, 7_010), StaleRelease);
+        assert_eq!(a.decide(false, 7, 7_020), Release);
+    }
+
+    /// Many senders: the table keeps the newest, and a forgotten one counts as new (its
+    /// release acts), never a newer stop as old.
+    #[test]
+    fn the_arbiter_remembers_the_newest_senders() {
+        let mut a = EstopArbiter::default();
+        assert_eq!(a.decide(true, 100, 1), EstopVerdict::Latch);
+        for s in 0..20u64 {
+            assert_eq!(a.decide(false, 200 + s, 10 + s), EstopVerdict::Release);
+        }
+        assert_eq!(a.decide(true, 300, 50), EstopVerdict::Latch);
+        assert_eq!(a.decide(false, 219, 60), EstopVerdict::StaleRelease);
+    }
 
     #[test]
     fn aligns_without_a_jump_then_engages() {

@@ -17,7 +17,7 @@ use teleop_common::controller::{Compensator, FeedforwardModel};
 use teleop_common::driver::{
     DriverKind, DriverTiming, Hardware, SimSlave, SlaveDriver, SlaveSensors,
 };
-use teleop_common::engage::SlaveMode;
+use teleop_common::engage::{EstopArbiter, EstopVerdict, SlaveMode};
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::hysteresis::ModifiedPi;
 use teleop_common::plant::Scenario;
@@ -64,6 +64,8 @@ pub struct SlaveSummary {
     /// period that latched it (s).
     pub estops: u64,
     pub estop_reaction_max_s: Option<f64>,
+    /// E-stop releases not acted on: their sender was first heard before the newest stop.
+    pub stale_releases: u64,
     /// Control periods whose master reference was past `engage.max_reference_speed_um_s` or
     /// `max_reference_accel_um_s2` (not followed: safe, as a target out of range).
     pub implausible_reference_periods: u64,
@@ -242,6 +244,8 @@ pub fn run(
         estop_rx_ns: None,
         estops: 0,
         estop_reaction_max_s: None,
+        estop_arbiter: EstopArbiter::default(),
+        stale_releases: 0,
     };
     harness::run(&frame, body, shutdown)
 }
@@ -261,6 +265,8 @@ struct SlaveBody {
     estop_rx_ns: Option<u64>,
     estops: u64,
     estop_reaction_max_s: Option<f64>,
+    estop_arbiter: EstopArbiter,
+    stale_releases: u64,
 }
 
 impl NodeBody for SlaveBody {
@@ -283,14 +289,30 @@ impl NodeBody for SlaveBody {
         }
         let live = t.peer_fresh && self.master_sees_us;
         if let Some(e) = t.estop {
-            if e.msg.action == ESTOP_STOP {
-                if self.side.mode() != SlaveMode::EStop {
-                    self.side.estop();
-                    self.estop_rx_ns = Some(e.rx_ns);
+            let stop = e.msg.action == ESTOP_STOP;
+            match self.estop_arbiter.decide(stop, e.msg.session, e.rx_ns) {
+                EstopVerdict::Latch => {
+                    if self.side.mode() != SlaveMode::EStop {
+                        self.side.estop();
+                        self.estop_rx_ns = Some(e.rx_ns);
+                    }
                 }
-            } else if self.side.mode() == SlaveMode::EStop {
-                self.side.release_estop(self.hw.last().x_um);
-                tracing::info!("E-stop released: safe, aligning again once the streams are live");
+                EstopVerdict::Release => {
+                    if self.side.mode() == SlaveMode::EStop {
+                        self.side.release_estop(self.hw.last().x_um);
+                        tracing::info!(
+                            "E-stop released: safe, aligning again once the streams are live"
+                        );
+                    }
+                }
+                EstopVerdict::StaleRelease => {
+                    self.stale_releases += 1;
+                    if self.stale_releases == 1 {
+                        tracing::warn!(
+                            "an E-stop release from a sender heard before the newest stop is not acted on: release again to lift that stop"
+                        );
+                    }
+                }
             }
         }
         let tick = match self.hw.read(t.dt_s, t.periods)? {
@@ -330,6 +352,10 @@ impl NodeBody for SlaveBody {
                     }
                 }
                 if tick.changed && tick.mode == SlaveMode::EStop {
+                    if self.estop_rx_ns.is_none() {
+                        // Latched by the master's button, not a command.
+                        self.estop_arbiter.stop_asserted(t.now_ns);
+                    }
                     self.estops += 1;
                     let reaction = self
                         .estop_rx_ns
@@ -380,6 +406,7 @@ impl NodeBody for SlaveBody {
             estops: self.estops,
             estop_reaction_max_s: self.estop_reaction_max_s,
             implausible_reference_periods: self.side.implausible_reference_periods(),
+            stale_releases: self.stale_releases,
         }
     }
 }

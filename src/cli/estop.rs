@@ -119,10 +119,15 @@ pub fn estop_cmd(a: &EstopArgs) -> CliResult {
             Ok(())
         }
         None => Err(CliError::failure(format!(
-            "no slave of pair {:?} confirmed the {what} within {} s ({sent} commands sent to {}); is the slave reachable there, with this pair's certificates?",
+            "no slave of pair {:?} confirmed the {what} within {} s ({sent} commands sent to {}); is the slave reachable there, with this pair's certificates?{}",
             cfg.link.pair,
             a.timeout,
-            connect.join(", ")
+            connect.join(", "),
+            if a.release {
+                " (a stop latched after this release started is not lifted by it: release again)"
+            } else {
+                ""
+            }
         ))),
     }
 }
