@@ -401,10 +401,38 @@ use std::time::Duration;
 use teleop_common::engage::SlaveMode;
 use teleop_common::recording::{parse_master, parse_slave};
 
-use crate::util::{bin, free_tcp_port, start, start_pair};
+use crate::util::{bin, free_tcp_port, start, start_pair, Process};
 
 fn s(v: &str) -> String {
     v.to_string()
+}
+
+/// A slave listening on `slave_ep` and a master connecting to it, both in free motion with no
+/// delay, the slave recording `slave.csv`; `master_extra` adds the master's own flags.
+fn free_motion_pair(d: &Path, slave_ep: &str, master_extra: &[&str]) -> (Process, Process) {
+    let same = ["--scenario", "free-motion", "--delay", "0,0"];
+    let mut slave = vec!["--listen", slave_ep, "--record", "slave.csv"];
+    slave.extend(same);
+    let mut master = vec!["--connect", slave_ep];
+    master.extend_from_slice(master_extra);
+    master.extend(same);
+    start_pair(d, &slave, &master)
+}
+
+/// A third Zenoh session on `endpoints`, as anyone on the network could open, and the pair's
+/// default key parameters.
+fn third_party(endpoints: &[&str]) -> (zenoh::Session, teleop_common::config::LinkParams) {
+    use teleop_link::zenoh_link::{zenoh_config, LinkSpec, Role};
+    use zenoh::Wait;
+    let spec = LinkSpec {
+        role: Role::Master,
+        params: teleop_common::config::LinkParams::default(),
+        listen: vec![],
+        connect: endpoints.iter().map(|e| e.to_string()).collect(),
+        peer_timeout_s: 0.25,
+    };
+    let session = zenoh::open(zenoh_config(&spec).unwrap()).wait().unwrap();
+    (session, spec.params)
 }
 
 /// A partition (netem blackhole) sends the slave to its safe state — position held, voltage
@@ -798,7 +826,6 @@ fn master_and_slave_on_two_network_namespaces() {
 #[test]
 fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
     use teleop_common::protocol::{MasterToSlave, Message, SlaveToMaster, Stamp};
-    use teleop_link::zenoh_link::{zenoh_config, LinkSpec, Role};
     use zenoh::Wait;
 
     let _g = heavy();
@@ -808,31 +835,16 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
         format!("tcp/127.0.0.1:{}", free_tcp_port()),
         format!("tcp/127.0.0.1:{}", free_tcp_port()),
     );
-    let (slave, mut master) = start_pair(
+    let (slave, mut master) = free_motion_pair(
         d,
+        &slave_ep,
         &[
-            "--listen",
-            &slave_ep,
-            "--record",
-            "slave.csv",
-            "--scenario",
-            "free-motion",
-            "--delay",
-            "0,0",
-        ],
-        &[
-            "--connect",
-            &slave_ep,
             "--listen",
             &master_ep,
             "--record",
             "master.csv",
             "--duration",
             "8",
-            "--scenario",
-            "free-motion",
-            "--delay",
-            "0,0",
         ],
     );
     let engaged = (0..600).any(|_| {
@@ -845,18 +857,8 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
     assert!(engaged, "the teleoperator never engaged");
 
     // A third party on both nodes' endpoints, publishing bad bytes on their keys.
-    let spec = LinkSpec {
-        role: Role::Master,
-        params: teleop_common::config::LinkParams::default(),
-        listen: vec![],
-        connect: vec![slave_ep.clone(), master_ep.clone()],
-        peer_timeout_s: 0.25,
-    };
-    let session = zenoh::open(zenoh_config(&spec).unwrap()).wait().unwrap();
-    let keys = [
-        spec.params.key("master_to_slave"),
-        spec.params.key("slave_to_master"),
-    ];
+    let (session, params) = third_party(&[&slave_ep, &master_ep]);
+    let keys = [params.key("master_to_slave"), params.key("slave_to_master")];
     let good = [
         MasterToSlave::new(Stamp::default()).encode(),
         SlaveToMaster::new(Stamp::default()).encode(),
@@ -981,36 +983,13 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
 #[test]
 fn a_release_heard_before_a_stop_does_not_lift_it() {
     use teleop_common::protocol::{EstopCommand, Message, Stamp, ESTOP_RELEASE, ESTOP_STOP};
-    use teleop_link::zenoh_link::{zenoh_config, LinkSpec, Role};
     use zenoh::Wait;
 
     let _g = heavy();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let slave_ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
-    let (slave, mut master) = start_pair(
-        d,
-        &[
-            "--listen",
-            &slave_ep,
-            "--record",
-            "slave.csv",
-            "--scenario",
-            "free-motion",
-            "--delay",
-            "0,0",
-        ],
-        &[
-            "--connect",
-            &slave_ep,
-            "--duration",
-            "6",
-            "--scenario",
-            "free-motion",
-            "--delay",
-            "0,0",
-        ],
-    );
+    let (slave, mut master) = free_motion_pair(d, &slave_ep, &["--duration", "6"]);
     let mode = || {
         std::fs::read_to_string(d.join("slave.csv"))
             .ok()
@@ -1024,15 +1003,8 @@ fn a_release_heard_before_a_stop_does_not_lift_it() {
         })
     };
     assert!(is(SlaveMode::Engaged), "the slave never engaged");
-    let spec = LinkSpec {
-        role: Role::Master,
-        params: teleop_common::config::LinkParams::default(),
-        listen: vec![],
-        connect: vec![slave_ep.clone()],
-        peer_timeout_s: 0.25,
-    };
-    let session = zenoh::open(zenoh_config(&spec).unwrap()).wait().unwrap();
-    let key = spec.params.key("estop");
+    let (session, params) = third_party(&[&slave_ep]);
+    let key = params.key("estop");
     let send = |action: u8, sender: u64, n: u64| {
         for seq in 0..n {
             let mut e = EstopCommand::stamped(
