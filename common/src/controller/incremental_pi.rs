@@ -18,21 +18,8 @@
 //!
 //! The rounding differs from the left-to-right sums of `hysteresis` by a few ulps of the result.
 
+use crate::hysteresis::operators::play_finite as play;
 use crate::hysteresis::{DeadZoneSuperposition, ModifiedPi, PlaySuperposition};
-
-/// `hysteresis::play`, `max(x − r, min(x + r, y))`, with the comparisons written out: for the
-/// finite states kept here the result is the same, in one instruction each instead of the
-/// NaN-aware `f64::max`/`min` sequences.
-#[inline(always)]
-fn play(x: f64, r: f64, y: f64) -> f64 {
-    let (lo, hi) = (x - r, x + r);
-    let c = if hi < y { hi } else { y };
-    if lo > c {
-        lo
-    } else {
-        c
-    }
-}
 
 /// One linear piece of a dead-zone superposition: `slope·y − offset` on `[from, to)`.
 #[derive(Debug, Clone, Copy)]

@@ -160,6 +160,17 @@ impl DuhemSuperposition {
         state.iter().zip(&self.weights).map(|(y, w)| y * w).sum()
     }
 
+    /// The slope `d(output)/du` at `state` for a move in direction `s` (±1).
+    pub fn slope_at(&self, state: &[f64], s: f64) -> f64 {
+        state
+            .iter()
+            .enumerate()
+            .map(|(j, &y)| {
+                self.weights[j] * duhem_slope(y, s, self.rates_per_v[j], self.asymmetry[j])
+            })
+            .sum()
+    }
+
     /// Output and slope `d(output)/du` after the move `du` from `state`, without changing it.
     #[inline]
     pub fn trial(&self, state: &[f64], du: f64) -> (f64, f64) {

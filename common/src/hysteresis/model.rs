@@ -13,7 +13,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::duhem::DuhemSuperposition;
-use super::operators::{play, DeadZoneSuperposition, PlaySuperposition, RawWeighted};
+use super::operators::{play_finite, DeadZoneSuperposition, PlaySuperposition, RawWeighted};
 use super::ModelError;
 
 /// The `format` key of a model file.
@@ -388,27 +388,47 @@ impl InverseModel {
 
 impl ExtendedInverse {
     /// The play output and its slope after moving from `state` to input `u` (no change).
+    #[inline]
     fn trial(&self, state: &[f64], u: f64) -> (f64, f64) {
         let n = self.play.len();
         let du = u - state[n];
         let (mut p, mut slope) = self.duhem.trial(&state[n + 1..], du);
+        let s = if du >= 0.0 { 1.0 } else { -1.0 };
         for ((&y, &r), &w) in state[..n]
             .iter()
             .zip(self.play.thresholds())
             .zip(self.play.weights())
         {
-            p += w * play(u, r, y);
-            // An operator pushed by the input follows it with slope 1.
-            if (du > 0.0 && u - r >= y) || (du < 0.0 && u + r <= y) {
-                slope += w;
-            }
+            p += w * play_finite(u, r, y);
+            // An operator pushed by the input follows it with slope 1 (a 0/1 factor rather
+            // than a branch: which operators ride changes from one solve to the next).
+            slope += w * f64::from(u8::from(du != 0.0 && s * (u - y) >= r));
         }
         (p, slope)
+    }
+
+    /// The slope of the play output at `state` for a move in direction `s` (±1), the limit of
+    /// [`Self::trial`]'s as the move shrinks: the operators the move pushes, and each Duhem
+    /// operator's at its state. No exponential: the first Newton step needs only this.
+    fn slope_at(&self, state: &[f64], s: f64) -> f64 {
+        let n = self.play.len();
+        let u = state[n];
+        let mut slope = self.duhem.slope_at(&state[n + 1..], s);
+        for ((&y, &r), &w) in state[..n]
+            .iter()
+            .zip(self.play.thresholds())
+            .zip(self.play.weights())
+        {
+            slope += w * f64::from(u8::from(s * (u - y) >= r));
+        }
+        slope
     }
 
     /// Finds the input whose step from `state` gives play output `p_target`, advances the
     /// state to it and returns it. `p(u)` rises by at least `slope_min·|Δu|` along the move,
     /// which brackets the root; Newton steps that leave the bracket are replaced by bisection.
+    /// Newton converges from the start (the slope at the state, no trial move) in a few steps;
+    /// once a step would move the input by no more than its rounding, that is the root.
     fn solve(&self, state: &mut [f64], p_target: f64) -> f64 {
         let n = self.play.len();
         let u0 = state[n];
@@ -419,7 +439,7 @@ impl ExtendedInverse {
         }
         let s = gap.signum();
         let (mut lo, mut hi) = (0.0, gap.abs() / self.slope_min);
-        let mut t = hi.min(gap.abs() / self.trial(state, u0 + s * 1e-12).1.max(self.slope_min));
+        let mut t = hi.min(gap.abs() / self.slope_at(state, s).max(self.slope_min));
         let mut best = (f64::INFINITY, hi);
         for _ in 0..200 {
             let (p, slope) = self.trial(state, u0 + s * t);
@@ -435,10 +455,15 @@ impl ExtendedInverse {
             } else {
                 hi = t;
             }
-            if hi - lo <= 4.0 * f64::EPSILON * (u0.abs() + hi) {
+            let resolution = 4.0 * f64::EPSILON * (u0.abs() + hi);
+            if hi - lo <= resolution {
                 break;
             }
             let newton = t - f / slope.max(self.slope_min);
+            if (newton - t).abs() <= resolution && newton >= lo && newton <= hi {
+                // The next step is below the input's rounding: `t` (or the step) is the root.
+                break;
+            }
             t = if newton > lo && newton < hi {
                 newton
             } else {
@@ -511,6 +536,55 @@ mod tests {
 
     fn load_err(text: &str) -> String {
         ModifiedPi::from_json(text).unwrap_err().to_string()
+    }
+
+    fn extended() -> ModifiedPi {
+        let d = DuhemSuperposition::new(
+            vec![0.01, 0.03, 0.03],
+            vec![-0.5, 0.0, 0.5],
+            vec![0.2, -0.2, 0.06],
+        )
+        .unwrap();
+        model().with_duhem(d).unwrap()
+    }
+
+    /// The first Newton step takes the slope at the state (no trial move): it is the limit of
+    /// a trial's slope as the move shrinks, rising and falling, along a history with reversals.
+    #[test]
+    fn the_slope_at_a_state_is_the_limit_of_a_trial_move() {
+        let m = extended();
+        let inv = m.inverse();
+        let e = inv.extended.as_deref().unwrap();
+        let mut state = m.rest_state(0.0);
+        for (k, v) in [0.0, 40.0, 25.0, 70.0, 55.0, 60.0, 10.0].into_iter().enumerate() {
+            m.step(&mut state, v);
+            let u = state[m.play().len()];
+            for s in [1.0, -1.0] {
+                let (_, trial) = e.trial(&state, u + s * 1e-9);
+                let at = e.slope_at(&state, s);
+                assert!((trial - at).abs() < 1e-6, "step {k} s {s}: {trial} vs {at}");
+            }
+        }
+    }
+
+    /// The extended inverse stops at the root to rounding: forward of inverse within a few
+    /// ulps of the target, across moves of every size.
+    #[test]
+    fn the_extended_inverse_lands_on_the_target_to_rounding() {
+        let m = extended();
+        let inv = m.inverse();
+        let mut fwd = m.rest_state(0.0);
+        m.step(&mut fwd, 0.0);
+        let mut inv_state = vec![0.0; inv.n_play()];
+        inv.state_from_forward(&fwd, &mut inv_state);
+        for (k, x_d) in [5.0, 5.000001, 30.0, 12.0, 12.5, 80.0, 79.99, 2.0]
+            .into_iter()
+            .enumerate()
+        {
+            let v = inv.step(&mut inv_state, x_d);
+            let x = m.step(&mut fwd, v);
+            assert!((x - x_d).abs() <= 1e-12 * (1.0 + x_d.abs()), "{k}: {x} vs {x_d}");
+        }
     }
 
     #[test]

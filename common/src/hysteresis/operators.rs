@@ -13,6 +13,20 @@ pub fn play(x: f64, r: f64, y_prev: f64) -> f64 {
     (x - r).max((x + r).min(y_prev))
 }
 
+/// [`play`] for finite values, with the comparisons written out: the same result, in one
+/// instruction each instead of the NaN-aware `f64::max`/`min` sequences (for the streaming
+/// steps of the feedforward, whose states are finite).
+#[inline(always)]
+pub fn play_finite(x: f64, r: f64, y_prev: f64) -> f64 {
+    let (lo, hi) = (x - r, x + r);
+    let c = if hi < y_prev { hi } else { y_prev };
+    if lo > c {
+        lo
+    } else {
+        c
+    }
+}
+
 /// One-sided dead-zone, eq (12): `max(y − d, 0)` for `d > 0`, the identity for `d = 0`.
 #[inline(always)]
 pub fn dead_zone(y: f64, d: f64) -> f64 {
