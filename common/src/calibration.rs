@@ -569,8 +569,11 @@ impl SlaveCalibration {
         self.model().map(|_| ())
     }
 
+    /// The stage's feedforward model (volts to micrometres: a calibration's model drives its
+    /// stage).
     pub fn model(&self) -> Result<ModifiedPi, String> {
-        ModifiedPi::from_json(&self.model.to_string()).map_err(|e| format!("slave.model: {e}"))
+        ModifiedPi::stage_model_from_json(&self.model.to_string())
+            .map_err(|e| format!("slave.model: {e}"))
     }
 
     /// The controller with this calibration: its nominal plant and derived gains.

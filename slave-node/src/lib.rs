@@ -106,15 +106,9 @@ fn run_cli(args: &SlaveArgs) -> CliResult {
                 cfg.slave.nominal.stiffness_n_per_m,
                 cfg.slave.control.perturbation_filter_hz
             );
-            let m = cal.model().map_err(bad)?;
-            m.units()
-                .check_stage()
-                .map_err(|e| bad(format!("slave.model: {e}")))?;
-            m
+            cal.model().map_err(bad)?
         }
-        (Some(p), None) => ModifiedPi::from_json(&read(p)?)
-            .map_err(|e| e.to_string())
-            .and_then(|m| m.units().check_stage().map(|()| m))
+        (Some(p), None) => ModifiedPi::stage_model_from_json(&read(p)?)
             .map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))?,
         (None, None) => {
             tracing::info!(

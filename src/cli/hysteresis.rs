@@ -424,6 +424,13 @@ pub fn load_model(path: &Path) -> CliResult<ModifiedPi> {
         .map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))
 }
 
+/// [`load_model`] for a model that drives a stage: volts to micrometres.
+pub fn load_stage_model(path: &Path) -> CliResult<ModifiedPi> {
+    let text = read_text(path)?;
+    ModifiedPi::stage_model_from_json(&text)
+        .map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))
+}
+
 pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
     match cmd {
         HysteresisCmd::Predict(a) => {

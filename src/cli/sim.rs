@@ -21,7 +21,7 @@ use teleop_link::mcap_record::{self, Attachment};
 
 use teleop_link::node::{load_config, parse_delay};
 
-use super::hysteresis::load_model;
+use super::hysteresis::load_stage_model;
 use super::io::{print_json, write_atomic};
 use crate::plot::{thin, write_png, Panel, Series, BLUE_, GREEN_, ORANGE_, RED_};
 
@@ -187,13 +187,7 @@ impl RunArgs {
         let (identified, linear) = startup_model(&cfg.slave.stage, &cfg.identification)
             .map_err(|e| CliError::failure(format!("start-up identification: {e}")))?;
         let model = match &self.model {
-            Some(p) => {
-                let m = load_model(p)?;
-                m.units()
-                    .check_stage()
-                    .map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))?;
-                m
-            }
+            Some(p) => load_stage_model(p)?,
             None => identified,
         };
         Ok((model, linear))

@@ -24,7 +24,8 @@ pub const MODEL_VERSION: u32 = 2;
 
 /// Physical units of the model's input and output, carried in the file. The tools that only
 /// evaluate a model (`teleop hysteresis predict|invert`) take them as they are; a model that
-/// drives a stage must be [`Units::check_stage`]'s volts to micrometres.
+/// drives a stage must be [`Units::check_stage`]'s volts to micrometres
+/// ([`ModifiedPi::stage_model_from_json`] loads it so).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Units {
     pub input: String,
@@ -245,6 +246,15 @@ impl ModifiedPi {
         };
         // Serializing plain numbers and strings into JSON cannot fail.
         serde_json::to_string_pretty(&file).unwrap_or_default()
+    }
+
+    /// A model file that drives a stage (a node's or the simulator's feedforward, a
+    /// calibration's model): [`Self::from_json`], and its units must be volts to micrometres
+    /// ([`Units::check_stage`]). The one loader for that use, so no caller forgets the check.
+    pub fn stage_model_from_json(text: &str) -> Result<Self, String> {
+        let m = Self::from_json(text).map_err(|e| e.to_string())?;
+        m.units().check_stage()?;
+        Ok(m)
     }
 
     /// Parses and validates a model file. Errors name the key (and line) that is wrong.
@@ -556,7 +566,10 @@ mod tests {
         let inv = m.inverse();
         let e = inv.extended.as_deref().unwrap();
         let mut state = m.rest_state(0.0);
-        for (k, v) in [0.0, 40.0, 25.0, 70.0, 55.0, 60.0, 10.0].into_iter().enumerate() {
+        for (k, v) in [0.0, 40.0, 25.0, 70.0, 55.0, 60.0, 10.0]
+            .into_iter()
+            .enumerate()
+        {
             m.step(&mut state, v);
             let u = state[m.play().len()];
             for s in [1.0, -1.0] {
@@ -583,7 +596,10 @@ mod tests {
         {
             let v = inv.step(&mut inv_state, x_d);
             let x = m.step(&mut fwd, v);
-            assert!((x - x_d).abs() <= 1e-12 * (1.0 + x_d.abs()), "{k}: {x} vs {x_d}");
+            assert!(
+                (x - x_d).abs() <= 1e-12 * (1.0 + x_d.abs()),
+                "{k}: {x} vs {x_d}"
+            );
         }
     }
 
@@ -602,6 +618,12 @@ mod tests {
                 "{e}"
             );
         }
+        // The stage loader applies the check; the plain loader evaluates the file as given.
+        assert!(ModifiedPi::stage_model_from_json(&model().to_json(None)).is_ok());
+        let mm = edit(|v| v["units"]["output"] = "mm".into());
+        assert!(ModifiedPi::from_json(&mm).is_ok());
+        let e = ModifiedPi::stage_model_from_json(&mm).unwrap_err();
+        assert!(e.contains("\"V\" -> \"mm\""), "{e}");
     }
 
     #[test]
