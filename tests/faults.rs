@@ -16,7 +16,7 @@ use teleop_common::engage::SlaveMode;
 use teleop_common::recording::{parse_master, parse_slave, MasterRecord, SlaveRecord};
 use teleop_link::launch::free_port;
 
-use crate::util::{bin, heavy, plant_serve, start, Process};
+use crate::util::{bin, finish_master, heavy, plant_serve, start, stop_slave, Process};
 
 fn cfg() -> Config {
     Config::default()
@@ -127,27 +127,9 @@ fn wait_task(d: &Path, name: &str, task_s: f64) {
     assert!(ok, "{name}: the task never reached {task_s} s");
 }
 
-/// Waits for a master to finish its task and returns its summary.
-fn finish_master(p: &mut Process) -> Value {
-    let Some(status) = p.wait(Duration::from_secs(180)) else {
-        panic!(
-            "{} did not finish in 180 s; its log ends:\n{}",
-            p.name,
-            crate::util::log_tail(p.log(), 15)
-        );
-    };
-    assert!(status.success(), "{}: {status}", p.name);
-    p.wait_line("MASTER SUMMARY ", Duration::from_secs(5))
-        .unwrap()
-}
-
 /// Stops a slave the normal way and reads its recording and summary.
 fn finish_slave(d: &Path, p: &mut Process) -> Incarnation {
-    let status = p.stop(Duration::from_secs(15)).expect("the slave exits");
-    assert!(status.success(), "{}: {status}", p.name);
-    let summary = p
-        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
-        .unwrap();
+    let summary = stop_slave(p);
     let rows =
         parse_slave(&std::fs::read_to_string(d.join(format!("{}.csv", p.name))).unwrap()).unwrap();
     complete(&summary, rows.len());

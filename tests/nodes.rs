@@ -401,7 +401,7 @@ use std::time::Duration;
 use teleop_common::engage::SlaveMode;
 use teleop_common::recording::{parse_master, parse_slave};
 
-use crate::util::{bin, free_tcp_port, start, start_pair, Process};
+use crate::util::{bin, finish_pair, free_tcp_port, start, start_pair, Process};
 
 fn s(v: &str) -> String {
     v.to_string()
@@ -531,19 +531,8 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
         ctl("blackhole=false");
         mono_s()
     });
-    assert!(master
-        .wait(Duration::from_secs(120))
-        .expect("master exits")
-        .success());
-    let master_summary = master
-        .wait_line("MASTER SUMMARY ", Duration::from_secs(5))
-        .unwrap();
     let mut slave = slave;
-    let status = slave.stop(Duration::from_secs(15)).expect("slave exits");
-    assert!(status.success(), "slave-node after SIGTERM: {status}");
-    let slave_summary = slave
-        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
-        .unwrap();
+    let (master_summary, slave_summary) = finish_pair(&mut master, &mut slave);
 
     let rows = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
     let m = parse_master(&std::fs::read_to_string(d.join("master.csv")).unwrap()).unwrap();
@@ -789,18 +778,7 @@ fn master_and_slave_on_two_network_namespaces() {
             s("free-motion"),
         ],
     );
-    assert!(
-        master
-            .wait(Duration::from_secs(120))
-            .expect("exits in time")
-            .success(),
-        "master failed"
-    );
-    let summary = master
-        .wait_line("MASTER SUMMARY ", Duration::from_secs(5))
-        .unwrap();
-    let status = slave.stop(Duration::from_secs(15)).expect("slave exits");
-    assert!(status.success(), "slave-node after SIGTERM: {status}");
+    let (summary, slave_summary) = finish_pair(&mut master, &mut slave);
     let rtt = summary["last_rtt_s"].as_f64().unwrap();
     assert!(
         (rtt - 0.2).abs() < 0.03,
@@ -809,9 +787,6 @@ fn master_and_slave_on_two_network_namespaces() {
     let m = parse_master(&std::fs::read_to_string(d.join("master.csv")).unwrap()).unwrap();
     let sl = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
     assert_recording_complete(&summary, m.len());
-    let slave_summary = slave
-        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
-        .unwrap();
     assert_recording_complete(&slave_summary, sl.len());
     let metrics = teleop_common::sim::metrics_of(&sl, &m, None, Default::default());
     assert!(metrics.stable && metrics.engaged_s > 5.0, "{metrics:?}");
@@ -915,21 +890,8 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
         std::thread::sleep(Duration::from_millis(20));
     }
     let injected_until = std::time::Instant::now();
-    assert!(master
-        .wait(Duration::from_secs(120))
-        .expect("master exits")
-        .success());
-    let master_summary = master
-        .wait_line("MASTER SUMMARY ", Duration::from_secs(5))
-        .unwrap();
     let mut slave = slave;
-    assert!(slave
-        .stop(Duration::from_secs(15))
-        .expect("slave exits")
-        .success());
-    let slave_summary = slave
-        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
-        .unwrap();
+    let (master_summary, slave_summary) = finish_pair(&mut master, &mut slave);
     drop(session);
     assert!(
         injected_until.elapsed() > Duration::from_millis(500),
@@ -1034,18 +996,8 @@ fn a_release_heard_before_a_stop_does_not_lift_it() {
     });
     assert!(lifted, "the new release did not lift the stop");
     drop(session);
-    assert!(master
-        .wait(Duration::from_secs(60))
-        .expect("master exits")
-        .success());
     let mut slave = slave;
-    assert!(slave
-        .stop(Duration::from_secs(15))
-        .expect("slave exits")
-        .success());
-    let summary = slave
-        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
-        .unwrap();
+    let (_, summary) = finish_pair(&mut master, &mut slave);
     assert_eq!(summary["estops"], 1, "{summary}");
     // On the slave's own clock (the same monotonic clock, from `clock_origin_ns`): latched
     // through all of sender 11's releases, lifted after sender 33's.

@@ -20,7 +20,7 @@ use teleop_link::launch::free_port;
 use teleop_link::zenoh_link::{zenoh_config, zenoh_config_as, LinkSpec, Role};
 use zenoh::Wait;
 
-use crate::util::{bin, heavy, json, ok, start_pair, teleop};
+use crate::util::{bin, finish_pair, heavy, json, ok, start_pair, teleop};
 
 const PAIR: &str = "sec";
 
@@ -284,21 +284,8 @@ fn the_secure_link_admits_only_the_pair_and_each_role_does_only_its_part() {
         ],
     ));
 
-    assert!(master
-        .wait(Duration::from_secs(120))
-        .expect("master exits")
-        .success());
-    let master_summary = master
-        .wait_line("MASTER SUMMARY ", Duration::from_secs(5))
-        .unwrap();
     let mut slave = slave;
-    assert!(slave
-        .stop(Duration::from_secs(15))
-        .expect("slave exits")
-        .success());
-    let slave_summary = slave
-        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
-        .unwrap();
+    let (master_summary, slave_summary) = finish_pair(&mut master, &mut slave);
     drop((observer, stranger, anonymous, plain));
 
     let (m2s, s2m) = (

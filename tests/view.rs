@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use teleop_common::recording::{parse_master, parse_slave};
 
-use crate::util::{bin, free_tcp_port, heavy, start, start_pair};
+use crate::util::{bin, finish_pair, free_tcp_port, heavy, start, start_pair};
 
 /// Whether `python3` can import `module`.
 fn python_has(module: &str) -> bool {
@@ -147,18 +147,9 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
         assert!(l["slave_msgs_per_s"].as_f64().unwrap() > 500.0, "{l}");
     }
 
-    let status = master.wait(Duration::from_secs(60)).unwrap();
-    assert!(status.success(), "master-node: {status}");
-    let ms = master
-        .wait_line("MASTER SUMMARY ", Duration::from_secs(5))
-        .unwrap();
+    // SIGTERM ends the slave: it completes its recording, the view prints its summary.
+    let (ms, ss) = finish_pair(&mut master, &mut slave);
     assert_eq!(ms["recording"]["dropped_rows"], 0, "{}", ms["recording"]);
-    // SIGTERM: the slave completes its recording, the view prints its summary.
-    let status = slave.stop(Duration::from_secs(20)).unwrap();
-    assert!(status.success(), "slave-node after SIGTERM: {status}");
-    let ss = slave
-        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
-        .unwrap();
     assert_eq!(ss["recording"]["dropped_rows"], 0, "{}", ss["recording"]);
     view.stop(Duration::from_secs(20)).unwrap();
     let summary = view
