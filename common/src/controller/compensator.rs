@@ -4,7 +4,7 @@
 
 use super::incremental_pi::IncrementalPi;
 use crate::checks::clamp_ordered;
-use crate::hysteresis::{InverseModel, LinearModel, ModifiedPi};
+use crate::hysteresis::{LinearModel, ModifiedPi};
 
 /// The model the feedforward inverts.
 #[derive(Debug, Clone)]
@@ -60,47 +60,9 @@ struct Split {
 
 #[derive(Debug, Clone)]
 enum Kind {
+    /// The modified PI model, with or without the extended class's Duhem operators.
     Pi(Box<IncrementalPi>),
-    /// A model with Duhem operators (the extended class): the model's own streaming inverse,
-    /// which the incremental form does not cover.
-    Extended(Box<Extended>),
     Linear(LinearModel),
-}
-
-#[derive(Debug, Clone)]
-struct Extended {
-    model: ModifiedPi,
-    inverse: InverseModel,
-    forward_state: Vec<f64>,
-    inverse_state: Vec<f64>,
-}
-
-impl Extended {
-    fn at_rest(model: &ModifiedPi, v0: f64) -> (Extended, f64) {
-        let inverse = model.inverse();
-        let mut forward_state = model.rest_state(v0);
-        let x0 = model.step(&mut forward_state, v0);
-        let mut inverse_state = vec![0.0; inverse.n_play()];
-        inverse.state_from_forward(&forward_state, &mut inverse_state);
-        let e = Extended {
-            model: model.clone(),
-            inverse,
-            forward_state,
-            inverse_state,
-        };
-        (e, x0)
-    }
-
-    fn invert(&mut self, x_um: f64) -> f64 {
-        self.inverse.step(&mut self.inverse_state, x_um)
-    }
-
-    fn step(&mut self, v: f64) -> f64 {
-        let x = self.model.step(&mut self.forward_state, v);
-        self.inverse
-            .state_from_forward(&self.forward_state, &mut self.inverse_state);
-        x
-    }
 }
 
 impl Compensator {
@@ -117,10 +79,6 @@ impl Compensator {
             FeedforwardModel::Linear(_) => None,
         };
         let (kind, x0) = match model {
-            FeedforwardModel::Pi(model) if model.duhem().is_some() => {
-                let (e, x0) = Extended::at_rest(&model, v0);
-                (Kind::Extended(Box::new(e)), x0)
-            }
             FeedforwardModel::Pi(model) => {
                 let (pi, x0) = IncrementalPi::at_rest(&model, v0);
                 (Kind::Pi(Box::new(pi)), x0)
@@ -186,7 +144,6 @@ impl Compensator {
         }
         let raw = match &mut self.kind {
             Kind::Pi(pi) => pi.invert(x_desired_um),
-            Kind::Extended(e) => e.invert(x_desired_um),
             Kind::Linear(l) => l.invert(x_desired_um),
         };
         let v = if raw.is_finite() {
@@ -209,7 +166,6 @@ impl Compensator {
         sp.x_lp_um = sp.keep * sp.x_lp_um + (1.0 - sp.keep) * x_desired_um;
         let raw = match &mut self.kind {
             Kind::Pi(pi) => pi.invert(sp.x_lp_um),
-            Kind::Extended(e) => e.invert(sp.x_lp_um),
             Kind::Linear(l) => l.invert(sp.x_lp_um),
         };
         let v_ff = if raw.is_finite() {
@@ -257,7 +213,6 @@ impl Compensator {
     fn step_model(&mut self, v: f64) -> f64 {
         match &mut self.kind {
             Kind::Pi(pi) => pi.step(v),
-            Kind::Extended(e) => e.step(v),
             Kind::Linear(l) => l.predict(v),
         }
     }

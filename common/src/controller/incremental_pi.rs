@@ -16,10 +16,15 @@
 //! - a dead-zone superposition is piecewise linear with breaks at its thresholds: on
 //!   `[d_k, d_{k+1})` it is `C_k·y − D_k`, `C_k = Σ_{j≤k} w_j`, `D_k = Σ_{j≤k} w_j d_j`.
 //!
+//! - the extended class adds Duhem operators to the play output; its inverse is the same
+//!   monotone Newton solve as `InverseModel`'s (`solve_monotone`), with the play part of each
+//!   trial evaluated on the moved prefix alone (`Plays::trial`), not on every operator.
+//!
 //! The rounding differs from the left-to-right sums of `hysteresis` by a few ulps of the result.
 
+use crate::hysteresis::model::solve_monotone;
 use crate::hysteresis::operators::play_finite as play;
-use crate::hysteresis::{DeadZoneSuperposition, ModifiedPi, PlaySuperposition};
+use crate::hysteresis::{DeadZoneSuperposition, DuhemSuperposition, ModifiedPi, PlaySuperposition};
 
 /// One linear piece of a dead-zone superposition: `slope·y − offset` on `[from, to)`.
 #[derive(Debug, Clone, Copy)]
@@ -84,13 +89,14 @@ impl Segments {
 
 /// One play operator: threshold, weight and state, the suffix sum from it on
 /// (`s = w·y + s` of the next operator), and for solving the inverse with it and every
-/// narrower operator riding: `1/c` and `R` of the prefix that ends with it.
+/// narrower operator riding: `c`, `1/c` and `R` of the prefix that ends with it.
 #[derive(Debug, Clone, Copy)]
 struct Play {
     r: f64,
     w: f64,
     y: f64,
     s: f64,
+    prefix_w: f64,
     per_prefix: f64,
     prefix_wr: f64,
 }
@@ -119,6 +125,7 @@ impl Plays {
                     w,
                     y,
                     s: 0.0,
+                    prefix_w: c,
                     per_prefix: 1.0 / c,
                     prefix_wr: wr,
                 }
@@ -129,6 +136,7 @@ impl Plays {
             w: 0.0,
             y: 0.0,
             s: 0.0,
+            prefix_w: 0.0,
             per_prefix: 0.0,
             prefix_wr: 0.0,
         });
@@ -159,6 +167,47 @@ impl Plays {
         let ops = &mut self.ops[..=k];
         for i in (0..k).rev() {
             ops[i].s = ops[i + 1].s + ops[i].w * ops[i].y;
+        }
+    }
+
+    /// The output and slope if the input moved to `u` in direction `dir` (±1), the memory
+    /// unchanged: the operators the move pushes are a prefix `0..k`, riding at `u ∓ r`, so the
+    /// output is `c·u ∓ R` of that prefix plus the held suffix's sum.
+    #[inline]
+    fn trial(&self, u: f64, dir: f64) -> (f64, f64) {
+        let ops = &self.ops;
+        let mut k = 0;
+        if dir > 0.0 {
+            while u - ops[k].r > ops[k].y {
+                k += 1;
+            }
+        } else {
+            while u + ops[k].r < ops[k].y {
+                k += 1;
+            }
+        }
+        if k == 0 {
+            return (ops[0].s, 0.0);
+        }
+        let ride = &ops[k - 1];
+        (
+            ride.prefix_w * u - dir * ride.prefix_wr + ops[k].s,
+            ride.prefix_w,
+        )
+    }
+
+    /// The slope at input `u` (the last one) for a move in direction `dir`: the weight of the
+    /// operators riding on it, which the move pushes from the start.
+    fn slope_at(&self, u: f64, dir: f64) -> f64 {
+        let ops = &self.ops;
+        let mut k = 0;
+        while dir * (u - ops[k].y) >= ops[k].r {
+            k += 1;
+        }
+        if k == 0 {
+            0.0
+        } else {
+            ops[k - 1].prefix_w
         }
     }
 
@@ -202,6 +251,19 @@ pub(super) struct IncrementalPi {
     /// of the dead-zone superposition).
     inverse_dead_zone: Segments,
     input_offset: f64,
+    /// The extended class's Duhem operators, added to the play output.
+    duhem: Option<Box<DuhemPart>>,
+}
+
+/// Duhem operators with their states, the last play input, their output, and the extended
+/// model's least slope along a move (`ModifiedPi::extended_slope_min`).
+#[derive(Debug, Clone)]
+struct DuhemPart {
+    operators: DuhemSuperposition,
+    y: Vec<f64>,
+    u: f64,
+    out: f64,
+    slope_min: f64,
 }
 
 impl IncrementalPi {
@@ -221,14 +283,35 @@ impl IncrementalPi {
                 -model.play_offset(),
             ),
             input_offset: model.input_offset(),
+            duhem: model.duhem().map(|d| {
+                Box::new(DuhemPart {
+                    operators: d.clone(),
+                    // Demagnetised, at the rest input (`ModifiedPi::rest_state`).
+                    y: vec![0.0; d.len()],
+                    u: v0 - model.input_offset(),
+                    out: 0.0,
+                    slope_min: model.extended_slope_min().unwrap_or(f64::NAN),
+                })
+            }),
         };
         let x0 = pi.output();
         (pi, x0)
     }
 
+    /// The play output and the Duhem operators' (none for the PI class).
+    #[inline]
+    fn play_output(&self) -> f64 {
+        let p = self.plays.ops[0].s;
+        match &self.duhem {
+            Some(d) => p + d.out,
+            None => p,
+        }
+    }
+
     #[inline]
     fn output(&mut self) -> f64 {
-        self.dead_zone.eval(self.plays.ops[0].s)
+        let p = self.play_output();
+        self.dead_zone.eval(p)
     }
 
     /// The model input that gives `x_desired` (`InverseModel::step`), without advancing the
@@ -240,14 +323,42 @@ impl IncrementalPi {
         if !p.is_finite() {
             return f64::NAN;
         }
-        self.plays.solve(p) + self.input_offset
+        let u = match &self.duhem {
+            None => self.plays.solve(p),
+            Some(d) => self.solve_extended(d, p),
+        };
+        u + self.input_offset
+    }
+
+    /// The play input at which play and Duhem output together would be `p` (the extended
+    /// class's one-step monotone solve, as `InverseModel::step` does it on the full state).
+    fn solve_extended(&self, d: &DuhemPart, p: f64) -> f64 {
+        let u0 = d.u;
+        let gap = p - self.play_output();
+        if gap == 0.0 {
+            return u0;
+        }
+        let dir = gap.signum();
+        let slope_start = self.plays.slope_at(u0, dir) + d.operators.slope_at(&d.y, dir);
+        let t = solve_monotone(gap.abs(), slope_start, d.slope_min, u0.abs(), |t| {
+            let u = u0 + dir * t;
+            let (play, play_slope) = self.plays.trial(u, dir);
+            let (duhem, duhem_slope) = d.operators.trial(&d.y, u - u0);
+            (dir * (play + duhem - p), play_slope + duhem_slope)
+        });
+        u0 + dir * t
     }
 
     /// Advances the memory with input `v` (`ModifiedPi::step`) and returns the output.
     #[inline]
     pub(super) fn step(&mut self, v: f64) -> f64 {
-        let k = self.plays.advance(v - self.input_offset);
+        let u = v - self.input_offset;
+        let k = self.plays.advance(u);
         self.plays.resum(k);
+        if let Some(d) = &mut self.duhem {
+            d.out = d.operators.step(&mut d.y, u - d.u);
+            d.u = u;
+        }
         self.output()
     }
 }
@@ -267,6 +378,18 @@ mod tests {
         ModifiedPi::new(play, dz, 2.0, 4.0, -1.0, Units::default()).unwrap()
     }
 
+    /// The extended class: the same model with Duhem operators of either sign (their states
+    /// relax against the motion and cross zero along the path's reversals).
+    fn extended() -> ModifiedPi {
+        let d = DuhemSuperposition::new(
+            vec![0.01, 0.03, 0.03, 0.01],
+            vec![-0.5, 0.0, 0.5, 0.0],
+            vec![-0.04, 0.2, -0.1, 0.06],
+        )
+        .unwrap();
+        model().with_duhem(d).unwrap()
+    }
+
     /// A path with large sweeps, minor loops and sample-to-sample noise.
     fn path(k: usize) -> f64 {
         let t = k as f64 * 1e-3;
@@ -277,46 +400,61 @@ mod tests {
 
     #[test]
     fn forward_steps_match_the_model_to_rounding() {
-        let m = model();
-        let (mut pi, x0) = IncrementalPi::at_rest(&m, 10.0);
-        let mut state = m.rest_state(10.0);
-        assert!((m.step(&mut state, 10.0) - x0).abs() < 1e-12);
-        for k in 0..20_000 {
-            let v = path(k);
-            let (a, b) = (pi.step(v), m.step(&mut state, v));
-            assert!((a - b).abs() < 1e-11, "step {k}: {a} against {b}");
-            for (i, (p, q)) in pi.plays.ops.iter().zip(&state).enumerate() {
-                assert!(
-                    (p.y - q).abs() < 1e-11,
-                    "step {k}, state {i}: {} against {q}",
-                    p.y
-                );
+        for (name, m) in [("pi", model()), ("extended", extended())] {
+            let (mut pi, x0) = IncrementalPi::at_rest(&m, 10.0);
+            let mut state = m.rest_state(10.0);
+            assert!((m.step(&mut state, 10.0) - x0).abs() < 1e-12, "{name}");
+            for k in 0..20_000 {
+                let v = path(k);
+                let (a, b) = (pi.step(v), m.step(&mut state, v));
+                assert!((a - b).abs() < 1e-11, "{name} step {k}: {a} against {b}");
+                let n = m.play().len();
+                for (i, (p, q)) in pi.plays.ops.iter().zip(&state[..n]).enumerate() {
+                    assert!(
+                        (p.y - q).abs() < 1e-11,
+                        "{name} step {k}, state {i}: {} against {q}",
+                        p.y
+                    );
+                }
+                if let Some(d) = &pi.duhem {
+                    assert_eq!(d.u.to_bits(), state[n].to_bits(), "{name} step {k}");
+                    assert_eq!(d.y, state[n + 1..], "{name} step {k}");
+                }
             }
         }
     }
 
+    /// Kuhnen's inverse for the PI class, the full-state Newton solve (`InverseModel::step`)
+    /// for the extended class: the same voltages, and the model steps to the desired output.
     #[test]
     fn inverse_matches_the_kuhnen_inverse_and_inverts_the_model() {
-        let m = model();
-        let inverse = m.inverse();
-        let (mut pi, _) = IncrementalPi::at_rest(&m, 0.0);
-        let mut state = m.rest_state(0.0);
-        m.step(&mut state, 0.0);
-        let mut inv_state = vec![0.0; m.n_play()];
-        for k in 0..20_000 {
-            let x_d = 0.6 * path(k);
-            inverse.state_from_forward(&state, &mut inv_state);
-            let want = inverse.step(&mut inv_state, x_d);
-            let v = pi.invert(x_d);
-            assert!((v - want).abs() < 1e-10, "step {k}: {v} against {want}");
-            let x = pi.step(v);
+        for (name, m) in [("pi", model()), ("extended", extended())] {
+            let inverse = m.inverse();
+            let (mut pi, _) = IncrementalPi::at_rest(&m, 0.0);
+            let mut state = m.rest_state(0.0);
+            m.step(&mut state, 0.0);
+            let mut inv_state = vec![0.0; inverse.n_play()];
+            for k in 0..20_000 {
+                let x_d = 0.6 * path(k);
+                inverse.state_from_forward(&state, &mut inv_state);
+                let want = inverse.step(&mut inv_state, x_d);
+                let v = pi.invert(x_d);
+                assert!(
+                    (v - want).abs() < 1e-10,
+                    "{name} step {k}: {v} against {want}"
+                );
+                let x = pi.step(v);
+                assert!(
+                    (x - x_d).abs() < 1e-10,
+                    "{name} step {k}: model gives {x} for {x_d}"
+                );
+                m.step(&mut state, v);
+            }
             assert!(
-                (x - x_d).abs() < 1e-10,
-                "step {k}: model gives {x} for {x_d}"
+                pi.invert(f64::NAN).is_nan() && pi.invert(f64::INFINITY).is_nan(),
+                "{name}"
             );
-            m.step(&mut state, v);
         }
-        assert!(pi.invert(f64::NAN).is_nan() && pi.invert(f64::INFINITY).is_nan());
     }
 
     #[test]

@@ -157,6 +157,14 @@ impl ModifiedPi {
     pub fn duhem(&self) -> Option<&DuhemSuperposition> {
         self.duhem.as_deref()
     }
+    /// For the extended class, the least slope of the play output along a monotone move (the
+    /// play weights' smallest prefix sum less what the negative Duhem weights can take off):
+    /// positive, as `with_duhem` checked.
+    pub fn extended_slope_min(&self) -> Option<f64> {
+        let d = self.duhem.as_deref()?;
+        Some(min_prefix_sum(self.play.weights()) - d.negative_slope_bound())
+    }
+
     /// Length of a state vector: the play operators' states, and with Duhem operators also
     /// the last input and their states.
     pub fn n_play(&self) -> usize {
@@ -211,7 +219,8 @@ impl ModifiedPi {
             Box::new(ExtendedInverse {
                 play: self.play.clone(),
                 duhem: (**d).clone(),
-                slope_min: min_prefix_sum(self.play.weights()) - d.negative_slope_bound(),
+                // Some: this model has Duhem operators.
+                slope_min: self.extended_slope_min().unwrap_or(f64::NAN),
             })
         });
         InverseModel {
@@ -435,10 +444,7 @@ impl ExtendedInverse {
     }
 
     /// Finds the input whose step from `state` gives play output `p_target`, advances the
-    /// state to it and returns it. `p(u)` rises by at least `slope_min·|Δu|` along the move,
-    /// which brackets the root; Newton steps that leave the bracket are replaced by bisection.
-    /// Newton converges from the start (the slope at the state, no trial move) in a few steps;
-    /// once a step would move the input by no more than its rounding, that is the root.
+    /// state to it and returns it ([`solve_monotone`] on [`Self::trial`]).
     fn solve(&self, state: &mut [f64], p_target: f64) -> f64 {
         let n = self.play.len();
         let u0 = state[n];
@@ -448,45 +454,70 @@ impl ExtendedInverse {
             return u0;
         }
         let s = gap.signum();
-        let (mut lo, mut hi) = (0.0, gap.abs() / self.slope_min);
-        let mut t = hi.min(gap.abs() / self.slope_at(state, s).max(self.slope_min));
-        let mut best = (f64::INFINITY, hi);
-        for _ in 0..200 {
-            let (p, slope) = self.trial(state, u0 + s * t);
-            let f = s * (p - p_target);
-            if f.abs() < best.0 {
-                best = (f.abs(), t);
-            }
-            if f == 0.0 {
-                break;
-            }
-            if f < 0.0 {
-                lo = t;
-            } else {
-                hi = t;
-            }
-            let resolution = 4.0 * f64::EPSILON * (u0.abs() + hi);
-            if hi - lo <= resolution {
-                break;
-            }
-            let newton = t - f / slope.max(self.slope_min);
-            if (newton - t).abs() <= resolution && newton >= lo && newton <= hi {
-                // The next step is below the input's rounding: `t` (or the step) is the root.
-                break;
-            }
-            t = if newton > lo && newton < hi {
-                newton
-            } else {
-                0.5 * (lo + hi)
-            };
-        }
-        let u = u0 + s * best.1;
+        let t = solve_monotone(
+            gap.abs(),
+            self.slope_at(state, s),
+            self.slope_min,
+            u0.abs(),
+            |t| {
+                let (p, slope) = self.trial(state, u0 + s * t);
+                (s * (p - p_target), slope)
+            },
+        );
+        let u = u0 + s * t;
         let du = u - u0;
         self.play.step(&mut state[..n], u);
         state[n] = u;
         self.duhem.step(&mut state[n + 1..], du);
         u
     }
+}
+
+/// The move `t ≥ 0` that closes `gap` (> 0) of a one-step map rising at least `slope_min`
+/// along the move: `f(t)`, from `trial(t) = (f, slope)`, is the output past its target, in the
+/// move's direction. `f` has its root within `[0, gap/slope_min]`, which brackets it; Newton
+/// from the slope at the start (`slope_start`), bisection where a step leaves the bracket.
+/// Once a step would move the input (of magnitude `u_abs`) by no more than its rounding, that
+/// is the root. The extended class's inverse, whatever form its model is kept in.
+pub(crate) fn solve_monotone(
+    gap: f64,
+    slope_start: f64,
+    slope_min: f64,
+    u_abs: f64,
+    mut trial: impl FnMut(f64) -> (f64, f64),
+) -> f64 {
+    let (mut lo, mut hi) = (0.0, gap / slope_min);
+    let mut t = hi.min(gap / slope_start.max(slope_min));
+    let mut best = (f64::INFINITY, hi);
+    for _ in 0..200 {
+        let (f, slope) = trial(t);
+        if f.abs() < best.0 {
+            best = (f.abs(), t);
+        }
+        if f == 0.0 {
+            break;
+        }
+        if f < 0.0 {
+            lo = t;
+        } else {
+            hi = t;
+        }
+        let resolution = 4.0 * f64::EPSILON * (u_abs + hi);
+        if hi - lo <= resolution {
+            break;
+        }
+        let newton = t - f / slope.max(slope_min);
+        if (newton - t).abs() <= resolution && newton >= lo && newton <= hi {
+            // The next step is below the input's rounding: `t` is the root.
+            break;
+        }
+        t = if newton > lo && newton < hi {
+            newton
+        } else {
+            0.5 * (lo + hi)
+        };
+    }
+    best.1
 }
 
 /// Why a model file could not be loaded.
