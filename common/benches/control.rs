@@ -1,6 +1,7 @@
 //! Control benchmarks: one master step, one slave step (with the inverse-PI feedforward and
 //! P_est), and the simulator at the default rates (real-time factor = simulated / wall time):
-//! 10 s tasks, the default 60 s contact run of `teleop sim`, and a parallel sweep.
+//! 10 s tasks, the default 60 s contact run of `teleop sim`, a 10 s contact task on a Bouc–Wen
+//! stage (the extended class's feedforward, identified at start-up), and a parallel sweep.
 //! Run: `cargo bench -p teleop-common --bench control`.
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
@@ -9,7 +10,7 @@ use teleop_common::controller::{
     Compensator, FeedforwardModel, MasterController, MasterInputs, SlaveController, SlaveInputs,
     SlaveReference,
 };
-use teleop_common::plant::Scenario;
+use teleop_common::plant::{HysteresisFamily, Scenario};
 use teleop_common::sim::{self, ModelSource, SimOptions, SweepRun};
 use teleop_common::stage_identification::startup_model;
 
@@ -90,6 +91,25 @@ fn bench(c: &mut Criterion) {
         b.iter(|| {
             let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
             black_box(sim::run(&cfg, ff, &SimOptions::default()).unwrap().metrics)
+        })
+    });
+    // A Bouc–Wen stage: its start-up identification picks the extended class (Duhem
+    // operators), whose inverse is a Newton solve each tick.
+    let mut bw = cfg.clone();
+    bw.slave.stage.hysteresis = HysteresisFamily::BoucWen;
+    let (bw_model, bw_linear) = startup_model(&bw.slave.stage, &bw.identification).unwrap();
+    assert!(
+        bw_model.duhem().is_some(),
+        "the Bouc–Wen stage's model is extended"
+    );
+    g.bench_function("simulate_10s_Contact_bouc_wen_stage_extended_class", |b| {
+        b.iter(|| {
+            let ff = FeedforwardModel::select(bw.slave.control.feedforward, &bw_model, &bw_linear);
+            let opts = SimOptions {
+                duration_s: 10.0,
+                ..Default::default()
+            };
+            black_box(sim::run(&bw, ff, &opts).unwrap().metrics)
         })
     });
     // Eight independent 10 s contact runs (kf and seed varied) through the sweep runner, on
