@@ -161,6 +161,10 @@ struct Figures {
     worst_reengage_step_um: f64,
     /// How late the loop woke for the first safe row, at worst (s).
     worst_safe_late_s: f64,
+    /// Safe entries at a row the loop woke for more than the stale timeout late: the host did
+    /// not run the slave for that long, so every stream looked stale to it (the watchdog doing
+    /// its job on a starved process, not a network fault).
+    starved_safe_entries: usize,
     /// The largest command step in the safe state, per row (V).
     worst_safe_slew_v: f64,
     reengagements: usize,
@@ -209,6 +213,9 @@ fn check(rows: &[SlaveRecord], summary: &Value, who: &str) -> Figures {
                 // counts those misses).
                 let late = (w[1].t_s - w[0].t_s - row_s).max(0.0);
                 f.worst_safe_late_s = f.worst_safe_late_s.max(late);
+                if late > stale {
+                    f.starved_safe_entries += 1;
+                }
                 assert!(
                     age <= stale + 2.0 * period + row_s + late,
                     "{who}: safe {age} s after the master's last message (timeout {stale} s, loop {late} s late)"
@@ -447,10 +454,21 @@ fn impaired_udp(row: &str, base: &[&str], sets: &[&str]) {
             metrics.position_rmse_um
         ),
     );
+    if f.starved_safe_entries > 0 {
+        eprintln!(
+            "NOTE {row}: {} safe entr(y/ies) at a row the slave's loop woke {:.3} s late (past the {} s stale timeout): the host starved the process, not counted against the network",
+            f.starved_safe_entries,
+            f.worst_safe_late_s,
+            cfg().engage.stale_timeout_s
+        );
+    }
     assert_eq!(
-        f.safe_entries, 0,
-        "{row}: the slave went safe (worst stream age at safe {:.4} s; periods with an implausible master reference {})",
-        f.worst_safe_age_s, inc.summary["implausible_reference_periods"]
+        f.safe_entries - f.starved_safe_entries,
+        0,
+        "{row}: the slave went safe (worst stream age at safe {:.4} s, its loop {:.4} s late at worst; periods with an implausible master reference {})",
+        f.worst_safe_age_s,
+        f.worst_safe_late_s,
+        inc.summary["implausible_reference_periods"]
     );
 }
 
@@ -665,4 +683,43 @@ fn a_rig_that_answers_garbage() {
         &f,
         &format!(", {garbage} garbage replies, all counted"),
     );
+}
+
+/// The invariants' classification of a safe entry: after a gap in the slave's own rows longer
+/// than the stale timeout (its loop did not run), the entry is the host's starvation; after a
+/// stale master stream on a loop that ran on time, it is the network's.
+#[test]
+fn a_safe_entry_after_the_slave_loop_stalled_is_classed_as_starvation() {
+    let (safe, engaged) = (SlaveMode::Safe.code(), SlaveMode::Engaged.code());
+    let row = |t_s: f64, mode: u8, peer_age_s: f64| SlaveRecord {
+        t_s,
+        mode,
+        peer_age_s,
+        command_v: 20.0,
+        ..Default::default()
+    };
+    let summary = serde_json::json!({
+        "rx": {"received": 0},
+        "accepted": 0,
+        "out_of_order": 0,
+        "implausible_reference_periods": 0,
+    });
+    // Engaged at 1 kHz, then the loop stalls for 2 s: its next row is safe, the stream 2 s old.
+    let starved = [
+        row(0.000, engaged, 0.001),
+        row(0.001, engaged, 0.001),
+        row(2.001, safe, 2.0),
+        row(2.002, safe, 2.001),
+    ];
+    let f = check(&starved, &summary, "starved");
+    assert_eq!((f.safe_entries, f.starved_safe_entries), (1, 1), "{f:?}");
+    // The loop on time, the stream going stale: the network's.
+    let stale = cfg().engage.stale_timeout_s;
+    let quiet = [
+        row(0.000, engaged, stale - 0.001),
+        row(0.001, safe, stale),
+        row(0.002, safe, stale + 0.001),
+    ];
+    let f = check(&quiet, &summary, "quiet");
+    assert_eq!((f.safe_entries, f.starved_safe_entries), (1, 0), "{f:?}");
 }
