@@ -455,7 +455,10 @@ fn impaired_udp(row: &str, base: &[&str], sets: &[&str]) {
         ),
     );
     if f.starved_safe_entries > 0 {
-        eprintln!(
+        use std::io::Write;
+        // Past the harness's capture, as the FAULT lines: the run's log shows it.
+        let _ = writeln!(
+            std::io::stderr().lock(),
             "NOTE {row}: {} safe entr(y/ies) at a row the slave's loop woke {:.3} s late (past the {} s stale timeout): the host starved the process, not counted against the network",
             f.starved_safe_entries,
             f.worst_safe_late_s,
