@@ -18,6 +18,9 @@ use teleop_link::launch::free_port;
 
 use crate::util::{bin, finish_master, heavy, plant_serve, start, stop_slave, Process};
 
+/// How long a fault run's master may take to finish its task.
+const TASK_WITHIN: Duration = Duration::from_secs(180);
+
 fn cfg() -> Config {
     Config::default()
 }
@@ -129,7 +132,7 @@ fn wait_task(d: &Path, name: &str, task_s: f64) {
 
 /// Stops a slave the normal way and reads its recording and summary.
 fn finish_slave(d: &Path, p: &mut Process) -> Incarnation {
-    let summary = stop_slave(p);
+    let summary = stop_slave(p, Duration::from_secs(15));
     let rows =
         parse_slave(&std::fs::read_to_string(d.join(format!("{}.csv", p.name))).unwrap()).unwrap();
     complete(&summary, rows.len());
@@ -304,7 +307,7 @@ fn the_slave_killed_and_restarted() {
     s1.kill();
     std::thread::sleep(Duration::from_millis(1000));
     let mut s2 = slave(d, "slave2", &ep, &[]);
-    let ms = finish_master(&mut m);
+    let ms = finish_master(&mut m, TASK_WITHIN);
     let second = finish_slave(d, &mut s2);
     let mr = master_rows(d, "master", &ms);
     let f = check(&second.rows, &second.summary, "slave2");
@@ -343,7 +346,7 @@ fn the_master_killed_and_restarted() {
     m1.kill();
     std::thread::sleep(Duration::from_millis(1000));
     let mut m2 = master(d, "master2", &via, 6, &[]);
-    let ms = finish_master(&mut m2);
+    let ms = finish_master(&mut m2, TASK_WITHIN);
     let inc = finish_slave(d, &mut s);
     master_rows(d, "master2", &ms);
     let f = check(&inc.rows, &inc.summary, "slave");
@@ -381,7 +384,7 @@ fn netem_killed_and_restarted_on_its_port() {
     n1.kill();
     std::thread::sleep(Duration::from_millis(1000));
     let (_n2, _, _) = netem(d, "netem2", "tcp", port, &ep, &["delay_ms=50"]);
-    let ms = finish_master(&mut m);
+    let ms = finish_master(&mut m, TASK_WITHIN);
     let inc = finish_slave(d, &mut s);
     master_rows(d, "master", &ms);
     let f = check(&inc.rows, &inc.summary, "slave");
@@ -405,7 +408,7 @@ fn a_two_second_partition_each_way() {
         ctl(&control, &[&format!("{dir_}.blackhole=false")]);
         std::thread::sleep(Duration::from_secs(5));
     }
-    let ms = finish_master(&mut m);
+    let ms = finish_master(&mut m, TASK_WITHIN);
     let inc = finish_slave(d, &mut s);
     let mr = master_rows(d, "master", &ms);
     let f = check(&inc.rows, &inc.summary, "slave");
@@ -433,7 +436,7 @@ fn impaired_udp(row: &str, base: &[&str], sets: &[&str]) {
     let mut m = master(d, "master", &via, 10, &[]);
     wait_task(d, "master", 0.0);
     ctl(&control, sets);
-    let ms = finish_master(&mut m);
+    let ms = finish_master(&mut m, TASK_WITHIN);
     let stats = netem_stats(&control);
     let inc = finish_slave(d, &mut s);
     let mr = master_rows(d, "master", &ms);
@@ -523,7 +526,7 @@ fn a_delay_step_past_what_the_gains_pass_for() {
     let mut m = master(d, "master", &via, 24, &[]);
     wait_task(d, "master", 2.0);
     ctl(&control, &["delay_ms=1500"]);
-    let ms = finish_master(&mut m);
+    let ms = finish_master(&mut m, TASK_WITHIN);
     let inc = finish_slave(d, &mut s);
     let mr = master_rows(d, "master", &ms);
     let f = check(&inc.rows, &inc.summary, "slave");
@@ -591,7 +594,7 @@ fn a_recording_disk_that_fills_up() {
     s.wait_line("SLAVE READY ", Duration::from_secs(60))
         .unwrap();
     let mut m = master(d, "master", &ep, 6, &[]);
-    let ms = finish_master(&mut m);
+    let ms = finish_master(&mut m, TASK_WITHIN);
     let mut s = s;
     let status = s.stop(Duration::from_secs(15)).unwrap();
     let summary = s
@@ -656,7 +659,7 @@ fn a_rig_that_answers_garbage() {
         &["--driver", "udp", "--rig", &rig, "--allow-uncalibrated"],
     );
     let mut m = master(d, "master", &ep, 10, &[]);
-    let ms = finish_master(&mut m);
+    let ms = finish_master(&mut m, TASK_WITHIN);
     let inc = finish_slave(d, &mut s);
     master_rows(d, "master", &ms);
     let mut plant = plant;

@@ -532,7 +532,11 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
         mono_s()
     });
     let mut slave = slave;
-    let (master_summary, slave_summary) = finish_pair(&mut master, &mut slave);
+    let (master_summary, slave_summary) = finish_pair(
+        &mut master,
+        &mut slave,
+        [Duration::from_secs(120), Duration::from_secs(15)],
+    );
 
     let rows = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
     let m = parse_master(&std::fs::read_to_string(d.join("master.csv")).unwrap()).unwrap();
@@ -778,7 +782,11 @@ fn master_and_slave_on_two_network_namespaces() {
             s("free-motion"),
         ],
     );
-    let (summary, slave_summary) = finish_pair(&mut master, &mut slave);
+    let (summary, slave_summary) = finish_pair(
+        &mut master,
+        &mut slave,
+        [Duration::from_secs(120), Duration::from_secs(15)],
+    );
     let rtt = summary["last_rtt_s"].as_f64().unwrap();
     assert!(
         (rtt - 0.2).abs() < 0.03,
@@ -891,7 +899,11 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
     }
     let injected_until = std::time::Instant::now();
     let mut slave = slave;
-    let (master_summary, slave_summary) = finish_pair(&mut master, &mut slave);
+    let (master_summary, slave_summary) = finish_pair(
+        &mut master,
+        &mut slave,
+        [Duration::from_secs(120), Duration::from_secs(15)],
+    );
     drop(session);
     assert!(
         injected_until.elapsed() > Duration::from_millis(500),
@@ -997,7 +1009,11 @@ fn a_release_heard_before_a_stop_does_not_lift_it() {
     assert!(lifted, "the new release did not lift the stop");
     drop(session);
     let mut slave = slave;
-    let (_, summary) = finish_pair(&mut master, &mut slave);
+    let (_, summary) = finish_pair(
+        &mut master,
+        &mut slave,
+        [Duration::from_secs(60), Duration::from_secs(15)],
+    );
     assert_eq!(summary["estops"], 1, "{summary}");
     // On the slave's own clock (the same monotonic clock, from `clock_origin_ns`): latched
     // through all of sender 11's releases, lifted after sender 33's.

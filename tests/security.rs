@@ -285,7 +285,11 @@ fn the_secure_link_admits_only_the_pair_and_each_role_does_only_its_part() {
     ));
 
     let mut slave = slave;
-    let (master_summary, slave_summary) = finish_pair(&mut master, &mut slave);
+    let (master_summary, slave_summary) = finish_pair(
+        &mut master,
+        &mut slave,
+        [Duration::from_secs(120), Duration::from_secs(15)],
+    );
     drop((observer, stranger, anonymous, plain));
 
     let (m2s, s2m) = (

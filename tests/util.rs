@@ -156,12 +156,12 @@ pub fn start_named_pair<S: AsRef<str>, M: AsRef<str>>(
     (s, m)
 }
 
-/// Waits for a master node to finish its task (it exits on its own, successfully) and returns
-/// its `MASTER SUMMARY`; past 180 s, fails with the end of its log.
-pub fn finish_master(p: &mut Process) -> serde_json::Value {
-    let Some(status) = p.wait(std::time::Duration::from_secs(180)) else {
+/// Waits up to `within` for a master node to finish its task (it exits on its own,
+/// successfully) and returns its `MASTER SUMMARY`; past it, fails with the end of its log.
+pub fn finish_master(p: &mut Process, within: std::time::Duration) -> serde_json::Value {
+    let Some(status) = p.wait(within) else {
         panic!(
-            "{} did not finish in 180 s; its log ends:\n{}",
+            "{} did not finish in {within:?}; its log ends:\n{}",
             p.name,
             log_tail(p.log(), 15)
         );
@@ -171,25 +171,26 @@ pub fn finish_master(p: &mut Process) -> serde_json::Value {
         .unwrap_or_else(|e| panic!("{}: {e}", p.name))
 }
 
-/// Stops a slave node the normal way (SIGTERM; it must exit successfully within 20 s) and
+/// Stops a slave node the normal way (SIGTERM; it must exit successfully `within`) and
 /// returns its `SLAVE SUMMARY`.
-pub fn stop_slave(p: &mut Process) -> serde_json::Value {
+pub fn stop_slave(p: &mut Process, within: std::time::Duration) -> serde_json::Value {
     let status = p
-        .stop(std::time::Duration::from_secs(20))
-        .unwrap_or_else(|| panic!("{} did not exit within 20 s of SIGTERM", p.name));
+        .stop(within)
+        .unwrap_or_else(|| panic!("{} did not exit within {within:?} of SIGTERM", p.name));
     assert!(status.success(), "{} after SIGTERM: {status}", p.name);
     p.wait_line("SLAVE SUMMARY ", std::time::Duration::from_secs(5))
         .unwrap_or_else(|e| panic!("{}: {e}", p.name))
 }
 
-/// The usual end of a pair's test: the master finishes its task, then the slave is stopped;
-/// their summaries, master's first.
+/// The usual end of a pair's test: the master finishes its task within `within[0]`, then the
+/// slave is stopped within `within[1]`; their summaries, master's first.
 pub fn finish_pair(
     master: &mut Process,
     slave: &mut Process,
+    within: [std::time::Duration; 2],
 ) -> (serde_json::Value, serde_json::Value) {
-    let ms = finish_master(master);
-    (ms, stop_slave(slave))
+    let ms = finish_master(master, within[0]);
+    (ms, stop_slave(slave, within[1]))
 }
 
 /// [`start_named_pair`] with the processes named `slave` and `master` (logs `slave.log`,

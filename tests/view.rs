@@ -148,7 +148,11 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
     }
 
     // SIGTERM ends the slave: it completes its recording, the view prints its summary.
-    let (ms, ss) = finish_pair(&mut master, &mut slave);
+    let (ms, ss) = finish_pair(
+        &mut master,
+        &mut slave,
+        [Duration::from_secs(60), Duration::from_secs(20)],
+    );
     assert_eq!(ms["recording"]["dropped_rows"], 0, "{}", ms["recording"]);
     assert_eq!(ss["recording"]["dropped_rows"], 0, "{}", ss["recording"]);
     view.stop(Duration::from_secs(20)).unwrap();
