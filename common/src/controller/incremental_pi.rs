@@ -283,16 +283,19 @@ impl IncrementalPi {
                 -model.play_offset(),
             ),
             input_offset: model.input_offset(),
-            duhem: model.duhem().map(|d| {
-                Box::new(DuhemPart {
-                    operators: d.clone(),
-                    // Demagnetised, at the rest input (`ModifiedPi::rest_state`).
-                    y: vec![0.0; d.len()],
-                    u: v0 - model.input_offset(),
-                    out: 0.0,
-                    slope_min: model.extended_slope_min().unwrap_or(f64::NAN),
-                })
-            }),
+            duhem: model
+                .duhem()
+                .zip(model.extended_slope_min())
+                .map(|(d, slope_min)| {
+                    Box::new(DuhemPart {
+                        operators: d.clone(),
+                        // Demagnetised, at the rest input (`ModifiedPi::rest_state`).
+                        y: vec![0.0; d.len()],
+                        u: v0 - model.input_offset(),
+                        out: 0.0,
+                        slope_min,
+                    })
+                }),
         };
         let x0 = pi.output();
         (pi, x0)

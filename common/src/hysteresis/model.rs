@@ -215,14 +215,17 @@ impl ModifiedPi {
     /// The exact inverse: Kuhnen's formulas (eqs 16–20), and for the extended class the
     /// dead-zone inverse followed by a one-step monotone solve.
     pub fn inverse(&self) -> InverseModel {
-        let extended = self.duhem.as_ref().map(|d| {
-            Box::new(ExtendedInverse {
-                play: self.play.clone(),
-                duhem: (**d).clone(),
-                // Some: this model has Duhem operators.
-                slope_min: self.extended_slope_min().unwrap_or(f64::NAN),
-            })
-        });
+        let extended = self
+            .duhem
+            .as_ref()
+            .zip(self.extended_slope_min())
+            .map(|(d, slope_min)| {
+                Box::new(ExtendedInverse {
+                    play: self.play.clone(),
+                    duhem: (**d).clone(),
+                    slope_min,
+                })
+            });
         InverseModel {
             forward_play: self.play.clone(),
             play: self.play.inverse(),
