@@ -173,6 +173,24 @@ struct Figures {
     reengagements: usize,
 }
 
+/// How late the master's loop woke for each of its rows (one a period), where that is past the
+/// stale timeout (s): for that long it sent nothing, whatever the network did.
+fn master_loop_stalls(rows: &[MasterRecord]) -> Vec<f64> {
+    let c = cfg();
+    let row_s = 1.0 / c.master.control.rate_hz;
+    rows.windows(2)
+        .map(|w| w[1].t_s - w[0].t_s - row_s)
+        .filter(|&late| late > c.engage.stale_timeout_s)
+        .collect()
+}
+
+/// The slave's safe entries its own loop's starvation leaves unexplained that a stall of the
+/// master's loop explains: at most one per stall (the two clocks are not aligned, so a stall
+/// is matched by count, not by time).
+fn master_starved_entries(f: &Figures, master_stalls: &[f64]) -> usize {
+    (f.safe_entries - f.starved_safe_entries).min(master_stalls.len())
+}
+
 /// The invariants every fault row must keep, on one slave incarnation's rows.
 fn check(rows: &[SlaveRecord], summary: &Value, who: &str) -> Figures {
     let c = cfg();
@@ -441,6 +459,7 @@ fn impaired_udp(row: &str, base: &[&str], sets: &[&str]) {
     let inc = finish_slave(d, &mut s);
     let mr = master_rows(d, "master", &ms);
     let f = check(&inc.rows, &inc.summary, "slave");
+    let master_stalls = master_loop_stalls(&mr);
     netem_adds_up(&stats);
     let metrics = teleop_common::sim::metrics_of(&inc.rows, &mr, None, Default::default());
     assert!(metrics.stable, "{row}: {metrics:?}");
@@ -457,19 +476,28 @@ fn impaired_udp(row: &str, base: &[&str], sets: &[&str]) {
             metrics.position_rmse_um
         ),
     );
-    if f.starved_safe_entries > 0 {
+    let stale = cfg().engage.stale_timeout_s;
+    // Past the harness's capture, as the FAULT lines: the run's log shows it.
+    let note = |text: String| {
         use std::io::Write;
-        // Past the harness's capture, as the FAULT lines: the run's log shows it.
-        let _ = writeln!(
-            std::io::stderr().lock(),
-            "NOTE {row}: {} safe entr(y/ies) at a row the slave's loop woke {:.3} s late (past the {} s stale timeout): the host starved the process, not counted against the network",
-            f.starved_safe_entries,
-            f.worst_safe_late_s,
-            cfg().engage.stale_timeout_s
-        );
+        let _ = writeln!(std::io::stderr().lock(), "NOTE {row}: {text}");
+    };
+    if f.starved_safe_entries > 0 {
+        note(format!(
+            "{} safe entr(y/ies) at a row the slave's loop woke {:.3} s late (past the {stale} s stale timeout): the host starved the process, not counted against the network",
+            f.starved_safe_entries, f.worst_safe_late_s
+        ));
+    }
+    let master_starved = master_starved_entries(&f, &master_stalls);
+    if master_starved > 0 {
+        note(format!(
+            "{master_starved} safe entr(y/ies) while the master's loop stalled past the {stale} s stale timeout ({} stall(s), the longest {:.3} s): its stream went quiet because the host starved it, not counted against the network",
+            master_stalls.len(),
+            master_stalls.iter().fold(0.0f64, |a, &b| a.max(b))
+        ));
     }
     assert_eq!(
-        f.safe_entries - f.starved_safe_entries,
+        f.safe_entries - f.starved_safe_entries - master_starved,
         0,
         "{row}: the slave went safe (worst stream age at safe {:.4} s, its loop {:.4} s late at worst; periods with an implausible master reference {})",
         f.worst_safe_age_s,
@@ -692,10 +720,11 @@ fn a_rig_that_answers_garbage() {
 }
 
 /// The invariants' classification of a safe entry: after a gap in the slave's own rows longer
-/// than the stale timeout (its loop did not run), the entry is the host's starvation; after a
-/// stale master stream on a loop that ran on time, it is the network's.
+/// than the stale timeout (its loop did not run), or in the master's (it sent nothing), the
+/// entry is the host's starvation; after a stale master stream with both loops on time, it is
+/// the network's.
 #[test]
-fn a_safe_entry_after_the_slave_loop_stalled_is_classed_as_starvation() {
+fn a_safe_entry_after_a_loop_stalled_is_classed_as_starvation() {
     let (safe, engaged) = (SlaveMode::Safe.code(), SlaveMode::Engaged.code());
     let row = |t_s: f64, mode: u8, peer_age_s: f64| SlaveRecord {
         t_s,
@@ -728,4 +757,19 @@ fn a_safe_entry_after_the_slave_loop_stalled_is_classed_as_starvation() {
     ];
     let f = check(&quiet, &summary, "quiet");
     assert_eq!((f.safe_entries, f.starved_safe_entries), (1, 0), "{f:?}");
+    // The same quiet stream with the master's loop stalled past the timeout: the master's
+    // starvation; with it on time, the network's.
+    let mrow = |t_s: f64| MasterRecord {
+        t_s,
+        ..Default::default()
+    };
+    let row_s = 1.0 / cfg().master.control.rate_hz;
+    let stalled = [mrow(0.0), mrow(row_s), mrow(2.0 * row_s + stale + 0.01)];
+    let stalls = master_loop_stalls(&stalled);
+    assert_eq!(stalls.len(), 1, "{stalls:?}");
+    assert!((stalls[0] - (stale + 0.01)).abs() < 1e-9, "{stalls:?}");
+    assert_eq!(master_starved_entries(&f, &stalls), 1);
+    let on_time: Vec<MasterRecord> = (0..1000).map(|i| mrow(i as f64 * row_s)).collect();
+    assert!(master_loop_stalls(&on_time).is_empty());
+    assert_eq!(master_starved_entries(&f, &master_loop_stalls(&on_time)), 0);
 }
