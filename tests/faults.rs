@@ -275,8 +275,12 @@ fn check(rows: &[SlaveRecord], summary: &Value, who: &str) -> Figures {
 fn counters_add_up(summary: &Value, who: &str) {
     let rx = &summary["rx"];
     let n = |k: &str| rx[k].as_u64().unwrap_or(0);
-    let rejected =
-        n("bad_length") + n("bad_version") + n("bad_kind") + n("malformed") + n("non_finite");
+    let rejected = n("bad_length")
+        + n("bad_version")
+        + n("bad_kind")
+        + n("malformed")
+        + n("non_finite")
+        + n("stale_seq");
     let accepted =
         summary["accepted"].as_u64().unwrap() + summary["out_of_order"].as_u64().unwrap();
     assert!(

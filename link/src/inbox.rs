@@ -6,7 +6,11 @@
 //! hears, until that one has been silent for the session timeout, after which the next
 //! session heard takes over (a peer that restarted). Messages of any other session are counted
 //! and dropped here, on the receive thread, so another publisher on the key can neither steer
-//! the loop nor crowd the followed peer's messages out of the one-slot buffer.
+//! the loop nor crowd the followed peer's messages out of the one-slot buffer. So are the
+//! followed session's messages numbered no higher than the newest written (duplicates, late
+//! reordered ones, replays): they would overwrite a newer message before the loop saw it, and
+//! they do not count as the session being heard (a dead session's replays keep no restarted
+//! peer out).
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -31,6 +35,7 @@ pub struct RxCounters {
     pub malformed: AtomicU64,
     pub non_finite: AtomicU64,
     pub foreign_session: AtomicU64,
+    pub stale_seq: AtomicU64,
     pub session_changes: AtomicU64,
 }
 
@@ -44,6 +49,9 @@ pub struct RxCounts {
     pub non_finite: u64,
     /// Well-formed messages from a session other than the one followed (dropped).
     pub foreign_session: u64,
+    /// Messages of the followed session numbered no higher than the newest one written
+    /// (duplicated, reordered or replayed; dropped).
+    pub stale_seq: u64,
     /// Times the followed session was taken over by a new one after going silent (the first
     /// session heard counts as one).
     pub session_changes: u64,
@@ -60,6 +68,7 @@ impl RxCounters {
             malformed: g(&self.malformed),
             non_finite: g(&self.non_finite),
             foreign_session: g(&self.foreign_session),
+            stale_seq: g(&self.stale_seq),
             session_changes: g(&self.session_changes),
         }
     }
@@ -83,6 +92,8 @@ struct Followed<M: Copy + Send> {
     input: triple_buffer::Input<Received<M>>,
     session: Option<u64>,
     last_rx_ns: u64,
+    /// The newest sequence number written for that session.
+    last_seq: u64,
 }
 
 /// The control-loop side.
@@ -103,6 +114,7 @@ pub fn inbox<M: Copy + Send + Default>(
                 input,
                 session: None,
                 last_rx_ns: 0,
+                last_seq: 0,
             }),
             counters: Arc::clone(&counters),
             session_timeout_ns,
@@ -127,8 +139,15 @@ impl<M: Message + Copy + Send> InboxWriter<M> {
                             return Ok(());
                         }
                         f.session = Some(session);
+                        f.last_seq = 0;
                         c.session_changes.fetch_add(1, Ordering::Relaxed);
                     }
+                    let seq = msg.stamp().seq;
+                    if seq <= f.last_seq {
+                        c.stale_seq.fetch_add(1, Ordering::Relaxed);
+                        return Ok(());
+                    }
+                    f.last_seq = seq;
                     f.last_rx_ns = rx_ns;
                     f.input.write(Received { msg, rx_ns });
                 }
@@ -226,5 +245,43 @@ mod tests {
             0,
             "foreign messages are well formed, not rejected"
         );
+    }
+
+    /// The followed session's stale numbers (a duplicate, a late reordered message, a replay)
+    /// are dropped before the buffer: the newest message survives them, and they do not keep
+    /// a silent session followed against a restarted peer.
+    #[test]
+    fn stale_numbers_neither_evict_the_newest_nor_keep_a_dead_session() {
+        use teleop_common::protocol::Message;
+        let (w, mut r) = inbox::<MasterToSlave>(1_000);
+        let msg = |session, seq| {
+            MasterToSlave::stamped(
+                Stamp {
+                    seq,
+                    ..Default::default()
+                },
+                session,
+            )
+            .encode()
+        };
+        w.deliver(&msg(7, 5), 100).unwrap();
+        w.deliver(&msg(7, 6), 110).unwrap();
+        // Replays of 5, and a duplicate of 6, right behind the genuine 6.
+        for t in [111, 112, 113] {
+            w.deliver(&msg(7, 5), t).unwrap();
+        }
+        w.deliver(&msg(7, 6), 114).unwrap();
+        let got = r.take().unwrap();
+        assert_eq!(got.msg.stamp.seq, 6, "the newest survived");
+        assert!(r.take().is_none());
+        // 7 stops at 110; its replays go on past the timeout; 8 (restarted) takes over.
+        for t in (200..2_000).step_by(100) {
+            w.deliver(&msg(7, 5), t).unwrap();
+        }
+        w.deliver(&msg(8, 1), 2_000).unwrap();
+        let got = r.take().unwrap();
+        assert_eq!((got.msg.session, got.msg.stamp.seq), (8, 1));
+        let c = r.counts();
+        assert_eq!((c.stale_seq, c.session_changes, c.rejected()), (22, 2, 0));
     }
 }
