@@ -1,8 +1,11 @@
 //! `teleop estop`: latch (or release) the slave's emergency stop over the pair's link, and wait
 //! until the slave's own stream says it did. With the secure link it speaks with the master's
-//! certificate, the only one access control lets put on `…/estop`.
+//! certificate, the only one access control lets put on `…/estop`, and only the slave's may
+//! put on the stream it reads the confirmation from. The stream is read as the master reads
+//! it (`teleop_link::inbox`): one publisher session followed, its stale numbers dropped, and
+//! any other session on the key counted and said (on an insecure link anyone may publish
+//! there).
 
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use clap::Args;
@@ -51,19 +54,16 @@ pub fn estop_cmd(a: &EstopArgs) -> CliResult {
         .map_err(|e| CliError::failure(format!("zenoh: {e}")))?;
 
     // The slave's newest mode, from its own stream.
-    let mode: Arc<Mutex<Option<u8>>> = Arc::default();
-    let seen = Arc::clone(&mode);
+    let timeout_ns = (cfg.engage.stale_timeout_s * 1e9) as u64;
+    let (writer, mut reader) = teleop_link::inbox::inbox::<SlaveToMaster>(timeout_ns);
     let _sub = session
         .declare_subscriber(cfg.link.key("slave_to_master"))
         .callback(move |s| {
-            if let Ok(m) = SlaveToMaster::decode(&s.payload().to_bytes()) {
-                if let Ok(mut g) = seen.lock() {
-                    *g = Some(m.mode);
-                }
-            }
+            let _ = writer.deliver(&s.payload().to_bytes(), monotonic_ns());
         })
         .wait()
         .map_err(|e| CliError::failure(format!("zenoh: {e}")))?;
+    let mut mode: Option<u8> = None;
     let publisher = session
         .declare_publisher(cfg.link.key("estop"))
         .priority(zenoh::qos::Priority::RealTime)
@@ -94,8 +94,10 @@ pub fn estop_cmd(a: &EstopArgs) -> CliResult {
             .wait()
             .map_err(|e| CliError::failure(format!("zenoh put: {e}")))?;
         std::thread::sleep(Duration::from_millis(20));
-        let now_mode = mode.lock().ok().and_then(|g| *g);
-        if now_mode.is_some_and(done) {
+        if let Some(r) = reader.take() {
+            mode = Some(r.msg.mode);
+        }
+        if mode.is_some_and(done) {
             break Some(started.elapsed());
         }
         if Instant::now() >= deadline {
@@ -103,17 +105,28 @@ pub fn estop_cmd(a: &EstopArgs) -> CliResult {
         }
     };
     let what = if a.release { "release" } else { "E-stop" };
+    // Other sessions publishing as the slave: with access control only the slave's certificate
+    // may, so on a secure link this stays 0.
+    let others = reader.counts().foreign_session;
+    let secure = !cfg.link.security.dir.is_empty();
     match confirmed {
         Some(after) => {
             if a.json {
                 print_json(&json!({"action": what, "confirmed": true,
                     "confirmed_after_s": after.as_secs_f64(), "commands_sent": sent,
-                    "pair": cfg.link.pair, "connect": connect}));
+                    "pair": cfg.link.pair, "connect": connect, "secure": secure,
+                    "other_publishers_messages": others}));
             } else {
                 println!(
                     "teleop estop: {what} confirmed by the slave of pair {:?} after {:.1} ms ({sent} command(s) sent)",
                     cfg.link.pair,
                     after.as_secs_f64() * 1e3
+                );
+            }
+            if others > 0 {
+                eprintln!(
+                    "teleop estop: warning: {others} message(s) on the slave's key came from another session than the one that confirmed{}",
+                    if secure { "" } else { " (an insecure link: anyone on the network may publish there; --secure lets only the slave's certificate)" }
                 );
             }
             Ok(())
