@@ -466,6 +466,8 @@ impl Config {
             adaptive,
             stabilizer: self.stabilizer.kind,
             tdpa: self.stabilizer.tdpa.clone(),
+            max_slave_force_n: self.engage.max_slave_force_n,
+            torque_limit_n_m: self.master.device.torque_limit_n_m,
         }
     }
 

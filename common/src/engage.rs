@@ -77,6 +77,9 @@ pub struct EngageParams {
     /// Nor one accelerating faster than this (µm/s²; the slave rebuilds it from the message's
     /// velocity, forces and damping, eq. 46).
     pub max_reference_accel_um_s2: f64,
+    /// A slave force beyond ± this (N) is no measurement of a micro-stage's contact: the master
+    /// does not render it (feedback fades out until a plausible force comes; counted).
+    pub max_slave_force_n: f64,
 }
 
 impl Default for EngageParams {
@@ -90,6 +93,7 @@ impl Default for EngageParams {
             settle_s: 0.5,
             max_reference_speed_um_s: 10_000.0,
             max_reference_accel_um_s2: 1.0e6,
+            max_slave_force_n: 100.0,
         }
     }
 }
@@ -102,6 +106,7 @@ impl EngageParams {
             ("stale_timeout_s", self.stale_timeout_s),
             ("max_reference_speed_um_s", self.max_reference_speed_um_s),
             ("max_reference_accel_um_s2", self.max_reference_accel_um_s2),
+            ("max_slave_force_n", self.max_slave_force_n),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(format!("{k} = {v}: must be a positive number"));

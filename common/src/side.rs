@@ -50,6 +50,11 @@ pub struct MasterSideParams {
     /// Which stabiliser runs (`tdpa`: the master port's passivity controller is on).
     pub stabilizer: StabilizerKind,
     pub tdpa: TdpaParams,
+    /// `engage.max_slave_force_n`: a slave force past it is not rendered.
+    pub max_slave_force_n: f64,
+    /// The motor's torque limit (`[master.device] torque_limit_n_m`): the command never
+    /// exceeds it, whatever the law computes.
+    pub torque_limit_n_m: f64,
 }
 
 /// The slave's per-period work: reference from the newest master message (first-order hold),
@@ -389,6 +394,12 @@ pub struct MasterSide {
     /// The damping the passivity controller added this period (N·m·s/rad).
     added_damping: f64,
     lever_m: f64,
+    max_slave_force_n: f64,
+    /// The newest slave message's force was plausible (within `max_slave_force_n`).
+    slave_force_plausible: bool,
+    implausible_force_messages: u64,
+    torque_limit_n_m: f64,
+    torque_limited_periods: u64,
 }
 
 /// What one master period decided.
@@ -460,7 +471,22 @@ impl MasterSide {
             tdpa: PassivityController::new(&p.tdpa),
             added_damping: 0.0,
             lever_m: p.model.lever_arm_m,
+            max_slave_force_n: p.max_slave_force_n,
+            slave_force_plausible: true,
+            implausible_force_messages: 0,
+            torque_limit_n_m: p.torque_limit_n_m,
+            torque_limited_periods: 0,
         }
+    }
+
+    /// Slave messages whose force was past `engage.max_slave_force_n` (not rendered).
+    pub fn implausible_force_messages(&self) -> u64 {
+        self.implausible_force_messages
+    }
+
+    /// Periods whose torque command the motor's limit cut (or a non-finite one set to 0).
+    pub fn torque_limited_periods(&self) -> u64 {
+        self.torque_limited_periods
     }
 
     /// The round trip just measured (s; NaN before the first echo): the delay guard judges it
@@ -507,10 +533,16 @@ impl MasterSide {
     /// A new (accepted) slave message: `F_e^d` and the slave's state.
     pub fn on_slave(&mut self, m: &SlaveToMaster) {
         self.slave_mode = SlaveMode::from_code(m.mode).unwrap_or(SlaveMode::Safe);
+        // A force no micro-stage measures is not rendered: feedback fades out (the last
+        // plausible force ramped down) until a plausible one comes.
+        self.slave_force_plausible = m.f_e_n.abs() <= self.max_slave_force_n;
+        if !self.slave_force_plausible {
+            self.implausible_force_messages += 1;
+        }
         // Only a force measured while the slave followed the master is reflected: once it
         // holds on its own (safe, aligning), the fade-out ramps the last such force down
         // instead of rendering what the hold's transient measures.
-        if self.slave_mode == SlaveMode::Engaged {
+        if self.slave_mode == SlaveMode::Engaged && self.slave_force_plausible {
             self.f_e_d_n = m.f_e_n;
         }
         self.x_s_d_um = m.x_s_um;
@@ -521,7 +553,7 @@ impl MasterSide {
     #[inline]
     pub fn step(&mut self, dt_s: f64, s: &MasterSensors, slave_stream_live: bool) -> MasterTick {
         let engaged = slave_stream_live && self.has_slave && self.slave_mode == SlaveMode::Engaged;
-        let on = engaged && self.guard.allows_feedback();
+        let on = engaged && self.slave_force_plausible && self.guard.allows_feedback();
         let feedback = self.fade.step(dt_s, on);
         let mut out = self.controller.step(
             &MasterInputs {
@@ -544,6 +576,17 @@ impl MasterSide {
             let extra = self.controller.damping_torque(self.added_damping, w);
             out.u_n_m += extra;
             out.damping_term += extra;
+        }
+        // The motor's limit, whatever the law computed (a NaN is no command: none).
+        let limited = if out.u_n_m.is_finite() {
+            out.u_n_m
+                .clamp(-self.torque_limit_n_m, self.torque_limit_n_m)
+        } else {
+            0.0
+        };
+        if limited != out.u_n_m {
+            self.torque_limited_periods += 1;
+            out.u_n_m = limited;
         }
         self.last = out;
         if engaged {
@@ -584,5 +627,63 @@ impl MasterSide {
         msg.energy_in_j = e.in_j;
         msg.energy_out_j = e.out_j;
         msg.stabilizer = self.stabilizer.code();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+    use crate::protocol::Stamp;
+
+    fn slave_msg(f_e_n: f64) -> SlaveToMaster {
+        SlaveToMaster {
+            mode: SlaveMode::Engaged.code(),
+            f_e_n,
+            ..SlaveToMaster::new(Stamp::default())
+        }
+    }
+
+    /// A force past `max_slave_force_n` is not rendered: the last plausible one fades out, it
+    /// is counted, and a plausible force brings feedback back. The motor's limit bounds the
+    /// command whatever force is rendered.
+    #[test]
+    fn the_master_renders_no_implausible_force_and_no_torque_past_the_motors_limit() {
+        let cfg = Config::default();
+        let p = cfg.master_side();
+        let mut m = MasterSide::new(&p);
+        let s = MasterSensors {
+            theta_rad: 0.1,
+            f_h_n: 0.0,
+            estop_pressed: false,
+        };
+        let dt = 1.0 / cfg.master.control.rate_hz;
+        let run = |m: &mut MasterSide, f: f64, periods: usize| {
+            let mut last = None;
+            for _ in 0..periods {
+                m.on_slave(&slave_msg(f));
+                last = Some(m.step(dt, &s, true));
+            }
+            last.unwrap()
+        };
+        let fade = (cfg.master.control.force_fade_s / dt).ceil() as usize + 2;
+        let t = run(&mut m, 0.05, fade);
+        assert_eq!((t.feedback, t.f_e_d_n), (1.0, 0.05));
+        for f in [1e306, f64::MAX, -p.max_slave_force_n * 1.01] {
+            let t = run(&mut m, f, fade);
+            assert_eq!(t.feedback, 0.0, "{f}");
+            assert_eq!(t.f_e_d_n, 0.05, "the last plausible force is kept: {f}");
+            assert!(t.out.u_n_m.abs() <= p.torque_limit_n_m);
+        }
+        assert_eq!(m.implausible_force_messages(), 3 * fade as u64);
+        assert_eq!(m.torque_limited_periods(), 0);
+        // Plausible but more than the motor gives at this scale: cut to the limit.
+        let f = 0.9 * p.max_slave_force_n;
+        assert!(p.kf * f * p.model.lever_arm_m > p.torque_limit_n_m);
+        let t = run(&mut m, f, fade);
+        assert_eq!((t.feedback, t.f_e_d_n), (1.0, f));
+        assert_eq!(t.out.u_n_m.abs(), p.torque_limit_n_m);
+        assert!(m.torque_limited_periods() > 0);
+        assert_eq!(m.implausible_force_messages(), 3 * fade as u64);
     }
 }

@@ -72,6 +72,8 @@ pub struct SimOutput {
     /// past it (s), as the master node reports them.
     pub delay_limit_s: Option<f64>,
     pub over_delay_s: f64,
+    /// Master periods whose torque command `[master.device] torque_limit_n_m` cut.
+    pub torque_limited_periods: u64,
 }
 
 /// Checks what the simulator needs beyond `Config::validate`.
@@ -304,6 +306,7 @@ fn run_checked(
         simulated_s,
         delay_limit_s: master.guard().limit_s(),
         over_delay_s: master.guard().over_s(),
+        torque_limited_periods: master.torque_limited_periods(),
     })
 }
 

@@ -59,6 +59,10 @@ pub struct MasterSummary {
     pub delay_limit_s: Option<f64>,
     pub over_delay_s: f64,
     pub over_delay_episodes: u64,
+    /// Slave messages whose force was past `engage.max_slave_force_n` (not rendered).
+    pub implausible_force_messages: u64,
+    /// Periods whose torque command `[master.device] torque_limit_n_m` cut.
+    pub torque_limited_periods: u64,
 }
 
 pub fn main() -> ExitCode {
@@ -192,7 +196,14 @@ impl MasterBody {
         t: &mut Tick<'_, MasterToSlave, SlaveToMaster, MasterRecord>,
     ) -> Result<(), String> {
         if let Some(m) = &t.peer {
+            let implausible = self.side.implausible_force_messages();
             self.side.on_slave(m);
+            if implausible == 0 && self.side.implausible_force_messages() == 1 {
+                tracing::warn!(
+                    "the slave reports a force of {} N, past engage.max_slave_force_n: not rendered (force feedback fades out until a plausible one comes; counted in implausible_force_messages)",
+                    m.f_e_n
+                );
+            }
         }
         let slave_live = t.peer_fresh;
         match self.side.observe_rtt(t.timing().rtt_s, t.dt_s) {
@@ -284,6 +295,8 @@ impl NodeBody for MasterBody {
             delay_limit_s: self.side.guard().limit_s(),
             over_delay_s: self.side.guard().over_s(),
             over_delay_episodes: self.side.guard().episodes(),
+            implausible_force_messages: self.side.implausible_force_messages(),
+            torque_limited_periods: self.side.torque_limited_periods(),
         }
     }
 }

@@ -282,6 +282,7 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
             "stabilizer": cfg.stabilizer.kind.name(),
             "delay_step": opts.delay_step.map(|(at, t1, t2)| json!({"at_s": at, "t1_s": t1, "t2_s": t2})),
             "delay_limit_s": out.delay_limit_s, "over_delay_s": out.over_delay_s,
+            "torque_limited_periods": out.torque_limited_periods,
             "loss": opts.loss, "jitter_ms": a.jitter_ms, "jitter_correlation": a.jitter_correlation,
         });
         merge(&mut j, &out.metrics);
