@@ -393,6 +393,13 @@ fn a_node_with_a_bad_record_path_refuses_before_ready() {
                 "{node} {record}: recorded anyway"
             );
         }
+        // A duration the steady clock cannot add (it once wrapped and stopped at once).
+        let out = std::process::Command::new(bin(node))
+            .args(["--duration", "2e10", "--listen", "tcp/127.0.0.1:0"])
+            .current_dir(d)
+            .output()
+            .unwrap();
+        crate::util::bad_input(&out, "--duration 20000000000: must be a positive number");
     }
 }
 

@@ -215,7 +215,9 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
     let rate = frame.rate_hz;
     let dt = 1.0 / rate;
     let timeout_ns = (frame.stale_timeout_s * 1e9) as u64;
-    let end_ns = frame.duration_s.map(|d| monotonic_ns() + (d * 1e9) as u64);
+    let end_ns = frame
+        .duration_s
+        .map(|d| monotonic_ns().saturating_add((d * 1e9) as u64));
     let lp = frame.link.params.clone();
     let spin_us = match frame.link.role {
         crate::zenoh_link::Role::Master => lp.master_spin_us,

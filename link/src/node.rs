@@ -14,6 +14,9 @@ use teleop_common::plant::Scenario;
 use teleop_common::stability::StabilizerKind;
 
 use crate::mcap_record::Attachment;
+
+/// The longest `--duration` of a node (s): about 31 years, as for `teleop router` and `view`.
+const DURATION_MAX_S: f64 = 1e9;
 use crate::recorder::RunInfo;
 
 /// Flags both nodes take.
@@ -204,9 +207,10 @@ impl NodeArgs {
             cfg.teleop.t2_s = t2;
         }
         if let Some(d) = self.duration {
-            if !(d.is_finite() && d > 0.0) {
+            // The bound the other long-running commands have (`teleop router`, `view`).
+            if !(d.is_finite() && d > 0.0 && d <= DURATION_MAX_S) {
                 return Err(CliError::bad_input(format!(
-                    "--duration {d}: must be a positive number of seconds"
+                    "--duration {d}: must be a positive number of seconds, at most {DURATION_MAX_S:e}"
                 )));
             }
         }
