@@ -937,12 +937,20 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
         .iter()
         .position(|r| r.mode == SlaveMode::Engaged.code())
         .expect("engaged");
+    // Engaged until the node's stop (its voltage ramp-down, if it was still engaged then).
+    let stop = rows
+        .iter()
+        .position(|r| r.mode == SlaveMode::Stopping.code())
+        .unwrap_or(rows.len());
     assert!(
-        rows[first..]
+        rows[first..stop]
             .iter()
             .all(|r| r.mode == SlaveMode::Engaged.code()),
         "the slave left the engaged mode"
     );
+    assert!(rows[stop..]
+        .iter()
+        .all(|r| r.mode == SlaveMode::Stopping.code()));
     let m = parse_master(&std::fs::read_to_string(d.join("master.csv")).unwrap()).unwrap();
     let metrics = teleop_common::sim::metrics_of(&rows, &m, None, Default::default());
     assert!(metrics.stable, "{metrics:?}");
@@ -1046,4 +1054,105 @@ fn a_release_heard_before_a_stop_does_not_lift_it() {
     // Each of the 25 counted (two within one control period would reach the loop as one).
     let stale = summary["stale_releases"].as_u64().unwrap_or(0);
     assert!((20..=25).contains(&stale), "{summary}");
+}
+
+/// A slave stopped while engaged ramps its voltage down at the safe slew limit (mode
+/// `stopping`, recorded) and exits once it is at the amplifier's low end; a second signal
+/// during the ramp cuts it short with the voltage held.
+#[test]
+fn a_stopped_slave_ramps_its_voltage_down_and_a_second_signal_cuts_it_short() {
+    let _g = heavy();
+    let cfg = teleop_common::config::Config::default();
+    // A slow slew, so that the ramp lasts seconds and a second signal surely falls within it.
+    let slew = 20.0;
+    let v_min = cfg.slave.stage.voltage_min_v;
+    let row_s = 1.0 / cfg.link.exchange_rate_hz;
+    let stopping = SlaveMode::Stopping.code();
+    for cut_short in [false, true] {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        std::fs::write(
+            d.join("slow.toml"),
+            format!("[slave.control]\nsafe_slew_v_per_s = {slew}\n"),
+        )
+        .unwrap();
+        let slave_ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
+        let same = ["--scenario", "free-motion", "--delay", "0,0"];
+        let mut slave_args = vec!["--listen", &slave_ep, "--record", "slave.csv"];
+        slave_args.extend(["--config", "slow.toml"]);
+        slave_args.extend(same);
+        let mut master_args = vec!["--connect", &slave_ep, "--duration", "30"];
+        master_args.extend(same);
+        let (mut slave, mut master) = start_pair(d, &slave_args, &master_args);
+        let last = || {
+            std::fs::read_to_string(d.join("slave.csv"))
+                .ok()
+                .and_then(|t| parse_slave(&t).ok())
+                .and_then(|rows| rows.last().copied())
+        };
+        // Engaged, at a voltage the ramp takes a second or more to bring down.
+        let ready = (0..1500).any(|_| {
+            std::thread::sleep(Duration::from_millis(20));
+            last()
+                .is_some_and(|r| r.mode == SlaveMode::Engaged.code() && r.command_v > v_min + slew)
+        });
+        assert!(ready, "the slave never engaged at a voltage worth ramping");
+        // One signal (a second one is what cuts the ramp short), then wait for the exit.
+        slave.signal(libc::SIGTERM);
+        if cut_short {
+            let ramping = (0..500).any(|_| {
+                std::thread::sleep(Duration::from_millis(10));
+                std::fs::read_to_string(slave.log())
+                    .is_ok_and(|l| l.contains("stopping: the voltage ramps down"))
+            });
+            assert!(ramping, "no stop logged");
+            std::thread::sleep(Duration::from_millis(200));
+            slave.signal(libc::SIGTERM);
+        }
+        let status = slave
+            .wait(Duration::from_secs(15))
+            .expect("the slave exits");
+        assert!(status.success(), "{status}");
+        let summary = slave
+            .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
+            .unwrap();
+        let _ = master.stop(Duration::from_secs(10));
+        let stop = &summary["stop"];
+        let rows = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
+        let first = rows
+            .iter()
+            .position(|r| r.mode == stopping)
+            .unwrap_or_else(|| panic!("no stopping row: {stop}"));
+        let ramp = &rows[first..];
+        assert!(ramp.iter().all(|r| r.mode == stopping), "{stop}");
+        for w in rows[first - 1..].windows(2) {
+            let dv = w[1].command_v - w[0].command_v;
+            assert!(dv <= 1e-12, "the voltage rose while stopping");
+            // A row is `row_s` apart, the last one a period or more after the one before.
+            let dt = (w[1].t_s - w[0].t_s).max(row_s);
+            assert!(-dv <= slew * dt + 1e-9, "the voltage fell {dv} V in {dt} s");
+        }
+        // The last row, or (cut short between two rows) up to a row's ramp after it.
+        let end_v = ramp.last().unwrap().voltage_v;
+        let final_v = stop["final_voltage_v"].as_f64().unwrap();
+        assert!(
+            final_v <= end_v && end_v - final_v <= slew * row_s + 1e-9,
+            "{stop}: last row {end_v} V"
+        );
+        assert_eq!(stop["cut_short"], cut_short, "{stop}");
+        if cut_short {
+            assert_eq!(stop["ramped_down"], false, "{stop}");
+            assert!(final_v > v_min, "{stop}");
+        } else {
+            assert_eq!(stop["ramped_down"], true, "{stop}");
+            assert_eq!(end_v, v_min, "{stop}");
+            let start_v = rows[first - 1].command_v;
+            let ramp_s = stop["ramp_s"].as_f64().unwrap();
+            assert!(
+                ramp_s >= (start_v - v_min) / slew - 2.0 * row_s,
+                "{start_v} V down in {ramp_s} s"
+            );
+        }
+        assert_eq!(summary["estops"], 0, "a stop is not an E-stop: {summary}");
+    }
 }

@@ -19,6 +19,9 @@ pub enum SlaveMode {
     /// Emergency stop: the voltage ramps down at the safe slew limit and stays down until the
     /// E-stop is released (then Safe, and aligning again before engaging).
     EStop,
+    /// The node is stopping (a signal, or its `--duration` is over): the voltage ramps down at
+    /// the safe slew limit as for an E-stop, and the node exits once it is down. No way back.
+    Stopping,
 }
 
 impl SlaveMode {
@@ -30,6 +33,7 @@ impl SlaveMode {
             SlaveMode::Engaged => "engaged",
             SlaveMode::Safe => "safe",
             SlaveMode::EStop => "e-stop",
+            SlaveMode::Stopping => "stopping",
         }
     }
 
@@ -40,8 +44,15 @@ impl SlaveMode {
             SlaveMode::Engaged => 2,
             SlaveMode::Safe => 3,
             SlaveMode::EStop => 4,
+            SlaveMode::Stopping => 5,
         }
     }
+    /// The modes in which the voltage ramps down at the safe slew limit, whatever the streams
+    /// and the sensors say.
+    pub fn ramps_down(self) -> bool {
+        matches!(self, SlaveMode::EStop | SlaveMode::Stopping)
+    }
+
     pub fn from_code(c: u8) -> Option<SlaveMode> {
         Some(match c {
             0 => SlaveMode::Waiting,
@@ -49,6 +60,7 @@ impl SlaveMode {
             2 => SlaveMode::Engaged,
             3 => SlaveMode::Safe,
             4 => SlaveMode::EStop,
+            5 => SlaveMode::Stopping,
             _ => return None,
         })
     }
@@ -166,17 +178,25 @@ impl SlaveEngage {
     }
 
     /// The hardware stopped answering: safe state, holding `x_um`; leaving it goes through
-    /// aligning as after a stale stream. An E-stop stays latched.
+    /// aligning as after a stale stream. An E-stop stays latched, a stop goes on.
     pub fn force_safe(&mut self, x_um: f64) {
-        if self.mode != SlaveMode::EStop {
+        if !self.mode.ramps_down() {
             self.mode = SlaveMode::Safe;
         }
         self.setpoint_um = x_um;
     }
 
-    /// Latches the emergency stop (from any mode).
+    /// Latches the emergency stop (from any mode but stopping, which ramps down the same way
+    /// and never ends).
     pub fn latch_estop(&mut self) {
-        self.mode = SlaveMode::EStop;
+        if self.mode != SlaveMode::Stopping {
+            self.mode = SlaveMode::EStop;
+        }
+    }
+
+    /// The node is stopping: from any mode, for good.
+    pub fn begin_stop(&mut self) {
+        self.mode = SlaveMode::Stopping;
     }
 
     /// Releases a latched E-stop: safe, holding `x_um`, aligning again once the streams are
@@ -207,7 +227,7 @@ impl SlaveEngage {
         let settled = self.live_s >= self.p.settle_s;
         let p = &self.p;
         match (self.mode, streams_live, target_um) {
-            (SlaveMode::EStop, _, _) => self.setpoint_um = x_um,
+            (SlaveMode::EStop | SlaveMode::Stopping, _, _) => self.setpoint_um = x_um,
             // Within the range it engaged in: followed. Outside it (the master past the
             // stage's travel, or one message with an absurd angle) the law would wind up on
             // an error it cannot close: safe, as for a lost stream; aligning again once the
@@ -389,6 +409,31 @@ mod tests {
         }
         assert_eq!(a.decide(true, 300, 50), EstopVerdict::Latch);
         assert_eq!(a.decide(false, 219, 60), EstopVerdict::StaleRelease);
+    }
+
+    /// Stopping is for good: no E-stop, release, lost rig or live stream leaves it, and the
+    /// setpoint follows the stage (nothing to track while the voltage ramps down).
+    #[test]
+    fn stopping_is_never_left() {
+        let mut e = SlaveEngage::new(EngageParams::default(), 10.0);
+        let engaged =
+            (0..40_000).any(|_| e.step(1e-4, true, Some(10.0), 10.0).mode == SlaveMode::Engaged);
+        assert!(engaged);
+        e.begin_stop();
+        e.latch_estop();
+        e.release_estop(12.0);
+        e.force_safe(12.0);
+        for _ in 0..20_000 {
+            let d = e.step(1e-4, true, Some(10.0), 12.0);
+            assert_eq!(d.mode, SlaveMode::Stopping);
+            assert_eq!(d.setpoint_um, 12.0);
+        }
+        assert!(SlaveMode::Stopping.ramps_down() && SlaveMode::EStop.ramps_down());
+        assert_eq!(
+            SlaveMode::from_code(SlaveMode::Stopping.code()),
+            Some(SlaveMode::Stopping)
+        );
+        assert_eq!(SlaveMode::Stopping.name(), "stopping");
     }
 
     #[test]

@@ -198,6 +198,17 @@ impl SlaveSide {
         self.engage.latch_estop();
     }
 
+    /// The node is stopping: from the next step on, the voltage ramps down at the safe slew
+    /// limit as for an E-stop, for good ([`SlaveSide::ramped_down`] says when it is down).
+    pub fn begin_stop(&mut self) {
+        self.engage.begin_stop();
+    }
+
+    /// The voltage is at the bottom of its range (where an E-stop or a stop ramps it to).
+    pub fn ramped_down(&self) -> bool {
+        self.controller.last_voltage() <= self.controller.voltage_min()
+    }
+
     /// Releases a latched E-stop: safe, holding the stage at `x_um`, then aligning again.
     pub fn release_estop(&mut self, x_um: f64) {
         self.engage.release_estop(x_um);
@@ -229,7 +240,7 @@ impl SlaveSide {
         let target = (self.has_master && plausible).then_some(master_ref.x_m * 1e6);
         let d = self.engage.step(dt_s, streams_live, target, s.x_um);
         let changed = d.mode != self.last_mode;
-        if d.mode == SlaveMode::EStop {
+        if d.mode.ramps_down() {
             let out = self.controller.ramp_down(self.safe_slew_v_per_s, dt_s);
             self.prev_setpoint_um = d.setpoint_um;
             self.last_out = out;
@@ -314,7 +325,10 @@ impl SlaveSide {
     /// (constant, hence within range and slew-limited) and the mode is Safe, holding the last
     /// position read. The tick's output carries only the held voltage.
     pub fn hold_for_hardware_loss(&mut self, last_x_um: f64) -> SlaveTick {
-        let changed = !matches!(self.last_mode, SlaveMode::Safe | SlaveMode::EStop);
+        let changed = !matches!(
+            self.last_mode,
+            SlaveMode::Safe | SlaveMode::EStop | SlaveMode::Stopping
+        );
         if changed {
             self.engage.force_safe(last_x_um);
             self.prev_setpoint_um = last_x_um;

@@ -45,6 +45,13 @@ pub trait NodeBody: Send + 'static {
     fn driver(&self) -> (&'static str, DriverTiming);
     /// One control period. `Ok(Flow::Stop)` ends the run normally, `Err` as a hardware failure.
     fn tick(&mut self, t: &mut Tick<'_, Self::Out, Self::In, Self::Row>) -> Result<Flow, String>;
+    /// The run is to stop (a signal, or its duration is over). `true`: the body winds down
+    /// first, ticking on until it returns `Flow::Stop`; `false` (the default): stop now.
+    fn begin_stop(&mut self) -> bool {
+        false
+    }
+    /// A second signal cut the wind-down short: the loop stops after this call.
+    fn stop_cut_short(&mut self) {}
     /// The hardware's part of the report, once the loop has stopped.
     fn hardware(&self) -> HardwareReport;
     fn finish(self, report: LoopReport) -> Self::Summary;
@@ -247,7 +254,21 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
             let t0 = monotonic_ns();
             sink.set_origin(t0);
             let faults_before = PageFaults::of_this_thread();
-            while !(stop.requested() || end_ns.is_some_and(|e| monotonic_ns() >= e)) {
+            let mut winding_down = false;
+            loop {
+                if !winding_down
+                    && (stop.requested() || end_ns.is_some_and(|e| monotonic_ns() >= e))
+                {
+                    if !body.begin_stop() {
+                        break;
+                    }
+                    winding_down = true;
+                    stop.winding_down(true);
+                }
+                if winding_down && stop.forced() {
+                    body.stop_cut_short();
+                    break;
+                }
                 let tick = timer.wait();
                 let allocs_before = crate::alloc_count::this_thread_allocations();
                 let now_ns = monotonic_ns();
@@ -280,6 +301,8 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                     }
                 }
             }
+            // From here a second signal exits at once (a close that hangs).
+            stop.winding_down(false);
             let page_faults = PageFaults::of_this_thread().since(faults_before);
             // The loop's end of the ring goes, so the writer drains what is queued and stops.
             drop(sink);

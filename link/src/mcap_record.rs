@@ -313,7 +313,7 @@ struct Event {
 #[derive(Debug, Serialize, JsonSchema)]
 struct SlaveState {
     t_s: f64,
-    /// 0 waiting, 1 aligning, 2 engaged, 3 safe, 4 e-stop.
+    /// 0 waiting, 1 aligning, 2 engaged, 3 safe, 4 e-stop, 5 stopping.
     mode: u8,
     x_ref_um: f64,
     x_s_um: f64,

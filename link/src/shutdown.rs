@@ -1,32 +1,96 @@
-//! SIGINT/SIGTERM become a flag the loops poll, so every node stops through its normal path:
+//! SIGINT/SIGTERM become flags the loops poll, so every node stops through its normal path:
 //! recordings flushed and closed, final statistics printed.
+//!
+//! The first signal asks for a stop. A node that winds down first (the slave ramps its voltage
+//! down) marks that time with [`Shutdown::winding_down`]: a second signal then cuts the wind-down
+//! short ([`Shutdown::forced`]). A second signal at any other time (or a third) exits the process
+//! at once, for a stop that hangs: the recording may then lack its last rows.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 
+#[derive(Default)]
+struct State {
+    /// Stop requests so far (signals, or [`Shutdown::request`]).
+    requests: AtomicUsize,
+    /// A wind-down is under way: a second request cuts it short instead of exiting.
+    winding_down: AtomicBool,
+}
+
 #[derive(Clone)]
-pub struct Shutdown(Arc<AtomicBool>);
+pub struct Shutdown(Arc<State>);
+
+/// Exit status of a forced exit: 128 + the signal, as a shell reports it.
+fn forced_exit_status(signal: i32) -> i32 {
+    128 + signal
+}
 
 impl Shutdown {
-    /// Installs the handlers (idempotent per process; errors only if the OS refuses).
+    /// Installs the handlers: a thread counts the signals (errors only if the OS refuses).
     pub fn install() -> std::io::Result<Shutdown> {
-        let flag = Arc::new(AtomicBool::new(false));
-        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-            signal_hook::flag::register(sig, Arc::clone(&flag))?;
-        }
-        Ok(Shutdown(flag))
+        use signal_hook::consts::{SIGINT, SIGTERM};
+        let shutdown = Shutdown(Arc::default());
+        let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM])?;
+        let state = Arc::clone(&shutdown.0);
+        std::thread::Builder::new()
+            .name("signals".into())
+            .spawn(move || {
+                for signal in signals.forever() {
+                    let n = state.requests.fetch_add(1, Ordering::SeqCst) + 1;
+                    if n >= 2 && (n >= 3 || !state.winding_down.load(Ordering::SeqCst)) {
+                        let me = std::env::args().next().unwrap_or_default();
+                        let me = std::path::Path::new(&me).file_name().map_or(
+                            std::borrow::Cow::Borrowed("node"),
+                            |n| n.to_string_lossy(),
+                        );
+                        eprintln!(
+                            "{me}: signal {signal} again: exiting at once (the recording may lack its last rows)"
+                        );
+                        std::process::exit(forced_exit_status(signal));
+                    }
+                }
+            })?;
+        Ok(shutdown)
     }
 
     /// A flag without signal handlers (tests, embedding).
     pub fn manual() -> Shutdown {
-        Shutdown(Arc::new(AtomicBool::new(false)))
+        Shutdown(Arc::default())
     }
 
+    /// A stop was asked for.
     pub fn requested(&self) -> bool {
-        self.0.load(Ordering::Relaxed)
+        self.0.requests.load(Ordering::Relaxed) >= 1
+    }
+
+    /// A stop was asked for again while winding down: stop now.
+    pub fn forced(&self) -> bool {
+        self.0.requests.load(Ordering::Relaxed) >= 2
     }
 
     pub fn request(&self) {
-        self.0.store(true, Ordering::Relaxed);
+        self.0.requests.fetch_add(1, Ordering::SeqCst);
+    }
+
+    /// Whether a wind-down is under way (a second signal cuts it short rather than exiting).
+    pub fn winding_down(&self, on: bool) {
+        self.0.winding_down.store(on, Ordering::SeqCst);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn requests_count_up_to_forced() {
+        let s = Shutdown::manual();
+        assert!(!s.requested() && !s.forced());
+        s.request();
+        assert!(s.requested() && !s.forced());
+        let clone = s.clone();
+        clone.request();
+        assert!(s.requested() && s.forced());
+        assert_eq!(forced_exit_status(signal_hook::consts::SIGINT), 130);
     }
 }

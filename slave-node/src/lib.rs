@@ -69,7 +69,27 @@ pub struct SlaveSummary {
     /// Control periods whose master reference was past `engage.max_reference_speed_um_s` or
     /// `max_reference_accel_um_s2` (not followed: safe, as a target out of range).
     pub implausible_reference_periods: u64,
+    /// How the node stopped: its voltage ramped down to the amplifier's low end first, or not.
+    pub stop: StopReport,
 }
+
+/// The slave's stop: on a signal (or at the end of `--duration`) the voltage ramps down at the
+/// safe slew limit as for an E-stop, then the node exits; a second signal cuts that short.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct StopReport {
+    /// The voltage reached the amplifier's low end before the loop stopped.
+    pub ramped_down: bool,
+    /// A second signal cut the ramp short (the voltage was held where it was).
+    pub cut_short: bool,
+    /// From the stop request to the loop's end (s; 0 if the loop stopped on its own).
+    pub ramp_s: f64,
+    /// The voltage the node left applied (V).
+    pub final_voltage_v: f64,
+}
+
+/// Extra time a stop's ramp may take beyond the voltage range over the slew limit, for the
+/// periods a loaded host skips: past it the node stops with the voltage where it is.
+const STOP_RAMP_MARGIN_S: f64 = 1.0;
 
 pub fn main() -> ExitCode {
     node_main("slave", run_cli)
@@ -240,6 +260,11 @@ pub fn run(
         estop_reaction_max_s: None,
         estop_arbiter: EstopArbiter::default(),
         stale_releases: 0,
+        stop_ramp_limit_s: (st.voltage_max_v - st.voltage_min_v)
+            / cfg.slave.control.safe_slew_v_per_s
+            + STOP_RAMP_MARGIN_S,
+        stopping_s: None,
+        stop: StopReport::default(),
     };
     harness::run(&frame, body, shutdown)
 }
@@ -261,6 +286,11 @@ struct SlaveBody {
     estop_reaction_max_s: Option<f64>,
     estop_arbiter: EstopArbiter,
     stale_releases: u64,
+    /// The longest a stop's ramp may take (s).
+    stop_ramp_limit_s: f64,
+    /// Time since the stop was asked for (s), once it was.
+    stopping_s: Option<f64>,
+    stop: StopReport,
 }
 
 impl NodeBody for SlaveBody {
@@ -309,8 +339,10 @@ impl NodeBody for SlaveBody {
                 }
             }
         }
+        let stopping = self.stopping_s.is_some();
         let tick = match self.hw.read(t.dt_s, t.periods)? {
-            Reading::Lost { now: first_period } => {
+            // Stopping, the voltage ramps down open loop, with or without a reading.
+            Reading::Lost { now: first_period } if !stopping => {
                 if first_period {
                     self.safe_entries += 1;
                     tracing::warn!(
@@ -379,13 +411,50 @@ impl NodeBody for SlaveBody {
             .write(tick.out.voltage_v)
             .map_err(|e| e.to_string())?;
         self.side.applied(applied);
-        if t.index.is_multiple_of(self.publish_every) {
+        self.stop.final_voltage_v = applied;
+        let done = match &mut self.stopping_s {
+            Some(s) => {
+                *s += t.dt_s;
+                self.stop.ramp_s = *s;
+                self.stop.ramped_down = self.side.ramped_down();
+                self.stop.ramped_down || *s >= self.stop_ramp_limit_s
+            }
+            None => false,
+        };
+        if done || t.index.is_multiple_of(self.publish_every) {
             let (side, sensors) = (&self.side, self.hw.last());
             t.publish(|msg| side.fill(&sensors, msg));
             let tv = side.voltage_tv_v();
             t.record(tick.record(t.t_s, &sensors, applied, tv, t.timing()));
         }
+        if done {
+            if !self.stop.ramped_down {
+                tracing::warn!(
+                    "stopping: the voltage is still {applied:.2} V after {:.2} s of ramp; stopped with it held",
+                    self.stop.ramp_s
+                );
+            }
+            return Ok(Flow::Stop);
+        }
         Ok(Flow::Continue)
+    }
+
+    fn begin_stop(&mut self) -> bool {
+        self.side.begin_stop();
+        self.stopping_s = Some(0.0);
+        tracing::info!(
+            "stopping: the voltage ramps down from {:.2} V at the safe slew limit, then the node exits (signal again to stop at once, the voltage held)",
+            self.stop.final_voltage_v
+        );
+        true
+    }
+
+    fn stop_cut_short(&mut self) {
+        self.stop.cut_short = true;
+        tracing::warn!(
+            "stopping cut short by a second signal: the voltage is held at {:.2} V",
+            self.stop.final_voltage_v
+        );
     }
 
     fn hardware(&self) -> HardwareReport {
@@ -401,6 +470,7 @@ impl NodeBody for SlaveBody {
             estop_reaction_max_s: self.estop_reaction_max_s,
             implausible_reference_periods: self.side.implausible_reference_periods(),
             stale_releases: self.stale_releases,
+            stop: self.stop,
         }
     }
 }

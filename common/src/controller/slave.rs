@@ -262,6 +262,11 @@ impl SlaveController {
         self.compensator.last_voltage()
     }
 
+    /// The amplifier's low end, where [`SlaveController::ramp_down`] takes the voltage.
+    pub fn voltage_min(&self) -> f64 {
+        self.compensator.voltage_min()
+    }
+
     /// The emergency stop's step: the voltage ramps toward the amplifier's low end at
     /// `rate_v_per_s`, open loop (the model follows, so a later release starts from the truth).
     pub fn ramp_down(&mut self, rate_v_per_s: f64, dt_s: f64) -> SlaveOutput {
