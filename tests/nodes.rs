@@ -1097,7 +1097,10 @@ fn a_stopped_slave_ramps_its_voltage_down_and_a_second_signal_cuts_it_short() {
                 .is_some_and(|r| r.mode == SlaveMode::Engaged.code() && r.command_v > v_min + slew)
         });
         assert!(ready, "the slave never engaged at a voltage worth ramping");
-        // One signal (a second one is what cuts the ramp short), then wait for the exit.
+        // Ctrl-C, then a supervisor's SIGTERM (the demo's, after the terminal's SIGINT reached
+        // its group), which forces nothing; a second Ctrl-C is what cuts the ramp short.
+        slave.signal(libc::SIGINT);
+        std::thread::sleep(Duration::from_millis(50));
         slave.signal(libc::SIGTERM);
         if cut_short {
             let ramping = (0..500).any(|_| {
@@ -1107,7 +1110,7 @@ fn a_stopped_slave_ramps_its_voltage_down_and_a_second_signal_cuts_it_short() {
             });
             assert!(ramping, "no stop logged");
             std::thread::sleep(Duration::from_millis(200));
-            slave.signal(libc::SIGTERM);
+            slave.signal(libc::SIGINT);
         }
         let status = slave
             .wait(Duration::from_secs(15))

@@ -50,7 +50,7 @@ pub trait NodeBody: Send + 'static {
     fn begin_stop(&mut self) -> bool {
         false
     }
-    /// A second signal cut the wind-down short: the loop stops after this call.
+    /// A second SIGINT cut the wind-down short: the loop stops after this call.
     fn stop_cut_short(&mut self) {}
     /// The hardware's part of the report, once the loop has stopped.
     fn hardware(&self) -> HardwareReport;
@@ -301,7 +301,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                     }
                 }
             }
-            // From here a second signal exits at once (a close that hangs).
+            // From here a second SIGINT exits at once (a close that hangs).
             stop.winding_down(false);
             let page_faults = PageFaults::of_this_thread().since(faults_before);
             // The loop's end of the ring goes, so the writer drains what is queued and stops.

@@ -2,9 +2,11 @@
 //! recordings flushed and closed, final statistics printed.
 //!
 //! The first signal asks for a stop. A node that winds down first (the slave ramps its voltage
-//! down) marks that time with [`Shutdown::winding_down`]: a second signal then cuts the wind-down
-//! short ([`Shutdown::forced`]). A second signal at any other time (or a third) exits the process
-//! at once, for a stop that hangs: the recording may then lack its last rows.
+//! down) marks that time with [`Shutdown::winding_down`]: a second SIGINT (Ctrl-C again) then
+//! cuts the wind-down short ([`Shutdown::forced`]). A second SIGINT at any other time (or a
+//! third) exits the process at once, for a stop that hangs: the recording may then lack its
+//! last rows. SIGTERM always asks for the normal stop: a supervisor that sends it after the
+//! terminal's SIGINT reached the whole process group (Ctrl-C on `teleop demo`) forces nothing.
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -13,6 +15,8 @@ use std::sync::Arc;
 struct State {
     /// Stop requests so far (signals, or [`Shutdown::request`]).
     requests: AtomicUsize,
+    /// SIGINTs among them (or [`Shutdown::request_again`]): the second forces.
+    interrupts: AtomicUsize,
     /// A wind-down is under way: a second request cuts it short instead of exiting.
     winding_down: AtomicBool,
 }
@@ -36,7 +40,11 @@ impl Shutdown {
             .name("signals".into())
             .spawn(move || {
                 for signal in signals.forever() {
-                    let n = state.requests.fetch_add(1, Ordering::SeqCst) + 1;
+                    state.requests.fetch_add(1, Ordering::SeqCst);
+                    if signal != SIGINT {
+                        continue;
+                    }
+                    let n = state.interrupts.fetch_add(1, Ordering::SeqCst) + 1;
                     if n >= 2 && (n >= 3 || !state.winding_down.load(Ordering::SeqCst)) {
                         let me = std::env::args().next().unwrap_or_default();
                         let me = std::path::Path::new(&me).file_name().map_or(
@@ -63,13 +71,20 @@ impl Shutdown {
         self.0.requests.load(Ordering::Relaxed) >= 1
     }
 
-    /// A stop was asked for again while winding down: stop now.
+    /// A stop was asked for again (a second SIGINT) while winding down: stop now.
     pub fn forced(&self) -> bool {
-        self.0.requests.load(Ordering::Relaxed) >= 2
+        self.0.interrupts.load(Ordering::Relaxed) >= 2
     }
 
+    /// Asks for the normal stop (as SIGTERM does).
     pub fn request(&self) {
         self.0.requests.fetch_add(1, Ordering::SeqCst);
+    }
+
+    /// Asks for a stop as Ctrl-C does: a second one forces.
+    pub fn request_again(&self) {
+        self.0.requests.fetch_add(1, Ordering::SeqCst);
+        self.0.interrupts.fetch_add(1, Ordering::SeqCst);
     }
 
     /// Whether a wind-down is under way (a second signal cuts it short rather than exiting).
@@ -87,9 +102,12 @@ mod tests {
         let s = Shutdown::manual();
         assert!(!s.requested() && !s.forced());
         s.request();
-        assert!(s.requested() && !s.forced());
+        s.request();
+        assert!(s.requested() && !s.forced(), "SIGTERMs never force");
         let clone = s.clone();
-        clone.request();
+        clone.request_again();
+        assert!(!s.forced());
+        clone.request_again();
         assert!(s.requested() && s.forced());
         assert_eq!(forced_exit_status(signal_hook::consts::SIGINT), 130);
     }

@@ -74,12 +74,12 @@ pub struct SlaveSummary {
 }
 
 /// The slave's stop: on a signal (or at the end of `--duration`) the voltage ramps down at the
-/// safe slew limit as for an E-stop, then the node exits; a second signal cuts that short.
+/// safe slew limit as for an E-stop, then the node exits; a second SIGINT cuts that short.
 #[derive(Debug, Clone, Copy, Default, Serialize)]
 pub struct StopReport {
     /// The voltage reached the amplifier's low end before the loop stopped.
     pub ramped_down: bool,
-    /// A second signal cut the ramp short (the voltage was held where it was).
+    /// A second SIGINT cut the ramp short (the voltage was held where it was).
     pub cut_short: bool,
     /// From the stop request to the loop's end (s; 0 if the loop stopped on its own).
     pub ramp_s: f64,
@@ -443,7 +443,7 @@ impl NodeBody for SlaveBody {
         self.side.begin_stop();
         self.stopping_s = Some(0.0);
         tracing::info!(
-            "stopping: the voltage ramps down from {:.2} V at the safe slew limit, then the node exits (signal again to stop at once, the voltage held)",
+            "stopping: the voltage ramps down from {:.2} V at the safe slew limit, then the node exits (Ctrl-C again to stop at once, the voltage held)",
             self.stop.final_voltage_v
         );
         true
@@ -452,7 +452,7 @@ impl NodeBody for SlaveBody {
     fn stop_cut_short(&mut self) {
         self.stop.cut_short = true;
         tracing::warn!(
-            "stopping cut short by a second signal: the voltage is held at {:.2} V",
+            "stopping cut short by a second SIGINT: the voltage is held at {:.2} V",
             self.stop.final_voltage_v
         );
     }
