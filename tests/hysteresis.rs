@@ -445,6 +445,31 @@ fn bad_input_is_one_line_exit_2_and_writes_nothing() {
         "--seconds",
     );
     bad_input(&out(&["identify", "--input", "saw.csv"]), "--output");
+    // `4 * (n + m)` overflowed (a panic), and 100000 operators exhausted the memory.
+    for (flag, v) in [
+        ("--n", "9223372036854775807"),
+        ("--n", "100000"),
+        ("--m", "501"),
+    ] {
+        bad_input(
+            &out(&[
+                "identify", "--input", "saw.csv", "--output", "big.json", flag, v, "--folds", "0",
+            ]),
+            &format!("{flag} {v}: must be within 1 … 500"),
+        );
+    }
+    assert!(!d.join("big.json").exists());
+    bad_input(
+        &out(&[
+            "hysteresis",
+            "report",
+            "--train-seconds",
+            "1e-3",
+            "--test-seconds",
+            "1",
+        ]),
+        "--train-seconds 0.001: at least 0.16 s",
+    );
     bad_input(
         &out(&["generate", "sawtooth", "--output", "/nonexistent-dir/x.csv"]),
         "nonexistent-dir",

@@ -350,3 +350,93 @@ fn sim_jitter_varies_the_measured_round_trip_deterministically() {
     bad_input(&teleop(d, &["sim", "--jitter-ms", "20000"]), "jitter");
     bad_input(&teleop(d, &["sim", "--jitter-correlation", "1"]), "jitter");
 }
+
+/// Values that panicked, exhausted the memory, ran without end or failed only once a run used
+/// them: refused at load, naming the file and the key (or the sweep's run and key), exit 2.
+#[test]
+fn config_and_sweep_values_that_ran_away_are_refused_at_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    for (text, needle) in [
+        (
+            "[identification]\nn_play = 9223372036854775807\n",
+            "identification.n_play = 9223372036854775807",
+        ),
+        ("[teleop]\nt1_s = 1e6\n", "teleop.t1_s = 1000000: delays"),
+        (
+            "[master.control]\nrate_hz = 1e-300\n",
+            "master.control.rate_hz",
+        ),
+        (
+            "[slave.stage]\nsubstep_s = 1e-300\n",
+            "slave.stage.substep_s",
+        ),
+        (
+            "[slave.stage]\nvoltage_min_v = -inf\n",
+            "slave.stage.voltage_min_v",
+        ),
+        (
+            "[slave.stage]\nvoltage_max_v = inf\n",
+            "slave.stage.voltage_max_v",
+        ),
+        (
+            "[slave.stage]\nvoltage_max_v = 1e-300\n",
+            "slave.stage.voltage_min_v",
+        ),
+        (
+            "[slave.stage]\ndamping_n_s_per_m = 1e300\n",
+            "slave.stage.damping_n_s_per_m",
+        ),
+        (
+            "[slave.stage]\nsensor_noise_um = 1e300\n",
+            "slave.stage.sensor_noise_um",
+        ),
+        (
+            "[slave.stage.preisach]\ntravel_um = 1e300\n",
+            "slave.stage.preisach.travel_um",
+        ),
+        (
+            "[identification]\nrecord_s = 1e-300\n",
+            "identification.record_s",
+        ),
+        (
+            "[calibration]\nrequired_gain_high = nan\n",
+            "calibration.required_gain_high",
+        ),
+    ] {
+        fs::write(d.join("c.toml"), text).unwrap();
+        let e = bad_input(
+            &teleop(d, &["sim", "--config", "c.toml", "--duration", "1"]),
+            needle,
+        );
+        assert!(e.contains("c.toml"), "{e}");
+    }
+    fs::write(d.join("c.toml"), "[slave.stage]\nsubstep_s = 1e-300\n").unwrap();
+    bad_input(
+        &teleop(
+            d,
+            &[
+                "generate",
+                "sawtooth",
+                "--config",
+                "c.toml",
+                "--output",
+                "s.csv",
+                "--seconds",
+                "1",
+            ],
+        ),
+        "slave.stage.substep_s",
+    );
+    assert!(!d.join("s.csv").exists());
+    for (text, needle) in [
+        ("[[runs]]\ndelay_s = [1e6, 0.1]\n", "delay_s[0] = 1000000"),
+        (
+            "[[runs]]\nset = { \"identification.n_play\" = 9223372036854775807 }\n",
+            "identification.n_play",
+        ),
+    ] {
+        fs::write(d.join("sw.toml"), text).unwrap();
+        bad_input(&teleop(d, &["sim", "--sweep", "sw.toml"]), needle);
+    }
+}

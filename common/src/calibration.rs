@@ -100,6 +100,7 @@ impl CalibrationParams {
             ("saturation_tolerance_v", self.saturation_tolerance_v),
             ("mass_fraction", self.mass_fraction),
             ("required_gain_low", self.required_gain_low),
+            ("required_gain_high", self.required_gain_high),
         ])?;
         checks::non_negative(&[
             ("settle_s", self.settle_s),

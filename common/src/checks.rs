@@ -19,6 +19,48 @@ pub fn clamp_ordered(x: f64, lo: f64, hi: f64) -> f64 {
 /// (1e300 N/m made `teleop stability` run without end).
 pub const MAX_MAGNITUDE: f64 = 1e12;
 
+/// A value as typed, near enough: `1e-300`, not its 300 digits.
+pub fn shown(v: f64) -> String {
+    if v != 0.0 && v.is_finite() && !(1e-4..1e9).contains(&v.abs()) {
+        format!("{v:e}")
+    } else {
+        v.to_string()
+    }
+}
+
+/// The longest one-way delay (s) anything takes (`--delay`, `[teleop] t1_s`/`t2_s`, a sweep's
+/// `delay_s`): the delay lines hold every message in flight, so 1e6 s exhausted the memory.
+pub const MAX_DELAY_S: f64 = 60.0;
+
+/// Every value is a delay within 0 … [`MAX_DELAY_S`] seconds.
+pub fn delays(items: &[(&str, f64)]) -> Result<(), String> {
+    match items
+        .iter()
+        .find(|(_, v)| !(v.is_finite() && (0.0..=MAX_DELAY_S).contains(v)))
+    {
+        Some((k, v)) => Err(format!(
+            "{k} = {}: delays must be within 0 … {MAX_DELAY_S} s",
+            shown(*v)
+        )),
+        None => Ok(()),
+    }
+}
+
+/// The range of a control loop's rate (Hz): a slower master is no haptic loop, and the rates'
+/// ratio sets the simulator's inner loop (1e-300 Hz made it run without end); no node's loop
+/// keeps a period under 10 µs.
+pub const CONTROL_RATE_HZ: (f64, f64) = (10.0, 100_000.0);
+
+/// A control loop's rate within [`CONTROL_RATE_HZ`].
+pub fn control_rate(k: &str, v: f64) -> Result<(), String> {
+    let (lo, hi) = CONTROL_RATE_HZ;
+    if v.is_finite() && (lo..=hi).contains(&v) {
+        Ok(())
+    } else {
+        Err(format!("{k} = {}: must be within {lo} … {hi} Hz", shown(v)))
+    }
+}
+
 /// The error of a value above [`MAX_MAGNITUDE`], if it is one.
 fn too_large(items: &[(&str, f64)]) -> Result<(), String> {
     match items.iter().find(|(_, v)| v.abs() > MAX_MAGNITUDE) {
@@ -85,6 +127,11 @@ mod tests {
         assert!(finite(&[("a", -1e13)])
             .unwrap_err()
             .starts_with("a = -1e13"));
+        assert!(delays(&[("t1_s", 0.0), ("t2_s", 60.0)]).is_ok());
+        for bad in [1e6, -0.1, f64::NAN, f64::INFINITY] {
+            let e = delays(&[("t1_s", 0.8), ("t2_s", bad)]).unwrap_err();
+            assert!(e.starts_with("t2_s = ") && e.contains("0 … 60 s"), "{e}");
+        }
         assert_eq!(
             in_section::<()>("teleop", Err("kf = -1".into())).unwrap_err(),
             "teleop.kf = -1"

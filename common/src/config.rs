@@ -96,9 +96,9 @@ pub struct TeleopParams {
     pub kp_um_per_rad: f64,
     /// Force scale `k_f` (N at the master per N at the slave).
     pub kf: f64,
-    /// Master → slave delay `T1` (s).
+    /// Master → slave delay `T1` (s), 0 … 60 as `--delay`.
     pub t1_s: f64,
-    /// Slave → master delay `T2` (s).
+    /// Slave → master delay `T2` (s), 0 … 60.
     pub t2_s: f64,
     /// Slave position commanded at master angle 0 (µm): the origin of the scaled workspace.
     pub slave_offset_um: f64,
@@ -119,7 +119,8 @@ impl Default for TeleopParams {
 impl TeleopParams {
     pub fn validate(&self) -> Result<(), String> {
         checks::positive(&[("kp_um_per_rad", self.kp_um_per_rad)])?;
-        checks::non_negative(&[("kf", self.kf), ("t1_s", self.t1_s), ("t2_s", self.t2_s)])?;
+        checks::non_negative(&[("kf", self.kf)])?;
+        checks::delays(&[("t1_s", self.t1_s), ("t2_s", self.t2_s)])?;
         checks::finite(&[("slave_offset_um", self.slave_offset_um)])
     }
 }
@@ -342,6 +343,11 @@ impl Config {
         in_section("slave.nominal", s.nominal.validate())?;
         in_section("slave.impedance", s.impedance.validate())?;
         in_section("slave.control", s.control.validate())?;
+        // Here, not in the slave's section: the same bound as the master's loop.
+        in_section(
+            "slave.control",
+            checks::control_rate("rate_hz", s.control.rate_hz),
+        )?;
         in_section("environment", self.environment.validate())?;
         in_section("operator", self.operator.validate())?;
         in_section("teleop", self.teleop.validate())?;
@@ -574,6 +580,86 @@ mod tests {
         assert!(e.contains("teleop.kf"), "{e}");
         let e = Config::from_toml("[slave.control]\nrate_hz = 100\n").unwrap_err();
         assert!(e.contains("slave.control.rate_hz"), "{e}");
+        // 1e-300 Hz and a 1e-300 s sub-step ran without end.
+        let e = Config::from_toml("[master.control]\nrate_hz = 1e-300\n").unwrap_err();
+        assert!(
+            e.contains("master.control.rate_hz = 1e-300: must be within"),
+            "{e}"
+        );
+        let e = Config::from_toml("[slave.control]\nrate_hz = 1e9\n").unwrap_err();
+        assert!(
+            e.contains("slave.control.rate_hz = 1e9: must be within"),
+            "{e}"
+        );
+        let e = Config::from_toml("[slave.stage]\nsubstep_s = 1e-300\n").unwrap_err();
+        assert!(
+            e.contains("slave.stage.substep_s = 1e-300: at least"),
+            "{e}"
+        );
+        // Values that passed and failed only once a run or a rig used them.
+        for (text, needle) in [
+            (
+                "[slave.stage]\nvoltage_min_v = -inf",
+                "slave.stage.voltage_min_v = -inf",
+            ),
+            (
+                "[slave.stage]\nvoltage_max_v = inf",
+                "slave.stage.voltage_max_v = inf",
+            ),
+            (
+                "[slave.stage]\nvoltage_max_v = 1e-300",
+                "must span at least 1 V",
+            ),
+            (
+                "[slave.stage]\ndamping_n_s_per_m = 1e300",
+                "slave.stage.damping_n_s_per_m",
+            ),
+            (
+                "[slave.stage]\ndamping_n_s_per_m = 1e6",
+                "integration diverges",
+            ),
+            (
+                "[slave.stage]\nsensor_noise_um = 1e300",
+                "slave.stage.sensor_noise_um",
+            ),
+            (
+                "[slave.stage]\nsensor_noise_um = 1e5",
+                "slave.stage.sensor_noise_um",
+            ),
+            (
+                "[slave.stage.preisach]\ntravel_um = 1e300",
+                "slave.stage.preisach.travel_um",
+            ),
+            (
+                "[slave.stage.bouc_wen]\ngain_um_per_v = 1e9",
+                "slave.stage.bouc_wen.gain_um_per_v",
+            ),
+            (
+                "[identification]\nrecord_s = 1e-300",
+                "identification.record_s = 1e-300: at least 0.16 s",
+            ),
+            (
+                "[identification]\nn_play = 9223372036854775807",
+                "identification.n_play = 9223372036854775807",
+            ),
+            (
+                "[identification]\nn_dead_zone = 501",
+                "identification.n_dead_zone = 501: must be within 1 … 500",
+            ),
+            (
+                "[calibration]\nrequired_gain_high = nan",
+                "calibration.required_gain_high = NaN",
+            ),
+        ] {
+            let e = Config::from_toml(text).unwrap_err();
+            assert!(e.contains(needle), "{text}: {e}");
+        }
+        // The delay lines hold what is in flight: 1e6 s exhausted the memory.
+        let e = Config::from_toml("[teleop]\nt1_s = 1e6\n").unwrap_err();
+        assert!(
+            e.contains("teleop.t1_s = 1000000: delays must be within 0 … 60 s"),
+            "{e}"
+        );
         let e = Config::from_toml("[teleop]\nkff = 1\n").unwrap_err();
         assert!(e.contains("kff"), "{e}");
         let e = Config::from_toml("[teleop]\nkf = \"x\"\n").unwrap_err();

@@ -84,7 +84,7 @@ pub fn check(cfg: &Config, opts: &SimOptions) -> Result<(), String> {
         ));
     }
     if let Some((at, t1, t2)) = opts.delay_step {
-        let ok = |v: f64| (0.0..=60.0).contains(&v);
+        let ok = |v: f64| (0.0..=crate::checks::MAX_DELAY_S).contains(&v);
         if !(ok(t1) && ok(t2) && at.is_finite() && at >= 0.0) {
             return Err(format!(
                 "delay step at {at} s to T1 = {t1} s, T2 = {t2} s: the time must be non-negative and the delays within 0…60 s"

@@ -5,13 +5,15 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::hysteresis::identify::{span, Choice};
+use crate::hysteresis::identify::{span, Choice, MAX_OPERATORS};
 use crate::hysteresis::{
     identify, Alternative, FitReport, IdentifyError, IdentifyOptions, LinearModel, ModifiedPi,
     Validation,
 };
 use crate::plant::PiezoStageParams;
-use crate::stage_records::{identification_record, replay_voltage, validation_record, StageRecord};
+use crate::stage_records::{
+    identification_record, replay_voltage, validation_record, StageRecord, RECORD_RATE_HZ,
+};
 
 /// The start-up identification experiment and the model's orders.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -44,11 +46,27 @@ impl IdentificationParams {
                 self.record_s
             ));
         }
-        if self.n_play == 0 || self.n_dead_zone == 0 {
-            return Err("n_play and n_dead_zone must be at least 1".into());
+        for (k, v) in [("n_play", self.n_play), ("n_dead_zone", self.n_dead_zone)] {
+            if !(1..=MAX_OPERATORS).contains(&v) {
+                return Err(format!("{k} = {v}: must be within 1 … {MAX_OPERATORS}"));
+            }
+        }
+        let min_s = min_record_s(self.n_play, self.n_dead_zone);
+        if self.record_s < min_s {
+            return Err(format!(
+                "record_s = {}: at least {min_s} s for n_play + n_dead_zone = {} (4 samples a weight at {RECORD_RATE_HZ} Hz)",
+                crate::checks::shown(self.record_s),
+                self.n_play + self.n_dead_zone
+            ));
         }
         Ok(())
     }
+}
+
+/// The shortest record (s) of the simulated stage that identification of `n` play and `m`
+/// dead-zone operators takes: 4 samples a weight (`n`, `m` at most [`MAX_OPERATORS`]).
+pub fn min_record_s(n: usize, m: usize) -> f64 {
+    (4 * (n + m)) as f64 / RECORD_RATE_HZ
 }
 
 /// The hysteresis model a slave starts with when no model file is given, and the linear model

@@ -348,7 +348,7 @@ pub fn parse_delay(s: &str) -> Result<(f64, f64), String> {
         let v: f64 = p
             .parse()
             .map_err(|_| format!("{p:?} is not a number of seconds"))?;
-        if v.is_finite() && (0.0..=60.0).contains(&v) {
+        if v.is_finite() && (0.0..=teleop_common::checks::MAX_DELAY_S).contains(&v) {
             Ok(v)
         } else {
             Err(format!("{p}: delays must be within 0…60 s"))

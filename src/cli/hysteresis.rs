@@ -8,10 +8,10 @@ use clap::{Args, Subcommand, ValueEnum};
 use serde_json::json;
 use teleop_common::hysteresis::{
     identify, prefers_extended, start_level, ClassChoice, FitReport, Identified, IdentifyOptions,
-    LinearModel, ModifiedPi, OffsetMode, Validation,
+    LinearModel, ModifiedPi, OffsetMode, Validation, MAX_OPERATORS,
 };
 use teleop_common::plant::{HysteresisFamily, PiezoStageParams};
-use teleop_common::stage_identification::evaluate_on_stage;
+use teleop_common::stage_identification::{evaluate_on_stage, min_record_s};
 use teleop_common::stage_records::{
     identification_record, replay_voltage, validation_record, StageRecord,
 };
@@ -110,10 +110,10 @@ pub struct IdentifyArgs {
     /// Model file to write (JSON).
     #[arg(long)]
     pub output: PathBuf,
-    /// Number of play operators.
+    /// Number of play operators (1 … 500).
     #[arg(long, default_value_t = 25)]
     pub n: usize,
-    /// Number of dead-zone operators.
+    /// Number of dead-zone operators (1 … 500).
     #[arg(long, default_value_t = 15)]
     pub m: usize,
     /// Drive voltage column (name, or 1-based index).
@@ -312,6 +312,13 @@ pub fn identify_columns(
 }
 
 pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
+    for (flag, v) in [("--n", a.n), ("--m", a.m)] {
+        if !(1..=MAX_OPERATORS).contains(&v) {
+            return Err(CliError::bad_input(format!(
+                "{flag} {v}: must be within 1 … {MAX_OPERATORS} operators"
+            )));
+        }
+    }
     refuse_output_over_input(("--output", &a.output), &[("--input", &a.input)])?;
     let table = read_table(&a.input)?;
     let v = column(&table, &a.input_col, &a.input)?;
@@ -518,6 +525,14 @@ pub fn report(a: &ReportArgs) -> CliResult {
     let params = a.stage.params()?;
     let train_s = positive_seconds("--train-seconds", Some(a.train_seconds), 10.0)?;
     let test_s = positive_seconds("--test-seconds", Some(a.test_seconds), 20.0)?;
+    let o = IdentifyOptions::default();
+    let min_s = min_record_s(o.n_play, o.n_dead_zone);
+    if train_s < min_s {
+        return Err(CliError::bad_input(format!(
+            "--train-seconds {train_s}: at least {min_s} s (4 samples a weight of the {} operators)",
+            o.n_play + o.n_dead_zone
+        )));
+    }
     let t0 = std::time::Instant::now();
     let evaluate = |class| {
         let opts = IdentifyOptions {

@@ -87,7 +87,7 @@ impl MasterImpedance {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MasterControlParams {
-    /// Control loop rate (Hz).
+    /// Control loop rate (Hz), 10 … 100000.
     pub rate_hz: f64,
     /// Cut-off of the encoder velocity filter (Hz).
     pub velocity_filter_hz: f64,
@@ -107,10 +107,8 @@ impl Default for MasterControlParams {
 
 impl MasterControlParams {
     pub fn validate(&self) -> Result<(), String> {
-        checks::positive(&[
-            ("rate_hz", self.rate_hz),
-            ("velocity_filter_hz", self.velocity_filter_hz),
-        ])?;
+        checks::control_rate("rate_hz", self.rate_hz)?;
+        checks::positive(&[("velocity_filter_hz", self.velocity_filter_hz)])?;
         checks::non_negative(&[("force_fade_s", self.force_fade_s)])
     }
 }

@@ -203,9 +203,14 @@ pub enum IdentifyError {
     },
     #[error("the {what} is constant: nothing to identify")]
     Constant { what: &'static str },
-    #[error("n and m must be at least 1 (got n = {n}, m = {m})")]
+    #[error("n and m must be within 1 … {MAX_OPERATORS} (got n = {n}, m = {m})")]
     BadOrder { n: usize, m: usize },
 }
+
+/// The most operators of each family (`n`, `m`): the design keeps at most [`MAX_ROWS`] rows,
+/// which must be 4 per weight, so more would fit fewer rows than weights (and the Grams grow
+/// with the square: `--n 100000` exhausted the memory).
+pub const MAX_OPERATORS: usize = 500;
 
 /// The largest sample magnitude identification takes: squares of a million samples of it
 /// stay far from overflow (a stage's record is in volts and µm, at most thousands).
@@ -324,7 +329,7 @@ fn identify_on_pool(
     opts: IdentifyOptions,
 ) -> Result<Identified, IdentifyError> {
     let (n, m) = (opts.n_play, opts.n_dead_zone);
-    if n == 0 || m == 0 {
+    if !(1..=MAX_OPERATORS).contains(&n) || !(1..=MAX_OPERATORS).contains(&m) {
         return Err(IdentifyError::BadOrder { n, m });
     }
     if input.len() != output.len() {
@@ -937,5 +942,30 @@ pub fn span(xs: &[f64]) -> f64 {
         hi - lo
     } else {
         0.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `4 * (n + m)` overflowed past the length check (a panic), and a large order exhausted
+    /// the memory: both are refused before any arithmetic on them.
+    #[test]
+    fn orders_beyond_the_bound_are_refused_without_overflow() {
+        let x: Vec<f64> = (0..100).map(f64::from).collect();
+        for (n, m) in [
+            (usize::MAX / 2, 15),
+            (25, usize::MAX),
+            (MAX_OPERATORS + 1, 1),
+        ] {
+            let opts = IdentifyOptions {
+                n_play: n,
+                n_dead_zone: m,
+                ..IdentifyOptions::default()
+            };
+            let e = identify(&x, &x, opts).unwrap_err();
+            assert_eq!(e, IdentifyError::BadOrder { n, m });
+        }
     }
 }

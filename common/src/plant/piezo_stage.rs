@@ -22,6 +22,9 @@ pub enum HysteresisFamily {
     BoucWen,
 }
 
+/// The largest Bouc–Wen gain (µm/V): 100 µm of travel over 1 V, far beyond any stage.
+pub const MAX_GAIN_UM_PER_V: f64 = 100.0;
+
 /// Asymmetric Bouc–Wen parameters: `x = g·v − h`, `dh = α g dv − β |dv| h − γ dv |h|`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -55,6 +58,12 @@ impl BoucWenParams {
                 self.gain_um_per_v
             ));
         }
+        if self.gain_um_per_v > MAX_GAIN_UM_PER_V {
+            return Err(format!(
+                "gain_um_per_v = {:e}: at most {MAX_GAIN_UM_PER_V} µm/V",
+                self.gain_um_per_v
+            ));
+        }
         if !(self.alpha.is_finite() && self.alpha >= 0.0) {
             return Err(format!("alpha = {} must be non-negative", self.alpha));
         }
@@ -70,6 +79,16 @@ impl BoucWenParams {
         Ok(())
     }
 }
+
+/// The largest amplifier voltage (V) a stage may have: piezo amplifiers give at most about
+/// a kilovolt.
+pub const MAX_VOLTAGE_V: f64 = 1e4;
+/// The narrowest amplifier range (V).
+pub const MIN_VOLTAGE_SPAN_V: f64 = 1.0;
+/// The largest sensor noise and quantisation step (µm).
+pub const MAX_SENSOR_UM: f64 = 1e3;
+/// The finest integration sub-step (s).
+pub const MIN_SUBSTEP_S: f64 = 1e-6;
 
 /// Physical parameters of the stage. SI units unless the name says otherwise.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -127,21 +146,13 @@ impl PiezoStageParams {
             ("stiffness_n_per_m", self.stiffness_n_per_m),
             ("substep_s", self.substep_s),
         ];
-        for (k, v) in positive {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("{k} = {v} must be a positive number"));
-            }
-        }
+        crate::checks::positive(&positive)?;
         let non_negative = [
             ("damping_n_s_per_m", self.damping_n_s_per_m),
             ("sensor_noise_um", self.sensor_noise_um),
             ("sensor_resolution_um", self.sensor_resolution_um),
         ];
-        for (k, v) in non_negative {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("{k} = {v} must be a non-negative number"));
-            }
-        }
+        crate::checks::non_negative(&non_negative)?;
         // Both families are checked whichever is selected: a value in the unused section is
         // still read from the file, and must not wait for the day it is switched on.
         self.preisach
@@ -150,13 +161,47 @@ impl PiezoStageParams {
         self.bouc_wen
             .validate()
             .map_err(|e| format!("bouc_wen.{e}"))?;
-        if self.voltage_min_v >= self.voltage_max_v
-            || self.voltage_min_v.is_nan()
-            || self.voltage_max_v.is_nan()
-        {
+        for (k, v) in [
+            ("voltage_min_v", self.voltage_min_v),
+            ("voltage_max_v", self.voltage_max_v),
+        ] {
+            if !(v.is_finite() && v.abs() <= MAX_VOLTAGE_V) {
+                return Err(format!(
+                    "{k} = {v}: must be a finite voltage within ±{MAX_VOLTAGE_V} V"
+                ));
+            }
+        }
+        // A range narrower than this drives no measurable displacement (1e-300 V: "the input
+        // is constant" only once identification ran).
+        if !(self.voltage_max_v - self.voltage_min_v >= MIN_VOLTAGE_SPAN_V) {
             return Err(format!(
-                "voltage_min_v = {} must be below voltage_max_v = {}",
-                self.voltage_min_v, self.voltage_max_v
+                "voltage_min_v = {}, voltage_max_v = {}: the range must span at least {MIN_VOLTAGE_SPAN_V} V",
+                crate::checks::shown(self.voltage_min_v),
+                crate::checks::shown(self.voltage_max_v)
+            ));
+        }
+        for (k, v) in [
+            ("sensor_noise_um", self.sensor_noise_um),
+            ("sensor_resolution_um", self.sensor_resolution_um),
+        ] {
+            if v > MAX_SENSOR_UM {
+                return Err(format!(
+                    "{k} = {v:e}: at most {MAX_SENSOR_UM} µm (the stage travels about 100 µm)"
+                ));
+            }
+        }
+        if self.substep_s < MIN_SUBSTEP_S {
+            return Err(format!(
+                "substep_s = {:e}: at least {MIN_SUBSTEP_S:e} s (finer only costs time: a 10 kHz period in 100 sub-steps)",
+                self.substep_s
+            ));
+        }
+        // RK4 on the damping's time constant m/b: beyond this the integration diverges (and
+        // the record is NaN long after the file was read).
+        if self.damping_n_s_per_m * self.substep_s / self.mass_kg > 1.0 {
+            return Err(format!(
+                "damping_n_s_per_m = {:e}: with mass_kg = {} and substep_s = {:e} the integration diverges (need damping·substep_s/mass ≤ 1)",
+                self.damping_n_s_per_m, self.mass_kg, self.substep_s
             ));
         }
         let period = 1.0 / self.resonance_hz();

@@ -7,6 +7,9 @@
 
 use serde::{Deserialize, Serialize};
 
+/// The largest travel (µm) of the simulated stage: 10 mm.
+pub const MAX_TRAVEL_UM: f64 = 1e4;
+
 /// Parameters of the Preisach density `ρ(α, β) = (w/w0)^p·exp(−w/w0)·exp(κ·(μ − mid)/half)`,
 /// `w = α − β` (loop width), `μ = (α + β)/2` (switching level), over the input range, plus a
 /// reversible part whose slope varies with the level as `exp(κ_r·(v − mid)/half)`.
@@ -74,6 +77,13 @@ impl PreisachParams {
         }
         if !(self.travel_um.is_finite() && self.travel_um > 0.0) {
             return Err(format!("travel_um = {} must be positive", self.travel_um));
+        }
+        // A piezo stage travels micrometres to a millimetre or so.
+        if self.travel_um > MAX_TRAVEL_UM {
+            return Err(format!(
+                "travel_um = {:e}: at most {MAX_TRAVEL_UM} µm",
+                self.travel_um
+            ));
         }
         if !(11..=2001).contains(&self.grid) {
             return Err(format!("grid = {} must be within 11..=2001", self.grid));

@@ -109,6 +109,7 @@ impl SweepRun {
         let fail = |e: String| format!("run {:?}: {e}", self.name);
         let mut cfg = override_config(base, &self.set).map_err(fail)?;
         if let Some((t1, t2)) = self.delay_s {
+            crate::checks::delays(&[("delay_s[0]", t1), ("delay_s[1]", t2)]).map_err(fail)?;
             cfg.teleop.t1_s = t1;
             cfg.teleop.t2_s = t2;
         }
@@ -417,6 +418,17 @@ mod tests {
         assert!(e.contains("key teleop.kf"), "{e}");
         let e = err("[[runs]]\nset = { \"teleop.kf\" = -1 }");
         assert!(e.contains("run \"run 1\"") && e.contains("kf"), "{e}");
+        // The delay lines hold what is in flight: 1e6 s exhausted the memory.
+        let e = err("[[runs]]\ndelay_s = [1e6, 0.1]");
+        assert!(
+            e.contains("delay_s[0] = 1000000: delays must be within 0 … 60 s"),
+            "{e}"
+        );
+        let e = err("[[runs]]\nset = { \"identification.n_play\" = 9223372036854775807 }");
+        assert!(
+            e.contains("identification.n_play = 9223372036854775807"),
+            "{e}"
+        );
         let e = err("[[runs]]\nduration_s = -3");
         assert!(e.contains("run \"run 1\"") && e.contains("duration"), "{e}");
         let e = err("[[runs]]\nscenario = \"walk\"");
