@@ -470,10 +470,19 @@ fn bad_input_is_one_line_exit_2_and_writes_nothing() {
         ]),
         "--train-seconds 0.001: at least 0.16 s",
     );
-    bad_input(
+    // The user's path, not the temporary file's beside it.
+    let e = bad_input(
         &out(&["generate", "sawtooth", "--output", "/nonexistent-dir/x.csv"]),
-        "nonexistent-dir",
+        "/nonexistent-dir/x.csv: No such file or directory",
     );
+    assert!(!e.contains("at path"), "{e}");
+    for flag in ["--record", "--plot"] {
+        let e = bad_input(
+            &out(&["sim", "--duration", "1", flag, "/proc/self/x.png"]),
+            "/proc/self/x.png: No such file or directory",
+        );
+        assert!(!e.contains("at path"), "{e}");
+    }
 }
 
 /// An output that is one of the inputs is refused before any work, by any name; outputs keep

@@ -52,6 +52,16 @@ impl Display for CliError {
 
 impl std::error::Error for CliError {}
 
+/// An I/O error's message without the temporary file's name that `tempfile` appends
+/// (`… at path "/dir/.tmpXXXX"`): the caller names the user's path instead.
+pub fn io_message(e: &std::io::Error) -> String {
+    let text = e.to_string();
+    match text.rfind(" at path \"") {
+        Some(i) => text[..i].to_string(),
+        None => text,
+    }
+}
+
 /// Parses `program`'s command line from `args` (the first is the program name). `--help` and
 /// `--version` are printed as clap renders them (exit code 0; a missing subcommand prints the
 /// help with code 2); any other argument error is printed as one line naming the flag, with
@@ -108,6 +118,17 @@ pub fn report(program: &str, result: CliResult) -> u8 {
 mod tests {
     use super::*;
     use clap::Parser;
+
+    #[test]
+    fn io_messages_drop_the_temporary_files_name() {
+        let e = std::io::Error::new(
+            std::io::ErrorKind::NotFound,
+            "No such file or directory (os error 2) at path \"/d/.tmpAbC123\"",
+        );
+        assert_eq!(io_message(&e), "No such file or directory (os error 2)");
+        let plain = std::io::Error::from_raw_os_error(28);
+        assert_eq!(io_message(&plain), plain.to_string());
+    }
 
     #[derive(Debug, Parser)]
     struct Args {

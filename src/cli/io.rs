@@ -95,10 +95,8 @@ impl Staged {
 
 /// `path: error`, bad input, without the temporary file's name that tempfile's messages carry.
 fn io_error(path: &Path, e: std::io::Error) -> CliError {
-    let e = e
-        .raw_os_error()
-        .map_or(e, std::io::Error::from_raw_os_error);
-    CliError::bad_input(format!("{}: {e}", path.display()))
+    let why = teleop_common::exit::io_message(&e);
+    CliError::bad_input(format!("{}: {why}", path.display()))
 }
 
 /// Writes `contents` to `path` atomically (see [`Staged`]).
