@@ -4,6 +4,14 @@
 //! (MCAP: its chunk closed, so a killed process leaves it readable up to there) and completed
 //! (flushed and synced; MCAP: summary and footer) when the recorder stops, so a recording
 //! survives SIGINT/SIGTERM whole.
+//!
+//! No file is touched before every one is open, and none is replaced before the run starts:
+//! each recording is written to a temporary file in its target's folder (a device such as
+//! /dev/full is written in place), and all of them are renamed over their targets together
+//! when the first row arrives (or, if none does, when the recorder stops). A bad second
+//! `--record` path then leaves the first file as it was, while from the first row on the rows
+//! go to the file under its own name, so a failure mid-run (disk full: the recording is kept,
+//! marked incomplete) or a kill (MCAP: readable up to its last chunk) loses nothing written.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -79,18 +87,23 @@ pub fn is_mcap(path: &Path) -> bool {
         .is_some_and(|e| e.eq_ignore_ascii_case("mcap"))
 }
 
-/// Opens every path (created or truncated; `.mcap` as MCAP, anything else as CSV), writes the
-/// headers, and starts the one writer thread that writes every row to all of them.
+/// Opens every path (`.mcap` as MCAP, anything else as CSV; each staged beside its target, see
+/// the module's comment), writes the headers, and starts the one writer thread that writes
+/// every row to all of them. An error names the path; no target has been touched then.
 pub fn start<R: Row>(
     paths: &[PathBuf],
     capacity: usize,
     run: RunInfo,
 ) -> std::io::Result<(RecordSink<R>, Recorder)> {
     let mut outputs = Vec::new();
+    let mut staged = Vec::new();
     for p in paths {
         let shown = p.display().to_string();
-        let file =
-            File::create(p).map_err(|e| std::io::Error::new(e.kind(), format!("{shown}: {e}")))?;
+        let (file, place) = stage(p).map_err(|e| {
+            let why = teleop_common::exit::io_message(&e);
+            std::io::Error::new(e.kind(), format!("{shown}: {why}"))
+        })?;
+        staged.push(place);
         let out = BufWriter::with_capacity(1 << 20, file);
         outputs.push(if is_mcap(p) {
             Output::mcap(out, &run, &shown)
@@ -107,7 +120,7 @@ pub fn start<R: Row>(
     let origin2 = Arc::clone(&origin_ns);
     let handle = std::thread::Builder::new()
         .name("recorder".into())
-        .spawn(move || write_rows::<R>(outputs, consumer, &stop2, &origin2, &run))?;
+        .spawn(move || write_rows::<R>(outputs, staged, consumer, &stop2, &origin2, &run))?;
     Ok((
         RecordSink {
             producer: Some(producer),
@@ -121,6 +134,47 @@ pub fn start<R: Row>(
             dropped,
         },
     ))
+}
+
+/// A temporary file to rename over the target (`None`: the target is written in place).
+type Place = Option<(tempfile::TempPath, PathBuf)>;
+
+/// The file to write `path`'s recording to, and where to rename it when the run starts: a
+/// temporary file beside the target (an existing target's permissions kept; a symbolic link
+/// followed, so the file it points to is replaced), or a device, FIFO or other non-regular
+/// file itself, opened for writing as `File::create` would.
+fn stage(path: &Path) -> std::io::Result<(File, Place)> {
+    let target = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
+    let existing = std::fs::metadata(&target).ok();
+    if existing.as_ref().is_some_and(|m| !m.is_file()) {
+        return Ok((File::options().write(true).open(&target)?, None));
+    }
+    let dir = match target.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    use std::os::unix::fs::PermissionsExt;
+    let tmp = tempfile::Builder::new()
+        .prefix(".rec")
+        .permissions(std::fs::Permissions::from_mode(0o666))
+        .tempfile_in(dir)?;
+    if let Some(m) = existing {
+        tmp.as_file().set_permissions(m.permissions())?;
+    }
+    let (file, tmp_path) = tmp.into_parts();
+    Ok((file, Some((tmp_path, target))))
+}
+
+/// Renames every staged file over its target, once: an output whose rename fails ends there
+/// (as a write error would).
+fn place_all<R: Row>(outputs: &mut [Output<R>], staged: &mut [Place]) {
+    for (o, place) in outputs.iter_mut().zip(staged.iter_mut()) {
+        if let Some((tmp, target)) = place.take() {
+            if let Err(e) = tmp.persist(&target) {
+                o.check(Err(e.error.to_string()));
+            }
+        }
+    }
 }
 
 /// Fills the ring once and empties it: every slot is written, so its pages are mapped before
@@ -297,6 +351,7 @@ impl<R: Row> Output<R> {
 /// and counted as lost, so the control loop never notices.
 fn write_rows<R: Row>(
     mut outputs: Vec<Output<R>>,
+    mut staged: Vec<Place>,
     mut consumer: rtrb::Consumer<R>,
     stop: &AtomicBool,
     origin_ns: &AtomicU64,
@@ -313,6 +368,10 @@ fn write_rows<R: Row>(
         let stopping = stop.load(Ordering::Acquire);
         let mut any = false;
         while let Ok(row) = consumer.pop() {
+            if !any {
+                // The run has started: the recordings replace their targets now.
+                place_all(&mut outputs, &mut staged);
+            }
             any = true;
             let origin = origin_ns.load(Ordering::Relaxed);
             let mut all = true;
@@ -338,6 +397,7 @@ fn write_rows<R: Row>(
             std::thread::sleep(Duration::from_millis(5));
         }
     }
+    place_all(&mut outputs, &mut staged);
     let origin = origin_ns.load(Ordering::Relaxed);
     for o in outputs {
         let (error, messages) = o.close(origin, run);
@@ -485,6 +545,56 @@ mod tests {
             .unwrap();
         assert_eq!(first.log_time, 5_000_000_000);
         assert_eq!(summary.attachment_indexes[0].name, "config.toml");
+    }
+
+    /// A path that cannot be opened fails the start before any file is touched: the first,
+    /// existing file keeps its contents (it was truncated to a header) and no temporary file
+    /// is left behind; the error names the path given.
+    #[test]
+    fn a_bad_second_path_leaves_the_first_file_as_it_was() {
+        let dir = tempfile::tempdir().unwrap();
+        let old = dir.path().join("old.csv");
+        std::fs::write(&old, "precious,data\n1,2\n").unwrap();
+        let bad = dir.path().join("no-such-folder/x.csv");
+        let e = start::<SlaveRecord>(&[old.clone(), bad.clone()], 1024, RunInfo::default())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.starts_with(&bad.display().to_string()), "{e}");
+        assert!(!e.contains(".rec"), "the temporary file is named: {e}");
+        assert_eq!(
+            std::fs::read_to_string(&old).unwrap(),
+            "precious,data\n1,2\n"
+        );
+        let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+        assert_eq!(names.len(), 1, "{names:?}");
+    }
+
+    /// An existing file is replaced when the run's first row arrives, not when the recorder
+    /// opens it, and keeps its permissions.
+    #[test]
+    fn an_existing_file_is_replaced_when_the_first_row_arrives() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("rec.csv");
+        std::fs::write(&path, "old\n").unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o640)).unwrap();
+        let (mut sink, rec) =
+            start::<SlaveRecord>(std::slice::from_ref(&path), 1024, RunInfo::default()).unwrap();
+        std::thread::sleep(Duration::from_millis(30));
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "old\n");
+        sink.push(SlaveRecord::default());
+        let s = rec.finish();
+        assert!(s.complete && s.rows == 1, "{s:?}");
+        assert_eq!(
+            parse_slave(&std::fs::read_to_string(&path).unwrap())
+                .unwrap()
+                .len(),
+            1
+        );
+        let mode = std::fs::metadata(&path).unwrap().permissions().mode();
+        assert_eq!(mode & 0o777, 0o640);
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     }
 
     /// A full disk (/dev/full): the writer stops at the first error, logs it, and the rows that
