@@ -19,7 +19,7 @@
 use std::path::{Path, PathBuf};
 
 use teleop_common::config::{LinkParams, SecurityParams};
-use teleop_common::exit::{CliError, CliResult};
+use teleop_common::exit::{io_message, CliError, CliResult};
 
 /// The roles a pair's CA certifies.
 pub const ROLES: [&str; 4] = ["master", "slave", "observer", "router"];
@@ -115,15 +115,34 @@ pub fn write(dir: &Path, certs: &PairCerts, force: bool) -> CliResult<Vec<PathBu
             )));
         }
     }
+    // Every target checked and every new file written before any is replaced: a failure
+    // leaves the folder as it was, not a pair of mismatched halves.
+    if let Some((p, _, _)) = out
+        .iter()
+        .find(|(p, _, _)| std::fs::symlink_metadata(p).is_ok_and(|m| !m.is_file()))
+    {
+        return Err(CliError::bad_input(format!(
+            "{}: exists and is not a file; nothing was replaced",
+            p.display()
+        )));
+    }
+    let mut staged = Vec::new();
     for (path, text, secret) in &out {
-        write_file(path, text.as_bytes(), *secret)?;
+        staged.push((stage_file(path, text.as_bytes(), *secret)?, path));
+    }
+    for (tmp, path) in staged {
+        tmp.persist(path).map_err(|e| {
+            CliError::failure(format!("{}: {}", path.display(), io_message(&e.error)))
+        })?;
     }
     Ok(out.into_iter().map(|(p, _, _)| p).collect())
 }
 
-fn write_file(path: &Path, bytes: &[u8], secret: bool) -> CliResult {
+/// `bytes` in a synced temporary file beside `path`, to rename over it.
+fn stage_file(path: &Path, bytes: &[u8], secret: bool) -> CliResult<tempfile::NamedTempFile> {
     use std::io::Write;
-    let fail = |e: std::io::Error| CliError::failure(format!("{}: {e}", path.display()));
+    let fail =
+        |e: std::io::Error| CliError::failure(format!("{}: {}", path.display(), io_message(&e)));
     let dir = path.parent().unwrap_or(Path::new("."));
     let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(fail)?;
     {
@@ -135,8 +154,7 @@ fn write_file(path: &Path, bytes: &[u8], secret: bool) -> CliResult {
     }
     tmp.write_all(bytes).map_err(fail)?;
     tmp.as_file().sync_all().map_err(fail)?;
-    tmp.persist(path).map_err(|e| fail(e.error))?;
-    Ok(())
+    Ok(tmp)
 }
 
 /// The Zenoh settings of the secure link for a node of `role`, as (key, JSON5 value) pairs to
@@ -282,6 +300,34 @@ mod tests {
         let e = write(dir.path(), &certs, false).unwrap_err();
         assert!(e.message.contains("exists") && e.code == 2, "{}", e.message);
         assert!(write(dir.path(), &certs, true).is_ok());
+        // A target that cannot be replaced fails `--force` before any file is: the folder
+        // keeps the pair it had, not halves of two.
+        let before: Vec<String> = written
+            .iter()
+            .filter(|p| !p.ends_with("router-key.pem"))
+            .map(|p| std::fs::read_to_string(p).unwrap())
+            .collect();
+        let key = dir.path().join("router-key.pem");
+        std::fs::remove_file(&key).unwrap();
+        std::fs::create_dir_all(key.join("x")).unwrap();
+        let other = generate("lab", &["localhost".into()], 30).unwrap();
+        let e = write(dir.path(), &other, true).unwrap_err();
+        assert!(
+            e.message.contains("router-key.pem") && e.code == 2,
+            "{}",
+            e.message
+        );
+        let after: Vec<String> = written
+            .iter()
+            .filter(|p| !p.ends_with("router-key.pem"))
+            .map(|p| std::fs::read_to_string(p).unwrap())
+            .collect();
+        assert_eq!(before, after);
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            9,
+            "a temporary file left"
+        );
     }
 
     #[test]
