@@ -545,6 +545,108 @@ fn outputs_never_replace_inputs_and_keep_what_the_file_was() {
     assert_eq!(fs::read_to_string(d.join("saw.csv")).unwrap(), saw);
     assert_eq!(fs::read_to_string(d.join("m.json")).unwrap(), model);
 
+    // Every command's outputs against its inputs, and two outputs on one path (existing or
+    // not yet), by any name.
+    fs::write(d.join("c.toml"), "").unwrap();
+    for (bin_name, args, needle) in [
+        (
+            "teleop",
+            vec![
+                "sim",
+                "--duration",
+                "1",
+                "--model",
+                "m.json",
+                "--record",
+                "./m.json",
+            ],
+            "--record ./m.json: the same file as --model m.json",
+        ),
+        (
+            "teleop",
+            vec![
+                "sim",
+                "--duration",
+                "1",
+                "--config",
+                "c.toml",
+                "--plot",
+                "c.toml",
+            ],
+            "--plot c.toml: the same file as --config c.toml",
+        ),
+        (
+            "teleop",
+            vec![
+                "generate", "sawtooth", "--config", "c.toml", "--output", "c.toml",
+            ],
+            "--output c.toml: the same file as --config c.toml",
+        ),
+        (
+            "teleop",
+            vec![
+                "sim",
+                "--duration",
+                "1",
+                "--record",
+                "same.out",
+                "--plot",
+                "same.out",
+            ],
+            "--plot same.out: the same file as --record same.out",
+        ),
+        (
+            "teleop",
+            vec![
+                "calibrate",
+                "--role",
+                "slave",
+                "--rig",
+                "127.0.0.1:9",
+                "--output",
+                "same.json",
+                "--record",
+                "same.json",
+            ],
+            "--record same.json: the same file as --output same.json",
+        ),
+        (
+            "teleop",
+            vec![
+                "calibrate",
+                "--role",
+                "slave",
+                "--rig",
+                "127.0.0.1:9",
+                "--output",
+                "cal.csv",
+            ],
+            "the same file as --output cal.csv",
+        ),
+        (
+            "slave-node",
+            vec!["--config", "c.toml", "--record", "c.toml"],
+            "--record c.toml: the same file as --config c.toml",
+        ),
+        (
+            "slave-node",
+            vec!["--record", "r.csv", "--record", "./r.csv"],
+            "--record ./r.csv: the same file as --record r.csv",
+        ),
+    ] {
+        let o = std::process::Command::new(bin(bin_name))
+            .args(&args)
+            .current_dir(d)
+            .output()
+            .unwrap();
+        bad_input(&o, needle);
+    }
+    assert_eq!(fs::read_to_string(d.join("m.json")).unwrap(), model);
+    assert_eq!(fs::read_to_string(d.join("c.toml")).unwrap(), "");
+    for f in ["same.out", "same.json", "cal.csv", "r.csv"] {
+        assert!(!d.join(f).exists(), "{f} was written");
+    }
+
     // Rewritten in place: the permissions stay, a link stays a link to the new contents.
     fs::write(d.join("m.json"), "old").unwrap();
     fs::set_permissions(d.join("m.json"), fs::Permissions::from_mode(0o640)).unwrap();

@@ -186,7 +186,20 @@ impl NodeArgs {
         }
         for r in &self.record {
             check_record_path(r)?;
+            let inputs = [self.config.as_deref(), self.zenoh_config.as_deref()];
+            let inputs: Vec<_> = ["--config", "--zenoh-config"]
+                .into_iter()
+                .zip(inputs)
+                .filter_map(|(f, p)| Some((f, p?)))
+                .collect();
+            refuse_output_over_input(("--record", r), &inputs)?;
         }
+        let records: Vec<_> = self
+            .record
+            .iter()
+            .map(|r| ("--record", r.as_path()))
+            .collect();
+        refuse_shared_outputs(&records)?;
         if let Some(d) = &self.secure {
             cfg.link.security.dir = certs_folder(d, &cfg.link.pair)?;
         }
@@ -316,6 +329,59 @@ pub fn check_output_path(flag: &str, path: &Path) -> CliResult {
         Ok(_) => Err(bad(format!("{} is not a folder", dir.display()))),
         Err(e) => Err(bad(format!("folder {}: {e}", dir.display()))),
     }
+}
+
+/// Whether two paths name the same file: by device and inode where both exist, else (outputs
+/// not written yet) by their folders' canonical paths and their names.
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match (std::fs::metadata(a), std::fs::metadata(b)) {
+        (Ok(x), Ok(y)) => (x.dev(), x.ino()) == (y.dev(), y.ino()),
+        (Err(_), Err(_)) => {
+            let canonical = |p: &Path| {
+                let dir = match p.parent() {
+                    Some(d) if !d.as_os_str().is_empty() => d,
+                    _ => Path::new("."),
+                };
+                Some(std::fs::canonicalize(dir).ok()?.join(p.file_name()?))
+            };
+            canonical(a).is_some_and(|x| Some(x) == canonical(b))
+        }
+        _ => false,
+    }
+}
+
+/// Refuses an output that is one of the inputs (the same file by any name), before any work:
+/// writing it would replace what is being read.
+pub fn refuse_output_over_input(output: (&str, &Path), inputs: &[(&str, &Path)]) -> CliResult {
+    if std::fs::metadata(output.1).is_err() {
+        return Ok(()); // not there yet: it cannot be an input
+    }
+    for (flag, path) in inputs {
+        if same_file(output.1, path) {
+            return Err(CliError::bad_input(format!(
+                "{} {}: the same file as {flag} {}; writing it would replace the input",
+                output.0,
+                output.1.display(),
+                path.display()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Refuses two outputs on one file (by any name), before any work: one would replace the other.
+pub fn refuse_shared_outputs(outputs: &[(&str, &Path)]) -> CliResult {
+    for (i, (flag_a, a)) in outputs.iter().enumerate() {
+        if let Some((flag_b, b)) = outputs[i + 1..].iter().find(|(_, b)| same_file(a, b)) {
+            return Err(CliError::bad_input(format!(
+                "{flag_b} {}: the same file as {flag_a} {}; one output would replace the other",
+                b.display(),
+                a.display()
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// `--secure DIR`: the pair's certificate folder, which must exist.

@@ -24,7 +24,7 @@ use teleop_link::node::load_config;
 use teleop_link::rt::{monotonic_ns, LoopTimer, Overrun};
 use teleop_link::udp_driver::{RigCounts, UdpMasterDriver, UdpSlaveDriver};
 
-use super::io::{print_json, write_atomic};
+use super::io::{print_json, refuse_output_over_input, refuse_shared_outputs, write_atomic};
 use super::plant::RoleArg;
 
 #[derive(Debug, Args)]
@@ -70,6 +70,24 @@ impl CalibrateArgs {
         // Before the rig is driven for the whole plan.
         teleop_link::node::check_output_path("--output", output)?;
         teleop_link::node::check_output_path("--record", &record)?;
+        let inputs: Vec<(&str, &Path)> = self
+            .config
+            .iter()
+            .map(|c| ("--config", c.as_path()))
+            .collect();
+        for out in [
+            ("--output", output.as_path()),
+            ("--record", record.as_path()),
+        ] {
+            refuse_output_over_input(out, &inputs)?;
+        }
+        // Without --record the record goes beside --output as .csv: a CSV --output is that.
+        let record_flag = if self.record.is_some() {
+            "--record"
+        } else {
+            "--record (default: --output as .csv)"
+        };
+        refuse_shared_outputs(&[("--output", output), (record_flag, &record)])?;
         Ok((rig, output, record))
     }
 }

@@ -230,6 +230,15 @@ fn positive_seconds(flag: &str, s: Option<f64>, default: f64) -> CliResult<f64> 
 }
 
 pub fn generate(cmd: &GenerateCmd) -> CliResult {
+    let (output, stage, input) = match cmd {
+        GenerateCmd::Sawtooth(a) | GenerateCmd::Multisine(a) => (&a.output, &a.stage, None),
+        GenerateCmd::Drive(a) => (&a.output, &a.stage, Some(a.input.as_path())),
+    };
+    let inputs: Vec<(&str, &Path)> = [("--input", input), ("--config", stage.config.as_deref())]
+        .into_iter()
+        .filter_map(|(f, p)| Some((f, p?)))
+        .collect();
+    refuse_output_over_input(("--output", output), &inputs)?;
     let (rec, output) = match cmd {
         GenerateCmd::Sawtooth(a) => (
             identification_record(
@@ -248,7 +257,6 @@ pub fn generate(cmd: &GenerateCmd) -> CliResult {
             &a.output,
         ),
         GenerateCmd::Drive(a) => {
-            refuse_output_over_input(("--output", &a.output), &[("--input", &a.input)])?;
             let table = read_table(&a.input)?;
             let t = column(&table, &a.time_col, &a.input)?;
             let v = column(&table, &a.input_col, &a.input)?;

@@ -109,27 +109,8 @@ pub fn write_atomic(path: &Path, contents: &[u8]) -> CliResult {
     staged.commit()
 }
 
-/// Refuses an output that is one of the inputs (the same file by any name: device and inode),
-/// before any work: writing it would replace what is being read.
-pub fn refuse_output_over_input(output: (&str, &Path), inputs: &[(&str, &Path)]) -> CliResult {
-    use std::os::unix::fs::MetadataExt;
-    let Ok(out) = std::fs::metadata(output.1) else {
-        return Ok(()); // not there yet: it cannot be an input
-    };
-    for (flag, path) in inputs {
-        if let Ok(m) = std::fs::metadata(path) {
-            if (m.dev(), m.ino()) == (out.dev(), out.ino()) {
-                return Err(CliError::bad_input(format!(
-                    "{} {}: the same file as {flag} {}; writing it would replace the input",
-                    output.0,
-                    output.1.display(),
-                    path.display()
-                )));
-            }
-        }
-    }
-    Ok(())
-}
+/// The checks of outputs against inputs and each other, shared with the nodes' flags.
+pub use teleop_link::node::{refuse_output_over_input, refuse_shared_outputs};
 
 /// A flag's number of seconds, checked: positive, finite and at most `max_s`.
 pub fn seconds(flag: &str, s: f64, max_s: f64) -> CliResult<std::time::Duration> {

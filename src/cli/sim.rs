@@ -22,7 +22,7 @@ use teleop_link::mcap_record::{self, Attachment};
 use teleop_link::node::{load_config, parse_delay};
 
 use super::hysteresis::load_stage_model;
-use super::io::{print_json, write_atomic};
+use super::io::{print_json, refuse_output_over_input, refuse_shared_outputs, write_atomic};
 use crate::plot::{thin, write_png, Panel, Series, BLUE_, GREEN_, ORANGE_, RED_};
 
 pub use teleop_link::node::{ScenarioArg, StabilizerArg};
@@ -213,11 +213,24 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
     if let Some(path) = &a.sweep {
         return sweep_cmd(a, path);
     }
-    for (flag, path) in [("--record", &a.record), ("--plot", &a.plot)] {
-        if let Some(p) = path {
-            teleop_link::node::check_output_path(flag, p)?;
-        }
+    let outputs: Vec<(&str, &Path)> = [("--record", &a.record), ("--plot", &a.plot)]
+        .into_iter()
+        .filter_map(|(f, p)| Some((f, p.as_deref()?)))
+        .collect();
+    let r = &a.run;
+    let inputs: Vec<(&str, &Path)> = [
+        ("--config", &r.config),
+        ("--model", &r.model),
+        ("--master-calibration", &r.master_calibration),
+    ]
+    .into_iter()
+    .filter_map(|(f, p)| Some((f, p.as_deref()?)))
+    .collect();
+    for &(flag, p) in &outputs {
+        teleop_link::node::check_output_path(flag, p)?;
+        refuse_output_over_input((flag, p), &inputs)?;
     }
+    refuse_shared_outputs(&outputs)?;
     let cfg = a.run.config()?;
     let mut opts = a.run.options()?;
     opts.sensor_age_periods = usize::from(a.sensor_age_periods);
