@@ -1,5 +1,12 @@
 //! `teleop`: the umbrella command line of the piezo micro-teleoperation stack.
 
+/// `println!` without its panic on a closed stdout (`teleop_common::exit::print_line`).
+macro_rules! outln {
+    ($($arg:tt)*) => {
+        teleop_common::exit::print_line(format_args!($($arg)*))
+    };
+}
+
 mod cli;
 mod plot;
 

@@ -440,3 +440,25 @@ fn config_and_sweep_values_that_ran_away_are_refused_at_load() {
         bad_input(&teleop(d, &["sim", "--sweep", "sw.toml"]), needle);
     }
 }
+
+/// A reader that stops early (`teleop stability | head -1`) is no panic: the command finishes
+/// with its own exit code.
+#[test]
+fn a_closed_stdout_is_not_a_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    for args in [&["stability"][..], &["stability", "--json"]] {
+        let mut child = std::process::Command::new(crate::util::teleop_bin())
+            .args(args)
+            .current_dir(dir.path())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Closed before the analysis (milliseconds) has printed anything.
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{err}");
+        assert_eq!(out.status.code(), Some(0), "{err}");
+    }
+}

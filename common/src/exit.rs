@@ -52,6 +52,17 @@ impl Display for CliError {
 
 impl std::error::Error for CliError {}
 
+/// Prints a line on stdout, for every binary in place of `println!`, which panics when the
+/// write fails (`teleop stability | head -1`: "Broken pipe", exit 101). The error is dropped
+/// instead and the command goes on to its own exit code: a reader that left wants no more,
+/// and a command that supervises processes (`teleop demo`) must still stop them, which a
+/// default SIGPIPE's kill would not let it do.
+pub fn print_line(args: std::fmt::Arguments) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = out.write_fmt(args).and_then(|()| out.write_all(b"\n"));
+}
+
 /// An I/O error's message without the temporary file's name that `tempfile` appends
 /// (`… at path "/dir/.tmpXXXX"`): the caller names the user's path instead.
 pub fn io_message(e: &std::io::Error) -> String {

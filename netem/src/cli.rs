@@ -304,7 +304,10 @@ fn run(a: RunArgs) -> CliResult {
 }
 
 fn print_json(v: &Value) {
-    println!("{}", serde_json::to_string_pretty(v).unwrap_or_default());
+    teleop_common::exit::print_line(format_args!(
+        "{}",
+        serde_json::to_string_pretty(v).unwrap_or_default()
+    ));
 }
 
 fn ctl(c: CtlArgs) -> CliResult {

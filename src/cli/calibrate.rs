@@ -177,7 +177,7 @@ fn write_and_report(
         print_json(&serde_json::to_value(file).unwrap_or_default());
     } else {
         print!("{summary}");
-        println!("wrote {}", output.display());
+        outln!("wrote {}", output.display());
     }
     eprintln!(
         "calibrate: {} commands, {} replies, {} missing, {} late",

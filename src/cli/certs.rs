@@ -53,16 +53,16 @@ pub fn certs_cmd(a: &CertsArgs) -> CliResult {
             "common_names": security::ROLES.iter().map(|r| security::common_name(&a.pair, r)).collect::<Vec<_>>()}),
         );
     } else {
-        println!(
+        outln!(
             "teleop certs: a CA and the master, slave and observer certificates of pair {:?} in {} (valid {} days)",
             a.pair,
             a.output.display(),
             a.days
         );
         for p in written {
-            println!("  {}", p.display());
+            outln!("  {}", p.display());
         }
-        println!(
+        outln!(
             "run the nodes with --secure {} and quic/HOST:PORT endpoints; copy the folder to both machines, or only ca.pem and the node's own ROLE-cert.pem/ROLE-key.pem",
             a.output.display()
         );

@@ -109,7 +109,7 @@ pub fn run_demo(a: &DemoArgs) -> CliResult<Value> {
     let mut j = report(&plan, &summaries, &measured, &simulated);
     j["mcap"] = json!({"path": mcap.0.display().to_string(), "messages": mcap.1});
     if !a.json {
-        println!(
+        outln!(
             "MCAP recording of both nodes: {} ({} messages; open it in Foxglove or PlotJuggler)",
             mcap.0.display(),
             mcap.1
@@ -249,7 +249,7 @@ impl<'a> Plan<'a> {
         if self.args.json {
             eprintln!("{m}");
         } else {
-            println!("{m}");
+            outln!("{m}");
         }
     }
 
@@ -798,12 +798,12 @@ pub fn report(plan: &Plan, s: &Summaries, m: &Measured, sim: &Simulated) -> Valu
     if plan.args.json {
         return j;
     }
-    println!(
+    outln!(
         "{title}, {} s task (from the recordings):",
         plan.opts.duration_s
     );
     print_metrics(&m.metrics);
-    println!(
+    outln!(
         "  round trip measured by the master: {} (injected T1+T2 = {:.3} s)",
         m.rtt_median_s
             .map_or("-".into(), |r| format!("{r:.4} s median")),
@@ -812,20 +812,23 @@ pub fn report(plan: &Plan, s: &Summaries, m: &Measured, sim: &Simulated) -> Valu
     for (who, summary) in [("master", &s.master), ("slave", &s.slave)] {
         let l = &summary["loop_timing"];
         if l.is_object() {
-            println!(
+            outln!(
                 "  {who} loop: {} ticks, lateness p50 {} us, p99 {} us, deadline misses {}",
-                l["ticks"], l["p50_us"], l["p99_us"], l["deadline_misses"]
+                l["ticks"],
+                l["p50_us"],
+                l["p99_us"],
+                l["deadline_misses"]
             );
         }
     }
-    println!("the simulator on the same scenario and delays (teleop sim):");
+    outln!("the simulator on the same scenario and delays (teleop sim):");
     print_metrics(&sim.out.metrics);
     match &plotted {
-        Ok(()) => println!(
+        Ok(()) => outln!(
             "recordings, logs and figures: {} (demo.png)",
             plan.out.display()
         ),
-        Err(e) => println!(
+        Err(e) => outln!(
             "recordings and logs: {} (no figure: {})",
             plan.out.display(),
             e.message

@@ -384,28 +384,28 @@ pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
             Some(d) => format!("modified PI model with {} Duhem operators", d.len()),
             None => "modified PI model".to_string(),
         };
-        println!(
+        outln!(
             "identified a {class} (n = {}, m = {}) from {} samples of {}",
             a.n,
             a.m,
             id.fit.samples,
             a.input.display()
         );
-        println!("  fit on the record:  {}", fit_text(&id.fit, "um"));
+        outln!("  fit on the record:  {}", fit_text(&id.fit, "um"));
         match &id.validation {
-            Some(val) => println!(
+            Some(val) => outln!(
                 "  validation, {} held-out segments (offset removed): RMS {:.3} um ({:.2} % of range), max {:.3} um ({:.2} %)",
                 val.folds, val.rms, val.rms_pct, val.max, val.max_pct
             ),
             // Said, not left out: the user asked for folds and should know none were held out.
-            None if a.folds >= 2 => println!(
+            None if a.folds >= 2 => outln!(
                 "  no validation: the record is too short for {} folds of {} samples each; the search's default settings were used",
                 a.folds,
                 2 * 4 * (a.n + a.m)
             ),
             None => {}
         }
-        println!(
+        outln!(
             "  chosen by validation: first step {}, penalties {:e} (play) and {:e} (dead-zone), {} refinement rounds",
             id.choice.first_step,
             id.choice.lambda_play,
@@ -413,21 +413,22 @@ pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
             id.choice.refine_rounds
         );
         if let Some(alt) = &id.alternative {
-            println!(
+            outln!(
                 "  the other class ({:?}) validates at RMS {:.2} % of range",
-                alt.choice.class, alt.validation.rms_pct
+                alt.choice.class,
+                alt.validation.rms_pct
             );
         }
         if id.start_level != v[0] {
-            println!(
+            outln!(
                 "  the record starts mid-range: its state is rest at {:.3} V, then the first sample",
                 id.start_level
             );
         }
         if let Some(l) = &lin_fit {
-            println!("  linear model, same: {}", fit_text(l, "um"));
+            outln!("  linear model, same: {}", fit_text(l, "um"));
         }
-        println!("  wrote {}", a.output.display());
+        outln!("  wrote {}", a.output.display());
     }
     Ok(())
 }
@@ -473,9 +474,9 @@ pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
                 }
                 print_json(&j);
             } else {
-                println!("predicted {} samples into {}", v.len(), a.output.display());
+                outln!("predicted {} samples into {}", v.len(), a.output.display());
                 if let Some(f) = &fit {
-                    println!("  against column {}: {}", a.measured_col, fit_text(f, "um"));
+                    outln!("  against column {}: {}", a.measured_col, fit_text(f, "um"));
                 }
             }
             Ok(())
@@ -512,7 +513,7 @@ pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
                     "output": a.output.display().to_string()}),
                 );
             } else {
-                println!(
+                outln!(
                     "inverted {} samples into {} (voltage {:.2} … {:.2} V)",
                     x.len(),
                     a.output.display(),
@@ -566,13 +567,13 @@ pub fn report(a: &ReportArgs) -> CliResult {
         print_json(&j);
         return Ok(());
     }
-    println!(
+    outln!(
         "simulated stage ({:?} hysteresis), travel {:.1} um: identified on {:.0} s of the 0.5 Hz sawtooth, tested on a {:.0} s held-out multisine ({:.2} s)",
         a.stage.family, ev.travel_um, train_s, test_s, elapsed_s
     );
-    println!("  % of travel                           modified PI          with Duhem operators   linear");
+    outln!("  % of travel                           modified PI          with Duhem operators   linear");
     let row = |name: &str, pi: &FitReport, ex: &FitReport, lin: &FitReport| {
-        println!(
+        outln!(
             "  {name:<36} RMS {:5.2}  max {:5.2}   RMS {:5.2}  max {:5.2}    RMS {:5.2}  max {:5.2}",
             pi.rms_pct, pi.max_pct, ex.rms_pct, ex.max_pct, lin.rms_pct, lin.max_pct
         )
@@ -584,7 +585,7 @@ pub fn report(a: &ReportArgs) -> CliResult {
         &ev.open_loop_linear,
     );
     if let (Some(vp), Some(ve)) = (&ev.validation, &ext.validation) {
-        println!(
+        outln!(
             "  {:<36} RMS {:5.2}  max {:5.2}   RMS {:5.2}  max {:5.2}    (% of the record's range)",
             format!("validation, {} held-out segments", vp.folds),
             vp.rms_pct,
@@ -605,7 +606,7 @@ pub fn report(a: &ReportArgs) -> CliResult {
         &ext.feedforward_pi,
         &ev.feedforward_linear,
     );
-    println!(
+    outln!(
         "  selected by validation: {}",
         if selected_extended {
             "with Duhem operators"
@@ -613,11 +614,11 @@ pub fn report(a: &ReportArgs) -> CliResult {
             "modified PI"
         }
     );
-    println!(
+    outln!(
         "  open-loop hysteresis (max |x - best linear fit|): {:.2} % of travel",
         ev.open_loop_linear.max_pct
     );
-    println!(
+    outln!(
         "  feedforward max error, linear / model: {:.1}x (modified PI), {:.1}x (with Duhem operators)",
         ev.feedforward_max_ratio, ext.feedforward_max_ratio
     );

@@ -134,5 +134,5 @@ pub const SERVICE_MAX_S: f64 = 1e9;
 
 /// Prints one JSON object on stdout.
 pub fn print_json(value: &serde_json::Value) {
-    println!("{}", serde_json::to_string(value).unwrap_or_default());
+    outln!("{}", serde_json::to_string(value).unwrap_or_default());
 }

@@ -300,22 +300,24 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
         merge(&mut j, &out.metrics);
         print_json(&j);
     } else {
-        println!("{}", title(&cfg, &opts));
+        outln!("{}", title(&cfg, &opts));
         print_metrics(&out.metrics);
         if out.over_delay_s > 0.0 {
-            println!(
+            outln!(
                 "  force feedback held off {:.1} s: the round trip exceeded the {:.3} s the stabiliser is proven for ([stabilizer] delay_guard)",
                 out.over_delay_s,
                 out.delay_limit_s.unwrap_or(f64::NAN)
             );
         }
-        println!(
+        outln!(
             "  realtime factor: {:.0}x ({:.1} s simulated in {:.2} s)",
-            out.realtime_factor, out.simulated_s, out.wall_s
+            out.realtime_factor,
+            out.simulated_s,
+            out.wall_s
         );
         for (what, p) in [("recording", &a.record), ("figures", &a.plot)] {
             if let Some(p) = p {
-                println!("  {what}: {}", p.display());
+                outln!("  {what}: {}", p.display());
             }
         }
     }
@@ -418,34 +420,35 @@ pub fn merge(j: &mut serde_json::Value, m: &Metrics) {
 
 pub fn print_metrics(m: &Metrics) {
     let opt = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.4} {unit}"));
-    println!(
+    outln!(
         "  position error (x_s vs kp·θm^d): RMSE {:.4} um, max {:.4} um",
-        m.position_rmse_um, m.position_max_error_um
+        m.position_rmse_um,
+        m.position_max_error_um
     );
-    println!(
+    outln!(
         "    free motion: RMSE {}, max {}; in contact: RMSE {}, max {}",
         opt(m.position_rmse_free_um, "um"),
         opt(m.position_max_error_free_um, "um"),
         opt(m.position_rmse_contact_um, "um"),
         opt(m.position_max_error_contact_um, "um")
     );
-    println!(
+    outln!(
         "  force error (F_h vs kf·F_e^d): RMSE {:.4} N; in contact {} (reflected force RMS there {})",
         m.force_rmse_n,
         opt(m.force_rmse_contact_n, "N"),
         opt(m.reflected_force_rms_contact_n, "N")
     );
-    println!(
+    outln!(
         "  transparency: drag in free motion {} RMS, force tracking in contact {} RMS",
         opt(m.drag_n, "N"),
         opt(m.force_tracking_rmse_n, "N"),
     );
-    println!(
+    outln!(
         "  force rendering error (F_h vs the desired impedance's, the master's model error): in contact {} RMS, handle held {} RMS",
         opt(m.force_rendering_error_n, "N"),
         opt(m.force_rendering_error_held_n, "N")
     );
-    println!(
+    outln!(
         "  stabiliser: b̄m {}…{} N·m·s/rad, energy dissipated by the master's damping {:.4} J",
         m.bm_min_n_m_s_per_rad
             .map_or("-".to_string(), |v| format!("{v:.4}")),
@@ -453,15 +456,16 @@ pub fn print_metrics(m: &Metrics) {
             .map_or("-".to_string(), |v| format!("{v:.4}")),
         m.stabilizer_energy_j
     );
-    println!(
+    outln!(
         "  slave control signal: max {:.2} V, chattering (total variation) {:.1} V/s",
-        m.max_voltage_v, m.chattering_v_per_s
+        m.max_voltage_v,
+        m.chattering_v_per_s
     );
-    println!(
+    outln!(
         "  oscillation against the operator's intent {:.3} um (push-back {:.3} um, hold excursion {:.3} um)",
         m.oscillation_um, m.pushback_um, m.hold_excursion_um
     );
-    println!(
+    outln!(
         "  stable: {}{}; engaged for {:.2} s",
         m.stable,
         m.unstable_reason

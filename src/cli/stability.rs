@@ -144,27 +144,29 @@ pub fn stability(a: &StabilityArgs) -> CliResult {
 
 fn print_text(an: &Analysis, design: Option<f64>) {
     let p = &an.params;
-    println!(
+    outln!(
         "two-port: J̄m {} kg·m², b̄m {} N·m·s/rad, k̄m {} N·m/rad, Lm {} m | m̄s {} kg, b̄s {} N·s/m, k̄s {} N/m | kp {:.4} um/rad, kf {} | T1 {} s, T2 {} s",
         p.jm, p.bm, p.km, p.lm, p.ms, p.bs, p.ks, p.kp * 1e6, p.kf, p.t1, p.t2
     );
-    println!(
+    outln!(
         "band checked: {:.3e} … {:.3e} rad/s ({} points)",
-        an.omega_min_rad_s, an.omega_max_rad_s, an.grid_points
+        an.omega_min_rad_s,
+        an.omega_max_rad_s,
+        an.grid_points
     );
     let yes = |b: bool| if b { "holds" } else { "FAILS" };
-    println!(
+    outln!(
         "  condition 1 (no right half-plane poles of h11, h22): {}",
         yes(an.poles.no_rhp_poles)
     );
-    println!(
+    outln!(
         "  condition 2 (imaginary-axis poles simple, positive residues): {}",
         yes(an.poles.imaginary_poles_ok)
     );
     for n in &an.poles.notes {
-        println!("    {n}");
+        outln!("    {n}");
     }
-    println!(
+    outln!(
         "  condition 3: Re h11 ≥ 0 and Re h22 ≥ 0: {} (min {:.3e}, {:.3e})",
         yes(an.min_re_h11 >= 0.0 && an.min_re_h22 >= 0.0),
         an.min_re_h11,
@@ -182,7 +184,7 @@ fn print_text(an: &Analysis, design: Option<f64>) {
             }
         )
     };
-    println!(
+    outln!(
         "               η(ω) ≥ 1: {} (η_min = {:.4} at {}; proven η ≥ {:.4} on the whole band)",
         match an.eta_condition {
             EtaCondition::Holds => "holds",
@@ -201,7 +203,7 @@ fn print_text(an: &Analysis, design: Option<f64>) {
             .map(|(a, b)| format!("[{a:.3e}, {b:.3e}]"))
             .collect();
         let more = an.eta_bands_rad_s.len().saturating_sub(8);
-        println!(
+        outln!(
             "    η ≥ 1 proven on {}{}",
             bands.join(" "),
             if more > 0 {
@@ -211,7 +213,7 @@ fn print_text(an: &Analysis, design: Option<f64>) {
             }
         );
     }
-    println!(
+    outln!(
         "verdict: {}",
         if an.absolutely_stable {
             "ABSOLUTELY STABLE on the band checked"
@@ -219,13 +221,13 @@ fn print_text(an: &Analysis, design: Option<f64>) {
             "POTENTIALLY UNSTABLE"
         }
     );
-    println!(
+    outln!(
         "  (proven at every frequency of the band, not sampled: η within {ETA_TOLERANCE:.0e}, margin and delay within {RELATIVE_TOLERANCE:.0e} relative; {} evaluations{})",
         an.evaluations,
         if an.converged { "" } else { "; refinement budget exhausted, bounds looser" }
     );
     if let Some(m) = an.margin {
-        println!(
+        outln!(
             "margin: the coupling terms are {m:.3}x what η ≥ 1 needs at this delay (≥ 1 passes; = b̄m / smallest passing b̄m){}",
             an.omega_at_margin_rad_s
                 .map(|w| format!(", smallest at {}", where_(w)))
@@ -234,7 +236,7 @@ fn print_text(an: &Analysis, design: Option<f64>) {
     }
     match an.max_total_delay_s {
         Some(t) => {
-            println!(
+            outln!(
                 "largest total delay T1+T2 below which every delay passes η ≥ 1: {}{}",
                 if t >= 0.01 {
                     format!("{t:.4} s")
@@ -246,11 +248,11 @@ fn print_text(an: &Analysis, design: Option<f64>) {
                     .unwrap_or_default()
             );
             if an.eta_condition == EtaCondition::Holds && p.t1 + p.t2 > t {
-                println!("  the configured delay passes, but some shorter ones do not: the passing delays are not an interval");
+                outln!("  the configured delay passes, but some shorter ones do not: the passing delays are not an interval");
             }
         }
         None => {
-            println!("largest total delay T1+T2 below which every delay passes η ≥ 1: unbounded")
+            outln!("largest total delay T1+T2 below which every delay passes η ≥ 1: unbounded")
         }
     }
     let delay_free = an.poles.no_rhp_poles
@@ -258,10 +260,10 @@ fn print_text(an: &Analysis, design: Option<f64>) {
         && an.min_re_h11 >= 0.0
         && an.min_re_h22 >= 0.0;
     if !delay_free {
-        println!("  (conditions 1–2 or Re h ≥ 0 fail, at any delay)");
+        outln!("  (conditions 1–2 or Re h ≥ 0 fail, at any delay)");
     }
     let q = &an.quartic;
-    println!(
+    outln!(
         "paper's quartic test (57)-(62): A {:.4e}, B {:.4e}, C {:.4e}; B < 0 {}, B²−4AC > 0 {} → {}",
         q.a,
         q.b,
@@ -271,13 +273,13 @@ fn print_text(an: &Analysis, design: Option<f64>) {
         if q.passes { "passes" } else { "fails" }
     );
     if let Some((lo, hi)) = q.band_rad_s {
-        println!("  its inequality Aω⁴+Bω²+C ≤ 0 holds only for ω in [{lo:.4e}, {hi:.4e}] rad/s");
+        outln!("  its inequality Aω⁴+Bω²+C ≤ 0 holds only for ω in [{lo:.4e}, {hi:.4e}] rad/s");
     }
     if let Some(d) = &an.disagreement {
-        println!("note: {d}");
+        outln!("note: {d}");
     }
     if let Some(b) = design {
-        println!(
+        outln!(
             "design: the smallest master damping b̄m that passes at T1+T2 = {} s, kf = {} is {:.4} N·m·s/rad (now {})",
             p.t1 + p.t2,
             p.kf,
@@ -341,7 +343,7 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
         print_json(&j);
         return Ok(());
     }
-    println!(
+    outln!(
         "slave loop at {} Hz on {} stage of {:.5} kg, {:.2} N·s/m, {} N/m ({:.0} Hz, ζ {:.3}), sensor age {} period(s)",
         cfg.slave.control.rate_hz,
         if cal.is_some() { "the calibrated" } else { "a" },
@@ -353,7 +355,7 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
         age
     );
     if let Some(c) = &cal {
-        println!(
+        outln!(
             "  law from the calibration: m̂ {:.5} kg, b̂ {:.2} N·s/m, k̂ {} N/m, P_est filter {} Hz; the stage's small-signal gain is {:.3}x the model's mean slope",
             cfg.slave.nominal.mass_kg,
             cfg.slave.nominal.damping_n_s_per_m,
@@ -362,20 +364,22 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
             c.margins.small_signal_gain_ratio
         );
     }
-    println!(
+    outln!(
         "  spectral radius {:.6}: {}",
         m.spectral_radius,
         if m.stable { "stable" } else { "UNSTABLE" }
     );
-    println!(
+    outln!(
         "  gain margin: stable for {:.3}x … {:.3}x the model's mean slope",
-        m.gain_margin_low, m.gain_margin_high
+        m.gain_margin_low,
+        m.gain_margin_high
     );
-    println!(
+    outln!(
         "  resonance margin {:.0} %, damping margin {:.0} %",
-        m.resonance_margin_pct, m.damping_margin_pct
+        m.resonance_margin_pct,
+        m.damping_margin_pct
     );
-    println!(
+    outln!(
         "  one more period of sensor age: {} (gain {:.3}x … {:.3}x)",
         if m.stable_with_sensor_age {
             "stable"
