@@ -470,6 +470,24 @@ fn bad_input_is_one_line_exit_2_and_writes_nothing() {
         ]),
         "--train-seconds 0.001: at least 0.16 s",
     );
+    // Replayed at uniform instants, so a column that is not would come back resampled.
+    fs::write(
+        d.join("nonuni.csv"),
+        "t,voltage\n0,0\n0.001,10\n0.002,20\n0.010,100\n",
+    )
+    .unwrap();
+    bad_input(
+        &out(&[
+            "generate",
+            "drive",
+            "--input",
+            "nonuni.csv",
+            "--output",
+            "d.csv",
+        ]),
+        "nonuni.csv: the time column is not uniformly sampled (data row 2 is 0.001 s",
+    );
+    assert!(!d.join("d.csv").exists());
     // The user's path, not the temporary file's beside it.
     let e = bad_input(
         &out(&["generate", "sawtooth", "--output", "/nonexistent-dir/x.csv"]),

@@ -31,7 +31,8 @@ pub enum GenerateCmd {
     Sawtooth(GenerateArgs),
     /// A held-out record: decaying two-tone input with minor loops, from rest.
     Multisine(GenerateArgs),
-    /// Replays a voltage column on the simulated stage (e.g. the output of `hysteresis invert`).
+    /// Replays a voltage column on the simulated stage (e.g. the output of `hysteresis invert`),
+    /// recorded at the same instants: the time column must be uniformly sampled.
     Drive(DriveArgs),
 }
 
@@ -52,7 +53,7 @@ pub struct GenerateArgs {
 
 #[derive(Debug, Args)]
 pub struct DriveArgs {
-    /// Input table with a time column and a voltage column.
+    /// Input table with a time column (uniformly sampled) and a voltage column.
     #[arg(long)]
     pub input: PathBuf,
     /// Output CSV file: t, voltage, displacement.
@@ -267,6 +268,16 @@ pub fn generate(cmd: &GenerateCmd) -> CliResult {
                     k + 2
                 )));
             }
+            // The stage is sampled at uniform instants (`replay_voltage`): a column that is
+            // not would come back at other instants than it gave, its voltages interpolated.
+            if let Some((k, dt)) = non_uniform_interval(t) {
+                return Err(CliError::bad_input(format!(
+                    "{}: the time column is not uniformly sampled (data row {} is {dt} s after the one before, the mean interval {} s); resample it first",
+                    a.input.display(),
+                    k + 1,
+                    (t[t.len() - 1] - t[0]) / (t.len() - 1) as f64
+                )));
+            }
             // Every gap is integrated: as `generate sawtooth`, at most 100000 s.
             let span_s = t.last().copied().unwrap_or(0.0) - t.first().copied().unwrap_or(0.0);
             if span_s > 1e5 {
@@ -286,6 +297,20 @@ pub fn generate(cmd: &GenerateCmd) -> CliResult {
         output.display()
     );
     Ok(())
+}
+
+/// The first interval of an increasing time column off its mean by more than 0.1 % (rounding
+/// in a written file stays well inside), as (index of the later sample, interval).
+fn non_uniform_interval(t: &[f64]) -> Option<(usize, f64)> {
+    let n = t.len();
+    if n < 3 {
+        return None;
+    }
+    let mean = (t[n - 1] - t[0]) / (n - 1) as f64;
+    t.windows(2)
+        .map(|w| w[1] - w[0])
+        .position(|dt| (dt - mean).abs() > 1e-3 * mean)
+        .map(|k| (k + 1, t[k + 1] - t[k]))
 }
 
 fn fit_json(f: &FitReport) -> serde_json::Value {
