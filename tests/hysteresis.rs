@@ -445,10 +445,62 @@ fn bad_input_is_one_line_exit_2_and_writes_nothing() {
         "--seconds",
     );
     bad_input(&out(&["identify", "--input", "saw.csv"]), "--output");
+    // `4 * (n + m)` overflowed (a panic), and 100000 operators exhausted the memory.
+    for (flag, v) in [
+        ("--n", "9223372036854775807"),
+        ("--n", "100000"),
+        ("--m", "501"),
+    ] {
+        bad_input(
+            &out(&[
+                "identify", "--input", "saw.csv", "--output", "big.json", flag, v, "--folds", "0",
+            ]),
+            &format!("{flag} {v}: must be within 1 … 500"),
+        );
+    }
+    assert!(!d.join("big.json").exists());
     bad_input(
-        &out(&["generate", "sawtooth", "--output", "/nonexistent-dir/x.csv"]),
-        "nonexistent-dir",
+        &out(&[
+            "hysteresis",
+            "report",
+            "--train-seconds",
+            "1e-3",
+            "--test-seconds",
+            "1",
+        ]),
+        "--train-seconds 0.001: at least 0.16 s",
     );
+    // Replayed at uniform instants, so a column that is not would come back resampled.
+    fs::write(
+        d.join("nonuni.csv"),
+        "t,voltage\n0,0\n0.001,10\n0.002,20\n0.010,100\n",
+    )
+    .unwrap();
+    bad_input(
+        &out(&[
+            "generate",
+            "drive",
+            "--input",
+            "nonuni.csv",
+            "--output",
+            "d.csv",
+        ]),
+        "nonuni.csv: the time column is not uniformly sampled (data row 2 is 0.001 s",
+    );
+    assert!(!d.join("d.csv").exists());
+    // The user's path, not the temporary file's beside it.
+    let e = bad_input(
+        &out(&["generate", "sawtooth", "--output", "/nonexistent-dir/x.csv"]),
+        "/nonexistent-dir/x.csv: No such file or directory",
+    );
+    assert!(!e.contains("at path"), "{e}");
+    for flag in ["--record", "--plot"] {
+        let e = bad_input(
+            &out(&["sim", "--duration", "1", flag, "/proc/self/x.png"]),
+            "/proc/self/x.png: No such file or directory",
+        );
+        assert!(!e.contains("at path"), "{e}");
+    }
 }
 
 /// An output that is one of the inputs is refused before any work, by any name; outputs keep
@@ -510,6 +562,108 @@ fn outputs_never_replace_inputs_and_keep_what_the_file_was() {
     }
     assert_eq!(fs::read_to_string(d.join("saw.csv")).unwrap(), saw);
     assert_eq!(fs::read_to_string(d.join("m.json")).unwrap(), model);
+
+    // Every command's outputs against its inputs, and two outputs on one path (existing or
+    // not yet), by any name.
+    fs::write(d.join("c.toml"), "").unwrap();
+    for (bin_name, args, needle) in [
+        (
+            "teleop",
+            vec![
+                "sim",
+                "--duration",
+                "1",
+                "--model",
+                "m.json",
+                "--record",
+                "./m.json",
+            ],
+            "--record ./m.json: the same file as --model m.json",
+        ),
+        (
+            "teleop",
+            vec![
+                "sim",
+                "--duration",
+                "1",
+                "--config",
+                "c.toml",
+                "--plot",
+                "c.toml",
+            ],
+            "--plot c.toml: the same file as --config c.toml",
+        ),
+        (
+            "teleop",
+            vec![
+                "generate", "sawtooth", "--config", "c.toml", "--output", "c.toml",
+            ],
+            "--output c.toml: the same file as --config c.toml",
+        ),
+        (
+            "teleop",
+            vec![
+                "sim",
+                "--duration",
+                "1",
+                "--record",
+                "same.out",
+                "--plot",
+                "same.out",
+            ],
+            "--plot same.out: the same file as --record same.out",
+        ),
+        (
+            "teleop",
+            vec![
+                "calibrate",
+                "--role",
+                "slave",
+                "--rig",
+                "127.0.0.1:9",
+                "--output",
+                "same.json",
+                "--record",
+                "same.json",
+            ],
+            "--record same.json: the same file as --output same.json",
+        ),
+        (
+            "teleop",
+            vec![
+                "calibrate",
+                "--role",
+                "slave",
+                "--rig",
+                "127.0.0.1:9",
+                "--output",
+                "cal.csv",
+            ],
+            "the same file as --output cal.csv",
+        ),
+        (
+            "slave-node",
+            vec!["--config", "c.toml", "--record", "c.toml"],
+            "--record c.toml: the same file as --config c.toml",
+        ),
+        (
+            "slave-node",
+            vec!["--record", "r.csv", "--record", "./r.csv"],
+            "--record ./r.csv: the same file as --record r.csv",
+        ),
+    ] {
+        let o = std::process::Command::new(bin(bin_name))
+            .args(&args)
+            .current_dir(d)
+            .output()
+            .unwrap();
+        bad_input(&o, needle);
+    }
+    assert_eq!(fs::read_to_string(d.join("m.json")).unwrap(), model);
+    assert_eq!(fs::read_to_string(d.join("c.toml")).unwrap(), "");
+    for f in ["same.out", "same.json", "cal.csv", "r.csv"] {
+        assert!(!d.join(f).exists(), "{f} was written");
+    }
 
     // Rewritten in place: the permissions stay, a link stays a link to the new contents.
     fs::write(d.join("m.json"), "old").unwrap();

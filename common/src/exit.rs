@@ -52,6 +52,27 @@ impl Display for CliError {
 
 impl std::error::Error for CliError {}
 
+/// Prints a line on stdout, for every binary in place of `println!`, which panics when the
+/// write fails (`teleop stability | head -1`: "Broken pipe", exit 101). The error is dropped
+/// instead and the command goes on to its own exit code: a reader that left wants no more,
+/// and a command that supervises processes (`teleop demo`) must still stop them, which a
+/// default SIGPIPE's kill would not let it do.
+pub fn print_line(args: std::fmt::Arguments) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = out.write_fmt(args).and_then(|()| out.write_all(b"\n"));
+}
+
+/// An I/O error's message without the temporary file's name that `tempfile` appends
+/// (`… at path "/dir/.tmpXXXX"`): the caller names the user's path instead.
+pub fn io_message(e: &std::io::Error) -> String {
+    let text = e.to_string();
+    match text.rfind(" at path \"") {
+        Some(i) => text[..i].to_string(),
+        None => text,
+    }
+}
+
 /// Parses `program`'s command line from `args` (the first is the program name). `--help` and
 /// `--version` are printed as clap renders them (exit code 0; a missing subcommand prints the
 /// help with code 2); any other argument error is printed as one line naming the flag, with
@@ -108,6 +129,17 @@ pub fn report(program: &str, result: CliResult) -> u8 {
 mod tests {
     use super::*;
     use clap::Parser;
+
+    #[test]
+    fn io_messages_drop_the_temporary_files_name() {
+        let e = std::io::Error::new(
+            std::io::ErrorKind::NotFound,
+            "No such file or directory (os error 2) at path \"/d/.tmpAbC123\"",
+        );
+        assert_eq!(io_message(&e), "No such file or directory (os error 2)");
+        let plain = std::io::Error::from_raw_os_error(28);
+        assert_eq!(io_message(&plain), plain.to_string());
+    }
 
     #[derive(Debug, Parser)]
     struct Args {

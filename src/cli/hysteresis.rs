@@ -8,10 +8,10 @@ use clap::{Args, Subcommand, ValueEnum};
 use serde_json::json;
 use teleop_common::hysteresis::{
     identify, prefers_extended, start_level, ClassChoice, FitReport, Identified, IdentifyOptions,
-    LinearModel, ModifiedPi, OffsetMode, Validation,
+    LinearModel, ModifiedPi, OffsetMode, Validation, MAX_OPERATORS,
 };
 use teleop_common::plant::{HysteresisFamily, PiezoStageParams};
-use teleop_common::stage_identification::evaluate_on_stage;
+use teleop_common::stage_identification::{evaluate_on_stage, min_record_s};
 use teleop_common::stage_records::{
     identification_record, replay_voltage, validation_record, StageRecord,
 };
@@ -31,7 +31,8 @@ pub enum GenerateCmd {
     Sawtooth(GenerateArgs),
     /// A held-out record: decaying two-tone input with minor loops, from rest.
     Multisine(GenerateArgs),
-    /// Replays a voltage column on the simulated stage (e.g. the output of `hysteresis invert`).
+    /// Replays a voltage column on the simulated stage (e.g. the output of `hysteresis invert`),
+    /// recorded at the same instants: the time column must be uniformly sampled.
     Drive(DriveArgs),
 }
 
@@ -52,7 +53,7 @@ pub struct GenerateArgs {
 
 #[derive(Debug, Args)]
 pub struct DriveArgs {
-    /// Input table with a time column and a voltage column.
+    /// Input table with a time column (uniformly sampled) and a voltage column.
     #[arg(long)]
     pub input: PathBuf,
     /// Output CSV file: t, voltage, displacement.
@@ -110,10 +111,10 @@ pub struct IdentifyArgs {
     /// Model file to write (JSON).
     #[arg(long)]
     pub output: PathBuf,
-    /// Number of play operators.
+    /// Number of play operators (1 … 500).
     #[arg(long, default_value_t = 25)]
     pub n: usize,
-    /// Number of dead-zone operators.
+    /// Number of dead-zone operators (1 … 500).
     #[arg(long, default_value_t = 15)]
     pub m: usize,
     /// Drive voltage column (name, or 1-based index).
@@ -230,6 +231,15 @@ fn positive_seconds(flag: &str, s: Option<f64>, default: f64) -> CliResult<f64> 
 }
 
 pub fn generate(cmd: &GenerateCmd) -> CliResult {
+    let (output, stage, input) = match cmd {
+        GenerateCmd::Sawtooth(a) | GenerateCmd::Multisine(a) => (&a.output, &a.stage, None),
+        GenerateCmd::Drive(a) => (&a.output, &a.stage, Some(a.input.as_path())),
+    };
+    let inputs: Vec<(&str, &Path)> = [("--input", input), ("--config", stage.config.as_deref())]
+        .into_iter()
+        .filter_map(|(f, p)| Some((f, p?)))
+        .collect();
+    refuse_output_over_input(("--output", output), &inputs)?;
     let (rec, output) = match cmd {
         GenerateCmd::Sawtooth(a) => (
             identification_record(
@@ -248,7 +258,6 @@ pub fn generate(cmd: &GenerateCmd) -> CliResult {
             &a.output,
         ),
         GenerateCmd::Drive(a) => {
-            refuse_output_over_input(("--output", &a.output), &[("--input", &a.input)])?;
             let table = read_table(&a.input)?;
             let t = column(&table, &a.time_col, &a.input)?;
             let v = column(&table, &a.input_col, &a.input)?;
@@ -257,6 +266,16 @@ pub fn generate(cmd: &GenerateCmd) -> CliResult {
                     "{}: time column is not increasing at data row {}",
                     a.input.display(),
                     k + 2
+                )));
+            }
+            // The stage is sampled at uniform instants (`replay_voltage`): a column that is
+            // not would come back at other instants than it gave, its voltages interpolated.
+            if let Some((k, dt)) = non_uniform_interval(t) {
+                return Err(CliError::bad_input(format!(
+                    "{}: the time column is not uniformly sampled (data row {} is {dt} s after the one before, the mean interval {} s); resample it first",
+                    a.input.display(),
+                    k + 1,
+                    (t[t.len() - 1] - t[0]) / (t.len() - 1) as f64
                 )));
             }
             // Every gap is integrated: as `generate sawtooth`, at most 100000 s.
@@ -278,6 +297,20 @@ pub fn generate(cmd: &GenerateCmd) -> CliResult {
         output.display()
     );
     Ok(())
+}
+
+/// The first interval of an increasing time column off its mean by more than 0.1 % (rounding
+/// in a written file stays well inside), as (index of the later sample, interval).
+fn non_uniform_interval(t: &[f64]) -> Option<(usize, f64)> {
+    let n = t.len();
+    if n < 3 {
+        return None;
+    }
+    let mean = (t[n - 1] - t[0]) / (n - 1) as f64;
+    t.windows(2)
+        .map(|w| w[1] - w[0])
+        .position(|dt| (dt - mean).abs() > 1e-3 * mean)
+        .map(|k| (k + 1, t[k + 1] - t[k]))
 }
 
 fn fit_json(f: &FitReport) -> serde_json::Value {
@@ -312,6 +345,13 @@ pub fn identify_columns(
 }
 
 pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
+    for (flag, v) in [("--n", a.n), ("--m", a.m)] {
+        if !(1..=MAX_OPERATORS).contains(&v) {
+            return Err(CliError::bad_input(format!(
+                "{flag} {v}: must be within 1 … {MAX_OPERATORS} operators"
+            )));
+        }
+    }
     refuse_output_over_input(("--output", &a.output), &[("--input", &a.input)])?;
     let table = read_table(&a.input)?;
     let v = column(&table, &a.input_col, &a.input)?;
@@ -369,28 +409,28 @@ pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
             Some(d) => format!("modified PI model with {} Duhem operators", d.len()),
             None => "modified PI model".to_string(),
         };
-        println!(
+        outln!(
             "identified a {class} (n = {}, m = {}) from {} samples of {}",
             a.n,
             a.m,
             id.fit.samples,
             a.input.display()
         );
-        println!("  fit on the record:  {}", fit_text(&id.fit, "um"));
+        outln!("  fit on the record:  {}", fit_text(&id.fit, "um"));
         match &id.validation {
-            Some(val) => println!(
+            Some(val) => outln!(
                 "  validation, {} held-out segments (offset removed): RMS {:.3} um ({:.2} % of range), max {:.3} um ({:.2} %)",
                 val.folds, val.rms, val.rms_pct, val.max, val.max_pct
             ),
             // Said, not left out: the user asked for folds and should know none were held out.
-            None if a.folds >= 2 => println!(
+            None if a.folds >= 2 => outln!(
                 "  no validation: the record is too short for {} folds of {} samples each; the search's default settings were used",
                 a.folds,
                 2 * 4 * (a.n + a.m)
             ),
             None => {}
         }
-        println!(
+        outln!(
             "  chosen by validation: first step {}, penalties {:e} (play) and {:e} (dead-zone), {} refinement rounds",
             id.choice.first_step,
             id.choice.lambda_play,
@@ -398,21 +438,22 @@ pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
             id.choice.refine_rounds
         );
         if let Some(alt) = &id.alternative {
-            println!(
+            outln!(
                 "  the other class ({:?}) validates at RMS {:.2} % of range",
-                alt.choice.class, alt.validation.rms_pct
+                alt.choice.class,
+                alt.validation.rms_pct
             );
         }
         if id.start_level != v[0] {
-            println!(
+            outln!(
                 "  the record starts mid-range: its state is rest at {:.3} V, then the first sample",
                 id.start_level
             );
         }
         if let Some(l) = &lin_fit {
-            println!("  linear model, same: {}", fit_text(l, "um"));
+            outln!("  linear model, same: {}", fit_text(l, "um"));
         }
-        println!("  wrote {}", a.output.display());
+        outln!("  wrote {}", a.output.display());
     }
     Ok(())
 }
@@ -458,9 +499,9 @@ pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
                 }
                 print_json(&j);
             } else {
-                println!("predicted {} samples into {}", v.len(), a.output.display());
+                outln!("predicted {} samples into {}", v.len(), a.output.display());
                 if let Some(f) = &fit {
-                    println!("  against column {}: {}", a.measured_col, fit_text(f, "um"));
+                    outln!("  against column {}: {}", a.measured_col, fit_text(f, "um"));
                 }
             }
             Ok(())
@@ -497,7 +538,7 @@ pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
                     "output": a.output.display().to_string()}),
                 );
             } else {
-                println!(
+                outln!(
                     "inverted {} samples into {} (voltage {:.2} … {:.2} V)",
                     x.len(),
                     a.output.display(),
@@ -518,6 +559,14 @@ pub fn report(a: &ReportArgs) -> CliResult {
     let params = a.stage.params()?;
     let train_s = positive_seconds("--train-seconds", Some(a.train_seconds), 10.0)?;
     let test_s = positive_seconds("--test-seconds", Some(a.test_seconds), 20.0)?;
+    let o = IdentifyOptions::default();
+    let min_s = min_record_s(o.n_play, o.n_dead_zone);
+    if train_s < min_s {
+        return Err(CliError::bad_input(format!(
+            "--train-seconds {train_s}: at least {min_s} s (4 samples a weight of the {} operators)",
+            o.n_play + o.n_dead_zone
+        )));
+    }
     let t0 = std::time::Instant::now();
     let evaluate = |class| {
         let opts = IdentifyOptions {
@@ -543,13 +592,13 @@ pub fn report(a: &ReportArgs) -> CliResult {
         print_json(&j);
         return Ok(());
     }
-    println!(
+    outln!(
         "simulated stage ({:?} hysteresis), travel {:.1} um: identified on {:.0} s of the 0.5 Hz sawtooth, tested on a {:.0} s held-out multisine ({:.2} s)",
         a.stage.family, ev.travel_um, train_s, test_s, elapsed_s
     );
-    println!("  % of travel                           modified PI          with Duhem operators   linear");
+    outln!("  % of travel                           modified PI          with Duhem operators   linear");
     let row = |name: &str, pi: &FitReport, ex: &FitReport, lin: &FitReport| {
-        println!(
+        outln!(
             "  {name:<36} RMS {:5.2}  max {:5.2}   RMS {:5.2}  max {:5.2}    RMS {:5.2}  max {:5.2}",
             pi.rms_pct, pi.max_pct, ex.rms_pct, ex.max_pct, lin.rms_pct, lin.max_pct
         )
@@ -561,7 +610,7 @@ pub fn report(a: &ReportArgs) -> CliResult {
         &ev.open_loop_linear,
     );
     if let (Some(vp), Some(ve)) = (&ev.validation, &ext.validation) {
-        println!(
+        outln!(
             "  {:<36} RMS {:5.2}  max {:5.2}   RMS {:5.2}  max {:5.2}    (% of the record's range)",
             format!("validation, {} held-out segments", vp.folds),
             vp.rms_pct,
@@ -582,7 +631,7 @@ pub fn report(a: &ReportArgs) -> CliResult {
         &ext.feedforward_pi,
         &ev.feedforward_linear,
     );
-    println!(
+    outln!(
         "  selected by validation: {}",
         if selected_extended {
             "with Duhem operators"
@@ -590,11 +639,11 @@ pub fn report(a: &ReportArgs) -> CliResult {
             "modified PI"
         }
     );
-    println!(
+    outln!(
         "  open-loop hysteresis (max |x - best linear fit|): {:.2} % of travel",
         ev.open_loop_linear.max_pct
     );
-    println!(
+    outln!(
         "  feedforward max error, linear / model: {:.1}x (modified PI), {:.1}x (with Duhem operators)",
         ev.feedforward_max_ratio, ext.feedforward_max_ratio
     );
