@@ -240,8 +240,14 @@ pub fn run_settings(
         Some(f) => settings::load_toml_patch(f)?,
         None => json!({}),
     };
+    // Each source's values checked on their own, so one a later flag replaces is still named.
+    Settings::default().patched(&patch)?.validate_ranges()?;
     for s in sets {
-        settings::merge(&mut patch, &settings::parse_assignment(s)?);
+        let assignment = settings::parse_assignment(s)?;
+        Settings::default()
+            .patched(&assignment)?
+            .validate_ranges()?;
+        settings::merge(&mut patch, &assignment);
     }
     for (flag, dirs, v) in [
         ("--delay-ms", &["up", "down"][..], delay_ms),
@@ -382,6 +388,25 @@ mod tests {
         assert!(e.to_string().starts_with("up.loss"), "{e}");
         let e = cfg(&[L, "--set", "bogus=1"]).unwrap_err();
         assert!(e.to_string().starts_with("bogus"), "{e}");
+        // A bad value is named even where a later shortcut replaces it, and JSON's missing
+        // NaN does not turn it into the default.
+        for v in ["nan", "inf", "1e300"] {
+            let set = format!("up.delay_ms={v}");
+            let e = cfg(&[L, "--up-delay-ms", "800", "--set", &set]).unwrap_err();
+            assert!(e.to_string().starts_with("up.delay_ms"), "{v}: {e}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        for (text, key) in [
+            ("[up]\ndelay_ms = nan\n", "up.delay_ms"),
+            ("[both]\njitter_ms = inf\n", "both.jitter_ms"),
+            ("[down]\ndelay_ms = 1e300\n", "down.delay_ms"),
+        ] {
+            let f = dir.path().join("s.toml");
+            std::fs::write(&f, text).unwrap();
+            let path = f.display().to_string();
+            let e = cfg(&[L, "--settings", &path, "--delay-ms", "5"]).unwrap_err();
+            assert!(e.to_string().starts_with(key), "{text}: {e}");
+        }
         let e = cfg(&["--link", "tcp/127.0.0.1=tcp/127.0.0.1:1"]).unwrap_err();
         assert!(e.to_string().starts_with("--link"), "{e}");
         let e = cfg(&[]).unwrap_err();

@@ -234,8 +234,9 @@ impl Settings {
         })
     }
 
-    /// Range checks; returns warnings (set but not applicable to some links).
-    pub fn validate(&self, kinds: LinkKinds) -> Result<Vec<String>, SettingsError> {
+    /// Each value's own range, without the rules between keys: what a single `--set` or the
+    /// settings file must pass even where a later flag replaces the value.
+    pub fn validate_ranges(&self) -> Result<(), SettingsError> {
         for (dir, d) in [("up", &self.up), ("down", &self.down)] {
             validate_dir(dir, d)?;
         }
@@ -245,6 +246,20 @@ impl Settings {
                 "udp_idle_timeout_s",
                 format!("must be in (0, 86400] s, got {t}"),
             ));
+        }
+        Ok(())
+    }
+
+    /// Range checks; returns warnings (set but not applicable to some links).
+    pub fn validate(&self, kinds: LinkKinds) -> Result<Vec<String>, SettingsError> {
+        self.validate_ranges()?;
+        for (dir, d) in [("up", &self.up), ("down", &self.down)] {
+            if d.ge_p > 0.0 && d.ge_r == 0.0 {
+                return Err(SettingsError::new(
+                    format!("{dir}.ge_r"),
+                    "must be > 0 when ge_p > 0 (the bad state would never end)",
+                ));
+            }
         }
         let mut warnings = Vec::new();
         for (dir, d) in [("up", &self.up), ("down", &self.down)] {
@@ -284,7 +299,10 @@ fn validate_dir(dir: &str, d: &DirSettings) -> Result<(), SettingsError> {
         } else {
             Err(SettingsError::new(
                 key(k),
-                format!("must be a number in [0, {max}] {unit}, got {v}"),
+                format!(
+                    "must be a number in [0, {max}] {unit}, got {}",
+                    teleop_common::checks::shown(v)
+                ),
             ))
         }
     };
@@ -321,12 +339,6 @@ fn validate_dir(dir: &str, d: &DirSettings) -> Result<(), SettingsError> {
                 format!("probability must be in [0, 1], got {v}"),
             ));
         }
-    }
-    if d.ge_p > 0.0 && d.ge_r == 0.0 {
-        return Err(SettingsError::new(
-            key("ge_r"),
-            "must be > 0 when ge_p > 0 (the bad state would never end)",
-        ));
     }
     if !(1..=MAX_QUEUE_BYTES).contains(&d.queue_bytes) {
         return Err(SettingsError::new(
@@ -376,6 +388,14 @@ pub fn parse_assignment(s: &str) -> Result<Value, SettingsError> {
         )
     };
     let parts: Vec<&str> = key.split('.').collect();
+    // JSON has no NaN or infinity: "nan" would otherwise become a string (or, from TOML,
+    // null, which resets the key to its default).
+    if raw.parse::<f64>().is_ok_and(|v| !v.is_finite()) {
+        return Err(SettingsError::new(
+            key,
+            format!("{raw} is not a finite number"),
+        ));
+    }
     // Bare numbers/bools become JSON numbers/bools; anything else a string.
     let value = match serde_json::from_str::<Value>(raw) {
         Ok(v @ (Value::Number(_) | Value::Bool(_) | Value::String(_))) => v,
@@ -413,7 +433,32 @@ pub fn load_toml_patch(path: &std::path::Path) -> Result<Value, SettingsError> {
     let v: toml::Value = toml::from_str(&text).map_err(|e| {
         SettingsError::new(&key, e.to_string().replace('\n', " ").trim().to_string())
     })?;
+    refuse_non_finite(&v, "")?;
     serde_json::to_value(v).map_err(|e| SettingsError::new(&key, e.to_string()))
+}
+
+/// A NaN or infinity anywhere in a TOML tree, named by its dotted key: JSON has neither, and
+/// the conversion would make it null, which resets the key to its default.
+fn refuse_non_finite(v: &toml::Value, path: &str) -> Result<(), SettingsError> {
+    match v {
+        toml::Value::Float(f) if !f.is_finite() => Err(SettingsError::new(
+            path,
+            format!("{f} is not a finite number"),
+        )),
+        toml::Value::Table(t) => t.iter().try_for_each(|(k, v)| {
+            let p = if path.is_empty() {
+                k.clone()
+            } else {
+                format!("{path}.{k}")
+            };
+            refuse_non_finite(v, &p)
+        }),
+        toml::Value::Array(a) => a
+            .iter()
+            .enumerate()
+            .try_for_each(|(i, v)| refuse_non_finite(v, &format!("{path}[{i}]"))),
+        _ => Ok(()),
+    }
 }
 
 #[cfg(test)]
