@@ -78,6 +78,12 @@ fn shipped_gains_pass_llewellyn_at_the_papers_delay_for_kf_1_and_100() {
         ("--ms=0", "--ms 0: must be positive"),
         ("--bs=-1", "--bs -1: must not be negative"),
         ("--kp=-1", "--kp -1: must be a positive number of µm/rad"),
+        // The config's bounds on the same values: these ran to degenerate results.
+        ("--ks=1e300", "--ks 1e300: beyond ±1e12"),
+        ("--kf=1e300", "--kf 1e300: beyond ±1e12"),
+        ("--bm=1e300", "--bm 1e300: beyond ±1e12"),
+        ("--t1=1e300", "--t1 1e300: beyond ±1e12"),
+        ("--t2=100", "--t2 100: delays must be within 0 … 60 s"),
     ] {
         bad_input(&teleop(dir.path(), &["stability", flag]), needle);
     }

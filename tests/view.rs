@@ -299,6 +299,19 @@ fn services_refuse_durations_past_their_bound_before_starting() {
             vec!["view", "--ws", "127.0.0.1:0", "--link-period", "1e300"],
             "--link-period 1e300",
         ),
+        // A message a period: this busy-looped publishing millions of them.
+        (
+            vec![
+                "view",
+                "--ws",
+                "127.0.0.1:0",
+                "--link-period",
+                "1e-300",
+                "--duration",
+                "1",
+            ],
+            "--link-period 1e-300: at least 0.01 s",
+        ),
     ] {
         let mut all = args.clone();
         all.extend(conn);

@@ -36,10 +36,14 @@ pub struct ViewArgs {
     /// Stop after this many seconds (default: until SIGINT/SIGTERM).
     #[arg(long)]
     pub duration: Option<f64>,
-    /// How often the link channel (round trip, Llewellyn margin) is published (s).
+    /// How often the link channel (round trip, Llewellyn margin) is published (s, 0.01 … 3600).
     #[arg(long, default_value_t = 0.5)]
     pub link_period: f64,
 }
+
+/// The shortest `--link-period` (s): each message redoes the round trip's books, and a
+/// viewer reads at most a screen's refresh rate.
+const MIN_LINK_PERIOD_S: f64 = 0.01;
 
 /// `/teleop/<pair>/master`: the master's message, as it left the master.
 #[derive(Debug, Clone, Copy, Serialize)]
@@ -215,6 +219,13 @@ fn check_args(a: &ViewArgs) -> CliResult<(String, u16)> {
         super::io::seconds("--duration", d, super::io::SERVICE_MAX_S)?;
     }
     super::io::seconds("--link-period", a.link_period, 3600.0)?;
+    // A message a period: 1e-300 s busy-looped publishing millions a second.
+    if a.link_period < MIN_LINK_PERIOD_S {
+        return Err(CliError::bad_input(format!(
+            "--link-period {}: at least {MIN_LINK_PERIOD_S} s",
+            teleop_common::checks::shown(a.link_period)
+        )));
+    }
     ws_address("--ws", &a.ws)
 }
 

@@ -120,6 +120,22 @@ impl TwoPort {
             if !v.is_finite() {
                 return Err(format!("--{k} {v}: not a finite number"));
             }
+            // The configuration's bounds on the same values (checks::MAX_MAGNITUDE, MAX_DELAY_S).
+            if v.abs() > crate::checks::MAX_MAGNITUDE {
+                return Err(format!(
+                    "--{k} {v:e}: beyond ±{:e}, not a physical value in its unit",
+                    crate::checks::MAX_MAGNITUDE
+                ));
+            }
+        }
+        for (k, v) in [("t1", self.t1), ("t2", self.t2)] {
+            if v > crate::checks::MAX_DELAY_S {
+                return Err(format!(
+                    "--{k} {}: delays must be within 0 … {} s",
+                    crate::checks::shown(v),
+                    crate::checks::MAX_DELAY_S
+                ));
+            }
         }
         // As `[master.impedance]` and `[slave.impedance]` require of the same values.
         for (k, v) in [
