@@ -173,7 +173,7 @@ impl PiezoStageParams {
         }
         // A range narrower than this drives no measurable displacement (1e-300 V: "the input
         // is constant" only once identification ran).
-        if !(self.voltage_max_v - self.voltage_min_v >= MIN_VOLTAGE_SPAN_V) {
+        if self.voltage_max_v - self.voltage_min_v < MIN_VOLTAGE_SPAN_V {
             return Err(format!(
                 "voltage_min_v = {}, voltage_max_v = {}: the range must span at least {MIN_VOLTAGE_SPAN_V} V",
                 crate::checks::shown(self.voltage_min_v),
