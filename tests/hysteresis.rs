@@ -651,6 +651,21 @@ fn outputs_never_replace_inputs_and_keep_what_the_file_was() {
             vec!["--record", "r.csv", "--record", "./r.csv"],
             "--record ./r.csv: the same file as --record r.csv",
         ),
+        (
+            "slave-node",
+            vec!["--model", "m.json", "--record", "m.json"],
+            "--record m.json: the same file as --model m.json",
+        ),
+        (
+            "slave-node",
+            vec!["--calibration", "m.json", "--record", "./m.json"],
+            "--record ./m.json: the same file as --calibration m.json",
+        ),
+        (
+            "master-node",
+            vec!["--calibration", "m.json", "--record", "m.json"],
+            "--record m.json: the same file as --calibration m.json",
+        ),
     ] {
         let o = std::process::Command::new(bin(bin_name))
             .args(&args)

@@ -71,6 +71,11 @@ pub fn main() -> ExitCode {
 
 fn run_cli(args: &MasterArgs) -> CliResult {
     let mut cfg = args.node.config()?;
+    if let Some(c) = &args.calibration {
+        for r in &args.node.record {
+            teleop_link::node::refuse_output_over_input(("--record", r), &[("--calibration", c)])?;
+        }
+    }
     args.hardware.apply(&mut cfg.master.driver);
     cfg.validate().map_err(CliError::bad_input)?;
     if cfg.master.driver.kind == DriverKind::Udp

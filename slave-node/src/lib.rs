@@ -97,6 +97,17 @@ pub fn main() -> ExitCode {
 
 fn run_cli(args: &SlaveArgs) -> CliResult {
     let mut cfg = args.node.config()?;
+    // The node's own inputs, beside the shared ones `config` checks.
+    let inputs: Vec<_> = [
+        ("--model", &args.model),
+        ("--calibration", &args.calibration),
+    ]
+    .into_iter()
+    .filter_map(|(f, p)| Some((f, p.as_deref()?)))
+    .collect();
+    for r in &args.node.record {
+        teleop_link::node::refuse_output_over_input(("--record", r), &inputs)?;
+    }
     args.hardware.apply(&mut cfg.slave.driver);
     cfg.validate().map_err(CliError::bad_input)?;
     if cfg.slave.driver.kind == DriverKind::Udp

@@ -117,7 +117,7 @@ pub fn estop_cmd(a: &EstopArgs) -> CliResult {
                     "pair": cfg.link.pair, "connect": connect, "secure": secure,
                     "other_publishers_messages": others}));
             } else {
-                println!(
+                outln!(
                     "teleop estop: {what} confirmed by the slave of pair {:?} after {:.1} ms ({sent} command(s) sent)",
                     cfg.link.pair,
                     after.as_secs_f64() * 1e3
