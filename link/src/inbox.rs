@@ -212,22 +212,24 @@ mod tests {
         assert!(r.take().is_none(), "rejected payloads never reach the loop");
     }
 
+    /// Message `seq` of `session`, encoded.
+    fn msg(session: u64, seq: u64) -> Vec<u8> {
+        use teleop_common::protocol::Message;
+        MasterToSlave::stamped(
+            Stamp {
+                seq,
+                ..Default::default()
+            },
+            session,
+        )
+        .encode()
+    }
+
     /// One session is followed; another one's messages are counted and dropped until the
     /// followed one has been silent for the timeout, then the new one takes over.
     #[test]
     fn one_session_is_followed_until_it_goes_silent() {
-        use teleop_common::protocol::Message;
         let (w, mut r) = inbox::<MasterToSlave>(1_000);
-        let msg = |session, seq| {
-            MasterToSlave::stamped(
-                Stamp {
-                    seq,
-                    ..Default::default()
-                },
-                session,
-            )
-            .encode()
-        };
         w.deliver(&msg(7, 1), 100).unwrap();
         w.deliver(&msg(8, 50), 200).unwrap(); // another publisher, while 7 is live
         w.deliver(&msg(8, 51), 1_000).unwrap(); // 7 silent for 900 ns: still followed
@@ -252,18 +254,7 @@ mod tests {
     /// a silent session followed against a restarted peer.
     #[test]
     fn stale_numbers_neither_evict_the_newest_nor_keep_a_dead_session() {
-        use teleop_common::protocol::Message;
         let (w, mut r) = inbox::<MasterToSlave>(1_000);
-        let msg = |session, seq| {
-            MasterToSlave::stamped(
-                Stamp {
-                    seq,
-                    ..Default::default()
-                },
-                session,
-            )
-            .encode()
-        };
         w.deliver(&msg(7, 5), 100).unwrap();
         w.deliver(&msg(7, 6), 110).unwrap();
         // Replays of 5, and a duplicate of 6, right behind the genuine 6.
