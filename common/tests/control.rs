@@ -7,15 +7,15 @@ use teleop_common::controller::{
     Compensator, FeedforwardModel, MasterController, MasterImpedance, MasterInputs,
     SlaveController, SlaveInputs, SlaveReference, Switching,
 };
-use teleop_common::driver::SlaveSensors;
+use teleop_common::driver::{MasterSensors, SlaveSensors};
 use teleop_common::engage::SlaveMode;
 use teleop_common::hysteresis::{
     DeadZoneSuperposition, LinearModel, ModifiedPi, PlaySuperposition, Units,
 };
 use teleop_common::metrics::Metrics;
 use teleop_common::plant::{MasterDeviceParams, Scenario};
-use teleop_common::protocol::{MasterToSlave, Stamp, FLAG_SLAVE_STREAM_LIVE};
-use teleop_common::side::SlaveSide;
+use teleop_common::protocol::{MasterToSlave, SlaveToMaster, Stamp, FLAG_SLAVE_STREAM_LIVE};
+use teleop_common::side::{MasterSide, SlaveSide};
 use teleop_common::sim::{self, SimOptions, SimOutput};
 use teleop_common::stability::analyze;
 use teleop_common::stage_identification::startup_model;
@@ -975,4 +975,55 @@ fn a_fast_hand_is_still_followed() {
     side.on_master(&m);
     assert_eq!(side.step(1e-4, &s, true).mode, SlaveMode::Engaged);
     assert_eq!(side.implausible_reference_periods(), 0);
+}
+
+fn engaged_slave_msg(f_e_n: f64) -> SlaveToMaster {
+    SlaveToMaster {
+        mode: SlaveMode::Engaged.code(),
+        f_e_n,
+        ..SlaveToMaster::new(Stamp::default())
+    }
+}
+
+/// A force past `max_slave_force_n` is not rendered: the last plausible one fades out, it
+/// is counted, and a plausible force brings feedback back. The motor's limit bounds the
+/// command whatever force is rendered.
+#[test]
+fn the_master_renders_no_implausible_force_and_no_torque_past_the_motors_limit() {
+    let cfg = Config::default();
+    let p = cfg.master_side();
+    let mut m = MasterSide::new(&p);
+    let s = MasterSensors {
+        theta_rad: 0.1,
+        f_h_n: 0.0,
+        estop_pressed: false,
+    };
+    let dt = 1.0 / cfg.master.control.rate_hz;
+    let run = |m: &mut MasterSide, f: f64, periods: usize| {
+        let mut last = None;
+        for _ in 0..periods {
+            m.on_slave(&engaged_slave_msg(f));
+            last = Some(m.step(dt, &s, true));
+        }
+        last.unwrap()
+    };
+    let fade = (cfg.master.control.force_fade_s / dt).ceil() as usize + 2;
+    let t = run(&mut m, 0.05, fade);
+    assert_eq!((t.feedback, t.f_e_d_n), (1.0, 0.05));
+    for f in [1e306, f64::MAX, -p.max_slave_force_n * 1.01] {
+        let t = run(&mut m, f, fade);
+        assert_eq!(t.feedback, 0.0, "{f}");
+        assert_eq!(t.f_e_d_n, 0.05, "the last plausible force is kept: {f}");
+        assert!(t.out.u_n_m.abs() <= p.torque_limit_n_m);
+    }
+    assert_eq!(m.implausible_force_messages(), 3 * fade as u64);
+    assert_eq!(m.torque_limited_periods(), 0);
+    // Plausible but more than the motor gives at this scale: cut to the limit.
+    let f = 0.9 * p.max_slave_force_n;
+    assert!(p.kf * f * p.model.lever_arm_m > p.torque_limit_n_m);
+    let t = run(&mut m, f, fade);
+    assert_eq!((t.feedback, t.f_e_d_n), (1.0, f));
+    assert_eq!(t.out.u_n_m.abs(), p.torque_limit_n_m);
+    assert!(m.torque_limited_periods() > 0);
+    assert_eq!(m.implausible_force_messages(), 3 * fade as u64);
 }
