@@ -274,7 +274,6 @@ pub fn run(
         stop_ramp_limit_s: (st.voltage_max_v - st.voltage_min_v)
             / cfg.slave.control.safe_slew_v_per_s
             + STOP_RAMP_MARGIN_S,
-        stopping_s: None,
         stop: StopReport::default(),
     };
     harness::run(&frame, body, shutdown)
@@ -299,8 +298,7 @@ struct SlaveBody {
     stale_releases: u64,
     /// The longest a stop's ramp may take (s).
     stop_ramp_limit_s: f64,
-    /// Time since the stop was asked for (s), once it was.
-    stopping_s: Option<f64>,
+    /// How the stop went so far (`ramp_s` counts once the side is stopping).
     stop: StopReport,
 }
 
@@ -350,7 +348,7 @@ impl NodeBody for SlaveBody {
                 }
             }
         }
-        let stopping = self.stopping_s.is_some();
+        let stopping = self.side.mode() == SlaveMode::Stopping;
         let tick = match self.hw.read(t.dt_s, t.periods)? {
             // Stopping, the voltage ramps down open loop, with or without a reading.
             Reading::Lost { now: first_period } if !stopping => {
@@ -423,14 +421,10 @@ impl NodeBody for SlaveBody {
             .map_err(|e| e.to_string())?;
         self.side.applied(applied);
         self.stop.final_voltage_v = applied;
-        let done = match &mut self.stopping_s {
-            Some(s) => {
-                *s += t.dt_s;
-                self.stop.ramp_s = *s;
-                self.stop.ramped_down = self.side.ramped_down();
-                self.stop.ramped_down || *s >= self.stop_ramp_limit_s
-            }
-            None => false,
+        let done = stopping && {
+            self.stop.ramp_s += t.dt_s;
+            self.stop.ramped_down = self.side.ramped_down();
+            self.stop.ramped_down || self.stop.ramp_s >= self.stop_ramp_limit_s
         };
         if done || t.index.is_multiple_of(self.publish_every) {
             let (side, sensors) = (&self.side, self.hw.last());
@@ -452,7 +446,6 @@ impl NodeBody for SlaveBody {
 
     fn begin_stop(&mut self) -> bool {
         self.side.begin_stop();
-        self.stopping_s = Some(0.0);
         tracing::info!(
             "stopping: the voltage ramps down from {:.2} V at the safe slew limit, then the node exits (Ctrl-C again to stop at once, the voltage held)",
             self.stop.final_voltage_v
