@@ -1128,7 +1128,9 @@ fn a_stopped_slave_ramps_its_voltage_down_and_a_second_signal_cuts_it_short() {
             .unwrap_or_else(|| panic!("no stopping row: {stop}"));
         let ramp = &rows[first..];
         assert!(ramp.iter().all(|r| r.mode == stopping), "{stop}");
-        for w in rows[first - 1..].windows(2) {
+        // From the first stopping row: the row before is up to a row's worth of engaged ticks
+        // earlier, in which the voltage may still rise.
+        for w in ramp.windows(2) {
             let dv = w[1].command_v - w[0].command_v;
             assert!(dv <= 1e-12, "the voltage rose while stopping");
             // A row is `row_s` apart, the last one a period or more after the one before.
@@ -1149,7 +1151,7 @@ fn a_stopped_slave_ramps_its_voltage_down_and_a_second_signal_cuts_it_short() {
         } else {
             assert_eq!(stop["ramped_down"], true, "{stop}");
             assert_eq!(end_v, v_min, "{stop}");
-            let start_v = rows[first - 1].command_v;
+            let start_v = ramp[0].command_v;
             let ramp_s = stop["ramp_s"].as_f64().unwrap();
             assert!(
                 ramp_s >= (start_v - v_min) / slew - 2.0 * row_s,
