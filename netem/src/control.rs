@@ -17,6 +17,9 @@
 //! body must arrive within [`REQUEST_DEADLINE`] (else 408 and the connection
 //! is closed); heads over [`MAX_HEAD`] get 431, bodies over [`MAX_BODY`] 413,
 //! chunked bodies 411. Each refusal is counted in `GET /stats` → `control`.
+//! After an answer the server closes its side and reads away what the client still
+//! sends (for at most a second; a busy refusal only what has already arrived), so the
+//! connection ends with a FIN, not a reset that could lose the answer.
 //! Shutdown never waits for a handler: the accept loop polls the stop flag,
 //! and a handler ends by its deadline at the latest.
 
@@ -43,6 +46,11 @@ pub const REQUEST_DEADLINE: Duration = Duration::from_secs(3);
 pub const MAX_HANDLERS: usize = 16;
 /// How often the accept loop looks at the stop flag.
 const ACCEPT_POLL: Duration = Duration::from_millis(10);
+/// After its answer a handler reads what the client still sends for at most this long and
+/// this much (a refused body, say) before closing: closing with unread data makes the kernel
+/// reset the connection, and a reset can discard the answer on its way.
+const LINGER: Duration = Duration::from_secs(1);
+const LINGER_BYTES: usize = 1 << 20;
 
 pub(crate) struct Bound {
     pub addr: SocketAddr,
@@ -99,6 +107,11 @@ pub(crate) fn spawn(inner: Arc<Inner>, b: Bound, ready: Ready) -> std::io::Resul
                     503,
                     &error("", "busy: too many control connections, retry"),
                 );
+                // The accept thread does not wait for the client: only what has arrived
+                // is read away (a request sent before the answer, the usual case).
+                let _ = stream.shutdown(std::net::Shutdown::Write);
+                let _ = stream.set_nonblocking(true);
+                drain(&stream, None, MAX_HEAD + MAX_BODY as usize);
                 continue;
             }
             let slot = Slot(active.clone());
@@ -278,6 +291,8 @@ fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
 
 fn serve_connection(inner: &Inner, ready: &Ready, mut s: TcpStream, peer: SocketAddr) {
     let deadline = Instant::now() + REQUEST_DEADLINE;
+    // A client that ran out of time is not waited for again.
+    let mut linger = true;
     match read_request(&mut s, deadline) {
         Ok(req) => {
             inner.control.request();
@@ -288,6 +303,7 @@ fn serve_connection(inner: &Inner, ready: &Ready, mut s: TcpStream, peer: Socket
             if let Some(why) = e.why {
                 inner.control.rejected(why);
                 tracing::debug!("control API: {peer}: {}", e.msg);
+                linger = why != ControlReject::Timeout;
             }
             if let Some(code) = e.status {
                 let _ = s.set_write_timeout(Some(Duration::from_millis(200)));
@@ -296,6 +312,30 @@ fn serve_connection(inner: &Inner, ready: &Ready, mut s: TcpStream, peer: Socket
         }
     }
     let _ = s.shutdown(std::net::Shutdown::Write);
+    if linger {
+        drain(&s, Some(Instant::now() + LINGER), LINGER_BYTES);
+    }
+}
+
+/// Reads and drops what the client sends until it closes, an error, `max` bytes, or
+/// `deadline` (`None`: a non-blocking stream, read until nothing more has arrived).
+fn drain(mut s: &TcpStream, deadline: Option<Instant>, max: usize) {
+    let mut chunk = [0u8; 4096];
+    let mut read = 0;
+    while read < max {
+        if let Some(d) = deadline {
+            let left = d.saturating_duration_since(Instant::now());
+            if left.is_zero() || s.set_read_timeout(Some(left)).is_err() {
+                return;
+            }
+        }
+        match s.read(&mut chunk) {
+            Ok(0) => return,
+            Ok(n) => read += n,
+            Err(e) if e.kind() == ErrorKind::Interrupted => {}
+            Err(_) => return,
+        }
+    }
 }
 
 fn reason(code: u16) -> &'static str {

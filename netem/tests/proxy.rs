@@ -719,3 +719,46 @@ fn control_api_is_not_stalled_by_slow_or_hostile_clients() {
     assert!(t.elapsed() < Duration::from_secs(1), "{:?}", t.elapsed());
     drop(hogs);
 }
+
+/// A request refused while its body is still arriving (over the size limit) is answered and
+/// not reset: the server closes its side after the answer and reads the rest away, since
+/// closing with unread data makes the kernel reset the connection, and a reset can discard
+/// the answer on its way (the client then sees ECONNRESET, not the 413).
+#[test]
+fn a_refused_request_still_gets_its_answer() {
+    let _serial = serial();
+    let p = proxy("tcp", tcp_echo(), json!({}), true);
+    let addr = p.control_addr().unwrap();
+    let refused = |head: &[u8]| {
+        let mut s = TcpStream::connect(addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        s.write_all(head).unwrap();
+        // The body goes on arriving after the answer: 256 KiB in pieces.
+        let piece = vec![b'x'; 16 * 1024];
+        let mut sent = 0;
+        for _ in 0..16 {
+            if s.write_all(&piece).is_err() {
+                break;
+            }
+            sent += 1;
+            thread::sleep(Duration::from_millis(2));
+        }
+        // The reset, if any, has arrived by now.
+        thread::sleep(Duration::from_millis(100));
+        let mut out = Vec::new();
+        let r = s.read_to_end(&mut out);
+        let err = r.err().map(|e| e.kind());
+        (String::from_utf8_lossy(&out).into_owned(), err, sent)
+    };
+    for round in 0..5 {
+        let (out, err, sent) =
+            refused(b"PATCH /settings HTTP/1.1\r\nContent-Length: 99999999999\r\n\r\n");
+        assert!(
+            out.starts_with("HTTP/1.1 413") && err.is_none(),
+            "round {round}: {out:?} {err:?}"
+        );
+        // No reset: the rest of the request could be sent (and was read away).
+        assert_eq!(sent, 16, "round {round}: the server reset the connection");
+    }
+    p.shutdown();
+}
