@@ -367,6 +367,15 @@ impl Config {
                 self.link.exchange_rate_hz, s.control.rate_hz
             ));
         }
+        // Each side's stream is live while its newest message is younger than the timeout.
+        if 1.0 / self.link.exchange_rate_hz >= self.engage.stale_timeout_s {
+            return Err(format!(
+                "link.exchange_rate_hz = {}: a message every {} s, not within engage.stale_timeout_s = {} s: the link would count as stale between two messages",
+                crate::checks::shown(self.link.exchange_rate_hz),
+                crate::checks::shown(1.0 / self.link.exchange_rate_hz),
+                crate::checks::shown(self.engage.stale_timeout_s)
+            ));
+        }
         if s.control.rate_hz < m.control.rate_hz {
             return Err(format!(
                 "slave.control.rate_hz = {} is below master.control.rate_hz = {}: the slave loop must be the faster one",
@@ -593,6 +602,14 @@ mod tests {
             e.contains("slave.control.rate_hz = 1e9: must be within"),
             "{e}"
         );
+        // 1e-300 Hz divided the slave's rate (1e304 ticks) and was never sent.
+        let e = Config::from_toml("[link]\nexchange_rate_hz = 1e-300\n").unwrap_err();
+        assert!(
+            e.contains("link.exchange_rate_hz = 1e-300") && e.contains("stale"),
+            "{e}"
+        );
+        let e = Config::from_toml("[link]\nexchange_rate_hz = 4\n").unwrap_err();
+        assert!(e.contains("engage.stale_timeout_s = 0.25"), "{e}");
         let e = Config::from_toml("[slave.stage]\nsubstep_s = 1e-300\n").unwrap_err();
         assert!(
             e.contains("slave.stage.substep_s = 1e-300: at least"),
