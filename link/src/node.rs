@@ -15,9 +15,11 @@ use teleop_common::stability::StabilizerKind;
 
 use crate::mcap_record::Attachment;
 
-/// The longest `--duration` of a node (s): about 31 years, as for `teleop router` and `view`.
-const DURATION_MAX_S: f64 = 1e9;
 use crate::recorder::RunInfo;
+
+/// The longest `--duration` of a node or service (s): about 31 years; without the flag it
+/// runs until stopped. `teleop router`, `view` and `estop` take the same bound.
+pub const DURATION_MAX_S: f64 = 1e9;
 
 /// Flags both nodes take.
 #[derive(Debug, Clone, Args)]
@@ -333,6 +335,26 @@ pub fn check_output_path(flag: &str, path: &Path) -> CliResult {
         Ok(_) => Err(bad(format!("{} is not a folder", dir.display()))),
         Err(e) => Err(bad(format!("folder {}: {e}", dir.display()))),
     }
+}
+
+/// The file a write to `path` lands in: through its symbolic links, as `File::create` goes,
+/// including a dangling one (its file is created; the link stays).
+pub fn write_target(path: &Path) -> PathBuf {
+    if let Ok(p) = std::fs::canonicalize(path) {
+        return p;
+    }
+    let mut p = path.to_path_buf();
+    // As many links as the kernel follows (ELOOP beyond).
+    for _ in 0..40 {
+        let Ok(link) = std::fs::read_link(&p) else {
+            break;
+        };
+        p = match p.parent() {
+            Some(dir) if link.is_relative() => dir.join(link),
+            _ => link,
+        };
+    }
+    p
 }
 
 /// Whether two paths name the same file: by device and inode where both exist, else (outputs

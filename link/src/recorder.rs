@@ -144,7 +144,7 @@ type Place = Option<(tempfile::TempPath, PathBuf)>;
 /// followed, so the file it points to is replaced), or a device, FIFO or other non-regular
 /// file itself, opened for writing as `File::create` would.
 fn stage(path: &Path) -> std::io::Result<(File, Place)> {
-    let target = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
+    let target = crate::node::write_target(path);
     let existing = std::fs::metadata(&target).ok();
     if existing.as_ref().is_some_and(|m| !m.is_file()) {
         return Ok((File::options().write(true).open(&target)?, None));
@@ -595,6 +595,38 @@ mod tests {
         let mode = std::fs::metadata(&path).unwrap().permissions().mode();
         assert_eq!(mode & 0o777, 0o640);
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    /// A `--record` that is a symbolic link records into the file it points to, a dangling
+    /// one too (a `latest.csv` pointing at the next run's file): the link stays a link.
+    #[test]
+    fn a_symbolic_link_records_into_its_file_and_stays() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir(dir.path().join("runs")).unwrap();
+        let (live, dangling) = (dir.path().join("live.csv"), dir.path().join("latest.csv"));
+        std::fs::write(dir.path().join("runs/a.csv"), "old\n").unwrap();
+        std::os::unix::fs::symlink("runs/a.csv", &live).unwrap();
+        std::os::unix::fs::symlink("runs/b.csv", &dangling).unwrap();
+        let (mut sink, rec) =
+            start::<SlaveRecord>(&[live.clone(), dangling.clone()], 1024, RunInfo::default())
+                .unwrap();
+        sink.push(SlaveRecord::default());
+        let s = rec.finish();
+        assert!(s.complete && s.rows == 1, "{s:?}");
+        for (link, file) in [(&live, "runs/a.csv"), (&dangling, "runs/b.csv")] {
+            let meta = std::fs::symlink_metadata(link).unwrap();
+            assert!(
+                meta.file_type().is_symlink(),
+                "{} was replaced",
+                link.display()
+            );
+            let text = std::fs::read_to_string(dir.path().join(file)).unwrap();
+            assert_eq!(parse_slave(&text).unwrap().len(), 1, "{file}");
+        }
+        assert_eq!(
+            std::fs::read_dir(dir.path().join("runs")).unwrap().count(),
+            2
+        );
     }
 
     /// A full disk (/dev/full): the writer stops at the first error, logs it, and the rows that

@@ -42,19 +42,7 @@ impl Staged {
     /// that goes by the extension needs it).
     pub fn new(path: &Path, suffix: &str) -> CliResult<Staged> {
         let fail = |e| io_error(path, e);
-        let is_link = std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink());
-        let target = if is_link {
-            // A dangling link names the file to create: one hop, relative to the link's folder.
-            match std::fs::canonicalize(path) {
-                Ok(t) => t,
-                Err(_) => {
-                    let t = std::fs::read_link(path).map_err(fail)?;
-                    path.parent().unwrap_or(Path::new(".")).join(t)
-                }
-            }
-        } else {
-            path.to_path_buf()
-        };
+        let target = teleop_link::node::write_target(path);
         let dir = match target.parent() {
             Some(d) if !d.as_os_str().is_empty() => d,
             _ => Path::new("."),
@@ -128,9 +116,8 @@ pub fn seconds(flag: &str, s: f64, max_s: f64) -> CliResult<std::time::Duration>
     Ok(std::time::Duration::from_secs_f64(s))
 }
 
-/// The longest `--duration` of a service (s): about 31 years; without the flag it runs until
-/// stopped.
-pub const SERVICE_MAX_S: f64 = 1e9;
+/// The longest `--duration` of a service (s): the nodes' bound.
+pub use teleop_link::node::DURATION_MAX_S as SERVICE_MAX_S;
 
 /// Prints one JSON object on stdout.
 pub fn print_json(value: &serde_json::Value) {
