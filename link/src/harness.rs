@@ -78,6 +78,9 @@ where
     /// Ticks before this one.
     pub index: u64,
     pub now_ns: u64,
+    /// How late this tick started against the loop's schedule (ns): the host's share of a
+    /// reaction time measured from `now_ns`.
+    pub late_ns: u64,
     /// Time since the loop started (s).
     pub t_s: f64,
     /// The peer's newest message, when one newer than the last accepted arrived.
@@ -279,6 +282,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                     dt_s: dt * tick.periods as f64,
                     index: tick.index,
                     now_ns,
+                    late_ns: now_ns.saturating_sub(tick.deadline_ns),
                     t_s: (now_ns - t0) as f64 * 1e-9,
                     peer,
                     peer_fresh: stream.fresh(now_ns, timeout_ns),

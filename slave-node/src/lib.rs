@@ -64,6 +64,9 @@ pub struct SlaveSummary {
     /// period that latched it (s).
     pub estops: u64,
     pub estop_reaction_max_s: Option<f64>,
+    /// How late against the loop's schedule the period behind `estop_reaction_max_s` started
+    /// (s): the host's share of that reaction, the rest is the wait for the next period.
+    pub estop_reaction_late_s: Option<f64>,
     /// E-stop releases not acted on: their sender was first heard before the newest stop.
     pub stale_releases: u64,
     /// Control periods whose master reference was past `engage.max_reference_speed_um_s` or
@@ -269,6 +272,7 @@ pub fn run(
         estop_rx_ns: None,
         estops: 0,
         estop_reaction_max_s: None,
+        estop_reaction_late_s: None,
         estop_arbiter: EstopArbiter::default(),
         stale_releases: 0,
         stop_ramp_limit_s: (st.voltage_max_v - st.voltage_min_v)
@@ -294,6 +298,7 @@ struct SlaveBody {
     estop_rx_ns: Option<u64>,
     estops: u64,
     estop_reaction_max_s: Option<f64>,
+    estop_reaction_late_s: Option<f64>,
     estop_arbiter: EstopArbiter,
     stale_releases: u64,
     /// The longest a stop's ramp may take (s).
@@ -397,8 +402,10 @@ impl NodeBody for SlaveBody {
                         .take()
                         .map(|rx| t.now_ns.saturating_sub(rx) as f64 * 1e-9);
                     if let Some(r) = reaction {
-                        self.estop_reaction_max_s =
-                            Some(self.estop_reaction_max_s.map_or(r, |m: f64| m.max(r)));
+                        if self.estop_reaction_max_s.is_none_or(|m| r > m) {
+                            self.estop_reaction_max_s = Some(r);
+                            self.estop_reaction_late_s = Some(t.late_ns as f64 * 1e-9);
+                        }
                     }
                     tracing::warn!(
                         "E-stop latched{}: the voltage ramps down at the safe slew limit",
@@ -472,6 +479,7 @@ impl NodeBody for SlaveBody {
             safe_entries: self.safe_entries,
             estops: self.estops,
             estop_reaction_max_s: self.estop_reaction_max_s,
+            estop_reaction_late_s: self.estop_reaction_late_s,
             implausible_reference_periods: self.side.implausible_reference_periods(),
             stale_releases: self.stale_releases,
             stop: self.stop,
