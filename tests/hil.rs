@@ -815,6 +815,28 @@ fn calibrate_aborts_outside_the_limits_and_ramps_the_voltage_down() {
         plan.contains("torque PRBS") && plan.contains("26.0 s"),
         "{plan}"
     );
+    // With --json, the same plans as one object each.
+    for (role, kind, duration_s) in [
+        ("slave", "small-signal PRBS", None),
+        ("master", "torque PRBS", Some(26.0)),
+    ] {
+        let out = crate::util::ok(&teleop(
+            d,
+            &["calibrate", "--role", role, "--dry-run", "--json"],
+        ));
+        let v: serde_json::Value =
+            serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"));
+        let phases = v["phases"].as_array().unwrap();
+        assert!(phases.iter().any(|p| p["kind"] == kind), "{v}");
+        let total = v["duration_s"].as_f64().unwrap();
+        let last = phases.last().unwrap();
+        let end = last["start_s"].as_f64().unwrap() + last["duration_s"].as_f64().unwrap();
+        assert!((end - total).abs() < 1e-6, "{v}");
+        if let Some(want) = duration_s {
+            assert!((total - want).abs() < 0.05, "{v}");
+        }
+        assert_eq!(v["role"], role);
+    }
 }
 
 /// Waits up to 120 s for the master's task to end, stops the slave (15 s), then reads both

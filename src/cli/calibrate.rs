@@ -51,7 +51,7 @@ pub struct CalibrateArgs {
     /// Print the plan (phases, durations, voltage ranges) and exit without driving anything.
     #[arg(long)]
     pub dry_run: bool,
-    /// Print the calibration as JSON on stdout.
+    /// Print the calibration (with --dry-run: the plan) as JSON on stdout.
     #[arg(long)]
     pub json: bool,
 }
@@ -109,7 +109,22 @@ pub fn calibrate_cmd(a: &CalibrateArgs) -> CliResult {
     if a.dry_run {
         let plan = Plan::new(p, range, range.0, rate)
             .map_err(|e| CliError::bad_input(format!("[calibration]: {e}")))?;
-        print!("{}", plan_text(&plan, rate));
+        if a.json {
+            let phases = (0..plan.phases.len()).map(|i| {
+                let ph = &plan.phases[i];
+                let (lo, hi) = ph.v_range();
+                serde_json::json!({
+                    "kind": kind_name(&plan, i),
+                    "start_s": ph.start_s,
+                    "duration_s": ph.duration_s,
+                    "voltage_min_v": lo,
+                    "voltage_max_v": hi,
+                })
+            });
+            print_plan_json("slave", rate, plan.duration_s(), plan.ticks(), phases);
+        } else {
+            print!("{}", plan_text(&plan, rate));
+        }
         return Ok(());
     }
     let (rig, output, record) = a.rig_output_record()?;
@@ -283,6 +298,23 @@ fn kind_name(plan: &Plan, phase: usize) -> &'static str {
 }
 
 /// The plan as `--dry-run` prints it.
+/// `--dry-run --json`: the plan as one JSON object.
+fn print_plan_json(
+    role: &str,
+    rate_hz: f64,
+    duration_s: f64,
+    periods: usize,
+    phases: impl Iterator<Item = serde_json::Value>,
+) {
+    print_json(&serde_json::json!({
+        "role": role,
+        "rate_hz": rate_hz,
+        "duration_s": duration_s,
+        "control_periods": periods,
+        "phases": phases.collect::<Vec<_>>(),
+    }));
+}
+
 fn plan_text(plan: &Plan, rate: f64) -> String {
     let mut s = String::new();
     let _ = writeln!(
@@ -458,7 +490,19 @@ fn calibrate_master(a: &CalibrateArgs) -> CliResult {
     let plan = MasterPlan::new(p, cfg.master.device.torque_limit_n_m, rate)
         .map_err(|e| CliError::bad_input(format!("[calibration.master]: {e}")))?;
     if a.dry_run {
-        print!("{}", master_plan_text(&plan, rate));
+        if a.json {
+            let phases = plan.phases.iter().map(|ph| {
+                serde_json::json!({
+                    "kind": ph.kind.name(),
+                    "start_s": ph.start_s,
+                    "duration_s": ph.duration_s,
+                    "torque_amplitude_n_m": ph.amplitude_n_m,
+                })
+            });
+            print_plan_json("master", rate, plan.duration_s(), plan.ticks(), phases);
+        } else {
+            print!("{}", master_plan_text(&plan, rate));
+        }
         return Ok(());
     }
     let (rig, output, record) = a.rig_output_record()?;
