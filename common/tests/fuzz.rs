@@ -1,6 +1,6 @@
 //! Fuzz targets for every decoder that takes bytes from outside: the master ↔ slave messages
 //! and the E-stop command (Zenoh), the four hardware-in-the-loop packets (UDP), the
-//! configuration file and the hysteresis model file. Inputs are structured: exact-length
+//! configuration file, the hysteresis model file and the calibration file. Inputs are structured: exact-length
 //! buffers with valid headers and random bodies, valid messages with bits flipped, truncated
 //! and extended ones, and valid files with their numbers, keys and lines mutated; plus plain
 //! random bytes. A decoder may refuse anything, but must never panic, and what it accepts must
@@ -13,6 +13,7 @@
 use std::io::Write;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+use teleop_common::calibration::CalibrationFile;
 use teleop_common::config::Config;
 use teleop_common::hil_packet::{
     self, MasterCommandPacket, MasterSensorPacket, SlaveCommandPacket, SlaveSensorPacket,
@@ -265,4 +266,106 @@ fn fuzz_model_file() {
             }
         });
     report("model file", &N);
+}
+
+/// The calibration files a node reads (`slave-node --calibration`, `master-node
+/// --calibration`): what is accepted applies to the configuration without a panic, and what
+/// the configuration then accepts is valid; an accepted file writes back as itself. The two
+/// seeds were written by `teleop calibrate --role slave|master` against `teleop plant serve`.
+#[test]
+fn fuzz_calibration_file() {
+    static N: AtomicU64 = AtomicU64::new(0);
+    static ACCEPTED: AtomicU64 = AtomicU64::new(0);
+    let seeds = [
+        include_str!("data/calibration-slave.json"),
+        include_str!("data/calibration-master.json"),
+    ];
+    for s in seeds {
+        assert!(CalibrationFile::from_json(s).is_ok(), "a seed is refused");
+    }
+    bolero::check!()
+        .with_type::<(Vec<(u16, u8)>, String, bool, bool)>()
+        .for_each(|(ops, junk, raw, master)| {
+            N.fetch_add(1, Ordering::Relaxed);
+            let text = if *raw {
+                junk.clone()
+            } else {
+                mutate_json(seeds[usize::from(*master)], ops, junk)
+            };
+            let Ok(file) = CalibrationFile::from_json(&text) else {
+                return;
+            };
+            ACCEPTED.fetch_add(1, Ordering::Relaxed);
+            assert_eq!(
+                CalibrationFile::from_json(&file.to_json()).as_ref(),
+                Ok(&file)
+            );
+            let mut cfg = Config::default();
+            if let Ok(s) = file.slave() {
+                s.apply(&mut cfg.slave.nominal, &mut cfg.slave.control);
+            }
+            if let Ok(m) = file.master() {
+                m.apply(&mut cfg.master.nominal);
+            }
+            if cfg.validate().is_ok() {
+                // What a node would then run with: its sides build.
+                let _ = cfg.slave_side();
+                let _ = cfg.sim_slave();
+            }
+        });
+    report("calibration file", &N);
+    // Mutated files past the parser and the checks, so the target reaches `apply`.
+    eprintln!(
+        "fuzz calibration file: {} accepted",
+        ACCEPTED.load(Ordering::Relaxed)
+    );
+}
+
+/// Mutates a JSON file's values: `ops` pick leaves (numbers, strings, booleans, nulls) and
+/// replace them (0, −1, 1e308, a subnormal, 1e9, 0.5, a string, an array, null, fuzzer text)
+/// or drop them from their object.
+fn mutate_json(text: &str, ops: &[(u16, u8)], junk: &str) -> String {
+    use serde_json::{json, Value};
+    fn leaves(v: &Value, at: String, out: &mut Vec<String>) {
+        match v {
+            Value::Object(m) => m
+                .iter()
+                .for_each(|(k, x)| leaves(x, format!("{at}/{k}"), out)),
+            Value::Array(a) => a
+                .iter()
+                .enumerate()
+                .for_each(|(i, x)| leaves(x, format!("{at}/{i}"), out)),
+            _ => out.push(at),
+        }
+    }
+    let mut v: Value = serde_json::from_str(text).expect("a seed is JSON");
+    for &(at, op) in ops {
+        let mut paths = Vec::new();
+        leaves(&v, String::new(), &mut paths);
+        if paths.is_empty() {
+            break;
+        }
+        let path = &paths[at as usize % paths.len()];
+        let values = [
+            json!(0),
+            json!(-1),
+            json!(1e308),
+            json!(-1e-320),
+            json!(1e9),
+            json!(0.5),
+            json!("x"),
+            json!([]),
+            Value::Null,
+            json!(junk),
+        ];
+        if op as usize >= values.len() * 20 {
+            let (parent, key) = path.rsplit_once('/').unwrap_or(("", path));
+            if let Some(Value::Object(m)) = v.pointer_mut(parent) {
+                m.remove(key);
+            }
+        } else if let Some(x) = v.pointer_mut(path) {
+            *x = values[op as usize % values.len()].clone();
+        }
+    }
+    v.to_string()
 }
