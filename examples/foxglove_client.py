@@ -82,6 +82,17 @@ def main() -> int:
             body = frame[13:]
             msg = json.loads(body) if enc == "json" else body.hex()
             print(json.dumps({"topic": topic, "log_time_ns": log_time, "message": msg}), flush=True)
+        # Stop the streams and read what is in flight before closing: with the client's
+        # queue of unread messages full it stops reading, misses the server's answer to its
+        # close, and waits out the close timeout (10 s).
+        if by_sub:
+            ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": list(by_sub)}))
+            quiet_by = time.monotonic() + 2.0
+            try:
+                while time.monotonic() < quiet_by:
+                    ws.recv(timeout=0.1)
+            except TimeoutError:
+                pass
         missing = [t for t in a.topic if t not in channels]
         if missing:
             print(f"not advertised: {missing}; the server has {sorted(channels)}", file=sys.stderr)

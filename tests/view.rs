@@ -95,7 +95,7 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
     assert!(engaged, "the teleoperator never engaged");
 
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/foxglove_client.py");
-    let out = std::process::Command::new("python3")
+    let mut client = std::process::Command::new("python3")
         .arg(&script)
         .arg(&ws)
         .args([
@@ -105,14 +105,34 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
             "/teleop/pair1/master",
         ])
         .args(["--count", "2000", "--seconds", "20"])
-        .output()
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
         .unwrap();
+    // Line by line: how long after its last message the client took to exit (its stdout
+    // closes then) is the close handshake, which waited out a 10 s timeout once.
+    let mut stdout = std::io::BufReader::new(client.stdout.take().unwrap());
+    let (mut text, mut last_line_at) = (String::new(), std::time::Instant::now());
+    loop {
+        let n = std::io::BufRead::read_line(&mut stdout, &mut text).unwrap();
+        if n == 0 {
+            break;
+        }
+        last_line_at = std::time::Instant::now();
+    }
+    let closing = last_line_at.elapsed();
+    eprintln!("foxglove_client.py exited {closing:?} after its last message");
+    let out = client.wait_with_output().unwrap();
+    assert!(
+        closing < Duration::from_secs(5),
+        "foxglove_client.py took {closing:?} to exit after its last message"
+    );
     assert!(
         out.status.success(),
         "foxglove_client.py failed: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+    let lines: Vec<serde_json::Value> = text
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
