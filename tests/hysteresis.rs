@@ -781,7 +781,28 @@ fn outputs_never_replace_inputs_and_keep_what_the_file_was() {
         "identify", "--input", "saw.csv", "--output", "f.json", "--folds", "100000",
     ]));
     assert!(
-        text.contains("no validation: the record is too short for 100000 folds"),
+        text.contains("no validation: 100000 folds of 320 rows each")
+            && text.contains("however long the record (--folds 18 or fewer would validate)"),
+        "{text}"
+    );
+    // n + m = 200 needs 8 000 rows for 5 folds, more than the search keeps of any record
+    // (it said a 100 s record was too short).
+    let text = ok(&out(&[
+        "identify", "--input", "saw.csv", "--output", "f.json", "--n", "100", "--m", "100",
+    ]));
+    assert!(
+        text.contains("5 folds of 1600 rows each")
+            && text.contains("(--folds 3 or fewer would validate)")
+            && text.contains("the defaults: first step"),
+        "{text}"
+    );
+    let text = ok(&out(&[
+        "identify", "--input", "saw.csv", "--output", "f.json", "--n", "100", "--m", "100",
+        "--folds", "3",
+    ]));
+    // Three folds would fit the search, not this 3 s record.
+    assert!(
+        text.contains("the record is too short for 3 folds of 1600 samples each"),
         "{text}"
     );
 }

@@ -8,7 +8,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use serde_json::json;
 use teleop_common::hysteresis::{
     identify, prefers_extended, start_level, ClassChoice, FitReport, Identified, IdentifyOptions,
-    LinearModel, ModifiedPi, OffsetMode, Validation, MAX_OPERATORS,
+    LinearModel, ModifiedPi, OffsetMode, Validation, MAX_OPERATORS, MAX_ROWS,
 };
 use teleop_common::plant::{HysteresisFamily, PiezoStageParams};
 use teleop_common::stage_identification::{evaluate_on_stage, min_record_s};
@@ -423,15 +423,36 @@ pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
                 val.folds, val.rms, val.rms_pct, val.max, val.max_pct
             ),
             // Said, not left out: the user asked for folds and should know none were held out.
-            None if a.folds >= 2 => outln!(
-                "  no validation: the record is too short for {} folds of {} samples each; the search's default settings were used",
-                a.folds,
-                2 * 4 * (a.n + a.m)
-            ),
+            None if a.folds >= 2 => {
+                let per_fold = 2 * 4 * (a.n + a.m);
+                if a.folds.saturating_mul(per_fold) > MAX_ROWS {
+                    // The design's rows are capped: a longer record would not help.
+                    let max_folds = MAX_ROWS / per_fold;
+                    let instead = if max_folds >= 2 {
+                        format!("--folds {max_folds} or fewer would validate")
+                    } else {
+                        format!("n + m ≤ {} would validate on 2 folds", MAX_ROWS / 16)
+                    };
+                    outln!(
+                        "  no validation: {} folds of {per_fold} rows each (8 a weight) do not fit the search's {MAX_ROWS} rows, however long the record ({instead}); the search's default settings were used",
+                        a.folds
+                    )
+                } else {
+                    outln!(
+                        "  no validation: the record is too short for {} folds of {per_fold} samples each; the search's default settings were used",
+                        a.folds
+                    )
+                }
+            }
             None => {}
         }
         outln!(
-            "  chosen by validation: first step {}, penalties {:e} (play) and {:e} (dead-zone), {} refinement rounds",
+            "  {}: first step {}, penalties {:e} (play) and {:e} (dead-zone), {} refinement rounds",
+            if id.validation.is_some() {
+                "chosen by validation"
+            } else {
+                "the defaults"
+            },
             id.choice.first_step,
             id.choice.lambda_play,
             id.choice.lambda_dead_zone,

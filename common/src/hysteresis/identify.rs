@@ -207,6 +207,19 @@ pub enum IdentifyError {
     BadOrder { n: usize, m: usize },
 }
 
+/// How many folds the search validates on for a record of `samples` samples with `n` play and
+/// `m` dead-zone operators: `folds`, or 1 (no validation) when a fold's training rows would not
+/// fit the weights comfortably. Each fold needs 2 × 4 (n + m) of the design's rows, and the
+/// design keeps at most [`MAX_ROWS`], however long the record: with 5 folds, n + m ≤ 150.
+fn validation_folds(samples: usize, n: usize, m: usize, folds: usize) -> usize {
+    let rows = samples.div_ceil(samples.div_ceil(MAX_ROWS).max(1));
+    if folds >= 2 && rows >= folds * 2 * 4 * (n + m) {
+        folds
+    } else {
+        1
+    }
+}
+
 /// The most operators of each family (`n`, `m`): the design keeps at most [`MAX_ROWS`] rows,
 /// which must be 4 per weight, so more would fit fewer rows than weights (and the Grams grow
 /// with the square: `--n 100000` exhausted the memory).
@@ -379,13 +392,7 @@ fn identify_on_pool(
     };
     let start_u = estimate_start(&rec, needed);
     let stride = input.len().div_ceil(MAX_ROWS);
-    let rows = input.len().div_ceil(stride);
-    // Each fold's training rows must still fit the weights comfortably.
-    let folds = if opts.folds >= 2 && rows >= opts.folds * 2 * needed {
-        opts.folds
-    } else {
-        1
-    };
+    let folds = validation_folds(input.len(), n, m, opts.folds);
     let with_duhem = opts.class != ClassChoice::Pi;
     let design = Design::build(
         &rec.u, output, &rec.r, start_u, m, with_duhem, 0, stride, folds,
