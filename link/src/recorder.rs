@@ -6,8 +6,10 @@
 //! survives SIGINT/SIGTERM whole.
 //!
 //! No file is touched before every one is open, and none is replaced before the run starts:
-//! each recording is written to a temporary file in its target's folder (a device such as
-//! /dev/full is written in place), and all of them are renamed over their targets together
+//! each recording is written to a new file in its target's folder, unnamed until placed
+//! (`O_TMPFILE`, so a killed process leaves nothing behind; a named temporary file where the
+//! file system has no unnamed ones; a device such as /dev/full is written in place), and
+//! all of them are put in their targets' places together
 //! when the first row arrives (or, if none does, when the recorder stops). A bad second
 //! `--record` path then leaves the first file as it was, while from the first row on the rows
 //! go to the file under its own name, so a failure mid-run (disk full: the recording is kept,
@@ -136,42 +138,119 @@ pub fn start<R: Row>(
     ))
 }
 
-/// A temporary file to rename over the target (`None`: the target is written in place).
-type Place = Option<(tempfile::TempPath, PathBuf)>;
+/// Where a staged recording goes when the run starts.
+enum Place {
+    /// Written in place (a device, a FIFO), or already placed.
+    Itself,
+    /// An unnamed file in the target's folder (Linux `O_TMPFILE`; a duplicate of the
+    /// writer's descriptor): it gets a name only when placed, so a process killed before its
+    /// first row leaves nothing behind.
+    Unnamed(File, PathBuf),
+    /// A named temporary file beside the target, where the folder's file system has no
+    /// unnamed files.
+    Named(tempfile::TempPath, PathBuf),
+}
 
-/// The file to write `path`'s recording to, and where to rename it when the run starts: a
-/// temporary file beside the target (an existing target's permissions kept; a symbolic link
+/// The file to write `path`'s recording to, and where to put it when the run starts: a new
+/// file in the target's folder (an existing target's permissions kept; a symbolic link
 /// followed, so the file it points to is replaced), or a device, FIFO or other non-regular
 /// file itself, opened for writing as `File::create` would.
 fn stage(path: &Path) -> std::io::Result<(File, Place)> {
     let target = crate::node::write_target(path);
     let existing = std::fs::metadata(&target).ok();
     if existing.as_ref().is_some_and(|m| !m.is_file()) {
-        return Ok((File::options().write(true).open(&target)?, None));
+        return Ok((File::options().write(true).open(&target)?, Place::Itself));
     }
     let dir = match target.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
     };
-    use std::os::unix::fs::PermissionsExt;
-    let tmp = tempfile::Builder::new()
-        .prefix(".rec")
-        .permissions(std::fs::Permissions::from_mode(0o666))
-        .tempfile_in(dir)?;
+    use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+    let unnamed = File::options()
+        .write(true)
+        .custom_flags(libc::O_TMPFILE)
+        .mode(0o666)
+        .open(dir);
+    let (file, place) = match unnamed.and_then(|f| Ok((f.try_clone()?, f))) {
+        Ok((file, kept)) => (file, Place::Unnamed(kept, target)),
+        Err(_) => {
+            let tmp = tempfile::Builder::new()
+                .prefix(".rec")
+                .permissions(std::fs::Permissions::from_mode(0o666))
+                .tempfile_in(dir)?;
+            let (file, tmp_path) = tmp.into_parts();
+            (file, Place::Named(tmp_path, target))
+        }
+    };
     if let Some(m) = existing {
-        tmp.as_file().set_permissions(m.permissions())?;
+        file.set_permissions(m.permissions())?;
     }
-    let (file, tmp_path) = tmp.into_parts();
-    Ok((file, Some((tmp_path, target))))
+    Ok((file, place))
 }
 
-/// Renames every staged file over its target, once: an output whose rename fails ends there
-/// (as a write error would).
+/// Gives an unnamed file a name beside `target` and renames it over `target`.
+fn name_and_place(file: &File, target: &Path) -> std::io::Result<()> {
+    use std::os::fd::AsRawFd;
+    let dir = target.parent().unwrap_or(Path::new("."));
+    let fd = file.as_raw_fd();
+    let mut last = std::io::Error::from(std::io::ErrorKind::AlreadyExists);
+    for attempt in 0..16u32 {
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos());
+        let name = dir.join(format!(".rec{}-{nanos:x}-{attempt}", std::process::id()));
+        match link_descriptor(fd, &name) {
+            Ok(()) => {
+                return std::fs::rename(&name, target).inspect_err(|_| {
+                    let _ = std::fs::remove_file(&name);
+                });
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => last = e,
+            Err(e) => return Err(e),
+        }
+    }
+    Err(last)
+}
+
+/// `linkat` of an open descriptor through `/proc/self/fd` (how `open(2)` says to name an
+/// `O_TMPFILE` file without privileges); std's `hard_link` does not follow that link.
+#[allow(unsafe_code)]
+fn link_descriptor(fd: std::os::fd::RawFd, at: &Path) -> std::io::Result<()> {
+    use std::os::unix::ffi::OsStrExt;
+    let from = std::ffi::CString::new(format!("/proc/self/fd/{fd}"))?;
+    let to = std::ffi::CString::new(at.as_os_str().as_bytes())?;
+    // SAFETY: both are valid NUL-terminated paths that outlive the call; linkat only reads them.
+    let r = unsafe {
+        libc::linkat(
+            libc::AT_FDCWD,
+            from.as_ptr(),
+            libc::AT_FDCWD,
+            to.as_ptr(),
+            libc::AT_SYMLINK_FOLLOW,
+        )
+    };
+    if r == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
+/// Puts every staged file in its target's place, once: an output whose placing fails ends
+/// there (as a write error would).
 fn place_all<R: Row>(outputs: &mut [Output<R>], staged: &mut [Place]) {
     for (o, place) in outputs.iter_mut().zip(staged.iter_mut()) {
-        if let Some((tmp, target)) = place.take() {
-            if let Err(e) = tmp.persist(&target) {
-                o.check(Err(e.error.to_string()));
+        match std::mem::replace(place, Place::Itself) {
+            Place::Itself => {}
+            Place::Unnamed(file, target) => {
+                if let Err(e) = name_and_place(&file, &target) {
+                    o.check(Err(e.to_string()));
+                }
+            }
+            Place::Named(tmp, target) => {
+                if let Err(e) = tmp.persist(&target) {
+                    o.check(Err(e.error.to_string()));
+                }
             }
         }
     }
@@ -583,6 +662,8 @@ mod tests {
             start::<SlaveRecord>(std::slice::from_ref(&path), 1024, RunInfo::default()).unwrap();
         std::thread::sleep(Duration::from_millis(30));
         assert_eq!(std::fs::read_to_string(&path).unwrap(), "old\n");
+        // The new file has no name yet: a process killed now leaves the folder as it was.
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
         sink.push(SlaveRecord::default());
         let s = rec.finish();
         assert!(s.complete && s.rows == 1, "{s:?}");
