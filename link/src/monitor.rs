@@ -9,18 +9,49 @@ use std::time::Duration;
 
 use teleop_common::stability::{analyze, TwoPort};
 
-/// The shared value the control loop updates (round trip in ns; 0: not measured yet).
+/// The shared value the control loop updates: the round trip (ns; 0: not measured yet) and
+/// when the message that measured it arrived (steady clock, ns).
 #[derive(Clone, Default)]
-pub struct RttCell(Arc<AtomicU64>);
+pub struct RttCell(Arc<(AtomicU64, AtomicU64)>);
+
+/// What the monitor has to say about the round trip.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RttReading {
+    NotYet,
+    Current {
+        rtt_s: f64,
+    },
+    /// No message from the peer for `age_s`: the last round trip is not the link's now.
+    Stale {
+        rtt_s: f64,
+        age_s: f64,
+    },
+}
 
 impl RttCell {
     #[inline]
-    pub fn set(&self, rtt_ns: u64) {
-        self.0.store(rtt_ns, Ordering::Relaxed);
+    pub fn set(&self, rtt_ns: u64, rx_ns: u64) {
+        self.0 .1.store(rx_ns, Ordering::Relaxed);
+        self.0 .0.store(rtt_ns, Ordering::Relaxed);
     }
     pub fn get_s(&self) -> Option<f64> {
-        let v = self.0.load(Ordering::Relaxed);
+        let v = self.0 .0.load(Ordering::Relaxed);
         (v > 0).then_some(v as f64 * 1e-9)
+    }
+    /// The round trip at `now_ns`, stale when its message is older than `stale_ns`.
+    pub fn reading(&self, now_ns: u64, stale_ns: u64) -> RttReading {
+        let Some(rtt_s) = self.get_s() else {
+            return RttReading::NotYet;
+        };
+        let age_ns = now_ns.saturating_sub(self.0 .1.load(Ordering::Relaxed));
+        if age_ns > stale_ns {
+            RttReading::Stale {
+                rtt_s,
+                age_s: age_ns as f64 * 1e-9,
+            }
+        } else {
+            RttReading::Current { rtt_s }
+        }
     }
 }
 
@@ -71,9 +102,22 @@ impl Monitor {
                     if stop2.load(Ordering::Relaxed) {
                         break;
                     }
-                    let Some(rtt_s) = rtt.get_s() else {
-                        tracing::info!("{name}: round trip not measured yet (no echo from the peer)");
-                        continue;
+                    // A whole interval without a message: the last round trip is history.
+                    let stale_ns = interval.as_nanos().min(u128::from(u64::MAX)) as u64;
+                    let rtt_s = match rtt.reading(crate::rt::monotonic_ns(), stale_ns) {
+                        RttReading::NotYet => {
+                            tracing::info!(
+                                "{name}: round trip not measured yet (no echo from the peer)"
+                            );
+                            continue;
+                        }
+                        RttReading::Stale { rtt_s, age_s } => {
+                            tracing::info!(
+                                "{name}: no message from the peer for {age_s:.1} s (the last round trip measured {rtt_s:.4} s)"
+                            );
+                            continue;
+                        }
+                        RttReading::Current { rtt_s } => rtt_s,
                     };
                     let (ok, margin) = margin_at(&params, rtt_s, band, 200);
                     tracing::info!(
@@ -109,6 +153,29 @@ impl Monitor {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A round trip whose message is older than the monitor's interval is reported as stale,
+    /// not as the link's (it logged 0.2006 s "absolutely stable" through a 20 s partition).
+    #[test]
+    fn an_old_round_trip_reads_as_stale() {
+        let cell = RttCell::default();
+        assert_eq!(
+            cell.reading(5_000_000_000, 2_000_000_000),
+            RttReading::NotYet
+        );
+        cell.set(200_600_000, 10_000_000_000);
+        assert_eq!(
+            cell.reading(11_000_000_000, 2_000_000_000),
+            RttReading::Current { rtt_s: 0.2006 }
+        );
+        assert_eq!(
+            cell.reading(30_000_000_000, 2_000_000_000),
+            RttReading::Stale {
+                rtt_s: 0.2006,
+                age_s: 20.0
+            }
+        );
+    }
 
     /// The shipped impedances with kf = 100, T1 + T2 = 1.5 s: b̄m = 0.52 fails and 0.7 passes at
     /// the monitor's 200 points per decade as at 2000, with the same margin (the bounds decide,

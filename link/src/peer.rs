@@ -63,7 +63,7 @@ impl PeerStream {
         self.stamper.received(&stamp, r.rx_ns);
         self.last_rx_ns = Some(r.rx_ns);
         if let Some(ns) = self.stamper.rtt_ns() {
-            self.rtt.set(ns);
+            self.rtt.set(ns, r.rx_ns);
         }
         Some(r.msg)
     }
