@@ -341,7 +341,31 @@ pub fn identify_columns(
     opts: IdentifyOptions,
     path: &Path,
 ) -> CliResult<Identified> {
-    identify(v, x, opts).map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))
+    // A spinner with the elapsed time on stderr while a large search runs (n + m = 1000 on a
+    // 100 s record takes about 15 s); indicatif draws nothing off a terminal.
+    let spinner = if opts.n_play + opts.n_dead_zone > 100 {
+        let bar = indicatif::ProgressBar::new_spinner();
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{spinner} {msg}, {elapsed}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+        );
+        bar.set_message(format!(
+            "identifying n = {}, m = {} from {} samples",
+            opts.n_play,
+            opts.n_dead_zone,
+            v.len()
+        ));
+        bar.enable_steady_tick(std::time::Duration::from_millis(200));
+        Some(bar)
+    } else {
+        None
+    };
+    let id =
+        identify(v, x, opts).map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())));
+    if let Some(bar) = spinner {
+        bar.finish_and_clear();
+    }
+    id
 }
 
 pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
