@@ -97,13 +97,13 @@ impl Monitor {
             .name(format!("{name}-monitor"))
             .spawn(move || {
                 let mut warned = false;
+                // A whole interval without a message: the last round trip is history.
+                let stale_ns = interval.as_nanos().min(u128::from(u64::MAX)) as u64;
                 while !stop2.load(Ordering::Relaxed) {
                     std::thread::park_timeout(interval);
                     if stop2.load(Ordering::Relaxed) {
                         break;
                     }
-                    // A whole interval without a message: the last round trip is history.
-                    let stale_ns = interval.as_nanos().min(u128::from(u64::MAX)) as u64;
                     let rtt_s = match rtt.reading(crate::rt::monotonic_ns(), stale_ns) {
                         RttReading::NotYet => {
                             tracing::info!(

@@ -108,7 +108,7 @@ pub fn estop_cmd(a: &EstopArgs) -> CliResult {
     // Other sessions publishing as the slave: with access control only the slave's certificate
     // may, so on a secure link this stays 0.
     let others = reader.counts().foreign_session;
-    let secure = !cfg.link.security.dir.is_empty();
+    let secure = cfg.link.security.enabled();
     match confirmed {
         Some(after) => {
             if a.json {

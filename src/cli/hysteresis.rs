@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::json;
 use teleop_common::hysteresis::{
-    identify, prefers_extended, start_level, ClassChoice, FitReport, Identified, IdentifyOptions,
-    LinearModel, ModifiedPi, OffsetMode, Validation, MAX_OPERATORS, MAX_ROWS,
+    fold_rows, identify, prefers_extended, start_level, validation_folds, ClassChoice, FitReport,
+    Identified, IdentifyOptions, LinearModel, ModifiedPi, OffsetMode, Validation, MAX_OPERATORS,
+    MAX_ROWS,
 };
 use teleop_common::plant::{HysteresisFamily, PiezoStageParams};
 use teleop_common::stage_identification::{evaluate_on_stage, min_record_s};
@@ -448,14 +449,18 @@ pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
             ),
             // Said, not left out: the user asked for folds and should know none were held out.
             None if a.folds >= 2 => {
-                let per_fold = 2 * 4 * (a.n + a.m);
-                if a.folds.saturating_mul(per_fold) > MAX_ROWS {
-                    // The design's rows are capped: a longer record would not help.
+                let per_fold = fold_rows(a.n, a.m);
+                // Not even a record the search keeps all its rows of would validate: the
+                // design's rows are capped, a longer record would not help.
+                if validation_folds(MAX_ROWS, a.n, a.m, a.folds) < 2 {
                     let max_folds = MAX_ROWS / per_fold;
                     let instead = if max_folds >= 2 {
                         format!("--folds {max_folds} or fewer would validate")
                     } else {
-                        format!("n + m ≤ {} would validate on 2 folds", MAX_ROWS / 16)
+                        format!(
+                            "n + m ≤ {} would validate on 2 folds",
+                            MAX_ROWS / (2 * fold_rows(1, 0))
+                        )
                     };
                     outln!(
                         "  no validation: {} folds of {per_fold} rows each (8 a weight) do not fit the search's {MAX_ROWS} rows, however long the record ({instead}); the search's default settings were used",

@@ -207,13 +207,19 @@ pub enum IdentifyError {
     BadOrder { n: usize, m: usize },
 }
 
+/// The design rows one fold of the validation needs with `n` play and `m` dead-zone
+/// operators: twice the 4 a weight its training part must fit.
+pub fn fold_rows(n: usize, m: usize) -> usize {
+    2 * 4 * (n + m)
+}
+
 /// How many folds the search validates on for a record of `samples` samples with `n` play and
 /// `m` dead-zone operators: `folds`, or 1 (no validation) when a fold's training rows would not
-/// fit the weights comfortably. Each fold needs 2 × 4 (n + m) of the design's rows, and the
+/// fit the weights comfortably. Each fold needs [`fold_rows`] of the design's rows, and the
 /// design keeps at most [`MAX_ROWS`], however long the record: with 5 folds, n + m ≤ 150.
-fn validation_folds(samples: usize, n: usize, m: usize, folds: usize) -> usize {
+pub fn validation_folds(samples: usize, n: usize, m: usize, folds: usize) -> usize {
     let rows = samples.div_ceil(samples.div_ceil(MAX_ROWS).max(1));
-    if folds >= 2 && rows >= folds * 2 * 4 * (n + m) {
+    if folds >= 2 && rows >= folds.saturating_mul(fold_rows(n, m)) {
         folds
     } else {
         1

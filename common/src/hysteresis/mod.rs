@@ -19,9 +19,9 @@ pub mod operators;
 
 pub use duhem::DuhemSuperposition;
 pub use identify::{
-    identify, prefers_extended, start_level, Alternative, Choice, ClassChoice, FitReport,
-    Identified, IdentifyError, IdentifyOptions, LinearModel, ModelClass, OffsetMode, Validation,
-    MAX_OPERATORS, MAX_ROWS,
+    fold_rows, identify, prefers_extended, start_level, validation_folds, Alternative, Choice,
+    ClassChoice, FitReport, Identified, IdentifyError, IdentifyOptions, LinearModel, ModelClass,
+    OffsetMode, Validation, MAX_OPERATORS, MAX_ROWS,
 };
 pub use model::{InverseModel, ModifiedPi, Units, MODEL_FORMAT};
 pub use operators::{dead_zone, play, DeadZoneSuperposition, PlaySuperposition};
