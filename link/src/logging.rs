@@ -1,6 +1,21 @@
 //! Logs to stderr through `tracing` (`RUST_LOG` respected; default: info for the project,
 //! warnings for Zenoh), so stdout stays free for machine-readable lines.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use tracing::{Event, Level, Subscriber};
+use tracing_subscriber::layer::{Context, Layer, SubscriberExt};
+use tracing_subscriber::util::SubscriberInitExt;
+
+/// Set once this process has begun closing its Zenoh session ([`session_closing`]).
+static CLOSING: AtomicBool = AtomicBool::new(false);
+
+/// What Zenoh 1.x logs at ERROR when a peer's message lands while its own session closes:
+/// `close_inner` (zenoh `api/session.rs`) drops the peer's declared key expressions before it
+/// closes the transport, so a message arriving in between names an id it no longer knows.
+/// Harmless (the message is dropped, as it would be a moment later), and it came in about
+/// one node shutdown in twelve on loopback.
+const CLOSE_RACE_MESSAGE: &str = "Received Data for unknown expr_id";
+
 pub fn init() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
         tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn,zenoh_link=warn")
@@ -11,5 +26,90 @@ pub fn init() {
         .with_ansi(std::io::stderr().is_terminal())
         .with_writer(std::io::stderr)
         .with_target(false)
+        .finish()
+        .with(CloseRace { closing: &CLOSING })
         .try_init();
+}
+
+/// Called just before the session closes: from then on Zenoh's close race is not logged.
+pub fn session_closing() {
+    CLOSING.store(true, Ordering::Release);
+}
+
+/// Drops Zenoh's [`CLOSE_RACE_MESSAGE`] once the session is closing, and nothing else.
+struct CloseRace {
+    closing: &'static AtomicBool,
+}
+
+impl<S: Subscriber> Layer<S> for CloseRace {
+    fn event_enabled(&self, event: &Event<'_>, _: Context<'_, S>) -> bool {
+        let meta = event.metadata();
+        if !self.closing.load(Ordering::Acquire)
+            || *meta.level() != Level::ERROR
+            || !meta.target().starts_with("zenoh")
+        {
+            return true;
+        }
+        let mut message = Message(None);
+        event.record(&mut message);
+        !message.0.is_some_and(|m| m.starts_with(CLOSE_RACE_MESSAGE))
+    }
+}
+
+struct Message(Option<String>);
+
+impl tracing::field::Visit for Message {
+    fn record_debug(&mut self, field: &tracing::field::Field, value: &dyn std::fmt::Debug) {
+        if field.name() == "message" {
+            self.0 = Some(format!("{value:?}"));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::{Arc, Mutex};
+
+    /// Counts the events that reach the layers below the filter.
+    struct Seen(Arc<Mutex<Vec<String>>>);
+
+    impl<S: Subscriber> Layer<S> for Seen {
+        fn on_event(&self, event: &Event<'_>, _: Context<'_, S>) {
+            let mut m = Message(None);
+            event.record(&mut m);
+            self.0.lock().unwrap().push(m.0.unwrap_or_default());
+        }
+    }
+
+    #[test]
+    fn only_zenohs_close_race_is_dropped_and_only_while_closing() {
+        static CLOSING_HERE: AtomicBool = AtomicBool::new(false);
+        let seen = Arc::new(Mutex::new(Vec::new()));
+        let subscriber = tracing_subscriber::registry()
+            .with(Seen(seen.clone()))
+            .with(CloseRace {
+                closing: &CLOSING_HERE,
+            });
+        tracing::subscriber::with_default(subscriber, || {
+            let all = || {
+                tracing::error!(target: "zenoh::api::session", "Received Data for unknown expr_id: {}", 1);
+                tracing::error!(target: "zenoh::api::session", "some other failure");
+                tracing::warn!(target: "zenoh::api::session", "Received Data for unknown expr_id: 1");
+                tracing::error!(target: "teleop", "Received Data for unknown expr_id: 1");
+            };
+            all();
+            CLOSING_HERE.store(true, Ordering::Release);
+            all();
+        });
+        let seen = seen.lock().unwrap();
+        assert_eq!(seen.len(), 7, "{seen:?}");
+        assert_eq!(
+            seen.iter()
+                .filter(|m| m.starts_with(CLOSE_RACE_MESSAGE))
+                .count(),
+            5,
+            "{seen:?}"
+        );
+    }
 }

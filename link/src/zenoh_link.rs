@@ -589,6 +589,7 @@ where
             tx.put = Some(t.put.quantiles());
         }
         let counts = (self.rx_counts(), tx);
+        crate::logging::session_closing();
         let _ = self.session.close().wait();
         counts
     }
