@@ -16,6 +16,11 @@ static CLOSING: AtomicBool = AtomicBool::new(false);
 /// one node shutdown in twelve on loopback.
 const CLOSE_RACE_MESSAGE: &str = "Received Data for unknown expr_id";
 
+/// What Zenoh 1.10 warns at every start in peer mode without gossip, which the link turns off
+/// on purpose (`[link]` in config/teleop.toml: the only path is the one configured). It is
+/// about region gateways, which the link does not use.
+const GOSSIP_OFF_MESSAGE: &str = "Gossip is disabled: cannot de-duplicate data traversing";
+
 pub fn init() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
         tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn,zenoh_link=warn")
@@ -27,7 +32,7 @@ pub fn init() {
         .with_writer(std::io::stderr)
         .with_target(false)
         .finish()
-        .with(CloseRace { closing: &CLOSING })
+        .with(ZenohNoise { closing: &CLOSING })
         .try_init();
 }
 
@@ -36,23 +41,26 @@ pub fn session_closing() {
     CLOSING.store(true, Ordering::Release);
 }
 
-/// Drops Zenoh's [`CLOSE_RACE_MESSAGE`] once the session is closing, and nothing else.
-struct CloseRace {
+/// Drops Zenoh's [`GOSSIP_OFF_MESSAGE`], and its [`CLOSE_RACE_MESSAGE`] once the session is
+/// closing; nothing else.
+struct ZenohNoise {
     closing: &'static AtomicBool,
 }
 
-impl<S: Subscriber> Layer<S> for CloseRace {
+impl<S: Subscriber> Layer<S> for ZenohNoise {
     fn event_enabled(&self, event: &Event<'_>, _: Context<'_, S>) -> bool {
         let meta = event.metadata();
-        if !self.closing.load(Ordering::Acquire)
-            || *meta.level() != Level::ERROR
-            || !meta.target().starts_with("zenoh")
-        {
+        let noise = match *meta.level() {
+            Level::WARN => GOSSIP_OFF_MESSAGE,
+            Level::ERROR if self.closing.load(Ordering::Acquire) => CLOSE_RACE_MESSAGE,
+            _ => return true,
+        };
+        if !meta.target().starts_with("zenoh") {
             return true;
         }
         let mut message = Message(None);
         event.record(&mut message);
-        !message.0.is_some_and(|m| m.starts_with(CLOSE_RACE_MESSAGE))
+        !message.0.is_some_and(|m| m.starts_with(noise))
     }
 }
 
@@ -83,12 +91,12 @@ mod tests {
     }
 
     #[test]
-    fn only_zenohs_close_race_is_dropped_and_only_while_closing() {
+    fn only_zenohs_two_known_messages_are_dropped_the_close_race_only_while_closing() {
         static CLOSING_HERE: AtomicBool = AtomicBool::new(false);
         let seen = Arc::new(Mutex::new(Vec::new()));
         let subscriber = tracing_subscriber::registry()
             .with(Seen(seen.clone()))
-            .with(CloseRace {
+            .with(ZenohNoise {
                 closing: &CLOSING_HERE,
             });
         tracing::subscriber::with_default(subscriber, || {
@@ -97,18 +105,26 @@ mod tests {
                 tracing::error!(target: "zenoh::api::session", "some other failure");
                 tracing::warn!(target: "zenoh::api::session", "Received Data for unknown expr_id: 1");
                 tracing::error!(target: "teleop", "Received Data for unknown expr_id: 1");
+                tracing::warn!(target: "zenoh::net::routing::hat::peer", "Gossip is disabled: cannot de-duplicate data traversing region gateways");
+                tracing::error!(target: "zenoh::net::routing::hat::peer", "Gossip is disabled: cannot de-duplicate data traversing region gateways");
             };
             all();
             CLOSING_HERE.store(true, Ordering::Release);
             all();
         });
         let seen = seen.lock().unwrap();
-        assert_eq!(seen.len(), 7, "{seen:?}");
+        // Of 2 × 6: the gossip warning twice, the close race once.
+        assert_eq!(seen.len(), 9, "{seen:?}");
         assert_eq!(
             seen.iter()
                 .filter(|m| m.starts_with(CLOSE_RACE_MESSAGE))
                 .count(),
             5,
+            "{seen:?}"
+        );
+        assert_eq!(
+            seen.iter().filter(|m| m.starts_with("Gossip")).count(),
+            2,
             "{seen:?}"
         );
     }
