@@ -708,6 +708,30 @@ fn outputs_never_replace_inputs_and_keep_what_the_file_was() {
     let next = fs::symlink_metadata(d.join("next.json")).unwrap();
     assert!(next.file_type().is_symlink());
     assert_eq!(fs::read_to_string(d.join("m.json")).unwrap(), model);
+    // A FIFO (or a device: `/dev/null`) is written into, not replaced by a regular file. The
+    // test holds it open for reading and writing, so neither side blocks; the model fits the
+    // pipe's buffer.
+    let status = std::process::Command::new("mkfifo")
+        .arg(d.join("pipe"))
+        .status()
+        .unwrap();
+    assert!(status.success(), "mkfifo failed");
+    use std::io::Read;
+    use std::os::unix::fs::{FileTypeExt, OpenOptionsExt};
+    let mut pipe = fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(d.join("pipe"))
+        .unwrap();
+    ok(&out(&[
+        "identify", "--input", "saw.csv", "--output", "pipe",
+    ]));
+    let kind = fs::symlink_metadata(d.join("pipe")).unwrap().file_type();
+    assert!(kind.is_fifo(), "the FIFO was replaced ({kind:?})");
+    let mut through = Vec::new();
+    let _ = pipe.read_to_end(&mut through); // stops at EAGAIN, once the pipe is empty
+    assert_eq!(String::from_utf8_lossy(&through), model);
 
     // A byte-order mark (a spreadsheet's export) does not rename the first column.
     fs::write(d.join("bom.csv"), format!("\u{feff}{saw}")).unwrap();

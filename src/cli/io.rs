@@ -30,11 +30,23 @@ pub fn column<'a>(table: &'a Table, col: &ColumnRef, path: &Path) -> CliResult<&
 /// A temporary file beside an output's target, renamed over it by [`Staged::commit`] only
 /// when complete, so a failure never leaves a half-written file or loses the old one. An
 /// existing file keeps its permissions (a new one gets the umask's, as `File::create` does),
-/// and a symbolic link is followed: the file it points to is replaced, not the link.
+/// and a symbolic link is followed: the file it points to is replaced, not the link. A device
+/// or a FIFO is written straight into.
 pub struct Staged {
-    tmp: tempfile::NamedTempFile,
-    target: PathBuf,
+    place: Place,
     shown: PathBuf,
+}
+
+/// Where the new contents go.
+enum Place {
+    /// A temporary file, renamed over `target` when complete.
+    Temp {
+        tmp: tempfile::NamedTempFile,
+        target: PathBuf,
+    },
+    /// The target itself: a device or a FIFO (`/dev/null`, `/dev/stdout`), which a rename would
+    /// replace with a regular file, and which holds no old contents to keep.
+    Itself(PathBuf),
 }
 
 impl Staged {
@@ -43,6 +55,16 @@ impl Staged {
     pub fn new(path: &Path, suffix: &str) -> CliResult<Staged> {
         let fail = |e| io_error(path, e);
         let target = teleop_link::node::write_target(path);
+        let existing = std::fs::metadata(&target).ok();
+        if existing
+            .as_ref()
+            .is_some_and(|m| !m.is_file() && !m.is_dir())
+        {
+            return Ok(Staged {
+                place: Place::Itself(target),
+                shown: path.to_path_buf(),
+            });
+        }
         let dir = match target.parent() {
             Some(d) if !d.as_os_str().is_empty() => d,
             _ => Path::new("."),
@@ -52,30 +74,46 @@ impl Staged {
             .permissions(std::fs::Permissions::from_mode(0o666))
             .tempfile_in(dir)
             .map_err(fail)?;
-        if let Ok(m) = std::fs::metadata(&target) {
+        if let Some(m) = existing {
             tmp.as_file()
                 .set_permissions(m.permissions())
                 .map_err(fail)?;
         }
         Ok(Staged {
-            tmp,
-            target,
+            place: Place::Temp { tmp, target },
             shown: path.to_path_buf(),
         })
     }
 
     /// Where to write the new contents.
     pub fn path(&self) -> &Path {
-        self.tmp.path()
+        match &self.place {
+            Place::Temp { tmp, .. } => tmp.path(),
+            Place::Itself(target) => target,
+        }
+    }
+
+    /// Writes all of `contents`.
+    fn write_all(&mut self, contents: &[u8]) -> CliResult {
+        let fail = |e| io_error(&self.shown, e);
+        match &mut self.place {
+            Place::Temp { tmp, .. } => tmp.write_all(contents).map_err(fail),
+            Place::Itself(target) => std::fs::OpenOptions::new()
+                .write(true)
+                .open(&*target)
+                .and_then(|mut f| f.write_all(contents))
+                .map_err(fail),
+        }
     }
 
     /// Syncs the new contents and renames them over the target.
     pub fn commit(self) -> CliResult {
-        let fail = |e| io_error(&self.shown, e);
-        self.tmp.as_file().sync_all().map_err(fail)?;
-        let shown = self.shown.clone();
-        self.tmp
-            .persist(&self.target)
+        let Place::Temp { tmp, target } = self.place else {
+            return Ok(());
+        };
+        let shown = self.shown;
+        tmp.as_file().sync_all().map_err(|e| io_error(&shown, e))?;
+        tmp.persist(&target)
             .map_err(|e| io_error(&shown, e.error))?;
         Ok(())
     }
@@ -90,10 +128,7 @@ fn io_error(path: &Path, e: std::io::Error) -> CliError {
 /// Writes `contents` to `path` atomically (see [`Staged`]).
 pub fn write_atomic(path: &Path, contents: &[u8]) -> CliResult {
     let mut staged = Staged::new(path, "")?;
-    staged
-        .tmp
-        .write_all(contents)
-        .map_err(|e| io_error(path, e))?;
+    staged.write_all(contents)?;
     staged.commit()
 }
 
