@@ -176,6 +176,22 @@ pub fn zenoh_settings(
             ));
         }
     }
+    check_files(&ca, &cert, &key)?;
+    let expected = common_name(&link.pair, role);
+    if sec.access_control {
+        // Access control matches on the common name: another pair's certificate would only
+        // be refused by the peer, with nothing said here.
+        let found = certificate_common_name(&cert)?;
+        if found != expected {
+            return Err(format!(
+                "{}: a certificate of {found}, not of {expected} (this {role} in pair {:?}; \
+                 make that pair's folder with `teleop certs --pair {} --output DIR`)",
+                cert.display(),
+                link.pair,
+                link.pair
+            ));
+        }
+    }
     let s = |p: &Path| serde_json::to_string(&p.display().to_string()).unwrap_or_default();
     let mut out = vec![
         (
@@ -197,6 +213,47 @@ pub fn zenoh_settings(
         out.push(("access_control".into(), access_control(link)));
     }
     Ok(out)
+}
+
+/// Whether each file holds what it should (a certificate, a private key), naming the one that
+/// does not: Zenoh's own error names neither.
+fn check_files(ca: &Path, cert: &Path, key: &Path) -> Result<(), String> {
+    for (path, label, what) in [
+        (ca, "CERTIFICATE", "the CA's certificate"),
+        (cert, "CERTIFICATE", "a certificate"),
+        (key, "PRIVATE KEY", "a private key"),
+    ] {
+        let bytes =
+            std::fs::read(path).map_err(|e| format!("{}: {}", path.display(), io_message(&e)))?;
+        let found = x509_parser::pem::Pem::iter_from_buffer(&bytes)
+            .any(|p| p.is_ok_and(|p| p.label.ends_with(label)));
+        if !found {
+            return Err(format!(
+                "{}: holds no PEM block `{label}` ({what} was expected here)",
+                path.display()
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The common name of the first certificate in a PEM file.
+pub fn certificate_common_name(path: &Path) -> Result<String, String> {
+    let bytes =
+        std::fs::read(path).map_err(|e| format!("{}: {}", path.display(), io_message(&e)))?;
+    let bad = |why: String| format!("{}: {why}", path.display());
+    let (_, pem) = x509_parser::pem::parse_x509_pem(&bytes)
+        .map_err(|e| bad(format!("not a PEM certificate ({e})")))?;
+    let cert = pem
+        .parse_x509()
+        .map_err(|e| bad(format!("not an X.509 certificate ({e})")))?;
+    let cn = cert
+        .subject()
+        .iter_common_name()
+        .next()
+        .and_then(|cn| cn.as_str().ok())
+        .ok_or_else(|| bad("the certificate names no common name".into()))?;
+    Ok(cn.to_string())
 }
 
 /// The pair's access-control rules, deny by default (the same on every node of the pair).
@@ -342,6 +399,56 @@ mod tests {
             e.contains("/nonexistent/ca.pem") && e.contains("teleop certs"),
             "{e}"
         );
+        // Another pair's folder, and a file that is not what its name says, are named.
+        let dir = tempfile::tempdir().unwrap();
+        write(
+            dir.path(),
+            &generate("p1", &["localhost".into()], 30).unwrap(),
+            false,
+        )
+        .unwrap();
+        let sec = SecurityParams {
+            dir: dir.path().display().to_string(),
+            ..SecurityParams::default()
+        };
+        let p1 = LinkParams {
+            pair: "p1".into(),
+            ..LinkParams::default()
+        };
+        let other = LinkParams {
+            pair: "other".into(),
+            ..LinkParams::default()
+        };
+        assert!(zenoh_settings(&sec, &p1, "slave").is_ok());
+        let e = zenoh_settings(&sec, &other, "slave").unwrap_err();
+        assert!(
+            e.contains("slave-cert.pem")
+                && e.contains("teleop-p1-slave, not of teleop-other-slave")
+                && e.contains("teleop certs --pair other"),
+            "{e}"
+        );
+        let no_acl = SecurityParams {
+            access_control: false,
+            ..sec.clone()
+        };
+        assert!(
+            zenoh_settings(&no_acl, &other, "slave").is_ok(),
+            "no rules: any name"
+        );
+        let (_, cert, key) = files(dir.path(), "master");
+        std::fs::copy(&cert, &key).unwrap();
+        let e = zenoh_settings(&sec, &p1, "master").unwrap_err();
+        assert!(
+            e.contains("master-key.pem") && e.contains("PRIVATE KEY"),
+            "{e}"
+        );
+        std::fs::write(&cert, "garbage").unwrap();
+        let e = zenoh_settings(&sec, &p1, "master").unwrap_err();
+        assert!(
+            e.contains("master-cert.pem") && e.contains("CERTIFICATE"),
+            "{e}"
+        );
+
         let acl: serde_json::Value = serde_json::from_str(&access_control(&link)).unwrap();
         assert_eq!(acl["default_permission"], "deny");
         let observer = &acl["policies"][2];
