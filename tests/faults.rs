@@ -706,7 +706,8 @@ fn a_rig_that_answers_garbage() {
     let bad = st["bad_length"].as_u64().unwrap()
         + st["bad_version"].as_u64().unwrap()
         + st["bad_kind"].as_u64().unwrap()
-        + st["non_finite"].as_u64().unwrap();
+        + st["non_finite"].as_u64().unwrap()
+        + st["out_of_range"].as_u64().unwrap();
     assert_eq!(bad, garbage, "every garbage reply counted: {st}");
     assert!(
         inc.summary["hardware_losses"].as_u64().unwrap() >= 1,

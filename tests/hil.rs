@@ -134,6 +134,7 @@ fn udp_driver_against_plant_servers_matches_the_sim_driver() {
             "bad_version",
             "bad_kind",
             "non_finite",
+            "out_of_range",
             "wrong_sender",
         ];
         assert_none_rejected(d, &keys, &format!("{side}'s driver"));

@@ -157,7 +157,7 @@ enum Plant {
 /// A fault the server injects, for testing what a node does with a rig that misbehaves.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Faults {
-    /// Answer garbage (short, wrong version, wrong kind, NaN, in turn) from this many seconds
+    /// Answer garbage (short, wrong version, wrong kind, NaN, out of range, in turn) from this many seconds
     /// after the first command, for `garbage_for_s`.
     pub garbage_from_s: Option<f64>,
     pub garbage_for_s: f64,
@@ -310,10 +310,12 @@ pub fn serve_with(
                 .is_some_and(|t| since_s >= t && since_s < t + faults.garbage_for_s)
             {
                 counts.garbage += 1;
-                match counts.garbage % 4 {
+                match counts.garbage % 5 {
                     0 => r[0] = 9,
                     1 => r[2] = 0x33,
                     2 => r[20..28].copy_from_slice(&f64::NAN.to_le_bytes()),
+                    // Finite, but no stage's position or device's angle.
+                    3 => r[20..28].copy_from_slice(&1e308_f64.to_le_bytes()),
                     _ => r.truncate(20),
                 }
             }

@@ -34,6 +34,8 @@ pub struct RigCounts {
     pub bad_version: u64,
     pub bad_kind: u64,
     pub non_finite: u64,
+    /// Answers with a value no rig has (`max_position_um`, `max_force_n`, the amplifier's range).
+    pub out_of_range: u64,
     pub wrong_sender: u64,
     pub send_errors: u64,
     pub rtt_p50_us: f64,
@@ -49,6 +51,8 @@ pub const PROBE_WAIT: Duration = Duration::from_millis(10);
 
 struct Exchange {
     socket: UdpSocket,
+    max_position_um: f64,
+    max_force_n: f64,
     peer: SocketAddr,
     budget: Duration,
     seq: u64,
@@ -71,6 +75,8 @@ impl Exchange {
             .map_err(|e| DriverError::Failed(format!("socket: {e}")))?;
         Ok(Exchange {
             socket,
+            max_position_um: p.max_position_um,
+            max_force_n: p.max_force_n,
             peer,
             budget: Duration::from_micros(p.reply_budget_us),
             seq: 0,
@@ -82,12 +88,14 @@ impl Exchange {
     }
 
     /// Sends one command (its `flags` as in the packet) and waits for its answer until the
-    /// budget is used up: the loop's reply budget, or [`PROBE_WAIT`] for a probe.
+    /// budget is used up: the loop's reply budget, or [`PROBE_WAIT`] for a probe. An answer
+    /// that is not `plausible` is counted and not used.
     fn round_trip<T>(
         &mut self,
         packet: &[u8],
         flags: u8,
         decode: impl Fn(&[u8]) -> Result<(u64, T), PacketError>,
+        plausible: impl Fn(&T) -> bool,
     ) -> Option<T> {
         let budget = if flags & FLAG_PROBE != 0 {
             PROBE_WAIT
@@ -125,6 +133,10 @@ impl Exchange {
                         continue;
                     }
                     self.last_seq_answered = seq;
+                    if !plausible(&value) {
+                        self.counts.out_of_range += 1;
+                        continue;
+                    }
                     self.counts.replies += 1;
                     self.rtt.add_ns(monotonic_ns() - sent);
                     return Some(value);
@@ -248,9 +260,19 @@ impl UdpSlaveDriver {
         };
         let mut b = [0u8; hil_packet::SLAVE_COMMAND_LEN];
         cmd.encode(&mut b);
-        self.x.round_trip(&b, flags, |bytes| {
-            hil_packet::SlaveSensorPacket::decode(bytes).map(|s| (s.seq, s))
-        })
+        let (x_max, f_max) = (self.x.max_position_um, self.x.max_force_n);
+        let (v0, v1) = self.v_range;
+        let span = v1 - v0;
+        self.x.round_trip(
+            &b,
+            flags,
+            |bytes| hil_packet::SlaveSensorPacket::decode(bytes).map(|s| (s.seq, s)),
+            |s| {
+                s.x_um.abs() <= x_max
+                    && s.f_e_n.abs() <= f_max
+                    && (v0 - span..=v1 + span).contains(&s.applied_v)
+            },
+        )
     }
 
     /// One command, clamped to the amplifier range, and the rig's whole answer (with its
@@ -365,9 +387,21 @@ impl UdpMasterDriver {
         };
         let mut b = [0u8; hil_packet::MASTER_COMMAND_LEN];
         cmd.encode(&mut b);
-        let reply = self.x.round_trip(&b, flags, |bytes| {
-            hil_packet::MasterSensorPacket::decode(bytes).map(|s| (s.seq, s))
-        })?;
+        let (x_max, f_max) = (self.x.max_position_um, self.x.max_force_n);
+        let (kp_um, offset_um) = (self.kp_um, self.offset_um);
+        let reply = self.x.round_trip(
+            &b,
+            flags,
+            |bytes| hil_packet::MasterSensorPacket::decode(bytes).map(|s| (s.seq, s)),
+            |s| {
+                let operator_ok = s.flags & FLAG_HAS_OPERATOR == 0
+                    || (s.intended_um.abs() <= x_max
+                        && s.task_s.abs() <= crate::node::DURATION_MAX_S);
+                (kp_um * s.theta_rad + offset_um).abs() <= x_max
+                    && s.f_h_n.abs() <= f_max
+                    && operator_ok
+            },
+        )?;
         self.last_rig_time_ns = reply.rig_time_ns;
         self.operator = (reply.flags & FLAG_HAS_OPERATOR != 0).then(|| OperatorState {
             intended_um: reply.intended_um,
@@ -523,11 +557,123 @@ mod tests {
         let c = d.counts();
         assert_eq!((c.commands, c.replies, c.missing), (3, 2, 1));
         assert_eq!((c.bad_version, c.bad_length, c.non_finite), (1, 1, 1));
+        assert_eq!(c.out_of_range, 0);
         // The duplicate of 1 arrived while waiting for 2, the stale 1 while waiting for 3.
         assert_eq!(c.duplicates + c.late, 2, "{c:?}");
         // Out of range commands are clamped before they leave.
         assert_eq!(d.write(500.0).unwrap(), 100.0);
         drop(d);
+        h.join().unwrap();
+    }
+
+    #[test]
+    fn replies_no_rig_has_are_counted_and_never_used() {
+        // Finite, but 1e308 µm, 5 mm past the default bound, a 2 kN load cell, 1e308 V and
+        // 201 V (more than the 0–100 V amplifier's span past its range).
+        let (addr, h) = fake_rig(|seq, good| {
+            let bad = match seq {
+                1 => hil_packet::SlaveSensorPacket {
+                    x_um: 1e308,
+                    ..*good
+                },
+                2 => hil_packet::SlaveSensorPacket {
+                    x_um: -15_000.0,
+                    ..*good
+                },
+                3 => hil_packet::SlaveSensorPacket {
+                    f_e_n: 2_000.0,
+                    ..*good
+                },
+                4 => hil_packet::SlaveSensorPacket {
+                    applied_v: 1e308,
+                    ..*good
+                },
+                5 => hil_packet::SlaveSensorPacket {
+                    applied_v: 201.0,
+                    ..*good
+                },
+                // Exactly the span past the range: a reading, if a strange one.
+                6 => hil_packet::SlaveSensorPacket {
+                    applied_v: 200.0,
+                    ..*good
+                },
+                _ => return vec![enc(good)],
+            };
+            vec![enc(&bad)]
+        });
+        let mut d = driver_of(addr, 20_000);
+        for _ in 1..=5 {
+            d.write(10.0).unwrap();
+            assert!(matches!(d.read(1e-4), Err(DriverError::Missed(_))));
+        }
+        assert_eq!(d.write(10.0).unwrap(), 200.0);
+        assert_eq!(d.read(1e-4).unwrap().x_um, 6.0);
+        let c = d.counts();
+        assert_eq!((c.out_of_range, c.missing, c.replies), (5, 5, 1), "{c:?}");
+        drop(d);
+        h.join().unwrap();
+
+        // The master: a handle angle whose position (kp · θ) is past the bound, a handle
+        // force, and an operator's task time no run has.
+        let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let addr = sock.local_addr().unwrap().to_string();
+        let h = std::thread::spawn(move || {
+            sock.set_read_timeout(Some(Duration::from_millis(500)))
+                .unwrap();
+            let mut buf = [0u8; 128];
+            while let Ok((n, from)) = sock.recv_from(&mut buf) {
+                let Ok(cmd) = MasterCommandPacket::decode(&buf[..n]) else {
+                    continue;
+                };
+                let good = hil_packet::MasterSensorPacket {
+                    seq: cmd.seq,
+                    flags: FLAG_HAS_OPERATOR,
+                    theta_rad: 0.1,
+                    task_s: 1.0,
+                    ..Default::default()
+                };
+                let reply = match cmd.seq {
+                    1 => hil_packet::MasterSensorPacket {
+                        theta_rad: 1e308,
+                        ..good
+                    },
+                    2 => hil_packet::MasterSensorPacket {
+                        f_h_n: -1e308,
+                        ..good
+                    },
+                    3 => hil_packet::MasterSensorPacket {
+                        task_s: 1e308,
+                        ..good
+                    },
+                    4 => hil_packet::MasterSensorPacket {
+                        intended_um: 1e6,
+                        ..good
+                    },
+                    _ => good,
+                };
+                let mut b = [0u8; hil_packet::MASTER_SENSORS_LEN];
+                reply.encode(&mut b);
+                let _ = sock.send_to(&b, from);
+            }
+        });
+        let params = DriverParams {
+            peer: addr,
+            bind: "127.0.0.1:0".into(),
+            reply_budget_us: 20_000,
+            ..DriverParams::default()
+        };
+        // 100 µm per 180°: θ = 1e308 is far past 10 mm, θ = 0.1 rad is 3.2 µm.
+        let mut m =
+            UdpMasterDriver::open(&params, 1e-3, 100.0 / std::f64::consts::PI, 0.0).unwrap();
+        for _ in 1..=4 {
+            m.write(0.0).unwrap();
+            assert!(matches!(m.read(1e-3), Err(DriverError::Missed(_))));
+        }
+        m.write(0.0).unwrap();
+        assert_eq!(m.read(1e-3).unwrap().theta_rad, 0.1);
+        let c = m.counts();
+        assert_eq!((c.out_of_range, c.replies), (4, 1), "{c:?}");
+        drop(m);
         h.join().unwrap();
     }
 }

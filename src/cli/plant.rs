@@ -44,7 +44,7 @@ pub struct ServeArgs {
     /// Seed of the sensor noise.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Fault injection: answer garbage (short, wrong version, wrong kind, NaN) from this many
+    /// Fault injection: answer garbage (short, wrong version, wrong kind, NaN, 1e308) from this many
     /// seconds after the first command on, for --garbage-for seconds.
     #[arg(long, value_name = "S")]
     pub garbage_from: Option<f64>,

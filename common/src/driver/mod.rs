@@ -120,6 +120,12 @@ pub struct DriverParams {
     /// For how many periods without an answer the last good reading is reused before the node
     /// goes to its safe state.
     pub max_missed_periods: u32,
+    /// A reply with a position past ± this is not acted on (µm): the slave's stage position,
+    /// the master's handle (its angle times `kp`) and the simulated operator's intended one.
+    pub max_position_um: f64,
+    /// A reply with a force past ± this is not acted on (N): the slave's load cell, the
+    /// master's handle force.
+    pub max_force_n: f64,
 }
 
 impl Default for DriverParams {
@@ -130,6 +136,8 @@ impl Default for DriverParams {
             bind: "0.0.0.0:0".into(),
             reply_budget_us: 60,
             max_missed_periods: 100,
+            max_position_um: 10_000.0,
+            max_force_n: 1_000.0,
         }
     }
 }
@@ -151,6 +159,14 @@ impl DriverParams {
         }
         if self.max_missed_periods == 0 {
             return Err("max_missed_periods must be at least 1".into());
+        }
+        for (k, v) in [
+            ("max_position_um", self.max_position_um),
+            ("max_force_n", self.max_force_n),
+        ] {
+            if !(v.is_normal() && v > 0.0) {
+                return Err(format!("{k} = {v:e}: must be a positive number"));
+            }
         }
         Ok(())
     }
