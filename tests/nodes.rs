@@ -403,6 +403,36 @@ fn a_node_with_a_bad_record_path_refuses_before_ready() {
     }
 }
 
+/// A master with no slave says so while it waits, and that its --duration has not begun (it
+/// counts the operator's task, which starts at engagement): it once said only that no round
+/// trip was measured, and a `--duration 1` run seemed to hang.
+#[test]
+fn a_master_without_a_slave_says_what_it_waits_for() {
+    let _g = crate::util::cpu_bound();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let port = free_tcp_port().to_string();
+    let connect = format!("tcp/127.0.0.1:{port}");
+    let mut master = start(
+        d,
+        "master",
+        &[],
+        &bin("master-node"),
+        &["--connect", &connect, "--duration", "1"],
+    );
+    let log = master.log().to_path_buf();
+    let said = (0..100).any(|_| {
+        std::thread::sleep(Duration::from_millis(100));
+        std::fs::read_to_string(&log).is_ok_and(|t| {
+            t.contains("master: no slave node on the link yet")
+                && t.contains("--duration 1 s counts from there")
+        })
+    });
+    assert!(said, "{}", crate::util::log_tail(&log, 10));
+    assert!(master.try_wait().is_none(), "the master gave up on its own");
+    master.stop(Duration::from_secs(10));
+}
+
 use std::time::Duration;
 
 use teleop_common::engage::SlaveMode;

@@ -181,6 +181,8 @@ pub struct Frame<'a> {
     pub run_info: RunInfo,
     /// Stop after this much wall time (s).
     pub duration_s: Option<f64>,
+    /// What the monitor logs while the peer has not appeared on the link.
+    pub waiting: String,
 }
 
 /// Runs `body` in the frame until `shutdown`, the body stops, or the duration ends, and prints
@@ -219,6 +221,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
         frame.two_port,
         frame.band,
         rtt.clone(),
+        (link.peer_presence(), frame.waiting.clone()),
         Duration::from_secs(2),
     );
 

@@ -75,12 +75,14 @@ pub fn margin_at(
 }
 
 impl Monitor {
-    /// Starts logging every `interval` for node `name`.
+    /// Starts logging every `interval` for node `name`; `waiting` (whether the peer is on the
+    /// link, and what to log while it is not) replaces the round trip until the peer appears.
     pub fn start(
         name: &'static str,
         params: TwoPort,
         band: (f64, f64),
         rtt: RttCell,
+        waiting: (Arc<AtomicBool>, String),
         interval: Duration,
     ) -> Monitor {
         let configured = analyze(&params, band.0, band.1, 500);
@@ -105,6 +107,10 @@ impl Monitor {
                         break;
                     }
                     let rtt_s = match rtt.reading(crate::rt::monotonic_ns(), stale_ns) {
+                        RttReading::NotYet if !waiting.0.load(Ordering::Relaxed) => {
+                            tracing::info!("{name}: {}", waiting.1);
+                            continue;
+                        }
                         RttReading::NotYet => {
                             tracing::info!(
                                 "{name}: round trip not measured yet (no echo from the peer)"

@@ -564,6 +564,11 @@ where
         self.peer_alive.load(Ordering::Relaxed)
     }
 
+    /// The flag behind [`Self::peer_alive`], for a thread that reports on the link.
+    pub fn peer_presence(&self) -> Arc<AtomicBool> {
+        Arc::clone(&self.peer_alive)
+    }
+
     pub fn rx_counts(&self) -> RxCounts {
         self.inbox.counts()
     }

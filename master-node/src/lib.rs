@@ -170,6 +170,12 @@ pub fn run(
         run_info: run_info(cfg, Vec::new()),
         // The body ends the run itself: on the operator's task time when there is one.
         duration_s: None,
+        waiting: match duration_s.filter(|_| driver.operator().is_some()) {
+            Some(d) => format!(
+                "no slave node on the link yet (the operator's task starts once it engages, and --duration {d} s counts from there)"
+            ),
+            None => "no slave node on the link yet".into(),
+        },
     };
     // Its delay guard has the fixed design's Llewellyn limit, or the adaptive table's end.
     let mut side = MasterSide::new(&cfg.master_side());

@@ -260,6 +260,7 @@ pub fn run(
         record,
         run_info: run_info(cfg, calibration),
         duration_s,
+        waiting: "no master node on the link yet".into(),
     };
     let body = SlaveBody {
         side,
