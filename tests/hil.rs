@@ -141,6 +141,114 @@ fn udp_driver_against_plant_servers_matches_the_sim_driver() {
     }
 }
 
+/// The slave node itself is frozen (SIGSTOP) for 2 s while engaged on the udp driver, whose
+/// loop then runs one tick covering the gap: the stage must not move on resume. That tick once
+/// stepped the controller over 2 s, and the voltage jumped 3 V in one command and the stage ran
+/// 12 µm from where it was held, in the safe state.
+#[test]
+fn a_frozen_slave_on_the_udp_driver_resumes_without_a_jump() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (_slave_plant, slave_rig) = plant_serve(
+        d,
+        "plant-slave",
+        &["--role", "slave", "--scenario", "free-motion"],
+    );
+    let ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
+    let slave_args = udp_slave_args(
+        slave_rig,
+        &ep,
+        &[
+            "--record",
+            "slave.csv",
+            "--delay",
+            "0,0",
+            "--scenario",
+            "free-motion",
+        ],
+    );
+    let (mut slave, mut master) = start_pair(
+        d,
+        &slave_args,
+        &[
+            s("--connect"),
+            ep,
+            s("--duration"),
+            s("10"),
+            s("--delay"),
+            s("0,0"),
+            s("--scenario"),
+            s("free-motion"),
+        ],
+    );
+    let engaged = (0..600).any(|_| {
+        std::thread::sleep(Duration::from_millis(100));
+        std::fs::read_to_string(d.join("slave.csv"))
+            .ok()
+            .and_then(|t| parse_slave(&t).ok())
+            .is_some_and(|rows| {
+                rows.iter()
+                    .filter(|r| r.mode == SlaveMode::Engaged.code())
+                    .count()
+                    > 2000
+            })
+    });
+    assert!(engaged, "the slave never engaged");
+    slave.signal(libc::SIGSTOP);
+    std::thread::sleep(Duration::from_secs(2));
+    slave.signal(libc::SIGCONT);
+    assert!(master
+        .wait(Duration::from_secs(120))
+        .expect("exits in time")
+        .success());
+    let status = slave.stop(Duration::from_secs(15)).expect("slave exits");
+    assert!(status.success(), "slave-node after SIGTERM: {status}");
+
+    let rows = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
+    // The freeze: the longest step of the recording's clock.
+    let gap = (1..rows.len())
+        .max_by(|&a, &b| {
+            let step = |i: usize| rows[i].t_s - rows[i - 1].t_s;
+            step(a).total_cmp(&step(b))
+        })
+        .unwrap();
+    let (before, after) = (&rows[gap - 1], &rows[gap]);
+    assert!(
+        after.t_s - before.t_s > 1.5,
+        "no 2 s gap in the recording ({} s)",
+        after.t_s - before.t_s
+    );
+    // Until it engages again: each row within the safe slew (0.2 V a 1 ms row), the stage
+    // where it was (the master's stream went stale during the freeze: safe, held).
+    let back = rows[gap..]
+        .iter()
+        .position(|r| r.mode == SlaveMode::Engaged.code())
+        .map_or(rows.len(), |i| gap + i);
+    let mut worst = (0.0_f64, 0.0_f64);
+    let mut prev = before;
+    for r in &rows[gap..back] {
+        worst.0 = worst.0.max((r.voltage_v - prev.voltage_v).abs());
+        if r.mode == SlaveMode::Safe.code() {
+            worst.1 = worst.1.max((r.x_s_um - before.x_s_um).abs());
+        }
+        prev = r;
+    }
+    eprintln!(
+        "after the freeze: largest voltage step {:.3} V a row, stage moved up to {:.3} µm while safe, {} rows to re-engage",
+        worst.0,
+        worst.1,
+        back - gap
+    );
+    assert!(
+        worst.0 <= 0.2 + 1e-9,
+        "voltage stepped {} V in a row",
+        worst.0
+    );
+    assert!(worst.1 <= 1.0, "the stage ran {} µm while held", worst.1);
+    assert!(back < rows.len(), "never re-engaged");
+}
+
 /// The slave's plant process is frozen (SIGSTOP) for half a second mid-run: the node reuses
 /// the last reading for `max_missed_periods`, then holds its voltage in the safe state; when
 /// the plant answers again (SIGCONT) it re-aligns and engages without a jump.
@@ -157,7 +265,7 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
         )
     };
     let (slave_plant, slave_rig) = plant("slave");
-    let (_master_plant, master_rig) = plant("master");
+    let (mut master_plant, master_rig) = plant("master");
     let port = free_tcp_port();
     let ep = format!("tcp/127.0.0.1:{port}");
     let slave_args = udp_slave_args(
@@ -221,6 +329,19 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
         .wait(Duration::from_secs(120))
         .expect("exits in time")
         .success());
+    // The device holds a command's torque until the next: the master's last is none.
+    master_plant.stop(Duration::from_secs(10));
+    let device = master_plant
+        .wait_line("PLANT SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    assert_eq!(
+        (
+            device["last_torque_n_m"].as_f64(),
+            device["last_engaged"].as_bool()
+        ),
+        (Some(0.0), Some(false)),
+        "the handle was left with {device}"
+    );
     let status = slave.stop(Duration::from_secs(15)).expect("slave exits");
     assert!(status.success(), "slave-node after SIGTERM: {status}");
     let summary = slave

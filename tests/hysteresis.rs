@@ -760,6 +760,35 @@ fn outputs_never_replace_inputs_and_keep_what_the_file_was() {
         &out(&["identify", "--input", "huge.csv", "--output", "h.json"]),
         "beyond ±1e9, where the fit",
     );
+    // Nor do predict and invert take them (they wrote a 4.7e302 V column).
+    fs::write(
+        d.join("far.csv"),
+        "t,voltage,displacement\n0,1,1\n1,1e300,-1e300\n",
+    )
+    .unwrap();
+    for (verb, col, shown) in [
+        ("predict", "voltage", "1e300"),
+        ("invert", "displacement", "-1e300"),
+    ] {
+        let e = bad_input(
+            &out(&[
+                "hysteresis",
+                verb,
+                "--model",
+                "m.json",
+                "--input",
+                "far.csv",
+                "--input-col",
+                col,
+                "--output",
+                "h.csv",
+            ]),
+            &format!(
+                "far.csv: column \"{col}\", data row 2: {shown} is not a finite number within ±1e9"
+            ),
+        );
+        assert!(!d.join("h.csv").exists(), "{verb}: {e}");
+    }
     fs::write(d.join("gap.csv"), "t,voltage\n0,1\n1e9,2\n").unwrap();
     bad_input(
         &out(&[

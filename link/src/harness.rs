@@ -52,6 +52,9 @@ pub trait NodeBody: Send + 'static {
     }
     /// A second SIGINT cut the wind-down short: the loop stops after this call.
     fn stop_cut_short(&mut self) {}
+    /// The loop has stopped, however it stopped (a signal, the duration, the body, a failure):
+    /// leave the hardware in its resting state. Called once, on the control thread.
+    fn release(&mut self) {}
     /// The hardware's part of the report, once the loop has stopped.
     fn hardware(&self) -> HardwareReport;
     fn finish(self, report: LoopReport) -> Self::Summary;
@@ -96,12 +99,26 @@ where
     misses: u64,
 }
 
+/// The most control periods one step of a controller covers ([`Tick::control_dt_s`]).
+pub const MAX_STEP_PERIODS: u64 = 10;
+
 impl<Out, In, R> Tick<'_, Out, In, R>
 where
     Out: Message + Copy + Send + 'static,
     In: Message + Copy + Send + Default + 'static,
     R: Row,
 {
+    /// The time step to control with: [`Self::dt_s`], but at most [`MAX_STEP_PERIODS`]
+    /// periods. After a stall (the process descheduled, or stopped and continued, on hardware
+    /// with its own clock) one tick covers the whole gap, and a slew limit or an integrator
+    /// stepped over seconds moved the stage by volts in one command. The estimators restart
+    /// after such a gap anyway (`Reading::Fresh { after_gap }`).
+    #[inline]
+    pub fn control_dt_s(&self) -> f64 {
+        let period_s = self.dt_s / self.periods.max(1) as f64;
+        period_s * self.periods.clamp(1, MAX_STEP_PERIODS) as f64
+    }
+
     /// Publishes this node's state: a message stamped now, filled by `fill`.
     #[inline]
     pub fn publish(&mut self, fill: impl FnOnce(&mut Out)) {
@@ -308,6 +325,7 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                     }
                 }
             }
+            body.release();
             // From here a second SIGINT exits at once (a close that hangs).
             stop.winding_down(false);
             let page_faults = PageFaults::of_this_thread().since(faults_before);

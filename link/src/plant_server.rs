@@ -70,6 +70,10 @@ pub struct PlantCounts {
     pub rejected_stale: u64,
     /// Peers served: 1 for one node's run, one more per restart or takeover.
     pub peers: u64,
+    /// The master device's last applied command, and whether it said "engaged": what the
+    /// handle is left with when the node stops.
+    pub last_torque_n_m: Option<f64>,
+    pub last_engaged: Option<bool>,
 }
 
 /// How long the peer must have been silent (no accepted command) before another sender, or the
@@ -275,6 +279,8 @@ pub fn serve_with(
                     } else {
                         let _ = p.write(cmd.u_n_m);
                         p.set_engaged(cmd.flags & FLAG_ENGAGED != 0);
+                        counts.last_torque_n_m = Some(cmd.u_n_m);
+                        counts.last_engaged = Some(cmd.flags & FLAG_ENGAGED != 0);
                     }
                     let operator = p.operator();
                     let op = operator.unwrap_or_default();

@@ -127,16 +127,14 @@ impl Exchange {
                 continue;
             }
             match decode(&self.buf[..n]) {
+                // Judged before its sequence number, as a malformed reply is: late or not.
+                Ok((_, value)) if !plausible(&value) => self.counts.out_of_range += 1,
                 Ok((seq, value)) if seq == self.seq => {
                     if seq == self.last_seq_answered {
                         self.counts.duplicates += 1;
                         continue;
                     }
                     self.last_seq_answered = seq;
-                    if !plausible(&value) {
-                        self.counts.out_of_range += 1;
-                        continue;
-                    }
                     self.counts.replies += 1;
                     self.rtt.add_ns(monotonic_ns() - sent);
                     return Some(value);

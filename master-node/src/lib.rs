@@ -252,7 +252,7 @@ impl MasterBody {
             _ => {}
         }
         let sensors = self.hw.last();
-        let tick = self.side.step(t.dt_s, &sensors, slave_live);
+        let tick = self.side.step(t.control_dt_s(), &sensors, slave_live);
         let driver = &mut self.hw.driver;
         driver.write(tick.out.u_n_m).map_err(|e| e.to_string())?;
         driver.set_engaged(tick.engaged);
@@ -292,6 +292,13 @@ impl NodeBody for MasterBody {
         let started = op.is_none_or(|o| o.started);
         let done = self.duration_s.is_some_and(|d| started && self.task_s >= d);
         Ok(if done { Flow::Stop } else { Flow::Continue })
+    }
+
+    /// The device keeps a command's torque until the next one (PROTOCOL.md): the last one is
+    /// none, not engaged, so a handle is not left pushing after the node is gone.
+    fn release(&mut self) {
+        self.hw.driver.set_engaged(false);
+        let _ = self.hw.driver.write(0.0);
     }
 
     fn hardware(&self) -> HardwareReport {

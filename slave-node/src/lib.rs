@@ -383,7 +383,7 @@ impl NodeBody for SlaveBody {
                     }
                 }
                 let implausible = self.side.implausible_reference_periods();
-                let tick = self.side.step(t.dt_s, &self.hw.last(), live);
+                let tick = self.side.step(t.control_dt_s(), &self.hw.last(), live);
                 if tick.changed && tick.mode == SlaveMode::Safe {
                     self.safe_entries += 1;
                     if self.side.implausible_reference_periods() > implausible {

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, Subcommand, ValueEnum};
 use serde_json::json;
+use teleop_common::hysteresis::identify::MAX_MAGNITUDE;
 use teleop_common::hysteresis::{
     fold_rows, identify, prefers_extended, start_level, validation_folds, ClassChoice, FitReport,
     Identified, IdentifyOptions, LinearModel, ModifiedPi, OffsetMode, Validation, MAX_OPERATORS,
@@ -508,6 +509,21 @@ pub fn identify_cmd(a: &IdentifyArgs) -> CliResult {
     Ok(())
 }
 
+/// A column of volts or micrometres, each a finite number within what identification takes
+/// (±[`MAX_MAGNITUDE`]): predict and invert took 1e300 and wrote 1e302 V.
+fn stage_values<'a>(table: &'a Table, col: &ColumnRef, path: &Path) -> CliResult<&'a [f64]> {
+    let v = column(table, col, path)?;
+    match v.iter().position(|x| !x.is_finite() || x.abs() > MAX_MAGNITUDE) {
+        None => Ok(v),
+        Some(i) => Err(CliError::bad_input(format!(
+            "{}: column {col}, data row {}: {:e} is not a finite number within ±{MAX_MAGNITUDE:e} (volts or µm)",
+            path.display(),
+            i + 1,
+            v[i]
+        ))),
+    }
+}
+
 /// Loads and validates a model file; errors name the file and the failing key or line.
 pub fn load_model(path: &Path) -> CliResult<ModifiedPi> {
     let text = read_text(path)?;
@@ -529,7 +545,7 @@ pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
             refuse_output_over_input(("--output", &a.output), &inputs)?;
             let model = load_model(&a.model)?;
             let table = read_table(&a.input)?;
-            let v = column(&table, &a.input_col, &a.input)?;
+            let v = stage_values(&table, &a.input_col, &a.input)?;
             let measured = table.column(&a.measured_col).ok();
             // The state before the first sample: the one that predicts the measured samples up
             // to where the input has covered its range best (the offset between recordings
@@ -561,7 +577,7 @@ pub fn hysteresis(cmd: &HysteresisCmd) -> CliResult {
             refuse_output_over_input(("--output", &a.output), &inputs)?;
             let model = load_model(&a.model)?;
             let table = read_table(&a.input)?;
-            let x = column(&table, &a.input_col, &a.input)?;
+            let x = stage_values(&table, &a.input_col, &a.input)?;
             let inverse = model.inverse();
             // The stage is taken at rest at the bottom of the model's input range, the
             // demagnetised state the identification record starts from.

@@ -49,10 +49,24 @@ struct RawRun {
     scenario: Option<String>,
     duration_s: Option<f64>,
     seed: Option<u64>,
+    #[serde(default, deserialize_with = "t1_t2")]
     delay_s: Option<[f64; 2]>,
     sensor_age_periods: Option<usize>,
     #[serde(default)]
     set: BTreeMap<String, toml::Value>,
+}
+
+/// `[T1, T2]`, exactly two numbers: serde's `[f64; 2]` took the first two of a longer TOML
+/// array and dropped the rest without a word (and JSON called the third "trailing characters").
+fn t1_t2<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<[f64; 2]>, D::Error> {
+    let v: Vec<f64> = Deserialize::deserialize(d)?;
+    match v[..] {
+        [t1, t2] => Ok(Some([t1, t2])),
+        _ => Err(serde::de::Error::custom(format!(
+            "delay_s: expected [T1, T2] (two numbers of seconds), found {} numbers",
+            v.len()
+        ))),
+    }
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -418,6 +432,17 @@ mod tests {
         assert!(e.contains("key teleop.kf"), "{e}");
         let e = err("[[runs]]\nset = { \"teleop.kf\" = -1 }");
         assert!(e.contains("run \"run 1\"") && e.contains("kf"), "{e}");
+        // Two delays, not the first two of more.
+        for file in [
+            "[[runs]]\ndelay_s = [0.8, 0.7, 0.1]",
+            "[[runs]]\ndelay_s = [0.8]",
+        ] {
+            let e = err(file);
+            assert!(e.contains("delay_s: expected [T1, T2]"), "{file}: {e}");
+        }
+        let json = r#"{"defaults": {"delay_s": [0.1, 0.2, 0.3]}, "runs": [{}]}"#;
+        let e = parse(json, "s.json").unwrap_err();
+        assert!(e.contains("delay_s: expected [T1, T2]"), "{e}");
         // The delay lines hold what is in flight: 1e6 s exhausted the memory.
         let e = err("[[runs]]\ndelay_s = [1e6, 0.1]");
         assert!(
