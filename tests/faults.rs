@@ -593,6 +593,55 @@ fn a_delay_step_past_what_the_gains_pass_for() {
     );
 }
 
+/// The delay falls from 0.5 s to 5 ms each way at once: the upstream queue's 0.5 s of
+/// messages arrive within milliseconds. The slave holds rather than replay them at speed
+/// (`engage.max_backlog_s`), and aligns again once they come in real time.
+#[test]
+fn a_delay_that_falls_drains_a_backlog_the_slave_does_not_replay() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ep = format!("tcp/127.0.0.1:{}", free_port(false).unwrap());
+    let extra: Vec<String> = std::env::var("TELEOP_TEST_SLAVE_CONFIG")
+        .map(|c| vec!["--config".into(), c])
+        .unwrap_or_default();
+    let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+    let mut s = slave(d, "slave", &ep, &extra);
+    let (_n, via, control) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=500"]);
+    let mut m = master(d, "master", &via, 12, &[]);
+    wait_task(d, "master", 3.0);
+    ctl(&control, &["delay_ms=5"]);
+    finish_master(&mut m, TASK_WITHIN);
+    let inc = finish_slave(d, &mut s);
+    let f = check(&inc.rows, &inc.summary, "slave");
+    // The largest step of the reference the slave followed, and of the stage, in a row.
+    let engaged = SlaveMode::Engaged.code();
+    let (mut ref_step, mut stage_step) = (0.0_f64, 0.0_f64);
+    for w in inc.rows.windows(2) {
+        if w[0].mode == engaged && w[1].mode == engaged {
+            ref_step = ref_step.max((w[1].x_ref_um - w[0].x_ref_um).abs());
+        }
+        stage_step = stage_step.max((w[1].x_s_um - w[0].x_s_um).abs());
+    }
+    eprintln!(
+        "delay 0.5 s -> 5 ms: backlogs {}, safe entries {}, largest step a row: reference {ref_step:.3} um, stage {stage_step:.3} um",
+        inc.summary["backlog_episodes"], f.safe_entries
+    );
+    let log = std::fs::read_to_string(d.join("slave.log")).unwrap();
+    assert!(
+        inc.summary["backlog_episodes"].as_u64() >= Some(1),
+        "{}",
+        inc.summary
+    );
+    assert!(log.contains("arrive faster than they were sent"), "{log}");
+    assert!(f.reengagements >= 1, "{f:?}");
+    // A hand's 30 um/s is 0.03 um a row; the replayed queue was tens of times that.
+    assert!(
+        ref_step <= 0.3 && stage_step <= 0.3,
+        "reference {ref_step} um, stage {stage_step} um in a row"
+    );
+}
+
 #[test]
 fn a_recording_disk_that_fills_up() {
     let _g = heavy();

@@ -92,6 +92,10 @@ pub struct EngageParams {
     /// A slave force beyond ± this (N) is no measurement of a micro-stage's contact: the master
     /// does not render it (feedback fades out until a plausible force comes; counted).
     pub max_slave_force_n: f64,
+    /// The master's stream may run ahead of a 1.5× playback by at most this much of its own
+    /// time (s; [`BacklogGuard`]): past it the slave is catching up on a queue that drains (a
+    /// delay that fell, a rate limit lifted), and would replay the operator's motion at speed.
+    pub max_backlog_s: f64,
 }
 
 impl Default for EngageParams {
@@ -106,6 +110,7 @@ impl Default for EngageParams {
             max_reference_speed_um_s: 10_000.0,
             max_reference_accel_um_s2: 1.0e6,
             max_slave_force_n: 100.0,
+            max_backlog_s: 0.2,
         }
     }
 }
@@ -119,6 +124,7 @@ impl EngageParams {
             ("max_reference_speed_um_s", self.max_reference_speed_um_s),
             ("max_reference_accel_um_s2", self.max_reference_accel_um_s2),
             ("max_slave_force_n", self.max_slave_force_n),
+            ("max_backlog_s", self.max_backlog_s),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(format!("{k} = {v}: must be a positive number"));
@@ -140,6 +146,76 @@ impl EngageParams {
             ));
         }
         Ok(())
+    }
+}
+
+/// How much faster than real time a stream may play back its send times without counting as
+/// a backlog: 1.5×, so jitter and a small queue drain pass.
+pub const BACKLOG_PLAYBACK_EXCESS: f64 = 0.5;
+
+/// Watches the master's stream for a backlog being drained: its messages' send times (the
+/// master's clock) advancing faster than they arrive (the slave's). `arrival − sent` is the
+/// one-way delay plus the clocks' offset; it drops by the backlog as the queue empties. The
+/// guard keeps a baseline that follows the delay up at once and down at most at
+/// [`BACKLOG_PLAYBACK_EXCESS`]; a delay more than `max_backlog_s` under it is a backlog (the
+/// slave holds, and aligns again once the stream plays back in real time). Pure and
+/// allocation-free: one call per accepted message.
+#[derive(Debug, Clone)]
+pub struct BacklogGuard {
+    limit_ns: f64,
+    /// Baseline of `arrival − sent` (ns), and the arrival it was last moved at.
+    base: Option<(f64, u64)>,
+    over: bool,
+    episodes: u64,
+}
+
+impl BacklogGuard {
+    pub fn new(max_backlog_s: f64) -> BacklogGuard {
+        BacklogGuard {
+            limit_ns: max_backlog_s * 1e9,
+            base: None,
+            over: false,
+            episodes: 0,
+        }
+    }
+
+    /// One accepted message: its arrival on this clock and its send time on the sender's
+    /// (ns). Returns `Some(true)` when a backlog starts, `Some(false)` when it is over.
+    #[inline]
+    pub fn observe(&mut self, arrival_ns: u64, sent_ns: u64) -> Option<bool> {
+        // The clocks' offset is arbitrary: the difference as a signed number.
+        let delay = arrival_ns.wrapping_sub(sent_ns) as i64 as f64;
+        let base = match self.base {
+            None => delay,
+            Some((b, at)) => {
+                let decay = BACKLOG_PLAYBACK_EXCESS * arrival_ns.saturating_sub(at) as f64;
+                // Pinned at most one limit above the delay: once a backlog is seen, the wait
+                // for it to clear is bounded, however long the queue was.
+                (b - decay).max(delay).min(delay + self.limit_ns)
+            }
+        };
+        self.base = Some((base, arrival_ns));
+        let excess = base - delay;
+        if !self.over && excess >= self.limit_ns {
+            self.over = true;
+            self.episodes += 1;
+            return Some(true);
+        }
+        if self.over && excess <= 0.5 * self.limit_ns {
+            self.over = false;
+            return Some(false);
+        }
+        None
+    }
+
+    /// The stream is draining a backlog now.
+    pub fn draining(&self) -> bool {
+        self.over
+    }
+
+    /// Backlogs seen.
+    pub fn episodes(&self) -> u64 {
+        self.episodes
     }
 }
 
@@ -363,6 +439,48 @@ impl ForceFade {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Messages every 1 ms from `from_ns` on the sender's clock, arriving `delay_ns` later
+    /// (plus a clock offset), through `g`: the verdicts.
+    fn feed(
+        g: &mut BacklogGuard,
+        sent: std::ops::Range<u64>,
+        arrival: impl Fn(u64) -> u64,
+    ) -> Vec<bool> {
+        sent.step_by(1_000_000)
+            .filter_map(|s| g.observe(arrival(s), s))
+            .collect()
+    }
+
+    #[test]
+    fn a_draining_queue_is_a_backlog_and_jitter_is_not() {
+        const MS: u64 = 1_000_000;
+        let offset = 5_000_000_000_000u64; // the clocks are unrelated
+                                           // 1.4 s of delay, steady with ±40 ms of jitter: nothing.
+        let mut g = BacklogGuard::new(0.2);
+        let jitter = |s: u64| ((s / MS * 7919) % 81) * MS; // 0 … 80 ms
+        assert!(feed(&mut g, 0..2000 * MS, |s| s + offset + 1400 * MS + jitter(s)).is_empty());
+        // The delay falls to 10 ms at once: the queued 1.4 s arrive within 60 ms.
+        let t_drop = 2000 * MS + 1400 * MS + offset; // when the step happens, receiver's clock
+        let verdicts = feed(&mut g, 2000 * MS..3400 * MS, |s| {
+            (s + offset + 10 * MS).max(t_drop + (s - 2000 * MS) / 23)
+        });
+        assert_eq!(verdicts.first(), Some(&true), "{verdicts:?}");
+        assert!(g.draining());
+        // Then real time again: over within half a second.
+        let after = feed(&mut g, 3400 * MS..3900 * MS, |s| s + offset + 10 * MS);
+        assert_eq!(after, vec![false]);
+        assert_eq!(g.episodes(), 1);
+        // A delay that grows (a queue filling) is no backlog; nor a playback at 1.4× speed.
+        let mut g = BacklogGuard::new(0.2);
+        assert!(feed(&mut g, 0..3000 * MS, |s| s + offset + s / 2).is_empty());
+        let mut g = BacklogGuard::new(0.2);
+        assert!(
+            feed(&mut g, 0..3000 * MS, |s| offset + 3000 * MS + s * 10 / 14
+                - s / 100)
+            .is_empty()
+        );
+    }
 
     /// A stop then a release started after it: released. A release under way before a newer
     /// stop (or delayed past it) does not lift it; a release started afterwards does.

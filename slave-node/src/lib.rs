@@ -17,7 +17,7 @@ use teleop_common::controller::{Compensator, FeedforwardModel};
 use teleop_common::driver::{
     DriverKind, DriverTiming, Hardware, SimSlave, SlaveDriver, SlaveSensors,
 };
-use teleop_common::engage::{EstopArbiter, EstopVerdict, SlaveMode};
+use teleop_common::engage::{BacklogGuard, EstopArbiter, EstopVerdict, SlaveMode};
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::hysteresis::ModifiedPi;
 use teleop_common::plant::Scenario;
@@ -60,6 +60,9 @@ pub struct SlaveSummary {
     pub report: LoopReport,
     pub engaged_s: f64,
     pub safe_entries: u64,
+    /// Times the master's stream caught up on a backlog faster than `engage.max_backlog_s`
+    /// allows (the slave held, then aligned again).
+    pub backlog_episodes: u64,
     /// E-stops latched, and the longest time from a stop command's arrival to the control
     /// period that latched it (s).
     pub estops: u64,
@@ -268,6 +271,10 @@ pub fn run(
         publish_every: div,
         dt_s: dt,
         master_sees_us: false,
+        backlog: BacklogGuard::new(cfg.engage.max_backlog_s),
+        backlog_session: 0,
+        max_backlog_s: cfg.engage.max_backlog_s,
+        backlogs_before: 0,
         safe_entries: 0,
         engaged_ticks: 0,
         estop_rx_ns: None,
@@ -293,6 +300,12 @@ struct SlaveBody {
     dt_s: f64,
     /// The master's newest message says it receives our stream.
     master_sees_us: bool,
+    /// Whether the master's stream drains a backlog, per master session.
+    backlog: BacklogGuard,
+    backlog_session: u64,
+    max_backlog_s: f64,
+    /// Backlogs of the master sessions before this one.
+    backlogs_before: u64,
     safe_entries: u64,
     engaged_ticks: u64,
     /// When the stop command now being latched arrived (steady clock, ns).
@@ -325,8 +338,21 @@ impl NodeBody for SlaveBody {
         if let Some(m) = &t.peer {
             self.side.on_master(m);
             self.master_sees_us = m.slave_stream_live();
+            if m.session != self.backlog_session {
+                // Another process's clock: its send times start a new baseline.
+                self.backlogs_before += self.backlog.episodes();
+                self.backlog = BacklogGuard::new(self.max_backlog_s);
+                self.backlog_session = m.session;
+            }
+            match self.backlog.observe(t.now_ns, m.stamp.sent_ns) {
+                Some(true) => tracing::warn!(
+                    "the master's messages arrive faster than they were sent (a queue draining, more than engage.max_backlog_s ahead of real time): not followed, safe where the stage is; aligning again once they come in real time"
+                ),
+                Some(false) => tracing::info!("the master's messages come in real time again"),
+                None => {}
+            }
         }
-        let live = t.peer_fresh && self.master_sees_us;
+        let live = t.peer_fresh && self.master_sees_us && !self.backlog.draining();
         if let Some(e) = t.estop {
             let stop = e.msg.action == ESTOP_STOP;
             match self.estop_arbiter.decide(stop, e.msg.session, e.rx_ns) {
@@ -478,6 +504,7 @@ impl NodeBody for SlaveBody {
             report,
             engaged_s: self.engaged_ticks as f64 * self.dt_s,
             safe_entries: self.safe_entries,
+            backlog_episodes: self.backlogs_before + self.backlog.episodes(),
             estops: self.estops,
             estop_reaction_max_s: self.estop_reaction_max_s,
             estop_reaction_late_s: self.estop_reaction_late_s,
