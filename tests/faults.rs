@@ -593,9 +593,10 @@ fn a_delay_step_past_what_the_gains_pass_for() {
     );
 }
 
-/// The delay falls from 0.5 s to 5 ms each way at once: the upstream queue's 0.5 s of
-/// messages arrive within milliseconds. The slave holds rather than replay them at speed
-/// (`engage.max_backlog_s`), and aligns again once they come in real time.
+/// The delay grows from 10 ms to 1.5 s each way (the queue fills), then falls to 5 ms at
+/// once: the upstream queue's 1.5 s of messages arrive within milliseconds. The slave lets at
+/// most `engage.max_backlog_s` of that motion through at speed, then holds, and aligns again
+/// once the messages come in real time.
 #[test]
 fn a_delay_that_falls_drains_a_backlog_the_slave_does_not_replay() {
     let _g = heavy();
@@ -607,24 +608,39 @@ fn a_delay_that_falls_drains_a_backlog_the_slave_does_not_replay() {
         .unwrap_or_default();
     let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
     let mut s = slave(d, "slave", &ep, &extra);
-    let (_n, via, control) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=500"]);
-    let mut m = master(d, "master", &via, 12, &[]);
-    wait_task(d, "master", 3.0);
+    // Zenoh's handshake does not complete within its open timeout at 1.5 s each way: connect
+    // at 10 ms, then let the delay grow.
+    let (_n, via, control) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=10"]);
+    let mut m = master(d, "master", &via, 16, &[]);
+    wait_task(d, "master", 2.0);
+    ctl(&control, &["delay_ms=1500"]);
+    std::thread::sleep(Duration::from_secs(5));
     ctl(&control, &["delay_ms=5"]);
-    finish_master(&mut m, TASK_WITHIN);
+    let ms = finish_master(&mut m, TASK_WITHIN);
     let inc = finish_slave(d, &mut s);
     let f = check(&inc.rows, &inc.summary, "slave");
-    // The largest step of the reference the slave followed, and of the stage, in a row.
+    // The reference path the slave followed faster than 100 um/s (0.1 um a 1 ms row; a
+    // hand's is 30 um/s at most), against the most the operator moved in any max_backlog_s.
     let engaged = SlaveMode::Engaged.code();
-    let (mut ref_step, mut stage_step) = (0.0_f64, 0.0_f64);
-    for w in inc.rows.windows(2) {
-        if w[0].mode == engaged && w[1].mode == engaged {
-            ref_step = ref_step.max((w[1].x_ref_um - w[0].x_ref_um).abs());
-        }
-        stage_step = stage_step.max((w[1].x_s_um - w[0].x_s_um).abs());
-    }
+    let fast_path_um: f64 = inc
+        .rows
+        .windows(2)
+        .filter(|w| w[0].mode == engaged && w[1].mode == engaged)
+        .map(|w| (w[1].x_ref_um - w[0].x_ref_um).abs())
+        .filter(|&dx| dx > 0.1)
+        .sum();
+    let window = (cfg().engage.max_backlog_s * 1000.0) as usize;
+    let mr = master_rows(d, "master", &ms);
+    let step: Vec<f64> = mr
+        .windows(2)
+        .map(|w| (w[1].x_master_um - w[0].x_master_um).abs())
+        .collect();
+    let operator_um = step
+        .windows(window.min(step.len()).max(1))
+        .map(|w| w.iter().sum::<f64>())
+        .fold(0.0, f64::max);
     eprintln!(
-        "delay 0.5 s -> 5 ms: backlogs {}, safe entries {}, largest step a row: reference {ref_step:.3} um, stage {stage_step:.3} um",
+        "delay 1.5 s -> 5 ms: backlogs {}, safe entries {}, reference path followed at speed {fast_path_um:.2} um (the operator's most in {window} ms: {operator_um:.2} um)",
         inc.summary["backlog_episodes"], f.safe_entries
     );
     let log = std::fs::read_to_string(d.join("slave.log")).unwrap();
@@ -635,10 +651,11 @@ fn a_delay_that_falls_drains_a_backlog_the_slave_does_not_replay() {
     );
     assert!(log.contains("arrive faster than they were sent"), "{log}");
     assert!(f.reengagements >= 1, "{f:?}");
-    // A hand's 30 um/s is 0.03 um a row; the replayed queue was tens of times that.
     assert!(
-        ref_step <= 0.3 && stage_step <= 0.3,
-        "reference {ref_step} um, stage {stage_step} um in a row"
+        // Measured 12.25 um against the operator's 14.51 um; without the guard
+        // (TELEOP_TEST_SLAVE_CONFIG with max_backlog_s = 1e6) the whole queue, 18.66 um.
+        fast_path_um <= 1.1 * operator_um + 0.5,
+        "{fast_path_um} um of the queue replayed at speed (the operator's most in {window} ms: {operator_um} um)"
     );
 }
 
@@ -711,6 +728,73 @@ fn a_recording_disk_that_fills_up() {
         r["lost_rows"],
         r["error"]
     );
+}
+
+/// A recording on a file system that fills up (a 200 KiB tmpfs) ends with a whole row: the
+/// CSV is cut back to the last row flushed, so a strict reader takes it (it ended mid-row).
+#[test]
+fn a_recording_on_a_full_file_system_ends_with_a_whole_row() {
+    let _g = crate::util::cpu_bound();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let full = d.join("full");
+    std::fs::create_dir(&full).unwrap();
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=200k", "tmpfs"])
+        .arg(&full)
+        .status()
+        .is_ok_and(|s| s.success());
+    if !mounted {
+        crate::prerequisite::skip(
+            "tmpfs",
+            "a_recording_on_a_full_file_system_ends_with_a_whole_row",
+            "a tmpfs cannot be mounted (needs root)",
+        );
+        return;
+    }
+    struct Unmount<'a>(&'a Path);
+    impl Drop for Unmount<'_> {
+        fn drop(&mut self) {
+            let _ = std::process::Command::new("umount").arg(self.0).status();
+        }
+    }
+    let _unmount = Unmount(&full);
+    let ep = format!("tcp/127.0.0.1:{}", free_port(false).unwrap());
+    let mut s = start(
+        d,
+        "slave",
+        &[],
+        &bin("slave-node"),
+        &["--listen", &ep, "--record", "full/s.csv"],
+    );
+    s.wait_line("SLAVE READY ", Duration::from_secs(60))
+        .unwrap();
+    // A row a millisecond fills 200 KiB in about a second and a half.
+    std::thread::sleep(Duration::from_secs(4));
+    let status = s.stop(Duration::from_secs(15)).unwrap();
+    let summary = s
+        .wait_line("SLAVE SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    assert_eq!(status.code(), Some(1), "{status}");
+    let r = &summary["recording"];
+    assert!(
+        r["complete"] == false && r["error"].as_str().unwrap().contains("No space left"),
+        "{r}"
+    );
+    let text = std::fs::read_to_string(full.join("s.csv")).unwrap();
+    assert!(
+        text.ends_with('\n'),
+        "ends mid-row: {:?}",
+        &text[text.len().saturating_sub(80)..]
+    );
+    let rows = parse_slave(&text).unwrap();
+    eprintln!(
+        "full file system: {} whole rows kept ({} bytes), {} rows counted written",
+        rows.len(),
+        text.len(),
+        r["rows"]
+    );
+    assert!(rows.len() > 100, "{} rows", rows.len());
 }
 
 #[test]

@@ -92,7 +92,7 @@ pub struct EngageParams {
     /// A slave force beyond ± this (N) is no measurement of a micro-stage's contact: the master
     /// does not render it (feedback fades out until a plausible force comes; counted).
     pub max_slave_force_n: f64,
-    /// The master's stream may run ahead of a 1.5× playback by at most this much of its own
+    /// The master's stream may run ahead of a 2× playback by at most this much of its own
     /// time (s; [`BacklogGuard`]): past it the slave is catching up on a queue that drains (a
     /// delay that fell, a rate limit lifted), and would replay the operator's motion at speed.
     pub max_backlog_s: f64,
@@ -110,7 +110,7 @@ impl Default for EngageParams {
             max_reference_speed_um_s: 10_000.0,
             max_reference_accel_um_s2: 1.0e6,
             max_slave_force_n: 100.0,
-            max_backlog_s: 0.2,
+            max_backlog_s: 0.6,
         }
     }
 }
@@ -150,8 +150,8 @@ impl EngageParams {
 }
 
 /// How much faster than real time a stream may play back its send times without counting as
-/// a backlog: 1.5×, so jitter and a small queue drain pass.
-pub const BACKLOG_PLAYBACK_EXCESS: f64 = 0.5;
+/// a backlog: 2×, so jitter and a small queue drain pass.
+pub const BACKLOG_PLAYBACK_EXCESS: f64 = 1.0;
 
 /// Watches the master's stream for a backlog being drained: its messages' send times (the
 /// master's clock) advancing faster than they arrive (the slave's). `arrival − sent` is the
@@ -457,7 +457,7 @@ mod tests {
         const MS: u64 = 1_000_000;
         let offset = 5_000_000_000_000u64; // the clocks are unrelated
                                            // 1.4 s of delay, steady with ±40 ms of jitter: nothing.
-        let mut g = BacklogGuard::new(0.2);
+        let mut g = BacklogGuard::new(0.6);
         let jitter = |s: u64| ((s / MS * 7919) % 81) * MS; // 0 … 80 ms
         assert!(feed(&mut g, 0..2000 * MS, |s| s + offset + 1400 * MS + jitter(s)).is_empty());
         // The delay falls to 10 ms at once: the queued 1.4 s arrive within 60 ms.
@@ -471,10 +471,10 @@ mod tests {
         let after = feed(&mut g, 3400 * MS..3900 * MS, |s| s + offset + 10 * MS);
         assert_eq!(after, vec![false]);
         assert_eq!(g.episodes(), 1);
-        // A delay that grows (a queue filling) is no backlog; nor a playback at 1.4× speed.
-        let mut g = BacklogGuard::new(0.2);
+        // A delay that grows (a queue filling) is no backlog; nor a playback at 1.9× speed.
+        let mut g = BacklogGuard::new(0.6);
         assert!(feed(&mut g, 0..3000 * MS, |s| s + offset + s / 2).is_empty());
-        let mut g = BacklogGuard::new(0.2);
+        let mut g = BacklogGuard::new(0.6);
         assert!(
             feed(&mut g, 0..3000 * MS, |s| offset + 3000 * MS + s * 10 / 14
                 - s / 100)

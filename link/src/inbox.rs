@@ -94,6 +94,10 @@ struct Followed<M: Copy + Send> {
     last_rx_ns: u64,
     /// The newest sequence number written for that session.
     last_seq: u64,
+    /// The last foreign session logged, and how many were (a few: a flood of made-up sessions
+    /// is counted, not logged).
+    warned_foreign: Option<u64>,
+    foreign_logged: u8,
 }
 
 /// The control-loop side.
@@ -115,6 +119,8 @@ pub fn inbox<M: Copy + Send + Default>(
                 session: None,
                 last_rx_ns: 0,
                 last_seq: 0,
+                warned_foreign: None,
+                foreign_logged: 0,
             }),
             counters: Arc::clone(&counters),
             session_timeout_ns,
@@ -134,8 +140,13 @@ impl<M: Message + Copy + Send> InboxWriter<M> {
                     let session = msg.session();
                     if f.session != Some(session) {
                         let silent = rx_ns.saturating_sub(f.last_rx_ns) >= self.session_timeout_ns;
-                        if f.session.is_some() && !silent {
+                        if let (Some(followed), false) = (f.session, silent) {
                             c.foreign_session.fetch_add(1, Ordering::Relaxed);
+                            if f.warned_foreign != Some(session) && f.foreign_logged < 3 {
+                                f.warned_foreign = Some(session);
+                                f.foreign_logged += 1;
+                                warn_foreign::<M>(session, followed);
+                            }
                             return Ok(());
                         }
                         f.session = Some(session);
@@ -166,6 +177,20 @@ impl<M: Message + Copy + Send> InboxWriter<M> {
             }
         }
     }
+}
+
+/// Says, once per session, that a second node of the peer's role publishes on the pair (two
+/// masters, or two slaves, with the same pair name): this node keeps following the first.
+fn warn_foreign<M: Message>(session: u64, followed: u64) {
+    use teleop_common::protocol::{KIND_MASTER_TO_SLAVE, KIND_SLAVE_TO_MASTER};
+    let role = match M::KIND {
+        KIND_MASTER_TO_SLAVE => "master",
+        KIND_SLAVE_TO_MASTER => "slave",
+        _ => return,
+    };
+    tracing::warn!(
+        "a second {role} node (session {session:016x}) publishes on this pair: its messages are dropped (rx.foreign_session) while this node follows session {followed:016x}; give each pair its own --pair"
+    );
 }
 
 impl<M: Copy + Send> InboxReader<M> {

@@ -280,6 +280,10 @@ enum Output<R: Row> {
     Csv {
         w: Option<Box<csv::Writer<BufWriter<File>>>>,
         path: String,
+        /// The file again, and its length after the last flush that succeeded: a write error
+        /// (a full disk) cuts it back there, so it ends with a whole row, not half of one.
+        file: Option<File>,
+        good_len: u64,
     },
     Mcap {
         w: Option<McapOut<R>>,
@@ -295,10 +299,18 @@ enum Output<R: Row> {
 
 impl<R: Row> Output<R> {
     fn csv(mut out: BufWriter<File>, path: &str) -> Output<R> {
+        // A device or FIFO is not cut back.
+        let file = out
+            .get_ref()
+            .try_clone()
+            .ok()
+            .filter(|f| f.metadata().is_ok_and(|m| m.is_file()));
         match writeln!(out, "{}", recording::header::<R>()) {
             Ok(()) => Output::Csv {
                 w: Some(Box::new(recording::row_writer(out))),
                 path: path.into(),
+                file,
+                good_len: 0,
             },
             Err(e) => Output::failed(path, &e),
         }
@@ -357,7 +369,16 @@ impl<R: Row> Output<R> {
     /// Flushes (MCAP: closes the chunk, so a crash keeps everything so far).
     fn flush(&mut self) {
         let result = match self {
-            Output::Csv { w: Some(w), .. } => w.flush().map_err(|e| e.to_string()),
+            Output::Csv {
+                w: Some(w),
+                file,
+                good_len,
+                ..
+            } => w.flush().map_err(|e| e.to_string()).inspect(|()| {
+                if let Some(len) = file.as_ref().and_then(|f| f.metadata().ok()) {
+                    *good_len = len.len();
+                }
+            }),
             Output::Mcap { w: Some(w), .. } => w.0.end_chunk().map_err(|e| e.to_string()),
             _ => return,
         };
@@ -368,6 +389,18 @@ impl<R: Row> Output<R> {
         match result {
             Ok(()) => true,
             Err(e) => {
+                if let Output::Csv {
+                    w,
+                    file: Some(f),
+                    good_len,
+                    ..
+                } = self
+                {
+                    // The writers first: dropping them flushes what they hold. Then back to
+                    // the last whole row (shrinking needs no space, even on a full disk).
+                    drop(w.take());
+                    let _ = f.set_len(*good_len);
+                }
                 let path = match self {
                     Output::Csv { path, .. } | Output::Mcap { path, .. } => path.clone(),
                     Output::Failed { .. } => return false,
@@ -389,13 +422,27 @@ impl<R: Row> Output<R> {
                 .map(|e| format!("{path}: {e}"))
         };
         match self {
-            Output::Csv { w: Some(w), path } => (
-                match (*w).into_inner() {
-                    Ok(b) => sync(&path, b),
-                    Err(e) => Some(format!("{path}: {}", e.error())),
-                },
-                None,
-            ),
+            Output::Csv {
+                w: Some(w),
+                path,
+                file,
+                good_len,
+            } => {
+                // A failed write (not a failed sync) cuts the file back to its last whole row,
+                // once the writers holding the rest are gone.
+                let cut = |error: String| {
+                    if let Some(f) = &file {
+                        let _ = f.set_len(good_len);
+                    }
+                    Some(error)
+                };
+                let error = match (*w).into_inner().map(BufWriter::into_inner) {
+                    Ok(Ok(f)) => f.sync_all().err().map(|e| format!("{path}: {e}")),
+                    Ok(Err(e)) => cut(format!("{path}: {}", e.into_error())),
+                    Err(e) => cut(format!("{path}: {}", e.into_error())),
+                };
+                (error, None)
+            }
             Output::Mcap {
                 w: Some(w),
                 path,

@@ -352,7 +352,10 @@ impl NodeBody for SlaveBody {
                 None => {}
             }
         }
-        let live = t.peer_fresh && self.master_sees_us && !self.backlog.draining();
+        // A backlog stops the following only: aligning is slow anyway (align_speed_um_s), and
+        // settling goes on through it (a healed partition's burst is what settle_s waits out).
+        let replaying = self.backlog.draining() && self.side.mode() == SlaveMode::Engaged;
+        let live = t.peer_fresh && self.master_sees_us && !replaying;
         if let Some(e) = t.estop {
             let stop = e.msg.action == ESTOP_STOP;
             match self.estop_arbiter.decide(stop, e.msg.session, e.rx_ns) {
@@ -416,6 +419,28 @@ impl NodeBody for SlaveBody {
                         tracing::warn!(
                             "the master's reference is faster than engage.max_reference_speed_um_s or accelerates past max_reference_accel_um_s2: safe where the stage is"
                         );
+                    } else if !t.peer_fresh {
+                        tracing::warn!(
+                            "no message from the master for {:.3} s (engage.stale_timeout_s): safe where the stage is",
+                            t.timing().peer_age_s
+                        );
+                    } else if !self.master_sees_us {
+                        tracing::warn!(
+                            "the master no longer receives this node's stream: safe where the stage is"
+                        );
+                    } else if !self.backlog.draining() {
+                        // (A backlog logged itself.) What is left: the master's position maps
+                        // outside the stage's range.
+                        tracing::warn!(
+                            "the master's position maps outside engage.range_min_um … range_max_um: safe where the stage is"
+                        );
+                    }
+                }
+                if tick.changed && tick.mode == SlaveMode::Engaged {
+                    if self.engaged_ticks > 0 {
+                        tracing::info!("engaged again: following the master");
+                    } else {
+                        tracing::info!("engaged: following the master");
                     }
                 }
                 if tick.changed && tick.mode == SlaveMode::EStop {
