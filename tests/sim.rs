@@ -300,6 +300,18 @@ fn sim_runs_each_stabilizer_and_a_delay_step() {
     assert!((2.5..2.6).contains(&top), "{adaptive}");
     bad_input(&teleop(d, &["sim", "--delay-step", "5"]), "--delay-step");
     bad_input(&teleop(d, &["sim", "--delay-step=-1,1,1"]), "--delay-step");
+    // Two numbers were taken as AT and T1 = T2; a step after the end never happened.
+    bad_input(
+        &teleop(d, &["sim", "--delay-step", "1,2"]),
+        "three numbers of seconds (e.g. 20,1.6,1.4), not 2",
+    );
+    bad_input(
+        &teleop(
+            d,
+            &["sim", "--delay-step", "1e308,0.1,0.1", "--duration", "5"],
+        ),
+        "--delay-step: the step at 1e308 s comes after the run's end (5 s",
+    );
     bad_input(
         &teleop(d, &["sim", "--stabilizer", "magic"]),
         "--stabilizer",

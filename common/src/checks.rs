@@ -71,9 +71,15 @@ fn too_large(items: &[(&str, f64)]) -> Result<(), String> {
     }
 }
 
-/// Every value is a finite number above zero (and at most [`MAX_MAGNITUDE`]).
+/// Every value is a finite number above zero (and at most [`MAX_MAGNITUDE`]). A subnormal
+/// (below `f64::MIN_POSITIVE`, 1e-320 say) is refused too: its reciprocal is infinite, and
+/// a simulation with such an inertia went NaN.
 pub fn positive(items: &[(&str, f64)]) -> Result<(), String> {
-    match items.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+    match items.iter().find(|(_, v)| !(v.is_normal() && *v > 0.0)) {
+        Some((k, v)) if *v > 0.0 && v.is_finite() => Err(format!(
+            "{k} = {v:e}: must be a positive number of at least {:e}",
+            f64::MIN_POSITIVE
+        )),
         Some((k, v)) => Err(format!("{k} = {v}: must be a positive number")),
         None => too_large(items),
     }
@@ -110,6 +116,10 @@ mod tests {
         assert_eq!(
             positive(&[("a", 1.0), ("b", 0.0)]).unwrap_err(),
             "b = 0: must be a positive number"
+        );
+        assert_eq!(
+            positive(&[("inertia_kg_m2", 1e-320)]).unwrap_err(),
+            "inertia_kg_m2 = 1e-320: must be a positive number of at least 2.2250738585072014e-308"
         );
         assert!(non_negative(&[("a", 0.0)]).is_ok());
         assert!(non_negative(&[("a", -1.0)])

@@ -107,6 +107,20 @@ impl LinkSpec {
                 listen.proto, upstream.proto
             )));
         }
+        if upstream.addr.port() == 0 || upstream.addr.ip().is_unspecified() {
+            return Err(ParseError(format!(
+                "link {s:?}: the upstream {upstream} is no address to forward to (port 0 or an unspecified IP)"
+            )));
+        }
+        // Listening on the address it forwards to, each packet or connection would come back
+        // to netem itself (it fanned out to 64 self-connections).
+        let same_host = listen.addr.ip() == upstream.addr.ip()
+            || (listen.addr.ip().is_unspecified() && upstream.addr.ip().is_loopback());
+        if same_host && listen.addr.port() == upstream.addr.port() {
+            return Err(ParseError(format!(
+                "link {s:?}: listens on the address it forwards to, so it would relay to itself"
+            )));
+        }
         Ok(LinkSpec {
             name,
             listen,
@@ -149,6 +163,21 @@ mod tests {
             let e = s.parse::<Endpoint>().unwrap_err();
             assert!(e.0.contains(s), "{e}");
         }
+    }
+
+    #[test]
+    fn refuses_a_link_to_itself_or_to_no_address() {
+        for s in [
+            "udp/127.0.0.1:47060=udp/127.0.0.1:47060",
+            "tcp/0.0.0.0:7000=tcp/127.0.0.1:7000",
+            "tcp/127.0.0.1:0=tcp/127.0.0.1:0",
+            "tcp/127.0.0.1:0=tcp/0.0.0.0:7447",
+        ] {
+            let e = LinkSpec::parse(s, "x").unwrap_err();
+            assert!(e.0.contains(s), "{e}");
+        }
+        // Another port of the same host is a link (the demo's).
+        assert!(LinkSpec::parse("tcp/127.0.0.1:7000=tcp/127.0.0.1:7447", "x").is_ok());
     }
 
     #[test]

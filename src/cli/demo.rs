@@ -80,9 +80,14 @@ pub struct DemoArgs {
     /// Where `--view` serves Foxglove, HOST:PORT (port 0: a free one, printed).
     #[arg(long, default_value = "127.0.0.1:8765")]
     pub view_ws: String,
-    /// Run folder for the recordings, logs and plots (default: runs/demo-<unix time>).
+    /// Run folder for the recordings, logs and plots (default: runs/demo-<unix time>, new for
+    /// each run). A folder that holds files already is refused, unless --force
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// With --out: replace a previous run's files there (its recordings, logs, figure,
+    /// configuration and certificates) rather than refuse the folder
+    #[arg(long, requires = "out")]
+    pub force: bool,
     #[arg(long)]
     pub json: bool,
 }
@@ -193,6 +198,7 @@ impl<'a> Plan<'a> {
             Some(out) => {
                 std::fs::create_dir_all(out)
                     .map_err(|e| CliError::bad_input(format!("{}: {e}", out.display())))?;
+                clear_run_folder(out, a.force)?;
                 out.clone()
             }
             None => new_run_folder(Path::new("runs"))?,
@@ -837,6 +843,48 @@ pub fn report(plan: &Plan, s: &Summaries, m: &Measured, sim: &Simulated) -> Valu
     j
 }
 
+/// What a demo writes into its folder, by name: what `--force` removes first, so a folder never
+/// holds two runs' files (a failed run left its new log beside the old recordings).
+fn is_run_file(name: &str) -> bool {
+    name == "config.toml"
+        || name == "certs"
+        || [".csv", ".mcap", ".log", ".png"]
+            .iter()
+            .any(|ext| name.ends_with(ext))
+}
+
+/// Refuses an `--out` folder that holds files, or with `force` removes a previous run's.
+fn clear_run_folder(out: &Path, force: bool) -> CliResult {
+    let fail = |e: std::io::Error| CliError::bad_input(format!("--out {}: {e}", out.display()));
+    let entries: Vec<_> = std::fs::read_dir(out)
+        .map_err(fail)?
+        .collect::<Result<_, _>>()
+        .map_err(fail)?;
+    if entries.is_empty() {
+        return Ok(());
+    }
+    if !force {
+        return Err(CliError::bad_input(format!(
+            "--out {}: the folder holds files already (a previous run's?); give a new folder, or --force to replace a run's files there",
+            out.display()
+        )));
+    }
+    for e in entries {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if !is_run_file(&name) {
+            continue;
+        }
+        let path = e.path();
+        let removed = if e.file_type().is_ok_and(|t| t.is_dir()) {
+            std::fs::remove_dir_all(&path)
+        } else {
+            std::fs::remove_file(&path)
+        };
+        removed.map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))?;
+    }
+    Ok(())
+}
+
 /// A run folder of its own under `parent`: `demo-<unix time>`, or `demo-<unix time>-N` when a
 /// demo started in the same second has that one (`create_dir` decides, so two demos never
 /// share a folder and overwrite each other's logs).
@@ -868,6 +916,32 @@ fn new_run_folder(parent: &Path) -> CliResult<PathBuf> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_out_folder_with_files_is_refused_or_with_force_cleared_of_a_runs_files() {
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path();
+        clear_run_folder(out, false).unwrap(); // empty: fine
+        std::fs::write(out.join("slave.csv"), "old").unwrap();
+        std::fs::write(out.join("notes.txt"), "mine").unwrap();
+        std::fs::create_dir(out.join("certs")).unwrap();
+        std::fs::write(out.join("certs").join("ca.pem"), "x").unwrap();
+        let e = clear_run_folder(out, false).unwrap_err().to_string();
+        assert!(
+            e.contains("holds files already") && e.contains("--force"),
+            "{e}"
+        );
+        assert!(
+            out.join("slave.csv").exists(),
+            "refused, and nothing removed"
+        );
+        clear_run_folder(out, true).unwrap();
+        assert!(!out.join("slave.csv").exists() && !out.join("certs").exists());
+        assert_eq!(
+            std::fs::read_to_string(out.join("notes.txt")).unwrap(),
+            "mine"
+        );
+    }
 
     #[test]
     fn demos_started_in_one_second_get_folders_of_their_own() {

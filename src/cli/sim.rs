@@ -234,6 +234,13 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
     let cfg = a.run.config()?;
     let mut opts = a.run.options()?;
     opts.sensor_age_periods = usize::from(a.sensor_age_periods);
+    if let Some((at, _, _)) = a.delay_step.filter(|&(at, _, _)| at > opts.duration_s) {
+        return Err(CliError::bad_input(format!(
+            "--delay-step: the step at {} s comes after the run's end ({} s, --duration)",
+            teleop_common::checks::shown(at),
+            opts.duration_s
+        )));
+    }
     opts.delay_step = a.delay_step;
     opts.loss = a.loss;
     opts.jitter = (a.jitter_ms * 1e-3, a.jitter_correlation);
@@ -375,6 +382,12 @@ fn sweep_cmd(a: &SimArgs, path: &Path) -> CliResult {
 
 /// `--delay-step AT,T1,T2`.
 pub(crate) fn parse_delay_step(s: &str) -> Result<(f64, f64, f64), String> {
+    let parts = s.split(',').count();
+    if parts != 3 {
+        return Err(format!(
+            "expected AT,T1,T2, three numbers of seconds (e.g. 20,1.6,1.4), not {parts}"
+        ));
+    }
     let (at, rest) = s
         .split_once(',')
         .ok_or("expected AT,T1,T2 in seconds, e.g. 20,1.6,1.4")?;
