@@ -50,6 +50,23 @@ fn udp_slave_args(rig: String, ep: &str, extra: &[&str]) -> Vec<String> {
     args
 }
 
+/// Waits (up to a minute) until the slave's recording holds more than `rows` engaged rows.
+fn wait_engaged_rows(csv: &Path, rows: usize) {
+    let engaged = (0..600).any(|_| {
+        std::thread::sleep(Duration::from_millis(100));
+        std::fs::read_to_string(csv)
+            .ok()
+            .and_then(|t| parse_slave(&t).ok())
+            .is_some_and(|r| {
+                r.iter()
+                    .filter(|r| r.mode == SlaveMode::Engaged.code())
+                    .count()
+                    > rows
+            })
+    });
+    assert!(engaged, "the slave never engaged");
+}
+
 fn close(got: f64, want: f64, rel: f64, abs: f64) -> bool {
     (got - want).abs() <= rel * want.abs() + abs
 }
@@ -182,19 +199,7 @@ fn a_frozen_slave_on_the_udp_driver_resumes_without_a_jump() {
             s("free-motion"),
         ],
     );
-    let engaged = (0..600).any(|_| {
-        std::thread::sleep(Duration::from_millis(100));
-        std::fs::read_to_string(d.join("slave.csv"))
-            .ok()
-            .and_then(|t| parse_slave(&t).ok())
-            .is_some_and(|rows| {
-                rows.iter()
-                    .filter(|r| r.mode == SlaveMode::Engaged.code())
-                    .count()
-                    > 2000
-            })
-    });
-    assert!(engaged, "the slave never engaged");
+    wait_engaged_rows(&d.join("slave.csv"), 2000);
     slave.signal(libc::SIGSTOP);
     std::thread::sleep(Duration::from_secs(2));
     slave.signal(libc::SIGCONT);
@@ -300,19 +305,7 @@ fn a_rig_that_stops_answering_sends_the_slave_safe_and_it_realigns() {
         ],
     );
     // Freeze the stage's rig once the slave has been engaged for a while.
-    let engaged = (0..600).any(|_| {
-        std::thread::sleep(Duration::from_millis(100));
-        std::fs::read_to_string(d.join("slave.csv"))
-            .ok()
-            .and_then(|t| parse_slave(&t).ok())
-            .is_some_and(|rows| {
-                rows.iter()
-                    .filter(|r| r.mode == SlaveMode::Engaged.code())
-                    .count()
-                    > 3000
-            })
-    });
-    assert!(engaged, "the slave never engaged");
+    wait_engaged_rows(&d.join("slave.csv"), 3000);
     let pid = slave_plant.id().to_string();
     assert!(std::process::Command::new("kill")
         .args(["-STOP", &pid])
