@@ -652,7 +652,7 @@ fn a_delay_that_falls_drains_a_backlog_the_slave_does_not_replay() {
     assert!(log.contains("arrive faster than they were sent"), "{log}");
     assert!(f.reengagements >= 1, "{f:?}");
     assert!(
-        // Measured 12.25 um against the operator's 14.51 um; without the guard
+        // Measured 12.25 and 10.92 um against the operator's 14.51 um; without the guard
         // (TELEOP_TEST_SLAVE_CONFIG with max_backlog_s = 1e6) the whole queue, 18.66 um.
         fast_path_um <= 1.1 * operator_um + 0.5,
         "{fast_path_um} um of the queue replayed at speed (the operator's most in {window} ms: {operator_um} um)"
@@ -731,7 +731,7 @@ fn a_recording_disk_that_fills_up() {
 }
 
 /// A recording on a file system that fills up (a 200 KiB tmpfs) ends with a whole row: the
-/// CSV is cut back to the last row flushed, so a strict reader takes it (it ended mid-row).
+/// CSV is cut back to its last newline, so a strict reader takes it (it ended mid-row).
 #[test]
 fn a_recording_on_a_full_file_system_ends_with_a_whole_row() {
     let _g = crate::util::cpu_bound();

@@ -185,17 +185,19 @@ impl BacklogGuard {
     pub fn observe(&mut self, arrival_ns: u64, sent_ns: u64) -> Option<bool> {
         // The clocks' offset is arbitrary: the difference as a signed number.
         let delay = arrival_ns.wrapping_sub(sent_ns) as i64 as f64;
-        let base = match self.base {
-            None => delay,
+        let (base, excess) = match self.base {
+            None => (delay, 0.0),
             Some((b, at)) => {
                 let decay = BACKLOG_PLAYBACK_EXCESS * arrival_ns.saturating_sub(at) as f64;
+                let raw = (b - decay).max(delay);
                 // Pinned at most one limit above the delay: once a backlog is seen, the wait
-                // for it to clear is bounded, however long the queue was.
-                (b - decay).max(delay).min(delay + self.limit_ns)
+                // for it to clear is bounded, however long the queue was. (The verdict takes
+                // the excess before the pin: after it, rounding could leave it under the
+                // limit at large clock offsets.)
+                (raw.min(delay + self.limit_ns), raw - delay)
             }
         };
         self.base = Some((base, arrival_ns));
-        let excess = base - delay;
         if !self.over && excess >= self.limit_ns {
             self.over = true;
             self.episodes += 1;

@@ -179,7 +179,7 @@ impl<M: Message + Copy + Send> InboxWriter<M> {
     }
 }
 
-/// Says, once per session, that a second node of the peer's role publishes on the pair (two
+/// Says (for the first few foreign sessions) that a second node of the peer's role publishes on the pair (two
 /// masters, or two slaves, with the same pair name): this node keeps following the first.
 fn warn_foreign<M: Message>(session: u64, followed: u64) {
     use teleop_common::protocol::{KIND_MASTER_TO_SLAVE, KIND_SLAVE_TO_MASTER};

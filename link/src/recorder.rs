@@ -166,7 +166,9 @@ fn stage(path: &Path) -> std::io::Result<(File, Place)> {
         _ => Path::new("."),
     };
     use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+    // Read too: a CSV cut back after a write error finds its last whole row.
     let unnamed = File::options()
+        .read(true)
         .write(true)
         .custom_flags(libc::O_TMPFILE)
         .mode(0o666)
@@ -281,7 +283,7 @@ enum Output<R: Row> {
         w: Option<Box<csv::Writer<BufWriter<File>>>>,
         path: String,
         /// The file again, and its length after the last flush that succeeded: a write error
-        /// (a full disk) cuts it back there, so it ends with a whole row, not half of one.
+        /// (a full disk) cuts it back to its last whole row ([`cut_to_last_row`]).
         file: Option<File>,
         good_len: u64,
     },
@@ -305,12 +307,16 @@ impl<R: Row> Output<R> {
             .try_clone()
             .ok()
             .filter(|f| f.metadata().is_ok_and(|m| m.is_file()));
-        match writeln!(out, "{}", recording::header::<R>()) {
+        // The header on disk at once: a cut never goes below it.
+        match writeln!(out, "{}", recording::header::<R>()).and_then(|()| out.flush()) {
             Ok(()) => Output::Csv {
+                good_len: file
+                    .as_ref()
+                    .and_then(|f| f.metadata().ok())
+                    .map_or(0, |m| m.len()),
                 w: Some(Box::new(recording::row_writer(out))),
                 path: path.into(),
                 file,
-                good_len: 0,
             },
             Err(e) => Output::failed(path, &e),
         }
@@ -399,7 +405,7 @@ impl<R: Row> Output<R> {
                     // The writers first: dropping them flushes what they hold. Then back to
                     // the last whole row (shrinking needs no space, even on a full disk).
                     drop(w.take());
-                    let _ = f.set_len(*good_len);
+                    cut_to_last_row(f, *good_len);
                 }
                 let path = match self {
                     Output::Csv { path, .. } | Output::Mcap { path, .. } => path.clone(),
@@ -432,7 +438,7 @@ impl<R: Row> Output<R> {
                 // once the writers holding the rest are gone.
                 let cut = |error: String| {
                     if let Some(f) = &file {
-                        let _ = f.set_len(good_len);
+                        cut_to_last_row(f, good_len);
                     }
                     Some(error)
                 };
@@ -470,6 +476,29 @@ impl<R: Row> Output<R> {
             Output::Failed { error, .. } => (Some(error), None),
         }
     }
+}
+
+/// Cuts a CSV back to just after its last newline, searching from `good_len` (a row boundary:
+/// the length after the last flush that succeeded), so whole rows written since stay.
+fn cut_to_last_row(f: &File, good_len: u64) {
+    use std::os::unix::fs::FileExt;
+    let Ok(len) = f.metadata().map(|m| m.len()) else {
+        return;
+    };
+    let mut end = good_len.min(len);
+    let mut buf = vec![0u8; 64 * 1024];
+    let mut at = end;
+    while at < len {
+        let n = match f.read_at(&mut buf, at) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => n,
+        };
+        if let Some(i) = buf[..n].iter().rposition(|&b| b == b'\n') {
+            end = at + i as u64 + 1;
+        }
+        at += n as u64;
+    }
+    let _ = f.set_len(end);
 }
 
 /// The writer thread: rows to the files until `stop` and the ring is empty. A write error (a

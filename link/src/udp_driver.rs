@@ -154,7 +154,14 @@ impl Exchange {
 
     /// The error of a rig that answered no probe, or of probes stopped (`going` false).
     fn silent_or_stopped(&self, going: bool) -> DriverError {
-        if going {
+        let c = &self.counts;
+        let malformed = c.bad_length + c.bad_version + c.bad_kind + c.non_finite;
+        if going && c.out_of_range + malformed > 0 {
+            DriverError::Failed(format!(
+                "the rig at {} answers, but no reply was usable: {} out of range (max_position_um, max_force_n, the amplifier's range), {malformed} malformed",
+                self.peer, c.out_of_range
+            ))
+        } else if going {
             DriverError::Failed(format!("the rig at {} does not answer", self.peer))
         } else {
             DriverError::Failed(format!(

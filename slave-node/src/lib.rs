@@ -60,8 +60,8 @@ pub struct SlaveSummary {
     pub report: LoopReport,
     pub engaged_s: f64,
     pub safe_entries: u64,
-    /// Times the master's stream caught up on a backlog faster than `engage.max_backlog_s`
-    /// allows (the slave held, then aligned again).
+    /// Times the engaged slave held because the master's stream caught up on a backlog
+    /// faster than `engage.max_backlog_s` allows (then aligned again).
     pub backlog_episodes: u64,
     /// E-stops latched, and the longest time from a stop command's arrival to the control
     /// period that latched it (s).
@@ -274,7 +274,8 @@ pub fn run(
         backlog: BacklogGuard::new(cfg.engage.max_backlog_s),
         backlog_session: 0,
         max_backlog_s: cfg.engage.max_backlog_s,
-        backlogs_before: 0,
+        backlog_holds: 0,
+        backlog_held: false,
         safe_entries: 0,
         engaged_ticks: 0,
         estop_rx_ns: None,
@@ -304,8 +305,9 @@ struct SlaveBody {
     backlog: BacklogGuard,
     backlog_session: u64,
     max_backlog_s: f64,
-    /// Backlogs of the master sessions before this one.
-    backlogs_before: u64,
+    /// Times an engaged slave held for a backlog, and whether it holds for one now.
+    backlog_holds: u64,
+    backlog_held: bool,
     safe_entries: u64,
     engaged_ticks: u64,
     /// When the stop command now being latched arrived (steady clock, ns).
@@ -340,16 +342,12 @@ impl NodeBody for SlaveBody {
             self.master_sees_us = m.slave_stream_live();
             if m.session != self.backlog_session {
                 // Another process's clock: its send times start a new baseline.
-                self.backlogs_before += self.backlog.episodes();
                 self.backlog = BacklogGuard::new(self.max_backlog_s);
                 self.backlog_session = m.session;
             }
-            match self.backlog.observe(t.now_ns, m.stamp.sent_ns) {
-                Some(true) => tracing::warn!(
-                    "the master's messages arrive faster than they were sent (a queue draining, more than engage.max_backlog_s ahead of real time): not followed, safe where the stage is; aligning again once they come in real time"
-                ),
-                Some(false) => tracing::info!("the master's messages come in real time again"),
-                None => {}
+            if self.backlog.observe(t.now_ns, m.stamp.sent_ns) == Some(false) && self.backlog_held {
+                self.backlog_held = false;
+                tracing::info!("the master's messages come in real time again");
             }
         }
         // A backlog stops the following only: aligning is slow anyway (align_speed_um_s), and
@@ -428,9 +426,14 @@ impl NodeBody for SlaveBody {
                         tracing::warn!(
                             "the master no longer receives this node's stream: safe where the stage is"
                         );
-                    } else if !self.backlog.draining() {
-                        // (A backlog logged itself.) What is left: the master's position maps
-                        // outside the stage's range.
+                    } else if replaying {
+                        self.backlog_holds += 1;
+                        self.backlog_held = true;
+                        tracing::warn!(
+                            "the master's messages arrive faster than they were sent (a queue draining, more than engage.max_backlog_s ahead of real time): not followed, safe where the stage is; aligning again once they come in real time"
+                        );
+                    } else {
+                        // What is left: the master's position maps outside the stage's range.
                         tracing::warn!(
                             "the master's position maps outside engage.range_min_um … range_max_um: safe where the stage is"
                         );
@@ -481,7 +484,8 @@ impl NodeBody for SlaveBody {
         self.side.applied(applied);
         self.stop.final_voltage_v = applied;
         let done = stopping && {
-            self.stop.ramp_s += t.dt_s;
+            // The ramp's own time: after a stall one tick covers the gap, the ramp 10 periods.
+            self.stop.ramp_s += t.control_dt_s();
             self.stop.ramped_down = self.side.ramped_down();
             self.stop.ramped_down || self.stop.ramp_s >= self.stop_ramp_limit_s
         };
@@ -529,7 +533,7 @@ impl NodeBody for SlaveBody {
             report,
             engaged_s: self.engaged_ticks as f64 * self.dt_s,
             safe_entries: self.safe_entries,
-            backlog_episodes: self.backlogs_before + self.backlog.episodes(),
+            backlog_episodes: self.backlog_holds,
             estops: self.estops,
             estop_reaction_max_s: self.estop_reaction_max_s,
             estop_reaction_late_s: self.estop_reaction_late_s,

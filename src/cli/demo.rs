@@ -160,6 +160,13 @@ impl<'a> Plan<'a> {
         let mut cfg = a.run.config()?;
         let mut opts = a.run.options()?;
         // The simulator's comparison run steps at the same time of its clock.
+        if let Some((at, _, _)) = a.delay_step.filter(|&(at, _, _)| at > opts.duration_s) {
+            return Err(CliError::bad_input(format!(
+                "--delay-step: the step at {} s comes after the run's end ({} s, --duration)",
+                teleop_common::checks::shown(at),
+                opts.duration_s
+            )));
+        }
         opts.delay_step = a.delay_step;
         let transport = a.transport.unwrap_or(if a.insecure {
             Transport::Tcp
@@ -846,11 +853,24 @@ pub fn report(plan: &Plan, s: &Summaries, m: &Measured, sim: &Simulated) -> Valu
 /// What a demo writes into its folder, by name: what `--force` removes first, so a folder never
 /// holds two runs' files (a failed run left its new log beside the old recordings).
 fn is_run_file(name: &str) -> bool {
-    name == "config.toml"
-        || name == "certs"
-        || [".csv", ".mcap", ".log", ".png"]
-            .iter()
-            .any(|ext| name.ends_with(ext))
+    const NAMES: [&str; 15] = [
+        "master.csv",
+        "slave.csv",
+        "master.mcap",
+        "slave.mcap",
+        "run.mcap",
+        "demo.png",
+        "config.toml",
+        "certs",
+        "master.log",
+        "slave.log",
+        "netem.log",
+        "plant-slave.log",
+        "plant-master.log",
+        "view.log",
+        "view-client.log",
+    ];
+    NAMES.contains(&name)
 }
 
 /// Refuses an `--out` folder that holds files, or with `force` removes a previous run's.
@@ -924,6 +944,7 @@ mod tests {
         clear_run_folder(out, false).unwrap(); // empty: fine
         std::fs::write(out.join("slave.csv"), "old").unwrap();
         std::fs::write(out.join("notes.txt"), "mine").unwrap();
+        std::fs::write(out.join("mine.csv"), "mine").unwrap();
         std::fs::create_dir(out.join("certs")).unwrap();
         std::fs::write(out.join("certs").join("ca.pem"), "x").unwrap();
         let e = clear_run_folder(out, false).unwrap_err().to_string();
@@ -940,6 +961,10 @@ mod tests {
         assert_eq!(
             std::fs::read_to_string(out.join("notes.txt")).unwrap(),
             "mine"
+        );
+        assert!(
+            out.join("mine.csv").exists(),
+            "only the names a demo writes go"
         );
     }
 
