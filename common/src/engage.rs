@@ -210,6 +210,12 @@ impl BacklogGuard {
         None
     }
 
+    /// Forgets the baseline (a new sender's clock), keeping the limit.
+    pub fn reset(&mut self) {
+        self.base = None;
+        self.over = false;
+    }
+
     /// The stream is draining a backlog now.
     pub fn draining(&self) -> bool {
         self.over

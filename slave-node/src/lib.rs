@@ -273,7 +273,6 @@ pub fn run(
         master_sees_us: false,
         backlog: BacklogGuard::new(cfg.engage.max_backlog_s),
         backlog_session: 0,
-        max_backlog_s: cfg.engage.max_backlog_s,
         backlog_holds: 0,
         backlog_held: false,
         safe_entries: 0,
@@ -304,7 +303,6 @@ struct SlaveBody {
     /// Whether the master's stream drains a backlog, per master session.
     backlog: BacklogGuard,
     backlog_session: u64,
-    max_backlog_s: f64,
     /// Times an engaged slave held for a backlog, and whether it holds for one now.
     backlog_holds: u64,
     backlog_held: bool,
@@ -342,7 +340,7 @@ impl NodeBody for SlaveBody {
             self.master_sees_us = m.slave_stream_live();
             if m.session != self.backlog_session {
                 // Another process's clock: its send times start a new baseline.
-                self.backlog = BacklogGuard::new(self.max_backlog_s);
+                self.backlog.reset();
                 self.backlog_session = m.session;
             }
             if self.backlog.observe(t.now_ns, m.stamp.sent_ns) == Some(false) && self.backlog_held {
