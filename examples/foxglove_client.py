@@ -9,7 +9,7 @@ when it plots a pair live, without the app.
     pip install websockets
     python3 examples/foxglove_client.py ws://127.0.0.1:8765 --topic /teleop/pair1/slave --count 100
 
-Exits 0 after --count messages per topic (or --seconds), 1 when the server advertises none of
+Exits 0 after --count messages per topic (or --duration seconds), 1 when the server advertises none of
 the topics or sends something the protocol does not allow, 2 on bad arguments.
 """
 
@@ -35,13 +35,14 @@ def main() -> int:
     ap.add_argument("url", help="the view's address, e.g. ws://127.0.0.1:8765")
     ap.add_argument("--topic", action="append", required=True, help="a channel to subscribe to (repeatable)")
     ap.add_argument("--count", type=int, default=100, help="stop after this many messages per topic")
-    ap.add_argument("--seconds", type=float, default=30.0, help="give up after this long")
+    ap.add_argument("--duration", type=float, default=30.0, help="give up after this long")
+    ap.add_argument("--seconds", type=float, dest="duration", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old name
     a = ap.parse_args()
-    if a.count <= 0 or a.seconds <= 0:
-        print("foxglove_client.py: --count and --seconds must be positive", file=sys.stderr)
+    if a.count <= 0 or a.duration <= 0:
+        print("foxglove_client.py: --count and --duration must be positive", file=sys.stderr)
         return 2
 
-    deadline = time.monotonic() + a.seconds
+    deadline = time.monotonic() + a.duration
     with connect(a.url, subprotocols=SUBPROTOCOLS, open_timeout=10) as ws:
         if ws.subprotocol not in SUBPROTOCOLS:
             print(f"server speaks {ws.subprotocol!r}, not one of {SUBPROTOCOLS}", file=sys.stderr)

@@ -30,7 +30,8 @@ GAIN_UM_PER_V, TAU_S = 1.0, 1e-3
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--listen", default="127.0.0.1:9100", help="UDP address HOST:PORT (port 0: any)")
-    ap.add_argument("--seconds", type=float, default=0.0, help="stop after this long (0: until SIGINT/SIGTERM)")
+    ap.add_argument("--duration", type=float, default=0.0, help="stop after this long (0: until SIGINT/SIGTERM)")
+    ap.add_argument("--seconds", type=float, dest="duration", default=argparse.SUPPRESS, help=argparse.SUPPRESS)  # the old name
     args = ap.parse_args()
     host, port = args.listen.rsplit(":", 1)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -43,7 +44,7 @@ def main():
     signal.signal(signal.SIGINT, lambda *_: stop.append(1))
     x_um, applied_v, last = 0.0, 0.0, None
     counts = {"commands": 0, "probes": 0, "rejected": 0}
-    t_end = time.monotonic() + args.seconds if args.seconds > 0 else math.inf
+    t_end = time.monotonic() + args.duration if args.duration > 0 else math.inf
     while not stop and time.monotonic() < t_end:
         try:
             data, peer = sock.recvfrom(256)

@@ -10,8 +10,9 @@ to see both streams), or connect to a `teleop router` that both nodes use:
 
     python3 examples/zenoh_client.py --connect tcp/127.0.0.1:7447 --pair pair1 --duration 10
 
-Exit status: 0 when messages arrived and all were well-formed, 1 when any message had the
-wrong size, version or kind (or nothing arrived at all), 2 for bad arguments. The last line is
+Exit status: 0 when both streams' messages arrived and all were well-formed, 1 when any
+message had the wrong size, version or kind, or a stream sent nothing in --duration seconds, 2
+for bad arguments. The last line is
 `CLIENT SUMMARY {json}` with the counts, rates and newest values.
 """
 
@@ -52,7 +53,8 @@ MESSAGES = {
         ("x_s_um", "xdot_s_um_s", "f_e_n", "mode", "session", "energy_in_j", "energy_out_j"),
     ),
 }
-MODES = {0: "waiting", 1: "aligning", 2: "engaged", 3: "safe", 4: "estop"}
+# SlaveMode::name of common/src/engage.rs, by code.
+MODES = {0: "waiting", 1: "aligning", 2: "engaged", 3: "safe", 4: "e-stop", 5: "stopping"}
 STABILIZERS = {0: "llewellyn", 1: "adaptive", 2: "tdpa"}
 
 
@@ -201,7 +203,15 @@ def main():
         if s.first_bad and not failed:
             failed = f"malformed message on {s.first_bad}"
     if not failed and not any(s.count for s in streams.values()):
-        failed = f"no message arrived on {a.namespace}/{a.pair}/* in {a.duration} s"
+        failed = f"no message arrived on {a.namespace}/{a.pair}/* in {a.duration} s (is --pair right, and are the nodes' endpoints given?)"
+    if not failed:
+        # Half the pair is not the pair: a peer hears only the peers it connects to.
+        missing = [name for name, s in streams.items() if not s.count]
+        if missing:
+            failed = (
+                f"no message on {a.namespace}/{a.pair}/{missing[0]} in {a.duration} s: in peer mode give "
+                "both nodes' endpoints (the master must --listen too), or a router's with --mode client"
+            )
     print("CLIENT SUMMARY " + json.dumps(summary), flush=True)
     if failed:
         print(f"zenoh_client.py: {failed}", file=sys.stderr)

@@ -10,9 +10,10 @@ macro_rules! outln {
 mod cli;
 mod plot;
 
+use std::ffi::OsString;
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 
 use cli::hysteresis::{GenerateCmd, HysteresisCmd, IdentifyArgs};
 
@@ -57,15 +58,62 @@ enum Command {
     View(cli::view::ViewArgs),
     /// A Zenoh router for many pairs: nodes reach it with --router ENDPOINT (Zenoh clients).
     Router(cli::router::RouterArgs),
+    /// The slave node, the same program as the `slave-node` binary (`teleop slave-node --help`).
+    #[command(
+        name = "slave-node",
+        disable_help_flag = true,
+        disable_version_flag = true
+    )]
+    SlaveNode(PassThrough),
+    /// The master node, the same program as the `master-node` binary.
+    #[command(
+        name = "master-node",
+        disable_help_flag = true,
+        disable_version_flag = true
+    )]
+    MasterNode(PassThrough),
+    /// The netem impairment proxy, the same program as the `netem` binary.
+    #[command(disable_help_flag = true, disable_version_flag = true)]
+    Netem(PassThrough),
 }
 
+/// The arguments of a program `teleop` also is (a node, netem), passed on untouched: one
+/// binary runs the whole demo, so `cargo run --release -- demo` needs nothing else built.
+#[derive(Debug, Args)]
+struct PassThrough {
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true, num_args = 0..)]
+    args: Vec<OsString>,
+}
+
+// Counts the control thread's allocations for the nodes' SUMMARY line (`loop.allocations`),
+// as the thin node binaries do; other threads pay one thread-local read per allocation.
+#[global_allocator]
+static ALLOCATOR: teleop_link::alloc_count::CountingAllocator =
+    teleop_link::alloc_count::CountingAllocator;
+
 fn main() -> ExitCode {
-    tune_heap();
     let cli: Cli = match teleop_common::exit::parse_args("teleop", std::env::args_os()) {
         Ok(cli) => cli,
         Err(code) => return ExitCode::from(code),
     };
+    // The programs `teleop` also is run exactly as their own binaries do (no heap tuning).
+    let with_name =
+        |name: &str, p: &PassThrough| std::iter::once(OsString::from(name)).chain(p.args.clone());
     let result = match &cli.command {
+        Command::SlaveNode(p) => return slave_node::main_with_args(with_name("slave-node", p)),
+        Command::MasterNode(p) => return master_node::main_with_args(with_name("master-node", p)),
+        Command::Netem(p) => return netem::cli::main_with_args(with_name("netem", p)),
+        command => {
+            tune_heap();
+            run(command)
+        }
+    };
+    ExitCode::from(teleop_common::exit::report("teleop", result))
+}
+
+/// One of `teleop`'s own commands.
+fn run(command: &Command) -> teleop_common::exit::CliResult {
+    match command {
         Command::Generate(c) => cli::hysteresis::generate(c),
         Command::Identify(a) => cli::hysteresis::identify_cmd(a),
         Command::Hysteresis(c) => cli::hysteresis::hysteresis(c),
@@ -78,8 +126,10 @@ fn main() -> ExitCode {
         Command::Estop(a) => cli::estop::estop_cmd(a),
         Command::View(a) => cli::view::view_cmd(a),
         Command::Router(a) => cli::router::router_cmd(a),
-    };
-    ExitCode::from(teleop_common::exit::report("teleop", result))
+        Command::SlaveNode(_) | Command::MasterNode(_) | Command::Netem(_) => Err(
+            teleop_common::exit::CliError::failure("a node is started by main, not here"),
+        ),
+    }
 }
 
 /// The batch commands allocate and drop buffers of megabytes (a record's text, its columns, the

@@ -80,6 +80,25 @@ fn bounds(series: &[Series]) -> ((f64, f64), (f64, f64)) {
     (widen(xr), widen(yr))
 }
 
+/// Refuses a figure path `write_png` cannot write, before any work: the figure is a PNG, so
+/// the name must end in `.png`, and it is staged and renamed into place, so the target must be
+/// a regular file or not exist yet (not a device or a FIFO).
+pub fn check_png_path(flag: &str, path: &Path) -> CliResult {
+    let bad = |why: &str| CliError::bad_input(format!("{flag} {}: {why}", path.display()));
+    let png = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("png"));
+    if !png {
+        return Err(bad("figures are PNG only: give a name ending in .png"));
+    }
+    match std::fs::metadata(path) {
+        Ok(m) if !m.is_file() => Err(bad(
+            "not a regular file (a PNG is written to a temporary file and renamed into place)",
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// Draws the panels in a grid of `cols` columns into a PNG of `width × height` pixels,
 /// written atomically (a temporary file renamed over the target).
 pub fn write_png(path: &Path, panels: &[Panel], cols: usize, width: u32, height: u32) -> CliResult {

@@ -86,7 +86,7 @@ fn demo(dir: &Path, name: &str, driver: &str) -> Value {
             "0.1,0.1",
             "--duration",
             "15",
-            "--out",
+            "--output",
             &out,
         ],
     ))

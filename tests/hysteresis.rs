@@ -14,7 +14,7 @@ fn sawtooth(d: &std::path::Path, seconds: &str) {
             "sawtooth",
             "--output",
             "saw.csv",
-            "--seconds",
+            "--duration",
             seconds,
         ],
     ));
@@ -37,7 +37,7 @@ fn generate_identify_predict_invert_drive_pipeline() {
             "multisine",
             "--output",
             "ms.csv",
-            "--seconds",
+            "--duration",
             "10",
             "--seed",
             "5",
@@ -175,7 +175,7 @@ fn bouc_wen_stage_gets_the_extended_class_end_to_end() {
                 "bouc-wen",
                 "--output",
                 file,
-                "--seconds",
+                "--duration",
                 seconds,
             ],
         ));
@@ -431,7 +431,7 @@ fn bad_input_is_one_line_exit_2_and_writes_nothing() {
     );
     bad_input(
         &out(&["generate", "sawtooth", "--output", "x.csv", "--seconds=-1"]),
-        "--seconds",
+        "--duration",
     );
     bad_input(
         &out(&[
@@ -439,10 +439,10 @@ fn bad_input_is_one_line_exit_2_and_writes_nothing() {
             "sawtooth",
             "--output",
             "x.csv",
-            "--seconds",
+            "--duration",
             "abc",
         ]),
-        "--seconds",
+        "--duration",
     );
     bad_input(&out(&["identify", "--input", "saw.csv"]), "--output");
     // `4 * (n + m)` overflowed (a panic), and 100000 operators exhausted the memory.
@@ -463,9 +463,9 @@ fn bad_input_is_one_line_exit_2_and_writes_nothing() {
         &out(&[
             "hysteresis",
             "report",
-            "--train-seconds",
+            "--train-duration",
             "1e-3",
-            "--test-seconds",
+            "--test-duration",
             "1",
         ]),
         "--train-seconds 0.001: at least 0.16 s",
@@ -501,6 +501,22 @@ fn bad_input_is_one_line_exit_2_and_writes_nothing() {
         );
         assert!(!e.contains("at path"), "{e}");
     }
+    // Figures are PNG: another name, or a target that is not a regular file, is refused before
+    // the run (these wrote PNG bytes into run.svg, or failed after it in the plotting backend).
+    for (path, needle) in [
+        ("run.svg", "--plot run.svg: figures are PNG only"),
+        ("run.jpg", "--plot run.jpg: figures are PNG only"),
+        ("run", "--plot run: figures are PNG only"),
+        ("/dev/null", "--plot /dev/null: figures are PNG only"),
+    ] {
+        bad_input(&out(&["sim", "--duration", "1", "--plot", path]), needle);
+        assert!(!d.join(path).exists() || path.starts_with('/'), "{path}");
+    }
+    std::os::unix::fs::symlink("/dev/null", d.join("null.png")).unwrap();
+    bad_input(
+        &out(&["sim", "--duration", "1", "--plot", "null.png"]),
+        "--plot null.png: not a regular file",
+    );
 }
 
 /// An output that is one of the inputs is refused before any work, by any name; outputs keep
@@ -797,7 +813,7 @@ fn outputs_never_replace_inputs_and_keep_what_the_file_was() {
         "spans 1000000000 s; at most 100000 s",
     );
     bad_input(
-        &out(&["hysteresis", "report", "--train-seconds", "0"]),
+        &out(&["hysteresis", "report", "--train-duration", "0"]),
         "--train-seconds 0",
     );
     assert!(!d.join("h.json").exists() && !d.join("g.csv").exists());

@@ -22,7 +22,7 @@ fn close(got: f64, want: f64, rel: f64, abs: f64) -> bool {
 
 /// Runs a demo and checks it against the simulator run it reports alongside.
 fn demo_matches_sim(dir: &Path, extra: &[&str], t_total: f64) -> Value {
-    let mut args = vec!["demo", "--json", "--duration", "15", "--out"];
+    let mut args = vec!["demo", "--json", "--duration", "15", "--output"];
     let out = dir.join("run");
     let out_s = out.display().to_string();
     args.push(&out_s);
@@ -134,7 +134,7 @@ fn demo_without_delay_matches_the_simulator() {
     let dir = tempfile::tempdir().unwrap();
     let j = demo_matches_sim(
         dir.path(),
-        &["--delay", "0,0", "--view", "--view-ws", "127.0.0.1:0"],
+        &["--delay", "0,0", "--view", "--ws", "127.0.0.1:0"],
         0.0,
     );
     // The default demo runs the secure link: QUIC with its own certificates.
@@ -247,7 +247,7 @@ fn demo_steps_netems_delays_mid_run_and_adaptive_follows() {
             // feedback on, however loaded the host.
             "--duration",
             "25",
-            "--out",
+            "--output",
             out.to_str().unwrap(),
             "--insecure",
             "--transport",
@@ -323,15 +323,12 @@ fn demo_rejects_bad_flags_with_one_line() {
         (&["--netem-set", "loss=2"][..], "up.loss: probability"),
         (&["--netem-set", "jitter_dist=weird"][..], "jitter_dist"),
         (&["--netem-set", "duplicate=0.1"][..], "UDP datagrams only"),
-        (
-            &["--view", "--view-ws", "foo"][..],
-            "--view-ws foo: HOST:PORT",
-        ),
-        (&["--view-ws", "foo:99999"][..], "--view-ws foo:99999"),
+        (&["--view", "--ws", "foo"][..], "--ws foo: HOST:PORT"),
+        (&["--ws", "foo:99999"][..], "--ws foo:99999"),
     ] {
         let run = dir.path().join("run");
         let run_s = run.display().to_string();
-        let mut all = vec!["demo", "--insecure", "--duration", "1", "--out", &run_s];
+        let mut all = vec!["demo", "--insecure", "--duration", "1", "--output", &run_s];
         all.extend(args);
         let started = std::time::Instant::now();
         let out = teleop(dir.path(), &all);

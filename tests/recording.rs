@@ -78,7 +78,7 @@ fn the_demos_run_mcap_opens_in_an_independent_reader_and_matches_the_csv() {
             "--insecure",
             "--duration",
             "6",
-            "--out",
+            "--output",
             &o,
         ],
     ));
@@ -255,7 +255,16 @@ fn the_simulators_mcap_has_both_sides_on_the_simulated_clock() {
     let f = file.display().to_string();
     let j = json(&crate::util::teleop(
         dir.path(),
-        &["sim", "--json", "--duration", "3", "--record", &f],
+        &[
+            "sim",
+            "--json",
+            "--duration",
+            "3",
+            "--record",
+            &f,
+            "--record",
+            "sim.csv",
+        ],
     ));
     // The task's 3 s and the simulator's approach and engage before it.
     let simulated_s = j["simulated_s"].as_f64().unwrap();
@@ -277,7 +286,26 @@ fn the_simulators_mcap_has_both_sides_on_the_simulated_clock() {
             "{last} s vs {simulated_s} s"
         );
     }
-    assert_eq!(r["metadata"][0]["metadata"]["clock"], "simulated");
+    let meta = &r["metadata"][0]["metadata"];
+    assert_eq!(meta["clock"], "simulated");
+    // What a node's `run` record holds (docs/recordings-and-live-view.md), and the run's own.
+    for key in [
+        "role",
+        "pair",
+        "version",
+        "wall_start_unix_ns",
+        "clock_origin_ns",
+        "seed",
+        "t1_s",
+        "t2_s",
+        "kf",
+    ] {
+        assert!(
+            meta[key].is_string(),
+            "no {key} in the run metadata: {meta}"
+        );
+    }
+    assert_eq!(meta["role"], "sim");
     let names: Vec<&str> = r["attachments"]
         .as_array()
         .unwrap()
@@ -285,4 +313,10 @@ fn the_simulators_mcap_has_both_sides_on_the_simulated_clock() {
         .map(|a| a["name"].as_str().unwrap())
         .collect();
     assert_eq!(names, ["config.toml", "calibration/hysteresis-model.json"]);
+    // The CSV of the same run beside it (--record is repeatable, as the nodes').
+    let rows = csv_rows(&dir.path().join("sim.csv"));
+    assert!(
+        (rows as f64 - simulated_s * 1000.0).abs() <= 2.0,
+        "{rows} rows"
+    );
 }

@@ -15,10 +15,8 @@ fn shipped_gains_pass_llewellyn_at_the_papers_delay_for_kf_1_and_100() {
             dir.path(),
             &[
                 "stability",
-                "--t1",
-                "0.8",
-                "--t2",
-                "0.7",
+                "--delay",
+                "0.8,0.7",
                 "--kf",
                 kf,
                 "--json",
@@ -34,8 +32,9 @@ fn shipped_gains_pass_llewellyn_at_the_papers_delay_for_kf_1_and_100() {
         assert!((j["omega_max_rad_s"].as_f64().unwrap() - std::f64::consts::PI * 1e4).abs() < 1e-6);
         assert!(j["quartic"]["passes"].is_boolean());
     }
-    // NOTES §1.7 reference set: 0.36 fails, and the text says where.
-    let j = json(&teleop(
+    // NOTES §1.7 reference set: 0.36 fails, and the text says where. A verdict that is not
+    // stable is exit status 1, after the whole report (2 stays bad input).
+    let out = teleop(
         dir.path(),
         &[
             "stability",
@@ -51,12 +50,46 @@ fn shipped_gains_pass_llewellyn_at_the_papers_delay_for_kf_1_and_100() {
             "2e4",
             "--json",
         ],
-    ));
+    );
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(j["absolutely_stable"], false);
-    let text = ok(&teleop(dir.path(), &["stability", "--bm", "0.2"]));
+    let out = teleop(dir.path(), &["stability", "--bm", "0.2"]);
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    let text = String::from_utf8_lossy(&out.stdout);
     assert!(
         text.contains("POTENTIALLY UNSTABLE") && text.contains("largest total delay"),
         "{text}"
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("not proven absolutely stable") && err.contains("exit status 1"),
+        "{err}"
+    );
+    // The slave loop's analysis: an unstable nominal has no margins to print.
+    fs::write(
+        dir.path().join("heavy.toml"),
+        "[slave.nominal]\nmass_kg = 0.5\n",
+    )
+    .unwrap();
+    let out = teleop(
+        dir.path(),
+        &["stability", "--slave", "--config", "heavy.toml"],
+    );
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("UNSTABLE") && text.contains("no margins") && !text.contains("gain margin"),
+        "{text}"
+    );
+    ok(&teleop(
+        dir.path(),
+        &["stability", "--slave", "--sensor-age-periods", "1"],
+    ));
+    // One value for both delays was once taken silently; both are named now.
+    bad_input(
+        &teleop(dir.path(), &["stability", "--delay", "0.8"]),
+        "give both delays, T1,T2",
     );
     bad_input(&teleop(dir.path(), &["stability", "--lm", "0"]), "--lm");
     bad_input(
@@ -440,7 +473,7 @@ fn config_and_sweep_values_that_ran_away_are_refused_at_load() {
                 "c.toml",
                 "--output",
                 "s.csv",
-                "--seconds",
+                "--duration",
                 "1",
             ],
         ),

@@ -1,6 +1,8 @@
 //! Integration tests that run the real binaries as separate processes (`CARGO_BIN_EXE_*`).
 
 mod architecture;
+mod cli_flags;
+mod doc_commands;
 mod faults;
 mod hil;
 mod hysteresis;

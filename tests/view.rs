@@ -104,7 +104,7 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
             "--topic",
             "/teleop/pair1/master",
         ])
-        .args(["--count", "2000", "--seconds", "20"])
+        .args(["--count", "2000", "--duration", "20"])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -145,7 +145,7 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
             "/teleop/pair1/link",
             "--count",
             "3",
-            "--seconds",
+            "--duration",
             "20",
         ])
         .output()

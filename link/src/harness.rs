@@ -45,6 +45,11 @@ pub trait NodeBody: Send + 'static {
     fn driver(&self) -> (&'static str, DriverTiming);
     /// One control period. `Ok(Flow::Stop)` ends the run normally, `Err` as a hardware failure.
     fn tick(&mut self, t: &mut Tick<'_, Self::Out, Self::In, Self::Row>) -> Result<Flow, String>;
+    /// Whether the work `--duration` counts has begun (the frame's duration runs from the first
+    /// tick this says so; by default from the first tick).
+    fn started(&self) -> bool {
+        true
+    }
     /// The run is to stop (a signal, or its duration is over). `true`: the body winds down
     /// first, ticking on until it returns `Flow::Stop`; `false` (the default): stop now.
     fn begin_stop(&mut self) -> bool {
@@ -196,7 +201,7 @@ pub struct Frame<'a> {
     /// besides the rows (the configuration and calibration as attachments).
     pub record: &'a [PathBuf],
     pub run_info: RunInfo,
-    /// Stop after this much wall time (s).
+    /// Stop after this much wall time (s) from the body's start of work ([`NodeBody::started`]).
     pub duration_s: Option<f64>,
     /// What the monitor logs while the peer has not appeared on the link.
     pub waiting: String,
@@ -225,10 +230,11 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
         (s, Some(r))
     };
     // READY once the recording files are open too: a bad --record path never follows it.
+    let (listen, connect) = frame.link.endpoints_used();
     announce(
         role,
         "READY",
-        &serde_json::json!({"listen": frame.link.listen, "connect": frame.link.connect,
+        &serde_json::json!({"listen": listen, "connect": connect,
             "router": frame.link.params.router,
             "pair": frame.link.params.pair, "driver": driver}),
     );
@@ -245,9 +251,9 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
     let rate = frame.rate_hz;
     let dt = 1.0 / rate;
     let timeout_ns = (frame.stale_timeout_s * 1e9) as u64;
-    let end_ns = frame
-        .duration_s
-        .map(|d| monotonic_ns().saturating_add((d * 1e9) as u64));
+    // `--duration` counts from the body's start of work (the slave: its first engagement).
+    let duration_ns = frame.duration_s.map(|d| (d * 1e9) as u64);
+    let mut end_ns: Option<u64> = None;
     let lp = frame.link.params.clone();
     let spin_us = match frame.link.role {
         crate::zenoh_link::Role::Master => lp.master_spin_us,
@@ -313,6 +319,9 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                     misses: timer.misses,
                 };
                 let flow = body.tick(&mut t);
+                if end_ns.is_none() && body.started() {
+                    end_ns = duration_ns.map(|d| now_ns.saturating_add(d));
+                }
                 if crate::alloc_count::this_thread_allocations() != allocs_before {
                     alloc_ticks += 1;
                 }

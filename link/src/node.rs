@@ -25,13 +25,13 @@ pub const DURATION_MAX_S: f64 = 1e9;
 #[derive(Debug, Clone, Args)]
 pub struct NodeArgs {
     /// Configuration file (TOML, the same as the simulator's); flags override it.
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable; replaces the config's list).
-    #[arg(long)]
+    #[arg(long, value_name = "ENDPOINT")]
     pub listen: Vec<String>,
     /// Zenoh endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; replaces the config's list).
-    #[arg(long)]
+    #[arg(long, value_name = "ENDPOINT")]
     pub connect: Vec<String>,
     /// Go through this Zenoh router (`teleop router`, `zenohd`), e.g. tcp/10.0.0.1:7447, as a
     /// Zenoh client (repeatable; replaces the config's `[link] router`; --listen and --connect
@@ -42,7 +42,7 @@ pub struct NodeArgs {
     #[arg(long)]
     pub pair: Option<String>,
     /// Zenoh JSON5 configuration file passed through (mode, TLS, authentication, …).
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
     /// Secure the link with the pair's certificates from `teleop certs`: QUIC (TLS 1.3) with
     /// mutual authentication, quic/HOST:PORT endpoints, access control by role.
@@ -56,18 +56,20 @@ pub struct NodeArgs {
     /// is flushed every second and completed on exit.
     #[arg(long, value_name = "FILE")]
     pub record: Vec<PathBuf>,
-    /// Stop after this many seconds (the master: of the operator's task; default: until
-    /// SIGINT/SIGTERM).
+    /// Stop this many seconds after the pair first engaged (default: run until SIGINT or
+    /// SIGTERM). The master counts the operator's task (with its simulated operator), the slave
+    /// the time since it first engaged: started together, both end together; a node that
+    /// never engages runs until stopped.
     #[arg(long)]
     pub duration: Option<f64>,
     /// Force scale kf (overrides the config).
     #[arg(long)]
     pub kf: Option<f64>,
     /// Expected delays T1,T2 in seconds, for the Llewellyn check of the running gains.
-    #[arg(long, value_parser = parse_delay)]
+    #[arg(long, value_name = "T1,T2", value_parser = parse_delay)]
     pub delay: Option<(f64, f64)>,
     /// Seed of the simulated hardware's noise.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, value_name = "N", default_value_t = 1)]
     pub seed: u64,
     /// This node shares its host's cores with the rest of the pair (the loopback demo, tests
     /// on one machine): cap the loop's and the publisher's spin at
@@ -273,10 +275,10 @@ pub struct PairArgs {
     pub pair: Option<String>,
     /// Zenoh endpoint of a node of the pair, e.g. quic/10.0.0.2:7447 (repeatable; default:
     /// the configuration's `[link] master_connect`).
-    #[arg(long)]
+    #[arg(long, value_name = "ENDPOINT")]
     pub connect: Vec<String>,
     /// Configuration file (TOML): the link's namespace, pair and security.
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// The pair's certificate folder (`teleop certs`).
     #[arg(long, value_name = "DIR", conflicts_with = "insecure")]
@@ -433,7 +435,8 @@ pub fn load_config(path: Option<&Path>) -> CliResult<Config> {
     Config::from_toml(&text).map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))
 }
 
-/// `--delay T1,T2` (or one value for both), seconds, each within 0…60.
+/// `--delay T1,T2`, seconds, each within 0…60. Both are always given: a single value was once
+/// taken for both, which read as T1 alone to a user who meant one way.
 pub fn parse_delay(s: &str) -> Result<(f64, f64), String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
     let parse = |p: &str| -> Result<f64, String> {
@@ -448,10 +451,9 @@ pub fn parse_delay(s: &str) -> Result<(f64, f64), String> {
     };
     match parts.as_slice() {
         [a, b] => Ok((parse(a)?, parse(b)?)),
-        [a] => {
-            let v = parse(a)?;
-            Ok((v, v))
-        }
+        [a] => Err(format!(
+            "give both delays, T1,T2 in seconds (master → slave, slave → master), e.g. {a},{a}"
+        )),
         _ => Err("expected T1,T2 in seconds, e.g. 0.8,0.7".into()),
     }
 }
@@ -465,11 +467,17 @@ pub fn announce(role: &str, word: &str, value: &impl Serialize) {
     let _ = out.flush();
 }
 
-/// A node binary's `main`: parse the flags (help, version and errors as every binary of the
-/// project does), set up logging, run `body`, and map its result to the exit code.
-pub fn node_main<T: clap::Parser>(role: &str, body: fn(&T) -> CliResult) -> ExitCode {
+/// A node's `main` on its command line `args` (the first is the program's name): parse the
+/// flags (help, version and errors as every binary of the project does), set up logging, run
+/// `body`, and map its result to the exit code.
+pub fn node_main<T, I, A>(role: &str, args: I, body: fn(&T) -> CliResult) -> ExitCode
+where
+    T: clap::Parser,
+    I: IntoIterator<Item = A>,
+    A: Into<std::ffi::OsString> + Clone,
+{
     let program = format!("{role}-node");
-    let args: T = match exit::parse_args(&program, std::env::args_os()) {
+    let args: T = match exit::parse_args(&program, args) {
         Ok(a) => a,
         Err(code) => return ExitCode::from(code),
     };

@@ -113,18 +113,25 @@ pub fn zenoh_config(spec: &LinkSpec) -> Result<Config, LinkError> {
     zenoh_config_as(spec, spec.role.name())
 }
 
+impl LinkSpec {
+    /// The endpoints the link listens on and dials: through a router, a Zenoh client of the
+    /// routers, listening on nothing (the READY line lists these, not the flags' lists).
+    pub fn endpoints_used(&self) -> (&[String], &[String]) {
+        if self.params.router.is_empty() {
+            (&self.listen, &self.connect)
+        } else {
+            (&[], &self.params.router)
+        }
+    }
+}
+
 /// [`zenoh_config`] with the certificate of `identity` (`master`, `slave` or `observer`):
 /// for tools that join a pair in a role other than a node's (`teleop estop`, observers).
 pub fn zenoh_config_as(spec: &LinkSpec, identity: &str) -> Result<Config, LinkError> {
     let p = &spec.params;
     let secure = p.security.enabled();
-    // Through a router: a Zenoh client of the routers, listening on nothing.
     let routed = !p.router.is_empty();
-    let (listen, connect) = if routed {
-        (&[][..], &p.router[..])
-    } else {
-        (&spec.listen[..], &spec.connect[..])
-    };
+    let (listen, connect) = spec.endpoints_used();
     for e in listen.iter().chain(connect) {
         let quic = e.starts_with("quic/");
         if secure != quic {

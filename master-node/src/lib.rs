@@ -42,7 +42,7 @@ pub struct MasterArgs {
     /// Calibration file from `teleop calibrate --role master` (the rig's device Ĵ, b̂, k̂):
     /// `[master.nominal]` of the configuration gives way to it; the desired impedance, the
     /// gains and the stabiliser stay the configured design.
-    #[arg(long)]
+    #[arg(long, value_name = "CAL.json")]
     pub calibration: Option<PathBuf>,
 }
 
@@ -66,7 +66,17 @@ pub struct MasterSummary {
 }
 
 pub fn main() -> ExitCode {
-    node_main("master", run_cli)
+    main_with_args(std::env::args_os())
+}
+
+/// Like [`main`] on the command line `args` (the first is the program's name): `teleop
+/// master-node …` runs the node this way.
+pub fn main_with_args<I, A>(args: I) -> ExitCode
+where
+    I: IntoIterator<Item = A>,
+    A: Into<std::ffi::OsString> + Clone,
+{
+    node_main("master", args, run_cli)
 }
 
 fn run_cli(args: &MasterArgs) -> CliResult {
@@ -150,7 +160,8 @@ fn run_cli(args: &MasterArgs) -> CliResult {
 }
 
 /// Runs the master until `shutdown`, or until the operator's task has lasted `duration_s`
-/// (simulated operator), or `duration_s` of wall time (a driver without an operator).
+/// (simulated operator), or `duration_s` of wall time since the slave first engaged (a driver
+/// without an operator).
 pub fn run(
     cfg: &Config,
     link: LinkSpec,
@@ -170,7 +181,7 @@ pub fn run(
         run_info: run_info(cfg, Vec::new()),
         // The body ends the run itself: on the operator's task time when there is one.
         duration_s: None,
-        waiting: match duration_s.filter(|_| driver.operator().is_some()) {
+        waiting: match duration_s {
             Some(d) => format!(
                 "no slave node on the link yet (the operator's task starts once it engages, and --duration {d} s counts from there)"
             ),
@@ -286,10 +297,16 @@ impl NodeBody for MasterBody {
         t: &mut Tick<'_, MasterToSlave, SlaveToMaster, MasterRecord>,
     ) -> Result<Flow, String> {
         self.control(t)?;
-        // The task's time with a simulated operator; the node's own without one.
-        let op = self.hw.driver.operator();
-        self.task_s = op.map_or(t.t_s, |o| o.task_s);
-        let started = op.is_none_or(|o| o.started);
+        // The task's time with a simulated operator; without one (a real device's hand), the
+        // time since the slave first engaged, as the slave counts its own --duration.
+        let (started, task_s) = match self.hw.driver.operator() {
+            Some(o) => (o.started, o.task_s),
+            None => match self.engaged_after_s {
+                Some(e) => (true, t.t_s - e),
+                None => (false, 0.0),
+            },
+        };
+        self.task_s = task_s;
         let done = self.duration_s.is_some_and(|d| started && self.task_s >= d);
         Ok(if done { Flow::Stop } else { Flow::Continue })
     }

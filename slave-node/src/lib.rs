@@ -49,7 +49,7 @@ pub struct SlaveArgs {
     /// Calibration file from `teleop calibrate --role slave` (the rig's hysteresis model, the
     /// nominal plant m̂, b̂, k̂ and the gains derived from them); the model and [slave.nominal]
     /// and the perturbation filter of the configuration give way to it.
-    #[arg(long)]
+    #[arg(long, value_name = "CAL.json")]
     pub calibration: Option<PathBuf>,
 }
 
@@ -98,7 +98,17 @@ pub struct StopReport {
 const STOP_RAMP_MARGIN_S: f64 = 1.0;
 
 pub fn main() -> ExitCode {
-    node_main("slave", run_cli)
+    main_with_args(std::env::args_os())
+}
+
+/// Like [`main`] on the command line `args` (the first is the program's name): `teleop
+/// slave-node …` runs the node this way.
+pub fn main_with_args<I, A>(args: I) -> ExitCode
+where
+    I: IntoIterator<Item = A>,
+    A: Into<std::ffi::OsString> + Clone,
+{
+    node_main("slave", args, run_cli)
 }
 
 fn run_cli(args: &SlaveArgs) -> CliResult {
@@ -225,7 +235,8 @@ pub struct OpenedStage {
     pub v0: f64,
 }
 
-/// Runs the slave until `shutdown` (or `duration_s` of wall time).
+/// Runs the slave until `shutdown`, or until `duration_s` of wall time after it first engaged
+/// (the master's `--duration` counts the operator's task from the same moment).
 pub fn run(
     cfg: &Config,
     link: LinkSpec,
@@ -329,6 +340,11 @@ impl NodeBody for SlaveBody {
 
     fn driver(&self) -> (&'static str, DriverTiming) {
         self.hw.identity()
+    }
+
+    /// `--duration` counts from the first engagement, as the master's counts the task.
+    fn started(&self) -> bool {
+        self.engaged_ticks > 0
     }
 
     fn tick(

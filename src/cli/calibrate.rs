@@ -17,7 +17,6 @@ use teleop_common::calibration::{
     analyse, check_reply, ramp_toward, AnalysisInputs, CalibrationFile, Plan, Reply, Row,
     SlaveCalibration,
 };
-use teleop_common::config::Config;
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::hysteresis::IdentifyOptions;
 use teleop_link::node::load_config;
@@ -25,7 +24,15 @@ use teleop_link::rt::{monotonic_ns, LoopTimer, Overrun};
 use teleop_link::udp_driver::{RigCounts, UdpMasterDriver, UdpSlaveDriver};
 
 use super::io::{print_json, refuse_output_over_input, refuse_shared_outputs, write_atomic};
-use super::plant::RoleArg;
+/// Which rig `teleop calibrate` drives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RoleArg {
+    /// The slave's piezo stage (its amplifier, stage and position sensor).
+    Slave,
+    /// The master's haptic device, with nobody holding its handle (`teleop plant serve --role
+    /// master --hand-off` serves the simulated one so).
+    Master,
+}
 
 #[derive(Debug, Args)]
 pub struct CalibrateArgs {
@@ -37,16 +44,16 @@ pub struct CalibrateArgs {
     pub rig: Option<String>,
     /// The calibration file to write (JSON; `slave-node --calibration`, `master-node
     /// --calibration`).
-    #[arg(long, required_unless_present = "dry_run")]
+    #[arg(long, value_name = "FILE", required_unless_present = "dry_run")]
     pub output: Option<PathBuf>,
     /// The record (CSV, one row per control period); default: beside --output, .csv.
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     pub record: Option<PathBuf>,
     /// Configuration file: [calibration] (the experiment), [slave.stage] (amplifier range),
     /// [slave.nominal] (k̂), [slave.control] (rate, gains), [slave.driver] (bind, budget); for
     /// the master [calibration.master], [master.device] torque_limit_n_m, [master.nominal]
     /// lever_arm_m, [master.control] rate_hz, [master.driver].
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Print the plan (phases, durations, voltage ranges) and exit without driving anything.
     #[arg(long)]
@@ -467,14 +474,12 @@ fn write_record(path: &Path, plan: &Plan, rows: &[Row]) -> CliResult {
     write_atomic(path, s.as_bytes())
 }
 
-/// `master-node --calibration`, `teleop sim --master-calibration`: `[master.nominal]` from a
-/// master calibration file (a slave's is refused, naming the file).
-pub fn apply_master_calibration(p: &Path, cfg: &mut Config) -> CliResult {
+/// A calibration file of either role (`teleop sim --calibration`), or one line naming the file
+/// and what is wrong.
+pub fn load_calibration(p: &Path) -> CliResult<CalibrationFile> {
     let bad = |e: String| CliError::bad_input(format!("{}: {e}", p.display()));
     let text = std::fs::read_to_string(p).map_err(|e| bad(e.to_string()))?;
-    let file = CalibrationFile::from_json(&text).map_err(bad)?;
-    file.master().map_err(bad)?.apply(&mut cfg.master.nominal);
-    cfg.validate().map_err(bad)
+    CalibrationFile::from_json(&text).map_err(bad)
 }
 
 /// `teleop calibrate --role master`.

@@ -17,7 +17,7 @@ pub struct CertsArgs {
     #[arg(long)]
     pub pair: String,
     /// Folder to write ca.pem and ROLE-cert.pem / ROLE-key.pem into (created if needed).
-    #[arg(long)]
+    #[arg(long, value_name = "DIR")]
     pub output: PathBuf,
     /// A host name or IP address the nodes are reached at, written into every certificate
     /// (repeatable; needed only with `[link.security] verify_name = true`).
@@ -54,7 +54,7 @@ pub fn certs_cmd(a: &CertsArgs) -> CliResult {
         );
     } else {
         outln!(
-            "teleop certs: a CA and the master, slave and observer certificates of pair {:?} in {} (valid {} days)",
+            "teleop certs: a CA and the master, slave, observer and router certificates of pair {:?} in {} (valid {} days)",
             a.pair,
             a.output.display(),
             a.days

@@ -23,12 +23,13 @@ use zenoh::Wait;
 use super::io::print_json;
 
 #[derive(Debug, Args)]
+#[command(mut_arg("connect", |a| a.help("Zenoh endpoint of the slave node or of a router the slave uses, e.g. quic/10.0.0.2:7447 (repeatable; default: the configuration's [link] master_connect). A master's endpoint does not forward the E-stop to the slave.")))]
 pub struct EstopArgs {
     /// Release a latched E-stop (the slave then aligns again before it engages).
     #[arg(long)]
     pub release: bool,
-    /// Which pair and where (`--connect` the slave's endpoint); with `--secure`, it speaks
-    /// with the master's certificate.
+    /// Which pair and where (`--connect` the slave's endpoint or a router's); with `--secure`,
+    /// it speaks with the master's certificate.
     #[command(flatten)]
     pub to: PairArgs,
     /// How long to wait for the slave to confirm (s).
@@ -63,6 +64,13 @@ pub fn estop_cmd(a: &EstopArgs) -> CliResult {
         })
         .wait()
         .map_err(|e| CliError::failure(format!("zenoh: {e}")))?;
+    // The master's stream, only to tell a user who dialled the master (which forwards nothing).
+    let heard_master = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let heard = heard_master.clone();
+    let _master_sub = session
+        .declare_subscriber(cfg.link.key("master_to_slave"))
+        .callback(move |_| heard.store(true, std::sync::atomic::Ordering::Relaxed))
+        .wait();
     let mut mode: Option<u8> = None;
     let publisher = session
         .declare_publisher(cfg.link.key("estop"))
@@ -132,10 +140,15 @@ pub fn estop_cmd(a: &EstopArgs) -> CliResult {
             Ok(())
         }
         None => Err(CliError::failure(format!(
-            "no slave of pair {:?} confirmed the {what} within {} s ({sent} commands sent to {}); is the slave reachable there, with this pair's certificates?{}",
+            "no slave of pair {:?} confirmed the {what} within {} s ({sent} commands sent to {}); {}{}",
             cfg.link.pair,
             a.timeout,
             connect.join(", "),
+            if heard_master.load(std::sync::atomic::Ordering::Relaxed) {
+                "that is the master's endpoint (its stream arrives), and a master does not forward the E-stop: connect to the slave's endpoint or to the router's"
+            } else {
+                "is the slave (or the router it uses) reachable there, with this pair's certificates?"
+            },
             if a.release {
                 " (a stop latched after this release started is not lifted by it: release again)"
             } else {

@@ -33,16 +33,16 @@ pub struct ServeArgs {
     #[arg(long, value_enum)]
     pub role: RoleArg,
     /// UDP address to listen on, IP:PORT (port 0: any free port; the READY line says which).
-    #[arg(long)]
+    #[arg(long, value_name = "IP:PORT")]
     pub listen: String,
     /// Configuration file whose plant parameters to use.
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// The scenario (slave: whether the cantilever is there; master: the operator's task).
     #[arg(long, value_enum, default_value_t = ScenarioArg::Contact)]
     pub scenario: ScenarioArg,
     /// Seed of the sensor noise.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, value_name = "N", default_value_t = 1)]
     pub seed: u64,
     /// Fault injection: answer garbage (short, wrong version, wrong kind, NaN, 1e308) from this many
     /// seconds after the first command on, for --garbage-for seconds.

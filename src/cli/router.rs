@@ -23,7 +23,7 @@ pub struct RouterArgs {
     #[arg(long, value_name = "ENDPOINT", required = true)]
     pub listen: Vec<String>,
     /// Configuration file (TOML): the link's handshake timeout.
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Zenoh JSON5 configuration file passed through (ACL, TLS, …); --listen and the
     /// router mode are applied on top.

@@ -19,7 +19,7 @@ use super::io::print_json;
 #[derive(Debug, Args)]
 pub struct StabilityArgs {
     /// Configuration file (TOML); flags override its values.
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Desired master inertia J̄m (kg·m²).
     #[arg(long, allow_negative_numbers = true)]
@@ -48,11 +48,24 @@ pub struct StabilityArgs {
     /// Force scale kf.
     #[arg(long, allow_negative_numbers = true)]
     pub kf: Option<f64>,
-    /// Master → slave delay T1 (s).
-    #[arg(long, allow_negative_numbers = true)]
+    /// Delays T1,T2 in seconds (master → slave, slave → master), as `teleop sim --delay`.
+    #[arg(long, value_name = "T1,T2", value_parser = teleop_link::node::parse_delay)]
+    pub delay: Option<(f64, f64)>,
+    /// The master → slave delay alone (s; `--delay T1,T2` is the name for both).
+    #[arg(
+        long,
+        allow_negative_numbers = true,
+        hide = true,
+        conflicts_with = "delay"
+    )]
     pub t1: Option<f64>,
-    /// Slave → master delay T2 (s).
-    #[arg(long, allow_negative_numbers = true)]
+    /// The slave → master delay alone (s; `--delay T1,T2` is the name for both).
+    #[arg(
+        long,
+        allow_negative_numbers = true,
+        hide = true,
+        conflicts_with = "delay"
+    )]
     pub t2: Option<f64>,
     /// Lower end of the band (rad/s).
     #[arg(long)]
@@ -71,16 +84,27 @@ pub struct StabilityArgs {
     #[arg(long)]
     pub slave: bool,
     /// With --slave: periods by which the reading lags the stage (0: the sim driver; 1: the
-    /// udp driver, which uses the rig's answer to the previous command).
-    /// Default 0, or with --calibration the calibration's (the udp driver's one plus the rig's).
-    #[arg(long, requires = "slave")]
-    pub sensor_age: Option<usize>,
+    /// udp driver, which uses the rig's answer to the previous command), as `teleop sim
+    /// --sensor-age-periods`. Default 0, or with --calibration the calibration's (the udp
+    /// driver's one plus the rig's).
+    #[arg(long, value_name = "N", requires = "slave", alias = "sensor-age")]
+    pub sensor_age_periods: Option<usize>,
     /// With --slave: the stage and the law from a calibration file (`teleop calibrate`): its
     /// resonance and damping with k̂, its nominal plant and perturbation filter.
-    #[arg(long, requires = "slave")]
+    #[arg(long, value_name = "CAL.json", requires = "slave")]
     pub calibration: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
+}
+
+/// The exit status of an analysis whose verdict is not stable: 1, after the report (2 stays
+/// bad input), so a script can gate on it.
+fn verdict(stable: bool, what: &str) -> CliResult {
+    if stable {
+        Ok(())
+    } else {
+        Err(CliError::failure(format!("{what} (exit status 1)")))
+    }
 }
 
 pub fn stability(a: &StabilityArgs) -> CliResult {
@@ -102,8 +126,8 @@ pub fn stability(a: &StabilityArgs) -> CliResult {
     set(&mut p.bs, a.bs);
     set(&mut p.ks, a.ks);
     set(&mut p.kf, a.kf);
-    set(&mut p.t1, a.t1);
-    set(&mut p.t2, a.t2);
+    set(&mut p.t1, a.delay.map(|d| d.0).or(a.t1));
+    set(&mut p.t2, a.delay.map(|d| d.1).or(a.t2));
     if let Some(kp_um) = a.kp {
         // Checked as typed (µm/rad), not as the m/rad it becomes.
         if !(kp_um.is_finite() && kp_um > 0.0) {
@@ -139,7 +163,10 @@ pub fn stability(a: &StabilityArgs) -> CliResult {
     } else {
         print_text(&an, design);
     }
-    Ok(())
+    verdict(
+        an.absolutely_stable,
+        "the two-port is not proven absolutely stable on the band",
+    )
 }
 
 fn print_text(an: &Analysis, design: Option<f64>) {
@@ -305,12 +332,12 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
         None => None,
     };
     let age = a
-        .sensor_age
+        .sensor_age_periods
         .unwrap_or_else(|| cal.as_ref().map_or(0, |c| c.margins.sensor_age_periods));
     if age > 100 {
-        let from = match (&a.sensor_age, &a.calibration) {
+        let from = match (&a.sensor_age_periods, &a.calibration) {
             (None, Some(p)) => format!("{}: margins.sensor_age_periods", p.display()),
-            _ => "--sensor-age".to_string(),
+            _ => "--sensor-age-periods".to_string(),
         };
         return Err(CliError::bad_input(format!(
             "{from} {age}: at most 100 periods"
@@ -341,7 +368,7 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
             j["small_signal_gain_ratio"] = serde_json::json!(c.margins.small_signal_gain_ratio);
         }
         print_json(&j);
-        return Ok(());
+        return verdict(m.stable, "the slave loop is unstable at the nominal gain");
     }
     outln!(
         "slave loop at {} Hz on {} stage of {:.5} kg, {:.2} N·s/m, {} N/m ({:.0} Hz, ζ {:.3}), sensor age {} period(s)",
@@ -369,6 +396,11 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
         m.spectral_radius,
         if m.stable { "stable" } else { "UNSTABLE" }
     );
+    if !m.stable {
+        // The margins are measured from a stable nominal; an unstable one has none.
+        outln!("  no margins: the loop is unstable at the nominal gain itself");
+        return verdict(false, "the slave loop is unstable at the nominal gain");
+    }
     outln!(
         "  gain margin: stable for {:.3}x … {:.3}x the model's mean slope",
         m.gain_margin_low,
@@ -379,15 +411,14 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
         m.resonance_margin_pct,
         m.damping_margin_pct
     );
-    outln!(
-        "  one more period of sensor age: {} (gain {:.3}x … {:.3}x)",
-        if m.stable_with_sensor_age {
-            "stable"
-        } else {
-            "UNSTABLE"
-        },
-        m.gain_margin_low_with_age,
-        m.gain_margin_high_with_age
-    );
+    if m.stable_with_sensor_age {
+        outln!(
+            "  one more period of sensor age: stable (gain {:.3}x … {:.3}x)",
+            m.gain_margin_low_with_age,
+            m.gain_margin_high_with_age
+        );
+    } else {
+        outln!("  one more period of sensor age: UNSTABLE");
+    }
     Ok(())
 }

@@ -31,11 +31,16 @@ pub struct ViewArgs {
     #[command(flatten)]
     pub from: PairArgs,
     /// Where Foxglove connects, HOST:PORT (port 0: a free one; the READY line says which).
-    #[arg(long, default_value = "127.0.0.1:8765")]
+    #[arg(long, value_name = "HOST:PORT", default_value = "127.0.0.1:8765")]
     pub ws: String,
     /// Stop after this many seconds (default: until SIGINT/SIGTERM).
     #[arg(long)]
     pub duration: Option<f64>,
+    /// Give up, exit status 1, when no message of the pair has come after this many seconds
+    /// (a wrong --pair or endpoint). A node's stream that never came is said when the wait is
+    /// over and makes the exit status 1 too.
+    #[arg(long, value_name = "S", default_value_t = 15.0)]
+    pub wait: f64,
     /// How often the link channel (round trip, Llewellyn margin) is published (s, 0.01 … 3600).
     #[arg(long, default_value_t = 0.5)]
     pub link_period: f64,
@@ -219,6 +224,7 @@ fn check_args(a: &ViewArgs) -> CliResult<(String, u16)> {
         super::io::seconds("--duration", d, super::io::SERVICE_MAX_S)?;
     }
     super::io::seconds("--link-period", a.link_period, 3600.0)?;
+    super::io::seconds("--wait", a.wait, super::io::SERVICE_MAX_S)?;
     // A message a period: 1e-300 s busy-looped publishing millions a second.
     if a.link_period < MIN_LINK_PERIOD_S {
         return Err(CliError::bad_input(format!(
@@ -229,7 +235,7 @@ fn check_args(a: &ViewArgs) -> CliResult<(String, u16)> {
     ws_address("--ws", &a.ws)
 }
 
-/// A WebSocket address `HOST:PORT` given by `flag` (also `teleop demo --view-ws`): the host
+/// A WebSocket address `HOST:PORT` given by `flag` (also `teleop demo --ws`): the host
 /// (brackets of an IPv6 address taken off) and the port.
 pub fn ws_address(flag: &str, ws: &str) -> CliResult<(String, u16)> {
     let bad = || CliError::bad_input(format!("{flag} {ws}: HOST:PORT, e.g. 127.0.0.1:8765"));
@@ -422,8 +428,27 @@ pub fn view_cmd(a: &ViewArgs) -> CliResult {
     let (mut last_m, mut last_s, mut last_t) = (0u64, 0u64, Instant::now());
     let mut last_log = Instant::now();
     let mut margin_cache: Option<(u64, (bool, Option<f64>))> = None;
+    let wait = Duration::from_secs_f64(a.wait);
+    let mut waited = false;
+    let mut nothing = None;
     while !shutdown.requested() && end.is_none_or(|e| Instant::now() < e) {
         std::thread::sleep(period);
+        if !waited && started.elapsed() >= wait {
+            waited = true;
+            let got = |c: &AtomicU64| c.load(Ordering::Relaxed) > 0;
+            let missing = missing_streams(got(&counts.master), got(&counts.slave));
+            if missing.len() == 2 {
+                nothing = Some(format!(
+                    "no message of pair {pair:?} within {} s from {} (the view listens on teleop/{pair}/…: is --pair right, and are the nodes' endpoints given?)",
+                    a.wait,
+                    connect.join(", ")
+                ));
+                break;
+            }
+            for m in missing {
+                tracing::warn!("{m}");
+            }
+        }
         let rtt_ns = echoes.lock().ok().and_then(|b| b.rtt_ns);
         // The analysis takes milliseconds: redo it when the round trip moved by ≥ 1 ms.
         let verdict = rtt_ns.map(|r| match margin_cache {
@@ -479,5 +504,30 @@ pub fn view_cmd(a: &ViewArgs) -> CliResult {
             "seconds": started.elapsed().as_secs_f64(),
         }),
     );
+    if let Some(why) = nothing {
+        return Err(CliError::failure(why));
+    }
+    // A stream that never came is a view that showed half the pair: said, and not a success.
+    let got = |c: &AtomicU64| c.load(Ordering::Relaxed) > 0;
+    let missing = missing_streams(got(&counts.master), got(&counts.slave));
+    if !missing.is_empty() {
+        return Err(CliError::failure(format!(
+            "pair {pair:?} from {}: {}",
+            connect.join(", "),
+            missing.join("; ")
+        )));
+    }
     Ok(())
+}
+
+/// What a view that heard from one node only says about the other.
+fn missing_streams(master: bool, slave: bool) -> Vec<&'static str> {
+    let mut m = vec![];
+    if !master {
+        m.push("the master's stream never came (in peer mode each node serves what it publishes: the master must --listen, and its endpoint be given to --connect)");
+    }
+    if !slave {
+        m.push("the slave's stream never came (give the slave's endpoint to --connect)");
+    }
+    m
 }

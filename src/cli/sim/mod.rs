@@ -1,29 +1,31 @@
-//! `teleop sim`: the deterministic one-process teleoperation simulation, its metrics, the
-//! recording and the paper's figures.
+//! `teleop sim`: the deterministic one-process teleoperation simulation, its flags (shared with
+//! `teleop demo`), the recording and sweeps; the printed metrics in [`report`], the paper's
+//! figures in [`figure`].
+
+mod figure;
+mod report;
+
+pub use figure::{hysteresis_loops, plot_run, Loops};
+pub use report::{merge, print_metrics, title};
 
 use std::path::{Path, PathBuf};
 
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
+use teleop_common::calibration::{MasterCalibration, SlaveCalibration};
 use teleop_common::config::Config;
 use teleop_common::controller::{FeedforwardModel, Switching};
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::hysteresis::{LinearModel, ModifiedPi};
-use teleop_common::metrics::Metrics;
-use teleop_common::plant::PiezoStageParams;
-use teleop_common::recording::{MasterRecord, SlaveRecord};
-use teleop_common::signals::sawtooth;
 use teleop_common::sim::{self, ModelSource, SimOptions};
 use teleop_common::stage_identification::startup_model;
-use teleop_common::stage_records::replay_voltage;
 use teleop_link::mcap_record::{self, Attachment};
 
 use teleop_link::node::{load_config, parse_delay};
 
 use super::hysteresis::load_stage_model;
 use super::io::{print_json, refuse_output_over_input, refuse_shared_outputs, write_atomic};
-use crate::plot::{thin, write_png, Panel, Series, BLUE_, GREEN_, ORANGE_, RED_};
 
 pub use teleop_link::node::{ScenarioArg, StabilizerArg};
 
@@ -31,21 +33,22 @@ pub use teleop_link::node::{ScenarioArg, StabilizerArg};
 #[derive(Debug, Args, Clone)]
 pub struct RunArgs {
     /// Configuration file (TOML); flags override its values.
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     #[arg(long, value_enum, default_value_t = ScenarioArg::Contact)]
     pub scenario: ScenarioArg,
     /// Delays T1,T2 in seconds (master → slave, slave → master); default from the config.
-    #[arg(long, value_parser = parse_delay)]
+    #[arg(long, value_name = "T1,T2", value_parser = parse_delay)]
     pub delay: Option<(f64, f64)>,
     /// Force scale kf; default from the config.
     #[arg(long)]
     pub kf: Option<f64>,
-    /// Simulated time (s).
+    /// The operator's task (s), counted from engagement, as the master node's --duration; the
+    /// alignment before it adds a few seconds (`simulated_s` in the JSON).
     #[arg(long, default_value_t = 60.0)]
     pub duration: f64,
     /// Seed of every noise source.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, value_name = "N", default_value_t = 1)]
     pub seed: u64,
     /// Hysteresis model file for the slave's feedforward (default: identified at start-up
     /// from the simulated stage's sawtooth record, as in the paper).
@@ -66,10 +69,12 @@ pub struct RunArgs {
     /// damping_n_m_s_per_rad with time-domain passivity control (README "Stabilisers").
     #[arg(long, value_enum)]
     pub stabilizer: Option<StabilizerArg>,
-    /// The master controller's model of its device from a calibration file (`teleop calibrate
-    /// --role master`) instead of `[master.nominal]`.
-    #[arg(long, value_name = "CAL.json", conflicts_with = "exact_master_model")]
-    pub master_calibration: Option<PathBuf>,
+    /// A calibration file from `teleop calibrate`, applied by the role it states, as the nodes'
+    /// --calibration (repeatable: a master's and a slave's): a master's replaces
+    /// `[master.nominal]`; a slave's gives the slave's hysteresis model, `[slave.nominal]` and
+    /// its perturbation filter.
+    #[arg(long, value_name = "CAL.json", alias = "master-calibration")]
+    pub calibration: Vec<PathBuf>,
     /// `[master.nominal]` set to the simulated device's own figures (`[master.device]`): the
     /// controller that knows its device exactly, the reference of `force_rendering_error_n`.
     #[arg(long)]
@@ -88,14 +93,15 @@ pub struct SimArgs {
     pub run: RunArgs,
     /// Write the recording to FILE: MCAP if it ends in .mcap (both sides' channels on the
     /// simulated clock, the config and the model attached), else CSV (one row per master tick).
+    /// Repeatable (e.g. run.csv and run.mcap), as the nodes' --record.
     #[arg(long, value_name = "FILE")]
-    pub record: Option<PathBuf>,
+    pub record: Vec<PathBuf>,
     /// Write the figures (positions, forces, control signal, hysteresis) to this PNG file.
     #[arg(long)]
     pub plot: Option<PathBuf>,
     /// Periods by which the slave controller's sensor reading lags the stage (0…100): 1 models
     /// what a node's `udp` hardware driver adds.
-    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u16).range(0..=100))]
+    #[arg(long, value_name = "N", default_value_t = 0, value_parser = clap::value_parser!(u16).range(0..=100))]
     pub sensor_age_periods: u16,
     /// Step the delays mid-run: AT,T1,T2 in seconds of simulated time (alignment included),
     /// e.g. 20,1.6,1.4 steps a 0.2 s round trip to 3 s at t = 20 s. Messages in flight then
@@ -174,11 +180,57 @@ impl RunArgs {
         if self.exact_master_model {
             cfg = cfg.with_exact_master_model();
         }
-        if let Some(p) = &self.master_calibration {
-            super::calibrate::apply_master_calibration(p, &mut cfg)?;
+        let (master, slave) = self.calibrations()?;
+        if let Some((p, cal)) = &master {
+            if self.exact_master_model {
+                return Err(CliError::bad_input(format!(
+                    "--calibration {}: a master calibration and --exact-master-model both set [master.nominal]; give one",
+                    p.display()
+                )));
+            }
+            cal.apply(&mut cfg.master.nominal);
+        }
+        if let Some((_, cal)) = &slave {
+            cal.apply(&mut cfg.slave.nominal, &mut cfg.slave.control);
         }
         cfg.validate().map_err(CliError::bad_input)?;
         Ok(cfg)
+    }
+
+    /// The `--calibration` files by role: at most one master's and one slave's.
+    #[allow(clippy::type_complexity)]
+    pub fn calibrations(
+        &self,
+    ) -> CliResult<(
+        Option<(&Path, MasterCalibration)>,
+        Option<(&Path, SlaveCalibration)>,
+    )> {
+        let (mut master, mut slave) = (None, None);
+        for p in &self.calibration {
+            let file = super::calibrate::load_calibration(p)?;
+            let twice = |role: &str| {
+                CliError::bad_input(format!(
+                    "--calibration {}: a second {role} calibration (give one master's and one slave's at most)",
+                    p.display()
+                ))
+            };
+            if let Some(m) = file.master {
+                if master.replace((p.as_path(), m)).is_some() {
+                    return Err(twice("master"));
+                }
+            } else if let Some(s) = file.slave {
+                if self.model.is_some() {
+                    return Err(CliError::bad_input(format!(
+                        "--calibration {}: a slave calibration holds the hysteresis model, so --model goes without it",
+                        p.display()
+                    )));
+                }
+                if slave.replace((p.as_path(), s)).is_some() {
+                    return Err(twice("slave"));
+                }
+            }
+        }
+        Ok((master, slave))
     }
 
     /// The slave's hysteresis model (file or start-up identification) and the linear model
@@ -186,9 +238,13 @@ impl RunArgs {
     pub fn models(&self, cfg: &Config) -> CliResult<(ModifiedPi, LinearModel)> {
         let (identified, linear) = startup_model(&cfg.slave.stage, &cfg.identification)
             .map_err(|e| CliError::failure(format!("start-up identification: {e}")))?;
-        let model = match &self.model {
-            Some(p) => load_stage_model(p)?,
-            None => identified,
+        let (_, slave) = self.calibrations()?;
+        let model = match (&self.model, slave) {
+            (_, Some((p, cal))) => cal
+                .model()
+                .map_err(|e| CliError::bad_input(format!("{}: {e}", p.display())))?,
+            (Some(p), None) => load_stage_model(p)?,
+            (None, None) => identified,
         };
         Ok((model, linear))
     }
@@ -213,22 +269,24 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
     if let Some(path) = &a.sweep {
         return sweep_cmd(a, path);
     }
-    let outputs: Vec<(&str, &Path)> = [("--record", &a.record), ("--plot", &a.plot)]
-        .into_iter()
-        .filter_map(|(f, p)| Some((f, p.as_deref()?)))
+    let outputs: Vec<(&str, &Path)> = a
+        .record
+        .iter()
+        .map(|p| ("--record", p.as_path()))
+        .chain(a.plot.as_deref().map(|p| ("--plot", p)))
         .collect();
     let r = &a.run;
-    let inputs: Vec<(&str, &Path)> = [
-        ("--config", &r.config),
-        ("--model", &r.model),
-        ("--master-calibration", &r.master_calibration),
-    ]
-    .into_iter()
-    .filter_map(|(f, p)| Some((f, p.as_deref()?)))
-    .collect();
+    let inputs: Vec<(&str, &Path)> = [("--config", &r.config), ("--model", &r.model)]
+        .into_iter()
+        .filter_map(|(f, p)| Some((f, p.as_deref()?)))
+        .chain(r.calibration.iter().map(|p| ("--calibration", p.as_path())))
+        .collect();
     for &(flag, p) in &outputs {
         teleop_link::node::check_output_path(flag, p)?;
         refuse_output_over_input((flag, p), &inputs)?;
+    }
+    if let Some(p) = &a.plot {
+        crate::plot::check_png_path("--plot", p)?;
     }
     refuse_shared_outputs(&outputs)?;
     let cfg = a.run.config()?;
@@ -247,7 +305,7 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
     let (model, linear) = a.run.models(&cfg)?;
     let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
     let out = sim::run(&cfg, ff, &opts).map_err(CliError::bad_input)?;
-    if let Some(path) = &a.record {
+    for path in &a.record {
         if teleop_link::recorder::is_mcap(path) {
             let attachments = vec![
                 Attachment::text(
@@ -261,10 +319,21 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
                     model.to_json(None),
                 ),
             ];
+            // What a node's `run` record holds, and the run's own parameters.
+            let wall_start_unix_ns = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos());
             let info = [
                 ("role", "sim".to_string()),
+                ("pair", cfg.link.pair.clone()),
                 ("scenario", format!("{:?}", opts.scenario)),
                 ("seed", opts.seed.to_string()),
+                ("slave_rate_hz", cfg.slave.control.rate_hz.to_string()),
+                ("master_rate_hz", cfg.master.control.rate_hz.to_string()),
+                ("t1_s", cfg.teleop.t1_s.to_string()),
+                ("t2_s", cfg.teleop.t2_s.to_string()),
+                ("kf", cfg.teleop.kf.to_string()),
+                ("wall_start_unix_ns", wall_start_unix_ns.to_string()),
                 ("version", env!("CARGO_PKG_VERSION").to_string()),
             ];
             let bytes = mcap_record::write_sim(
@@ -323,10 +392,11 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
             out.simulated_s,
             out.wall_s
         );
-        for (what, p) in [("recording", &a.record), ("figures", &a.plot)] {
-            if let Some(p) = p {
-                outln!("  {what}: {}", p.display());
-            }
+        for p in &a.record {
+            outln!("  recording: {}", p.display());
+        }
+        if let Some(p) = &a.plot {
+            outln!("  figures: {}", p.display());
         }
     }
     Ok(())
@@ -400,254 +470,4 @@ pub(crate) fn parse_delay_step(s: &str) -> Result<(f64, f64, f64), String> {
     }
     let (t1, t2) = parse_delay(rest)?;
     Ok((at, t1, t2))
-}
-
-pub fn title(cfg: &Config, opts: &SimOptions) -> String {
-    let age = match opts.sensor_age_periods {
-        0 => String::new(),
-        n => format!(", sensor age {n} periods"),
-    };
-    let step = match opts.delay_step {
-        Some((at, t1, t2)) => format!(", delays step to {t1} s, {t2} s at {at} s"),
-        None => String::new(),
-    };
-    format!(
-        "{}, T1 = {} s, T2 = {} s, kf = {}, {} s, seed {}, stabilizer {}{age}{step}",
-        opts.scenario.name(),
-        cfg.teleop.t1_s,
-        cfg.teleop.t2_s,
-        cfg.teleop.kf,
-        opts.duration_s,
-        opts.seed,
-        cfg.stabilizer.kind.name()
-    )
-}
-
-/// Adds the metrics' fields to a JSON object.
-pub fn merge(j: &mut serde_json::Value, m: &Metrics) {
-    if let (Some(obj), Ok(serde_json::Value::Object(mm))) =
-        (j.as_object_mut(), serde_json::to_value(m))
-    {
-        obj.extend(mm);
-    }
-}
-
-pub fn print_metrics(m: &Metrics) {
-    let opt = |v: Option<f64>, unit: &str| v.map_or("-".to_string(), |v| format!("{v:.4} {unit}"));
-    outln!(
-        "  position error (x_s vs kp·θm^d): RMSE {:.4} um, max {:.4} um",
-        m.position_rmse_um,
-        m.position_max_error_um
-    );
-    outln!(
-        "    free motion: RMSE {}, max {}; in contact: RMSE {}, max {}",
-        opt(m.position_rmse_free_um, "um"),
-        opt(m.position_max_error_free_um, "um"),
-        opt(m.position_rmse_contact_um, "um"),
-        opt(m.position_max_error_contact_um, "um")
-    );
-    outln!(
-        "  force error (F_h vs kf·F_e^d): RMSE {:.4} N; in contact {} (reflected force RMS there {})",
-        m.force_rmse_n,
-        opt(m.force_rmse_contact_n, "N"),
-        opt(m.reflected_force_rms_contact_n, "N")
-    );
-    outln!(
-        "  transparency: drag in free motion {} RMS, force tracking in contact {} RMS",
-        opt(m.drag_n, "N"),
-        opt(m.force_tracking_rmse_n, "N"),
-    );
-    outln!(
-        "  force rendering error (F_h vs the desired impedance's, the master's model error): in contact {} RMS, handle held {} RMS",
-        opt(m.force_rendering_error_n, "N"),
-        opt(m.force_rendering_error_held_n, "N")
-    );
-    outln!(
-        "  stabiliser: b̄m {}…{} N·m·s/rad, energy dissipated by the master's damping {:.4} J",
-        m.bm_min_n_m_s_per_rad
-            .map_or("-".to_string(), |v| format!("{v:.4}")),
-        m.bm_max_n_m_s_per_rad
-            .map_or("-".to_string(), |v| format!("{v:.4}")),
-        m.stabilizer_energy_j
-    );
-    outln!(
-        "  slave control signal: max {:.2} V, chattering (total variation) {:.1} V/s",
-        m.max_voltage_v,
-        m.chattering_v_per_s
-    );
-    outln!(
-        "  oscillation against the operator's intent {:.3} um (push-back {:.3} um, hold excursion {:.3} um)",
-        m.oscillation_um, m.pushback_um, m.hold_excursion_um
-    );
-    outln!(
-        "  stable: {}{}; engaged for {:.2} s",
-        m.stable,
-        m.unstable_reason
-            .as_ref()
-            .map(|r| format!(" ({r})"))
-            .unwrap_or_default(),
-        m.engaged_s
-    );
-}
-
-/// Displacement against the desired displacement for a triangle between 10 % and 90 % of the
-/// range, driven open loop through a linear inverse (the hysteresis as it is) and through the
-/// PI inverse (after compensation): Figs 4(c) and 5 in one panel.
-pub struct Loops {
-    pub uncompensated: Vec<(f64, f64)>,
-    pub compensated: Vec<(f64, f64)>,
-}
-
-pub fn hysteresis_loops(
-    stage: &PiezoStageParams,
-    model: &ModifiedPi,
-    linear: &LinearModel,
-    seed: u64,
-) -> Loops {
-    let t: Vec<f64> = (0..6001).map(|k| k as f64 * 1e-3).collect();
-    // 10 % … 90 % of the linear model's travel over the amplifier range.
-    let (lo, hi) = (
-        linear.predict(stage.voltage_min_v),
-        linear.predict(stage.voltage_max_v),
-    );
-    let (lo, hi) = (lo.max(0.0), hi);
-    let desired: Vec<f64> = t
-        .iter()
-        .map(|&s| sawtooth(s, 0.5, lo + 0.1 * (hi - lo), lo + 0.9 * (hi - lo)))
-        .collect();
-    let v_lin: Vec<f64> = desired.iter().map(|&x| linear.invert(x)).collect();
-    let inverse = model.inverse();
-    let mut state = vec![0.0; inverse.n_play()];
-    inverse.state_from_forward(&model.rest_state(model.input_offset()), &mut state);
-    let v_pi = inverse.invert(&desired, &mut state);
-    let run = |v: &[f64]| -> Vec<(f64, f64)> {
-        let rec = replay_voltage(stage, &t, v, seed);
-        desired
-            .iter()
-            .copied()
-            .zip(rec.displacement_um)
-            .skip(2000)
-            .collect()
-    };
-    Loops {
-        uncompensated: run(&v_lin),
-        compensated: run(&v_pi),
-    }
-}
-
-/// The run's figure: positions, forces, control signal, hysteresis loops, and the stabiliser
-/// (`stabilizer` names it; its b̄m, the force feedback gain and the energy it dissipated, with
-/// the transparency figures of `metrics` in the panel's title).
-pub fn plot_run(
-    path: &Path,
-    slave: &[SlaveRecord],
-    master: &[MasterRecord],
-    loops: &Loops,
-    title: &str,
-    stabilizer: &str,
-    metrics: &Metrics,
-) -> CliResult {
-    let sp =
-        |f: &dyn Fn(&SlaveRecord) -> f64| thin(slave.iter().map(|r| (r.t_s, f(r))).collect(), 4000);
-    let mp = |f: &dyn Fn(&MasterRecord) -> f64| {
-        thin(master.iter().map(|r| (r.t_s, f(r))).collect(), 4000)
-    };
-    let positions = format!("Master/slave positions: {title}");
-    let figure = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
-    let stab_title = format!(
-        "Stabiliser {stabilizer}: drag {} N, force tracking {} N RMS",
-        figure(metrics.drag_n),
-        figure(metrics.force_tracking_rmse_n)
-    );
-    let panels = [
-        Panel {
-            title: &positions,
-            x_label: "t (s)",
-            y_label: "position (um)",
-            series: vec![
-                Series {
-                    label: "kp·θm^d (slave reference)",
-                    color: BLUE_,
-                    points: sp(&|r| r.x_ref_um),
-                },
-                Series {
-                    label: "x_s (slave)",
-                    color: ORANGE_,
-                    points: sp(&|r| r.x_s_um),
-                },
-            ],
-        },
-        Panel {
-            title: "Master/slave forces at the handle",
-            x_label: "t (s)",
-            y_label: "force (N)",
-            series: vec![
-                Series {
-                    label: "F_h (operator)",
-                    color: BLUE_,
-                    points: mp(&|r| r.f_h_n),
-                },
-                Series {
-                    label: "kf·F_e^d (reflected)",
-                    color: RED_,
-                    points: mp(&|r| r.reflected_n),
-                },
-            ],
-        },
-        Panel {
-            title: "Slave control signal",
-            x_label: "t (s)",
-            y_label: "drive voltage (V)",
-            series: vec![Series {
-                label: "v (SMBIC)",
-                color: GREEN_,
-                points: sp(&|r| r.voltage_v),
-            }],
-        },
-        Panel {
-            title: "Hysteresis without / with inverse-PI compensation",
-            x_label: "desired displacement (um)",
-            y_label: "displacement (um)",
-            series: vec![
-                Series {
-                    label: "linear inverse (uncompensated)",
-                    color: RED_,
-                    points: loops.uncompensated.clone(),
-                },
-                Series {
-                    label: "inverse PI (compensated)",
-                    color: BLUE_,
-                    points: loops.compensated.clone(),
-                },
-            ],
-        },
-        Panel {
-            title: &stab_title,
-            x_label: "t (s)",
-            y_label: "b̄m (N·m·s/rad), feedback gain (0–1)",
-            series: vec![
-                Series {
-                    label: "b̄m rendered",
-                    color: BLUE_,
-                    points: mp(&|r| r.bm_n_m_s_per_rad),
-                },
-                Series {
-                    label: "force feedback gain",
-                    color: ORANGE_,
-                    points: mp(&|r| r.feedback),
-                },
-            ],
-        },
-        Panel {
-            title: "Energy the master's damping dissipated",
-            x_label: "t (s)",
-            y_label: "energy (J)",
-            series: vec![Series {
-                label: "stabiliser energy",
-                color: GREEN_,
-                points: mp(&|r| r.damper_energy_j),
-            }],
-        },
-    ];
-    write_png(path, &panels, 2, 1600, 1500)
 }
