@@ -1,6 +1,7 @@
 //! Integration tests that run the real binaries as separate processes (`CARGO_BIN_EXE_*`).
 
 mod architecture;
+mod docs;
 mod faults;
 mod hil;
 mod hysteresis;
