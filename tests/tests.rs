@@ -3,6 +3,7 @@
 mod architecture;
 mod cli_flags;
 mod doc_commands;
+mod docs;
 mod faults;
 mod hil;
 mod hysteresis;
