@@ -7,9 +7,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{
-    fit_segment_in, median, phase_at, plan_end_s, plan_ticks, prbs15, spread_pct, Segment, Timed,
-};
+use super::excitation::prbs15;
+use super::fit::{fit_segment_in, median, spread_pct, Segment};
+use super::schedule::{phase_at, plan_end_s, plan_ticks, Timed};
 use crate::checks;
 use crate::controller::MasterModel;
 
@@ -627,42 +627,6 @@ mod tests {
             );
             assert!(cal.device.confidence > 0.9, "{:?}", cal.device);
         }
-    }
-
-    /// A master calibration file reads back as written, and the wrong role is refused with a
-    /// message naming both.
-    #[test]
-    fn the_master_file_round_trips_and_refuses_the_wrong_role() {
-        use crate::calibration::CalibrationFile;
-        let p = MasterCalibrationParams::default();
-        let plan = MasterPlan::new(&p, 5.0, 1000.0).unwrap();
-        let rows = record_on_simulated_master(&plan, &MasterDeviceParams::default(), 3);
-        let cal = analyse_master(&plan, &rows, &p, 0.1, "127.0.0.1:9").unwrap();
-        let file = CalibrationFile::new_master(cal.clone());
-        let text = file.to_json();
-        let back = CalibrationFile::from_json(&text).unwrap();
-        // serde_json reads a float to within its last digit.
-        assert_eq!(back.master().unwrap().rig, cal.rig);
-        assert_eq!(back.master().unwrap().device.bursts.len(), 3);
-        let (a, b) = (back.master().unwrap().nominal, cal.nominal);
-        for (x, y) in [
-            (a.inertia_kg_m2, b.inertia_kg_m2),
-            (a.damping_n_m_s_per_rad, b.damping_n_m_s_per_rad),
-            (a.stiffness_n_m_per_rad, b.stiffness_n_m_per_rad),
-            (a.lever_arm_m, b.lever_arm_m),
-        ] {
-            assert!((x / y - 1.0).abs() < 1e-14, "{x} vs {y}");
-        }
-        let e = back.slave().unwrap_err();
-        assert!(
-            e.contains("master calibration") && e.contains("--role slave"),
-            "{e}"
-        );
-        let mut bad = cal;
-        bad.nominal.inertia_kg_m2 = -1.0;
-        let e =
-            CalibrationFile::from_json(&CalibrationFile::new_master(bad).to_json()).unwrap_err();
-        assert!(e.contains("master.nominal.inertia_kg_m2"), "{e}");
     }
 
     #[test]

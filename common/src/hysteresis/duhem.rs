@@ -10,7 +10,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::ModelError;
+use super::error::ModelError;
 
 /// One Duhem operator step over a monotone input move `du`, solved exactly (rate-independent:
 /// splitting the move changes nothing).

@@ -4,9 +4,9 @@
 
 use serde::Serialize;
 
-use super::identify::{
-    identify, FitReport, IdentifyError, IdentifyOptions, LinearModel, Validation,
-};
+use super::figures::{FitReport, LinearModel};
+use super::identify::{identify, IdentifyError, IdentifyOptions};
+use super::validation::Validation;
 
 /// Identification on a real record: the fit on the whole record with its cross-validation,
 /// and the error on its second half of a model trained on the first half. The model runs

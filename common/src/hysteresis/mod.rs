@@ -2,80 +2,42 @@
 //! inverse (14)–(21) for feedforward compensation, and constrained identification validated
 //! on held-out segments of the record.
 //!
-//! Map: [`operators`] holds the play and dead-zone operators and their superpositions;
-//! [`duhem`] the Bouc–Wen-type operators of the extended class; [`model`] the offset-carrying
-//! forward and inverse models, their streaming state and the JSON model file; [`identify`] the
-//! fit with invertibility constraints, its cross-validation and the choice of regularisation,
-//! refinement and class; [`design`] the normal equations it is built on; [`evaluation`] the
-//! held-out figures on a real record (the simulated stage's are in `stage_identification`,
-//! outside this module: hysteresis knows no plant).
+//! Map, lowest first (a file imports only files before it): [`error`] why a model cannot be
+//! built; [`operators`] the play and dead-zone operators and their superpositions; [`duhem`] the
+//! Bouc–Wen-type operators of the extended class; [`model`] the offset-carrying forward and
+//! inverse models, their streaming state and the JSON model file; [`figures`] a fit's error
+//! figures and the linear baseline; [`validation`] the folds and the held-out score;
+//! [`normal`] the least-squares problem every stage solves; [`dead_zone_fit`], [`design`] and
+//! [`play_fit`] the normal equations identification is built on (the dead-zone stage, the
+//! record's Grams, the play stage); [`search`] the candidates, the refinement and the
+//! cross-validated choice of a class's setting; [`start`] the state before a record's first
+//! sample; [`identify`] the fit with invertibility constraints and the choice of class;
+//! [`evaluation`] the held-out figures on a real record (the simulated stage's are in
+//! `stage_identification`, outside this module: hysteresis knows no plant).
 
+mod dead_zone_fit;
 mod design;
 pub mod duhem;
+mod error;
 pub mod evaluation;
+mod figures;
 pub mod identify;
 pub mod model;
+mod normal;
 pub mod operators;
+mod play_fit;
+mod search;
+mod start;
+mod validation;
 
 pub use duhem::DuhemSuperposition;
+pub use error::ModelError;
+pub use figures::{FitReport, LinearModel};
 pub use identify::{
-    fold_rows, identify, prefers_extended, start_level, validation_folds, Alternative, Choice,
-    ClassChoice, FitReport, Identified, IdentifyError, IdentifyOptions, LinearModel, ModelClass,
-    OffsetMode, Validation, MAX_OPERATORS, MAX_ROWS,
+    identify, prefers_extended, Alternative, Choice, ClassChoice, Identified, IdentifyError,
+    IdentifyOptions, ModelClass, MAX_OPERATORS,
 };
 pub use model::{InverseModel, ModifiedPi, Units, MODEL_FORMAT};
 pub use operators::{dead_zone, play, DeadZoneSuperposition, PlaySuperposition};
-
-/// Why a hysteresis model cannot be built: each variant names the condition that fails.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[non_exhaustive]
-pub enum ModelError {
-    #[error("{what}: no operators")]
-    Empty { what: &'static str },
-    #[error("{what}: {thresholds} thresholds but {weights} weights")]
-    LengthMismatch {
-        what: &'static str,
-        thresholds: usize,
-        weights: usize,
-    },
-    #[error("{key} is not a finite number")]
-    NonFinite { key: String },
-    #[error("{what}.thresholds[0] is {value}, must be 0 (the first operator is the identity)")]
-    FirstThresholdNotZero { what: &'static str, value: f64 },
-    #[error("{what}.thresholds[{index}] = {value} is not greater than the previous one ({previous}): thresholds must be strictly increasing")]
-    NotIncreasing {
-        what: &'static str,
-        index: usize,
-        value: f64,
-        previous: f64,
-    },
-    #[error("{what}.weights: prefix sum of weights 0..={index} is {sum} ≤ 0, so the model has no inverse")]
-    PrefixSumNotPositive {
-        what: &'static str,
-        index: usize,
-        sum: f64,
-    },
-    #[error("{key} = {value:e}: must be a finite number within ±1e9 (volts or µm)")]
-    BadOffset { key: &'static str, value: f64 },
-    #[error("inverse.{key} in the file does not match the inverse of the forward model (file {file}, computed {computed})")]
-    InverseMismatch {
-        key: String,
-        file: f64,
-        computed: f64,
-    },
-    #[error("format is {found:?}, expected {expected:?}")]
-    Format {
-        found: String,
-        expected: &'static str,
-    },
-    #[error("state has {found} entries, the model has {expected} play operators")]
-    StateLength { found: usize, expected: usize },
-    #[error("{key} = {value} must be {condition}")]
-    DuhemValue {
-        key: String,
-        value: f64,
-        condition: &'static str,
-    },
-    #[error("duhem.weights: the negative Duhem weights can take {negative} off the slope, not less than the smallest prefix sum of the play weights ({min_prefix}), so the model has no inverse")]
-    NotMonotone { min_prefix: f64, negative: f64 },
-}
+pub use start::{start_level, OffsetMode};
+pub use validation::{fold_rows, validation_folds, Validation, MAX_ROWS};

@@ -13,14 +13,19 @@
 use serde::{Deserialize, Serialize};
 
 use super::duhem::DuhemSuperposition;
+use super::error::ModelError;
 use super::operators::{play_finite, DeadZoneSuperposition, PlaySuperposition, RawWeighted};
-use super::ModelError;
 
 /// The `format` key of a model file.
 pub const MODEL_FORMAT: &str = "teleop/modified-pi";
 /// The newest `version` of a model file this code reads: 1 without Duhem operators (what it
 /// writes for those, so older builds read them), 2 with them.
 pub const MODEL_VERSION: u32 = 2;
+
+/// The largest sample magnitude identification takes: squares of a million samples of it
+/// stay far from overflow (a stage's record is in volts and µm, at most thousands). A model's
+/// offsets are held to it too.
+pub const MAX_MAGNITUDE: f64 = 1e9;
 
 /// Physical units of the model's input and output, carried in the file. The tools that only
 /// evaluate a model (`teleop hysteresis predict|invert`) take them as they are; a model that
@@ -105,7 +110,7 @@ impl ModifiedPi {
             ("output_offset", output_offset),
         ] {
             // As identification's samples: beyond it a model's sums overflow.
-            if !(value.is_finite() && value.abs() <= super::identify::MAX_MAGNITUDE) {
+            if !(value.is_finite() && value.abs() <= MAX_MAGNITUDE) {
                 return Err(ModelError::BadOffset { key, value });
             }
         }

@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::ModelError;
+use super::error::ModelError;
 
 /// One play (backlash) operator step, eq (7): `y = max(x − r, min(x + r, y_prev))`.
 /// Applied to the first sample with `y_prev = y0` it is also the initial condition (8).
