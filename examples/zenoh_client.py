@@ -122,7 +122,7 @@ def describe(name, msg):
 def main():
     ap = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0],
-        epilog="See PROTOCOL.md for the messages and README.md for the layouts.",
+        epilog="See PROTOCOL.md for the messages and docs/recordings-and-live-view.md for the layouts.",
     )
     ap.add_argument(
         "--connect",

@@ -16,8 +16,8 @@
 //! - services run until the end of their `##` section (so a layout's hosts can be shown in
 //!   blocks of their own); a service with `--duration` must then have exited 0 by itself, one
 //!   without it is stopped with SIGTERM and must exit 0;
-//! - the blocks of one file share a working folder, in which `config/`, `examples/` and
-//!   `target/release/` are the repository's.
+//! - the blocks of one file share a working folder, in which `config/`, `examples/`, `tests/`
+//!   and `target/release/` are the repository's.
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -279,11 +279,11 @@ fn shorten_durations(args: &mut [String]) {
     }
 }
 
-/// The working folder of one page: `config/`, `examples/` and `target/release/` are the
-/// repository's, as in a checkout.
+/// The working folder of one page: `config/`, `examples/`, `tests/` and `target/release/` are
+/// the repository's, as in a checkout.
 fn working_folder() -> tempfile::TempDir {
     let d = tempfile::tempdir().unwrap();
-    for name in ["config", "examples"] {
+    for name in ["config", "examples", "tests"] {
         std::os::unix::fs::symlink(root().join(name), d.path().join(name)).unwrap();
     }
     let release = d.path().join("target/release");

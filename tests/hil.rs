@@ -463,9 +463,15 @@ fn python_rig_example_drives_the_slave_node() {
         "slave",
         &[],
         &bin("slave-node"),
-        &udp_slave_args(addr, &ep, &["--duration", "3"]),
+        &udp_slave_args(addr, &ep, &[]),
     );
-    let status = slave.wait(Duration::from_secs(60)).expect("exits in time");
+    // No master: the slave's --duration would count from an engagement that never comes, so
+    // 3 s of its loop against the rig, then the normal stop.
+    slave
+        .wait_line("SLAVE READY ", Duration::from_secs(60))
+        .unwrap_or_else(|e| panic!("{e}"));
+    std::thread::sleep(Duration::from_secs(3));
+    let status = slave.stop(Duration::from_secs(60)).expect("exits in time");
     assert!(
         status.success(),
         "slave-node failed with the Python rig ({status}); its log:\n{}",

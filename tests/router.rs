@@ -51,8 +51,13 @@ fn three_pairs_through_one_router_each_track_and_stay_apart() {
         slaves.push(s);
     }
     for s in &slaves {
-        s.wait_line("SLAVE READY ", Duration::from_secs(90))
+        let ready = s
+            .wait_line("SLAVE READY ", Duration::from_secs(90))
             .unwrap();
+        // Through a router a node listens on nothing and dials the router only: its READY
+        // line lists what it uses, not the configuration's peer endpoints.
+        assert_eq!(ready["listen"], serde_json::json!([]), "{ready}");
+        assert_eq!(ready["connect"], serde_json::json!([router_ep]), "{ready}");
     }
     let mut masters = Vec::new();
     for p in pairs {

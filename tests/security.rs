@@ -413,3 +413,39 @@ fn a_secure_node_refuses_plain_endpoints_and_a_missing_folder() {
         assert!(!err.contains("panicked"), "{err}");
     }
 }
+
+/// `teleop estop` pointed at the master's endpoint (which does not forward the E-stop to the
+/// slave) says that this is what it reached, and fails.
+#[test]
+fn an_estop_sent_to_the_masters_endpoint_says_it_reached_the_master() {
+    let _h = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let ep = format!("tcp/127.0.0.1:{}", free_port(false).unwrap());
+    let master = crate::util::start(
+        dir.path(),
+        "master",
+        &[],
+        &bin("master-node"),
+        &[
+            "--insecure",
+            "--listen",
+            &ep,
+            "--connect",
+            "tcp/127.0.0.1:9",
+        ],
+    );
+    master
+        .wait_line("MASTER READY ", Duration::from_secs(60))
+        .unwrap();
+    let out = teleop(
+        dir.path(),
+        &["estop", "--insecure", "--connect", &ep, "--timeout", "3"],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("that is the master's endpoint")
+            && err.contains("the slave's endpoint or to the router's"),
+        "{err}"
+    );
+}

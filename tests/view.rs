@@ -352,3 +352,33 @@ fn services_refuse_durations_past_their_bound_before_starting() {
     assert!(!String::from_utf8_lossy(&out.stdout).contains("READY"));
     crate::util::bad_input(&out, "--duration 1e300");
 }
+
+/// A view that receives nothing (here: no pair at all, as with a wrong `--pair`) says so after
+/// its `--wait` and exits 1, instead of serving an empty pair and exiting 0.
+#[test]
+fn a_view_that_receives_nothing_says_so_and_fails() {
+    let _g = crate::util::cpu_bound();
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_tcp_port();
+    let out = std::process::Command::new(bin("teleop"))
+        .args([
+            "view",
+            "--insecure",
+            "--pair",
+            "nobody",
+            "--wait",
+            "1",
+            "--ws",
+            "127.0.0.1:0",
+        ])
+        .args(["--connect", &format!("tcp/127.0.0.1:{port}")])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("no message of pair \"nobody\" within 1 s") && err.contains("--pair"),
+        "{err}"
+    );
+}

@@ -1,7 +1,7 @@
 //! Performance metrics of a teleoperation run, computed from recorded samples, so that the
 //! simulator and the distributed demo (which records in two processes) report the same figures.
 //!
-//! Definitions (README "Metrics"):
+//! Definitions (docs/metrics.md):
 //! - `position_*`: `x_s` (strain gauge) against the slave's reference `k_p θ_m^d` (+ offset),
 //!   over engaged samples; split into free and contact samples (in contact when `x_s` is past
 //!   the wall).

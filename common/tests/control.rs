@@ -353,7 +353,7 @@ fn free_motion_is_accurate_and_beats_every_ablation() {
 /// true one) the slave stays accurate and chattering-free; with a nominal mass twice the true
 /// one on a hysteresis-free stage, which `teleop stability --slave --sensor-age 1` finds unstable (P_est closes a
 /// time-delay-control loop of gain m̂/m), it limit-cycles. At 0.05 kg the analysis gives a gain
-/// margin of 2.03× at this age (controller/slave.rs, README "Hardware in the loop").
+/// margin of 2.03× at this age (controller/slave.rs, docs/hardware-in-the-loop.md).
 #[test]
 fn one_period_of_sensor_age_needs_the_reduced_nominal_mass() {
     use teleop_common::controller::margins::{margins, LinearStage, SlaveLaw};

@@ -1,4 +1,4 @@
-//! The identification and feedforward figures the README quotes, checked against the targets:
+//! The identification and feedforward figures docs/hysteresis.md quotes, checked against the targets:
 //! on the simulated stages (whose hysteresis is not a PI model: Preisach, and Bouc–Wen where the
 //! extended class is selected) and on the real record, with k-fold cross-validation by
 //! segments on each.

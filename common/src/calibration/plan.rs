@@ -41,7 +41,7 @@ pub struct CalibrationParams {
     /// Abort when the rig applies a voltage this far from the command (V): it saturates.
     pub saturation_tolerance_v: f64,
     /// The gain rule: the nominal mass is this fraction of the identified one (the
-    /// perturbation estimate's loop gain is m̂/m, README "Bring your own stage").
+    /// perturbation estimate's loop gain is m̂/m, docs/hardware-in-the-loop.md, "Bring your own stage").
     pub mass_fraction: f64,
     /// The gain interval the rule must guarantee (the loop stable for true small-signal gains
     /// from `required_gain_low` to `required_gain_high` × the model's mean slope).

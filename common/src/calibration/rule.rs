@@ -1,4 +1,4 @@
-//! The gain rule (README "Bring your own stage"): from the fitted stage, the controller's nominal
+//! The gain rule (docs/hardware-in-the-loop.md, "Bring your own stage"): from the fitted stage, the controller's nominal
 //! plant m̂, b̂, k̂ and the perturbation estimate's filter, checked by the loop's margins at the
 //! calibrated stage. The analysis's inputs and error live here, below the analysis, because the
 //! rule takes the one and fails with the other.
@@ -77,7 +77,7 @@ pub fn identified_stage(k: f64, resonance_hz: f64, zeta: f64, age: usize) -> Lin
 /// The perturbation-filter cut-offs the rule tries, highest (fastest estimate) first (Hz).
 pub const FILTER_CANDIDATES_HZ: [f64; 5] = [150.0, 120.0, 100.0, 75.0, 50.0];
 
-/// The documented gain rule (README "Bring your own stage"): k̂ from `[slave.nominal]`
+/// The documented gain rule (docs/hardware-in-the-loop.md, "Bring your own stage"): k̂ from `[slave.nominal]`
 /// (position alone cannot tell the force scale); the identified mass `k̂/ω²` and damping
 /// `2ζ√(k̂ m)`; m̂ = `mass_fraction` × that mass, b̂ = that damping; then the first
 /// perturbation-filter cut-off of [`FILTER_CANDIDATES_HZ`] (and, failing those, smaller mass
@@ -137,8 +137,15 @@ pub fn gain_rule(
             }
         }
     }
+    // A fit at the grid's damping end is no flexure stage (a first-order lag, as the toy rig's):
+    // say what the nodes can do with it instead.
+    let overdamped = if stage.damping_ratio > 0.95 {
+        "; a response this damped is not a second-order stage (a first-order lag, as examples/rig_toy.py's), which the law is not designed for: run the nodes with --allow-uncalibrated or a hysteresis --model"
+    } else {
+        ""
+    };
     Err(CalibrationError::Rule(format!(
-        "no nominal mass and perturbation filter keep the loop stable over {}x … {}x of the gain on a stage at {:.0} Hz, ζ {:.3}, sensor age {age}",
+        "no nominal mass and perturbation filter keep the loop stable over {}x … {}x of the gain on a stage at {:.0} Hz, ζ {:.3}, sensor age {age}{overdamped}",
         p.required_gain_low, p.required_gain_high, stage.resonance_hz, stage.damping_ratio
     )))
 }

@@ -88,7 +88,7 @@ pub struct StabilizerParams {
     pub rtt_step_s: f64,
     /// Past the largest round trip the design is proven for, force feedback fades out
     /// (`stability::guard`). `false` renders the design at any round trip: only to show what
-    /// an unguarded design does (README "Stabilisers"), never for a real operator.
+    /// an unguarded design does (docs/stabilisers.md), never for a real operator.
     pub delay_guard: bool,
     /// `[stabilizer.tdpa]`: the passivity controllers' settings.
     pub tdpa: TdpaParams,
@@ -345,7 +345,7 @@ mod tests {
         }
         // Long after the slow spell, back down to the fast link's design, far below the slow
         // link's (Llewellyn's design at 3 s is 1.91, at 0.1 s 0.527: below about 1.8 s the
-        // criterion's need hardly depends on the delay, README "Stabilisers").
+        // criterion's need hardly depends on the delay, docs/stabilisers.md).
         let fast = a.required(0.1).unwrap() * p.margin;
         let slow = a.required(3.0).unwrap() * p.margin;
         assert!((a.damping() - fast).abs() < 1e-12, "{}", a.damping());

@@ -157,7 +157,7 @@ pub enum HysteresisCmd {
     Predict(PredictArgs),
     /// Inverts the model: desired displacement in, the input's columns plus `voltage` out.
     Invert(InvertArgs),
-    /// Evaluates identification and feedforward on the simulated stage (the README figures).
+    /// Evaluates identification and feedforward on the simulated stage (the figures of docs/hysteresis.md).
     Report(ReportArgs),
 }
 

@@ -66,7 +66,7 @@ pub struct RunArgs {
     /// Stabiliser of the master (default: the config's `[stabilizer] kind`, itself llewellyn):
     /// llewellyn is the paper's fixed b̄m; adaptive re-designs b̄m online from the measured
     /// round trip (Llewellyn's smallest passing value × margin); tdpa renders [stabilizer.tdpa]
-    /// damping_n_m_s_per_rad with time-domain passivity control (README "Stabilisers").
+    /// damping_n_m_s_per_rad with time-domain passivity control (docs/stabilisers.md).
     #[arg(long, value_enum)]
     pub stabilizer: Option<StabilizerArg>,
     /// A calibration file from `teleop calibrate`, applied by the role it states, as the nodes'
