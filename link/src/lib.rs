@@ -11,7 +11,8 @@
 //! timer, thread setup), [`reading_guard`] (the missing-reading policy), [`udp_driver`] (the
 //! `udp` hardware drivers) and [`plant_server`] (the reference rig at the other end of the
 //! same packets, behind `teleop plant serve`), [`security`] (certificates and access control
-//! of the secure link), [`recorder`] (with [`mcap_record`], the MCAP format), [`monitor`] (live delay and Llewellyn margin),
+//! of the secure link), [`recorder`] (with [`mcap_record`], the MCAP format, and
+//! [`output_path`], the file a write lands in), [`monitor`] (live delay and Llewellyn margin),
 //! [`harness`] (the node frame both nodes run their tick in), [`node`] (flags, configuration,
 //! start-up and summary lines), [`launch`] (starting the processes and reading those lines),
 //! [`shutdown`] and [`logging`].
@@ -24,6 +25,7 @@ pub mod logging;
 pub mod mcap_record;
 pub mod monitor;
 pub mod node;
+pub mod output_path;
 pub mod peer;
 pub mod plant_server;
 pub mod reading_guard;

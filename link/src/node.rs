@@ -337,26 +337,6 @@ pub fn check_output_path(flag: &str, path: &Path) -> CliResult {
     }
 }
 
-/// The file a write to `path` lands in: through its symbolic links, as `File::create` goes,
-/// including a dangling one (its file is created; the link stays).
-pub fn write_target(path: &Path) -> PathBuf {
-    if let Ok(p) = std::fs::canonicalize(path) {
-        return p;
-    }
-    let mut p = path.to_path_buf();
-    // As many links as the kernel follows (ELOOP beyond).
-    for _ in 0..40 {
-        let Ok(link) = std::fs::read_link(&p) else {
-            break;
-        };
-        p = match p.parent() {
-            Some(dir) if link.is_relative() => dir.join(link),
-            _ => link,
-        };
-    }
-    p
-}
-
 /// Whether two paths name the same file: by device and inode where both exist, else (outputs
 /// not written yet) by their folders' canonical paths and their names.
 pub fn same_file(a: &Path, b: &Path) -> bool {

@@ -32,9 +32,10 @@ use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
 
+use crate::ready::Ready;
 use crate::settings::Settings;
+use crate::shared::{spawn_named, Inner};
 use crate::stats::{ControlReject, Stats};
-use crate::{spawn_named, Inner, Ready};
 
 /// Request bodies above this are refused (settings are tiny).
 pub const MAX_BODY: u64 = 64 * 1024;

@@ -7,7 +7,8 @@
 //!
 //! - [`pipeline`]: the pure, seeded impairment decisions (unit-tested).
 //! - `release` / `rxtime` (private): precise release threads, kernel arrival stamps.
-//! - `udp` / `tcp` (private): the socket proxies.
+//! - `udp` / `tcp` (private): the socket proxies, sharing `shared` (private): the proxy's
+//!   state and limits.
 //! - [`control`]: the HTTP/JSON control API; [`cli`]: the `netem` command.
 //!
 //! In-process use (tests, launchers):
@@ -25,9 +26,11 @@ pub mod cli;
 pub mod control;
 pub mod endpoint;
 pub mod pipeline;
+mod ready;
 mod release;
 mod rxtime;
 pub mod settings;
+mod shared;
 pub mod stats;
 mod tcp;
 pub mod timing;
@@ -39,23 +42,15 @@ use std::sync::{Arc, RwLock};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use serde::{Deserialize, Serialize};
-
 pub use endpoint::{Endpoint, LinkSpec, Proto};
+pub use ready::{Ready, ReadyLink, READY_PREFIX};
 pub use settings::{DirSettings, JitterDist, LinkKinds, Settings, SettingsError};
+pub use shared::MAX_CONNECTIONS;
 pub use stats::Stats;
 
-use stats::{LinkCounters, LinkStats};
+use shared::{Inner, LinkInfo};
+use stats::LinkCounters;
 use timing::Clock;
-
-/// Prefix of the single start-up line printed on stdout by the CLI.
-pub const READY_PREFIX: &str = "NETEM READY ";
-
-/// TCP connections, or UDP client mappings, a link keeps open at once. A pair of nodes needs
-/// one or two; each costs threads (four a TCP connection, one a UDP mapping), so past this a
-/// new client is refused (a TCP connection closed, a new UDP source's datagrams dropped) and
-/// counted (`connections_rejected`) rather than served.
-pub const MAX_CONNECTIONS: usize = 64;
 
 /// Everything needed to start a proxy.
 #[derive(Debug, Clone)]
@@ -88,39 +83,6 @@ impl Config {
     }
 }
 
-/// Bound addresses, as printed after [`READY_PREFIX`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Ready {
-    pub pid: u32,
-    pub seed: u64,
-    /// `HOST:PORT` of the HTTP control API, if enabled.
-    pub control: Option<String>,
-    pub links: Vec<ReadyLink>,
-}
-
-/// One link in the READY line.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ReadyLink {
-    pub name: String,
-    pub proto: String,
-    /// Actual listen endpoint, zenoh syntax (`tcp/127.0.0.1:40123`).
-    pub listen: String,
-    pub upstream: String,
-}
-
-impl Ready {
-    /// `NETEM READY {json}` (one line).
-    pub fn line(&self) -> String {
-        let json = serde_json::to_string(self).unwrap_or_else(|_| "{}".into());
-        format!("{READY_PREFIX}{json}")
-    }
-
-    /// Parses a READY line (for launchers and tests).
-    pub fn parse_line(line: &str) -> Option<Ready> {
-        serde_json::from_str(line.trim().strip_prefix(READY_PREFIX)?).ok()
-    }
-}
-
 /// Start-up failure (message names the link or setting).
 #[derive(Debug, thiserror::Error)]
 pub enum StartError {
@@ -128,107 +90,6 @@ pub enum StartError {
     Settings(#[from] SettingsError),
     #[error("{0}")]
     Io(String),
-}
-
-/// State shared by all threads of one proxy.
-pub(crate) struct Inner {
-    pub stop: AtomicBool,
-    pub settings: RwLock<Settings>,
-    pub kinds: LinkKinds,
-    pub clock: Clock,
-    pub seed: u64,
-    pub release: release::ReleaseTiming,
-    pub started: Instant,
-    pub links: Vec<LinkInfo>,
-    pub control: stats::ControlCounters,
-}
-
-pub(crate) struct LinkInfo {
-    pub spec: LinkSpec,
-    pub bound: SocketAddr,
-    pub counters: Arc<LinkCounters>,
-}
-
-impl Inner {
-    pub fn stopped(&self) -> bool {
-        self.stop.load(Ordering::Relaxed)
-    }
-
-    /// Current settings of one direction.
-    pub fn dir(&self, up: bool) -> DirSettings {
-        match self.settings.read() {
-            Ok(s) if up => s.up,
-            Ok(s) => s.down,
-            Err(p) if up => p.into_inner().up,
-            Err(p) => p.into_inner().down,
-        }
-    }
-
-    pub fn settings(&self) -> Settings {
-        match self.settings.read() {
-            Ok(s) => *s,
-            Err(p) => *p.into_inner(),
-        }
-    }
-
-    /// Applies a JSON merge patch (validated); returns warnings.
-    pub fn update(&self, patch: &serde_json::Value) -> Result<Vec<String>, SettingsError> {
-        let mut g = match self.settings.write() {
-            Ok(g) => g,
-            Err(p) => p.into_inner(),
-        };
-        let new = g.patched(patch)?;
-        let warnings = new.validate(self.kinds)?;
-        // Log only warnings this change introduced (replies carry them all).
-        let old = g.validate(self.kinds).unwrap_or_default();
-        for w in warnings.iter().filter(|w| !old.contains(w)) {
-            tracing::warn!("{w}");
-        }
-        if *g != new {
-            tracing::info!(
-                "settings changed: {}",
-                serde_json::to_string(&new).unwrap_or_default()
-            );
-        }
-        *g = new;
-        Ok(warnings)
-    }
-
-    pub fn stats(&self) -> Stats {
-        Stats {
-            uptime_s: self.started.elapsed().as_secs_f64(),
-            seed: self.seed,
-            links: self
-                .links
-                .iter()
-                .map(|l| LinkStats {
-                    name: l.spec.name.clone(),
-                    proto: l.spec.proto().to_string(),
-                    listen: Endpoint {
-                        proto: l.spec.proto(),
-                        addr: l.bound,
-                    }
-                    .to_string(),
-                    upstream: l.spec.upstream.to_string(),
-                    connections_total: l.counters.connections_total.load(Ordering::Relaxed),
-                    connections_active: l.counters.connections_active.load(Ordering::Relaxed).max(0)
-                        as u64,
-                    connections_rejected: l.counters.connections_rejected.load(Ordering::Relaxed),
-                    up: l.counters.up.snapshot(),
-                    down: l.counters.down.snapshot(),
-                })
-                .collect(),
-            control: self.control.snapshot(),
-        }
-    }
-
-    pub fn reset_stats(&self) {
-        self.control.reset();
-        for l in &self.links {
-            l.counters.up.reset();
-            l.counters.down.reset();
-        }
-    }
 }
 
 /// A running proxy. Dropping it stops it (like [`Netem::shutdown`]).
@@ -467,12 +328,4 @@ impl Bound {
         };
         r.unwrap_or_else(|_| SocketAddr::from(([0, 0, 0, 0], 0)))
     }
-}
-
-/// Spawns a named thread.
-pub(crate) fn spawn_named(
-    name: String,
-    f: impl FnOnce() + Send + 'static,
-) -> std::io::Result<JoinHandle<()>> {
-    std::thread::Builder::new().name(name).spawn(f)
 }

@@ -13,7 +13,7 @@ use crate::endpoint::LinkSpec;
 use crate::pipeline::{stream_id, Decision, Mode, Pipeline};
 use crate::release::{Job, Releaser, Sink};
 use crate::rxtime::{Receiver, Rx};
-use crate::{spawn_named, Inner};
+use crate::shared::{spawn_named, Inner};
 
 /// Read timeout: how often readers look at `stop` and the partition switch.
 const POLL: Duration = Duration::from_millis(100);
@@ -116,12 +116,12 @@ pub(crate) fn spawn(
                     continue;
                 }
             };
-            if conns.len() >= crate::MAX_CONNECTIONS {
+            if conns.len() >= crate::shared::MAX_CONNECTIONS {
                 let rejected = &inner.links[idx].counters.connections_rejected;
                 if rejected.fetch_add(1, Ordering::Relaxed) == 0 {
                     tracing::warn!(
                         "link {name}: {} connections open, refusing more (counted in connections_rejected)",
-                        crate::MAX_CONNECTIONS
+                        crate::shared::MAX_CONNECTIONS
                     );
                 }
                 let _ = client.shutdown(Shutdown::Both);

@@ -13,16 +13,16 @@ use crate::endpoint::LinkSpec;
 use crate::pipeline::{stream_id, Decision, DropCause, Mode, Pipeline, DATAGRAM_OVERHEAD};
 use crate::release::{Job, Releaser, Sink};
 use crate::rxtime::{Receiver, Rx};
+use crate::shared::{spawn_named, Inner};
 use crate::stats::DirCounters;
 use crate::timing::Nanos;
-use crate::{spawn_named, Inner};
 
 /// Largest UDP payload.
 const MAX_DATAGRAM: usize = 65_536;
 /// Socket read timeout: how often threads look at `stop` / idle expiry.
 const POLL: Duration = Duration::from_millis(100);
 /// Cap on simultaneous client mappings per link.
-const MAX_SESSIONS: usize = crate::MAX_CONNECTIONS;
+const MAX_SESSIONS: usize = crate::shared::MAX_CONNECTIONS;
 
 pub(crate) fn bind(spec: &LinkSpec) -> io::Result<UdpSocket> {
     let s = UdpSocket::bind(spec.listen.addr)?;

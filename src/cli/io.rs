@@ -54,7 +54,7 @@ impl Staged {
     /// that goes by the extension needs it).
     pub fn new(path: &Path, suffix: &str) -> CliResult<Staged> {
         let fail = |e| io_error(path, e);
-        let target = teleop_link::node::write_target(path);
+        let target = teleop_link::output_path::write_target(path);
         let existing = std::fs::metadata(&target).ok();
         if existing
             .as_ref()

@@ -24,138 +24,52 @@
 //! A fixed number of random draws is consumed per packet whatever the
 //! settings, so changing one knob does not reshuffle the others' decisions.
 
-use std::cmp::Reverse;
-use std::collections::BinaryHeap;
+mod decision;
+mod random;
+mod stages;
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+pub use decision::{Decision, DropCause, Mode};
+pub use random::stream_id;
+pub use stages::DATAGRAM_OVERHEAD;
 
-use crate::settings::{DirSettings, JitterDist};
+use crate::settings::DirSettings;
 use crate::timing::Nanos;
 
-/// Byte stream (TCP chunks) or datagrams (UDP).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Mode {
-    Stream,
-    Datagram,
-}
-
-/// Why a datagram was dropped.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum DropCause {
-    /// Random or Gilbert–Elliott loss.
-    Loss,
-    /// Partition switch.
-    Blackhole,
-    /// Queue full: the rate limiter's FIFO, or all datagrams held (delay line
-    /// included) would exceed `queue_bytes`.
-    Queue,
-}
-
-/// What to do with one packet.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Decision {
-    Drop(DropCause),
-    /// Send once at `at`; `reordered` = it skipped a non-zero delay.
-    Deliver {
-        at: Nanos,
-        reordered: bool,
-    },
-    /// Send at `at` and a copy at `dup_at`.
-    Duplicate {
-        at: Nanos,
-        dup_at: Nanos,
-        reordered: bool,
-    },
-}
-
-/// Pareto shape: 3 gives a finite variance and a long right tail.
-const PARETO_ALPHA: f64 = 3.0;
-/// Cap on standardized jitter samples so a Pareto draw cannot stall a link for hours.
-const MAX_Z: f64 = 30.0;
-
-/// What a held datagram costs against `queue_bytes` on top of its payload: the
-/// release queue's bookkeeping, so that even empty datagrams cannot pile up
-/// without bound.
-pub const DATAGRAM_OVERHEAD: u64 = 64;
+use random::Source;
+use stages::{independent_delay, Bottleneck, Held, Jitter, Loss};
 
 /// The per-direction impairment state machine.
 #[derive(Debug, Clone)]
 pub struct Pipeline {
     mode: Mode,
-    rng: ChaCha8Rng,
-    ge_bad: bool,
-    /// AR(1) state of the standardized jitter.
-    jitter_z: f64,
+    rng: Source,
+    loss: Loss,
+    jitter: Jitter,
     /// Stream mode: release time of the previous chunk.
     last_release: Nanos,
-    /// Rate limiter: when the bottleneck finishes its current backlog.
-    link_free_at: Nanos,
-    /// Datagram mode: (release time, cost) of every datagram still held,
-    /// earliest first; at most `queue_bytes / DATAGRAM_OVERHEAD` entries.
-    held: BinaryHeap<Reverse<(Nanos, u64)>>,
-    /// Sum of the costs in `held`.
-    held_bytes: u64,
-}
-
-/// The fixed set of uniform draws made for every packet.
-struct Draws {
-    loss: f64,
-    ge_loss: f64,
-    ge_trans: f64,
-    dup: f64,
-    reorder: f64,
-    jitter: [f64; 3],
-    dup_jitter: [f64; 3],
+    rate: Bottleneck,
+    held: Held,
 }
 
 impl Pipeline {
     /// A pipeline whose RNG is ChaCha8 seeded with `seed` on stream `stream`
     /// (use [`stream_id`] so each link, connection and direction differs).
     pub fn new(mode: Mode, seed: u64, stream: u64) -> Self {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        rng.set_stream(stream);
         Self {
             mode,
-            rng,
-            ge_bad: false,
-            jitter_z: 0.0,
+            rng: Source::new(seed, stream),
+            loss: Loss::default(),
+            jitter: Jitter::default(),
             last_release: 0,
-            link_free_at: 0,
-            held: BinaryHeap::new(),
-            held_bytes: 0,
+            rate: Bottleneck::default(),
+            held: Held::default(),
         }
     }
 
     /// Bytes (with [`DATAGRAM_OVERHEAD`] each) of the datagrams held at the
     /// last decision: what counts against `queue_bytes`.
     pub fn held_bytes(&self) -> u64 {
-        self.held_bytes
-    }
-
-    /// Forgets the datagrams released by `now`.
-    fn expire(&mut self, now: Nanos) {
-        while let Some(&Reverse((at, cost))) = self.held.peek() {
-            if at > now {
-                break;
-            }
-            self.held.pop();
-            self.held_bytes = self.held_bytes.saturating_sub(cost);
-        }
-    }
-
-    /// Holds a datagram of `cost` until `at` if it fits in `limit`; one due at
-    /// `now` is sent at once and holds nothing.
-    fn hold(&mut self, now: Nanos, at: Nanos, cost: u64, limit: u64) -> bool {
-        if at <= now {
-            return true;
-        }
-        if self.held_bytes.saturating_add(cost) > limit {
-            return false;
-        }
-        self.held.push(Reverse((at, cost)));
-        self.held_bytes += cost;
-        true
+        self.held.bytes
     }
 
     pub fn mode(&self) -> Mode {
@@ -164,65 +78,24 @@ impl Pipeline {
 
     /// Whether the Gilbert–Elliott chain is in the bad state.
     pub fn ge_bad(&self) -> bool {
-        self.ge_bad
-    }
-
-    fn draws(&mut self) -> Draws {
-        let mut u = || self.rng.gen::<f64>();
-        Draws {
-            loss: u(),
-            ge_loss: u(),
-            ge_trans: u(),
-            dup: u(),
-            reorder: u(),
-            jitter: [u(), u(), u()],
-            dup_jitter: [u(), u(), u()],
-        }
+        self.loss.ge_bad
     }
 
     /// Decides the fate of a packet of `size` bytes arriving at `arrival`.
     pub fn decide(&mut self, s: &DirSettings, arrival: Nanos, size: usize) -> Decision {
-        let d = self.draws();
-        let e = standardized(s.jitter_dist, d.jitter);
-        let rho = s.jitter_correlation;
-        self.jitter_z = rho * self.jitter_z + (1.0 - rho * rho).sqrt() * e;
-        let delay = delay_ns(s, self.jitter_z);
+        let d = self.rng.draws();
+        let delay = self.jitter.delay(s, d.jitter);
 
         let dgram = self.mode == Mode::Datagram;
         if dgram {
-            // Advance the Gilbert–Elliott chain for every datagram (even a
-            // blackholed one) so its state does not depend on other knobs.
-            let p_loss = if self.ge_bad {
-                s.ge_loss_bad
-            } else {
-                s.ge_loss_good
-            };
-            let ge_lost = d.ge_loss < p_loss;
-            self.ge_bad = if self.ge_bad {
-                d.ge_trans >= s.ge_r
-            } else {
-                d.ge_trans < s.ge_p
-            };
-            if s.blackhole {
-                return Decision::Drop(DropCause::Blackhole);
-            }
-            if d.loss < s.loss || ge_lost {
-                return Decision::Drop(DropCause::Loss);
+            if let Some(cause) = self.loss.drop_cause(s, &d) {
+                return Decision::Drop(cause);
             }
         }
 
-        let mut base = arrival;
-        let mut link_free_at = self.link_free_at;
-        if s.rate_kbit > 0.0 {
-            let bytes_per_ns = bytes_per_ns(s.rate_kbit);
-            let start = self.link_free_at.max(arrival);
-            let backlog = (start - arrival) as f64 * bytes_per_ns;
-            if dgram && backlog + size as f64 > s.queue_bytes as f64 {
-                return Decision::Drop(DropCause::Queue);
-            }
-            link_free_at = start.saturating_add(ns_for(size as f64, bytes_per_ns));
-            base = link_free_at;
-        }
+        let Some((base, link_free_at)) = self.rate.pass(s, arrival, size, dgram) else {
+            return Decision::Drop(DropCause::Queue);
+        };
 
         let mut at = base.saturating_add(delay);
         let mut reordered = false;
@@ -232,14 +105,13 @@ impl Pipeline {
                     at = base;
                     reordered = true;
                 }
-                self.expire(arrival);
+                self.held.expire(arrival);
                 let cost = (size as u64).saturating_add(DATAGRAM_OVERHEAD);
-                if !self.hold(arrival, at, cost, s.queue_bytes) {
+                if !self.held.hold(arrival, at, cost, s.queue_bytes) {
                     return Decision::Drop(DropCause::Queue);
                 }
-                let dup_at =
-                    base.saturating_add(delay_ns(s, standardized(s.jitter_dist, d.dup_jitter)));
-                if d.dup < s.duplicate && self.hold(arrival, dup_at, cost, s.queue_bytes) {
+                let dup_at = base.saturating_add(independent_delay(s, d.dup_jitter));
+                if d.dup < s.duplicate && self.held.hold(arrival, dup_at, cost, s.queue_bytes) {
                     Decision::Duplicate {
                         at,
                         dup_at,
@@ -255,88 +127,22 @@ impl Pipeline {
                 Decision::Deliver { at, reordered }
             }
         };
-        self.link_free_at = link_free_at;
+        self.rate.commit(link_free_at);
         decision
     }
 
     /// Stream mode back-pressure: how long the reader should wait at `now`
     /// before reading more, so the rate queue stays within `queue_bytes`.
     pub fn backpressure_wait(&self, s: &DirSettings, now: Nanos) -> Nanos {
-        if s.rate_kbit <= 0.0 {
-            return 0;
-        }
-        let allowed = ns_for(s.queue_bytes as f64, bytes_per_ns(s.rate_kbit));
-        self.link_free_at
-            .saturating_sub(now)
-            .saturating_sub(allowed)
+        self.rate.backpressure_wait(s, now)
     }
-}
-
-/// RNG stream id for (link index, connection/session index, direction).
-pub fn stream_id(link: usize, conn: u64, up: bool) -> u64 {
-    ((link as u64) << 48) ^ (conn << 1) ^ u64::from(!up)
-}
-
-/// A rate in kbit/s (1 kbit = 1000 bit) as bytes per ns.
-fn bytes_per_ns(rate_kbit: f64) -> f64 {
-    rate_kbit * 1000.0 / 8.0 / 1e9
-}
-
-/// Time to serialize `bytes` at `bytes_per_ns`, saturating at `Nanos::MAX`
-/// (the settings keep the rate >= 1 kbit/s, so that stays far off; an absurd
-/// rate here must not wrap to "no limit").
-fn ns_for(bytes: f64, bytes_per_ns: f64) -> Nanos {
-    let ns = (bytes / bytes_per_ns).round();
-    if ns.is_nan() {
-        Nanos::MAX
-    } else {
-        // `as` saturates: +inf and anything above u64::MAX become Nanos::MAX.
-        ns as Nanos
-    }
-}
-
-/// Delay in ns for a standardized jitter value `z`.
-fn delay_ns(s: &DirSettings, z: f64) -> Nanos {
-    // Uniform: ±jitter has std jitter/√3, so scale the standardized sample back.
-    let scale = match s.jitter_dist {
-        JitterDist::Uniform => s.jitter_ms / 3f64.sqrt(),
-        _ => s.jitter_ms,
-    };
-    let ms = s.delay_ms + scale * z;
-    if ms > 0.0 {
-        (ms * 1e6).round() as Nanos
-    } else {
-        0
-    }
-}
-
-/// A sample with mean 0 and standard deviation 1 from three uniforms in [0, 1).
-fn standardized(dist: JitterDist, u: [f64; 3]) -> f64 {
-    let normal = || {
-        // Box–Muller; 1-u is in (0, 1] so ln is finite.
-        (-2.0 * (1.0 - u[0]).ln()).sqrt() * (2.0 * std::f64::consts::PI * u[1]).cos()
-    };
-    let pareto = |v: f64| {
-        let a = PARETO_ALPHA;
-        let x = (1.0 - v).powf(-1.0 / a);
-        let mean = a / (a - 1.0);
-        let std = (a / ((a - 1.0).powi(2) * (a - 2.0))).sqrt();
-        (x - mean) / std
-    };
-    let z = match dist {
-        JitterDist::Uniform => (2.0 * u[0] - 1.0) * 3f64.sqrt(),
-        JitterDist::Normal => normal(),
-        JitterDist::Pareto => pareto(u[2]),
-        JitterDist::Paretonormal => {
-            (0.25 * normal() + 0.75 * pareto(u[2])) / (0.25f64.powi(2) + 0.75f64.powi(2)).sqrt()
-        }
-    };
-    z.clamp(-MAX_Z, MAX_Z)
 }
 
 #[cfg(test)]
 mod tests {
+    use super::stages::ns_for;
     use super::*;
+    use crate::settings::JitterDist;
 
     const MS: Nanos = 1_000_000;
 
@@ -718,18 +524,6 @@ mod tests {
         assert_eq!(go(42, 0), go(42, 0));
         assert_ne!(go(42, 0), go(43, 0));
         assert_ne!(go(42, 0), go(42, 1));
-    }
-
-    #[test]
-    fn stream_ids_are_distinct() {
-        let mut ids = std::collections::HashSet::new();
-        for link in 0..4 {
-            for conn in 0..100 {
-                for up in [true, false] {
-                    assert!(ids.insert(stream_id(link, conn, up)));
-                }
-            }
-        }
     }
 
     /// Without a rate limit, a flood into a long delay is bounded by

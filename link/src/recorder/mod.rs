@@ -15,57 +15,25 @@
 //! go to the file under its own name, so a failure mid-run (disk full: the recording is kept,
 //! marked incomplete) or a kill (MCAP: readable up to its last chunk) loses nothing written.
 
-use std::fs::File;
-use std::io::{BufWriter, Write};
+mod csv_file;
+mod mcap_file;
+mod output;
+mod ring;
+mod run_info;
+mod staging;
+
+use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use serde::Serialize;
-use teleop_common::recording;
+pub use ring::{RecordSink, Row};
+pub use run_info::RunInfo;
 
-use crate::mcap_record::{Attachment, Clock, McapRecording, McapRow, Side};
-
-/// A row a recorder can write: plain numbers, serialised by field name (CSV) and split into
-/// the side's channels (MCAP).
-pub trait Row: Copy + Send + Serialize + Default + McapRow + 'static {}
-
-impl<R: Copy + Send + Serialize + Default + McapRow + 'static> Row for R {}
-
-/// The loop's end: pushing never blocks; a full ring drops the row and counts it.
-pub struct RecordSink<R: Row> {
-    producer: Option<rtrb::Producer<R>>,
-    dropped: Arc<AtomicU64>,
-    origin_ns: Arc<AtomicU64>,
-}
-
-impl<R: Row> RecordSink<R> {
-    /// A sink that records nothing (no `--record` given).
-    pub fn none() -> RecordSink<R> {
-        RecordSink {
-            producer: None,
-            dropped: Arc::new(AtomicU64::new(0)),
-            origin_ns: Arc::new(AtomicU64::new(0)),
-        }
-    }
-
-    /// The steady clock's reading (CLOCK_MONOTONIC ns) the rows' `t_s` count from: set before
-    /// the first push (the ring makes it visible to the writer with the first row).
-    pub fn set_origin(&mut self, origin_ns: u64) {
-        self.origin_ns.store(origin_ns, Ordering::Relaxed);
-    }
-
-    #[inline]
-    pub fn push(&mut self, row: R) {
-        if let Some(p) = self.producer.as_mut() {
-            if p.push(row).is_err() {
-                self.dropped.fetch_add(1, Ordering::Relaxed);
-            }
-        }
-    }
-}
+use output::Output;
+use staging::{stage, Place};
 
 /// The writer thread.
 pub struct Recorder {
@@ -73,14 +41,6 @@ pub struct Recorder {
     stop: Arc<AtomicBool>,
     handle: Option<JoinHandle<Written>>,
     dropped: Arc<AtomicU64>,
-}
-
-/// What an MCAP recording carries besides the rows: the `run` metadata's entries (role,
-/// pair, …) and the attached files (configuration, calibration).
-#[derive(Debug, Clone, Default)]
-pub struct RunInfo {
-    pub info: Vec<(&'static str, String)>,
-    pub attachments: Vec<Attachment>,
 }
 
 /// The format a path records in: MCAP for `.mcap`, CSV otherwise.
@@ -114,7 +74,7 @@ pub fn start<R: Row>(
         });
     }
     let (mut producer, mut consumer) = rtrb::RingBuffer::<R>::new(capacity.max(1024));
-    prefault(&mut producer, &mut consumer);
+    ring::prefault(&mut producer, &mut consumer);
     let stop = Arc::new(AtomicBool::new(false));
     let dropped = Arc::new(AtomicU64::new(0));
     let origin_ns = Arc::new(AtomicU64::new(0));
@@ -138,132 +98,14 @@ pub fn start<R: Row>(
     ))
 }
 
-/// Where a staged recording goes when the run starts.
-enum Place {
-    /// Written in place (a device, a FIFO), or already placed.
-    Itself,
-    /// An unnamed file in the target's folder (Linux `O_TMPFILE`; a duplicate of the
-    /// writer's descriptor): it gets a name only when placed, so a process killed before its
-    /// first row leaves nothing behind.
-    Unnamed(File, PathBuf),
-    /// A named temporary file beside the target, where the folder's file system has no
-    /// unnamed files.
-    Named(tempfile::TempPath, PathBuf),
-}
-
-/// The file to write `path`'s recording to, and where to put it when the run starts: a new
-/// file in the target's folder (an existing target's permissions kept; a symbolic link
-/// followed, so the file it points to is replaced), or a device, FIFO or other non-regular
-/// file itself, opened for writing as `File::create` would.
-fn stage(path: &Path) -> std::io::Result<(File, Place)> {
-    let target = crate::node::write_target(path);
-    let existing = std::fs::metadata(&target).ok();
-    if existing.as_ref().is_some_and(|m| !m.is_file()) {
-        return Ok((File::options().write(true).open(&target)?, Place::Itself));
-    }
-    let dir = match target.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
-    // Read too: a CSV cut back after a write error finds its last whole row.
-    let unnamed = File::options()
-        .read(true)
-        .write(true)
-        .custom_flags(libc::O_TMPFILE)
-        .mode(0o666)
-        .open(dir);
-    let (file, place) = match unnamed.and_then(|f| Ok((f.try_clone()?, f))) {
-        Ok((file, kept)) => (file, Place::Unnamed(kept, target)),
-        Err(_) => {
-            let tmp = tempfile::Builder::new()
-                .prefix(".rec")
-                .permissions(std::fs::Permissions::from_mode(0o666))
-                .tempfile_in(dir)?;
-            let (file, tmp_path) = tmp.into_parts();
-            (file, Place::Named(tmp_path, target))
-        }
-    };
-    if let Some(m) = existing {
-        file.set_permissions(m.permissions())?;
-    }
-    Ok((file, place))
-}
-
-/// Gives an unnamed file a name beside `target` and renames it over `target`.
-fn name_and_place(file: &File, target: &Path) -> std::io::Result<()> {
-    use std::os::fd::AsRawFd;
-    let dir = target.parent().unwrap_or(Path::new("."));
-    let fd = file.as_raw_fd();
-    let mut last = std::io::Error::from(std::io::ErrorKind::AlreadyExists);
-    for attempt in 0..16u32 {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.subsec_nanos());
-        let name = dir.join(format!(".rec{}-{nanos:x}-{attempt}", std::process::id()));
-        match link_descriptor(fd, &name) {
-            Ok(()) => {
-                return std::fs::rename(&name, target).inspect_err(|_| {
-                    let _ = std::fs::remove_file(&name);
-                });
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => last = e,
-            Err(e) => return Err(e),
-        }
-    }
-    Err(last)
-}
-
-/// `linkat` of an open descriptor through `/proc/self/fd` (how `open(2)` says to name an
-/// `O_TMPFILE` file without privileges); std's `hard_link` does not follow that link.
-#[allow(unsafe_code)]
-fn link_descriptor(fd: std::os::fd::RawFd, at: &Path) -> std::io::Result<()> {
-    use std::os::unix::ffi::OsStrExt;
-    let from = std::ffi::CString::new(format!("/proc/self/fd/{fd}"))?;
-    let to = std::ffi::CString::new(at.as_os_str().as_bytes())?;
-    // SAFETY: both are valid NUL-terminated paths that outlive the call; linkat only reads them.
-    let r = unsafe {
-        libc::linkat(
-            libc::AT_FDCWD,
-            from.as_ptr(),
-            libc::AT_FDCWD,
-            to.as_ptr(),
-            libc::AT_SYMLINK_FOLLOW,
-        )
-    };
-    if r == 0 {
-        Ok(())
-    } else {
-        Err(std::io::Error::last_os_error())
-    }
-}
-
 /// Puts every staged file in its target's place, once: an output whose placing fails ends
 /// there (as a write error would).
 fn place_all<R: Row>(outputs: &mut [Output<R>], staged: &mut [Place]) {
     for (o, place) in outputs.iter_mut().zip(staged.iter_mut()) {
-        match std::mem::replace(place, Place::Itself) {
-            Place::Itself => {}
-            Place::Unnamed(file, target) => {
-                if let Err(e) = name_and_place(&file, &target) {
-                    o.check(Err(e.to_string()));
-                }
-            }
-            Place::Named(tmp, target) => {
-                if let Err(e) = tmp.persist(&target) {
-                    o.check(Err(e.error.to_string()));
-                }
-            }
+        if let Err(e) = place.place() {
+            o.check(Err(e));
         }
     }
-}
-
-/// Fills the ring once and empties it: every slot is written, so its pages are mapped before
-/// the loop runs. Otherwise the loop's pushes touch the ring's pages for the first time for as
-/// long as it takes to go round once (65 s at 1 kHz), a page fault every few dozen rows.
-fn prefault<R: Row>(producer: &mut rtrb::Producer<R>, consumer: &mut rtrb::Consumer<R>) {
-    while producer.push(R::default()).is_ok() {}
-    while consumer.pop().is_ok() {}
 }
 
 /// What the writer thread did.
@@ -272,233 +114,6 @@ struct Written {
     lost_rows: u64,
     mcap_messages: Option<u64>,
     error: Option<String>,
-}
-
-/// An MCAP file being written, and the channels of its side.
-type McapOut<R> = Box<(McapRecording<BufWriter<File>>, Side<R>)>;
-
-/// One file being written; `None` once it failed.
-enum Output<R: Row> {
-    Csv {
-        w: Option<Box<csv::Writer<BufWriter<File>>>>,
-        path: String,
-        /// The file again, and its length after the last flush that succeeded: a write error
-        /// (a full disk) cuts it back to its last whole row ([`cut_to_last_row`]).
-        file: Option<File>,
-        good_len: u64,
-    },
-    Mcap {
-        w: Option<McapOut<R>>,
-        path: String,
-        /// The `run` metadata (which needs the clock origin) is written with the first row.
-        started: bool,
-        messages: u64,
-    },
-    Failed {
-        error: String,
-    },
-}
-
-impl<R: Row> Output<R> {
-    fn csv(mut out: BufWriter<File>, path: &str) -> Output<R> {
-        // A device or FIFO is not cut back.
-        let file = out
-            .get_ref()
-            .try_clone()
-            .ok()
-            .filter(|f| f.metadata().is_ok_and(|m| m.is_file()));
-        // The header on disk at once: a cut never goes below it.
-        match writeln!(out, "{}", recording::header::<R>()).and_then(|()| out.flush()) {
-            Ok(()) => Output::Csv {
-                good_len: file
-                    .as_ref()
-                    .and_then(|f| f.metadata().ok())
-                    .map_or(0, |m| m.len()),
-                w: Some(Box::new(recording::row_writer(out))),
-                path: path.into(),
-                file,
-            },
-            Err(e) => Output::failed(path, &e),
-        }
-    }
-
-    fn mcap(out: BufWriter<File>, run: &RunInfo, path: &str) -> Output<R> {
-        let opened = McapRecording::create(out).and_then(|mut m| {
-            let side = m.side::<R>()?;
-            for a in &run.attachments {
-                m.attach(a)?;
-            }
-            Ok(Box::new((m, side)))
-        });
-        match opened {
-            Ok(w) => Output::Mcap {
-                w: Some(w),
-                path: path.into(),
-                started: false,
-                messages: 0,
-            },
-            Err(e) => Output::failed(path, &e),
-        }
-    }
-
-    fn failed(path: &str, e: &dyn std::fmt::Display) -> Output<R> {
-        let error = format!("{path}: {e}");
-        tracing::error!("recording stopped, the run goes on: {error}");
-        Output::Failed { error }
-    }
-
-    /// Writes one row; false if this output has failed (now or before).
-    fn write(&mut self, row: &R, origin_ns: u64, run: &RunInfo) -> bool {
-        let result = match self {
-            Output::Csv { w: Some(w), .. } => w.serialize(row).map_err(|e| e.to_string()),
-            Output::Mcap {
-                w: Some(w),
-                started,
-                ..
-            } => {
-                let (m, side) = &mut **w;
-                let begun = if *started {
-                    Ok(())
-                } else {
-                    *started = true;
-                    m.run_info(Clock::steady(origin_ns), &run.info)
-                };
-                begun
-                    .and_then(|()| m.row(side, row))
-                    .map_err(|e| e.to_string())
-            }
-            _ => return false,
-        };
-        self.check(result)
-    }
-
-    /// Flushes (MCAP: closes the chunk, so a crash keeps everything so far).
-    fn flush(&mut self) {
-        let result = match self {
-            Output::Csv {
-                w: Some(w),
-                file,
-                good_len,
-                ..
-            } => w.flush().map_err(|e| e.to_string()).inspect(|()| {
-                if let Some(len) = file.as_ref().and_then(|f| f.metadata().ok()) {
-                    *good_len = len.len();
-                }
-            }),
-            Output::Mcap { w: Some(w), .. } => w.0.end_chunk().map_err(|e| e.to_string()),
-            _ => return,
-        };
-        self.check(result);
-    }
-
-    fn check(&mut self, result: Result<(), String>) -> bool {
-        match result {
-            Ok(()) => true,
-            Err(e) => {
-                if let Output::Csv {
-                    w,
-                    file: Some(f),
-                    good_len,
-                    ..
-                } = self
-                {
-                    // The writers first: dropping them flushes what they hold. Then back to
-                    // the last whole row (shrinking needs no space, even on a full disk).
-                    drop(w.take());
-                    cut_to_last_row(f, *good_len);
-                }
-                let path = match self {
-                    Output::Csv { path, .. } | Output::Mcap { path, .. } => path.clone(),
-                    Output::Failed { .. } => return false,
-                };
-                *self = Output::failed(&path, &e);
-                false
-            }
-        }
-    }
-
-    /// Completes the file (flushed and synced; MCAP: summary and footer). The error, if any,
-    /// and the MCAP messages written.
-    fn close(self, origin_ns: u64, run: &RunInfo) -> (Option<String>, Option<u64>) {
-        let sync = |path: &str, b: BufWriter<File>| -> Option<String> {
-            b.into_inner()
-                .map_err(|e| e.error().to_string())
-                .and_then(|f| f.sync_all().map_err(|e| e.to_string()))
-                .err()
-                .map(|e| format!("{path}: {e}"))
-        };
-        match self {
-            Output::Csv {
-                w: Some(w),
-                path,
-                file,
-                good_len,
-            } => {
-                // A failed write (not a failed sync) cuts the file back to its last whole row,
-                // once the writers holding the rest are gone.
-                let cut = |error: String| {
-                    if let Some(f) = &file {
-                        cut_to_last_row(f, good_len);
-                    }
-                    Some(error)
-                };
-                let error = match (*w).into_inner().map(BufWriter::into_inner) {
-                    Ok(Ok(f)) => f.sync_all().err().map(|e| format!("{path}: {e}")),
-                    Ok(Err(e)) => cut(format!("{path}: {}", e.into_error())),
-                    Err(e) => cut(format!("{path}: {}", e.into_error())),
-                };
-                (error, None)
-            }
-            Output::Mcap {
-                w: Some(w),
-                path,
-                started,
-                ..
-            } => {
-                let (mut m, _) = *w;
-                let begun = if started {
-                    Ok(())
-                } else {
-                    m.run_info(Clock::steady(origin_ns), &run.info)
-                };
-                let messages = m.messages();
-                let closed = begun.and_then(|()| m.finish());
-                (
-                    match closed {
-                        Ok(b) => sync(&path, b),
-                        Err(e) => Some(format!("{path}: {e}")),
-                    },
-                    Some(messages),
-                )
-            }
-            Output::Mcap { messages, .. } => (None, Some(messages)),
-            Output::Csv { .. } => (None, None),
-            Output::Failed { error, .. } => (Some(error), None),
-        }
-    }
-}
-
-/// Cuts a CSV back to just after its last newline, searching from `good_len` (a row boundary:
-/// the length after the last flush that succeeded), so whole rows written since stay.
-fn cut_to_last_row(f: &File, good_len: u64) {
-    use std::os::unix::fs::FileExt;
-    let Ok(len) = f.metadata().map(|m| m.len()) else {
-        return;
-    };
-    let mut end = good_len.min(len);
-    let mut buf = vec![0u8; 64 * 1024];
-    let mut at = end;
-    while at < len {
-        let n = match f.read_at(&mut buf, at) {
-            Ok(0) | Err(_) => break,
-            Ok(n) => n,
-        };
-        if let Some(i) = buf[..n].iter().rposition(|&b| b == b'\n') {
-            end = at + i as u64 + 1;
-        }
-        at += n as u64;
-    }
-    let _ = f.set_len(end);
 }
 
 /// The writer thread: rows to the files until `stop` and the ring is empty. A write error (a
@@ -625,6 +240,7 @@ impl Recorder {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::mcap_record::Attachment;
     use teleop_common::recording::{parse_slave, SlaveRecord};
 
     #[test]
