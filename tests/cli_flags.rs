@@ -215,6 +215,6 @@ fn teleop_is_the_node_binaries_and_netem_too() {
             .unwrap();
         assert_eq!(bad.status.code(), Some(2), "{bad:?}");
         let err = String::from_utf8_lossy(&bad.stderr);
-        assert!(err.starts_with(&format!("{name}")), "{err}");
+        assert!(err.starts_with(name), "{err}");
     }
 }

@@ -468,7 +468,7 @@ fn bad_input_is_one_line_exit_2_and_writes_nothing() {
             "--test-duration",
             "1",
         ]),
-        "--train-seconds 0.001: at least 0.16 s",
+        "--train-duration 0.001: at least 0.16 s",
     );
     // Replayed at uniform instants, so a column that is not would come back resampled.
     fs::write(
@@ -814,7 +814,7 @@ fn outputs_never_replace_inputs_and_keep_what_the_file_was() {
     );
     bad_input(
         &out(&["hysteresis", "report", "--train-duration", "0"]),
-        "--train-seconds 0",
+        "--train-duration 0",
     );
     assert!(!d.join("h.json").exists() && !d.join("g.csv").exists());
     bad_input(

@@ -38,14 +38,7 @@ impl<'a> Plan<'a> {
         let mut cfg = a.run.config()?;
         let mut opts = a.run.options()?;
         // The simulator's comparison run steps at the same time of its clock.
-        if let Some((at, _, _)) = a.delay_step.filter(|&(at, _, _)| at > opts.duration_s) {
-            return Err(CliError::bad_input(format!(
-                "--delay-step: the step at {} s comes after the run's end ({} s, --duration)",
-                teleop_common::checks::shown(at),
-                opts.duration_s
-            )));
-        }
-        opts.delay_step = a.delay_step;
+        opts.delay_step = super::super::sim::delay_step_within(a.delay_step, opts.duration_s)?;
         let transport = a.transport.unwrap_or(if a.insecure {
             Transport::Tcp
         } else {

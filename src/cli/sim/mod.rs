@@ -285,21 +285,14 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
         teleop_link::node::check_output_path(flag, p)?;
         refuse_output_over_input((flag, p), &inputs)?;
     }
+    refuse_shared_outputs(&outputs)?;
     if let Some(p) = &a.plot {
         crate::plot::check_png_path("--plot", p)?;
     }
-    refuse_shared_outputs(&outputs)?;
     let cfg = a.run.config()?;
     let mut opts = a.run.options()?;
     opts.sensor_age_periods = usize::from(a.sensor_age_periods);
-    if let Some((at, _, _)) = a.delay_step.filter(|&(at, _, _)| at > opts.duration_s) {
-        return Err(CliError::bad_input(format!(
-            "--delay-step: the step at {} s comes after the run's end ({} s, --duration)",
-            teleop_common::checks::shown(at),
-            opts.duration_s
-        )));
-    }
-    opts.delay_step = a.delay_step;
+    opts.delay_step = delay_step_within(a.delay_step, opts.duration_s)?;
     opts.loss = a.loss;
     opts.jitter = (a.jitter_ms * 1e-3, a.jitter_correlation);
     let (model, linear) = a.run.models(&cfg)?;
@@ -451,6 +444,21 @@ fn sweep_cmd(a: &SimArgs, path: &Path) -> CliResult {
 }
 
 /// `--delay-step AT,T1,T2`.
+/// `--delay-step` checked against the run's `--duration`: a step after the end is refused (the
+/// simulator and the demo's netem step on the same clock).
+pub(crate) fn delay_step_within(
+    step: Option<(f64, f64, f64)>,
+    duration_s: f64,
+) -> CliResult<Option<(f64, f64, f64)>> {
+    if let Some((at, _, _)) = step.filter(|&(at, _, _)| at > duration_s) {
+        return Err(CliError::bad_input(format!(
+            "--delay-step: the step at {} s comes after the run's end ({duration_s} s, --duration)",
+            teleop_common::checks::shown(at),
+        )));
+    }
+    Ok(step)
+}
+
 pub(crate) fn parse_delay_step(s: &str) -> Result<(f64, f64, f64), String> {
     let parts = s.split(',').count();
     if parts != 3 {
