@@ -3,7 +3,7 @@
 //! file (relative to the file it is in) and every `#anchor` a heading of its target, by
 //! GitHub's slug rule; README.md links every docs/*.md and stays short (at most 260 lines).
 //! Text inside fenced blocks and code spans is not markdown, so it is not read for links.
-//! Images are not checked: `docs/demo.png` is a run's figure, added when it is produced.
+//! Images are checked as files (`docs/demo.png`, the README's figure, is there).
 
 use std::collections::BTreeSet;
 use std::path::{Component, Path, PathBuf};
@@ -222,7 +222,7 @@ fn link_problems(file: &Path) -> Vec<String> {
     let dir = file.parent().unwrap();
     let mut problems = vec![];
     for l in links(&text) {
-        if l.image || external(&l.target) {
+        if external(&l.target) {
             continue;
         }
         let at = format!("{}:{}: link ({})", shown(file), l.line, l.target);
