@@ -40,7 +40,9 @@ enum Command {
     /// the hysteresis model, gain, resonance, damping, noise, and the controller's nominal plant
     /// (a calibration file for `slave-node --calibration`).
     Calibrate(cli::calibrate::CalibrateArgs),
-    /// Llewellyn absolute-stability analysis of the delayed two-port (and the design helper).
+    /// Llewellyn absolute-stability analysis of the delayed two-port (and the design helper), or
+    /// with --slave the sampled slave loop's margins. Exit status 0 when the verdict is stable,
+    /// 1 when it is not (after the report), 2 on bad input.
     Stability(cli::stability::StabilityArgs),
     /// Deterministic one-process simulation of the delayed teleoperator, with metrics and plots.
     Sim(cli::sim::SimArgs),

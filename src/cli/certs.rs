@@ -29,6 +29,7 @@ pub struct CertsArgs {
     /// Replace the certificates already in the folder.
     #[arg(long)]
     pub force: bool,
+    /// Print the result as one JSON object on stdout (progress, if any, goes to stderr).
     #[arg(long)]
     pub json: bool,
 }

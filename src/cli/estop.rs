@@ -35,6 +35,7 @@ pub struct EstopArgs {
     /// How long to wait for the slave to confirm (s).
     #[arg(long, default_value_t = 5.0)]
     pub timeout: f64,
+    /// Print the result as one JSON object on stdout (progress, if any, goes to stderr).
     #[arg(long)]
     pub json: bool,
 }

@@ -93,6 +93,7 @@ pub struct StabilityArgs {
     /// resonance and damping with k̂, its nominal plant and perturbation filter.
     #[arg(long, value_name = "CAL.json", requires = "slave")]
     pub calibration: Option<PathBuf>,
+    /// Print the result as one JSON object on stdout (progress, if any, goes to stderr).
     #[arg(long)]
     pub json: bool,
 }

@@ -92,6 +92,7 @@ pub struct DemoArgs {
     /// configuration and certificates) rather than refuse the folder
     #[arg(long, requires = "output")]
     pub force: bool,
+    /// Print the result as one JSON object on stdout (progress, if any, goes to stderr).
     #[arg(long)]
     pub json: bool,
 }

@@ -175,6 +175,7 @@ pub struct PredictArgs {
     /// Measured displacement column to compare against, when the file has one.
     #[arg(long, default_value = "displacement")]
     pub measured_col: ColumnRef,
+    /// Print the result as one JSON object on stdout (progress, if any, goes to stderr).
     #[arg(long)]
     pub json: bool,
 }
@@ -190,6 +191,7 @@ pub struct InvertArgs {
     /// Desired displacement column (name, or 1-based index).
     #[arg(long, default_value = "displacement")]
     pub input_col: ColumnRef,
+    /// Print the result as one JSON object on stdout (progress, if any, goes to stderr).
     #[arg(long)]
     pub json: bool,
 }
@@ -207,6 +209,7 @@ pub struct ReportArgs {
     pub test_duration: f64,
     #[command(flatten)]
     pub stage: StageArgs,
+    /// Print the result as one JSON object on stdout (progress, if any, goes to stderr).
     #[arg(long)]
     pub json: bool,
 }

@@ -147,6 +147,7 @@ pub struct SimArgs {
     /// file, key or value fails before any run, naming the run and the key (exit code 2).
     #[arg(long, value_name = "FILE", conflicts_with_all = ["scenario", "duration", "seed", "record", "plot", "sensor_age_periods", "delay_step", "loss", "jitter_ms", "jitter_correlation"], verbatim_doc_comment)]
     pub sweep: Option<PathBuf>,
+    /// Print the result as one JSON object on stdout (progress, if any, goes to stderr).
     #[arg(long)]
     pub json: bool,
 }
