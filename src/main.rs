@@ -105,33 +105,26 @@ fn main() -> ExitCode {
         Command::SlaveNode(p) => return slave_node::main_with_args(with_name("slave-node", p)),
         Command::MasterNode(p) => return master_node::main_with_args(with_name("master-node", p)),
         Command::Netem(p) => return netem::cli::main_with_args(with_name("netem", p)),
-        command => {
-            tune_heap();
-            run(command)
-        }
+        Command::Generate(c) => own(|| cli::hysteresis::generate(c)),
+        Command::Identify(a) => own(|| cli::hysteresis::identify_cmd(a)),
+        Command::Hysteresis(c) => own(|| cli::hysteresis::hysteresis(c)),
+        Command::Calibrate(a) => own(|| cli::calibrate::calibrate_cmd(a)),
+        Command::Stability(a) => own(|| cli::stability::stability(a)),
+        Command::Sim(a) => own(|| cli::sim::sim_cmd(a)),
+        Command::Demo(a) => own(|| cli::demo::demo_cmd(a)),
+        Command::Plant(c) => own(|| cli::plant::plant_cmd(c)),
+        Command::Certs(a) => own(|| cli::certs::certs_cmd(a)),
+        Command::Estop(a) => own(|| cli::estop::estop_cmd(a)),
+        Command::View(a) => own(|| cli::view::view_cmd(a)),
+        Command::Router(a) => own(|| cli::router::router_cmd(a)),
     };
     ExitCode::from(teleop_common::exit::report("teleop", result))
 }
 
-/// One of `teleop`'s own commands.
-fn run(command: &Command) -> teleop_common::exit::CliResult {
-    match command {
-        Command::Generate(c) => cli::hysteresis::generate(c),
-        Command::Identify(a) => cli::hysteresis::identify_cmd(a),
-        Command::Hysteresis(c) => cli::hysteresis::hysteresis(c),
-        Command::Calibrate(a) => cli::calibrate::calibrate_cmd(a),
-        Command::Stability(a) => cli::stability::stability(a),
-        Command::Sim(a) => cli::sim::sim_cmd(a),
-        Command::Demo(a) => cli::demo::demo_cmd(a),
-        Command::Plant(c) => cli::plant::plant_cmd(c),
-        Command::Certs(a) => cli::certs::certs_cmd(a),
-        Command::Estop(a) => cli::estop::estop_cmd(a),
-        Command::View(a) => cli::view::view_cmd(a),
-        Command::Router(a) => cli::router::router_cmd(a),
-        Command::SlaveNode(_) | Command::MasterNode(_) | Command::Netem(_) => Err(
-            teleop_common::exit::CliError::failure("a node is started by main, not here"),
-        ),
-    }
+/// One of `teleop`'s own commands, with the heap tuned for them first.
+fn own(command: impl FnOnce() -> teleop_common::exit::CliResult) -> teleop_common::exit::CliResult {
+    tune_heap();
+    command()
 }
 
 /// The batch commands allocate and drop buffers of megabytes (a record's text, its columns, the

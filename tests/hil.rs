@@ -25,8 +25,8 @@ use teleop_common::metrics::Metrics;
 use teleop_common::recording::{parse_slave, MasterRecord, SlaveRecord};
 
 use crate::util::{
-    assert_none_rejected, bin, free_tcp_port, heavy, json, plant_serve, start, start_named_pair,
-    start_pair, teleop, Process,
+    assert_none_rejected, bin, free_tcp_port, heavy, json, ok, plant_serve, start,
+    start_named_pair, start_pair, teleop, Process,
 };
 
 fn s(v: &str) -> String {
@@ -729,6 +729,27 @@ fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
         ),
         "{stab}"
     );
+    // `teleop demo --calibration` hands a slave calibration to its slave-node (the model comes
+    // with the file), as the simulator's comparison run takes it.
+    ok(&teleop(
+        d,
+        &[
+            "demo",
+            "--insecure",
+            "--delay",
+            "0,0",
+            "--duration",
+            "2",
+            "--scenario",
+            "free-motion",
+            "--calibration",
+            "cal.json",
+            "--output",
+            "demo-cal",
+        ],
+    ));
+    let log = std::fs::read_to_string(d.join("demo-cal/slave.log")).unwrap();
+    assert!(log.contains("calibration cal.json: m̂"), "{log}");
 
     let run = |rig: &str, scenario: &str| {
         let port = free_tcp_port();

@@ -319,8 +319,10 @@ pub fn run<B: NodeBody>(frame: &Frame, body: B, shutdown: &Shutdown) -> CliResul
                     misses: timer.misses,
                 };
                 let flow = body.tick(&mut t);
-                if end_ns.is_none() && body.started() {
-                    end_ns = duration_ns.map(|d| now_ns.saturating_add(d));
+                if let (Some(d), None) = (duration_ns, end_ns) {
+                    if body.started() {
+                        end_ns = Some(now_ns.saturating_add(d));
+                    }
                 }
                 if crate::alloc_count::this_thread_allocations() != allocs_before {
                     alloc_ticks += 1;

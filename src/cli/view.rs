@@ -435,8 +435,7 @@ pub fn view_cmd(a: &ViewArgs) -> CliResult {
         std::thread::sleep(period);
         if !waited && started.elapsed() >= wait {
             waited = true;
-            let got = |c: &AtomicU64| c.load(Ordering::Relaxed) > 0;
-            let missing = missing_streams(got(&counts.master), got(&counts.slave));
+            let missing = missing_streams(&counts);
             if missing.len() == 2 {
                 nothing = Some(format!(
                     "no message of pair {pair:?} within {} s from {} (the view listens on teleop/{pair}/…: is --pair right, and are the nodes' endpoints given?)",
@@ -508,8 +507,7 @@ pub fn view_cmd(a: &ViewArgs) -> CliResult {
         return Err(CliError::failure(why));
     }
     // A stream that never came is a view that showed half the pair: said, and not a success.
-    let got = |c: &AtomicU64| c.load(Ordering::Relaxed) > 0;
-    let missing = missing_streams(got(&counts.master), got(&counts.slave));
+    let missing = missing_streams(&counts);
     if !missing.is_empty() {
         return Err(CliError::failure(format!(
             "pair {pair:?} from {}: {}",
@@ -520,13 +518,14 @@ pub fn view_cmd(a: &ViewArgs) -> CliResult {
     Ok(())
 }
 
-/// What a view that heard from one node only says about the other.
-fn missing_streams(master: bool, slave: bool) -> Vec<&'static str> {
+/// What a view that has not heard from a node so far says about it.
+fn missing_streams(counts: &Counts) -> Vec<&'static str> {
+    let none = |c: &AtomicU64| c.load(Ordering::Relaxed) == 0;
     let mut m = vec![];
-    if !master {
+    if none(&counts.master) {
         m.push("the master's stream never came (in peer mode each node serves what it publishes: the master must --listen, and its endpoint be given to --connect)");
     }
-    if !slave {
+    if none(&counts.slave) {
         m.push("the slave's stream never came (give the slave's endpoint to --connect)");
     }
     m

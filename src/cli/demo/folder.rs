@@ -28,7 +28,7 @@ fn is_run_file(name: &str) -> bool {
     NAMES.contains(&name)
 }
 
-/// Refuses an `--out` folder that holds files, or with `force` removes a previous run's.
+/// Refuses an `--output` folder that holds files, or with `force` removes a previous run's.
 pub fn clear_run_folder(out: &Path, force: bool) -> CliResult {
     let fail = |e: std::io::Error| CliError::bad_input(format!("--output {}: {e}", out.display()));
     let entries: Vec<_> = std::fs::read_dir(out)

@@ -114,6 +114,11 @@ pub fn launch(plan: &Plan) -> CliResult<System> {
     if let Some(m) = &plan.args.run.model {
         args.extend(["--model".into(), m.display().to_string()]);
     }
+    // A slave calibration's nominal plant is in the run's config already; its hysteresis model
+    // comes with the file, as the simulator's comparison run takes it.
+    if let Some((p, _)) = plan.args.run.calibrations()?.1 {
+        args.extend(["--calibration".into(), p.display().to_string()]);
+    }
     args.extend(rig("slave"));
     plan.progress("starting slave-node (it identifies its stage's hysteresis model first)");
     let slave = plan.start("slave", "slave-node", args)?;

@@ -408,12 +408,14 @@ fn sweep_cmd(a: &SimArgs, path: &Path) -> CliResult {
         r.resolve(&cfg)
             .map_err(|e| CliError::bad_input(format!("{}: {e}", path.display())))?;
     }
-    let models = match &a.run.model {
-        Some(_) => {
-            let (model, linear) = a.run.models(&cfg)?;
-            ModelSource::Fixed(Box::new(model), linear)
-        }
-        None => ModelSource::StartUp,
+    // A model given by file (--model, or a slave calibration's) is every run's; otherwise each
+    // run's stage is identified.
+    let given = a.run.model.is_some() || a.run.calibrations()?.1.is_some();
+    let models = if given {
+        let (model, linear) = a.run.models(&cfg)?;
+        ModelSource::Fixed(Box::new(model), linear)
+    } else {
+        ModelSource::StartUp
     };
     // A bar only for sweeps long enough to watch (indicatif draws nothing off a terminal).
     let simulated: f64 = runs.iter().map(|r| r.duration_s).sum();
