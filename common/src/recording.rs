@@ -29,6 +29,15 @@ pub struct SlaveRecord {
     pub peer_age_s: f64,
     /// Deadline misses of the control loop so far.
     pub misses: u64,
+    /// The master's command as it arrived, `k_p θ_m^d` + offset (µm), before any stabiliser
+    /// moved it: what the yardstick holds the stage against (`x_ref_um` minus this is TDPA's
+    /// drift). NaN before the first master message, and in files written before it existed.
+    #[serde(default = "not_recorded")]
+    pub x_cmd_um: f64,
+}
+
+fn not_recorded() -> f64 {
+    f64::NAN
 }
 
 /// One master-side row.

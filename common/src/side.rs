@@ -92,6 +92,9 @@ pub struct SlaveSide {
 pub struct SlaveTick {
     pub mode: SlaveMode,
     pub reference: SlaveReference,
+    /// The master's command this period, before any stabiliser moved it (µm); NaN before the
+    /// first master message.
+    pub command_um: f64,
     pub out: SlaveOutput,
     /// The mode changed on this period.
     pub changed: bool,
@@ -122,6 +125,7 @@ impl SlaveTick {
             rtt_s: timing.rtt_s,
             peer_age_s: timing.peer_age_s,
             misses: timing.misses,
+            x_cmd_um: self.command_um,
         }
     }
 }
@@ -238,6 +242,11 @@ impl SlaveSide {
             self.implausible_periods += 1;
         }
         let target = (self.has_master && plausible).then_some(master_ref.x_m * 1e6);
+        let command_um = if self.has_master {
+            master_ref.x_m * 1e6
+        } else {
+            f64::NAN
+        };
         let d = self.engage.step(dt_s, streams_live, target, s.x_um);
         let changed = d.mode != self.last_mode;
         if d.mode.ramps_down() {
@@ -251,6 +260,7 @@ impl SlaveSide {
                     x_m: d.setpoint_um * 1e-6,
                     ..SlaveReference::default()
                 },
+                command_um,
                 out,
                 changed,
             };
@@ -316,6 +326,7 @@ impl SlaveSide {
         SlaveTick {
             mode: d.mode,
             reference,
+            command_um,
             out,
             changed,
         }
@@ -340,6 +351,11 @@ impl SlaveSide {
             reference: SlaveReference {
                 x_m: last_x_um * 1e-6,
                 ..SlaveReference::default()
+            },
+            command_um: if self.has_master {
+                self.hold.peek_um()
+            } else {
+                f64::NAN
             },
             out: SlaveOutput {
                 voltage_v: self.controller.last_voltage(),

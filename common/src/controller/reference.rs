@@ -52,6 +52,11 @@ impl ReferenceHold {
         self.age_s = 0.0;
     }
 
+    /// The held position now, without advancing (µm).
+    pub fn peek_um(&self) -> f64 {
+        (self.base.x_m + self.base.v_m_s * self.age_s.min(self.max_hold_s)) * 1e6
+    }
+
     /// The reference `dt_s` after the previous call.
     #[inline]
     pub fn advance(&mut self, dt_s: f64) -> SlaveReference {

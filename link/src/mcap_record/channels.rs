@@ -112,6 +112,8 @@ struct SlaveState {
     voltage_tv_v: f64,
     s_m_s: f64,
     p_est_n: f64,
+    /// The master's command as it arrived, before any stabiliser moved it (µm).
+    x_cmd_um: Option<f64>,
 }
 
 /// The master's state, one message per exchange period.
@@ -207,6 +209,7 @@ impl McapRow for SlaveRecord {
                 voltage_tv_v: r.voltage_tv_v,
                 s_m_s: r.s_m_s,
                 p_est_n: r.p_est_n,
+                x_cmd_um: known(r.x_cmd_um),
             },
         )?;
         link_loop(
