@@ -82,6 +82,9 @@ impl SlaveRecord {
         SlaveSample {
             t_s: self.t_s,
             engaged: self.mode == SlaveMode::Engaged.code(),
+            mode_name: SlaveMode::from_code(self.mode).map_or("unknown", SlaveMode::name),
+            stopping: self.mode == SlaveMode::Stopping.code(),
+            x_cmd_um: self.x_cmd_um,
             x_ref_um: self.x_ref_um,
             x_s_um: self.x_s_um,
             f_e_n: self.f_e_n,

@@ -434,8 +434,10 @@ pub fn metrics_of_config(
     wall_um: Option<f64>,
     limits: StabilityLimits,
 ) -> Metrics {
-    let mut out = metrics_of(slave, master, wall_um, limits);
+    let s: Vec<_> = slave.iter().map(SlaveRecord::sample).collect();
     let m: Vec<_> = master.iter().map(|r| r.sample(wall_um)).collect();
+    let wall_n_per_m = wall_um.map(|_| cfg.environment.stiffness_n_per_m);
+    let mut out = metrics::compute_with_wall(&s, &m, wall_um, wall_n_per_m, limits);
     (
         out.force_rendering_error_n,
         out.force_rendering_error_held_n,

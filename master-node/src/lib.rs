@@ -16,7 +16,7 @@ use serde::Serialize;
 use teleop_common::calibration::CalibrationFile;
 use teleop_common::config::Config;
 use teleop_common::driver::{
-    DriverKind, DriverTiming, Hardware, MasterDriver, MasterSensors, SimMaster,
+    DriverKind, DriverTiming, Hardware, MasterDriver, MasterSensors, OperatorState, SimMaster,
 };
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::plant::Scenario;
@@ -276,7 +276,13 @@ impl MasterBody {
         }
         let side = &self.side;
         t.publish(|msg| side.fill(&sensors, slave_live, msg));
-        let op = driver.operator().unwrap_or_default();
+        // Without a simulated operator (a real hand) the intent is not known: NaN in the row,
+        // and the yardstick judges the handle's angle by its fast part alone.
+        let op = driver.operator().unwrap_or(OperatorState {
+            intended_um: f64::NAN,
+            master_um: f64::NAN,
+            ..OperatorState::default()
+        });
         t.record(tick.record(t.t_s, &sensors, &op, t.timing()));
         Ok(())
     }

@@ -51,17 +51,41 @@
 
 use serde::Serialize;
 
+pub mod yardstick;
+
 /// One slave-side sample.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SlaveSample {
     pub t_s: f64,
     pub engaged: bool,
+    /// The slave's mode by name, and whether it is a stop's ramp-down (the run's end).
+    pub mode_name: &'static str,
+    pub stopping: bool,
+    /// The master's command as it arrived (µm; NaN when not recorded).
+    pub x_cmd_um: f64,
     pub x_ref_um: f64,
     pub x_s_um: f64,
     pub f_e_n: f64,
     pub voltage_v: f64,
     /// Cumulative total variation of the voltage at the control rate (V).
     pub voltage_tv_v: f64,
+}
+
+impl Default for SlaveSample {
+    fn default() -> Self {
+        SlaveSample {
+            t_s: 0.0,
+            engaged: false,
+            mode_name: "",
+            stopping: false,
+            x_cmd_um: f64::NAN,
+            x_ref_um: 0.0,
+            x_s_um: 0.0,
+            f_e_n: 0.0,
+            voltage_v: 0.0,
+            voltage_tv_v: 0.0,
+        }
+    }
 }
 
 /// One master-side sample.
@@ -122,6 +146,9 @@ pub struct Metrics {
     pub bm_max_n_m_s_per_rad: Option<f64>,
     /// `[t_s, b̄m]` once a second with force feedback on: the adaptive design's trace.
     pub bm_trace: Vec<[f64; 2]>,
+    /// The run judged from outside the controller (physical signals only): [`yardstick`].
+    pub yardstick: yardstick::Yardstick,
+    /// Every check holds: the yardstick's and those above (docs/metrics.md).
     pub stable: bool,
     pub unstable_reason: Option<String>,
     pub engaged_s: f64,
@@ -129,7 +156,7 @@ pub struct Metrics {
     pub master_samples: usize,
 }
 
-#[derive(Default)]
+#[derive(Debug, Clone, Default)]
 struct Acc {
     n: usize,
     sum2: f64,
@@ -159,6 +186,8 @@ pub struct StabilityLimits {
     pub runaway_um: f64,
     /// Master motion undone against the operator's intent and redone (µm, slave units).
     pub settle_um: f64,
+    /// The yardstick's limits.
+    pub yardstick: yardstick::YardstickLimits,
 }
 
 impl Default for StabilityLimits {
@@ -167,6 +196,7 @@ impl Default for StabilityLimits {
             divergence_um: 20.0,
             runaway_um: 100.0,
             settle_um: 2.0,
+            yardstick: yardstick::YardstickLimits::default(),
         }
     }
 }
@@ -295,6 +325,19 @@ pub fn compute(
     wall_um: Option<f64>,
     limits: StabilityLimits,
 ) -> Metrics {
+    compute_with_wall(slave, master, wall_um, None, limits)
+}
+
+/// [`compute`], with the wall's stiffness when known (N/m): the yardstick's chatter limit
+/// scales with it.
+pub fn compute_with_wall(
+    slave: &[SlaveSample],
+    master: &[MasterSample],
+    wall_um: Option<f64>,
+    wall_n_per_m: Option<f64>,
+    limits: StabilityLimits,
+) -> Metrics {
+    let yardstick = yardstick::measure(slave, master, wall_n_per_m, limits.yardstick);
     let divergence_um = limits.divergence_um;
     let (mut all, mut free, mut contact) = (Acc::default(), Acc::default(), Acc::default());
     // Free space: neither the slave nor its reference past the wall.
@@ -377,7 +420,7 @@ pub fn compute(
             limits.runaway_um
         ))
     } else {
-        None
+        yardstick.unstable_reason.clone()
     };
     Metrics {
         position_rmse_um: all.rms().unwrap_or(0.0),
@@ -402,6 +445,7 @@ pub fn compute(
         bm_min_n_m_s_per_rad: bm_lo.is_finite().then_some(bm_lo),
         bm_max_n_m_s_per_rad: bm_hi.is_finite().then_some(bm_hi),
         bm_trace,
+        yardstick,
         stable: unstable_reason.is_none(),
         unstable_reason,
         engaged_s,
