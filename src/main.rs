@@ -46,6 +46,11 @@ enum Command {
     Stability(cli::stability::StabilityArgs),
     /// Deterministic one-process simulation of the delayed teleoperator, with metrics and plots.
     Sim(cli::sim::SimArgs),
+    /// Judge any recording (a simulator's, a node's, a real rig's) by its physical signals only:
+    /// the stage against the master's command, contact-force chatter, the master's oscillation,
+    /// growth, disengagement. Exit status 0 when stable, 1 when not (after the report), 2 on
+    /// bad input.
+    Analyze(cli::analyze::AnalyzeArgs),
     /// The loopback demo: slave-node, netem and master-node as separate processes over real
     /// sockets, with the delays injected by netem; metrics from the recordings.
     Demo(cli::demo::DemoArgs),
@@ -111,6 +116,7 @@ fn main() -> ExitCode {
         Command::Calibrate(a) => own(|| cli::calibrate::calibrate_cmd(a)),
         Command::Stability(a) => own(|| cli::stability::stability(a)),
         Command::Sim(a) => own(|| cli::sim::sim_cmd(a)),
+        Command::Analyze(a) => own(|| cli::analyze::analyze_cmd(a)),
         Command::Demo(a) => own(|| cli::demo::demo_cmd(a)),
         Command::Plant(c) => own(|| cli::plant::plant_cmd(c)),
         Command::Certs(a) => own(|| cli::certs::certs_cmd(a)),

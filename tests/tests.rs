@@ -1,5 +1,6 @@
 //! Integration tests that run the real binaries as separate processes (`CARGO_BIN_EXE_*`).
 
+mod analyze;
 mod architecture;
 mod cli_flags;
 mod doc_commands;

@@ -160,6 +160,68 @@ pub fn parse_master(text: &str) -> Result<Vec<MasterRecord>, RecordingError> {
     parse(text)
 }
 
+/// What a CSV recording holds, told by its header.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CsvKind {
+    /// `teleop sim --record`: both sides, the master's columns prefixed `m_`.
+    Combined,
+    Slave,
+    Master,
+}
+
+impl CsvKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            CsvKind::Combined => "both sides (simulator)",
+            CsvKind::Slave => "slave",
+            CsvKind::Master => "master",
+        }
+    }
+}
+
+/// Parses any recording this project writes as CSV: a simulator's (both sides), a slave's or
+/// a master's, told apart by the header. The side a file does not hold comes back empty.
+pub fn parse_any(
+    text: &str,
+) -> Result<(CsvKind, Vec<SlaveRecord>, Vec<MasterRecord>), RecordingError> {
+    let mut r = csv::Reader::from_reader(text.as_bytes());
+    let headers = r.headers()?.clone();
+    let has = |n: &str| headers.iter().any(|h| h == n);
+    if has("m_t_s") {
+        let split = |master: bool| -> (Vec<usize>, csv::StringRecord) {
+            let idx: Vec<usize> = (0..headers.len())
+                .filter(|&i| headers[i].starts_with("m_") == master)
+                .collect();
+            let names = idx
+                .iter()
+                .map(|&i| headers[i].strip_prefix("m_").unwrap_or(&headers[i]))
+                .collect();
+            (idx, names)
+        };
+        let ((si, sh), (mi, mh)) = (split(false), split(true));
+        let (mut slave, mut master) = (Vec::new(), Vec::new());
+        for rec in r.records() {
+            let rec = rec?;
+            let pick = |idx: &[usize]| idx.iter().map(|&i| &rec[i]).collect::<csv::StringRecord>();
+            let mut srec = pick(&si);
+            srec.set_position(rec.position().cloned());
+            slave.push(srec.deserialize(Some(&sh))?);
+            master.push(pick(&mi).deserialize(Some(&mh))?);
+        }
+        Ok((CsvKind::Combined, slave, master))
+    } else if has("x_s_um") {
+        Ok((CsvKind::Slave, parse_slave(text)?, Vec::new()))
+    } else if has("theta_rad") {
+        Ok((CsvKind::Master, Vec::new(), parse_master(text)?))
+    } else {
+        Err(RecordingError(
+            "not a recording of this project: its header has neither x_s_um (a slave's) nor \
+             theta_rad (a master's)"
+                .into(),
+        ))
+    }
+}
+
 /// The last complete row of a recording that is still being written (the final line may be
 /// cut mid-number, so it is not trusted).
 pub fn last_complete_row<R: DeserializeOwned>(text: &str) -> Option<R> {
@@ -180,6 +242,43 @@ mod tests {
         }
         let body = String::from_utf8(w.into_inner().unwrap()).unwrap();
         format!("{}\n{body}", header::<R>())
+    }
+
+    #[test]
+    fn any_recording_is_told_apart_by_its_header() {
+        let s = SlaveRecord {
+            t_s: 0.5,
+            x_s_um: 3.0,
+            x_cmd_um: 2.5,
+            ..Default::default()
+        };
+        let m = MasterRecord {
+            t_s: 0.5,
+            theta_rad: 0.25,
+            x_intended_um: f64::NAN,
+            ..Default::default()
+        };
+        let names: Vec<String> = header::<MasterRecord>()
+            .split(',')
+            .map(|n| format!("m_{n}"))
+            .collect();
+        let mut w = row_writer(Vec::new());
+        w.serialize((s, m)).unwrap();
+        let body = String::from_utf8(w.into_inner().unwrap()).unwrap();
+        let text = format!("{},{}\n{body}", header::<SlaveRecord>(), names.join(","));
+        let (kind, sl, ma) = parse_any(&text).unwrap();
+        assert_eq!(kind, CsvKind::Combined);
+        assert_eq!(
+            (sl[0].x_s_um, sl[0].x_cmd_um, ma[0].theta_rad),
+            (3.0, 2.5, 0.25)
+        );
+        assert!(ma[0].x_intended_um.is_nan());
+        let (kind, sl, ma) = parse_any(&csv_of(&[s])).unwrap();
+        assert_eq!((kind, sl.len(), ma.len()), (CsvKind::Slave, 1, 0));
+        let (kind, _, ma) = parse_any(&csv_of(&[m])).unwrap();
+        assert_eq!((kind, ma.len()), (CsvKind::Master, 1));
+        let e = parse_any("a,b\n1,2\n").unwrap_err().to_string();
+        assert!(e.contains("neither x_s_um"), "{e}");
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! The `teleop` command line: one module per group of subcommands.
 
+pub mod analyze;
 pub mod calibrate;
 pub mod certs;
 pub mod demo;

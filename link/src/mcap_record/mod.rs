@@ -13,9 +13,11 @@
 
 mod channels;
 mod join;
+mod read;
 mod writer;
 
 pub use channels::{GroupSink, McapRow, SideState, GROUPS};
 pub use join::merge;
 pub use mcap::McapError;
+pub use read::{read_states, StateRows};
 pub use writer::{write_sim, Attachment, Clock, McapRecording, Side};

@@ -327,6 +327,17 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
                 ("t1_s", cfg.teleop.t1_s.to_string()),
                 ("t2_s", cfg.teleop.t2_s.to_string()),
                 ("kf", cfg.teleop.kf.to_string()),
+                (
+                    "wall_stiffness_n_per_m",
+                    if opts.scenario.has_contact() {
+                        cfg.for_scenario(opts.scenario)
+                            .environment
+                            .stiffness_n_per_m
+                            .to_string()
+                    } else {
+                        "none".to_string()
+                    },
+                ),
                 ("wall_start_unix_ns", wall_start_unix_ns.to_string()),
                 ("version", env!("CARGO_PKG_VERSION").to_string()),
             ];

@@ -1,0 +1,188 @@
+//! `teleop analyze`: the yardstick over recordings, from outside the run. It gives the same
+//! figures on a run's CSV and MCAP as the run's own summary, judges a real rig's recording
+//! (the nodes over `teleop plant serve`), and refuses what is not a recording with one line.
+
+use std::path::Path;
+use std::time::Duration;
+
+use serde_json::Value;
+
+use crate::util::{
+    bad_input, cpu_bound, free_tcp_port, heavy, json, plant_serve, start_pair, teleop,
+};
+
+/// `teleop analyze ARGS… --json`: its exit status and the yardstick it printed.
+fn analyze(dir: &Path, args: &[&str]) -> (Option<i32>, Value) {
+    let out = teleop(dir, &[&["analyze", "--json"], args].concat());
+    let code = out.status.code();
+    assert!(
+        matches!(code, Some(0 | 1)),
+        "analyze {args:?}: exit {code:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    (code, v["yardstick"].clone())
+}
+
+#[test]
+fn analyze_gives_the_runs_own_figures_on_its_csv_and_its_mcap() {
+    let _g = cpu_bound();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let wall = teleop_common::config::Config::default()
+        .stiff_contact
+        .environment_stiffness_n_per_m
+        .to_string();
+    for (scenario, wall) in [("contact", "300"), ("stiff-contact", wall.as_str())] {
+        let csv = format!("{scenario}.csv");
+        let mcap = format!("{scenario}.mcap");
+        let sim = json(&teleop(
+            d,
+            &[
+                "sim",
+                "--scenario",
+                scenario,
+                "--duration",
+                "12",
+                "--json",
+                "--record",
+                &csv,
+                "--record",
+                &mcap,
+            ],
+        ));
+        let own = &sim["yardstick"];
+        let (code, from_csv) = analyze(d, &[&csv, "--wall-stiffness", wall]);
+        assert_eq!(&from_csv, own, "{scenario}: CSV");
+        assert_eq!(
+            code == Some(0),
+            own["stable"] == true,
+            "{scenario}: exit {code:?}"
+        );
+        // The simulator's MCAP holds the wall's stiffness itself.
+        let (_, from_mcap) = analyze(d, &[&mcap]);
+        assert_eq!(&from_mcap, own, "{scenario}: MCAP");
+        // The run's verdict is the yardstick's and the older checks' together.
+        if sim["stable"] == true {
+            assert_eq!(own["stable"], true, "{scenario}");
+        }
+    }
+}
+
+#[test]
+fn analyze_refuses_what_is_not_one_runs_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("notes.csv"), "a,b\n1,2\n").unwrap();
+    std::fs::write(d.join("blob.bin"), [0xffu8, 0xfe, 0x00]).unwrap();
+    bad_input(
+        &teleop(d, &["analyze", "notes.csv"]),
+        "notes.csv: not a recording",
+    );
+    bad_input(
+        &teleop(d, &["analyze", "blob.bin"]),
+        "blob.bin: neither MCAP nor text",
+    );
+    bad_input(&teleop(d, &["analyze", "absent.csv"]), "absent.csv");
+    let header = teleop_common::recording::header::<teleop_common::recording::SlaveRecord>();
+    std::fs::write(d.join("s.csv"), format!("{header}\n")).unwrap();
+    bad_input(&teleop(d, &["analyze", "s.csv"]), "no slave rows");
+    let out = teleop(d, &["analyze", "notes.csv", "--wall-stiffness", "-5"]);
+    bad_input(&out, "--wall-stiffness -5");
+}
+
+/// The nodes over `teleop plant serve`: a stage at the configured gain is judged stable, one at
+/// 5× the gain its controller assumes (past the loop's 3.8× gain margin with the udp driver's
+/// period of sensor age) limit-cycles, and the yardstick says so from the slave's recording
+/// alone, CSV or MCAP, while the slave itself stayed engaged.
+#[test]
+fn analyze_calls_an_oscillating_rig_unstable_and_a_nominal_one_stable() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let run = |gain: &str| -> [(Option<i32>, Value); 2] {
+        let (_plant, rig) = plant_serve(
+            d,
+            &format!("plant-{gain}"),
+            &[
+                "--role",
+                "slave",
+                "--scenario",
+                "free-motion",
+                "--gain",
+                gain,
+            ],
+        );
+        let ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
+        let (s_csv, s_mcap, m_csv) = (
+            format!("s-{gain}.csv"),
+            format!("s-{gain}.mcap"),
+            format!("m-{gain}.csv"),
+        );
+        let (mut slave, mut master) = start_pair(
+            d,
+            &[
+                "--driver",
+                "udp",
+                "--rig",
+                &rig,
+                "--allow-uncalibrated",
+                "--listen",
+                &ep,
+                "--record",
+                &s_csv,
+                "--record",
+                &s_mcap,
+                "--scenario",
+                "free-motion",
+                "--delay",
+                "0,0",
+                "--insecure",
+            ],
+            &[
+                "--connect",
+                &ep,
+                "--duration",
+                "8",
+                "--scenario",
+                "free-motion",
+                "--delay",
+                "0,0",
+                "--record",
+                &m_csv,
+                "--insecure",
+            ],
+        );
+        crate::util::finish_pair(
+            &mut master,
+            &mut slave,
+            [Duration::from_secs(90), Duration::from_secs(15)],
+        );
+        [
+            analyze(d, &[&s_csv, &m_csv]),
+            analyze(d, &[&s_mcap, &m_csv]),
+        ]
+    };
+    let [(code, y), (code_mcap, y_mcap)] = run("1.0");
+    eprintln!("nominal rig: {y}");
+    assert_eq!(code, Some(0), "{y}");
+    assert_eq!(code_mcap, Some(0), "{y_mcap}");
+    let [(code, y), (code_mcap, y_mcap)] = run("5.0");
+    eprintln!("rig at 5x the gain: {y}");
+    assert_eq!((code, code_mcap), (Some(1), Some(1)), "{y}");
+    assert_eq!(
+        y["disengagements"], 0,
+        "the slave itself did not notice: {y}"
+    );
+    assert!(
+        y["unstable_reason"]
+            .as_str()
+            .unwrap()
+            .contains("off the master's command"),
+        "{y}"
+    );
+    assert_eq!(
+        y["command_error_max_free_um"],
+        y_mcap["command_error_max_free_um"]
+    );
+}
