@@ -650,6 +650,8 @@ fn adaptive_never_renders_less_than_llewellyn_needs_for_the_measured_round_trip(
             scenario: Scenario::StiffContact,
             duration_s: 50.0,
             delay_step: Some((20.0, 1.6, 1.4)),
+            // The step's gap sends the slave safe on purpose: judged, not refused, by it.
+            limits: fault_limits(),
             ..Default::default()
         };
         sim::run(cfg, ff, &opts).unwrap()
@@ -812,6 +814,7 @@ fn a_stale_stream_makes_the_simulated_slave_hold_where_it_is_and_engage_again() 
         duration_s: 40.0,
         // Mid-hold: the stage rests on the wall, its reference past it.
         delay_step: Some((12.0, 1.6, 1.4)),
+        limits: fault_limits(),
         ..Default::default()
     };
     let out = sim::run(&cfg, ff, &opts).unwrap();
@@ -1026,4 +1029,12 @@ fn the_master_renders_no_implausible_force_and_no_torque_past_the_motors_limit()
     assert_eq!(t.out.u_n_m.abs(), p.torque_limit_n_m);
     assert!(m.torque_limited_periods() > 0);
     assert_eq!(m.implausible_force_messages(), 3 * fade as u64);
+}
+
+/// The limits of a run whose safe entry the test causes itself (a delay step's gap): the
+/// yardstick reports the disengagement without refusing the run for it.
+fn fault_limits() -> teleop_common::metrics::StabilityLimits {
+    let mut l = teleop_common::metrics::StabilityLimits::default();
+    l.yardstick.allow_disengagement = true;
+    l
 }

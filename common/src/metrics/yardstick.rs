@@ -59,6 +59,9 @@ pub struct YardstickLimits {
     /// fraction of its limit (above the noise), is a run diverging slowly.
     pub growth_ratio: f64,
     pub growth_floor: f64,
+    /// A run the caller sent safe on purpose (a fault test's stall): its disengagements are
+    /// reported, not judged.
+    pub allow_disengagement: bool,
 }
 
 impl Default for YardstickLimits {
@@ -73,6 +76,7 @@ impl Default for YardstickLimits {
             master_oscillation_rad: 0.01,
             growth_ratio: 2.0,
             growth_floor: 0.25,
+            allow_disengagement: false,
         }
     }
 }
@@ -423,7 +427,7 @@ impl SlaveMeter {
             Some("a physical signal became NaN or infinite".to_string())
         } else if !self.ever_engaged {
             Some("the slave never engaged".to_string())
-        } else if let Some(t) = self.disengaged_at_s {
+        } else if let Some(t) = self.disengaged_at_s.filter(|_| !lim.allow_disengagement) {
             Some(format!(
                 "the slave left engagement at {t:.3} s ({}) and the run went on: a run that \
                  disengages partway is not judged stable",
@@ -514,9 +518,11 @@ pub struct MasterMeter {
     sw_dir: f64,
     started: bool,
     // Swings of the stroke so far (the last three) and whether the first is the lag.
-    last: [f64; 3],
+    /// The stroke's last swings: size and the time of its extreme, newest at `count - 1`.
+    ring: [(f64, f64); SWING_RING],
     count: usize,
     skip_first: bool,
+    sw_ext_t_s: f64,
     score: f64,
     finite: bool,
 }
@@ -537,9 +543,10 @@ impl MasterMeter {
             sw_ext: 0.0,
             sw_dir: 0.0,
             started: false,
-            last: [0.0; 3],
+            ring: [(0.0, 0.0); SWING_RING],
             count: 0,
             skip_first: false,
+            sw_ext_t_s: 0.0,
             score: 0.0,
             finite: true,
         }
@@ -560,24 +567,31 @@ impl MasterMeter {
         m.score
     }
 
-    fn record_swing(&mut self, s: f64) {
+    fn record_swing(&mut self, s: f64, t_s: f64) {
         if self.count == 0 && self.skip_first && s * self.dir < 0.0 {
             // The stroke's first swing against its direction: the previous stroke's lag.
             self.skip_first = false;
             return;
         }
         self.skip_first = false;
-        self.last = [self.last[1], self.last[2], s];
+        self.ring[self.count % SWING_RING] = (s.abs(), t_s);
         self.count += 1;
-        if self.count >= 3 {
-            let m = self.last.iter().fold(f64::INFINITY, |a, v| a.min(v.abs()));
-            self.score = self.score.max(m);
+        // Sustained: the smallest of the newest swings back to at least three of them spanning
+        // at least SUSTAINED_S (a ring that dies out within it scores what outlasted it).
+        let mut m = f64::INFINITY;
+        for back in 0..self.count.min(SWING_RING) {
+            let (size, t) = self.ring[(self.count - 1 - back) % SWING_RING];
+            m = m.min(size);
+            if back >= 2 && t_s - t >= SUSTAINED_S {
+                self.score = self.score.max(m);
+                break;
+            }
         }
     }
 
     fn close_swing(&mut self) {
         if self.sw_dir != 0.0 {
-            self.record_swing(self.sw_ext - self.sw_start);
+            self.record_swing(self.sw_ext - self.sw_start, self.sw_ext_t_s);
         }
     }
 
@@ -628,20 +642,24 @@ impl MasterMeter {
             self.started = true;
             self.sw_start = x;
             self.sw_ext = x;
+            self.sw_ext_t_s = m.t_s;
             return;
         }
         if self.sw_dir == 0.0 {
             if (x - self.sw_start).abs() >= self.eps_rad {
                 self.sw_dir = (x - self.sw_start).signum();
                 self.sw_ext = x;
+                self.sw_ext_t_s = m.t_s;
             }
         } else if (x - self.sw_ext) * self.sw_dir > 0.0 {
             self.sw_ext = x;
+            self.sw_ext_t_s = m.t_s;
         } else if (self.sw_ext - x) * self.sw_dir >= self.eps_rad {
             let s = self.sw_ext - self.sw_start;
-            self.record_swing(s);
+            self.record_swing(s, self.sw_ext_t_s);
             self.sw_start = self.sw_ext;
             self.sw_ext = x;
+            self.sw_ext_t_s = m.t_s;
             self.sw_dir = -self.sw_dir;
         }
     }
@@ -663,6 +681,11 @@ pub fn measure(
     });
     s.finish(m.as_ref())
 }
+
+/// Swings the master's oscillation looks back over, and how long an oscillation must last to
+/// count (s): a lightly damped ring after an impact dies out within it, a limit cycle does not.
+const SWING_RING: usize = 128;
+const SUSTAINED_S: f64 = 1.0;
 
 /// Reversal hysteresis of the master's swing detector (rad): 0.1 mm at a 0.1 m handle.
 pub const MASTER_REVERSAL_RAD: f64 = 1e-3;
