@@ -93,8 +93,8 @@ fn analyze_refuses_what_is_not_one_runs_recording() {
 
 /// The nodes over `teleop plant serve`: a stage at the configured gain is judged stable, one at
 /// 5× the gain its controller assumes (past the loop's 3.8× gain margin with the udp driver's
-/// period of sensor age) limit-cycles, and the yardstick says so from the slave's recording
-/// alone, CSV or MCAP.
+/// period of sensor age) limit-cycles until the slave latches itself down, and the yardstick
+/// says the run is not stable from the recordings alone, CSV or MCAP.
 #[test]
 fn analyze_calls_an_oscillating_rig_unstable_and_a_nominal_one_stable() {
     let _g = heavy();
@@ -170,10 +170,12 @@ fn analyze_calls_an_oscillating_rig_unstable_and_a_nominal_one_stable() {
     let [(code, y), (code_mcap, y_mcap)] = run("5.0");
     eprintln!("rig at 5x the gain: {y}");
     assert_eq!((code, code_mcap), (Some(1), Some(1)), "{y}");
-    // The stage's limit cycle, read off the stage against the command (the slave may or may
-    // not have left engagement on its own meanwhile: either way the run is not stable).
+    // The stage's limit cycle: the slave latches itself down within a few tens of ms
+    // (`engage.oscillation_*`), and the yardstick calls the run unstable either way, by the
+    // stage against the command or by that disengagement.
+    let reason = y["unstable_reason"].as_str().unwrap();
     assert!(
-        y["command_error_max_free_um"].as_f64().unwrap() > 20.0,
+        reason.contains("off the master's command") || reason.contains("(e-stop)"),
         "{y}"
     );
     assert_eq!(

@@ -1348,3 +1348,127 @@ fn plant_serve_serves_one_peer_and_drops_other_senders_and_stale_commands() {
     assert_eq!(c["commands"], 6, "{c}");
     assert_eq!(c["replies"], 6, "{c}");
 }
+
+/// A foreign stage 35 % above the gain the shipped controller assumes (380 Hz, ζ 0.10), served
+/// by `teleop plant serve`, run uncalibrated while two busy loops starve this 2-core host: the
+/// slave either tracks (free-motion error RMS ≤ 0.5 µm against the command) or latches itself
+/// down within 0.5 s of the stage first straying 5 µm from the command; it never tracks with a
+/// limit cycle of 50 µm (before the watch: 4.5–7.8 µm RMS, 53–102 µm at most, engaged
+/// throughout).
+#[test]
+fn an_uncalibrated_stage_under_cpu_load_tracks_or_goes_safe_never_limit_cycles() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let busy: Vec<std::process::Child> = (0..2)
+        .map(|_| {
+            std::process::Command::new("sh")
+                .args(["-c", "while :; do :; done"])
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    struct Kill(Vec<std::process::Child>);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            for c in &mut self.0 {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+        }
+    }
+    let busy = Kill(busy);
+    let (_plant, rig) = plant_serve(
+        d,
+        "plant",
+        &[
+            "--role",
+            "slave",
+            "--scenario",
+            "free-motion",
+            "--gain",
+            "1.35",
+            "--resonance",
+            "380",
+            "--zeta",
+            "0.10",
+        ],
+    );
+    let ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
+    let (mut slave, mut master) = start_pair(
+        d,
+        &udp_slave_args(
+            rig,
+            &ep,
+            &[
+                "--record",
+                "s.csv",
+                "--scenario",
+                "free-motion",
+                "--delay",
+                "0,0",
+                "--insecure",
+            ],
+        ),
+        &[
+            "--connect",
+            &ep,
+            "--duration",
+            "10",
+            "--scenario",
+            "free-motion",
+            "--delay",
+            "0,0",
+            "--insecure",
+        ],
+    );
+    let (_, summary) = crate::util::finish_pair(
+        &mut master,
+        &mut slave,
+        [Duration::from_secs(120), Duration::from_secs(15)],
+    );
+    drop(busy);
+    let rows = parse_slave(&std::fs::read_to_string(d.join("s.csv")).unwrap()).unwrap();
+    let engaged = SlaveMode::Engaged.code();
+    let err = |r: &SlaveRecord| (r.x_s_um - r.x_cmd_um).abs();
+    let worst = rows
+        .iter()
+        .filter(|r| r.mode == engaged && r.x_cmd_um.is_finite())
+        .map(err)
+        .fold(0.0, f64::max);
+    let trips = summary["oscillation_trips"].as_u64().unwrap();
+    eprintln!("under load: oscillation trips {trips}, worst engaged error {worst:.3} um");
+    if trips == 0 {
+        assert!(worst < 50.0, "tracked with a limit cycle: {worst} um");
+        let e: Vec<f64> = rows
+            .iter()
+            .filter(|r| r.mode == engaged && r.x_cmd_um.is_finite())
+            .map(err)
+            .collect();
+        let rms = (e.iter().map(|v| v * v).sum::<f64>() / e.len() as f64).sqrt();
+        eprintln!("tracked: RMS {rms:.4} um over {} rows", e.len());
+        assert!(
+            e.len() > 5000 && rms <= 0.5,
+            "RMS {rms} um over {} rows",
+            e.len()
+        );
+    } else {
+        let strayed = rows
+            .iter()
+            .find(|r| r.mode == engaged && r.x_cmd_um.is_finite() && err(r) > 5.0)
+            .map(|r| r.t_s);
+        let latched = rows
+            .iter()
+            .find(|r| r.mode == SlaveMode::EStop.code())
+            .map(|r| r.t_s)
+            .expect("a trip latches the e-stop");
+        eprintln!("strayed at {strayed:?} s, latched at {latched} s");
+        if let Some(t) = strayed {
+            assert!(
+                latched - t <= 0.5,
+                "latched {} s after straying",
+                latched - t
+            );
+        }
+    }
+}

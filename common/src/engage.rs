@@ -96,6 +96,12 @@ pub struct EngageParams {
     /// time (s; [`BacklogGuard`]): past it the slave is catching up on a queue that drains (a
     /// delay that fell, a rate limit lifted), and would replay the operator's motion at speed.
     pub max_backlog_s: f64,
+    /// The slave's own loop oscillating (`OscillationWatch`): this many swings of the stage
+    /// against its reference, each past `oscillation_swing_um`, within `oscillation_window_s`,
+    /// latch the slave down as an E-stop does. 0 swings: not watched.
+    pub oscillation_swings: u32,
+    pub oscillation_swing_um: f64,
+    pub oscillation_window_s: f64,
 }
 
 impl Default for EngageParams {
@@ -111,6 +117,9 @@ impl Default for EngageParams {
             max_reference_accel_um_s2: 1.0e6,
             max_slave_force_n: 100.0,
             max_backlog_s: 0.6,
+            oscillation_swings: 20,
+            oscillation_swing_um: 0.5,
+            oscillation_window_s: 0.1,
         }
     }
 }
@@ -125,6 +134,8 @@ impl EngageParams {
             ("max_reference_accel_um_s2", self.max_reference_accel_um_s2),
             ("max_slave_force_n", self.max_slave_force_n),
             ("max_backlog_s", self.max_backlog_s),
+            ("oscillation_swing_um", self.oscillation_swing_um),
+            ("oscillation_window_s", self.oscillation_window_s),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(format!("{k} = {v}: must be a positive number"));
@@ -152,6 +163,94 @@ impl EngageParams {
 /// How much faster than real time a stream may play back its send times without counting as
 /// a backlog: 2×, so jitter and a small queue drain pass.
 pub const BACKLOG_PLAYBACK_EXCESS: f64 = 1.0;
+
+/// Most swings [`OscillationWatch`] keeps (its `oscillation_swings` is at most this).
+pub const MAX_OSCILLATION_SWINGS: usize = 64;
+
+/// The slave's loop oscillating on its own: swings of the stage against the reference it is
+/// given (a stiffer or higher-gain stage than the controller's model, a starved host), counted
+/// at the control rate. A reference's jump or a contact's make and break is one or two swings; a
+/// limit cycle is many, fast. Pure and allocation-free: one call per control period.
+#[derive(Debug, Clone)]
+pub struct OscillationWatch {
+    swings: usize,
+    swing_um: f64,
+    window_s: f64,
+    t_s: f64,
+    start_um: f64,
+    ext_um: f64,
+    dir: f64,
+    started: bool,
+    /// End times of the latest swings past `swing_um`, a ring.
+    ends_s: [f64; MAX_OSCILLATION_SWINGS],
+    n: usize,
+}
+
+impl OscillationWatch {
+    pub fn new(p: &EngageParams) -> OscillationWatch {
+        OscillationWatch {
+            swings: (p.oscillation_swings as usize).min(MAX_OSCILLATION_SWINGS),
+            swing_um: p.oscillation_swing_um,
+            window_s: p.oscillation_window_s,
+            t_s: 0.0,
+            start_um: 0.0,
+            ext_um: 0.0,
+            dir: 0.0,
+            started: false,
+            ends_s: [f64::NEG_INFINITY; MAX_OSCILLATION_SWINGS],
+            n: 0,
+        }
+    }
+
+    /// Forgets what it saw (the loop restarted: a new engagement, the estimators reset).
+    pub fn reset(&mut self) {
+        self.started = false;
+        self.dir = 0.0;
+        self.ends_s = [f64::NEG_INFINITY; MAX_OSCILLATION_SWINGS];
+        self.n = 0;
+    }
+
+    /// One period of `dt_s` with the stage `error_um` off its reference; true when the
+    /// swings within the window reach the limit.
+    #[inline]
+    pub fn step(&mut self, dt_s: f64, error_um: f64) -> bool {
+        self.t_s += dt_s;
+        if self.swings == 0 || !error_um.is_finite() {
+            return false;
+        }
+        if !self.started {
+            (self.started, self.start_um, self.ext_um) = (true, error_um, error_um);
+            return false;
+        }
+        // Reversals past half a swing: a swing is measured from extreme to extreme.
+        let eps = 0.5 * self.swing_um;
+        if self.dir == 0.0 {
+            if (error_um - self.start_um).abs() >= eps {
+                self.dir = (error_um - self.start_um).signum();
+                self.ext_um = error_um;
+            }
+            return false;
+        }
+        if (error_um - self.ext_um) * self.dir > 0.0 {
+            self.ext_um = error_um;
+            return false;
+        }
+        if (self.ext_um - error_um) * self.dir < eps {
+            return false;
+        }
+        let size = (self.ext_um - self.start_um).abs();
+        (self.start_um, self.ext_um, self.dir) = (self.ext_um, error_um, -self.dir);
+        if size < self.swing_um {
+            return false;
+        }
+        self.ends_s[self.n % MAX_OSCILLATION_SWINGS] = self.t_s;
+        self.n += 1;
+        // The oldest of the last `swings` swings still within the window.
+        self.n >= self.swings
+            && self.t_s - self.ends_s[(self.n - self.swings) % MAX_OSCILLATION_SWINGS]
+                <= self.window_s
+    }
+}
 
 /// Watches the master's stream for a backlog being drained: its messages' send times (the
 /// master's clock) advancing faster than they arrive (the slave's). `arrival − sent` is the
@@ -458,6 +557,47 @@ mod tests {
         sent.step_by(1_000_000)
             .filter_map(|s| g.observe(arrival(s), s))
             .collect()
+    }
+
+    #[test]
+    fn a_limit_cycle_trips_the_watch_a_step_and_noise_do_not() {
+        let p = EngageParams::default();
+        let dt = 1e-4;
+        let run = |signal: &dyn Fn(f64) -> f64, seconds: f64| -> Option<f64> {
+            let mut w = OscillationWatch::new(&p);
+            (0..(seconds / dt) as usize).find_map(|k| {
+                let t = k as f64 * dt;
+                w.step(dt, signal(t)).then_some(t)
+            })
+        };
+        // 2 nm of noise, a 10 um reference jump ringing at ζ 0.125, slow tracking error.
+        let noise = |t: f64| 0.002 * (t * 7919.0).sin();
+        assert_eq!(run(&noise, 2.0), None);
+        let jump = |t: f64| {
+            if t < 0.5 {
+                0.0
+            } else {
+                10.0 * (-(t - 0.5) * 300.0).exp() * ((t - 0.5) * 2400.0).cos()
+            }
+        };
+        assert_eq!(run(&jump, 2.0), None);
+        let slow = |t: f64| 3.0 * (t * 6.0).sin();
+        assert_eq!(run(&slow, 2.0), None);
+        // A 380 Hz limit cycle of 1 um starting at 1 s: tripped within its first 30 ms.
+        let cycle = |t: f64| {
+            if t < 1.0 {
+                0.0
+            } else {
+                (t * std::f64::consts::TAU * 380.0).sin()
+            }
+        };
+        let at = run(&cycle, 2.0).expect("the limit cycle trips the watch");
+        assert!(at > 1.0 && at < 1.03, "{at}");
+        // Off: never.
+        let mut off = EngageParams::default();
+        off.oscillation_swings = 0;
+        let mut w = OscillationWatch::new(&off);
+        assert!((0..20_000).all(|k| !w.step(dt, cycle(k as f64 * dt))));
     }
 
     #[test]

@@ -8,7 +8,7 @@ use crate::controller::{
     SlaveInputs, SlaveNominal, SlaveOutput, SlaveReference,
 };
 use crate::driver::{MasterSensors, OperatorState, SlaveSensors};
-use crate::engage::{EngageParams, ForceFade, SlaveEngage, SlaveMode};
+use crate::engage::{EngageParams, ForceFade, OscillationWatch, SlaveEngage, SlaveMode};
 use crate::protocol::{MasterToSlave, SlaveToMaster, FLAG_ESTOP, FLAG_SLAVE_STREAM_LIVE};
 use crate::recording::{MasterRecord, RowTiming, SlaveRecord};
 use crate::stability::{
@@ -85,6 +85,9 @@ pub struct SlaveSide {
     max_reference_accel_m_s2: f64,
     /// Periods whose master reference was past those bounds (not followed).
     implausible_periods: u64,
+    /// The stage's own loop oscillating: latched down as an E-stop, counted.
+    watch: OscillationWatch,
+    oscillation_trips: u64,
 }
 
 /// What one slave period decided.
@@ -165,6 +168,8 @@ impl SlaveSide {
             max_reference_speed_m_s: p.engage.max_reference_speed_um_s * 1e-6,
             max_reference_accel_m_s2: p.engage.max_reference_accel_um_s2 * 1e-6,
             implausible_periods: 0,
+            watch: OscillationWatch::new(&p.engage),
+            oscillation_trips: 0,
         }
     }
 
@@ -223,6 +228,11 @@ impl SlaveSide {
     /// bounds allow, and was therefore not followed.
     pub fn implausible_reference_periods(&self) -> u64 {
         self.implausible_periods
+    }
+
+    /// Times the stage's own loop oscillated (`engage.oscillation_*`) and the slave latched down.
+    pub fn oscillation_trips(&self) -> u64 {
+        self.oscillation_trips
     }
 
     /// Whether any master message has arrived.
@@ -308,6 +318,16 @@ impl SlaveSide {
             }
         };
         self.prev_setpoint_um = d.setpoint_um;
+        if d.changed || changed {
+            self.watch.reset();
+        }
+        if self.watch.step(dt_s, s.x_um - reference.x_m * 1e6) {
+            // The loop limit-cycles on its own (a stage stiffer or of more gain than its model,
+            // a starved host): no reference makes that safe, so the voltage ramps down.
+            self.oscillation_trips += 1;
+            self.engage.latch_estop();
+            self.watch.reset();
+        }
         if d.changed || changed {
             self.controller.align_surface(s.x_um * 1e-6, &reference);
             self.controller

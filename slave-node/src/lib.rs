@@ -75,6 +75,9 @@ pub struct SlaveSummary {
     /// Control periods whose master reference was past `engage.max_reference_speed_um_s` or
     /// `max_reference_accel_um_s2` (not followed: safe, as a target out of range).
     pub implausible_reference_periods: u64,
+    /// Times the stage's own loop oscillated (`engage.oscillation_*`) and the slave latched
+    /// its voltage down as for an E-stop.
+    pub oscillation_trips: u64,
     /// How the node stopped: its voltage ramped down to the amplifier's low end first, or not.
     pub stop: StopReport,
 }
@@ -298,6 +301,11 @@ pub fn run(
             / cfg.slave.control.safe_slew_v_per_s
             + STOP_RAMP_MARGIN_S,
         stop: StopReport::default(),
+        watch_limits: (
+            cfg.engage.oscillation_swings,
+            cfg.engage.oscillation_swing_um,
+            cfg.engage.oscillation_window_s,
+        ),
     };
     harness::run(&frame, body, shutdown)
 }
@@ -330,6 +338,8 @@ struct SlaveBody {
     stop_ramp_limit_s: f64,
     /// How the stop went so far (`ramp_s` counts once the side is stopping).
     stop: StopReport,
+    /// `engage.oscillation_swings`, `_swing_um`, `_window_s`, for the log line.
+    watch_limits: (u32, f64, f64),
 }
 
 impl NodeBody for SlaveBody {
@@ -424,7 +434,15 @@ impl NodeBody for SlaveBody {
                     }
                 }
                 let implausible = self.side.implausible_reference_periods();
+                let trips = self.side.oscillation_trips();
                 let tick = self.side.step(t.control_dt_s(), &self.hw.last(), live);
+                if self.side.oscillation_trips() > trips {
+                    let e = self.watch_limits;
+                    tracing::error!(
+                        "the stage oscillates against its reference ({} swings past {} um within {} s: engage.oscillation_*): the voltage ramps down as for an E-stop; calibrate the stage (teleop calibrate) and release with teleop estop --release",
+                        e.0, e.1, e.2
+                    );
+                }
                 if tick.changed && tick.mode == SlaveMode::Safe {
                     self.safe_entries += 1;
                     if self.side.implausible_reference_periods() > implausible {
@@ -552,6 +570,7 @@ impl NodeBody for SlaveBody {
             estop_reaction_max_s: self.estop_reaction_max_s,
             estop_reaction_late_s: self.estop_reaction_late_s,
             implausible_reference_periods: self.side.implausible_reference_periods(),
+            oscillation_trips: self.side.oscillation_trips(),
             stale_releases: self.stale_releases,
             stop: self.stop,
         }
