@@ -160,7 +160,11 @@ impl SlaveSide {
             prev_voltage_v: v0,
             last_out: SlaveOutput::default(),
             last_mode: SlaveMode::Waiting,
-            tdpa: PassivityController::new(&p.tdpa),
+            tdpa: {
+                let mut c = PassivityController::new(&p.tdpa);
+                c.set_scale(p.kp_um_per_rad, p.master_lever_arm_m * p.kf);
+                c
+            },
             tdpa_active: false,
             max_reference_speed_m_s: p.engage.max_reference_speed_um_s * 1e-6,
             max_reference_accel_m_s2: p.engage.max_reference_accel_um_s2 * 1e-6,
@@ -174,7 +178,7 @@ impl SlaveSide {
     pub fn on_master(&mut self, m: &MasterToSlave) {
         self.master_imp.damping_n_m_s_per_rad = m.damping_n_m_s_per_rad;
         self.tdpa_active = m.stabilizer == StabilizerKind::Tdpa.code();
-        self.tdpa.on_peer(m.energy_in_j);
+        self.tdpa.on_peer(m.session, m.energy_in_j);
         let a = master_acceleration_rad_s2(
             &self.master_imp,
             self.lever_m,
@@ -270,26 +274,32 @@ impl SlaveSide {
             self.controller.reset_estimators(s.x_um * 1e-6);
         }
         let engaged = d.mode == SlaveMode::Engaged;
-        // The slave port of the channel: while engaged, the master's velocity flows out here
-        // against the environment's torque at the master's scale.
+        // The slave port of the channel: while engaged, the reference's increment flows out
+        // here against the environment's torque at the master's scale (what the slave
+        // follows, the hold's jumps included, not the velocity the master sent).
         let kp_m = self.kp_um * 1e-6;
-        let torque_n_m = if engaged {
-            self.lever_m * self.kf * s.f_e_n
-        } else {
-            0.0
-        };
-        let flow = if engaged {
-            master_ref.v_m_s / kp_m
-        } else {
-            0.0
-        };
-        let c = self
-            .tdpa
-            .slave_step(torque_n_m, flow, dt_s, engaged && self.tdpa_active);
+        let torque_n_m = self.lever_m * self.kf * s.f_e_n;
+        let c = self.tdpa.slave_step(
+            torque_n_m,
+            master_ref.x_m / kp_m,
+            dt_s,
+            engaged,
+            self.tdpa_active,
+        );
         let reference = if engaged {
             SlaveReference {
-                x_m: master_ref.x_m - kp_m * c.drift_rad,
-                v_m_s: kp_m * c.flow_rad_s,
+                x_m: if c.drift_rad == 0.0 {
+                    master_ref.x_m
+                } else {
+                    master_ref.x_m - kp_m * c.drift_rad
+                },
+                // The command's own rate while the reference is on it; what the reference
+                // really did while the controller moves it.
+                v_m_s: if c.corrected {
+                    kp_m * c.step_rad / dt_s
+                } else {
+                    master_ref.v_m_s
+                },
                 a_m_s2: master_ref.a_m_s2,
             }
         } else {
@@ -398,6 +408,12 @@ impl SlaveSide {
     /// The slave port's passivity controller (its energies, drift and dissipation).
     pub fn passivity(&self) -> &PassivityController {
         &self.tdpa
+    }
+
+    /// Time the slave port let energy leave unpaid (its drift limit reached): passivity not
+    /// enforced there (s).
+    pub fn passivity_unenforced_s(&self) -> f64 {
+        self.tdpa.unenforced_s()
     }
 }
 
@@ -555,6 +571,12 @@ impl MasterSide {
         &self.tdpa
     }
 
+    /// Time the master port let energy leave unpaid (its damper capped, or the handle below
+    /// the velocity floor): passivity not enforced there (s).
+    pub fn passivity_unenforced_s(&self) -> f64 {
+        self.tdpa.unenforced_s()
+    }
+
     /// Energy dissipated by the desired damping so far, while engaged (J).
     pub fn damper_energy_j(&self) -> f64 {
         self.damper_energy_j
@@ -577,7 +599,7 @@ impl MasterSide {
         }
         self.x_s_d_um = m.x_s_um;
         self.has_slave = true;
-        self.tdpa.on_peer(m.energy_in_j);
+        self.tdpa.on_peer(m.session, m.energy_in_j);
     }
 
     #[inline]
@@ -596,11 +618,12 @@ impl MasterSide {
         );
         // The master port of the channel: its torque on the handle against the handle's motion.
         let w = out.theta_dot_rad_s;
+        // Policed while any force is reflected: engaged, and through the fade-out after it.
         self.added_damping = self.tdpa.master_step(
             self.lever_m * out.reflected_force_n,
             w,
             dt_s,
-            engaged && self.stabilizer == StabilizerKind::Tdpa,
+            (engaged || feedback > 0.0) && self.stabilizer == StabilizerKind::Tdpa,
         );
         if self.added_damping > 0.0 {
             let extra = self.controller.damping_torque(self.added_damping, w);
