@@ -74,6 +74,11 @@ pub struct SimOutput {
     pub over_delay_s: f64,
     /// Master periods whose torque command `[master.device] torque_limit_n_m` cut.
     pub torque_limited_periods: u64,
+    /// Time the `tdpa` passivity controllers let energy leave unpaid (s): the master port's
+    /// and the slave port's (`side::MasterSide::passivity_unenforced_s`).
+    pub passivity_unenforced_s: (f64, f64),
+    /// The energy that left each port unpaid (J): the master's, the slave's.
+    pub passivity_unpaid_j: (f64, f64),
 }
 
 /// Checks what the simulator needs beyond `Config::validate`.
@@ -307,6 +312,11 @@ fn run_checked(
         delay_limit_s: master.guard().limit_s(),
         over_delay_s: master.guard().over_s(),
         torque_limited_periods: master.torque_limited_periods(),
+        passivity_unenforced_s: (
+            master.passivity_unenforced_s(),
+            slave.passivity_unenforced_s(),
+        ),
+        passivity_unpaid_j: (master.passivity().unpaid_j(), slave.passivity().unpaid_j()),
     })
 }
 

@@ -5,12 +5,14 @@
 
 use teleop_common::config::Config;
 use teleop_common::controller::{Compensator, FeedforwardModel};
+use teleop_common::driver::MasterSensors;
 use teleop_common::driver::SlaveSensors;
 use teleop_common::engage::SlaveMode;
 use teleop_common::hysteresis::LinearModel;
 use teleop_common::plant::Scenario;
+use teleop_common::protocol::SlaveToMaster;
 use teleop_common::protocol::{MasterToSlave, Stamp, FLAG_SLAVE_STREAM_LIVE};
-use teleop_common::side::SlaveSide;
+use teleop_common::side::{MasterSide, SlaveSide};
 use teleop_common::sim::{self, SimOptions, SimOutput};
 use teleop_common::stability::StabilizerKind;
 use teleop_common::stage_identification::startup_model;
@@ -146,7 +148,7 @@ fn table() {
                     let m = &out.metrics;
                     let c = command_figures(&out, wall);
                     println!(
-                        "| `{}` | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+                        "| `{}` | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.1} / {:.1} | {:.1} / {:.1} |",
                         case.command(kind.name()),
                         if m.stable { "yes" } else { "NO" },
                         fmt(m.drag_n),
@@ -156,6 +158,10 @@ fn table() {
                         c.drift_rms_um,
                         c.drift_max_um,
                         m.oscillation_um,
+                        out.passivity_unenforced_s.0,
+                        out.passivity_unenforced_s.1,
+                        out.passivity_unpaid_j.0 * 1e3,
+                        out.passivity_unpaid_j.1 * 1e3,
                     );
                 }
             }
@@ -409,4 +415,50 @@ fn a_new_master_session_restarts_the_slaves_books() {
         worst_step <= bound * (1.0 + 1e-9),
         "{worst_step} m in a period"
     );
+}
+
+/// The master's side of a restart: a new master process hears the slave's old cumulative
+/// input first; that is its baseline, not a reserve, so its port is policed from the start
+/// (its damper acts on the first output). An existing master that hears a new slave session
+/// restarts its books the same way.
+#[test]
+fn a_restarted_master_takes_no_reserve_from_the_slaves_old_books() {
+    let mut cfg = Config::default();
+    cfg.stabilizer.kind = StabilizerKind::Tdpa;
+    let dt = 1.0 / cfg.master.control.rate_hz;
+    let slave_msg = |session: u64, energy_in_j: f64| SlaveToMaster {
+        mode: SlaveMode::Engaged.code(),
+        f_e_n: 0.02,
+        session,
+        energy_in_j,
+        ..SlaveToMaster::new(Stamp::default())
+    };
+    let mut m = MasterSide::new(&cfg.master_side());
+    // The slave has booked 50 J of input under the old master.
+    let mut theta = 0.5;
+    let mut added = 0.0f64;
+    for k in 0..2000 {
+        m.on_slave(&slave_msg(9, 50.0 + 1e-9 * k as f64));
+        // The hand yields to the reflected force: energy leaves the channel here.
+        theta -= 0.2 * dt;
+        let t = m.step(
+            dt,
+            &MasterSensors {
+                theta_rad: theta,
+                f_h_n: 0.0,
+                estop_pressed: false,
+            },
+            true,
+        );
+        added = added.max(t.damping - cfg.stabilizer.tdpa.damping_n_m_s_per_rad);
+    }
+    let p = m.passivity();
+    assert!(p.peer_in_j() < 1e-5, "{}", p.peer_in_j());
+    assert!(added > 0.0, "the port was not policed");
+    assert!(p.observed_j() > -1e-6, "{}", p.observed_j());
+    // A new slave session: the master's own books restart too.
+    assert!(p.books().out_j > 0.0);
+    m.on_slave(&slave_msg(10, 0.0));
+    assert_eq!(m.passivity().books(), Default::default());
+    assert_eq!(m.passivity().peer_in_j(), 0.0);
 }

@@ -141,8 +141,9 @@ pub struct PassivityController {
     slot: usize,
     slot_age_s: f64,
     bucket_s: f64,
-    /// Time energy left this port unpaid: passivity not enforced (s).
+    /// Time energy left this port unpaid: passivity not enforced (s), and that energy (J).
     unenforced_s: f64,
+    unpaid_j: f64,
     /// The slave's reference and the command it follows, last period (rad, master angle).
     last_ref_rad: Option<(f64, f64)>,
     /// The slave's reference behind the command (rad).
@@ -185,6 +186,7 @@ impl PassivityController {
             slot_age_s: 0.0,
             bucket_s: p.window_s / BUCKETS as f64,
             unenforced_s: 0.0,
+            unpaid_j: 0.0,
             last_ref_rad: None,
             drift_rad: 0.0,
             max_drift_rad: f64::INFINITY,
@@ -285,6 +287,11 @@ impl PassivityController {
         self.unenforced_s
     }
 
+    /// Energy that left this port unpaid (J).
+    pub fn unpaid_j(&self) -> f64 {
+        self.unpaid_j
+    }
+
     pub fn drift_rad(&self) -> f64 {
         self.drift_rad
     }
@@ -348,6 +355,7 @@ impl PassivityController {
                 // leaving).
                 if rest > ENERGY_TOL_J + 1e-9 * deficit && out_j > 0.0 {
                     self.unenforced_s += dt_s;
+                    self.unpaid_j += rest.min(out_j);
                 }
             }
         }
@@ -405,6 +413,7 @@ impl PassivityController {
                 let unpaid = torque_n_m * (limited - step);
                 if booked && unpaid > ENERGY_TOL_J {
                     self.debt_j += unpaid;
+                    self.unpaid_j += unpaid;
                     self.unenforced_s += dt_s;
                 }
                 step = limited;
