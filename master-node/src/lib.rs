@@ -63,6 +63,10 @@ pub struct MasterSummary {
     pub implausible_force_messages: u64,
     /// Periods whose torque command `[master.device] torque_limit_n_m` cut.
     pub torque_limited_periods: u64,
+    /// Time the `tdpa` master port let energy leave unpaid (its damper capped, or the handle
+    /// below the velocity floor): passivity not enforced there (s), and that energy (J).
+    pub passivity_unenforced_s: f64,
+    pub passivity_unpaid_j: f64,
 }
 
 pub fn main() -> ExitCode {
@@ -332,6 +336,8 @@ impl NodeBody for MasterBody {
             over_delay_episodes: self.side.guard().episodes(),
             implausible_force_messages: self.side.implausible_force_messages(),
             torque_limited_periods: self.side.torque_limited_periods(),
+            passivity_unenforced_s: self.side.passivity_unenforced_s(),
+            passivity_unpaid_j: self.side.passivity().unpaid_j(),
         }
     }
 }

@@ -75,6 +75,10 @@ pub struct SlaveSummary {
     /// Control periods whose master reference was past `engage.max_reference_speed_um_s` or
     /// `max_reference_accel_um_s2` (not followed: safe, as a target out of range).
     pub implausible_reference_periods: u64,
+    /// Time the `tdpa` slave port let energy leave unpaid (its reference at the drift limit):
+    /// passivity not enforced there (s), and that energy (J).
+    pub passivity_unenforced_s: f64,
+    pub passivity_unpaid_j: f64,
     /// How the node stopped: its voltage ramped down to the amplifier's low end first, or not.
     pub stop: StopReport,
 }
@@ -552,6 +556,8 @@ impl NodeBody for SlaveBody {
             estop_reaction_max_s: self.estop_reaction_max_s,
             estop_reaction_late_s: self.estop_reaction_late_s,
             implausible_reference_periods: self.side.implausible_reference_periods(),
+            passivity_unenforced_s: self.side.passivity_unenforced_s(),
+            passivity_unpaid_j: self.side.passivity().unpaid_j(),
             stale_releases: self.stale_releases,
             stop: self.stop,
         }
