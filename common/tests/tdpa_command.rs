@@ -354,8 +354,10 @@ fn the_slave_port_books_the_position_it_follows_across_a_burst() {
 
 /// A master restart mid-run (a new session): the slave's books restart with it. The old
 /// master's energy is no reserve for the new one (which starts its books at 0), the energy the
-/// slave reports goes on from where it was (never lower), and the reference does not jump
-/// (no jolt on re-engagement).
+/// slave reports goes on from where it was (never lower), and the reference does not jump.
+/// A restart with a gap (the slave goes safe, the handle moves on) engages again on the new
+/// command, the books the new session's, without a jolt: the reference moves by the engage
+/// tolerance at the hand-over and by the command's own step after it.
 #[test]
 fn a_new_master_session_restarts_the_slaves_books() {
     let (mut side, mut m, cfg) = engaged_tdpa_slave();
@@ -414,6 +416,48 @@ fn a_new_master_session_restarts_the_slaves_books() {
     assert!(
         worst_step <= bound * (1.0 + 1e-9),
         "{worst_step} m in a period"
+    );
+    // A third master, after a 0.5 s gap in which the slave went safe and the operator moved
+    // the handle on: the slave aligns to the new command and engages again on it, with its
+    // books those of the new session and no jump of the reference.
+    for _ in 0..5000 {
+        x = side.step(dt, &sensors(x), false).reference.x_m;
+    }
+    assert_ne!(side.mode(), SlaveMode::Engaged);
+    m.session = 3;
+    m.stamp.seq = 0;
+    m.theta_rad += 0.02;
+    let (mut engaged_at, mut worst_after) = (None, 0.0f64);
+    for k in 0..200_000usize {
+        if k % 10 == 0 {
+            m.theta_rad += v * 1e-3;
+            m.stamp.seq += 1;
+            m.energy_in_j = 1e-4 * k as f64;
+            side.on_master(&m);
+        }
+        let t = side.step(dt, &sensors(x), true);
+        if t.mode == SlaveMode::Engaged && engaged_at.is_none() {
+            engaged_at = Some(k);
+            let p = side.passivity();
+            assert!(p.peer_in_j() < 1.0 && p.books().out_j < 1e-3, "{p:?}");
+        }
+        if engaged_at == Some(k) {
+            // The hand-over from the aligning setpoint: within the engage tolerance.
+            let tol_m = cfg.engage.align_tolerance_um * 1e-6;
+            assert!((t.reference.x_m - x).abs() <= tol_m + bound, "tick {k}");
+        } else if engaged_at.is_some() {
+            assert_eq!(t.mode, SlaveMode::Engaged, "tick {k}");
+            worst_after = worst_after.max((t.reference.x_m - x).abs());
+        }
+        x = t.reference.x_m;
+        if engaged_at.is_some_and(|e| k > e + 5000) {
+            break;
+        }
+    }
+    assert!(engaged_at.is_some(), "never engaged again");
+    assert!(
+        worst_after <= bound * (1.0 + 1e-9),
+        "{worst_after} m in a period"
     );
 }
 
