@@ -695,9 +695,11 @@ fn adaptive_never_renders_less_than_llewellyn_needs_for_the_measured_round_trip(
 }
 
 /// `tdpa` (time-domain passivity over b̄m = 0.02) in `stiff-contact` at T1 + T2 = 1.5 s and
-/// 3 s, where the same fixed low damping alone oscillates (measured 9.7 and 12.6 µm out, back
-/// and out again): the passivity controllers keep the master from oscillating (measured 0 µm:
-/// it is pushed back once by the delayed contact force, 3.7 and 6.8 µm, and rests there),
+/// 3 s, where the same fixed low damping alone oscillates (docs/stabilisers.md: 15.3 and
+/// 23.8 µm out, back and out again): the passivity controllers keep the master from
+/// oscillating (measured 0 and 0.27 µm, `teleop sim --duration 40 --json --scenario
+/// stiff-contact --delay 0.8,0.7 --stabilizer tdpa`, and `--delay 1.5,1.5`: it is pushed back
+/// by the delayed contact force, 5.7 and 15.8 µm, and rests there),
 /// dissipating energy to do so, and the master still renders the low damping in free motion.
 #[test]
 fn tdpa_is_stable_in_stiff_contact_where_the_fixed_low_damping_diverges() {
@@ -735,8 +737,9 @@ fn tdpa_is_stable_in_stiff_contact_where_the_fixed_low_damping_diverges() {
 }
 
 /// The goal at T1 + T2 = 1.5 s, kf = 100, in `contact`: `tdpa` has at most a third of
-/// the fixed Llewellyn design's drag and force-tracking error (measured 0.196 N against
-/// 3.223 N, and 0.177 N against 2.579 N), and stays stable.
+/// the fixed Llewellyn design's drag and force-tracking error (measured 0.135 N against
+/// 3.135 N, and 0.442 N against 2.690 N, `teleop sim --duration 40 --json --stabilizer
+/// tdpa|llewellyn`), and stays stable.
 #[test]
 fn tdpa_has_a_third_of_the_llewellyn_designs_drag_and_force_error() {
     use teleop_common::stability::StabilizerKind;
