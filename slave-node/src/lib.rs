@@ -78,6 +78,10 @@ pub struct SlaveSummary {
     /// Times the stage's own loop oscillated (`engage.oscillation_*`) and the slave latched
     /// its voltage down as for an E-stop.
     pub oscillation_trips: u64,
+    /// Time the `tdpa` slave port let energy leave unpaid (its reference at the drift limit):
+    /// passivity not enforced there (s), and that energy (J).
+    pub passivity_unenforced_s: f64,
+    pub passivity_unpaid_j: f64,
     /// How the node stopped: its voltage ramped down to the amplifier's low end first, or not.
     pub stop: StopReport,
 }
@@ -571,6 +575,8 @@ impl NodeBody for SlaveBody {
             estop_reaction_late_s: self.estop_reaction_late_s,
             implausible_reference_periods: self.side.implausible_reference_periods(),
             oscillation_trips: self.side.oscillation_trips(),
+            passivity_unenforced_s: self.side.passivity_unenforced_s(),
+            passivity_unpaid_j: self.side.passivity().unpaid_j(),
             stale_releases: self.stale_releases,
             stop: self.stop,
         }
