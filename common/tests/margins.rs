@@ -144,3 +144,107 @@ fn the_linear_stage_of_issue_10_holds_with_the_built_in_start_up_model() {
     );
     assert!(m.chattering_v_per_s > 10.0 * reference.chattering_v_per_s);
 }
+
+/// Issue 30: against a wall the loop runs the contact impedance; with it the sampled loop's
+/// spectral radius stays below one from free motion up to 1e6 N/m (eight walls a decade from
+/// 1e3), with the sim driver's sensor and the udp driver's period of age, for the shipped gains
+/// and for the gains the calibration's rule derives across a family of stages. With the free
+/// impedance in contact (m̄ = 5 g, as before) it is not: |z| 1.022 at 1e5 N/m.
+#[test]
+fn the_contact_loop_is_stable_against_walls_up_to_1e6_n_per_m() {
+    use teleop_common::calibration::{gain_rule, AnalysisInputs, CalibrationParams, StageFit};
+    use teleop_common::controller::margins::{spectral_radius, wall_grid};
+    use teleop_common::hysteresis::IdentifyOptions;
+    let cfg = Config::default();
+    let worst = |law: &SlaveLaw, stage: &LinearStage| {
+        std::iter::once(0.0)
+            .chain(wall_grid(1e6))
+            .map(|k| {
+                spectral_radius(
+                    law,
+                    &LinearStage {
+                        environment_n_per_m: k,
+                        ..*stage
+                    },
+                )
+            })
+            .fold(0.0, f64::max)
+    };
+    for age in [0, 1] {
+        let rho = worst(&law(&cfg), &stage_of(&cfg, age));
+        eprintln!("shipped gains, age {age}: largest spectral radius {rho:.5}");
+        assert!(rho < 1.0, "age {age}: {rho}");
+    }
+    // The free impedance rendered in contact: the defect of issue 30.
+    let mut free_in_contact = cfg.clone();
+    free_in_contact.slave.impedance.contact_mass_kg = cfg.slave.impedance.mass_kg;
+    free_in_contact.slave.impedance.contact_damping_n_s_per_m =
+        cfg.slave.impedance.damping_n_s_per_m;
+    let at_1e5 = spectral_radius(
+        &law(&free_in_contact),
+        &LinearStage {
+            environment_n_per_m: 1e5,
+            ..stage_of(&cfg, 0)
+        },
+    );
+    assert!((at_1e5 - 1.022).abs() < 0.001, "{at_1e5}");
+    // The rule's output across stages of other resonances and damping.
+    let params = CalibrationParams::default();
+    for age in [0, 1] {
+        let inp = AnalysisInputs {
+            params: &params,
+            identify: IdentifyOptions::default(),
+            nominal_stiffness_n_per_m: cfg.slave.nominal.stiffness_n_per_m,
+            impedance: &cfg.slave.impedance,
+            control: &cfg.slave.control,
+            driver_sensor_age: age,
+        };
+        for (f, z) in [(250.0, 0.05), (325.0, 0.15), (400.0, 0.1), (550.0, 0.25)] {
+            let fit = StageFit {
+                gain_um_per_v: 1.0,
+                model_rms_pct: 0.0,
+                model_max_pct: 0.0,
+                travel_um: 100.0,
+                small_signal_gain_um_per_v: 0.8,
+                resonance_hz: f,
+                damping_ratio: z,
+                sensor_age_periods: 0,
+                resonance_spread_pct: 0.0,
+                damping_spread_pct: 0.0,
+                small_signal_gain_spread_pct: 0.0,
+                fit_pct: 100.0,
+                sensor_noise_um: 0.002,
+                confidence: 1.0,
+                points: vec![],
+            };
+            let (nominal, control, summary) = gain_rule(&inp, &fit, 1.0).unwrap();
+            let control = teleop_common::controller::SlaveControlParams {
+                perturbation_filter_hz: control.perturbation_filter_hz,
+                ..cfg.slave.control.clone()
+            };
+            let rule_law = SlaveLaw {
+                nominal: &nominal,
+                impedance: &cfg.slave.impedance,
+                control: &control,
+            };
+            let st =
+                teleop_common::calibration::identified_stage(nominal.stiffness_n_per_m, f, z, age);
+            for extra in [0, 1] {
+                let rho = worst(
+                    &rule_law,
+                    &LinearStage {
+                        sensor_age_periods: age + extra,
+                        ..st
+                    },
+                );
+                eprintln!(
+                    "rule at {f} Hz, ζ {z}, age {}: {rho:.5}, reported limit {:.2e} N/m",
+                    age + extra,
+                    summary.stable_wall_limit_n_per_m
+                );
+                assert!(rho < 1.0, "{f} Hz age {}: {rho}", age + extra);
+            }
+            assert!(summary.stable_wall_limit_n_per_m >= 1e6, "{summary:?}");
+        }
+    }
+}

@@ -254,6 +254,11 @@ fn slave_summary(s: &SlaveCalibration) -> String {
         m.resonance_margin_pct,
         m.damping_margin_pct
     );
+    let _ = writeln!(
+        out,
+        "in contact: stable against every wall up to {:.3e} N/m (with this sensor age and one period more; checked up to 1e7)",
+        m.stable_wall_limit_n_per_m
+    );
     out
 }
 

@@ -10,7 +10,7 @@ use teleop_common::stability::{
 };
 
 use teleop_common::calibration::CalibrationFile;
-use teleop_common::controller::margins::{margins, LinearStage, SlaveLaw};
+use teleop_common::controller::margins::{margins, stable_wall_limit, LinearStage, SlaveLaw};
 use teleop_common::exit::{CliError, CliResult};
 use teleop_link::node::load_config;
 
@@ -93,6 +93,13 @@ pub struct StabilityArgs {
     /// resonance and damping with k̂, its nominal plant and perturbation filter.
     #[arg(long, value_name = "CAL.json", requires = "slave")]
     pub calibration: Option<PathBuf>,
+    /// With --slave: the stage pressed on a wall of this stiffness (N/m; default 0, free
+    /// motion), as `[stiff_contact] environment_stiffness_n_per_m`: the loop the law closes in
+    /// contact, with its contact impedance ([slave.impedance] contact_mass_kg,
+    /// contact_damping_n_s_per_m) and the load cell read with the position's age. The report
+    /// also gives the stiffest wall (up to 1e7 N/m) below which every wall is stable.
+    #[arg(long, value_name = "N_PER_M", requires = "slave")]
+    pub environment_stiffness: Option<f64>,
     /// Print the result as one JSON object on stdout (progress, if any, goes to stderr).
     #[arg(long)]
     pub json: bool,
@@ -317,6 +324,23 @@ fn print_text(an: &Analysis, design: Option<f64>) {
     }
 }
 
+/// The stiffest wall `--slave` looks for (N/m).
+const WALL_LIMIT_UP_TO_N_PER_M: f64 = 1e7;
+
+fn print_wall_limits((now, aged): (f64, f64)) {
+    let say = |k: f64| {
+        if k >= WALL_LIMIT_UP_TO_N_PER_M {
+            format!("every wall up to {WALL_LIMIT_UP_TO_N_PER_M:.0e} N/m (the largest checked)")
+        } else if k == 0.0 {
+            "not even the softest wall (1e3 N/m) or free motion".to_string()
+        } else {
+            format!("every wall up to {k:.3e} N/m (eight a decade from 1e3)")
+        }
+    };
+    outln!("  stable against {}", say(now));
+    outln!("  with one more period of sensor age: {}", say(aged));
+}
+
 /// `teleop stability --slave`: the slave loop's margins on the configured stage.
 fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliResult {
     let mut cfg = cfg.clone();
@@ -344,9 +368,18 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
             "{from} {age}: at most 100 periods"
         )));
     }
+    let wall = a.environment_stiffness.unwrap_or(0.0);
+    if !(wall.is_finite() && (0.0..=1e9).contains(&wall)) {
+        return Err(CliError::bad_input(format!(
+            "--environment-stiffness {wall}: must be a wall stiffness of 0 … 1e9 N/m"
+        )));
+    }
     let st = &cfg.slave.stage;
     let stage = match &cal {
-        Some(c) => c.linear_stage(age),
+        Some(c) => LinearStage {
+            environment_n_per_m: wall,
+            ..c.linear_stage(age)
+        },
         None => LinearStage {
             mass_kg: st.mass_kg,
             damping_n_s_per_m: st.damping_n_s_per_m,
@@ -354,7 +387,7 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
             gain_ratio: 1.0,
             inverse_gain_ratio: 1.0,
             sensor_age_periods: age,
-            environment_n_per_m: 0.0,
+            environment_n_per_m: wall,
         },
     };
     let law = SlaveLaw {
@@ -363,8 +396,22 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
         control: &cfg.slave.control,
     };
     let m = margins(&law, &stage);
+    let free = LinearStage {
+        environment_n_per_m: 0.0,
+        ..stage
+    };
+    let aged = LinearStage {
+        sensor_age_periods: age + 1,
+        ..free
+    };
+    let limits = (
+        stable_wall_limit(&law, &free, WALL_LIMIT_UP_TO_N_PER_M),
+        stable_wall_limit(&law, &aged, WALL_LIMIT_UP_TO_N_PER_M),
+    );
     if a.json {
         let mut j = serde_json::to_value(&m).unwrap_or_default();
+        j["stable_wall_limit_n_per_m"] = serde_json::json!(limits.0);
+        j["stable_wall_limit_with_sensor_age_n_per_m"] = serde_json::json!(limits.1);
         if let Some(c) = &cal {
             j["small_signal_gain_ratio"] = serde_json::json!(c.margins.small_signal_gain_ratio);
         }
@@ -382,6 +429,13 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
         stage.damping_ratio(),
         age
     );
+    if wall > 0.0 {
+        let (mbar, bbar) = cfg.slave.impedance.rendered(true);
+        outln!(
+            "  in contact with a wall of {wall} N/m: the law renders m̄ {mbar} kg, b̄ {bbar} N·s/m, k̄ {} N/m",
+            cfg.slave.impedance.stiffness_n_per_m
+        );
+    }
     if let Some(c) = &cal {
         outln!(
             "  law from the calibration: m̂ {:.5} kg, b̂ {:.2} N·s/m, k̂ {} N/m, P_est filter {} Hz; the stage's small-signal gain is {:.3}x the model's mean slope",
@@ -398,6 +452,7 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
         if m.stable { "stable" } else { "UNSTABLE" }
     );
     if !m.stable {
+        print_wall_limits(limits);
         // The margins are measured from a stable nominal; an unstable one has none.
         outln!("  no margins: the loop is unstable at the nominal gain itself");
         return verdict(false, "the slave loop is unstable at the nominal gain");
@@ -421,5 +476,6 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
     } else {
         outln!("  one more period of sensor age: UNSTABLE");
     }
+    print_wall_limits(limits);
     Ok(())
 }

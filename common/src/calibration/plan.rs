@@ -47,6 +47,9 @@ pub struct CalibrationParams {
     /// from `required_gain_low` to `required_gain_high` × the model's mean slope).
     pub required_gain_low: f64,
     pub required_gain_high: f64,
+    /// … and for walls up to this stiffness (N/m), in contact (the law's contact impedance),
+    /// with the driver's and the rig's sensor age and one period more.
+    pub required_wall_stiffness_n_per_m: f64,
     /// `[calibration.master]`: the master device's experiment (`teleop calibrate --role
     /// master`).
     pub master: MasterCalibrationParams,
@@ -73,6 +76,7 @@ impl Default for CalibrationParams {
             mass_fraction: 0.5,
             required_gain_low: 0.5,
             required_gain_high: 2.0,
+            required_wall_stiffness_n_per_m: 1.0e6,
             master: MasterCalibrationParams::default(),
         }
     }
@@ -90,6 +94,10 @@ impl CalibrationParams {
             ("mass_fraction", self.mass_fraction),
             ("required_gain_low", self.required_gain_low),
             ("required_gain_high", self.required_gain_high),
+            (
+                "required_wall_stiffness_n_per_m",
+                self.required_wall_stiffness_n_per_m,
+            ),
         ])?;
         checks::non_negative(&[
             ("settle_s", self.settle_s),

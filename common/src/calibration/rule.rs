@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use super::fit::StageFit;
 use super::plan::CalibrationParams;
-use crate::controller::margins::{margins, LinearStage, SlaveLaw};
+use crate::controller::margins::{margins, stable_wall_limit, LinearStage, SlaveLaw};
 use crate::controller::{SlaveControlParams, SlaveImpedance, SlaveNominal};
 use crate::hysteresis::IdentifyOptions;
 
@@ -25,6 +25,10 @@ pub struct MarginSummary {
     /// The stage's small-signal gain over the model's mean slope: where the loop sits inside
     /// the gain interval.
     pub small_signal_gain_ratio: f64,
+    /// The stiffest wall (N/m, up to 1e7) below which every wall leaves the loop stable in
+    /// contact, with this sensor age and one period more (0 in files from before it existed).
+    #[serde(default)]
+    pub stable_wall_limit_n_per_m: f64,
 }
 
 /// The controller settings the rule derived (the rest of `[slave.control]` stays).
@@ -74,6 +78,9 @@ pub fn identified_stage(k: f64, resonance_hz: f64, zeta: f64, age: usize) -> Lin
     }
 }
 
+/// The stiffest wall the rule reports (N/m).
+pub const WALL_LIMIT_UP_TO_N_PER_M: f64 = 1e7;
+
 /// The perturbation-filter cut-offs the rule tries, highest (fastest estimate) first (Hz).
 pub const FILTER_CANDIDATES_HZ: [f64; 5] = [150.0, 120.0, 100.0, 75.0, 50.0];
 
@@ -84,7 +91,9 @@ pub const FILTER_CANDIDATES_HZ: [f64; 5] = [150.0, 120.0, 100.0, 75.0, 50.0];
 /// fractions down to a fifth of the configured one) whose sampled loop, at the calibrated
 /// stage with the driver's and the rig's sensor age, is stable for true gains over
 /// `required_gain_low … required_gain_high` × the model's mean slope and for the stage's
-/// measured small-signal gain.
+/// measured small-signal gain, and, in contact (`[slave.impedance]`'s contact impedance),
+/// against every wall up to `required_wall_stiffness_n_per_m` with that sensor age and one
+/// period more.
 pub fn gain_rule(
     inp: &AnalysisInputs,
     stage: &StageFit,
@@ -113,11 +122,20 @@ pub fn gain_rule(
                 control: &control,
             };
             let m = margins(&law, &st);
-            if m.stable
+            if !(m.stable
                 && m.gain_margin_low <= p.required_gain_low
                 && m.gain_margin_high >= p.required_gain_high
-                && (m.gain_margin_low..=m.gain_margin_high).contains(&ratio)
+                && (m.gain_margin_low..=m.gain_margin_high).contains(&ratio))
             {
+                continue;
+            }
+            let aged = LinearStage {
+                sensor_age_periods: age + 1,
+                ..st
+            };
+            let walls = stable_wall_limit(&law, &st, WALL_LIMIT_UP_TO_N_PER_M)
+                .min(stable_wall_limit(&law, &aged, WALL_LIMIT_UP_TO_N_PER_M));
+            if walls >= p.required_wall_stiffness_n_per_m * (1.0 - 1e-9) {
                 return Ok((
                     nominal,
                     CalibratedControl {
@@ -132,6 +150,7 @@ pub fn gain_rule(
                         damping_margin_pct: m.damping_margin_pct,
                         stable_with_sensor_age: m.stable_with_sensor_age,
                         small_signal_gain_ratio: ratio,
+                        stable_wall_limit_n_per_m: walls,
                     },
                 ));
             }
@@ -145,8 +164,8 @@ pub fn gain_rule(
         ""
     };
     Err(CalibrationError::Rule(format!(
-        "no nominal mass and perturbation filter keep the loop stable over {}x … {}x of the gain on a stage at {:.0} Hz, ζ {:.3}, sensor age {age}{overdamped}",
-        p.required_gain_low, p.required_gain_high, stage.resonance_hz, stage.damping_ratio
+        "no nominal mass and perturbation filter keep the loop stable over {}x … {}x of the gain and against walls up to {:.0e} N/m on a stage at {:.0} Hz, ζ {:.3}, sensor age {age}{overdamped}",
+        p.required_gain_low, p.required_gain_high, p.required_wall_stiffness_n_per_m, stage.resonance_hz, stage.damping_ratio
     )))
 }
 
@@ -189,6 +208,7 @@ mod tests {
                 m.gain_margin_low <= 0.5 && m.gain_margin_high >= 2.0,
                 "{f} Hz: {m:?}"
             );
+            assert!(m.stable_wall_limit_n_per_m >= 1e6, "{f} Hz: {m:?}");
         }
     }
 }

@@ -8,6 +8,11 @@
 //! spectral radius below one. The margins are how far `r`, the resonance and the damping can
 //! move before that fails.
 //!
+//! Against an environment spring (`LinearStage::environment_n_per_m` > 0) the law is the one
+//! the controller runs in contact: it renders `[slave.impedance] contact_mass_kg` and
+//! `contact_damping_n_s_per_m` in place of `m̄, b̄` (`SlaveImpedance::rendered`), the load cell
+//! reading the wall's force `k_e x` with the position's age.
+//!
 //! The amplifier clamp and the inverse's changing slope along a hysteresis loop are gain
 //! changes inside the loop: the clamp lowers the incremental gain (toward 0), the loop's
 //! branches move it between the inverse's slopes, so the gain interval is what covers them.
@@ -142,6 +147,7 @@ impl Step {
         let c = law.control;
         let dt = 1.0 / c.rate_hz;
         let (phi, gam) = plant_map(st, dt);
+        let (mbar, bbar) = law.impedance.rendered(st.environment_n_per_m > 0.0);
         Step {
             dt,
             phi,
@@ -156,8 +162,8 @@ impl Step {
             m: law.nominal.mass_kg,
             b: law.nominal.damping_n_s_per_m,
             k: law.nominal.stiffness_n_per_m,
-            mbar: law.impedance.mass_kg,
-            bbar: law.impedance.damping_n_s_per_m,
+            mbar,
+            bbar,
             kbar: law.impedance.stiffness_n_per_m,
             lambda_plus: c.lambda_n_s_per_m + c.gamma_n / c.boundary_layer_m_s,
             p_est_on: c.perturbation_estimation,
@@ -235,6 +241,39 @@ fn plant_map(st: &LinearStage, dt: f64) -> ([[f64; 2]; 2], [f64; 2]) {
         [[e[(0, 0)], e[(0, 1)]], [e[(1, 0)], e[(1, 1)]]],
         [e[(0, 2)], e[(1, 2)]],
     )
+}
+
+/// The walls [`stable_wall_limit`] checks: 1e3 N/m up to its limit, eight a decade.
+pub fn wall_grid(up_to_n_per_m: f64) -> impl Iterator<Item = f64> {
+    (0..)
+        .map(|i| 1e3 * 10f64.powf(i as f64 / 8.0))
+        .take_while(move |k| *k <= up_to_n_per_m * (1.0 + 1e-9))
+}
+
+/// The stiffest wall of [`wall_grid`]`(up_to_n_per_m)` up to which every wall of the grid
+/// (and free motion) leaves the loop at `stage` (its sensor age, gain ratios as given) stable;
+/// 0 when even free motion or the softest wall does not.
+pub fn stable_wall_limit(law: &SlaveLaw, stage: &LinearStage, up_to_n_per_m: f64) -> f64 {
+    let at = |k: f64| {
+        spectral_radius(
+            law,
+            &LinearStage {
+                environment_n_per_m: k,
+                ..*stage
+            },
+        ) < 1.0
+    };
+    if !at(0.0) {
+        return 0.0;
+    }
+    let mut good = 0.0;
+    for k in wall_grid(up_to_n_per_m) {
+        if !at(k) {
+            break;
+        }
+        good = k;
+    }
+    good
 }
 
 /// The loop's robustness figures at a nominal stage.

@@ -53,12 +53,24 @@ impl SlaveNominal {
 }
 
 /// Desired slave impedance (26): `m̄ ẍ̃ + b̄ ẋ̃ + k̄ x̃ = −F_e`, `x̃ = x_s − k_p θ_m^d`.
+///
+/// In contact (the measured force past `slave.control.contact_on_force_n`) the law renders
+/// `contact_mass_kg` and `contact_damping_n_s_per_m` in place of `m̄, b̄`, with the same `k̄`
+/// (so the static force against the command, `F_e = −k̄ x̃`, is the same): the free-motion
+/// `m̄` of 5 g asks the sampled loop for a force feedback of gain `m̂/m̄` = 6 through the wall,
+/// and a contact mode at `√(k_e/m̄)` (712 Hz at 1e5 N/m, 2.25 kHz at 1e6) that a 10 kHz loop
+/// whose perturbation estimate is filtered at 150 Hz cannot render: that loop is unstable
+/// above ≈ 70 kN/m (`teleop stability --slave --environment-stiffness`, docs/stability.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SlaveImpedance {
     pub mass_kg: f64,
     pub damping_n_s_per_m: f64,
     pub stiffness_n_per_m: f64,
+    /// `m̄` in contact (kg): the stage's own mass, so the law no longer makes it look lighter.
+    pub contact_mass_kg: f64,
+    /// `b̄` in contact (N·s/m): damps the contact mode (ζ ≈ 0.25 at 1e6 N/m with 0.06 kg).
+    pub contact_damping_n_s_per_m: f64,
 }
 
 impl Default for SlaveImpedance {
@@ -67,17 +79,32 @@ impl Default for SlaveImpedance {
             mass_kg: 0.005,
             damping_n_s_per_m: 15.0,
             stiffness_n_per_m: 200.0,
+            contact_mass_kg: 0.06,
+            contact_damping_n_s_per_m: 120.0,
         }
     }
 }
 
 impl SlaveImpedance {
     pub fn validate(&self) -> Result<(), String> {
-        checks::positive(&[("mass_kg", self.mass_kg)])?;
+        checks::positive(&[
+            ("mass_kg", self.mass_kg),
+            ("contact_mass_kg", self.contact_mass_kg),
+        ])?;
         checks::non_negative(&[
             ("damping_n_s_per_m", self.damping_n_s_per_m),
             ("stiffness_n_per_m", self.stiffness_n_per_m),
+            ("contact_damping_n_s_per_m", self.contact_damping_n_s_per_m),
         ])
+    }
+
+    /// `(m̄, b̄)` as the law renders them, in contact or not.
+    pub fn rendered(&self, in_contact: bool) -> (f64, f64) {
+        if in_contact {
+            (self.contact_mass_kg, self.contact_damping_n_s_per_m)
+        } else {
+            (self.mass_kg, self.damping_n_s_per_m)
+        }
     }
 }
 
@@ -122,6 +149,16 @@ pub struct SlaveControlParams {
     pub perturbation_estimation: bool,
     /// Voltage slew limit in the safe state (V/s).
     pub safe_slew_v_per_s: f64,
+    /// The law renders the contact impedance once the measured force exceeds this (N): five
+    /// standard deviations of the simulated load cell's noise.
+    pub contact_on_force_n: f64,
+    /// … and the free one again once the force has stayed below this (N), with the stage more
+    /// than `contact_margin_um` short of where it last made contact, for `contact_release_s`.
+    /// Within that margin of the wall it stays in contact even at no force, so a stage held
+    /// lightly at a stiff wall (where the free impedance is unstable) does not toggle.
+    pub contact_off_force_n: f64,
+    pub contact_margin_um: f64,
+    pub contact_release_s: f64,
 }
 
 impl Default for SlaveControlParams {
@@ -139,6 +176,10 @@ impl Default for SlaveControlParams {
             inverse_bandwidth_hz: 20.0,
             perturbation_estimation: true,
             safe_slew_v_per_s: 200.0,
+            contact_on_force_n: 5.0e-4,
+            contact_off_force_n: 2.0e-4,
+            contact_margin_um: 1.0,
+            contact_release_s: 0.02,
         }
     }
 }
@@ -152,12 +193,23 @@ impl SlaveControlParams {
             ("velocity_filter_hz", self.velocity_filter_hz),
             ("acceleration_filter_hz", self.acceleration_filter_hz),
             ("safe_slew_v_per_s", self.safe_slew_v_per_s),
+            ("contact_on_force_n", self.contact_on_force_n),
         ])?;
         checks::non_negative(&[
             ("gamma_n", self.gamma_n),
             ("lambda_n_s_per_m", self.lambda_n_s_per_m),
             ("inverse_bandwidth_hz", self.inverse_bandwidth_hz),
-        ])
+            ("contact_off_force_n", self.contact_off_force_n),
+            ("contact_margin_um", self.contact_margin_um),
+            ("contact_release_s", self.contact_release_s),
+        ])?;
+        if self.contact_off_force_n >= self.contact_on_force_n {
+            return Err(format!(
+                "contact_off_force_n = {} must be below contact_on_force_n = {}",
+                self.contact_off_force_n, self.contact_on_force_n
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -181,6 +233,16 @@ pub struct SlaveController {
     per_mass: f64,
     per_phi: f64,
     um_per_n: f64,
+    /// The contact detector: whether the contact impedance is rendered, its thresholds, the
+    /// position where the stage last made contact (m; infinite before the first), and how long
+    /// the release's conditions have held (s).
+    in_contact: bool,
+    contact_on_n: f64,
+    contact_off_n: f64,
+    contact_margin_m: f64,
+    contact_at_m: f64,
+    release_s: f64,
+    below_off_s: f64,
 }
 
 /// Measurements and reference for one step (SI).
@@ -233,8 +295,50 @@ impl SlaveController {
             per_mass: 1.0 / imp.mass_kg,
             per_phi: 1.0 / c.boundary_layer_m_s,
             um_per_n: 1e6 / nominal.stiffness_n_per_m,
+            in_contact: false,
+            contact_on_n: c.contact_on_force_n,
+            contact_off_n: c.contact_off_force_n,
+            contact_margin_m: c.contact_margin_um * 1e-6,
+            contact_at_m: f64::INFINITY,
+            release_s: c.contact_release_s,
+            below_off_s: 0.0,
             nominal,
             imp,
+        }
+    }
+
+    /// Whether the law renders the contact impedance now.
+    pub fn in_contact(&self) -> bool {
+        self.in_contact
+    }
+
+    /// The contact detector's step on the measured force; on a change of the rendered
+    /// `m̄, b̄` the integral is re-based so that `S` is continuous (no jump in the command).
+    #[inline]
+    fn update_contact(&mut self, f_e_n: f64, x_m: f64, x_err: f64, dt_s: f64) {
+        let was = self.in_contact;
+        if f_e_n > self.contact_on_n {
+            if !was || x_m < self.contact_at_m {
+                self.contact_at_m = x_m;
+            }
+            self.in_contact = true;
+            self.below_off_s = 0.0;
+        } else if self.in_contact {
+            if f_e_n < self.contact_off_n && x_m < self.contact_at_m - self.contact_margin_m {
+                self.below_off_s += dt_s;
+                if self.below_off_s >= self.release_s {
+                    self.in_contact = false;
+                }
+            } else {
+                self.below_off_s = 0.0;
+            }
+        }
+        if was != self.in_contact {
+            let (m_old, b_old) = self.imp.rendered(was);
+            let (m_new, b_new) = self.imp.rendered(self.in_contact);
+            let q = (b_old * x_err + self.integral) / m_old;
+            self.integral = m_new * q - b_new * x_err;
+            self.per_mass = 1.0 / m_new;
         }
     }
 
@@ -243,7 +347,8 @@ impl SlaveController {
     pub fn align_surface(&mut self, x_m: f64, reference: &SlaveReference) {
         let x_err = x_m - reference.x_m;
         let v_err = self.velocity.value() - reference.v_m_s;
-        self.integral = -self.imp.mass_kg * v_err - self.imp.damping_n_s_per_m * x_err;
+        let (mbar, bbar) = self.imp.rendered(self.in_contact);
+        self.integral = -mbar * v_err - bbar * x_err;
     }
 
     /// Restarts the velocity and acceleration estimates at `x_m` (after the sensor was lost:
@@ -289,13 +394,15 @@ impl SlaveController {
             self.nominal.damping_n_s_per_m,
             self.nominal.stiffness_n_per_m,
         );
-        let (bb, kb) = (self.imp.damping_n_s_per_m, self.imp.stiffness_n_per_m);
         let x = i.x_m;
         let xdot = self.velocity.update(x, dt_s);
         let xddot = self.acceleration.update(xdot, dt_s);
         let r = &i.reference;
         let x_err = x - r.x_m;
         let v_err = xdot - r.v_m_s;
+        self.update_contact(i.f_e_n, x, x_err, dt_s);
+        let bb = self.imp.rendered(self.in_contact).1;
+        let kb = self.imp.stiffness_n_per_m;
 
         // P_est with the force the model says the previous voltage produced: k H_x(v(t − δ)).
         // Sums add the filtered derivatives last: they end the loop's critical path.
