@@ -90,8 +90,9 @@ fn nominal_hysteresis() -> ModifiedPi {
 }
 
 /// Slave law on its nominal plant (6) with the model's own hysteresis and no noise: the
-/// position error follows the desired impedance (26) driven by the same environment force, and
-/// the sliding variable stays inside its boundary layer.
+/// position error follows the desired impedance (26) driven by the same environment force (the
+/// contact impedance, `[slave.impedance] contact_*`, once the force exceeds
+/// `contact_on_force_n`), and the sliding variable stays inside its boundary layer.
 #[test]
 fn slave_closed_loop_matches_the_desired_impedance_inside_the_boundary_layer() {
     let cfg = Config::default();
@@ -143,8 +144,9 @@ fn slave_closed_loop_matches_the_desired_impedance_inside_the_boundary_layer() {
             let acc = (drive - b * v - k * x - f_e) / m;
             v += acc * h;
             x += v * h;
-            let acc_d =
-                (-f_e - imp.damping_n_s_per_m * de_d - imp.stiffness_n_per_m * e_d) / imp.mass_kg;
+            // The impedance the law renders now: the contact one once it sees the force.
+            let (mbar, bbar) = imp.rendered(ctrl.in_contact());
+            let acc_d = (-f_e - bbar * de_d - imp.stiffness_n_per_m * e_d) / mbar;
             de_d += acc_d * h;
             e_d += de_d * h;
         }
@@ -236,8 +238,9 @@ fn perturbed_closed_loop(plant: (f64, f64, f64, f64), p_est_on: bool) -> (f64, f
             let acc = (k * gain * h_applied - b * v - k * x - f_e) / m;
             v += acc * h;
             x += v * h;
-            let acc_d =
-                (-f_e - imp.damping_n_s_per_m * de_d - imp.stiffness_n_per_m * e_d) / imp.mass_kg;
+            // The impedance the law renders now: the contact one once it sees the force.
+            let (mbar, bbar) = imp.rendered(ctrl.in_contact());
+            let acc_d = (-f_e - bbar * de_d - imp.stiffness_n_per_m * e_d) / mbar;
             de_d += acc_d * h;
             e_d += de_d * h;
         }

@@ -98,7 +98,12 @@ pub struct StabilityArgs {
     /// contact, with its contact impedance ([slave.impedance] contact_mass_kg,
     /// contact_damping_n_s_per_m) and the load cell read with the position's age. The report
     /// also gives the stiffest wall (up to 1e7 N/m) below which every wall is stable.
-    #[arg(long, value_name = "N_PER_M", requires = "slave")]
+    #[arg(
+        long,
+        value_name = "N_PER_M",
+        requires = "slave",
+        allow_negative_numbers = true
+    )]
     pub environment_stiffness: Option<f64>,
     /// Print the result as one JSON object on stdout (progress, if any, goes to stderr).
     #[arg(long)]
