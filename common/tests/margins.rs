@@ -248,3 +248,43 @@ fn the_contact_loop_is_stable_against_walls_up_to_1e6_n_per_m() {
         }
     }
 }
+
+/// The contact detector renders the paper's free impedance against a wall it judged soft
+/// (`contact_soft_wall_n_per_m`), which it can for walls up to `soft_wall_bound_n_per_m`
+/// (10 kN/m with the shipped settings): the free impedance must be stable against all of
+/// those, the contact task's 300 N/m cantilever among them, with and without the udp driver's
+/// period of sensor age, with room to spare (the free impedance against a wall is a force
+/// feedback of gain m̂/m̄ that fails somewhere above, ≈ 34 kN/m with sensor age).
+#[test]
+fn the_free_impedance_is_stable_against_every_wall_the_detector_can_judge_soft() {
+    use teleop_common::controller::margins::spectral_radius_rendering;
+    let cfg = Config::default();
+    let bound = cfg.slave.control.soft_wall_bound_n_per_m();
+    assert!(bound >= 5e3, "{bound}");
+    for age in [0, 1, 2] {
+        let at = |k: f64| {
+            spectral_radius_rendering(
+                &law(&cfg),
+                &LinearStage {
+                    environment_n_per_m: k,
+                    ..stage_of(&cfg, age)
+                },
+                false,
+            )
+        };
+        // The stiffest wall (1 % steps) the free impedance holds.
+        let mut limit = bound;
+        while at(limit * 1.01) < 1.0 && limit < 1e7 {
+            limit *= 1.01;
+        }
+        eprintln!(
+            "age {age}: free impedance stable against walls up to {limit:.3e} N/m; the detector may render it up to {bound:.3e}; 300 N/m: {:.6}",
+            at(300.0)
+        );
+        for k in [300.0, 1e3, 3e3, bound] {
+            assert!(at(k) < 1.0, "age {age}, wall {k}: {}", at(k));
+        }
+        // Twice the bound (the udp driver's age and one period more included).
+        assert!(limit >= 2.0 * bound, "age {age}: {limit} against {bound}");
+    }
+}

@@ -11,6 +11,7 @@
 use rayon::prelude::*;
 use teleop_common::config::Config;
 use teleop_common::controller::FeedforwardModel;
+use teleop_common::engage::SlaveMode;
 use teleop_common::plant::Scenario;
 use teleop_common::recording::SlaveRecord;
 use teleop_common::sim::{self, SimOptions};
@@ -163,4 +164,85 @@ fn stiff_walls_up_to_1e6_n_per_m_hold_quietly_under_every_stabiliser_and_sensor_
         }
     }
     assert!(failures.is_empty(), "noisy holds:\n{}", failures.join("\n"));
+}
+
+/// The stage's error against the command as it arrived (µm RMS) over the engaged rows where
+/// both are short of the wall by `clear_um` (free motion), and the number of such rows.
+fn free_phase_rmse_um(rows: &[SlaveRecord], wall_um: f64, clear_um: f64) -> (f64, usize) {
+    let engaged = SlaveMode::Engaged.code();
+    let (mut sum2, mut n) = (0.0, 0usize);
+    for r in rows {
+        if r.mode == engaged
+            && r.x_cmd_um.is_finite()
+            && r.x_cmd_um < wall_um - clear_um
+            && r.x_s_um < wall_um - clear_um
+        {
+            sum2 += (r.x_s_um - r.x_cmd_um).powi(2);
+            n += 1;
+        }
+    }
+    ((sum2 / n.max(1) as f64).sqrt(), n)
+}
+
+/// The paper's contact task (a 300 N/m cantilever) keeps its free-phase tracking: the contact
+/// detector judges the cantilever soft and renders the paper's free impedance on it, so the
+/// stage unloads as fast as before the contact impedance existed. Rendering the contact
+/// impedance on it (the detector's probe made longer than the task's travel) makes the
+/// position error relax with b̄/(k̄ + k_e) = 0.24 s instead of 0.03 s: the stage lags as it
+/// unloads and the lag carries into the free phase (`teleop sim --scenario contact --json`,
+/// `position_rmse_free_um`: 0.077–0.078 µm over seeds 1–3 with the old law and with this one,
+/// 1.22 µm with the contact impedance on the cantilever). This test's own figure (engaged rows
+/// 1 µm clear of the wall): 0.026–0.027 µm with the detector, 0.38–0.61 µm without (seeds 1–2).
+#[test]
+fn the_contact_task_on_a_soft_cantilever_tracks_its_free_phase_as_with_the_free_impedance() {
+    let base = Config::default();
+    let (model, linear) = startup_model(&base.slave.stage, &base.identification).unwrap();
+    let cases: Vec<(u64, bool)> = [1, 2]
+        .iter()
+        .flat_map(|&s| [(s, true), (s, false)])
+        .collect();
+    let results: Vec<_> = cases
+        .par_iter()
+        .map(|&(seed, detector)| {
+            let mut cfg = base.clone();
+            if !detector {
+                cfg.slave.control.contact_probe_um = 1e3;
+            }
+            let opts = SimOptions {
+                scenario: Scenario::Contact,
+                seed,
+                ..SimOptions::default()
+            };
+            let ff = FeedforwardModel::select(cfg.slave.control.feedforward, &model, &linear);
+            let out = sim::run(&cfg, ff, &opts).unwrap();
+            let (rmse, rows) =
+                free_phase_rmse_um(&out.slave, cfg.environment.contact_position_um, 1.0);
+            (seed, detector, rmse, rows, out.metrics.stable)
+        })
+        .collect();
+    for (seed, detector, rmse, rows, stable) in &results {
+        eprintln!(
+            "seed {seed}, soft-wall detector {detector}: free-phase RMSE {rmse:.4} um over {rows} rows, stable {stable}"
+        );
+        assert!(
+            *stable && *rows > 1000,
+            "seed {seed} {detector}: {rows} rows"
+        );
+    }
+    for seed in [1, 2] {
+        let of = |d: bool| {
+            results
+                .iter()
+                .find(|r| r.0 == seed && r.1 == d)
+                .map(|r| r.2)
+                .unwrap()
+        };
+        let (with, without) = (of(true), of(false));
+        // 1.5× the largest measured with the free impedance on the cantilever.
+        assert!(with < 0.04, "seed {seed}: {with} um");
+        assert!(
+            without > 5.0 * with,
+            "seed {seed}: {without} against {with}"
+        );
+    }
 }

@@ -436,9 +436,17 @@ fn slave_margins(cfg: &teleop_common::config::Config, a: &StabilityArgs) -> CliR
     );
     if wall > 0.0 {
         let (mbar, bbar) = cfg.slave.impedance.rendered(true);
+        let bound = cfg.slave.control.soft_wall_bound_n_per_m();
         outln!(
-            "  in contact with a wall of {wall} N/m: the law renders m̄ {mbar} kg, b̄ {bbar} N·s/m, k̄ {} N/m",
-            cfg.slave.impedance.stiffness_n_per_m
+            "  in contact with a wall of {wall} N/m: the law renders m̄ {mbar} kg, b̄ {bbar} N·s/m, k̄ {} N/m{}",
+            cfg.slave.impedance.stiffness_n_per_m,
+            if wall <= bound {
+                format!(
+                    ", or the free m̄, b̄ once it judged the wall soft (it can up to {bound:.0} N/m): the radius is the larger"
+                )
+            } else {
+                String::new()
+            }
         );
     }
     if let Some(c) = &cal {

@@ -9,9 +9,12 @@
 //! move before that fails.
 //!
 //! Against an environment spring (`LinearStage::environment_n_per_m` > 0) the law is the one
-//! the controller runs in contact: it renders `[slave.impedance] contact_mass_kg` and
-//! `contact_damping_n_s_per_m` in place of `m̄, b̄` (`SlaveImpedance::rendered`), the load cell
-//! reading the wall's force `k_e x` with the position's age.
+//! the controller runs in contact, the load cell reading the wall's force `k_e x` with the
+//! position's age: it renders `[slave.impedance] contact_mass_kg` and
+//! `contact_damping_n_s_per_m` in place of `m̄, b̄` (`SlaveImpedance::rendered`) from the
+//! contact on, and the free `m̄, b̄` again once its detector judged the wall soft, which it
+//! can for walls up to `SlaveControlParams::soft_wall_bound_n_per_m`. Against those walls
+//! both laws must be stable, and the spectral radius is the larger of the two.
 //!
 //! The amplifier clamp and the inverse's changing slope along a hysteresis loop are gain
 //! changes inside the loop: the clamp lowers the incremental gain (toward 0), the loop's
@@ -80,8 +83,22 @@ pub struct SlaveLaw<'a> {
 }
 
 /// Spectral radius of the closed loop's one-period transition matrix (< 1: stable).
+/// Against a wall, the larger of the two impedances' when the controller may render either.
 pub fn spectral_radius(law: &SlaveLaw, stage: &LinearStage) -> f64 {
-    let a = transition(law, stage);
+    let ke = stage.environment_n_per_m;
+    let mut rho: f64 = 0.0;
+    if ke > 0.0 {
+        rho = rho.max(spectral_radius_rendering(law, stage, true));
+    }
+    if ke <= law.control.soft_wall_bound_n_per_m() {
+        rho = rho.max(spectral_radius_rendering(law, stage, false));
+    }
+    rho
+}
+
+/// Spectral radius with the contact impedance rendered (`contact`) or the free one.
+pub fn spectral_radius_rendering(law: &SlaveLaw, stage: &LinearStage, contact: bool) -> f64 {
+    let a = transition(law, stage, contact);
     a.complex_eigenvalues()
         .iter()
         .map(|z| z.norm())
@@ -89,10 +106,10 @@ pub fn spectral_radius(law: &SlaveLaw, stage: &LinearStage) -> f64 {
 }
 
 /// Builds the transition matrix by stepping the linear loop from each unit state.
-fn transition(law: &SlaveLaw, stage: &LinearStage) -> DMatrix<f64> {
+fn transition(law: &SlaveLaw, stage: &LinearStage, contact: bool) -> DMatrix<f64> {
     let n = STATES + stage.sensor_age_periods;
     let mut a = DMatrix::zeros(n, n);
-    let step = Step::new(law, stage);
+    let step = Step::new(law, stage, contact);
     let mut x = vec![0.0; n];
     let mut y = vec![0.0; n];
     for j in 0..n {
@@ -143,11 +160,11 @@ fn keep(cutoff_hz: f64, dt: f64) -> f64 {
 }
 
 impl Step {
-    fn new(law: &SlaveLaw, st: &LinearStage) -> Step {
+    fn new(law: &SlaveLaw, st: &LinearStage, contact: bool) -> Step {
         let c = law.control;
         let dt = 1.0 / c.rate_hz;
         let (phi, gam) = plant_map(st, dt);
-        let (mbar, bbar) = law.impedance.rendered(st.environment_n_per_m > 0.0);
+        let (mbar, bbar) = law.impedance.rendered(contact);
         Step {
             dt,
             phi,

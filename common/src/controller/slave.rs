@@ -159,6 +159,14 @@ pub struct SlaveControlParams {
     pub contact_off_force_n: f64,
     pub contact_margin_um: f64,
     pub contact_release_s: f64,
+    /// The wall's stiffness is judged online from the force's rise against the stage's travel
+    /// since the contact was made: once the stage has pressed `contact_probe_um` past that
+    /// point and the force rose less than `contact_soft_wall_n_per_m` × its travel, the wall
+    /// is soft (a cantilever, a cell) and the law renders the free impedance again until the
+    /// contact is released: against a soft wall the free impedance is stable, and the contact
+    /// damping would slow the position error's relaxation (`b̄/(k̄ + k_e)`, 0.24 s at 300 N/m).
+    pub contact_soft_wall_n_per_m: f64,
+    pub contact_probe_um: f64,
 }
 
 impl Default for SlaveControlParams {
@@ -180,6 +188,8 @@ impl Default for SlaveControlParams {
             contact_off_force_n: 2.0e-4,
             contact_margin_um: 1.0,
             contact_release_s: 0.02,
+            contact_soft_wall_n_per_m: 5000.0,
+            contact_probe_um: 0.2,
         }
     }
 }
@@ -194,6 +204,7 @@ impl SlaveControlParams {
             ("acceleration_filter_hz", self.acceleration_filter_hz),
             ("safe_slew_v_per_s", self.safe_slew_v_per_s),
             ("contact_on_force_n", self.contact_on_force_n),
+            ("contact_probe_um", self.contact_probe_um),
         ])?;
         checks::non_negative(&[
             ("gamma_n", self.gamma_n),
@@ -202,6 +213,7 @@ impl SlaveControlParams {
             ("contact_off_force_n", self.contact_off_force_n),
             ("contact_margin_um", self.contact_margin_um),
             ("contact_release_s", self.contact_release_s),
+            ("contact_soft_wall_n_per_m", self.contact_soft_wall_n_per_m),
         ])?;
         if self.contact_off_force_n >= self.contact_on_force_n {
             return Err(format!(
@@ -210,6 +222,15 @@ impl SlaveControlParams {
             ));
         }
         Ok(())
+    }
+
+    /// The stiffest wall the contact detector can judge soft (N/m), against which the law may
+    /// render the free impedance: `contact_soft_wall_n_per_m` plus what the load cell's noise
+    /// can hide over the probe's travel (two readings, each within `contact_on_force_n`, the
+    /// noise's 5σ).
+    pub fn soft_wall_bound_n_per_m(&self) -> f64 {
+        self.contact_soft_wall_n_per_m
+            + 2.0 * self.contact_on_force_n / (self.contact_probe_um * 1e-6)
     }
 }
 
@@ -233,10 +254,15 @@ pub struct SlaveController {
     per_mass: f64,
     per_phi: f64,
     um_per_n: f64,
-    /// The contact detector: whether the contact impedance is rendered, its thresholds, the
-    /// position where the stage last made contact (m; infinite before the first), and how long
-    /// the release's conditions have held (s).
+    /// The contact detector: whether the stage is in contact, whether the wall was judged soft
+    /// (then the free impedance is rendered in contact too), its thresholds, the position where
+    /// the stage last made contact (m; infinite before the first) and the force read there
+    /// (N), and how long the release's conditions have held (s).
     in_contact: bool,
+    soft_wall: bool,
+    soft_wall_n_per_m: f64,
+    probe_m: f64,
+    contact_at_n: f64,
     contact_on_n: f64,
     contact_off_n: f64,
     contact_margin_m: f64,
@@ -296,6 +322,10 @@ impl SlaveController {
             per_phi: 1.0 / c.boundary_layer_m_s,
             um_per_n: 1e6 / nominal.stiffness_n_per_m,
             in_contact: false,
+            soft_wall: false,
+            soft_wall_n_per_m: c.contact_soft_wall_n_per_m,
+            probe_m: c.contact_probe_um * 1e-6,
+            contact_at_n: 0.0,
             contact_on_n: c.contact_on_force_n,
             contact_off_n: c.contact_off_force_n,
             contact_margin_m: c.contact_margin_um * 1e-6,
@@ -309,17 +339,23 @@ impl SlaveController {
 
     /// Whether the law renders the contact impedance now.
     pub fn in_contact(&self) -> bool {
-        self.in_contact
+        self.renders_contact()
+    }
+
+    #[inline]
+    fn renders_contact(&self) -> bool {
+        self.in_contact && !self.soft_wall
     }
 
     /// The contact detector's step on the measured force; on a change of the rendered
     /// `m̄, b̄` the integral is re-based so that `S` is continuous (no jump in the command).
     #[inline]
     fn update_contact(&mut self, f_e_n: f64, x_m: f64, x_err: f64, dt_s: f64) {
-        let was = self.in_contact;
+        let was = self.renders_contact();
         if f_e_n > self.contact_on_n {
-            if !was || x_m < self.contact_at_m {
+            if !self.in_contact || x_m < self.contact_at_m {
                 self.contact_at_m = x_m;
+                self.contact_at_n = f_e_n;
             }
             self.in_contact = true;
             self.below_off_s = 0.0;
@@ -328,14 +364,21 @@ impl SlaveController {
                 self.below_off_s += dt_s;
                 if self.below_off_s >= self.release_s {
                     self.in_contact = false;
+                    self.soft_wall = false;
                 }
             } else {
                 self.below_off_s = 0.0;
             }
         }
-        if was != self.in_contact {
+        if self.in_contact && !self.soft_wall {
+            let travel_m = x_m - self.contact_at_m;
+            self.soft_wall = travel_m > self.probe_m
+                && f_e_n - self.contact_at_n < self.soft_wall_n_per_m * travel_m;
+        }
+        let now = self.renders_contact();
+        if was != now {
             let (m_old, b_old) = self.imp.rendered(was);
-            let (m_new, b_new) = self.imp.rendered(self.in_contact);
+            let (m_new, b_new) = self.imp.rendered(now);
             let q = (b_old * x_err + self.integral) / m_old;
             self.integral = m_new * q - b_new * x_err;
             self.per_mass = 1.0 / m_new;
@@ -347,7 +390,7 @@ impl SlaveController {
     pub fn align_surface(&mut self, x_m: f64, reference: &SlaveReference) {
         let x_err = x_m - reference.x_m;
         let v_err = self.velocity.value() - reference.v_m_s;
-        let (mbar, bbar) = self.imp.rendered(self.in_contact);
+        let (mbar, bbar) = self.imp.rendered(self.renders_contact());
         self.integral = -mbar * v_err - bbar * x_err;
     }
 
@@ -401,7 +444,7 @@ impl SlaveController {
         let x_err = x - r.x_m;
         let v_err = xdot - r.v_m_s;
         self.update_contact(i.f_e_n, x, x_err, dt_s);
-        let bb = self.imp.rendered(self.in_contact).1;
+        let bb = self.imp.rendered(self.renders_contact()).1;
         let kb = self.imp.stiffness_n_per_m;
 
         // P_est with the force the model says the previous voltage produced: k H_x(v(t − δ)).
