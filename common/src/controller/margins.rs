@@ -8,6 +8,14 @@
 //! spectral radius below one. The margins are how far `r`, the resonance and the damping can
 //! move before that fails.
 //!
+//! Against an environment spring (`LinearStage::environment_n_per_m` > 0) the law is the one
+//! the controller runs in contact, the load cell reading the wall's force `k_e x` with the
+//! position's age: it renders `[slave.impedance] contact_mass_kg` and
+//! `contact_damping_n_s_per_m` in place of `m̄, b̄` (`SlaveImpedance::rendered`) from the
+//! contact on, and the free `m̄, b̄` again once its detector judged the wall soft, which it
+//! can for walls up to `SlaveControlParams::soft_wall_bound_n_per_m`. Against those walls
+//! both laws must be stable, and the spectral radius is the larger of the two.
+//!
 //! The amplifier clamp and the inverse's changing slope along a hysteresis loop are gain
 //! changes inside the loop: the clamp lowers the incremental gain (toward 0), the loop's
 //! branches move it between the inverse's slopes, so the gain interval is what covers them.
@@ -75,8 +83,22 @@ pub struct SlaveLaw<'a> {
 }
 
 /// Spectral radius of the closed loop's one-period transition matrix (< 1: stable).
+/// Against a wall, the larger of the two impedances' when the controller may render either.
 pub fn spectral_radius(law: &SlaveLaw, stage: &LinearStage) -> f64 {
-    let a = transition(law, stage);
+    let ke = stage.environment_n_per_m;
+    let mut rho: f64 = 0.0;
+    if ke > 0.0 {
+        rho = rho.max(spectral_radius_rendering(law, stage, true));
+    }
+    if ke <= law.control.soft_wall_bound_n_per_m() {
+        rho = rho.max(spectral_radius_rendering(law, stage, false));
+    }
+    rho
+}
+
+/// Spectral radius with the contact impedance rendered (`contact`) or the free one.
+pub fn spectral_radius_rendering(law: &SlaveLaw, stage: &LinearStage, contact: bool) -> f64 {
+    let a = transition(law, stage, contact);
     a.complex_eigenvalues()
         .iter()
         .map(|z| z.norm())
@@ -84,10 +106,10 @@ pub fn spectral_radius(law: &SlaveLaw, stage: &LinearStage) -> f64 {
 }
 
 /// Builds the transition matrix by stepping the linear loop from each unit state.
-fn transition(law: &SlaveLaw, stage: &LinearStage) -> DMatrix<f64> {
+fn transition(law: &SlaveLaw, stage: &LinearStage, contact: bool) -> DMatrix<f64> {
     let n = STATES + stage.sensor_age_periods;
     let mut a = DMatrix::zeros(n, n);
-    let step = Step::new(law, stage);
+    let step = Step::new(law, stage, contact);
     let mut x = vec![0.0; n];
     let mut y = vec![0.0; n];
     for j in 0..n {
@@ -138,10 +160,11 @@ fn keep(cutoff_hz: f64, dt: f64) -> f64 {
 }
 
 impl Step {
-    fn new(law: &SlaveLaw, st: &LinearStage) -> Step {
+    fn new(law: &SlaveLaw, st: &LinearStage, contact: bool) -> Step {
         let c = law.control;
         let dt = 1.0 / c.rate_hz;
         let (phi, gam) = plant_map(st, dt);
+        let (mbar, bbar) = law.impedance.rendered(contact);
         Step {
             dt,
             phi,
@@ -156,8 +179,8 @@ impl Step {
             m: law.nominal.mass_kg,
             b: law.nominal.damping_n_s_per_m,
             k: law.nominal.stiffness_n_per_m,
-            mbar: law.impedance.mass_kg,
-            bbar: law.impedance.damping_n_s_per_m,
+            mbar,
+            bbar,
             kbar: law.impedance.stiffness_n_per_m,
             lambda_plus: c.lambda_n_s_per_m + c.gamma_n / c.boundary_layer_m_s,
             p_est_on: c.perturbation_estimation,
@@ -235,6 +258,39 @@ fn plant_map(st: &LinearStage, dt: f64) -> ([[f64; 2]; 2], [f64; 2]) {
         [[e[(0, 0)], e[(0, 1)]], [e[(1, 0)], e[(1, 1)]]],
         [e[(0, 2)], e[(1, 2)]],
     )
+}
+
+/// The walls [`stable_wall_limit`] checks: 1e3 N/m up to its limit, eight a decade.
+pub fn wall_grid(up_to_n_per_m: f64) -> impl Iterator<Item = f64> {
+    (0..)
+        .map(|i| 1e3 * 10f64.powf(i as f64 / 8.0))
+        .take_while(move |k| *k <= up_to_n_per_m * (1.0 + 1e-9))
+}
+
+/// The stiffest wall of [`wall_grid`]`(up_to_n_per_m)` up to which every wall of the grid
+/// (and free motion) leaves the loop at `stage` (its sensor age, gain ratios as given) stable;
+/// 0 when even free motion or the softest wall does not.
+pub fn stable_wall_limit(law: &SlaveLaw, stage: &LinearStage, up_to_n_per_m: f64) -> f64 {
+    let at = |k: f64| {
+        spectral_radius(
+            law,
+            &LinearStage {
+                environment_n_per_m: k,
+                ..*stage
+            },
+        ) < 1.0
+    };
+    if !at(0.0) {
+        return 0.0;
+    }
+    let mut good = 0.0;
+    for k in wall_grid(up_to_n_per_m) {
+        if !at(k) {
+            break;
+        }
+        good = k;
+    }
+    good
 }
 
 /// The loop's robustness figures at a nominal stage.
