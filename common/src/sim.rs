@@ -79,6 +79,8 @@ pub struct SimOutput {
     pub passivity_unenforced_s: (f64, f64),
     /// The energy that left each port unpaid (J): the master's, the slave's.
     pub passivity_unpaid_j: (f64, f64),
+    /// Times the slave's own loop oscillated and it latched down (`engage.oscillation_*`).
+    pub oscillation_trips: u64,
 }
 
 /// Checks what the simulator needs beyond `Config::validate`.
@@ -317,6 +319,7 @@ fn run_checked(
             slave.passivity_unenforced_s(),
         ),
         passivity_unpaid_j: (master.passivity().unpaid_j(), slave.passivity().unpaid_j()),
+        oscillation_trips: slave.oscillation_trips(),
     })
 }
 

@@ -20,6 +20,7 @@ use teleop_common::driver::{
 use teleop_common::engage::{BacklogGuard, EstopArbiter, EstopVerdict, SlaveMode};
 use teleop_common::exit::{CliError, CliResult};
 use teleop_common::hysteresis::ModifiedPi;
+use teleop_common::metrics::yardstick::{SlaveMeter, Yardstick, YardstickLimits};
 use teleop_common::plant::Scenario;
 use teleop_common::protocol::{MasterToSlave, SlaveToMaster, ESTOP_STOP};
 use teleop_common::recording::SlaveRecord;
@@ -82,6 +83,9 @@ pub struct SlaveSummary {
     /// passivity not enforced there (s), and that energy (J).
     pub passivity_unenforced_s: f64,
     pub passivity_unpaid_j: f64,
+    /// The run judged from the node's own rows by physical signals only (the slave's part of
+    /// `metrics::yardstick`; `teleop analyze` with the master's recording adds the master's).
+    pub yardstick: Yardstick,
     /// How the node stopped: its voltage ramped down to the amplifier's low end first, or not.
     pub stop: StopReport,
 }
@@ -305,6 +309,7 @@ pub fn run(
             / cfg.slave.control.safe_slew_v_per_s
             + STOP_RAMP_MARGIN_S,
         stop: StopReport::default(),
+        meter: SlaveMeter::new(YardstickLimits::default(), None),
         watch_limits: (
             cfg.engage.oscillation_swings,
             cfg.engage.oscillation_swing_um,
@@ -344,6 +349,8 @@ struct SlaveBody {
     stop: StopReport,
     /// `engage.oscillation_swings`, `_swing_um`, `_window_s`, for the log line.
     watch_limits: (u32, f64, f64),
+    /// The yardstick over the recorded rows (the slave's part: the SUMMARY's `yardstick`).
+    meter: SlaveMeter,
 }
 
 impl NodeBody for SlaveBody {
@@ -529,7 +536,10 @@ impl NodeBody for SlaveBody {
             let (side, sensors) = (&self.side, self.hw.last());
             t.publish(|msg| side.fill(&sensors, msg));
             let tv = side.voltage_tv_v();
-            t.record(tick.record(t.t_s, &sensors, applied, tv, t.timing()));
+            let row = tick.record(t.t_s, &sensors, applied, tv, t.timing());
+            // The yardstick over the node's own rows: O(1), no allocation.
+            self.meter.push(&row.sample());
+            t.record(row);
         }
         if done {
             if !self.stop.ramped_down {
@@ -575,6 +585,7 @@ impl NodeBody for SlaveBody {
             estop_reaction_late_s: self.estop_reaction_late_s,
             implausible_reference_periods: self.side.implausible_reference_periods(),
             oscillation_trips: self.side.oscillation_trips(),
+            yardstick: self.meter.finish(None),
             passivity_unenforced_s: self.side.passivity_unenforced_s(),
             passivity_unpaid_j: self.side.passivity().unpaid_j(),
             stale_releases: self.stale_releases,

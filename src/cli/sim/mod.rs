@@ -377,6 +377,9 @@ pub fn sim_cmd(a: &SimArgs) -> CliResult {
             "delay_step": opts.delay_step.map(|(at, t1, t2)| json!({"at_s": at, "t1_s": t1, "t2_s": t2})),
             "delay_limit_s": out.delay_limit_s, "over_delay_s": out.over_delay_s,
             "torque_limited_periods": out.torque_limited_periods,
+            "passivity_unenforced_s": {"master": out.passivity_unenforced_s.0, "slave": out.passivity_unenforced_s.1},
+            "passivity_unpaid_j": {"master": out.passivity_unpaid_j.0, "slave": out.passivity_unpaid_j.1},
+            "oscillation_trips": out.oscillation_trips,
             "loss": opts.loss, "jitter_ms": a.jitter_ms, "jitter_correlation": a.jitter_correlation,
         });
         merge(&mut j, &out.metrics);
