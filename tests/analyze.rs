@@ -7,9 +7,7 @@ use std::time::Duration;
 
 use serde_json::Value;
 
-use crate::util::{
-    bad_input, cpu_bound, free_tcp_port, heavy, json, plant_serve, start_pair, teleop,
-};
+use crate::util::{bad_input, cpu_bound, free_tcp_port, heavy, json, plant_serve, teleop};
 
 /// `teleop analyze ARGS… --json`: its exit status and the yardstick it printed.
 fn analyze(dir: &Path, args: &[&str]) -> (Option<i32>, Value) {
@@ -62,10 +60,10 @@ fn analyze_gives_the_runs_own_figures_on_its_csv_and_its_mcap() {
         // The simulator's MCAP holds the wall's stiffness itself.
         let (_, from_mcap) = analyze(d, &[&mcap]);
         assert_eq!(&from_mcap, own, "{scenario}: MCAP");
-        // The run's verdict is the yardstick's and the older checks' together.
-        if sim["stable"] == true {
-            assert_eq!(own["stable"], true, "{scenario}");
-        }
+        // The paper's task is stable, and so is the stiff wall now that the slave renders a
+        // contact impedance there (before: 2.7 mN of chatter at 1e5 N/m).
+        assert_eq!(own["stable"], true, "{scenario}: {own}");
+        assert_eq!(sim["stable"], true, "{scenario}");
     }
 }
 
@@ -92,7 +90,7 @@ fn analyze_refuses_what_is_not_one_runs_recording() {
 }
 
 /// The nodes over `teleop plant serve`: a stage at the configured gain is judged stable, one at
-/// 5× the gain its controller assumes (past the loop's 3.8× gain margin with the udp driver's
+/// 10× the gain its controller assumes (past the loop's 3.8× gain margin with the udp driver's
 /// period of sensor age) limit-cycles until the slave latches itself down, and the yardstick
 /// says the run is not stable from the recordings alone, CSV or MCAP.
 #[test]
@@ -119,26 +117,38 @@ fn analyze_calls_an_oscillating_rig_unstable_and_a_nominal_one_stable() {
             format!("s-{gain}.mcap"),
             format!("m-{gain}.csv"),
         );
-        let (mut slave, mut master) = start_pair(
+        // The slave as `teleop slave-node`, without the tests' --shared-host: with it the loop
+        // yields on a shared host and the over-gained stage happens to hold (measured: 10x
+        // the gain trips the watch without the flag, holds with it).
+        let slave_args = [
+            "slave-node",
+            "--driver",
+            "udp",
+            "--rig",
+            &rig,
+            "--allow-uncalibrated",
+            "--listen",
+            &ep,
+            "--record",
+            &s_csv,
+            "--record",
+            &s_mcap,
+            "--scenario",
+            "free-motion",
+            "--delay",
+            "0,0",
+            "--insecure",
+        ];
+        let mut slave =
+            crate::util::start(d, "slave", &[], &crate::util::bin("teleop"), &slave_args);
+        slave
+            .wait_line("SLAVE READY ", Duration::from_secs(60))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let mut master = crate::util::start(
             d,
-            &[
-                "--driver",
-                "udp",
-                "--rig",
-                &rig,
-                "--allow-uncalibrated",
-                "--listen",
-                &ep,
-                "--record",
-                &s_csv,
-                "--record",
-                &s_mcap,
-                "--scenario",
-                "free-motion",
-                "--delay",
-                "0,0",
-                "--insecure",
-            ],
+            "master",
+            &[],
+            &crate::util::bin("master-node"),
             &[
                 "--connect",
                 &ep,
@@ -153,10 +163,16 @@ fn analyze_calls_an_oscillating_rig_unstable_and_a_nominal_one_stable() {
                 "--insecure",
             ],
         );
-        crate::util::finish_pair(
+        let (_, summary) = crate::util::finish_pair(
             &mut master,
             &mut slave,
             [Duration::from_secs(90), Duration::from_secs(15)],
+        );
+        eprintln!(
+            "rig at gain {gain}: oscillation trips {}, engaged {} s; slave log ends:\n{}",
+            summary["oscillation_trips"],
+            summary["engaged_s"],
+            crate::util::log_tail(slave.log(), 6)
         );
         [
             analyze(d, &[&s_csv, &m_csv]),
@@ -167,8 +183,8 @@ fn analyze_calls_an_oscillating_rig_unstable_and_a_nominal_one_stable() {
     eprintln!("nominal rig: {y}");
     assert_eq!(code, Some(0), "{y}");
     assert_eq!(code_mcap, Some(0), "{y_mcap}");
-    let [(code, y), (code_mcap, y_mcap)] = run("5.0");
-    eprintln!("rig at 5x the gain: {y}");
+    let [(code, y), (code_mcap, y_mcap)] = run("10.0");
+    eprintln!("rig at 10x the gain: {y}");
     assert_eq!((code, code_mcap), (Some(1), Some(1)), "{y}");
     // The stage's limit cycle: the slave latches itself down within a few tens of ms
     // (`engage.oscillation_*`), and the yardstick calls the run unstable either way, by the

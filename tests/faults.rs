@@ -581,8 +581,11 @@ fn a_delay_step_past_what_the_gains_pass_for() {
         log.contains("exceeds the largest total delay these gains pass"),
         "the master did not say so"
     );
-    let metrics = teleop_common::sim::metrics_of(&inc.rows, &mr, None, Default::default());
-    assert!(metrics.stable, "{metrics:?}");
+    // The step's gap may send the slave safe: this row's own fault, reported, not refused.
+    let mut limits = teleop_common::metrics::StabilityLimits::default();
+    limits.yardstick.allow_disengagement = true;
+    let metrics = teleop_common::sim::metrics_of(&inc.rows, &mr, None, limits);
+    assert!(metrics.stable, "{:?}", metrics.unstable_reason);
     line(
         "delay step 0.2 s to 3 s",
         &f,

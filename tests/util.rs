@@ -202,3 +202,13 @@ pub fn start_pair<S: AsRef<str>, M: AsRef<str>>(
 ) -> (Process, Process) {
     start_named_pair(dir, ["slave", "master"], slave, master)
 }
+
+/// A run's JSON (`teleop sim`, `teleop demo`) is stable, or refused only because the slave left
+/// engagement, which the yardstick checks last (so every other check passed): how a test whose
+/// own fault (a delay step's gap) sends the slave safe judges its run.
+pub fn stable_but_for_its_own_safe_entry(j: &serde_json::Value) -> bool {
+    j["stable"] == true
+        || j["unstable_reason"]
+            .as_str()
+            .is_some_and(|r| r.starts_with("the slave left engagement"))
+}

@@ -141,6 +141,14 @@ impl EngageParams {
                 return Err(format!("{k} = {v}: must be a positive number"));
             }
         }
+        if self.oscillation_swings != 0
+            && !(3..=MAX_OSCILLATION_SWINGS as u32).contains(&self.oscillation_swings)
+        {
+            return Err(format!(
+                "oscillation_swings = {}: 0 (not watched) or 3 … {MAX_OSCILLATION_SWINGS} (fewer would take a reference jump for an oscillation)",
+                self.oscillation_swings
+            ));
+        }
         if !(self.settle_s.is_finite() && self.settle_s >= 0.0) {
             return Err(format!(
                 "settle_s = {}: must be a non-negative number",
@@ -189,6 +197,7 @@ pub struct OscillationWatch {
 impl OscillationWatch {
     pub fn new(p: &EngageParams) -> OscillationWatch {
         OscillationWatch {
+            // `validate` keeps it within the ring.
             swings: (p.oscillation_swings as usize).min(MAX_OSCILLATION_SWINGS),
             swing_um: p.oscillation_swing_um,
             window_s: p.oscillation_window_s,

@@ -43,6 +43,10 @@ fn linear_stage(gain_um_per_v: f64) -> Config {
     cfg.slave.stage.bouc_wen.gain_um_per_v = gain_um_per_v;
     cfg.slave.stage.bouc_wen.alpha = 0.0;
     cfg.slave.stage.bouc_wen.gamma_per_v = 0.0;
+    // These runs check what the analysis predicts of the loop itself, a limit cycle past its
+    // margin included: the slave's oscillation watch, which would latch that down within
+    // tens of ms (`engage::OscillationWatch`), is off.
+    cfg.engage.oscillation_swings = 0;
     cfg
 }
 

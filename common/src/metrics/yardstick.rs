@@ -25,6 +25,9 @@ const TAIL_ROWS: usize = SETTLE_ROWS + BREAK_ROWS;
 /// After a contact ends, free space is judged again only after this long (s): the stage
 /// leaving a wall it pressed on springs back by `F_e / k̄s` by design.
 const FREE_AFTER_CONTACT_S: f64 = 0.3;
+/// A disengagement is the run going on without the slave once the command moves this much
+/// after it (µm).
+const PENDING_COMMAND_UM: f64 = 1.0;
 /// Blocks of the growth test (a fixed array: merged in pairs when full).
 const BLOCKS: usize = 96;
 /// The load cell's noise (N, standard deviation) assumed when the recording holds fewer than
@@ -108,7 +111,7 @@ pub struct Yardstick {
     /// again within the episode: make/break chatter.
     pub contact_bounces: u64,
     /// The master's oscillation (rad of handle), and what it was judged against: the operator's
-    /// recorded intent (`intent`) or, without one, the angle's part above 2 Hz (`high-pass`).
+    /// recorded intent (`intent`) or, without one, the angle's part above 3 Hz (`high-pass`).
     pub master_oscillation_rad: Option<f64>,
     pub master_oscillation_basis: Option<&'static str>,
     /// Last third over first third of the run: free-space command error and contact chatter.
@@ -142,6 +145,10 @@ pub struct SlaveMeter {
     // Load-cell noise from the rows before engagement.
     rest2: f64,
     rest_n: usize,
+    /// The load cell's mean at rest (its offset), taken off every reading.
+    rest_sum_n: f64,
+    rest_rows: usize,
+    tare_n: f64,
     make_n: f64,
     break_n: f64,
     // Contact episode.
@@ -169,6 +176,8 @@ pub struct SlaveMeter {
     disengagements: u64,
     disengaged_at_s: Option<f64>,
     disengaged_mode: &'static str,
+    /// A disengagement not yet confirmed: when, into which mode, the command then.
+    pending: Option<(f64, &'static str, f64)>,
     finite: bool,
     // Growth blocks: `block_s` long from the first engaged row.
     blocks: [Block; BLOCKS],
@@ -188,6 +197,9 @@ impl SlaveMeter {
             was_engaged: false,
             rest2: 0.0,
             rest_n: 0,
+            rest_sum_n: 0.0,
+            rest_rows: 0,
+            tare_n: 0.0,
             make_n: 5.0 * DEFAULT_FORCE_NOISE_N,
             break_n: 2.0 * DEFAULT_FORCE_NOISE_N,
             in_contact: false,
@@ -212,6 +224,7 @@ impl SlaveMeter {
             disengagements: 0,
             disengaged_at_s: None,
             disengaged_mode: "",
+            pending: None,
             finite: true,
             blocks: [Block::default(); BLOCKS],
             block_s: 1.0,
@@ -270,19 +283,38 @@ impl SlaveMeter {
                 self.rest2 += d * d;
                 self.rest_n += 1;
             }
+            if s.f_e_n.is_finite() {
+                self.rest_sum_n += s.f_e_n;
+                self.rest_rows += 1;
+            }
         }
         if s.engaged && !self.ever_engaged {
             self.ever_engaged = true;
             let sigma = self.force_noise_n();
+            if self.rest_rows >= MIN_NOISE_ROWS {
+                self.tare_n = self.rest_sum_n / self.rest_rows as f64;
+            }
             self.make_n = (5.0 * sigma).max(2e-4);
-            self.break_n = 2.0 * sigma;
+            self.break_n = (2.0 * sigma).max(0.4 * self.make_n);
             self.solid_n = (10.0 * sigma).max(1e-3);
         }
         if self.was_engaged && !s.engaged && !s.stopping {
-            self.disengagements += 1;
-            if self.disengaged_at_s.is_none() {
-                self.disengaged_at_s = Some(s.t_s);
-                self.disengaged_mode = s.mode_name;
+            // Pending: a run's end (the master done, its stream going stale before the slave
+            // is stopped) is no disengagement; confirmed by an E-stop, by engaging again, or by
+            // the command moving on without the slave.
+            self.pending = Some((s.t_s, s.mode_name, s.x_cmd_um));
+        }
+        if let Some((t, mode, cmd)) = self.pending {
+            let moved = (s.x_cmd_um - cmd).abs() > PENDING_COMMAND_UM;
+            if mode == "e-stop" || s.engaged || moved {
+                self.pending = None;
+                self.disengagements += 1;
+                if self.disengaged_at_s.is_none() {
+                    self.disengaged_at_s = Some(t);
+                    self.disengaged_mode = mode;
+                }
+            } else if s.stopping {
+                self.pending = None;
             }
         }
         self.was_engaged = s.engaged;
@@ -293,15 +325,16 @@ impl SlaveMeter {
             return;
         }
         // Contact: made above `make_n`, ended after BREAK_ROWS rows below `break_n`.
-        let below = s.f_e_n < self.break_n;
+        let f_n = s.f_e_n - self.tare_n;
+        let below = f_n < self.break_n;
         let recent_peak_n = self
             .recent_n
             .iter()
             .fold(f64::NEG_INFINITY, |a, &f| a.max(f));
-        self.recent_n[self.recent_at] = s.f_e_n;
+        self.recent_n[self.recent_at] = f_n;
         self.recent_at = (self.recent_at + 1) % FALL_ROWS;
         if !self.in_contact {
-            if s.f_e_n > self.make_n {
+            if f_n > self.make_n {
                 self.in_contact = true;
                 self.contacts += 1;
                 self.contact_rows = 0;
@@ -315,7 +348,7 @@ impl SlaveMeter {
             if below && !self.was_below && recent_peak_n >= self.solid_n {
                 self.fell = true;
             }
-            if self.fell && s.f_e_n > self.make_n {
+            if self.fell && f_n > self.make_n {
                 self.bounces += 1;
                 self.fell = false;
             }
@@ -382,7 +415,13 @@ impl SlaveMeter {
                 (s / n as f64).sqrt()
             };
             let (first, last) = (rms(&used[..third]), rms(&used[used.len() - third..]));
-            (first > 0.0).then(|| last / first).or(Some(1.0))
+            Some(if first > 0.0 {
+                last / first
+            } else if last > 0.0 {
+                f64::INFINITY
+            } else {
+                1.0
+            })
         };
         let growth_err = growth(|b| (b.err2, b.err_n));
         let growth_chat = growth(|b| (b.chat2, b.chat_n));
@@ -427,12 +466,6 @@ impl SlaveMeter {
             Some("a physical signal became NaN or infinite".to_string())
         } else if !self.ever_engaged {
             Some("the slave never engaged".to_string())
-        } else if let Some(t) = self.disengaged_at_s.filter(|_| !lim.allow_disengagement) {
-            Some(format!(
-                "the slave left engagement at {t:.3} s ({}) and the run went on: a run that \
-                 disengages partway is not judged stable",
-                self.disengaged_mode
-            ))
         } else if let Some(e) = y
             .command_error_max_free_um
             .filter(|&e| e > lim.command_error_free_um)
@@ -493,6 +526,15 @@ impl SlaveMeter {
                     lim.growth_ratio
                 )
             })
+        });
+        // Last, so that a run refused for it passed every other check.
+        let reason = reason.or_else(|| {
+            let t = self.disengaged_at_s.filter(|_| !lim.allow_disengagement)?;
+            Some(format!(
+                "the slave left engagement at {t:.3} s ({}) and the run went on: a run that \
+                 disengages partway is not judged stable",
+                self.disengaged_mode
+            ))
         });
         y.stable = reason.is_none();
         y.unstable_reason = reason;
@@ -579,10 +621,12 @@ impl MasterMeter {
         // Sustained: the smallest of the newest swings back to at least three of them spanning
         // at least SUSTAINED_S (a ring that dies out within it scores what outlasted it).
         let mut m = f64::INFINITY;
-        for back in 0..self.count.min(SWING_RING) {
+        let kept = self.count.min(SWING_RING);
+        for back in 0..kept {
             let (size, t) = self.ring[(self.count - 1 - back) % SWING_RING];
             m = m.min(size);
-            if back >= 2 && t_s - t >= SUSTAINED_S {
+            // A full ring of swings is sustained too, however fast (128 swings).
+            if back >= 2 && (t_s - t >= SUSTAINED_S || back + 1 == SWING_RING) {
                 self.score = self.score.max(m);
                 break;
             }

@@ -48,8 +48,14 @@ pub fn evaluate(plan: &Plan) -> CliResult<Measured> {
         .scenario
         .has_contact()
         .then_some(plan.cfg.environment.contact_position_um);
-    let metrics =
-        sim::metrics_of_config(&plan.cfg, &slave, &master, wall, StabilityLimits::default());
+    // The scenario's plants (stiff-contact's wall): the yardstick's chatter limit uses its stiffness.
+    let metrics = sim::metrics_of_config(
+        &plan.cfg.for_scenario(plan.opts.scenario),
+        &slave,
+        &master,
+        wall,
+        StabilityLimits::default(),
+    );
     let rtt_median_s = median(master.iter().filter(|r| r.feedback >= 1.0).map(|r| r.rtt_s));
     Ok(Measured {
         slave,
