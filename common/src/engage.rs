@@ -603,8 +603,10 @@ mod tests {
         let at = run(&cycle, 2.0).expect("the limit cycle trips the watch");
         assert!(at > 1.0 && at < 1.03, "{at}");
         // Off: never.
-        let mut off = EngageParams::default();
-        off.oscillation_swings = 0;
+        let off = EngageParams {
+            oscillation_swings: 0,
+            ..Default::default()
+        };
         let mut w = OscillationWatch::new(&off);
         assert!((0..20_000).all(|k| !w.step(dt, cycle(k as f64 * dt))));
     }

@@ -398,8 +398,8 @@ impl SlaveMeter {
             .chatter_floor_n
             .max(lim.chatter_noise_factor * noise * std::f64::consts::SQRT_2)
             .max(self.wall_n_per_m.unwrap_or(0.0) * lim.position_noise_m);
-        // Growth: first third of the blocks holding data against the last third.
-        let growth = |sum: fn(&Block) -> (f64, u32)| -> Option<f64> {
+        // Growth: the RMS over the first third of the blocks holding data, and over the last.
+        let thirds = |sum: fn(&Block) -> (f64, u32)| -> Option<(f64, f64)> {
             let used: Vec<(f64, u32)> = self
                 .blocks
                 .iter()
@@ -414,31 +414,20 @@ impl SlaveMeter {
                 let (s, n) = p.iter().fold((0.0, 0u32), |(s, n), b| (s + b.0, n + b.1));
                 (s / n as f64).sqrt()
             };
-            let (first, last) = (rms(&used[..third]), rms(&used[used.len() - third..]));
-            Some(if first > 0.0 {
+            Some((rms(&used[..third]), rms(&used[used.len() - third..])))
+        };
+        let ratio = |(first, last): (f64, f64)| {
+            if first > 0.0 {
                 last / first
             } else if last > 0.0 {
                 f64::INFINITY
             } else {
                 1.0
-            })
+            }
         };
-        let growth_err = growth(|b| (b.err2, b.err_n));
-        let growth_chat = growth(|b| (b.chat2, b.chat_n));
-        let last_third = |sum: fn(&Block) -> (f64, u32)| -> Option<f64> {
-            let used: Vec<(f64, u32)> = self
-                .blocks
-                .iter()
-                .map(sum)
-                .filter(|&(_, n)| n > 0)
-                .collect();
-            let third = (used.len() / 3).max(1);
-            let tail = &used[used.len().saturating_sub(third)..];
-            let (s, n) = tail
-                .iter()
-                .fold((0.0, 0u32), |(s, n), b| (s + b.0, n + b.1));
-            (n > 0).then(|| (s / n as f64).sqrt())
-        };
+        let err_thirds = thirds(|b| (b.err2, b.err_n));
+        let chat_thirds = thirds(|b| (b.chat2, b.chat_n));
+        let (growth_err, growth_chat) = (err_thirds.map(ratio), chat_thirds.map(ratio));
         let mut y = Yardstick {
             command_error_rms_free_um: self.err_free.rms(),
             command_error_max_free_um: self.err_free.max(),
@@ -503,7 +492,7 @@ impl SlaveMeter {
                 "the slave's reference drifted {d:.2} um off the master's command (limit {} um)",
                 lim.drift_um
             ))
-        } else if let (Some(g), Some(last)) = (growth_err, last_third(|b| (b.err2, b.err_n))) {
+        } else if let (Some(g), Some((_, last))) = (growth_err, err_thirds) {
             (g > lim.growth_ratio && last > lim.growth_floor * lim.command_error_free_um).then(
                 || {
                     format!(
@@ -518,7 +507,7 @@ impl SlaveMeter {
         };
         let reason = reason.or_else(|| {
             let g = growth_chat?;
-            let last = last_third(|b| (b.chat2, b.chat_n))?;
+            let (_, last) = chat_thirds?;
             (g > lim.growth_ratio && last > lim.growth_floor.max(0.5) * chatter_limit).then(|| {
                 format!(
                     "the contact chatter grew {g:.1}x from the first third of the run to the \
