@@ -16,7 +16,9 @@ use teleop_common::engage::SlaveMode;
 use teleop_common::recording::{parse_master, parse_slave, MasterRecord, SlaveRecord};
 use teleop_link::launch::free_port;
 
-use crate::util::{bin, finish_master, heavy, plant_serve, start, stop_slave, Process};
+use crate::util::{
+    bin, finish_master, heavy, plant_serve, recorded_task_s, start, stop_slave, Process,
+};
 
 /// How long a fault run's master may take to finish its task.
 const TASK_WITHIN: Duration = Duration::from_secs(180);
@@ -122,10 +124,7 @@ fn wait_task(d: &Path, name: &str, task_s: f64) {
     let path = d.join(format!("{name}.csv"));
     let ok = (0..900).any(|_| {
         std::thread::sleep(Duration::from_millis(100));
-        std::fs::read_to_string(&path)
-            .ok()
-            .and_then(|t| parse_master(&t).ok())
-            .is_some_and(|rows| rows.last().is_some_and(|r| r.task_s > task_s))
+        recorded_task_s(&path).is_some_and(|t| t > task_s)
     });
     assert!(ok, "{name}: the task never reached {task_s} s");
 }

@@ -440,7 +440,7 @@ use std::time::Duration;
 use teleop_common::engage::SlaveMode;
 use teleop_common::recording::{parse_master, parse_slave};
 
-use crate::util::{bin, finish_pair, free_tcp_port, start, start_pair, Process};
+use crate::util::{bin, finish_pair, free_tcp_port, start, start_pair, wait_task, Process};
 
 fn s(v: &str) -> String {
     v.to_string()
@@ -552,14 +552,13 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
     // Wait until the operator has started (engaged + start delay), then cut the link for 1.5 s,
     // noting the host's monotonic clock around each change (the nodes' recordings count from
     // their own `clock_origin_ns` on the same clock).
-    let engaged = (0..600).any(|_| {
-        std::thread::sleep(Duration::from_millis(100));
-        std::fs::read_to_string(d.join("master.csv"))
-            .ok()
-            .and_then(|t| parse_master(&t).ok())
-            .is_some_and(|rows| rows.last().is_some_and(|r| r.task_s > 2.0))
-    });
-    assert!(engaged, "the teleoperator never engaged");
+    wait_task(
+        &mut master,
+        &d.join("master.csv"),
+        2.0,
+        Duration::from_secs(60),
+        &[slave.log(), netem.log()],
+    );
     let mono_s = || teleop_link::rt::monotonic_ns() as f64 * 1e-9;
     let cut = (mono_s(), {
         ctl("blackhole=true");
@@ -869,14 +868,13 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
             "8",
         ],
     );
-    let engaged = (0..600).any(|_| {
-        std::thread::sleep(Duration::from_millis(100));
-        std::fs::read_to_string(d.join("master.csv"))
-            .ok()
-            .and_then(|t| parse_master(&t).ok())
-            .is_some_and(|rows| rows.last().is_some_and(|r| r.task_s > 1.0))
-    });
-    assert!(engaged, "the teleoperator never engaged");
+    wait_task(
+        &mut master,
+        &d.join("master.csv"),
+        1.0,
+        Duration::from_secs(60),
+        &[slave.log()],
+    );
 
     // A third party on both nodes' endpoints, publishing bad bytes on their keys.
     let (session, params) = third_party(&[&slave_ep, &master_ep]);

@@ -20,7 +20,7 @@ use teleop_link::launch::free_port;
 use teleop_link::zenoh_link::{zenoh_config, zenoh_config_as, LinkSpec, Role};
 use zenoh::Wait;
 
-use crate::util::{bin, finish_pair, heavy, json, ok, start_pair, teleop};
+use crate::util::{bin, finish_pair, heavy, json, ok, start_pair, teleop, wait_task};
 
 const PAIR: &str = "sec";
 
@@ -209,16 +209,12 @@ fn the_secure_link_admits_only_the_pair_and_each_role_does_only_its_part() {
             "0,0",
         ],
     );
-    let engaged = (0..600).any(|_| {
-        std::thread::sleep(Duration::from_millis(100));
-        std::fs::read_to_string(d.join("master.csv"))
-            .ok()
-            .and_then(|t| parse_master(&t).ok())
-            .is_some_and(|rows| rows.last().is_some_and(|r| r.task_s > 1.0))
-    });
-    assert!(
-        engaged,
-        "the teleoperator never engaged over the secure link"
+    wait_task(
+        &mut master,
+        &d.join("master.csv"),
+        1.0,
+        Duration::from_secs(60),
+        &[slave.log()],
     );
 
     let both = [slave_ep.clone(), master_ep.clone()];

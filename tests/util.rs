@@ -212,3 +212,58 @@ pub fn stable_but_for_its_own_safe_entry(j: &serde_json::Value) -> bool {
             .as_str()
             .is_some_and(|r| r.starts_with("the slave left engagement"))
 }
+
+/// Waits up to `within` until the master's recording `csv` shows the operator's task past
+/// `task_s` (the pair engaged and the operator moving), reading the file's whole rows only
+/// (the recorder writes mid-row between its flushes). Fails at once if the master exited, and
+/// past `within`, with the end of every log in `logs` (the master's first).
+pub fn wait_task(
+    master: &mut Process,
+    csv: &Path,
+    task_s: f64,
+    within: std::time::Duration,
+    logs: &[&Path],
+) {
+    let master_log = master.log().to_path_buf();
+    let tails = |why: String| -> String {
+        std::iter::once(why)
+            .chain(std::iter::once(log_tail(&master_log, 15)))
+            .chain(
+                logs.iter()
+                    .map(|p| format!("{}:\n{}", p.display(), log_tail(p, 15))),
+            )
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    let start = std::time::Instant::now();
+    loop {
+        let last = recorded_task_s(csv);
+        if last.is_some_and(|t| t > task_s) {
+            return;
+        }
+        if let Some(status) = master.try_wait() {
+            let why = format!(
+                "{} exited ({status}) before its task reached {task_s} s (last row: {last:?}); its log ends:",
+                master.name
+            );
+            panic!("{}", tails(why));
+        }
+        if start.elapsed() > within {
+            let why = format!(
+                "the task never reached {task_s} s within {within:?} (last row: {last:?}); {}'s log ends:",
+                master.name
+            );
+            panic!("{}", tails(why));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+}
+
+/// The operator's task time in the last whole row of a master's recording being written (the
+/// recorder writes mid-row between its flushes); None before the first row.
+pub fn recorded_task_s(csv: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(csv).ok()?;
+    let whole = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+    let rows = teleop_common::recording::parse_master(whole).ok()?;
+    rows.last().map(|r| r.task_s)
+}

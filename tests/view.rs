@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use teleop_common::recording::{parse_master, parse_slave};
 
-use crate::util::{bin, finish_pair, free_tcp_port, heavy, start, start_pair};
+use crate::util::{bin, finish_pair, free_tcp_port, heavy, start, start_pair, wait_task};
 
 /// Whether `python3` can import `module`.
 fn python_has(module: &str) -> bool {
@@ -85,14 +85,13 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
         .wait_line("VIEW READY ", Duration::from_secs(30))
         .unwrap();
     let ws = ready["ws"].as_str().unwrap().to_string();
-    let engaged = (0..600).any(|_| {
-        std::thread::sleep(Duration::from_millis(100));
-        std::fs::read_to_string(d.join("master.csv"))
-            .ok()
-            .and_then(|t| parse_master(&t).ok())
-            .is_some_and(|rows| rows.last().is_some_and(|r| r.task_s > 1.0))
-    });
-    assert!(engaged, "the teleoperator never engaged");
+    wait_task(
+        &mut master,
+        &d.join("master.csv"),
+        1.0,
+        Duration::from_secs(60),
+        &[slave.log(), view.log()],
+    );
 
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/foxglove_client.py");
     let mut client = std::process::Command::new("python3")
