@@ -23,7 +23,7 @@ import sys
 import threading
 import time
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 
 # Little-endian, fixed-size (PROTOCOL.md): the common header is version u16, kind u8, seq u64,
 # sent_ns u64, echo_ns u64, echo_hold_ns u64 (35 bytes).
@@ -33,7 +33,7 @@ MESSAGES = {
     # key suffix: (kind, struct format, body field names)
     "master_to_slave": (
         1,
-        HEADER + "ddddBQdddB",
+        HEADER + "ddddBQdddBQBd",
         (
             "theta_rad",
             "theta_dot_rad_s",
@@ -45,12 +45,26 @@ MESSAGES = {
             "energy_in_j",
             "energy_out_j",
             "stabilizer",
+            "params_digest",
+            "param_index",
+            "param_value",
         ),
     ),
     "slave_to_master": (
         2,
-        HEADER + "dddBQdd",
-        ("x_s_um", "xdot_s_um_s", "f_e_n", "mode", "session", "energy_in_j", "energy_out_j"),
+        HEADER + "dddBQddQBd",
+        (
+            "x_s_um",
+            "xdot_s_um_s",
+            "f_e_n",
+            "mode",
+            "session",
+            "energy_in_j",
+            "energy_out_j",
+            "params_digest",
+            "param_index",
+            "param_value",
+        ),
     ),
 }
 # SlaveMode::name of common/src/engage.rs, by code.

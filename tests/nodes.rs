@@ -1191,3 +1191,71 @@ fn a_stopped_slave_ramps_its_voltage_down_and_a_second_signal_cuts_it_short() {
         assert_eq!(summary["estops"], 0, "a stop is not an E-stop: {summary}");
     }
 }
+
+/// Two nodes whose configs disagree on a shared parameter (kf 50 at the slave, 100 at the
+/// master) never engage, and each says once which field differs, with both values.
+#[test]
+fn nodes_with_different_kf_refuse_to_engage_and_name_it() {
+    let _g = heavy();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let slave_ep = format!("tcp/127.0.0.1:{}", free_tcp_port());
+    let same = ["--scenario", "free-motion", "--delay", "0,0"];
+    let mut slave_args = vec!["--listen", &slave_ep, "--record", "slave.csv", "--kf", "50"];
+    slave_args.extend(same);
+    let mut master_args = vec![
+        "--connect",
+        &slave_ep,
+        "--record",
+        "master.csv",
+        "--kf",
+        "100",
+        "--duration",
+        "5",
+    ];
+    master_args.extend(same);
+    let (mut slave, mut master) = start_pair(d, &slave_args, &master_args);
+    let says =
+        |log: &Path, needle: &str| std::fs::read_to_string(log).is_ok_and(|t| t.contains(needle));
+    let (slave_line, master_line) = (
+        "teleop.kf: here 50, the peer 100",
+        "teleop.kf: here 100, the peer 50",
+    );
+    let both = (0..300).any(|_| {
+        std::thread::sleep(Duration::from_millis(100));
+        says(slave.log(), slave_line) && says(master.log(), master_line)
+    });
+    assert!(
+        both,
+        "the nodes did not name kf; slave log:\n{}\nmaster log:\n{}",
+        crate::util::log_tail(slave.log(), 10),
+        crate::util::log_tail(master.log(), 10)
+    );
+    // Past the time the pair engages in (a second or two), still not engaged.
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(
+        master.try_wait().is_none(),
+        "the master ended a task it never began"
+    );
+    master
+        .stop(Duration::from_secs(15))
+        .expect("the master stops on SIGTERM");
+    let ms = master
+        .wait_line("MASTER SUMMARY ", Duration::from_secs(5))
+        .unwrap();
+    let ss = crate::util::stop_slave(&mut slave, Duration::from_secs(15));
+    assert_eq!(ms["pair_mismatches"], 1, "{ms}");
+    assert_eq!(ss["pair_mismatches"], 1, "{ss}");
+    assert_eq!(ms["engaged_after_s"], Value::Null, "{ms}");
+    let rows = parse_slave(&std::fs::read_to_string(d.join("slave.csv")).unwrap()).unwrap();
+    assert!(rows.len() > 1000, "the slave ran: {} rows", rows.len());
+    assert!(
+        rows.iter().all(|r| r.mode != SlaveMode::Engaged.code()),
+        "the slave engaged with a master of another kf"
+    );
+    // One line each, not one per message.
+    for (log, line) in [(slave.log(), slave_line), (master.log(), master_line)] {
+        let text = std::fs::read_to_string(log).unwrap();
+        assert_eq!(text.matches(line).count(), 1, "{}", log.display());
+    }
+}

@@ -53,10 +53,10 @@ pub fn client_summary(out: &Output) -> Value {
 }
 
 /// Both streams near the exchange rate (1000 Hz), every message well formed, protocol
-/// version 3 and the documented sizes, and values a running pair has (the master's b̄m and
-/// stabiliser, the ports' energies).
+/// version 4 and the documented sizes, and values a running pair has (the master's b̄m and
+/// stabiliser, the ports' energies, the shared parameters' digest and slot).
 pub fn assert_pair_seen(s: &Value) {
-    for (key, bytes) in [("master_to_slave", 101), ("slave_to_master", 84)] {
+    for (key, bytes) in [("master_to_slave", 118), ("slave_to_master", 101)] {
         let st = &s["streams"][key];
         let rate = st["rate_hz"].as_f64().unwrap();
         assert!((900.0..=1100.0).contains(&rate), "{key}: {rate} Hz: {st}");
@@ -65,7 +65,13 @@ pub fn assert_pair_seen(s: &Value) {
             assert_eq!(n, 0, "{key}: {what} rejected");
         }
         let last = &st["last"];
-        assert_eq!(last["version"], 3, "{key}");
+        assert_eq!(last["version"], 4, "{key}");
+        // The shipped config's digest at both sides (the pair engaged), a slot within range.
+        let digest = teleop_common::config::Config::default()
+            .shared_params()
+            .digest();
+        assert_eq!(last["params_digest"], digest, "{key}: {last}");
+        assert!(last["param_index"].as_u64().unwrap() < 7, "{key}: {last}");
         for e in ["energy_in_j", "energy_out_j"] {
             let v = last[e].as_f64().unwrap();
             assert!(v.is_finite() && v >= 0.0, "{key} {e}: {last}");

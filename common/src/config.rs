@@ -463,6 +463,21 @@ impl Config {
         cfg
     }
 
+    /// The parameters both nodes of a pair must share, in `pair::SHARED_PARAM_NAMES` order.
+    pub fn shared_params(&self) -> crate::pair::SharedParams {
+        crate::pair::SharedParams {
+            values: [
+                self.teleop.kf,
+                self.teleop.kp_um_per_rad,
+                self.teleop.slave_offset_um,
+                self.master.nominal.lever_arm_m,
+                self.master.impedance.inertia_kg_m2,
+                self.master.impedance.stiffness_n_m_per_rad,
+                self.stabilizer.tdpa.window_s,
+            ],
+        }
+    }
+
     pub fn master_side(&self) -> MasterSideParams {
         let mut impedance = self.master.impedance.clone();
         if self.stabilizer.kind == StabilizerKind::Tdpa {
@@ -483,6 +498,7 @@ impl Config {
             tdpa: self.stabilizer.tdpa.clone(),
             max_slave_force_n: self.engage.max_slave_force_n,
             torque_limit_n_m: self.master.device.torque_limit_n_m,
+            shared: self.shared_params(),
         }
     }
 
@@ -532,6 +548,7 @@ impl Config {
             master_impedance: self.master.impedance.clone(),
             master_lever_arm_m: self.master.nominal.lever_arm_m,
             tdpa: self.stabilizer.tdpa.clone(),
+            shared: self.shared_params(),
         }
     }
 

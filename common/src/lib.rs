@@ -12,7 +12,8 @@
 //!   inverse, identification), [`controller`] (master impedance and slave SMBIC laws),
 //!   [`engage`] (engage state machine, force fade), [`stability`] (Llewellyn analysis),
 //!   [`plant`] (simulated stage, master device, environment, operator);
-//! - the wire: [`protocol`] (master ↔ slave messages), [`hil_packet`] (node ↔ rig packets);
+//! - the wire: [`pair`] (the parameters both sides must share), [`protocol`] (master ↔ slave
+//!   messages), [`hil_packet`] (node ↔ rig packets);
 //! - one side's period: [`driver`] (hardware traits; the `sim` drivers), [`side`] (what a
 //!   master or slave does each period, between driver and link);
 //! - composition: [`config`] (the one TOML file, made of the parts' sections),
@@ -35,6 +36,7 @@ pub mod histogram;
 pub mod hysteresis;
 pub mod metrics;
 pub mod nnls;
+pub mod pair;
 pub mod plant;
 pub mod protocol;
 pub mod recording;

@@ -12,18 +12,23 @@
 use bincode::config::{Configuration, Fixint, LittleEndian, NoLimit};
 use serde::{Deserialize, Serialize};
 
+use crate::pair::SHARED_PARAMS;
+
 /// The protocol version this build speaks (2 added the `session` field; 3 the passivity
-/// observers' port energies and the master's stabiliser state).
-pub const PROTOCOL_VERSION: u16 = 3;
+/// observers' port energies and the master's stabiliser state; 4 the pair's shared parameters,
+/// `crate::pair`).
+pub const PROTOCOL_VERSION: u16 = 4;
 /// `kind` of a master → slave message.
 pub const KIND_MASTER_TO_SLAVE: u8 = 1;
 /// `kind` of a slave → master message.
 pub const KIND_SLAVE_TO_MASTER: u8 = 2;
 
 /// Encoded size of a [`MasterToSlave`] (bytes).
-pub const MASTER_TO_SLAVE_LEN: usize = 2 + 1 + 4 * 8 + 4 * 8 + 1 + 8 + 3 * 8 + 1;
+pub const MASTER_TO_SLAVE_LEN: usize = 2 + 1 + 4 * 8 + 4 * 8 + 1 + 8 + 3 * 8 + 1 + PARAMS_LEN;
 /// Encoded size of a [`SlaveToMaster`] (bytes).
-pub const SLAVE_TO_MASTER_LEN: usize = 2 + 1 + 4 * 8 + 3 * 8 + 1 + 8 + 2 * 8;
+pub const SLAVE_TO_MASTER_LEN: usize = 2 + 1 + 4 * 8 + 3 * 8 + 1 + 8 + 2 * 8 + PARAMS_LEN;
+/// The shared-parameter fields both state messages end with: digest, slot, value.
+const PARAMS_LEN: usize = 8 + 1 + 8;
 
 const CONFIG: Configuration<LittleEndian, Fixint, NoLimit> = bincode::config::standard()
     .with_little_endian()
@@ -79,6 +84,11 @@ pub struct MasterToSlave {
     pub energy_out_j: f64,
     /// The master's stabiliser (`StabilizerKind::code`: 0 llewellyn, 1 adaptive, 2 tdpa).
     pub stabilizer: u8,
+    /// Digest of the sender's shared parameters (`pair::SharedParams::digest`).
+    pub params_digest: u64,
+    /// Which shared parameter `param_value` is (`stamp.seq` mod `pair::SHARED_PARAMS`).
+    pub param_index: u8,
+    pub param_value: f64,
 }
 
 /// Slave → master: `x_s, ẋ_s, F_e` and the slave's mode (`engage::SlaveMode` code).
@@ -97,6 +107,11 @@ pub struct SlaveToMaster {
     pub energy_in_j: f64,
     /// Energy that left the channel at the slave port so far (J, cumulative).
     pub energy_out_j: f64,
+    /// Digest of the sender's shared parameters (`pair::SharedParams::digest`).
+    pub params_digest: u64,
+    /// Which shared parameter `param_value` is (`stamp.seq` mod `pair::SHARED_PARAMS`).
+    pub param_index: u8,
+    pub param_value: f64,
 }
 
 /// An emergency stop, or its release, on `<namespace>/<pair>/estop` (`teleop estop`).
@@ -239,9 +254,11 @@ impl Message for MasterToSlave {
             self.damping_n_m_s_per_rad,
             self.energy_in_j,
             self.energy_out_j,
+            self.param_value,
         ]
         .iter()
         .all(|v| v.is_finite())
+            && usize::from(self.param_index) < SHARED_PARAMS
             // A damping, and energies summed from zero, are never negative.
             && [self.damping_n_m_s_per_rad, self.energy_in_j, self.energy_out_j]
                 .iter()
@@ -274,9 +291,11 @@ impl Message for SlaveToMaster {
             self.f_e_n,
             self.energy_in_j,
             self.energy_out_j,
+            self.param_value,
         ]
         .iter()
         .all(|v| v.is_finite())
+            && usize::from(self.param_index) < SHARED_PARAMS
             && self.energy_in_j >= 0.0
             && self.energy_out_j >= 0.0
     }
@@ -374,8 +393,8 @@ mod tests {
         let m = m2s();
         let b = m.encode();
         assert_eq!(b.len(), MASTER_TO_SLAVE_LEN);
-        assert_eq!(MASTER_TO_SLAVE_LEN, 101);
-        assert_eq!(&b[0..2], &3u16.to_le_bytes());
+        assert_eq!(MASTER_TO_SLAVE_LEN, 118);
+        assert_eq!(&b[0..2], &4u16.to_le_bytes());
         assert_eq!(b[2], KIND_MASTER_TO_SLAVE);
         assert_eq!(&b[3..11], &7u64.to_le_bytes());
         assert_eq!(&b[11..19], &1000u64.to_le_bytes());
@@ -389,6 +408,9 @@ mod tests {
             energy_in_j: 1.25,
             energy_out_j: 0.5,
             stabilizer: 2,
+            params_digest: 0x1112_1314_1516_1718,
+            param_index: 3,
+            param_value: 0.1,
             ..MasterToSlave::stamped(m.stamp, 0x0102_0304_0506_0708)
         }
         .encode();
@@ -400,20 +422,32 @@ mod tests {
         assert_eq!(&with_session[84..92], &1.25f64.to_le_bytes());
         assert_eq!(&with_session[92..100], &0.5f64.to_le_bytes());
         assert_eq!(with_session[100], 2);
+        assert_eq!(
+            &with_session[101..109],
+            &0x1112_1314_1516_1718u64.to_le_bytes()
+        );
+        assert_eq!(with_session[109], 3);
+        assert_eq!(&with_session[110..118], &0.1f64.to_le_bytes());
         let s = SlaveToMaster {
             x_s_um: 12.5,
             mode: 2,
             energy_in_j: 0.75,
             energy_out_j: 2.5,
+            params_digest: 0x2122_2324_2526_2728,
+            param_index: 6,
+            param_value: -3.5,
             ..SlaveToMaster::new(Stamp::default())
         };
         let b = s.encode();
         assert_eq!(b.len(), SLAVE_TO_MASTER_LEN);
-        assert_eq!(SLAVE_TO_MASTER_LEN, 84);
+        assert_eq!(SLAVE_TO_MASTER_LEN, 101);
         assert_eq!(&b[35..43], &12.5f64.to_le_bytes());
         assert_eq!(b[59], 2);
         assert_eq!(&b[68..76], &0.75f64.to_le_bytes());
         assert_eq!(&b[76..84], &2.5f64.to_le_bytes());
+        assert_eq!(&b[84..92], &0x2122_2324_2526_2728u64.to_le_bytes());
+        assert_eq!(b[92], 6);
+        assert_eq!(&b[93..101], &(-3.5f64).to_le_bytes());
         let with_session = SlaveToMaster::stamped(Stamp::default(), 9).encode();
         assert_eq!(&with_session[60..68], &9u64.to_le_bytes());
         let mut e = EstopCommand::stamped(Stamp::default(), 11);
@@ -465,10 +499,17 @@ mod tests {
                 "{at}"
             );
         }
+        // A shared-parameter slot past the last (offset 109): no peer of this version sends one.
+        let mut slot = b.clone();
+        slot[109] = SHARED_PARAMS as u8;
+        assert_eq!(MasterToSlave::decode(&slot), Err(DecodeError::NonFinite));
         let s = SlaveToMaster {
             energy_in_j: 1.0,
             ..SlaveToMaster::new(Stamp::default())
         };
+        let mut slot = s.encode();
+        slot[92] = 200;
+        assert_eq!(SlaveToMaster::decode(&slot), Err(DecodeError::NonFinite));
         for at in [68, 76] {
             let mut neg = s.encode();
             neg[at..at + 8].copy_from_slice(&(-0.5f64).to_le_bytes());
@@ -480,28 +521,31 @@ mod tests {
         }
     }
 
-    /// A version-2 peer's messages (76 and 68 bytes, version 2) are refused for their version,
-    /// not their length, so the receiver counts them as `bad_version`.
+    /// An older peer's messages (version 2: 76 and 68 bytes; version 3: 101 and 84) are
+    /// refused for their version, not their length, so the receiver counts them as
+    /// `bad_version`.
     #[test]
-    fn a_version_2_message_is_refused_for_its_version() {
-        let v2 = |len: usize, kind: u8| {
+    fn an_older_versions_message_is_refused_for_its_version() {
+        let old = |version: u16, len: usize, kind: u8| {
             let mut b = vec![0u8; len];
-            b[..2].copy_from_slice(&2u16.to_le_bytes());
+            b[..2].copy_from_slice(&version.to_le_bytes());
             b[2] = kind;
             b
         };
-        assert_eq!(
-            MasterToSlave::decode(&v2(76, KIND_MASTER_TO_SLAVE)),
-            Err(DecodeError::Version(2))
-        );
-        assert_eq!(
-            SlaveToMaster::decode(&v2(68, KIND_SLAVE_TO_MASTER)),
-            Err(DecodeError::Version(2))
-        );
-        assert_eq!(
-            EstopCommand::decode(&v2(44, KIND_ESTOP)),
-            Err(DecodeError::Version(2))
-        );
+        for (v, m2s_len, s2m_len) in [(2, 76, 68), (3, 101, 84)] {
+            assert_eq!(
+                MasterToSlave::decode(&old(v, m2s_len, KIND_MASTER_TO_SLAVE)),
+                Err(DecodeError::Version(v))
+            );
+            assert_eq!(
+                SlaveToMaster::decode(&old(v, s2m_len, KIND_SLAVE_TO_MASTER)),
+                Err(DecodeError::Version(v))
+            );
+            assert_eq!(
+                EstopCommand::decode(&old(v, 44, KIND_ESTOP)),
+                Err(DecodeError::Version(v))
+            );
+        }
         assert!(matches!(
             MasterToSlave::decode(&[3]),
             Err(DecodeError::Length { .. })
@@ -553,10 +597,12 @@ mod tests {
             let m = MasterToSlave {
                 theta_rad: a, theta_dot_rad_s: b, f_h_n: c, f_e_d_echo_n: -c, flags,
                 damping_n_m_s_per_rad: c.abs(), energy_in_j: a.abs(), energy_out_j: b.abs(), stabilizer: flags,
+                params_digest: t ^ e, param_index: flags % SHARED_PARAMS as u8, param_value: -b,
                 ..MasterToSlave::new(Stamp { seq, sent_ns: t, echo_ns: e, echo_hold_ns: h })
             };
             prop_assert_eq!(MasterToSlave::decode(&m.encode()).unwrap(), m);
-            let s = SlaveToMaster { x_s_um: a, xdot_s_um_s: b, f_e_n: c, mode: flags, energy_in_j: b.abs(), energy_out_j: a.abs(), ..SlaveToMaster::new(m.stamp) };
+            let s = SlaveToMaster { x_s_um: a, xdot_s_um_s: b, f_e_n: c, mode: flags, energy_in_j: b.abs(), energy_out_j: a.abs(),
+                params_digest: h, param_index: (flags / 7) % SHARED_PARAMS as u8, param_value: c, ..SlaveToMaster::new(m.stamp) };
             prop_assert_eq!(SlaveToMaster::decode(&s.encode()).unwrap(), s);
         }
 

@@ -9,6 +9,7 @@ use crate::controller::{
 };
 use crate::driver::{MasterSensors, OperatorState, SlaveSensors};
 use crate::engage::{EngageParams, ForceFade, OscillationWatch, SlaveEngage, SlaveMode};
+use crate::pair::{PairCheck, SharedParams};
 use crate::protocol::{MasterToSlave, SlaveToMaster, FLAG_ESTOP, FLAG_SLAVE_STREAM_LIVE};
 use crate::recording::{MasterRecord, RowTiming, SlaveRecord};
 use crate::stability::{
@@ -31,6 +32,8 @@ pub struct SlaveSideParams {
     pub master_lever_arm_m: f64,
     /// The slave port's passivity controller (on while the master says it runs `tdpa`).
     pub tdpa: TdpaParams,
+    /// What the master must share (`pair`): no engagement while its digest differs.
+    pub shared: SharedParams,
 }
 
 /// Everything the master side computes with.
@@ -55,6 +58,8 @@ pub struct MasterSideParams {
     /// The motor's torque limit (`[master.device] torque_limit_n_m`): the command never
     /// exceeds it, whatever the law computes.
     pub torque_limit_n_m: f64,
+    /// What the slave must share (`pair`): no force feedback while its digest differs.
+    pub shared: SharedParams,
 }
 
 /// The slave's per-period work: reference from the newest master message (first-order hold),
@@ -88,6 +93,8 @@ pub struct SlaveSide {
     /// The stage's own loop oscillating: latched down as an E-stop, counted.
     watch: OscillationWatch,
     oscillation_trips: u64,
+    /// The master's shared parameters against this side's.
+    pair: PairCheck,
 }
 
 /// What one slave period decided.
@@ -174,6 +181,7 @@ impl SlaveSide {
             implausible_periods: 0,
             watch: OscillationWatch::new(&p.engage),
             oscillation_trips: 0,
+            pair: PairCheck::new(p.shared),
         }
     }
 
@@ -184,6 +192,8 @@ impl SlaveSide {
         self.master_imp.damping_n_m_s_per_rad = m.damping_n_m_s_per_rad;
         self.tdpa_active = m.stabilizer == StabilizerKind::Tdpa.code();
         self.tdpa.on_peer(m.session, m.energy_in_j);
+        self.pair
+            .on_peer(m.session, m.params_digest, m.param_index, m.param_value);
         let a = master_acceleration_rad_s2(
             &self.master_imp,
             self.lever_m,
@@ -255,7 +265,10 @@ impl SlaveSide {
         if self.has_master && !plausible {
             self.implausible_periods += 1;
         }
-        let target = (self.has_master && plausible).then_some(master_ref.x_m * 1e6);
+        // A master whose shared parameters differ gives no target: its command means
+        // something else here.
+        let target =
+            (self.has_master && plausible && self.pair.agrees()).then_some(master_ref.x_m * 1e6);
         let command_um = if self.has_master {
             master_ref.x_m * 1e6
         } else {
@@ -423,6 +436,19 @@ impl SlaveSide {
         let e = self.tdpa.energy();
         msg.energy_in_j = e.in_j;
         msg.energy_out_j = e.out_j;
+        fill_params(&self.pair, msg.stamp.seq, |d, i, v| {
+            (msg.params_digest, msg.param_index, msg.param_value) = (d, i, v)
+        });
+    }
+
+    /// The master's shared parameters against this side's (`agrees`, the one report of a
+    /// mismatch for the node's log).
+    pub fn pair(&self) -> &PairCheck {
+        &self.pair
+    }
+
+    pub fn pair_mut(&mut self) -> &mut PairCheck {
+        &mut self.pair
     }
 
     /// The slave port's passivity controller (its energies, drift and dissipation).
@@ -466,6 +492,8 @@ pub struct MasterSide {
     implausible_force_messages: u64,
     torque_limit_n_m: f64,
     torque_limited_periods: u64,
+    /// The slave's shared parameters against this side's.
+    pair: PairCheck,
 }
 
 /// What one master period decided.
@@ -542,6 +570,7 @@ impl MasterSide {
             implausible_force_messages: 0,
             torque_limit_n_m: p.torque_limit_n_m,
             torque_limited_periods: 0,
+            pair: PairCheck::new(p.shared),
         }
     }
 
@@ -620,11 +649,16 @@ impl MasterSide {
         self.x_s_d_um = m.x_s_um;
         self.has_slave = true;
         self.tdpa.on_peer(m.session, m.energy_in_j);
+        self.pair
+            .on_peer(m.session, m.params_digest, m.param_index, m.param_value);
     }
 
     #[inline]
     pub fn step(&mut self, dt_s: f64, s: &MasterSensors, slave_stream_live: bool) -> MasterTick {
-        let engaged = slave_stream_live && self.has_slave && self.slave_mode == SlaveMode::Engaged;
+        let engaged = slave_stream_live
+            && self.has_slave
+            && self.slave_mode == SlaveMode::Engaged
+            && self.pair.agrees();
         let on = engaged && self.slave_force_plausible && self.guard.allows_feedback();
         let feedback = self.fade.step(dt_s, on);
         let mut out = self.controller.step(
@@ -700,5 +734,25 @@ impl MasterSide {
         msg.energy_in_j = e.in_j;
         msg.energy_out_j = e.out_j;
         msg.stabilizer = self.stabilizer.code();
+        fill_params(&self.pair, msg.stamp.seq, |d, i, v| {
+            (msg.params_digest, msg.param_index, msg.param_value) = (d, i, v)
+        });
     }
+
+    /// The slave's shared parameters against this side's (`agrees`, the one report of a
+    /// mismatch for the node's log).
+    pub fn pair(&self) -> &PairCheck {
+        &self.pair
+    }
+
+    pub fn pair_mut(&mut self) -> &mut PairCheck {
+        &mut self.pair
+    }
+}
+
+/// Both sides' messages end with the sender's parameter digest and one value in rotation.
+#[inline]
+fn fill_params(pair: &PairCheck, seq: u64, set: impl FnOnce(u64, u8, f64)) {
+    let (i, v) = pair.own().slot(seq);
+    set(pair.own_digest(), i, v);
 }

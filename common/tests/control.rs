@@ -921,6 +921,7 @@ fn engaged_at_20_um() -> (SlaveSide, MasterToSlave, SlaveSensors) {
     m.theta_rad = (20.0 - cfg.teleop.slave_offset_um) / cfg.teleop.kp_um_per_rad;
     m.damping_n_m_s_per_rad = cfg.master.impedance.damping_n_m_s_per_rad;
     m.flags = FLAG_SLAVE_STREAM_LIVE;
+    m.params_digest = cfg.shared_params().digest();
     let s = SlaveSensors {
         x_um: 20.0,
         f_e_n: 0.0,
@@ -990,6 +991,7 @@ fn engaged_slave_msg(f_e_n: f64) -> SlaveToMaster {
     SlaveToMaster {
         mode: SlaveMode::Engaged.code(),
         f_e_n,
+        params_digest: Config::default().shared_params().digest(),
         ..SlaveToMaster::new(Stamp::default())
     }
 }

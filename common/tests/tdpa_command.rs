@@ -284,6 +284,7 @@ fn engaged_tdpa_slave() -> (SlaveSide, MasterToSlave, Config) {
     m.flags = FLAG_SLAVE_STREAM_LIVE;
     m.stabilizer = StabilizerKind::Tdpa.code();
     m.session = 1;
+    m.params_digest = cfg.shared_params().digest();
     let s = SlaveSensors {
         x_um: 20.0,
         f_e_n: 0.0,
@@ -475,6 +476,7 @@ fn a_restarted_master_takes_no_reserve_from_the_slaves_old_books() {
         f_e_n: 0.02,
         session,
         energy_in_j,
+        params_digest: cfg.shared_params().digest(),
         ..SlaveToMaster::new(Stamp::default())
     };
     let mut m = MasterSide::new(&cfg.master_side());

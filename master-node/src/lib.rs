@@ -67,6 +67,9 @@ pub struct MasterSummary {
     /// below the velocity floor): passivity not enforced there (s), and that energy (J).
     pub passivity_unenforced_s: f64,
     pub passivity_unpaid_j: f64,
+    /// Slave parameter sets (a session with its digest) whose shared parameters
+    /// (`pair::SHARED_PARAM_NAMES`) differed from this node's: not engaged with, logged.
+    pub pair_mismatches: u64,
 }
 
 pub fn main() -> ExitCode {
@@ -224,6 +227,11 @@ impl MasterBody {
         if let Some(m) = &t.peer {
             let implausible = self.side.implausible_force_messages();
             self.side.on_slave(m);
+            if let Some(fields) = self.side.pair_mut().take_report() {
+                tracing::error!(
+                    "the slave's shared parameters differ from this node's ({fields}): not engaging; give both nodes the same values"
+                );
+            }
             if implausible == 0 && self.side.implausible_force_messages() == 1 {
                 tracing::warn!(
                     "the slave reports a force of {} N, past engage.max_slave_force_n: not rendered (force feedback fades out until a plausible one comes; counted in implausible_force_messages)",
@@ -344,6 +352,7 @@ impl NodeBody for MasterBody {
             torque_limited_periods: self.side.torque_limited_periods(),
             passivity_unenforced_s: self.side.passivity_unenforced_s(),
             passivity_unpaid_j: self.side.passivity().unpaid_j(),
+            pair_mismatches: self.side.pair().mismatches(),
         }
     }
 }

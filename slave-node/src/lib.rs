@@ -83,6 +83,9 @@ pub struct SlaveSummary {
     /// passivity not enforced there (s), and that energy (J).
     pub passivity_unenforced_s: f64,
     pub passivity_unpaid_j: f64,
+    /// Master parameter sets (a session with its digest) whose shared parameters
+    /// (`pair::SHARED_PARAM_NAMES`) differed from this node's: not engaged with, logged.
+    pub pair_mismatches: u64,
     /// The run judged from the node's own rows by physical signals only (the slave's part of
     /// `metrics::yardstick`; `teleop analyze` with the master's recording adds the master's).
     pub yardstick: Yardstick,
@@ -374,6 +377,11 @@ impl NodeBody for SlaveBody {
     ) -> Result<Flow, String> {
         if let Some(m) = &t.peer {
             self.side.on_master(m);
+            if let Some(fields) = self.side.pair_mut().take_report() {
+                tracing::error!(
+                    "the master's shared parameters differ from this node's ({fields}): not engaging; give both nodes the same values"
+                );
+            }
             self.master_sees_us = m.slave_stream_live();
             if m.session != self.backlog_session {
                 // Another process's clock: its send times start a new baseline.
@@ -588,6 +596,7 @@ impl NodeBody for SlaveBody {
             yardstick: self.meter.finish(None),
             passivity_unenforced_s: self.side.passivity_unenforced_s(),
             passivity_unpaid_j: self.side.passivity().unpaid_j(),
+            pair_mismatches: self.side.pair().mismatches(),
             stale_releases: self.stale_releases,
             stop: self.stop,
         }
