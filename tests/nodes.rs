@@ -888,7 +888,7 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
         for (key, good) in keys.iter().zip(&good) {
             let short = good[..good.len() - 1 - (k as usize % 5)].to_vec();
             // Half of them as a version-2 peer sends them (its sizes, 76 and 68 bytes), the
-            // others from a future version: never this build's 3.
+            // others from a future version: never this build's PROTOCOL_VERSION.
             let version = if k % 2 == 0 {
                 let v2_len = if key.ends_with("master_to_slave") {
                     76
@@ -900,7 +900,7 @@ fn malformed_messages_through_zenoh_are_counted_and_change_nothing() {
                 v
             } else {
                 let mut v = good.clone();
-                v[0] = 4 + k as u8 % 7;
+                v[0] = teleop_common::protocol::PROTOCOL_VERSION as u8 + 1 + k as u8 % 7;
                 v
             };
             let mut kind = good.clone();
