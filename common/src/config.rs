@@ -417,13 +417,12 @@ impl Config {
         self.analysis.band(&self.loop_rates())
     }
 
-    /// The rates and the filter of the loops that realise the two-port.
+    /// The rates of the loops that realise the two-port.
     pub fn loop_rates(&self) -> stability::LoopRates {
         stability::LoopRates {
             slave_rate_hz: self.slave.control.rate_hz,
             master_rate_hz: self.master.control.rate_hz,
             exchange_rate_hz: self.link.exchange_rate_hz,
-            master_velocity_filter_hz: self.master.control.velocity_filter_hz,
         }
     }
 

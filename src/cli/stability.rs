@@ -72,8 +72,7 @@ pub struct StabilityArgs {
     #[arg(long)]
     pub omega_min: Option<f64>,
     /// Upper end of the band (rad/s); default: where the loops that realise the two-port stop,
-    /// the lowest of the slave's, master's and exchange's Nyquist frequencies (π·rate) and the
-    /// master's velocity filter cut-off (2π·[master.control] velocity_filter_hz).
+    /// the lowest of the slave's, master's and exchange's Nyquist frequencies (π·rate).
     #[arg(long)]
     pub omega_max: Option<f64>,
     /// Also report the smallest master damping b̄m that passes at every total delay T1+T2

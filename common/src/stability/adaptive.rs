@@ -323,9 +323,9 @@ mod tests {
         }
     }
 
-    /// The shipped loops' band: up to the master's 200 Hz velocity filter cut-off.
+    /// The shipped loops' band: up to the master's and the exchange's 1 kHz Nyquist frequency.
     fn band() -> (f64, f64) {
-        (1e-3, 2.0 * std::f64::consts::PI * 200.0)
+        (1e-3, std::f64::consts::PI * 1000.0)
     }
 
     /// The band up to the 10 kHz slave loop's Nyquist frequency, where the troughs of the delay

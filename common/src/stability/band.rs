@@ -1,6 +1,7 @@
 //! The band of the analysis: where the loops that realise the two-port stop (the lowest of the
-//! slave's, the master's and the exchange's Nyquist frequencies and the master's velocity
-//! filter cut-off), or a configured top.
+//! slave's, the master's and the exchange's Nyquist frequencies), or a configured top. Not the
+//! master's velocity filter cut-off: above it the handle gets less damping than the model, so
+//! stopping there would drop exactly the frequencies where the real two-port is less passive.
 
 use serde::{Deserialize, Serialize};
 
@@ -31,15 +32,13 @@ impl Default for AnalysisParams {
     }
 }
 
-/// The loops that realise the two-port, whose rates and filter end the band.
+/// The loops that realise the two-port, whose rates end the band.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopRates {
     pub slave_rate_hz: f64,
     pub master_rate_hz: f64,
     /// Messages per second and direction: the delayed signals are sampled at this rate.
     pub exchange_rate_hz: f64,
-    /// Cut-off of the master's velocity estimate, which its damping `b̄m θ̇` uses.
-    pub master_velocity_filter_hz: f64,
 }
 
 /// What ends the band.
@@ -51,7 +50,6 @@ pub enum BandLimit {
     SlaveNyquist,
     MasterNyquist,
     ExchangeNyquist,
-    MasterVelocityFilter,
 }
 
 impl BandLimit {
@@ -62,7 +60,6 @@ impl BandLimit {
             BandLimit::SlaveNyquist => "the slave loop's Nyquist frequency: its sampled loop cannot be excited above it",
             BandLimit::MasterNyquist => "the master loop's Nyquist frequency: it renders nothing above it",
             BandLimit::ExchangeNyquist => "the exchange's Nyquist frequency: the delayed signals are sampled at the message rate",
-            BandLimit::MasterVelocityFilter => "the master's velocity filter cut-off: above it the master renders less than half of b̄m (the filter's in-phase gain), so the two-port analysed is not the one running",
         }
     }
 }
@@ -70,17 +67,13 @@ impl BandLimit {
 impl LoopRates {
     /// The highest frequency at which the loops realise the two-port (rad/s), and which loop
     /// ends it: the lowest of the slave's, the master's and the exchange's Nyquist frequencies
-    /// (π·rate) and the master's velocity filter cut-off (2π·f).
+    /// (π·rate); above it no loop of the pair has a sample.
     pub fn band_top(&self) -> (f64, BandLimit) {
         use std::f64::consts::PI;
         [
             (PI * self.slave_rate_hz, BandLimit::SlaveNyquist),
             (PI * self.master_rate_hz, BandLimit::MasterNyquist),
             (PI * self.exchange_rate_hz, BandLimit::ExchangeNyquist),
-            (
-                2.0 * PI * self.master_velocity_filter_hz,
-                BandLimit::MasterVelocityFilter,
-            ),
         ]
         .into_iter()
         .fold((f64::INFINITY, BandLimit::SlaveNyquist), |a, b| {
