@@ -15,6 +15,7 @@ const LAYERS: &[&[&str]] = &[
         "filters",
         "histogram",
         "nnls",
+        "pair",
         "signals",
         "table",
     ],

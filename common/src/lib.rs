@@ -7,13 +7,13 @@
 //!
 //! - pure building blocks: [`checks`] (parameter range checks), [`filters`], [`nnls`]
 //!   (constrained least squares), [`signals`] (test inputs), [`table`] (numeric tables in text
-//!   form), [`histogram`] (quantiles), [`delay`] (delay lines);
+//!   form), [`histogram`] (quantiles), [`delay`] (delay lines), [`pair`] (the parameters both
+//!   sides of a pair must share);
 //! - the parts, each owning its parameters: [`hysteresis`] (modified Prandtl–Ishlinskii model,
 //!   inverse, identification), [`controller`] (master impedance and slave SMBIC laws),
 //!   [`engage`] (engage state machine, force fade), [`stability`] (Llewellyn analysis),
 //!   [`plant`] (simulated stage, master device, environment, operator);
-//! - the wire: [`pair`] (the parameters both sides must share), [`protocol`] (master ↔ slave
-//!   messages), [`hil_packet`] (node ↔ rig packets);
+//! - the wire: [`protocol`] (master ↔ slave messages), [`hil_packet`] (node ↔ rig packets);
 //! - one side's period: [`driver`] (hardware traits; the `sim` drivers), [`side`] (what a
 //!   master or slave does each period, between driver and link);
 //! - composition: [`config`] (the one TOML file, made of the parts' sections),

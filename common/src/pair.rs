@@ -83,6 +83,14 @@ impl PairCheck {
         self.own_digest
     }
 
+    /// What the message numbered `seq` ends with: this side's digest, and the slot and value
+    /// it carries in rotation.
+    #[inline]
+    pub fn outgoing(&self, seq: u64) -> (u64, u8, f64) {
+        let (i, v) = self.own.slot(seq);
+        (self.own_digest, i, v)
+    }
+
     /// An accepted message of the peer: its session, digest and rotating slot.
     #[inline]
     pub fn on_peer(&mut self, session: u64, digest: u64, index: u8, value: f64) {

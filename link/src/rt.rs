@@ -36,6 +36,19 @@ pub fn thread_cpu_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// Fills a ring once with `item` and empties it: every slot is written, so its pages are
+/// mapped before the loop runs. Otherwise the loop's pushes touch the ring's pages for the first
+/// time for as long as it takes to go round once, a page fault every few dozen pushes (whether a
+/// fresh allocation lands on pages already mapped is the allocator's business, not ours).
+pub fn prefault_ring<T>(
+    producer: &mut rtrb::Producer<T>,
+    consumer: &mut rtrb::Consumer<T>,
+    item: impl Fn() -> T,
+) {
+    while producer.push(item()).is_ok() {}
+    while consumer.pop().is_ok() {}
+}
+
 /// Page faults the calling thread has taken (`getrusage(RUSAGE_THREAD)`): a first touch of
 /// memory is a minor fault, some µs in a VM, so a loop should take none once running.
 #[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]

@@ -466,7 +466,12 @@ where
             .congestion_control(CongestionControl::Drop)
             .wait()
             .map_err(z)?;
-        let (outbox, mut queue) = rtrb::RingBuffer::<(Out, u64)>::new(4096);
+        let (mut outbox, mut queue) = rtrb::RingBuffer::<(Out, u64)>::new(4096);
+        // Mapped now, not by the loop's first lap of pushes (128 page faults in a master's
+        // first 4 s, seen once the messages grew to 118 bytes).
+        crate::rt::prefault_ring(&mut outbox, &mut queue, || {
+            (Out::stamped(Default::default(), 0), 0)
+        });
         let stop = Arc::new(AtomicBool::new(false));
         let sent = Arc::new(AtomicU64::new(0));
         let put_errors = Arc::new(AtomicU64::new(0));

@@ -51,6 +51,7 @@
 
 use serde::Serialize;
 
+pub mod thresholds;
 pub mod yardstick;
 
 /// One slave-side sample.

@@ -74,7 +74,7 @@ pub fn start<R: Row>(
         });
     }
     let (mut producer, mut consumer) = rtrb::RingBuffer::<R>::new(capacity.max(1024));
-    ring::prefault(&mut producer, &mut consumer);
+    crate::rt::prefault_ring(&mut producer, &mut consumer, R::default);
     let stop = Arc::new(AtomicBool::new(false));
     let dropped = Arc::new(AtomicU64::new(0));
     let origin_ns = Arc::new(AtomicU64::new(0));

@@ -46,11 +46,3 @@ impl<R: Row> RecordSink<R> {
         }
     }
 }
-
-/// Fills the ring once and empties it: every slot is written, so its pages are mapped before
-/// the loop runs. Otherwise the loop's pushes touch the ring's pages for the first time for as
-/// long as it takes to go round once (65 s at 1 kHz), a page fault every few dozen rows.
-pub(super) fn prefault<R: Row>(producer: &mut rtrb::Producer<R>, consumer: &mut rtrb::Consumer<R>) {
-    while producer.push(R::default()).is_ok() {}
-    while consumer.pop().is_ok() {}
-}
