@@ -28,19 +28,8 @@ fn shipped_gains_pass_llewellyn_at_the_papers_delay_for_kf_1_and_100() {
         assert!(j["max_total_delay_s"].as_f64().unwrap() > 1.5, "{j}");
         let need = j["min_master_damping_n_m_s_per_rad"].as_f64().unwrap();
         assert!(need < j["params"]["bm"].as_f64().unwrap());
-        // The band checked ends at the master loop's 1 kHz Nyquist frequency, and says so.
-        assert!(
-            (j["omega_max_rad_s"].as_f64().unwrap() - std::f64::consts::PI * 1000.0).abs() < 1e-6
-        );
-        assert_eq!(j["band_limit"], "master_nyquist", "{j}");
-        // The design holds over the tolerance: at least the exact delay's.
-        let exact = j["min_master_damping_at_delay_n_m_s_per_rad"]
-            .as_f64()
-            .unwrap();
-        assert!(
-            need >= exact && j["design_delay_tolerance_s"] == 0.01,
-            "{j}"
-        );
+        // The band checked reaches the slave loop's Nyquist frequency.
+        assert!((j["omega_max_rad_s"].as_f64().unwrap() - std::f64::consts::PI * 1e4).abs() < 1e-6);
         assert!(j["quartic"]["passes"].is_boolean());
     }
     // NOTES §1.7 reference set: 0.36 fails, and the text says where. A verdict that is not

@@ -405,25 +405,10 @@ impl Config {
         self.teleop.kp_um_per_rad * 1e-6
     }
 
-    /// The band of the Llewellyn analysis (rad/s): up to where the loops that realise the
-    /// two-port stop, unless configured.
+    /// The band of the Llewellyn analysis (rad/s): up to the slave loop's Nyquist frequency
+    /// unless configured.
     pub fn analysis_band(&self) -> (f64, f64) {
-        let b = self.band();
-        (b.omega_min_rad_s, b.omega_max_rad_s)
-    }
-
-    /// The band with what ends it.
-    pub fn band(&self) -> stability::Band {
-        self.analysis.band(&self.loop_rates())
-    }
-
-    /// The rates of the loops that realise the two-port.
-    pub fn loop_rates(&self) -> stability::LoopRates {
-        stability::LoopRates {
-            slave_rate_hz: self.slave.control.rate_hz,
-            master_rate_hz: self.master.control.rate_hz,
-            exchange_rate_hz: self.link.exchange_rate_hz,
-        }
+        self.analysis.band(self.slave.control.rate_hz)
     }
 
     /// The delayed two-port of the configured desired impedances, scaling and delays.
@@ -454,17 +439,6 @@ impl Config {
             kf: self.teleop.kf,
             t1: self.teleop.t1_s,
             t2: self.teleop.t2_s,
-        }
-    }
-
-    /// The two-port with the impedance the slave renders in contact (`[slave.impedance]
-    /// contact_mass_kg`, `contact_damping_n_s_per_m`, the same k̄s).
-    pub fn two_port_in_contact(&self) -> TwoPort {
-        let (ms, bs) = self.slave.impedance.rendered(true);
-        TwoPort {
-            ms,
-            bs,
-            ..self.two_port()
         }
     }
 
@@ -551,8 +525,8 @@ impl Config {
     pub fn adaptive_damping(&self) -> Option<AdaptiveDamping> {
         let s = &self.stabilizer;
         (s.kind == StabilizerKind::Adaptive).then(|| {
-            let table = DampingTable::covering(
-                &[self.two_port(), self.two_port_in_contact()],
+            let table = DampingTable::new(
+                &self.two_port(),
                 self.analysis_band(),
                 self.analysis.points_per_decade,
                 s.rtt_max_s,

@@ -6,8 +6,7 @@ use std::path::PathBuf;
 use clap::Args;
 use serde_json::json;
 use teleop_common::stability::{
-    analyze, min_master_damping, min_master_damping_over, Analysis, BandLimit, EtaCondition,
-    TwoPort, ETA_TOLERANCE, RELATIVE_TOLERANCE,
+    analyze, min_master_damping, Analysis, EtaCondition, ETA_TOLERANCE, RELATIVE_TOLERANCE,
 };
 
 use teleop_common::calibration::CalibrationFile;
@@ -71,23 +70,12 @@ pub struct StabilityArgs {
     /// Lower end of the band (rad/s).
     #[arg(long)]
     pub omega_min: Option<f64>,
-    /// Upper end of the band (rad/s); default: where the loops that realise the two-port stop,
-    /// the lowest of the slave's, master's and exchange's Nyquist frequencies (π·rate).
+    /// Upper end of the band (rad/s); default: the slave loop's Nyquist frequency π·rate.
     #[arg(long)]
     pub omega_max: Option<f64>,
-    /// Also report the smallest master damping b̄m that passes at every total delay T1+T2
-    /// within --delay-tolerance-s of this one, at this kf.
+    /// Also report the smallest master damping b̄m that passes at this delay and kf.
     #[arg(long)]
     pub design: bool,
-    /// With --design: the delay tolerance the design holds over (s; default [analysis]
-    /// design_delay_tolerance_s, 0.01): it passes for every T1+T2 in [T − tol, T + tol].
-    #[arg(
-        long,
-        value_name = "S",
-        requires = "design",
-        allow_negative_numbers = true
-    )]
-    pub delay_tolerance_s: Option<f64>,
     /// Instead of the two-port: the robust stability of the sampled slave loop (SMBIC + P_est
     /// with its filters, the one-step input delay, the sensor age) on the configured stage's
     /// dynamics ([slave.stage]) against a gain, resonance and damping error: gain_margin_low,
@@ -163,67 +151,30 @@ pub fn stability(a: &StabilityArgs) -> CliResult {
         p.kp = kp_um * 1e-6;
     }
     p.validate().map_err(CliError::bad_input)?;
-    let band = cfg.band();
-    let w_lo = a.omega_min.unwrap_or(band.omega_min_rad_s);
-    let w_hi = a.omega_max.unwrap_or(band.omega_max_rad_s);
-    let limit = if a.omega_max.is_some() {
-        BandLimit::Configured
-    } else {
-        band.limit
-    };
+    let (band_lo, band_hi) = cfg.analysis_band();
+    let w_lo = a.omega_min.unwrap_or(band_lo);
+    let w_hi = a.omega_max.unwrap_or(band_hi);
     if !(w_lo >= 1e-6 && w_hi <= 1e9 && w_hi > w_lo) {
         let from = if a.omega_min.is_some() || a.omega_max.is_some() {
             "--omega-min / --omega-max"
         } else {
-            "[analysis] omega_min_rad_s / omega_max_rad_s (0: where the loops stop)"
+            "[analysis] omega_min_rad_s / omega_max_rad_s (0: the slave loop's Nyquist frequency)"
         };
         return Err(CliError::bad_input(format!(
             "band {w_lo} … {w_hi} rad/s from {from}: need 1e-6 ≤ ω_min < ω_max ≤ 1e9"
         )));
     }
-    let tol = a
-        .delay_tolerance_s
-        .unwrap_or(cfg.analysis.design_delay_tolerance_s);
-    if !(tol.is_finite() && (0.0..=teleop_common::checks::MAX_DELAY_S).contains(&tol)) {
-        return Err(CliError::bad_input(format!(
-            "--delay-tolerance-s {tol}: must be within 0 … {} s",
-            teleop_common::checks::MAX_DELAY_S
-        )));
-    }
     let per_decade = cfg.analysis.points_per_decade;
     let an = analyze(&p, w_lo, w_hi, per_decade);
-    let design = a.design.then(|| {
-        let t = p.t1 + p.t2;
-        Design {
-            tolerance_s: tol,
-            over_tolerance: min_master_damping_over(
-                &p,
-                ((t - tol).max(0.0), t + tol),
-                w_lo,
-                w_hi,
-                per_decade,
-            ),
-            at_delay: min_master_damping(&p, w_lo, w_hi, per_decade),
-            // The same design with the impedance the slave renders in contact.
-            in_contact: {
-                let (ms, bs) = cfg.slave.impedance.rendered(true);
-                let q = TwoPort { ms, bs, ..p };
-                min_master_damping_over(&q, ((t - tol).max(0.0), t + tol), w_lo, w_hi, per_decade)
-            },
-        }
-    });
+    let design = a
+        .design
+        .then(|| min_master_damping(&p, w_lo, w_hi, per_decade));
     if a.json {
         let mut j = serde_json::to_value(&an).unwrap_or_default();
-        j["band_limit"] = json!(limit);
-        j["band_reason"] = json!(limit.reason());
-        j["min_master_damping_n_m_s_per_rad"] = json!(design.as_ref().map(|d| d.over_tolerance));
-        j["min_master_damping_at_delay_n_m_s_per_rad"] = json!(design.as_ref().map(|d| d.at_delay));
-        j["design_delay_tolerance_s"] = json!(design.as_ref().map(|d| d.tolerance_s));
-        j["min_master_damping_in_contact_n_m_s_per_rad"] =
-            json!(design.as_ref().map(|d| d.in_contact));
+        j["min_master_damping_n_m_s_per_rad"] = json!(design);
         print_json(&j);
     } else {
-        print_text(&an, limit, design.as_ref());
+        print_text(&an, design);
     }
     verdict(
         an.absolutely_stable,
@@ -231,26 +182,17 @@ pub fn stability(a: &StabilityArgs) -> CliResult {
     )
 }
 
-/// `--design`'s answer: over the delay tolerance, and at the delay alone.
-struct Design {
-    tolerance_s: f64,
-    over_tolerance: f64,
-    at_delay: f64,
-    in_contact: f64,
-}
-
-fn print_text(an: &Analysis, limit: BandLimit, design: Option<&Design>) {
+fn print_text(an: &Analysis, design: Option<f64>) {
     let p = &an.params;
     outln!(
         "two-port: J̄m {} kg·m², b̄m {} N·m·s/rad, k̄m {} N·m/rad, Lm {} m | m̄s {} kg, b̄s {} N·s/m, k̄s {} N/m | kp {:.4} um/rad, kf {} | T1 {} s, T2 {} s",
         p.jm, p.bm, p.km, p.lm, p.ms, p.bs, p.ks, p.kp * 1e6, p.kf, p.t1, p.t2
     );
     outln!(
-        "band checked: {:.3e} … {:.3e} rad/s ({} points); it ends at {}",
+        "band checked: {:.3e} … {:.3e} rad/s ({} points)",
         an.omega_min_rad_s,
         an.omega_max_rad_s,
-        an.grid_points,
-        limit.reason()
+        an.grid_points
     );
     let yes = |b: bool| if b { "holds" } else { "FAILS" };
     outln!(
@@ -376,21 +318,13 @@ fn print_text(an: &Analysis, limit: BandLimit, design: Option<&Design>) {
     if let Some(d) = &an.disagreement {
         outln!("note: {d}");
     }
-    if let Some(d) = design {
-        let t = p.t1 + p.t2;
+    if let Some(b) = design {
         outln!(
-            "design: the smallest master damping b̄m that passes for every T1+T2 in {:.4} … {:.4} s (±{} s), kf = {} is {:.4} N·m·s/rad (now {}; at exactly {t:.4} s: {:.4})",
-            (t - d.tolerance_s).max(0.0),
-            t + d.tolerance_s,
-            d.tolerance_s,
+            "design: the smallest master damping b̄m that passes at T1+T2 = {} s, kf = {} is {:.4} N·m·s/rad (now {})",
+            p.t1 + p.t2,
             p.kf,
-            d.over_tolerance,
-            p.bm,
-            d.at_delay
-        );
-        outln!(
-            "  with the slave's contact impedance ([slave.impedance] contact_mass_kg, contact_damping_n_s_per_m): {:.4} N·m·s/rad (the adaptive table takes the larger)",
-            d.in_contact
+            b,
+            p.bm
         );
     }
 }

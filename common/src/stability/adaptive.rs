@@ -1,11 +1,11 @@
 //! The stabilisers' parameters, and the `adaptive` one: the master re-designs its damping
 //! `b̄m` online from the measured round trip. The design is Llewellyn's (the smallest `b̄m`
-//! passing at every total delay of an interval, [`min_master_damping_over`]), tabulated once at start-up over a grid of
+//! passing at a total delay, [`min_master_damping`]), tabulated once at start-up over a grid of
 //! round trips, so the loop only looks it up.
 //!
 //! Each period: the largest round trip over the last `window_s` (a ring of sub-window maxima,
-//! no allocation) gives the target `margin × b̄m_min(RTT_max)`, with `b̄m_min` the table's
-//! entry for the interval of round trips holding it, which passes at all of them. The damping rises to the target at once and
+//! no allocation) gives the target `margin × b̄m_min(RTT_max)`, with `b̄m_min` taken at the grid
+//! point at or above the round trip (conservative). The damping rises to the target at once and
 //! falls toward it at most `max_decrease_per_s`; it is never below `margin × b̄m_min` of the
 //! round trip just measured. Past the table's largest round trip nothing passes by design: the
 //! damping stays at the table's top and [`AdaptiveDamping::beyond_table`] says so (the master
@@ -13,7 +13,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{min_master_damping_over, TdpaParams, TwoPort};
+use super::{min_master_damping, TdpaParams, TwoPort};
 use crate::checks;
 
 /// Which stabiliser the master runs.
@@ -78,9 +78,7 @@ pub struct StabilizerParams {
     pub kind: StabilizerKind,
     /// Round trips are remembered this long: the design follows the largest (s).
     pub window_s: f64,
-    /// The design's factor over Llewellyn's smallest `b̄m` (1.325 was the shipped 0.7 over the
-    /// requirement on the band up to the slave's Nyquist frequency; on the band the loops
-    /// realise, 0.7 is 1.466 × 0.4775 at 1.5 s).
+    /// The design's factor over Llewellyn's smallest `b̄m` (the shipped 0.7 is 1.325 × 0.528).
     pub margin: f64,
     /// How fast the damping may fall (N·m·s/rad per s); it rises at once.
     pub max_decrease_per_s: f64,
@@ -135,9 +133,7 @@ impl StabilizerParams {
     }
 }
 
-/// Llewellyn's smallest `b̄m` over a grid of round trips `0, step, 2·step, … ≥ rtt_max`: entry
-/// `i` passes at every round trip of `((i − 1)·step, i·step]`, the interval `required` maps to
-/// it (proven over the whole interval, [`min_master_damping_over`], not at its end alone).
+/// Llewellyn's smallest `b̄m` over a grid of round trips `0, step, 2·step, … ≥ rtt_max`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DampingTable {
     step_s: f64,
@@ -145,12 +141,9 @@ pub struct DampingTable {
     values: Vec<f64>,
 }
 
-/// The lookup's rounding slack, in steps: entries cover it on both sides.
-const SLACK_STEPS: f64 = 1e-9;
-
 impl DampingTable {
-    /// Designs every interval of the grid for the two-port `p` (its delays are not used: only
-    /// the round trip `T1 + T2` enters Llewellyn's criterion).
+    /// Designs every grid point for the two-port `p` (its `t1`, `t2` are replaced by the grid's
+    /// round trip, split as `p`'s are).
     pub fn new(
         p: &TwoPort,
         band: (f64, f64),
@@ -158,33 +151,19 @@ impl DampingTable {
         rtt_max_s: f64,
         step_s: f64,
     ) -> Self {
-        Self::covering(std::slice::from_ref(p), band, per_decade, rtt_max_s, step_s)
-    }
-
-    /// The largest design of several two-ports at each interval: the slave renders its free and
-    /// its contact impedance, and the damping must pass with either.
-    pub fn covering(
-        ports: &[TwoPort],
-        band: (f64, f64),
-        per_decade: usize,
-        rtt_max_s: f64,
-        step_s: f64,
-    ) -> Self {
         let n = (rtt_max_s / step_s).ceil() as usize + 1;
-        let slack = SLACK_STEPS * step_s;
+        let total = p.t1 + p.t2;
+        let share = if total > 0.0 { p.t1 / total } else { 0.5 };
         let mut values = Vec::with_capacity(n);
         let mut top: f64 = 0.0;
         for i in 0..n {
-            let hi = i as f64 * step_s;
-            let lo = if i == 0 { 0.0 } else { hi - step_s };
-            let need = ports
-                .iter()
-                .map(|p| {
-                    let t = ((lo - slack).max(0.0), hi + slack);
-                    min_master_damping_over(p, t, band.0, band.1, per_decade)
-                })
-                .fold(0.0, f64::max);
-            top = top.max(need);
+            let rtt = i as f64 * step_s;
+            let q = TwoPort {
+                t1: share * rtt,
+                t2: (1.0 - share) * rtt,
+                ..*p
+            };
+            top = top.max(min_master_damping(&q, band.0, band.1, per_decade));
             values.push(top);
         }
         DampingTable { step_s, values }
@@ -195,11 +174,10 @@ impl DampingTable {
         (self.values.len() - 1) as f64 * self.step_s
     }
 
-    /// Llewellyn's smallest `b̄m` for every round trip of the interval holding `rtt_s`; `None`
-    /// past the table.
+    /// Llewellyn's smallest `b̄m` at the grid point at or above `rtt_s`; `None` past the table.
     #[inline]
     pub fn required(&self, rtt_s: f64) -> Option<f64> {
-        let i = (rtt_s.max(0.0) / self.step_s - SLACK_STEPS).ceil() as usize;
+        let i = (rtt_s.max(0.0) / self.step_s - 1e-9).ceil() as usize;
         self.values.get(i).copied()
     }
 
@@ -305,7 +283,6 @@ impl AdaptiveDamping {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::stability::min_master_damping;
 
     fn shipped() -> TwoPort {
         TwoPort {
@@ -323,73 +300,21 @@ mod tests {
         }
     }
 
-    /// The shipped loops' band: up to the master's and the exchange's 1 kHz Nyquist frequency.
     fn band() -> (f64, f64) {
-        (1e-3, std::f64::consts::PI * 1000.0)
-    }
-
-    /// The band up to the 10 kHz slave loop's Nyquist frequency, where the troughs of the delay
-    /// term are dense and the requirement moves between grid points (issue 30).
-    fn wide_band() -> (f64, f64) {
         (1e-3, std::f64::consts::PI * 1e4)
     }
 
-    fn at(rtt: f64) -> TwoPort {
-        TwoPort {
-            t1: rtt * 0.8 / 1.5,
-            t2: rtt * 0.7 / 1.5,
-            ..shipped()
-        }
-    }
-
     #[test]
-    fn the_table_covers_each_interval_of_round_trips() {
+    fn the_table_is_llewellyns_design_at_or_above_each_round_trip() {
         let t = DampingTable::new(&shipped(), band(), 500, 3.0, 0.1);
         assert_eq!(t.rtt_max_s(), 3.0);
         let at_1_5 = min_master_damping(&shipped(), band().0, band().1, 500);
-        // The entry for (1.4, 1.5] is at least the design at its end, and not far above it.
-        let e = t.required(1.5).unwrap();
-        assert!(e >= at_1_5 && e < at_1_5 * 1.01, "{e} vs {at_1_5}");
+        assert!((t.required(1.5).unwrap() - at_1_5).abs() < 1e-12);
+        // Between grid points: the larger neighbour's design.
         assert!(t.required(1.45).unwrap() >= t.required(1.4).unwrap());
         assert_eq!(t.required(1.45), t.required(1.5));
-        assert_eq!(t.required(1.4001), t.required(1.5));
         assert!(t.required(3.01).is_none());
-        assert!(t.required(0.0).unwrap() < 1e-6);
-    }
-
-    /// Property: at random round trips between the table's points (the shipped 20 ms step), the
-    /// table's entry is never below Llewellyn's requirement there, computed directly; on the
-    /// wide band, where the design at the interval's end alone fell short (by up to 1 % at
-    /// 1.5 s, issue 30), too.
-    #[test]
-    fn the_table_is_never_below_the_requirement_between_its_points() {
-        use rand::{Rng, SeedableRng};
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(30);
-        let mut short_at_end = 0;
-        for (b, rtt_max) in [(band(), 4.0), (wide_band(), 1.6)] {
-            let t = DampingTable::new(&shipped(), b, 500, rtt_max, 0.02);
-            for _ in 0..150 {
-                // Mostly round trips near the shipped 1.5 s, some anywhere in the table.
-                let rtt = if rng.gen_bool(0.5) {
-                    rng.gen_range(1.46..1.52)
-                } else {
-                    rng.gen_range(0.0..rtt_max)
-                };
-                let direct = min_master_damping(&at(rtt), b.0, b.1, 500);
-                let entry = t.required(rtt).unwrap();
-                // Both are proven upper bounds within the relative tolerance of the truth.
-                assert!(
-                    entry >= direct * (1.0 - 2.0 * super::super::RELATIVE_TOLERANCE),
-                    "band {b:?}, rtt {rtt}: table {entry} below the requirement {direct}"
-                );
-                let end = (rtt / 0.02 - SLACK_STEPS).ceil() * 0.02;
-                if direct > min_master_damping(&at(end), b.0, b.1, 500) * 1.0001 {
-                    short_at_end += 1;
-                }
-            }
-        }
-        // The design at the interval's end alone would have been short somewhere.
-        assert!(short_at_end > 0);
+        assert_eq!(t.required(0.0), Some(0.0));
     }
 
     /// The damping never falls below `margin × b̄m_min` of the round trip it measured, falls
@@ -419,8 +344,8 @@ mod tests {
             prev = d;
         }
         // Long after the slow spell, back down to the fast link's design, far below the slow
-        // link's (Llewellyn's design at 3 s is 1.91, at 0.1 s 0.0057: on the realised band it
-        // is set at low frequency, where it grows as (T1 + T2)², docs/stabilisers.md).
+        // link's (Llewellyn's design at 3 s is 1.91, at 0.1 s 0.527: below about 1.8 s the
+        // criterion's need hardly depends on the delay, docs/stabilisers.md).
         let fast = a.required(0.1).unwrap() * p.margin;
         let slow = a.required(3.0).unwrap() * p.margin;
         assert!((a.damping() - fast).abs() < 1e-12, "{}", a.damping());

@@ -180,16 +180,6 @@ fn delay_term_max(t: f64, w0: f64, w1: f64) -> f64 {
     }
 }
 
-/// The largest `1 − cos φ` for φ in `[φ0, φ1]`: 2 when it holds an odd multiple of π, else at an
-/// end (monotone between multiples of π).
-fn phase_term_max(phi0: f64, phi1: f64) -> f64 {
-    if trough_nearest(1.0, phi0, phi1, phi0).is_some() {
-        2.0
-    } else {
-        one_minus_cos(phi0).max(one_minus_cos(phi1))
-    }
-}
-
 /// The odd multiple of π/T in `[ω0, ω1]` nearest `target` (where `cos ωT = −1`), if any.
 pub(super) fn trough_nearest(t: f64, w0: f64, w1: f64, target: f64) -> Option<f64> {
     if t <= 0.0 {
@@ -245,41 +235,15 @@ impl Objective for EtaExcess {
     }
 }
 
-/// `g/max_T (1 − cos ωT)` over total delays `T` in `[t_lo, t_hi]` (∞ where the delay term is 0),
-/// for `K ≥ 0` and `t_hi > 0`: its minimum over the band is the coupling's excess over what
-/// η ≥ 1 needs at every delay of the interval at once (`t_lo = t_hi`: one delay).
+/// `g/(1 − cos ωT)` (∞ where the delay term is 0), for `K ≥ 0` and `T > 0`.
 pub(super) struct DelayRatio {
     pub g: Coupling,
-    pub t_lo: f64,
-    pub t_hi: f64,
-}
-
-impl DelayRatio {
-    pub fn at(g: Coupling, t: f64) -> Self {
-        DelayRatio {
-            g,
-            t_lo: t,
-            t_hi: t,
-        }
-    }
-
-    /// The largest delay term over `ω` in `[ω0, ω1]` and every delay of the interval.
-    fn delay_max(&self, w0: f64, w1: f64) -> f64 {
-        if self.t_lo == self.t_hi {
-            delay_term_max(self.t_hi, w0, w1)
-        } else {
-            phase_term_max(w0 * self.t_lo, w1 * self.t_hi)
-        }
-    }
+    pub t: f64,
 }
 
 impl Objective for DelayRatio {
     fn value(&self, omega: f64) -> f64 {
-        let c = if self.t_lo == self.t_hi {
-            one_minus_cos(omega * self.t_hi)
-        } else {
-            phase_term_max(omega * self.t_lo, omega * self.t_hi)
-        };
+        let c = one_minus_cos(omega * self.t);
         if c > 0.0 {
             self.g.g(omega) / c
         } else {
@@ -288,21 +252,19 @@ impl Objective for DelayRatio {
     }
 
     fn lower(&self, w0: f64, w1: f64) -> f64 {
-        // Every (ω, T) of the cell has its phase ωT in [ω0 t_lo, ω1 t_hi].
-        let cmax = self.delay_max(w0, w1);
+        let cmax = delay_term_max(self.t, w0, w1);
         if cmax <= 0.0 {
             return f64::NEG_INFINITY;
         }
         let mut lo = self.g.g_min(w0, w1).0 / cmax;
-        // 1 − cos ωT = ω²T² s(ωT) ≤ ω² t_hi² s(ω0 t_lo) while ωT ≤ 2π (s decreases there).
-        if w1 * self.t_hi <= 2.0 * PI {
-            lo = lo.max(self.g.gamma_min(w0, w1) / (self.t_hi * self.t_hi * s(w0 * self.t_lo)));
+        if w1 * self.t <= 2.0 * PI {
+            lo = lo.max(self.g.gamma_min(w0, w1) / (self.t * self.t * s(w0 * self.t)));
         }
         lo
     }
 
     fn candidate(&self, w0: f64, w1: f64) -> Option<f64> {
-        trough_nearest(self.t_hi, w0, w1, self.g.g_min(w0, w1).1)
+        trough_nearest(self.t, w0, w1, self.g.g_min(w0, w1).1)
     }
 }
 
@@ -565,7 +527,7 @@ mod tests {
             let w1 = w0 * (1.0 + 10f64.powf(rng.gen_range(-4.0..0.5)));
             let (eta, ratio, delay) = (
                 EtaExcess { g, t },
-                DelayRatio::at(g, t),
+                DelayRatio { g, t },
                 FirstFailingDelay { g },
             );
             let mut checks: Vec<(&dyn Objective, &str)> = vec![(&eta, "η − 1")];
@@ -586,41 +548,6 @@ mod tests {
                     assert!(
                         v >= lo || lo - v <= 1e-12 * (v.abs() + lo.abs()) + rounding,
                         "{name}: value {v} at {w} below the cell bound {lo} on [{w0}, {w1}]"
-                    );
-                }
-            }
-        }
-    }
-
-    /// Over an interval of delays, the ratio's value at ω is at most its value at each delay of
-    /// the interval, and the cell bound holds at every (ω, T) of the cell.
-    #[test]
-    fn the_delay_interval_ratio_bounds_every_delay_of_the_interval() {
-        let mut rng = ChaCha8Rng::seed_from_u64(13);
-        let mut checked = 0;
-        while checked < 1500 {
-            let g = random_coupling(&mut rng);
-            if g.k() <= 0.0 {
-                continue;
-            }
-            checked += 1;
-            let t_lo = [0.0, 1e-3, 0.09, 1.49, 3.0][rng.gen_range(0..5)];
-            let t_hi = t_lo + [1e-6, 1e-3, 0.01, 0.2][rng.gen_range(0..4)];
-            let f = DelayRatio { g, t_lo, t_hi };
-            let w0 = 10f64.powf(rng.gen_range(-3.0..4.0));
-            let w1 = w0 * (1.0 + 10f64.powf(rng.gen_range(-4.0..0.5)));
-            let lo = f.lower(w0, w1);
-            for i in 0..=60 {
-                let w = w0 + (w1 - w0) * i as f64 / 60.0;
-                let v = f.value(w);
-                for j in 0..=20 {
-                    let t = t_lo + (t_hi - t_lo) * j as f64 / 20.0;
-                    let at_t = DelayRatio::at(g, t).value(w);
-                    let slack = 1e-12 * (at_t.abs() + lo.abs());
-                    assert!(v <= at_t + slack, "value {v} above {at_t} at {w}, T {t}");
-                    assert!(
-                        at_t >= lo - slack,
-                        "{at_t} at ω {w}, T {t} below the cell bound {lo} on [{w0}, {w1}] × [{t_lo}, {t_hi}]"
                     );
                 }
             }

@@ -13,20 +13,72 @@
 //! sign error, NOTES §1.4). With these, `η = g(ω) + cos ω(T1+T2)`, `g = 2 Re h11 Re h22/(k_f k_p)`.
 
 pub mod adaptive;
-pub mod band;
 mod bound;
 pub mod guard;
 pub mod tdpa;
 
 use nalgebra::Complex;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 pub use adaptive::{AdaptiveDamping, DampingTable, StabilizerKind, StabilizerParams};
-pub use band::{AnalysisParams, Band, BandLimit, LoopRates};
 pub use guard::{DelayGuard, GuardChange};
 pub use tdpa::{PassivityController, PortEnergy, TdpaParams};
 
 use bound::{minimise, Coupling, DelayRatio, EtaExcess, FirstFailingDelay, SlaveReal, Tolerance};
+
+/// Frequency band and grid of the analysis.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AnalysisParams {
+    /// Lower end of the band (rad/s).
+    pub omega_min_rad_s: f64,
+    /// Upper end (rad/s); 0 means the Nyquist frequency of the slave loop, π·rate.
+    pub omega_max_rad_s: f64,
+    /// Grid points per decade.
+    pub points_per_decade: usize,
+}
+
+impl Default for AnalysisParams {
+    fn default() -> Self {
+        AnalysisParams {
+            omega_min_rad_s: 1e-3,
+            omega_max_rad_s: 0.0,
+            points_per_decade: 2000,
+        }
+    }
+}
+
+impl AnalysisParams {
+    pub fn validate(&self) -> Result<(), String> {
+        crate::checks::positive(&[("omega_min_rad_s", self.omega_min_rad_s)])?;
+        crate::checks::non_negative(&[("omega_max_rad_s", self.omega_max_rad_s)])?;
+        // Bounded above too: the sweep holds every point (10⁵ a decade is already ~10 MB).
+        if !(10..=100_000).contains(&self.points_per_decade) {
+            return Err(format!(
+                "points_per_decade = {}: must be within 10 … 100000",
+                self.points_per_decade
+            ));
+        }
+        if self.omega_min_rad_s < 1e-6 || self.omega_max_rad_s > 1e9 {
+            return Err(format!(
+                "omega_min_rad_s = {}, omega_max_rad_s = {}: the band must lie within 1e-6 … 1e9 rad/s",
+                self.omega_min_rad_s, self.omega_max_rad_s
+            ));
+        }
+        Ok(())
+    }
+
+    /// The band `(ω_min, ω_max)` in rad/s: the top is configured, or the Nyquist frequency of
+    /// a loop at `loop_rate_hz` (the slave's: a sampled loop cannot be excited above it).
+    pub fn band(&self, loop_rate_hz: f64) -> (f64, f64) {
+        let hi = if self.omega_max_rad_s > 0.0 {
+            self.omega_max_rad_s
+        } else {
+            std::f64::consts::PI * loop_rate_hz
+        };
+        (self.omega_min_rad_s, hi)
+    }
+}
 
 /// The two-port's parameters (desired impedances, scaling, delays), SI.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -372,7 +424,7 @@ fn eta_findings(g: Coupling, t: f64, grid: &[f64]) -> EtaFindings {
     let rel = Tolerance::Relative(RELATIVE_TOLERANCE);
     let margin = (t > 0.0).then(|| {
         if g.k() > 0.0 {
-            let m = minimise(&DelayRatio::at(g, t), grid, rel);
+            let m = minimise(&DelayRatio { g, t }, grid, rel);
             evaluations += m.evaluations;
             converged &= m.converged;
             (m.lower, Some(m.at))
@@ -535,26 +587,11 @@ pub fn analyze(p: &TwoPort, omega_min: f64, omega_max: f64, per_decade: usize) -
 /// no coupling); ∞ when no b̄m passes (b̄s ≤ 0: Re h22 ≤ 0).
 pub fn min_master_damping(p: &TwoPort, omega_min: f64, omega_max: f64, per_decade: usize) -> f64 {
     let t = p.t1 + p.t2;
-    min_master_damping_over(p, (t, t), omega_min, omega_max, per_decade)
-}
-
-/// The smallest `b̄_m` that passes at every total delay `T1 + T2` in `[t_lo, t_hi]` at once (`p`'s
-/// own delays are not used): 1 / min over ω of g₁(ω)/max_T (1 − cos ωT), proven on the whole
-/// band and the whole interval by the same cell bounds (a cell's phases ωT lie in
-/// `[ω0 t_lo, ω1 t_hi]`), not at sample delays.
-pub fn min_master_damping_over(
-    p: &TwoPort,
-    (t_lo, t_hi): (f64, f64),
-    omega_min: f64,
-    omega_max: f64,
-    per_decade: usize,
-) -> f64 {
-    let (t_lo, t_hi) = (t_lo.max(0.0), t_hi.max(t_lo.max(0.0)));
     let h22 = p.slave_real();
     let Some(g1) = Coupling::new(1.0, p.lm, p.kf * p.kp, h22) else {
         return 0.0;
     };
-    if t_hi == 0.0 {
+    if t == 0.0 {
         return 0.0;
     }
     if g1.k() <= 0.0 {
@@ -562,7 +599,7 @@ pub fn min_master_damping_over(
     }
     let grid = log_grid(omega_min, omega_max, per_decade);
     let m = minimise(
-        &DelayRatio { g: g1, t_lo, t_hi },
+        &DelayRatio { g: g1, t },
         &grid,
         Tolerance::Relative(RELATIVE_TOLERANCE),
     );
@@ -756,57 +793,5 @@ mod tests {
         p.bs = -10.0;
         let a = analyze(&p, 1e-3, 1e3, 200);
         assert!(!a.poles.no_rhp_poles && !a.absolutely_stable);
-    }
-
-    /// `--design` over a delay tolerance: the example, a design made at 0.8, 0.7 passes
-    /// at 0.8, 0.69993 (the exact-delay design does not, on the band up to π·10⁴ rad/s), and at
-    /// random total delays anywhere in [T − tol, T + tol], on that band and on the realised one.
-    #[test]
-    fn the_design_over_a_delay_tolerance_holds_at_every_delay_of_it() {
-        use rand::{Rng, SeedableRng};
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(30);
-        let shipped = |t1: f64, t2: f64| TwoPort {
-            jm: 0.002,
-            bm: 0.7,
-            km: 0.0,
-            lm: 0.1,
-            ms: 0.005,
-            bs: 15.0,
-            ks: 200.0,
-            kp: 100e-6 / std::f64::consts::PI,
-            kf: 100.0,
-            t1,
-            t2,
-        };
-        let p = shipped(0.8, 0.7);
-        let tol = 0.01;
-        for top in [
-            std::f64::consts::PI * 1e4,
-            2.0 * std::f64::consts::PI * 200.0,
-        ] {
-            let exact = min_master_damping(&p, 1e-3, top, 500);
-            let bm = min_master_damping_over(&p, (1.5 - tol, 1.5 + tol), 1e-3, top, 500);
-            assert!(bm >= exact, "{bm} vs {exact}");
-            let pass = |t1: f64, t2: f64| {
-                let q = TwoPort {
-                    bm,
-                    ..shipped(t1, t2)
-                };
-                analyze(&q, 1e-3, top, 500).absolutely_stable
-            };
-            assert!(pass(0.8, 0.69993), "top {top}: b̄m {bm}");
-            assert!(pass(0.8, 0.69) && pass(0.8, 0.71));
-            for _ in 0..20 {
-                let t = rng.gen_range(1.5 - tol..=1.5 + tol);
-                assert!(pass(t * 0.5, t * 0.5), "top {top}: b̄m {bm} fails at {t}");
-            }
-        }
-        // The failure at the exact design on the wide band, which the tolerance fixes.
-        let top = std::f64::consts::PI * 1e4;
-        let q = TwoPort {
-            bm: min_master_damping(&p, 1e-3, top, 500),
-            ..shipped(0.8, 0.69993)
-        };
-        assert!(!analyze(&q, 1e-3, top, 500).absolutely_stable);
     }
 }
