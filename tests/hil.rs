@@ -792,6 +792,14 @@ fn calibrate_an_off_nominal_stage_over_udp_then_run_the_nodes_with_it() {
             ],
         );
         let (s, mm) = finish_and_read(d, (slave, &slave_csv), (master, &master_csv));
+        // Shown only if the test fails: why the slave left engagement, if it did.
+        let log =
+            std::fs::read_to_string(d.join(format!("slave-{scenario}.log"))).unwrap_or_default();
+        let said: Vec<&str> = log
+            .lines()
+            .filter(|l| l.contains("WARN") || l.contains("ERROR"))
+            .collect();
+        eprintln!("slave-{scenario}.log warns:\n{}", said.join("\n"));
         let wall = (scenario == "contact").then_some(
             teleop_common::config::Config::default()
                 .environment
