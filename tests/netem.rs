@@ -239,9 +239,14 @@ fn a_udp_flood_into_a_long_delay_is_bounded_by_queue_bytes() {
         .unwrap()
         .to_string();
     let flood = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
-    let n = 5000u64;
-    for _ in 0..n {
-        flood.send_to(&[7u8; 1000], &listen).unwrap();
+    // In bursts of 50 with a pause between: a flood sent in one go overflows the kernel's
+    // receive buffer (about 90 such datagrams at 212 kB) whenever netem is not scheduled, and
+    // what the kernel drops never reaches the queue under test.
+    for _ in 0..100 {
+        for _ in 0..50 {
+            flood.send_to(&[7u8; 1000], &listen).unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(3));
     }
     let stats = || {
         let (code, out, err) = netem(&["ctl", "--control", &control, "stats"]);
@@ -265,10 +270,13 @@ fn a_udp_flood_into_a_long_delay_is_bounded_by_queue_bytes() {
         up["queued"].as_u64().unwrap(),
         up["dropped_queue"].as_u64().unwrap(),
     );
-    assert!(arrived > 1000, "{up}");
-    assert!(queued <= 200_000 / 1064, "{up}");
+    // The queue holds at most 187 of these: more than twice that must have arrived for the
+    // bound to have been tested.
+    let capacity = 200_000 / 1064;
+    assert!(arrived > 2 * capacity, "{up}");
+    assert!(queued <= capacity, "{up}");
     assert_eq!(queued + dropped, arrived, "{up}");
-    assert!(dropped >= arrived - 200_000 / 1064, "{up}");
+    assert!(dropped >= arrived - capacity, "{up}");
     let status = p
         .stop(Duration::from_secs(10))
         .expect("exits after SIGTERM");
