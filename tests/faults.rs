@@ -170,24 +170,59 @@ struct Figures {
     /// The largest command step in the safe state, per row (V).
     worst_safe_slew_v: f64,
     reengagements: usize,
+    /// Each safe entry: its first safe row's time (the slave's clock, s), whether its own
+    /// loop's starvation explains it, and the master stream's age there (s).
+    entries: Vec<(f64, bool, f64)>,
 }
 
-/// How late the master's loop woke for each of its rows (one a period), where that is past the
-/// stale timeout (s): for that long it sent nothing, whatever the network did.
-fn master_loop_stalls(rows: &[MasterRecord]) -> Vec<f64> {
+/// A stretch the master's loop did not run past the stale timeout: from its last row before
+/// to its first after, on the host's monotonic clock (s). For that long it sent nothing,
+/// whatever the network did.
+#[derive(Debug, Clone, Copy)]
+struct Stall {
+    from_s: f64,
+    to_s: f64,
+}
+
+/// The master's loop stalls in its rows, whose clock starts at `origin_s` (the summary's
+/// `clock_origin_ns`, on the host's monotonic clock).
+fn master_loop_stalls(rows: &[MasterRecord], origin_s: f64) -> Vec<Stall> {
     let c = cfg();
     let row_s = 1.0 / c.master.control.rate_hz;
     rows.windows(2)
-        .map(|w| w[1].t_s - w[0].t_s - row_s)
-        .filter(|&late| late > c.engage.stale_timeout_s)
+        .filter(|w| w[1].t_s - w[0].t_s - row_s > c.engage.stale_timeout_s)
+        .map(|w| Stall {
+            from_s: origin_s + w[0].t_s,
+            to_s: origin_s + w[1].t_s,
+        })
         .collect()
 }
 
-/// The slave's safe entries its own loop's starvation leaves unexplained that a stall of the
-/// master's loop explains: at most one per stall (the two clocks are not aligned, so a stall
-/// is matched by count, not by time).
-fn master_starved_entries(f: &Figures, master_stalls: &[f64]) -> usize {
-    (f.safe_entries - f.starved_safe_entries).min(master_stalls.len())
+/// The slave's safe entries (its clock from `slave_origin_s`) that its own starvation leaves
+/// unexplained and a stall of the master's loop explains, matched by time on the shared
+/// monotonic clock: the stream went quiet at the stall's start, so the entry comes at least
+/// the stale timeout after it, and before the first message after the stall arrived (at most
+/// `delay_max_s` after its end), within two periods and a row.
+fn master_starved_entries(
+    f: &Figures,
+    slave_origin_s: f64,
+    stalls: &[Stall],
+    delay_max_s: f64,
+) -> usize {
+    let c = cfg();
+    let (stale, period) = (c.engage.stale_timeout_s, 1.0 / c.slave.control.rate_hz);
+    let row_s = 1.0 / c.link.exchange_rate_hz;
+    f.entries
+        .iter()
+        .filter(|(t_s, starved, _)| {
+            let t = slave_origin_s + t_s;
+            !starved
+                && stalls.iter().any(|st| {
+                    t >= st.from_s + stale - 0.002
+                        && t <= st.to_s + delay_max_s + 2.0 * period + row_s
+                })
+        })
+        .count()
 }
 
 /// The invariants every fault row must keep, on one slave incarnation's rows.
@@ -218,6 +253,7 @@ fn check(rows: &[SlaveRecord], summary: &Value, who: &str) -> Figures {
         }
         if w[1].mode == safe && w[0].mode != safe {
             f.safe_entries += 1;
+            f.entries.push((w[1].t_s, false, w[1].peer_age_s));
             // A stale master stream (not a lost rig) is the cause when the stream is old.
             let age = w[1].peer_age_s;
             if age >= stale {
@@ -235,6 +271,9 @@ fn check(rows: &[SlaveRecord], summary: &Value, who: &str) -> Figures {
                 f.worst_safe_late_s = f.worst_safe_late_s.max(late);
                 if late > stale {
                     f.starved_safe_entries += 1;
+                    if let Some(e) = f.entries.last_mut() {
+                        e.1 = true;
+                    }
                 }
                 assert!(
                     age <= stale + 2.0 * period + row_s + late,
@@ -290,20 +329,51 @@ fn counters_add_up(summary: &Value, who: &str) {
     );
 }
 
-/// netem's own books: per direction, what came in went out, was dropped, or is still queued.
+/// A counter of netem's stats: a missing key fails, so a renamed one cannot read as 0.
+fn counter(s: &Value, k: &str) -> u64 {
+    s[k].as_u64()
+        .unwrap_or_else(|| panic!("netem stats lack `{k}`: {s}"))
+}
+
+/// netem's own books once nothing is in flight: per direction, every packet that came in and
+/// every duplicate it made went out, failed to send, was dropped for a counted cause, or is
+/// still queued.
 fn netem_adds_up(stats: &Value) {
     for dir in ["up", "down"] {
         let s = &stats["links"][0][dir];
-        let n = |k: &str| s[k].as_u64().unwrap_or(0);
-        let dropped = n("dropped_loss") + n("dropped_blackhole") + n("dropped_queue");
-        let out = n("packets_out");
-        let extra = n("duplicated");
-        assert!(
-            n("packets_in") + extra >= out + dropped,
-            "netem {dir}: {} in + {extra} duplicated < {out} out + {dropped} dropped: {s}",
-            n("packets_in")
+        let n = |k: &str| counter(s, k);
+        let came = n("packets_in") + n("duplicated");
+        let went = n("packets_out")
+            + n("send_errors")
+            + n("dropped_loss")
+            + n("dropped_blackhole")
+            + n("dropped_queue")
+            + n("queued");
+        assert_eq!(
+            came, went,
+            "netem {dir}: in + duplicated != out + send errors + dropped + queued: {s}"
         );
     }
+}
+
+/// netem's stats once it holds nothing and counts nothing new (the nodes have exited): its
+/// books can then be checked exactly.
+fn netem_drained_stats(control: &str) -> Value {
+    let mut last = netem_stats(control);
+    for _ in 0..50 {
+        std::thread::sleep(Duration::from_millis(100));
+        let next = netem_stats(control);
+        let idle = ["up", "down"].iter().all(|d| {
+            let s = &next["links"][0][*d];
+            counter(s, "queued") == 0
+                && counter(s, "packets_in") == counter(&last["links"][0][*d], "packets_in")
+        });
+        last = next;
+        if idle {
+            return last;
+        }
+    }
+    panic!("netem still holds or receives packets 5 s after both nodes exited: {last}")
 }
 
 fn line(row: &str, f: &Figures, more: &str) {
@@ -350,6 +420,12 @@ fn the_slave_killed_and_restarted() {
         .all(|w| (w[1].feedback - w[0].feedback).abs() <= 0.006));
     assert!(mr.iter().any(|r| r.task_s > 2.5 && r.feedback == 0.0));
     counters_add_up(&ms, "master");
+    // The new slave came up to a live master: it aligned and engaged without going safe.
+    assert_eq!(
+        f.safe_entries - f.starved_safe_entries,
+        0,
+        "the restarted slave went safe: {f:?}"
+    );
     line("slave SIGKILL + restart", &f, "");
 }
 
@@ -378,6 +454,16 @@ fn the_master_killed_and_restarted() {
         .find(|r| r.mode == SlaveMode::Safe.code() && t0 + r.t_s > killed)
         .expect("the slave went safe");
     let after = t0 + first_safe.t_s - killed;
+    // The stale timeout after the kill (the master's last messages still in netem's 50 ms
+    // are delivered or not: measured 0.252 s), within two periods, a row, and that 50 ms.
+    let c = cfg();
+    let (stale, period) = (c.engage.stale_timeout_s, 1.0 / c.slave.control.rate_hz);
+    let row_s = 1.0 / c.link.exchange_rate_hz;
+    assert!(
+        after >= stale - 0.002
+            && after <= stale + 0.05 + 2.0 * period + row_s + f.worst_safe_late_s,
+        "safe {after:.4} s after the master was killed (timeout {stale} s): {f:?}"
+    );
     assert!(f.reengagements >= 1, "the slave engaged the new master");
     assert_eq!(
         inc.summary["rx"]["session_changes"], 2,
@@ -423,10 +509,15 @@ fn a_two_second_partition_each_way() {
     let (_n, via, control) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=50"]);
     let mut m = master(d, "master", &via, 20, &[]);
     wait_task(d, "master", 2.0);
+    // Each cut's moment on the host's monotonic clock (the nodes' rows count from their own
+    // `clock_origin_ns` on it).
+    let mut cuts = Vec::new();
     for dir_ in ["up", "down"] {
+        let at = mono_s();
         ctl(&control, &[&format!("{dir_}.blackhole=true")]);
         std::thread::sleep(Duration::from_secs(2));
         ctl(&control, &[&format!("{dir_}.blackhole=false")]);
+        cuts.push((dir_, at, mono_s()));
         std::thread::sleep(Duration::from_secs(5));
     }
     let ms = finish_master(&mut m, TASK_WITHIN);
@@ -437,17 +528,129 @@ fn a_two_second_partition_each_way() {
         f.safe_entries >= 2 && f.reengagements >= 2,
         "safe and back, once per direction: {f:?}"
     );
+    // Each safe entry belongs to one cut, and says which way it was cut. Up (master to
+    // slave): the slave's master stream went stale, at the earliest the stale timeout after
+    // the cut. Down: the master's stream of the slave went stale and the master said so; the
+    // slave's own stream of the master stayed live. Either way before the timeout after the
+    // heal and the 50 ms the held bytes still travel.
+    let origin = |summary: &Value| summary["clock_origin_ns"].as_f64().unwrap() * 1e-9;
+    let (slave_t0, master_t0) = (origin(&inc.summary), origin(&ms));
+    let stale = cfg().engage.stale_timeout_s;
+    let t_of = |t: f64| t - cuts[0].1;
+    let shown: Vec<(f64, f64)> = f
+        .entries
+        .iter()
+        .map(|&(t, _, age)| (t_of(slave_t0 + t), age))
+        .collect();
+    for &(dir_, cut, heal) in &cuts {
+        let within: Vec<&(f64, bool, f64)> = f
+            .entries
+            .iter()
+            .filter(|(t, _, _)| {
+                let t = slave_t0 + t;
+                t >= cut + stale - 0.002 && t <= heal + stale + 0.1
+            })
+            .collect();
+        assert_eq!(
+            within.len(),
+            1,
+            "the {dir_} cut ({:.3} s after the first) sent the slave safe {} times: entries (s after the first cut, stream age) {shown:?}",
+            t_of(cut),
+            within.len()
+        );
+        let age = within[0].2;
+        let master_saw_stale = mr.iter().any(|r| {
+            let t = master_t0 + r.t_s;
+            t >= cut && t <= heal + 0.1 && r.peer_age_s >= stale
+        });
+        match dir_ {
+            "up" => assert!(
+                age >= stale,
+                "the up cut's safe entry came with the master stream {age} s old: {shown:?}"
+            ),
+            _ => assert!(
+                age < stale && master_saw_stale,
+                "the down cut's safe entry: the slave's master stream {age} s old, the master saw the slave stale: {master_saw_stale}; {shown:?}"
+            ),
+        }
+    }
+    assert_eq!(
+        f.safe_entries - f.starved_safe_entries,
+        2,
+        "safe entries outside the cuts: {f:?}"
+    );
     assert!(mr
         .windows(2)
         .all(|w| (w[1].feedback - w[0].feedback).abs() <= 0.006));
     line("2 s partition, up then down", &f, "");
 }
 
+/// What netem did to one direction over a row's impaired stretch (counters after minus before
+/// the impairment was set; delays over its last 4096 packets).
+#[derive(Debug)]
+struct Applied {
+    packets_in: u64,
+    dropped_loss: u64,
+    duplicated: u64,
+    reordered: u64,
+    delay_p50_ms: f64,
+    delay_p99_ms: f64,
+}
+
+impl Applied {
+    fn of(before: &Value, after: &Value, dir: &str) -> Applied {
+        let (b, a) = (&before["links"][0][dir], &after["links"][0][dir]);
+        let d = |k: &str| counter(a, k) - counter(b, k);
+        let ms = |k: &str| {
+            a["delay_us"][k]
+                .as_f64()
+                .unwrap_or_else(|| panic!("netem stats lack `delay_us.{k}`: {a}"))
+                * 1e-3
+        };
+        Applied {
+            packets_in: d("packets_in"),
+            dropped_loss: d("dropped_loss"),
+            duplicated: d("duplicated"),
+            reordered: d("reordered"),
+            delay_p50_ms: ms("p50"),
+            delay_p99_ms: ms("p99"),
+        }
+    }
+
+    fn fraction(&self, n: u64) -> f64 {
+        n as f64 / self.packets_in.max(1) as f64
+    }
+
+    /// Asserts the fraction `n / packets_in` is within `sds` binomial standard deviations
+    /// (inflated by `inflation` for correlated drops) of `p`, on at least 5000 packets.
+    fn assert_fraction(&self, what: &str, dir: &str, n: u64, p: f64, inflation: f64) {
+        let sds = 6.0;
+        let tol = sds * (p * (1.0 - p) * inflation / self.packets_in as f64).sqrt();
+        assert!(
+            self.packets_in >= 5000 && (self.fraction(n) - p).abs() <= tol,
+            "netem {dir}: {what} {n} of {} ({:.4}), expected {p} ± {tol:.4}: {self:?}",
+            self.packets_in,
+            self.fraction(n)
+        );
+    }
+}
+
+/// One impaired UDP row's outcome: what netem did each way and the yardstick over the
+/// recordings.
+struct Impaired {
+    up: Applied,
+    down: Applied,
+    yard: teleop_common::metrics::yardstick::Yardstick,
+}
+
 /// A UDP run with netem impairing both directions from the start of the operator's task
 /// (after `base` alone while Zenoh's handshake runs: see RELIABILITY.md, "Known limits"); the
 /// slave must stay engaged (these links lose, burst, jitter, duplicate and reorder, but never
-/// go quiet for the watchdog's 0.25 s).
-fn impaired_udp(row: &str, base: &[&str], sets: &[&str]) {
+/// go quiet for the watchdog's 0.25 s). `delay_max_s`: the longest one-way delay the settings
+/// give, for matching a safe entry to a stall of the master's loop. The stage is judged
+/// against the master's command as it arrived (the yardstick), not against the reference the
+/// slave chose to follow. The row's caller asserts what its impairment did.
+fn impaired_udp(row: &str, base: &[&str], sets: &[&str], delay_max_s: f64) -> Impaired {
     let _g = heavy();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
@@ -456,29 +659,42 @@ fn impaired_udp(row: &str, base: &[&str], sets: &[&str]) {
     let (_n, via, control) = netem(d, "netem", "udp", 0, &ep, base);
     let mut m = master(d, "master", &via, 10, &[]);
     wait_task(d, "master", 0.0);
+    let before = netem_stats(&control);
     ctl(&control, sets);
     let ms = finish_master(&mut m, TASK_WITHIN);
-    let stats = netem_stats(&control);
     let inc = finish_slave(d, &mut s);
+    let stats = netem_drained_stats(&control);
     let mr = master_rows(d, "master", &ms);
     let f = check(&inc.rows, &inc.summary, "slave");
-    let master_stalls = master_loop_stalls(&mr);
+    let origin = |summary: &Value| summary["clock_origin_ns"].as_f64().unwrap() * 1e-9;
+    let master_stalls = master_loop_stalls(&mr, origin(&ms));
     netem_adds_up(&stats);
-    let metrics = teleop_common::sim::metrics_of(&inc.rows, &mr, None, Default::default());
-    assert!(metrics.stable, "{row}: {metrics:?}");
-    assert!(metrics.position_rmse_um < 0.5, "{row}: {metrics:?}");
-    let up = &stats["links"][0]["up"];
+    let samples = |r: &[SlaveRecord]| r.iter().map(SlaveRecord::sample).collect::<Vec<_>>();
+    let msamples: Vec<_> = mr.iter().map(|r| r.sample(None)).collect();
+    let yard = teleop_common::metrics::yardstick::measure(
+        &samples(&inc.rows),
+        &msamples,
+        None,
+        Default::default(),
+    );
+    let (up, down) = (
+        Applied::of(&before, &stats, "up"),
+        Applied::of(&before, &stats, "down"),
+    );
     line(
         row,
         &f,
         &format!(
-            ", engaged after {:.1} s, slave accepted {} / received {} / out of order {}, netem up in {} out {} lost {} duplicated {} reordered {}, position RMSE {:.4} um",
+            ", engaged after {:.1} s, slave accepted {} / received {} / out of order {}, master out of order {}; netem up: in {} lost {} duplicated {} reordered {} delay p50/p99 {:.1}/{:.1} ms; down: in {} lost {} duplicated {} reordered {} delay p50/p99 {:.1}/{:.1} ms; stage against the command RMS {:.4} um, at most {:.4} um",
             ms["engaged_after_s"].as_f64().unwrap_or(f64::NAN),
-            inc.summary["accepted"], inc.summary["rx"]["received"], inc.summary["out_of_order"],
-            up["packets_in"], up["packets_out"], up["dropped_loss"], up["duplicated"], up["reordered"],
-            metrics.position_rmse_um
+            inc.summary["accepted"], inc.summary["rx"]["received"], inc.summary["out_of_order"], ms["out_of_order"],
+            up.packets_in, up.dropped_loss, up.duplicated, up.reordered, up.delay_p50_ms, up.delay_p99_ms,
+            down.packets_in, down.dropped_loss, down.duplicated, down.reordered, down.delay_p50_ms, down.delay_p99_ms,
+            yard.command_error_rms_free_um.unwrap_or(f64::NAN),
+            yard.command_error_max_free_um.unwrap_or(f64::NAN),
         ),
     );
+    assert!(yard.stable, "{row}: {yard:?}");
     let stale = cfg().engage.stale_timeout_s;
     // Past the harness's capture, as the FAULT lines: the run's log shows it.
     let note = |text: String| {
@@ -491,12 +707,12 @@ fn impaired_udp(row: &str, base: &[&str], sets: &[&str]) {
             f.starved_safe_entries, f.worst_safe_late_s
         ));
     }
-    let master_starved = master_starved_entries(&f, &master_stalls);
+    let master_starved =
+        master_starved_entries(&f, origin(&inc.summary), &master_stalls, delay_max_s);
     if master_starved > 0 {
         note(format!(
-            "{master_starved} safe entr(y/ies) while the master's loop stalled past the {stale} s stale timeout ({} stall(s), the longest {:.3} s): its stream went quiet because the host starved it, not counted against the network",
+            "{master_starved} safe entr(y/ies) within a stall of the master's loop past the {stale} s stale timeout ({} stall(s)): its stream went quiet because the host starved it, not counted against the network",
             master_stalls.len(),
-            master_stalls.iter().fold(0.0f64, |a, &b| a.max(b))
         ));
     }
     assert_eq!(
@@ -507,44 +723,99 @@ fn impaired_udp(row: &str, base: &[&str], sets: &[&str]) {
         f.worst_safe_late_s,
         inc.summary["implausible_reference_periods"]
     );
+    Impaired { up, down, yard }
 }
 
-#[test]
-fn twenty_percent_udp_loss() {
-    impaired_udp("20 % UDP loss", &["delay_ms=50"], &["loss=0.2"]);
-}
-
-#[test]
-fn gilbert_elliott_loss_bursts() {
-    // Bursts of 1/0.3 ≈ 3 packets, entered with probability 0.05: ~14 % lost, in bursts.
-    impaired_udp(
-        "Gilbert-Elliott bursts",
-        &["delay_ms=50"],
-        &["ge_p=0.05", "ge_r=0.3"],
+/// The stage against the master's command in free space, RMS (µm), at most `limit_um`.
+fn assert_tracks(row: &str, r: &Impaired, limit_um: f64) {
+    let e = r
+        .yard
+        .command_error_rms_free_um
+        .expect("free-motion rows measured");
+    assert!(
+        e <= limit_um,
+        "{row}: the stage was {e:.4} um RMS off the master's command (limit {limit_um} um): {:?}",
+        r.yard
     );
 }
 
 #[test]
+fn twenty_percent_udp_loss() {
+    let row = "20 % UDP loss";
+    let r = impaired_udp(row, &["delay_ms=50"], &["loss=0.2"], 0.05);
+    for (dir, a) in [("up", &r.up), ("down", &r.down)] {
+        a.assert_fraction("lost", dir, a.dropped_loss, 0.2, 1.0);
+    }
+    assert_tracks(row, &r, LOSSY_TRACKS_UM);
+}
+
+#[test]
+fn gilbert_elliott_loss_bursts() {
+    // Bursts of 1/0.3 ≈ 3 packets, entered with probability 0.05: p/(p+r) ≈ 14.3 % lost. The
+    // losses are correlated (the state's memory is 1 − p − r = 0.65): the variance of their
+    // fraction is (1 + 0.65)/(1 − 0.65) ≈ 4.7 times a binomial's.
+    let row = "Gilbert-Elliott bursts";
+    let r = impaired_udp(row, &["delay_ms=50"], &["ge_p=0.05", "ge_r=0.3"], 0.05);
+    for (dir, a) in [("up", &r.up), ("down", &r.down)] {
+        a.assert_fraction("lost", dir, a.dropped_loss, 0.05 / 0.35, 4.7);
+    }
+    assert_tracks(row, &r, LOSSY_TRACKS_UM);
+}
+
+#[test]
 fn correlated_jitter_of_150_ms() {
-    impaired_udp(
-        "150 ms correlated jitter",
+    let row = "150 ms correlated jitter";
+    let r = impaired_udp(
+        row,
         &["delay_ms=200"],
         &[
             "jitter_ms=150",
             "jitter_dist=normal",
             "jitter_correlation=0.99",
         ],
+        1.0,
     );
+    for (dir, a) in [("up", &r.up), ("down", &r.down)] {
+        assert!(
+            a.delay_p99_ms - a.delay_p50_ms >= JITTER_SPREAD_MS,
+            "netem {dir}: delays p50 {:.1} ms, p99 {:.1} ms: no jitter",
+            a.delay_p50_ms,
+            a.delay_p99_ms
+        );
+    }
+    // Datagrams overtake each other as the delay falls; Zenoh's transport drops the overtaken
+    // ones by its own sequence numbers before the nodes see them (their `stale_seq` and
+    // `out_of_order` stay 0: measured).
+    assert_tracks(row, &r, 0.2);
 }
 
 #[test]
 fn duplication_and_reordering() {
-    impaired_udp(
-        "duplication and reordering",
+    let row = "duplication and reordering";
+    let r = impaired_udp(
+        row,
         &["delay_ms=50"],
         &["duplicate=0.1", "reorder=0.1"],
+        0.05,
     );
+    for (dir, a) in [("up", &r.up), ("down", &r.down)] {
+        a.assert_fraction("duplicated", dir, a.duplicated, 0.1, 1.0);
+        a.assert_fraction("reordered", dir, a.reordered, 0.1, 1.0);
+    }
+    // Zenoh's transport drops duplicated and overtaken frames by its own sequence numbers:
+    // the nodes never see them (as for jitter).
+    assert_tracks(row, &r, 0.07);
 }
+
+/// Free-space tracking of the master's command on the lossy UDP rows (µm RMS): measured
+/// 0.019–0.022 µm over three runs of each (a loaded host: half the slave's periods late), and
+/// 0.014 µm without impairment. The other rows' bounds, by their measured 0.117–0.123 µm
+/// (jitter) and 0.043–0.045 µm (duplication and reordering), stand in their tests.
+const LOSSY_TRACKS_UM: f64 = 0.04;
+/// The least spread (p99 − p50) of the jittered delays (ms): σ = 150 ms gives 2.33 σ ≈ 350 ms
+/// for a normal (285 and 314 ms measured over netem's last 4096 packets); a link without
+/// jitter, 6 ms.
+const JITTER_SPREAD_MS: f64 = 150.0;
 
 #[test]
 fn a_delay_step_past_what_the_gains_pass_for() {
@@ -654,9 +925,12 @@ fn a_delay_that_falls_drains_a_backlog_the_slave_does_not_replay() {
     assert!(log.contains("arrive faster than they were sent"), "{log}");
     assert!(f.reengagements >= 1, "{f:?}");
     assert!(
-        // Measured 12.25 and 10.92 um against the operator's 14.51 um; without the guard
-        // (TELEOP_TEST_SLAVE_CONFIG with max_backlog_s = 1e6) the whole queue, 18.66 um.
-        fast_path_um <= 1.1 * operator_um + 0.5,
+        // At most the operator's motion in one max_backlog_s (the guard's window), with 0.5 um
+        // for the rows around it. Measured 12.25, 10.92 and 12.14 um against the operator's
+        // 14.51 um; without the guard (TELEOP_TEST_SLAVE_CONFIG with max_backlog_s = 1e6) the
+        // whole queue, 18.66 um. (A guard at twice the window, 1.2 s, measured 11.99 um: this
+        // bound does not tell it from the shipped one.)
+        fast_path_um <= operator_um + 0.5,
         "{fast_path_um} um of the queue replayed at speed (the operator's most in {window} ms: {operator_um} um)"
     );
 }
@@ -796,7 +1070,14 @@ fn a_recording_on_a_full_file_system_ends_with_a_whole_row() {
         text.len(),
         r["rows"]
     );
-    assert!(rows.len() > 100, "{} rows", rows.len());
+    // The file filled the 200 KiB to within one row (measured: 204 719 and 204 673 bytes kept,
+    // 1295 and 1294 rows), not cut back to the last flush (1002 rows before the fix).
+    let longest = text.lines().map(str::len).max().unwrap_or(0);
+    assert!(
+        text.len() + longest + 1 >= 200 * 1024,
+        "{} bytes kept of a 200 KiB file system (rows up to {longest} bytes): cut back further than the last whole row",
+        text.len()
+    );
 }
 
 #[test]
@@ -905,11 +1186,48 @@ fn a_safe_entry_after_a_loop_stalled_is_classed_as_starvation() {
     };
     let row_s = 1.0 / cfg().master.control.rate_hz;
     let stalled = [mrow(0.0), mrow(row_s), mrow(2.0 * row_s + stale + 0.01)];
-    let stalls = master_loop_stalls(&stalled);
+    let stalls = master_loop_stalls(&stalled, 0.0);
     assert_eq!(stalls.len(), 1, "{stalls:?}");
-    assert!((stalls[0] - (stale + 0.01)).abs() < 1e-9, "{stalls:?}");
-    assert_eq!(master_starved_entries(&f, &stalls), 1);
+    assert!((stalls[0].from_s - row_s).abs() < 1e-12, "{stalls:?}");
+    assert!((stalls[0].to_s - (2.0 * row_s + stale + 0.01)).abs() < 1e-12);
+    // The slave's clock started when the master's stream went quiet + the timeout (its entry
+    // at 0.001 s is then 1 ms past it): explained. The same stall 5 s earlier on the shared
+    // clock explains nothing (matched by time, not by count).
+    let quiet_origin_s = row_s + stale;
+    assert_eq!(master_starved_entries(&f, quiet_origin_s, &stalls, 0.05), 1);
+    let earlier = master_loop_stalls(&stalled, -5.0);
+    assert_eq!(
+        master_starved_entries(&f, quiet_origin_s, &earlier, 0.05),
+        0
+    );
     let on_time: Vec<MasterRecord> = (0..1000).map(|i| mrow(i as f64 * row_s)).collect();
-    assert!(master_loop_stalls(&on_time).is_empty());
-    assert_eq!(master_starved_entries(&f, &master_loop_stalls(&on_time)), 0);
+    assert!(master_loop_stalls(&on_time, 0.0).is_empty());
+    assert_eq!(
+        master_starved_entries(&f, quiet_origin_s, &master_loop_stalls(&on_time, 0.0), 0.05),
+        0
+    );
+}
+
+/// netem's books must balance exactly: a drop counted nowhere, or a renamed counter, fails.
+#[test]
+fn netem_books_that_do_not_balance_are_caught() {
+    let dir = |uncounted: u64| {
+        serde_json::json!({
+            "packets_in": 100, "duplicated": 5, "packets_out": 90 - uncounted, "send_errors": 1,
+            "dropped_loss": 10, "dropped_blackhole": 0, "dropped_queue": 2, "queued": 2,
+        })
+    };
+    let stats = |up: Value| serde_json::json!({"links": [{"up": up, "down": dir(0)}]});
+    netem_adds_up(&stats(dir(0)));
+    let uncounted = std::panic::catch_unwind(|| netem_adds_up(&stats(dir(1))));
+    assert!(uncounted.is_err(), "a drop counted nowhere passed");
+    let mut renamed = dir(0);
+    let v = renamed
+        .as_object_mut()
+        .unwrap()
+        .remove("dropped_queue")
+        .unwrap();
+    renamed["dropped_full"] = v;
+    let renamed = std::panic::catch_unwind(|| netem_adds_up(&stats(renamed)));
+    assert!(renamed.is_err(), "a renamed counter passed");
 }

@@ -621,14 +621,23 @@ fn partition_sends_the_slave_to_safe_and_it_recovers_without_a_jump() {
     let row_s = 1.0 / cfg.link.exchange_rate_hz;
     let safe_at = slave_t0 + rows[first_safe].t_s;
     let age = rows[first_safe].peer_age_s;
+    // Judged in the loop's own time: the row before was not yet two periods past the timeout.
+    // On the wall clock, the first safe row may come as late as the loop woke for it (a loaded
+    // 2-core host preempts it: 0.2528 s was seen in CI against 0.2512 s).
+    let before = rows[first_safe - 1].peer_age_s;
+    let late = (rows[first_safe].t_s - rows[first_safe - 1].t_s - row_s).max(0.0);
     assert!(
-        age >= stale_s && age <= stale_s + 2.0 * period_s + row_s,
-        "safe with the master stream {age} s old (timeout {stale_s} s)"
+        age >= stale_s && before <= stale_s + 2.0 * period_s,
+        "safe with the master stream {age} s old, the row before at {before} s (timeout {stale_s} s)"
+    );
+    assert!(
+        age <= stale_s + 2.0 * period_s + row_s + late,
+        "safe with the master stream {age} s old (timeout {stale_s} s, the loop woke {late} s late)"
     );
     assert!(
         safe_at >= cut.0 + stale_s - 0.002
-            && safe_at <= cut.1 + 0.002 + stale_s + 2.0 * period_s + row_s,
-        "safe {:.4} s after the cut (ctl took {:.4} s), timeout {stale_s} s",
+            && safe_at <= cut.1 + 0.002 + stale_s + 2.0 * period_s + row_s + late,
+        "safe {:.4} s after the cut (ctl took {:.4} s, the loop woke {late:.4} s late), timeout {stale_s} s",
         safe_at - cut.0,
         cut.1 - cut.0
     );
