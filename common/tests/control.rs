@@ -336,6 +336,8 @@ fn free_motion_is_accurate_and_beats_every_ablation() {
         full.position_rmse_um, no_ff.position_rmse_um, no_pest.position_rmse_um, sgn.position_rmse_um,
         full.chattering_v_per_s, sgn.chattering_v_per_s
     );
+    // Without feedforward the gap is at the noise's level: the next test is what tells an
+    // inverse from a broken one.
     for (name, m) in [
         ("without feedforward", &no_ff),
         ("without P_est", &no_pest),
@@ -350,6 +352,43 @@ fn free_motion_is_accurate_and_beats_every_ablation() {
         sgn.chattering_v_per_s > 5.0 * full.chattering_v_per_s,
         "sgn must chatter"
     );
+}
+
+/// The feedforward's own share. With P_est the loop absorbs the hysteresis as a perturbation,
+/// so the ablation above differs at the load cell's noise (0.0136 against 0.0137 µm at seed
+/// 1), and an identity inverse passes it (0.0135 µm). Without P_est the hysteresis is left to
+/// the feedforward alone: the inverse must take it out, on every seed.
+#[test]
+fn without_p_est_the_inverse_feedforward_removes_the_hysteresis() {
+    let run_seed = |feedforward: bool, seed: u64| -> Metrics {
+        let mut cfg = no_delay();
+        cfg.slave.control.perturbation_estimation = false;
+        cfg.slave.control.feedforward = feedforward;
+        let (model, linear) = startup_model(&cfg.slave.stage, &cfg.identification).unwrap();
+        let ff = FeedforwardModel::select(feedforward, &model, &linear);
+        let opts = SimOptions {
+            scenario: Scenario::FreeMotion,
+            duration_s: 30.0,
+            seed,
+            ..Default::default()
+        };
+        sim::run(&cfg, ff, &opts).unwrap().metrics
+    };
+    for seed in 1..=5 {
+        let (with, without) = (run_seed(true, seed), run_seed(false, seed));
+        let (w, wo) = (with.position_rmse_um, without.position_rmse_um);
+        eprintln!("no P_est, seed {seed}: RMSE {w:.5} um with the inverse, {wo:.5} um linear");
+        // Measured over seeds 1–5: 0.1604–0.1621 µm with the inverse (spread 0.0017), 25.618–
+        // 25.625 µm linear, 32.09 µm with an identity inverse. 0.2 µm is the worst seed plus
+        // 20 spreads; 20× is an eighth of the smallest ratio seen (158×).
+        assert!(w < 0.2, "seed {seed}: {w} um with the inverse");
+        assert!(
+            wo > 20.0 * w,
+            "seed {seed}: the inverse ({w} um) is not far better than linear ({wo} um)"
+        );
+        // The linear run passes the free-space limit (20 µm); the inverse's must not.
+        assert!(with.stable, "seed {seed}: {with:?}");
+    }
 }
 
 /// The `udp` driver's extra period of sensor age: with the default nominal mass (half the
