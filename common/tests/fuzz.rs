@@ -18,7 +18,7 @@ use teleop_common::config::Config;
 use teleop_common::hil_packet::{
     self, MasterCommandPacket, MasterSensorPacket, SlaveCommandPacket, SlaveSensorPacket,
 };
-use teleop_common::hysteresis::{DeadZoneSuperposition, ModifiedPi, PlaySuperposition, Units};
+use teleop_common::hysteresis::ModifiedPi;
 use teleop_common::protocol::{
     EstopCommand, MasterToSlave, Message, SlaveToMaster, Stamp, KIND_ESTOP, KIND_MASTER_TO_SLAVE,
     KIND_SLAVE_TO_MASTER, PROTOCOL_VERSION,
@@ -190,7 +190,7 @@ fn fuzz_hil_packets() {
 }
 
 /// Mutates a text file line by line: `ops` picks lines and what to do with them (replace a
-/// number, drop the line, duplicate it, replace it with fuzzer text).
+/// value after `=` or a JSON `:`, drop the line, duplicate it, replace it with fuzzer text).
 fn mutate_lines(text: &str, ops: &[(u16, u8)], junk: &str) -> String {
     const NUMBERS: [&str; 10] = [
         "0", "-1", "1e308", "-1e-320", "nan", "inf", "\"x\"", "[]", "1e9", "0.5",
@@ -203,8 +203,13 @@ fn mutate_lines(text: &str, ops: &[(u16, u8)], junk: &str) -> String {
         let i = at as usize % lines.len();
         match op % 4 {
             0 => {
+                let n = NUMBERS[op as usize / 4 % NUMBERS.len()];
                 if let Some((k, _)) = lines[i].split_once('=') {
-                    lines[i] = format!("{k}= {}", NUMBERS[op as usize / 4 % NUMBERS.len()]);
+                    lines[i] = format!("{k}= {n}");
+                } else if let Some((k, v)) = lines[i].split_once(": ") {
+                    // JSON (`"key": value,`): the comma stays, so the file still parses.
+                    let comma = if v.trim_end().ends_with(',') { "," } else { "" };
+                    lines[i] = format!("{k}: {n}{comma}");
                 }
             }
             1 => {
@@ -240,32 +245,154 @@ fn fuzz_config_file() {
     report("config file", &N);
 }
 
+/// The model files of both versions, version 1 (modified PI) and version 2 (with Duhem
+/// operators), with non-zero offsets, each with and without the optional `inverse` section (with
+/// it, any change to the play or dead-zone values is refused as a mismatch). Files, not
+/// `to_json`'s output, so a fault on the save path cannot change the seeds.
+fn model_seeds() -> Vec<String> {
+    let mut seeds = Vec::new();
+    for text in [
+        include_str!("data/model-v1.json"),
+        include_str!("data/model-v2.json"),
+    ] {
+        let mut bare: serde_json::Value = serde_json::from_str(text).unwrap();
+        bare.as_object_mut().unwrap().remove("inverse");
+        seeds.push(text.to_string());
+        seeds.push(serde_json::to_string_pretty(&bare).unwrap());
+    }
+    seeds
+}
+
+/// Nudges numbers of a JSON file: `ops` pick numeric leaves and add or take 1 (the version),
+/// scale them by 1.001, 0.5 or −1, or move them to the next float.
+fn perturb_numbers(text: &str, ops: &[(u16, u8)]) -> String {
+    use serde_json::Value;
+    fn numbers(v: &Value, at: String, out: &mut Vec<String>) {
+        match v {
+            Value::Object(m) => m
+                .iter()
+                .for_each(|(k, x)| numbers(x, format!("{at}/{k}"), out)),
+            Value::Array(a) => a
+                .iter()
+                .enumerate()
+                .for_each(|(i, x)| numbers(x, format!("{at}/{i}"), out)),
+            Value::Number(_) => out.push(at),
+            _ => {}
+        }
+    }
+    let mut v: Value = serde_json::from_str(text).expect("a seed is JSON");
+    let mut paths = Vec::new();
+    numbers(&v, String::new(), &mut paths);
+    for &(at, op) in ops {
+        let Some(Value::Number(n)) = v.pointer_mut(&paths[at as usize % paths.len()]) else {
+            continue;
+        };
+        let x = n.as_f64().unwrap_or(0.0);
+        let y = match op % 6 {
+            0 => x + 1.0,
+            1 => x - 1.0,
+            2 => x * 1.001,
+            3 => x * 0.5,
+            4 => -x,
+            _ => f64::from_bits(x.to_bits() + 1),
+        };
+        // An integer (the version) stays one, so the loader reads it as one.
+        *n = match n.as_u64() {
+            Some(_) if y >= 0.0 && y.fract() == 0.0 => serde_json::Number::from(y as u64),
+            _ => serde_json::Number::from_f64(y).unwrap_or_else(|| n.clone()),
+        };
+    }
+    v.to_string()
+}
+
 #[test]
 fn fuzz_model_file() {
+    use serde_json::Value;
     static N: AtomicU64 = AtomicU64::new(0);
-    let play = PlaySuperposition::new(vec![0.0, 10.0, 20.0], vec![0.6, 0.2, 0.1]).unwrap();
-    let dz = DeadZoneSuperposition::new(vec![0.0, 30.0], vec![1.0, -0.2]).unwrap();
-    let model = ModifiedPi::new(play, dz, 0.0, 0.0, 0.0, Units::default()).unwrap();
-    let valid = model.to_json(None);
+    static ACCEPTED: [AtomicU64; 2] = [AtomicU64::new(0), AtomicU64::new(0)];
+    let seeds = model_seeds();
+    for (i, s) in seeds.iter().enumerate() {
+        let m = ModifiedPi::from_json(s).unwrap_or_else(|e| panic!("a seed is refused: {e}"));
+        assert_eq!(m.duhem().is_some(), i >= 2, "version {}: {s}", 1 + i / 2);
+    }
     bolero::check!()
-        .with_type::<(Vec<(u16, u8)>, String, bool)>()
-        .for_each(|(ops, junk, raw)| {
+        .with_type::<(u8, u8, Vec<(u16, u8)>, Vec<(u16, u8)>, String)>()
+        .for_each(|(mode, which, nudges, ops, junk)| {
             N.fetch_add(1, Ordering::Relaxed);
-            let text = if *raw {
-                junk.clone()
-            } else {
-                mutate_lines(&valid, ops, junk)
+            let seed = &seeds[*which as usize % seeds.len()];
+            // A few changes at a time (0 to 3 of each), so that some files are still accepted.
+            let few = |v: &[(u16, u8)]| v[..v.len().min(usize::from(*mode / 3 % 4))].to_vec();
+            let (nudges, ops) = (few(nudges), few(ops));
+            let text = match mode % 3 {
+                0 => junk.clone(),
+                1 => mutate_lines(seed, &ops, junk),
+                _ => mutate_json(&perturb_numbers(seed, &nudges), &ops, junk),
             };
-            if let Ok(m) = ModifiedPi::from_json(&text) {
-                // An accepted model is invertible: the inverse of its own output is finite.
-                let inverse = m.inverse();
-                let mut state = vec![0.0; inverse.n_play()];
-                inverse.state_from_forward(&m.rest_state(m.input_offset()), &mut state);
-                let v = inverse.invert(&[1.0, 5.0, 2.0], &mut state);
-                assert!(v.iter().all(|x| x.is_finite()), "{v:?}");
+            let m = match ModifiedPi::from_json(&text) {
+                Ok(m) => m,
+                Err(e) => {
+                    assert!(!e.to_string().is_empty(), "a refusal without a reason");
+                    return;
+                }
+            };
+            ACCEPTED[usize::from(m.duhem().is_some())].fetch_add(1, Ordering::Relaxed);
+            // An accepted model is invertible: the inverse of its own output is finite.
+            let inverse = m.inverse();
+            let mut state = vec![0.0; inverse.n_play()];
+            inverse.state_from_forward(&m.rest_state(m.input_offset()), &mut state);
+            let v = inverse.invert(&[1.0, 5.0, 2.0], &mut state);
+            assert!(v.iter().all(|x| x.is_finite()), "{v:?}");
+            // Saved and loaded again it reads back equal ...
+            let saved = m.to_json(None);
+            let back = ModifiedPi::from_json(&saved)
+                .unwrap_or_else(|e| panic!("a saved model is refused: {e}\n{saved}"));
+            assert_eq!(back, m, "the model read back otherwise from\n{saved}");
+            // ... and holds what the file said, value for value (nothing dropped or misread).
+            let (file, out): (Value, Value) = (
+                serde_json::from_str(&text).unwrap(),
+                serde_json::from_str(&saved).unwrap(),
+            );
+            let version = if m.duhem().is_some() { 2 } else { 1 };
+            assert_eq!(out["version"], version, "{saved}");
+            for key in [
+                "/format",
+                "/units/input",
+                "/units/output",
+                "/input_offset",
+                "/play_offset",
+                "/output_offset",
+                "/play/thresholds",
+                "/play/weights",
+                "/dead_zone/thresholds",
+                "/dead_zone/weights",
+                "/duhem/rates_per_v",
+                "/duhem/asymmetry",
+                "/duhem/weights",
+            ] {
+                let (a, b) = (file.pointer(key), out.pointer(key));
+                assert!(
+                    same_values(a, b),
+                    "{key}: the file has {a:?}, the model saves {b:?}"
+                );
             }
         });
     report("model file", &N);
+    let [v1, v2] = ACCEPTED.each_ref().map(|n| n.load(Ordering::Relaxed));
+    eprintln!("fuzz model file: {v1} version-1 and {v2} version-2 models accepted");
+    // Both loaders are reached past their checks.
+    assert!(v1 > 0 && v2 > 0, "accepted: {v1} version 1, {v2} version 2");
+}
+
+/// JSON values equal with numbers compared as f64 (`0` and `0.0` are the same number).
+fn same_values(a: Option<&serde_json::Value>, b: Option<&serde_json::Value>) -> bool {
+    use serde_json::Value;
+    match (a, b) {
+        (Some(Value::Number(x)), Some(Value::Number(y))) => x.as_f64() == y.as_f64(),
+        (Some(Value::Array(x)), Some(Value::Array(y))) => {
+            x.len() == y.len() && x.iter().zip(y).all(|(p, q)| same_values(Some(p), Some(q)))
+        }
+        (a, b) => a == b,
+    }
 }
 
 /// The calibration files a node reads (`slave-node --calibration`, `master-node

@@ -299,8 +299,23 @@ impl ModifiedPi {
         if let Some(d) = file.duhem {
             model = model.with_duhem(d)?;
         }
+        // Finite weights can still give an inverse that overflows (a play weight of 1e308):
+        // saved, it would hold nulls and not read back.
+        let computed = model.inverse();
+        for (key, values) in [
+            ("play.thresholds", computed.play.thresholds()),
+            ("play.weights", computed.play.weights()),
+            ("dead_zone.thresholds", computed.dead_zone.thresholds()),
+            ("dead_zone.weights", computed.dead_zone.weights()),
+        ] {
+            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                return Err(ModelError::NonFinite {
+                    key: format!("inverse.{key}[{i}] (computed from the model)"),
+                }
+                .into());
+            }
+        }
         if let Some(inv) = file.inverse {
-            let computed = model.inverse();
             check_same(
                 "play",
                 &inv.play,
