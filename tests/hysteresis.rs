@@ -127,6 +127,13 @@ fn generate_identify_predict_invert_drive_pipeline() {
         .unwrap();
     let col = "displacement".parse().unwrap();
     let (a, b) = (desired.column(&col).unwrap(), got.column(&col).unwrap());
+    // zip stops at the shorter side: a truncated drive would pass unseen.
+    assert!(
+        !a.is_empty() && a.len() == b.len(),
+        "{} desired, {} driven",
+        a.len(),
+        b.len()
+    );
     let worst = a
         .iter()
         .zip(b)
@@ -237,11 +244,17 @@ fn bouc_wen_stage_gets_the_extended_class_end_to_end() {
     };
     let col = "displacement".parse().unwrap();
     let (want, got) = (read("ms.csv"), read("drive.csv"));
+    let (want, got) = (want.column(&col).unwrap(), got.column(&col).unwrap());
+    // zip stops at the shorter side: a truncated drive would pass unseen.
+    assert!(
+        !want.is_empty() && want.len() == got.len(),
+        "{} desired, {} driven",
+        want.len(),
+        got.len()
+    );
     let worst = want
-        .column(&col)
-        .unwrap()
         .iter()
-        .zip(got.column(&col).unwrap())
+        .zip(got)
         .map(|(x, y)| (x - y).abs())
         .fold(0.0, f64::max);
     assert!(worst < 1.5, "feedforward worst error {worst} um");

@@ -132,6 +132,7 @@ proptest! {
         let mut back = vec![0.0; inv.n_play()];
         inv.state_from_forward(&fwd, &mut s);
         inv.forward_state_from_inverse(&s, &mut back);
+        prop_assert!(!fwd.is_empty() && fwd.len() == back.len(), "{} vs {}", fwd.len(), back.len());
         for (a, b) in fwd.iter().zip(&back) {
             prop_assert!(close(*a, *b));
         }
@@ -149,6 +150,7 @@ proptest! {
             (d2.thresholds(), model.dead_zone().thresholds()),
         ];
         for (got, want) in pairs {
+            prop_assert!(!want.is_empty() && got.len() == want.len(), "{} vs {}", got.len(), want.len());
             for (a, b) in got.iter().zip(want) {
                 prop_assert!(close(*a, *b), "{} vs {}", a, b);
             }
@@ -204,6 +206,7 @@ proptest! {
         prop_assert_eq!(back.duhem().map(|d| d.len()), model.duhem().map(|d| d.len()));
         let a = model.predict(&path, &mut model.rest_state(0.0));
         let b = back.predict(&path, &mut back.rest_state(0.0));
+        prop_assert!(!a.is_empty() && a.len() == b.len(), "{} vs {}", a.len(), b.len());
         for (x, y) in a.iter().zip(&b) {
             prop_assert!(close(*x, *y), "{} vs {}", x, y);
         }
@@ -308,6 +311,7 @@ fn identification_recovers_known_play_weights() {
     };
     let id = identify(&input, &output, opts).unwrap();
     let gain = id.model.dead_zone().weights()[0];
+    assert_eq!(id.model.play().weights().len(), true_w.len());
     for (w, t) in id.model.play().weights().iter().zip(&true_w) {
         assert!((w * gain - t).abs() < 1e-6, "weight {} vs {}", w * gain, t);
     }
@@ -340,6 +344,12 @@ fn identification_recovers_known_behaviour_with_saturation() {
         .collect();
     let want = truth.predict(&other, &mut truth.rest_state(0.0));
     let got = id.model.predict(&other, &mut id.model.rest_state(0.0));
+    assert!(
+        !want.is_empty() && want.len() == got.len(),
+        "{} vs {}",
+        want.len(),
+        got.len()
+    );
     let worst = want
         .iter()
         .zip(&got)
