@@ -2,7 +2,8 @@
 """Reads a teleop MCAP recording with the independent `mcap` package (PyPI) and prints one JSON
 object describing it: per topic its schema (name, encoding), message encoding, message count
 and whether its log times never go back; the metadata records; the attachments; and, for each
-`--csv FILE=TOPIC`, whether the topic's messages match the CSV's rows value for value.
+`--csv FILE=TOPIC`, whether the topic's messages match the CSV's rows value for value (every
+field of a message must be a CSV column, and at least one row must be compared).
 
 `--stream` reads with the non-seeking stream reader, record by record, and stops at the first
 record it cannot read (a file cut by a crash): `complete` then says whether the footer was
@@ -87,21 +88,33 @@ def main() -> int:
             rows = list(csv.DictReader(f))
         got = messages.get(topic, [])
         mismatch = None
+        rows_compared = 0
         for k, (row, msg) in enumerate(zip(rows, got)):
+            rows_compared += 1
             for key, value in msg.items():
+                # No state field is optional: a field the CSV lacks is a renamed or new one,
+                # which compared nothing when skipped.
                 if key not in row:
-                    continue
+                    mismatch = f"{topic} row {k}: MCAP field {key!r} has no CSV column"
+                    break
                 want = float(row[key])
                 if value is None:
                     same = math.isnan(want)
                 else:
                     same = float(value) == want
                 if not same:
-                    mismatch = f"row {k} {key}: csv {row[key]} mcap {value}"
+                    mismatch = f"{topic} row {k} {key}: csv {row[key]} mcap {value}"
                     break
             if mismatch:
                 break
-        comparisons[topic] = {"csv_rows": len(rows), "messages": len(got), "mismatch": mismatch}
+        if rows_compared == 0 and mismatch is None:
+            mismatch = f"{topic}: no rows compared ({len(rows)} CSV rows, {len(got)} messages)"
+        comparisons[topic] = {
+            "csv_rows": len(rows),
+            "messages": len(got),
+            "rows_compared": rows_compared,
+            "mismatch": mismatch,
+        }
 
     json.dump(
         {

@@ -133,6 +133,7 @@ fn the_demos_run_mcap_opens_in_an_independent_reader_and_matches_the_csv() {
         let cmp = &r["csv"][&format!("/{side}/state")];
         assert_eq!(cmp["messages"].as_u64(), Some(n as u64), "{cmp}");
         assert_eq!(cmp["mismatch"], Value::Null, "{side}: {cmp}");
+        assert_eq!(cmp["rows_compared"].as_u64(), Some(n as u64), "{cmp}");
     }
     for (topic, t) in topics {
         assert_eq!(t["schema_encoding"], "jsonschema", "{topic}");
