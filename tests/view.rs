@@ -200,45 +200,92 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
         slave_msgs.len(),
         master_msgs.len()
     );
-    // The values are the recorded ones, bit for bit (the CSV keeps shortest round-trip floats):
-    // each published slave state is the row recorded in the same tick, and the round trip the
-    // view derives from the stamps is the one the slave measured and recorded.
-    let found = |msgs: &[&serde_json::Value], key: &str, column: &[f64]| -> (usize, usize) {
-        let mut sorted: Vec<f64> = column.iter().copied().filter(|v| v.is_finite()).collect();
-        sorted.sort_by(f64::total_cmp);
-        // The JSON parser may round the last bit differently from the CSV's: 1e-12 relative.
-        let has = |v: f64| {
-            let i = sorted.partition_point(|c| *c < v);
-            [i.wrapping_sub(1), i]
-                .iter()
-                .filter_map(|&k| sorted.get(k))
-                .any(|c| (c - v).abs() <= 1e-12 * v.abs().max(1e-9))
-        };
-        let vals: Vec<f64> = msgs.iter().filter_map(|m| m[key].as_f64()).collect();
-        (vals.iter().filter(|v| has(**v)).count(), vals.len())
+    // The values are the recorded ones, bit for bit (the CSV keeps shortest round-trip floats),
+    // row by row: a node publishes once per recorded row, in the same tick, so message `seq`
+    // is row `seq - 1`, and its `sent_s` on the node's clock is that row's `t_s` after the
+    // node's `clock_origin_ns`. The round trip the view derives from the stamps is the one the
+    // slave measured and recorded in that row.
+    let origin_s = |summary: &serde_json::Value| {
+        summary["clock_origin_ns"]
+            .as_u64()
+            .unwrap_or_else(|| panic!("no clock_origin_ns in {summary}")) as f64
+            * 1e-9
+    };
+    let (slave_origin_s, master_origin_s) = (origin_s(&ss), origin_s(&ms));
+    // The row index of each message, checked against its time stamp.
+    let rows_of = |who: &str, msgs: &[&serde_json::Value], t: &[f64], origin: f64| -> Vec<usize> {
+        msgs.iter()
+            .map(|m| {
+                let seq = m["seq"]
+                    .as_u64()
+                    .unwrap_or_else(|| panic!("{who}: no seq: {m}"));
+                let k = usize::try_from(seq).unwrap().wrapping_sub(1);
+                let row_t = *t.get(k).unwrap_or_else(|| {
+                    panic!(
+                        "{who}: message seq {seq} past the {} recorded rows",
+                        t.len()
+                    )
+                });
+                let sent = m["sent_s"].as_f64().unwrap_or(f64::NAN) - origin;
+                // Both are the tick's steady-clock ns in f64 seconds: within 1 us (rows are
+                // 1 ms apart at the 1 kHz exchange rate).
+                assert!(
+                    (sent - row_t).abs() <= 1e-6,
+                    "{who}: message seq {seq} sent at {sent} s, its row {k} at {row_t} s"
+                );
+                k
+            })
+            .collect()
+    };
+    let slave_t: Vec<f64> = slave_rows.iter().map(|r| r.t_s).collect();
+    let master_t: Vec<f64> = master_rows.iter().map(|r| r.t_s).collect();
+    let slave_at = rows_of("slave", &slave_msgs, &slave_t, slave_origin_s);
+    let master_at = rows_of("master", &master_msgs, &master_t, master_origin_s);
+    let found = |msgs: &[&serde_json::Value], at: &[usize], key: &str, column: &[f64]| {
+        let (mut hits, mut n, mut first_miss) = (0, 0, None);
+        for (m, &k) in msgs.iter().zip(at) {
+            let Some(v) = m[key].as_f64() else { continue };
+            n += 1;
+            let want = column[k];
+            // The JSON parser may round the last bit differently from the CSV's: 1e-12 relative.
+            if (want - v).abs() <= 1e-12 * v.abs().max(1e-9) {
+                hits += 1;
+            } else if first_miss.is_none() {
+                first_miss = Some(format!("row {k}: recorded {want}, received {v}"));
+            }
+        }
+        (hits, n, first_miss)
     };
     let x: Vec<f64> = slave_rows.iter().map(|r| r.x_s_um).collect();
     let rtt: Vec<f64> = slave_rows.iter().map(|r| r.rtt_s).collect();
     let theta: Vec<f64> = master_rows.iter().map(|r| r.theta_rad).collect();
     let bm: Vec<f64> = master_rows.iter().map(|r| r.bm_n_m_s_per_rad).collect();
-    for (what, (hits, n), need) in [
-        ("slave x_s_um", found(&slave_msgs, "x_s_um", &x), 1.0),
-        ("slave rtt_s", found(&slave_msgs, "rtt_s", &rtt), 1.0),
+    for (what, (hits, n, miss), need) in [
+        (
+            "slave x_s_um",
+            found(&slave_msgs, &slave_at, "x_s_um", &x),
+            1.0,
+        ),
+        (
+            "slave rtt_s",
+            found(&slave_msgs, &slave_at, "rtt_s", &rtt),
+            1.0,
+        ),
         (
             "master theta_rad",
-            found(&master_msgs, "theta_rad", &theta),
+            found(&master_msgs, &master_at, "theta_rad", &theta),
             0.95,
         ),
         (
             "master b̄m",
-            found(&master_msgs, "damping_n_m_s_per_rad", &bm),
+            found(&master_msgs, &master_at, "damping_n_m_s_per_rad", &bm),
             0.95,
         ),
     ] {
-        eprintln!("{what}: {hits} of {n} received values are in the recording");
+        eprintln!("{what}: {hits} of {n} received values are their rows' (first other: {miss:?})");
         assert!(
             n > 1000 && hits as f64 >= need * n as f64,
-            "{what}: only {hits} of {n} received values are in the recording"
+            "{what}: only {hits} of {n} received values are their rows' (first other: {miss:?})"
         );
     }
     // The shipped Foxglove layout plots only what the view serves.
@@ -279,11 +326,44 @@ fn foxglove_client_receives_the_recorded_values_from_teleop_view() {
     assert!(paths >= 6, "the layout plots {paths} paths");
     // The master's stabiliser state: its name, and energies that never decrease.
     assert!(master_msgs.iter().all(|m| m["stabilizer"] == "adaptive"));
-    for (who, msgs) in [("master", &master_msgs), ("slave", &slave_msgs)] {
+    for (who, msgs, at) in [
+        ("master", &master_msgs, &master_at),
+        ("slave", &slave_msgs, &slave_at),
+    ] {
+        // In the order sent (by seq, each message once).
+        let mut order: Vec<usize> = (0..msgs.len()).collect();
+        order.sort_by_key(|&i| at[i]);
+        assert!(
+            order.windows(2).all(|w| at[w[0]] < at[w[1]]),
+            "{who}: a message received twice"
+        );
         for key in ["energy_in_j", "energy_out_j"] {
-            let e: Vec<f64> = msgs.iter().filter_map(|m| m[key].as_f64()).collect();
+            let e: Vec<f64> = order
+                .iter()
+                .filter_map(|&i| msgs[i][key].as_f64())
+                .collect();
             assert_eq!(e.len(), msgs.len(), "{who} {key}");
             assert!(e.iter().all(|v| *v >= 0.0), "{who} {key}");
+            // Running sums of non-negative terms: only their rounding (a few ulps) may show.
+            let drop = e
+                .windows(2)
+                .position(|w| w[1] < w[0] - 4.0 * f64::EPSILON * w[0].abs());
+            if let Some(i) = drop {
+                let seq = |i: usize| msgs[order[i]]["seq"].clone();
+                panic!(
+                    "{who} {key} decreased: {} J at seq {}, then {} J at seq {}",
+                    e[i],
+                    seq(i),
+                    e[i + 1],
+                    seq(i + 1)
+                );
+            }
+            eprintln!(
+                "{who} {key}: non-decreasing over {} messages, {} to {} J",
+                e.len(),
+                e[0],
+                e[e.len() - 1]
+            );
         }
     }
     // Modes are names, and the stage moved.
