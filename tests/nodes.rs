@@ -48,9 +48,13 @@ fn demo_matches_sim(dir: &Path, extra: &[&str], t_total: f64) -> Value {
         // The master's model error, held in contact: the law's static term, the same in both.
         ("force_rendering_error_held_n", 0.05, 0.01),
     ] {
-        if s[k].is_null() {
-            continue;
-        }
+        // Every demo here has free motion, contact and a held handle: a metric the
+        // simulator's JSON lacks (renamed, dropped) would compare nothing.
+        assert!(
+            s[k].is_number(),
+            "the simulator's JSON has no number for {k}: {}",
+            s[k]
+        );
         eprintln!(
             "{k}: demo {} vs sim {} ({:+.2} %)",
             j[k],

@@ -185,9 +185,13 @@ fn three_pairs_through_one_router_each_track_and_stay_apart() {
             ("force_rmse_n", 0.03, 0.01),
             ("chattering_v_per_s", 0.10, 0.0),
         ] {
-            if sim[key].is_null() {
-                continue;
-            }
+            // The zero-delay task has free motion and contact: a metric the simulator's JSON
+            // lacks (renamed, dropped) would compare nothing.
+            assert!(
+                sim[key].is_number(),
+                "the simulator's JSON has no number for {key}: {}",
+                sim[key]
+            );
             eprintln!(
                 "{p} {key}: routed {} vs sim {} ({:+.2} %)",
                 m[key],
