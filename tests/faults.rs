@@ -808,9 +808,9 @@ fn duplication_and_reordering() {
 }
 
 /// Free-space tracking of the master's command on the lossy UDP rows (µm RMS): measured
-/// 0.019–0.022 µm over three runs of each (a loaded host: half the slave's periods late), and
-/// 0.014 µm without impairment. The other rows' bounds, by their measured 0.117–0.123 µm
-/// (jitter) and 0.043–0.045 µm (duplication and reordering), stand in their tests.
+/// 0.0137–0.0216 µm over four runs of each (three on a loaded host, half the slave's periods
+/// late), 0.014 µm without impairment. The other rows' bounds, by their measured 0.113–0.123
+/// µm (jitter) and 0.037–0.045 µm (duplication and reordering), stand in their tests.
 const LOSSY_TRACKS_UM: f64 = 0.04;
 /// The least spread (p99 − p50) of the jittered delays (ms): σ = 150 ms gives 2.33 σ ≈ 350 ms
 /// for a normal (285 and 314 ms measured over netem's last 4096 packets); a link without
