@@ -16,9 +16,7 @@ use teleop_common::engage::SlaveMode;
 use teleop_common::recording::{parse_master, parse_slave, MasterRecord, SlaveRecord};
 use teleop_link::launch::free_port;
 
-use crate::util::{
-    bin, finish_master, heavy, plant_serve, recorded_task_s, start, stop_slave, Process,
-};
+use crate::util::{bin, finish_master, heavy, plant_serve, start, stop_slave, Process};
 
 /// How long a fault run's master may take to finish its task.
 const TASK_WITHIN: Duration = Duration::from_secs(180);
@@ -119,14 +117,11 @@ fn netem_stats(control: &str) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-/// Waits until the master's recording `name`.csv shows the operator's task past `task_s`.
-fn wait_task(d: &Path, name: &str, task_s: f64) {
-    let path = d.join(format!("{name}.csv"));
-    let ok = (0..900).any(|_| {
-        std::thread::sleep(Duration::from_millis(100));
-        recorded_task_s(&path).is_some_and(|t| t > task_s)
-    });
-    assert!(ok, "{name}: the task never reached {task_s} s");
+/// Waits up to 90 s until master `m`'s recording (`<name>.csv` in `d`) shows the operator's
+/// task past `task_s` ([`crate::util::wait_task`]: fails at once, with its log, if it exited).
+fn wait_task(d: &Path, m: &mut Process, task_s: f64) {
+    let csv = d.join(format!("{}.csv", m.name));
+    crate::util::wait_task(m, &csv, task_s, Duration::from_secs(90), &[]);
 }
 
 /// Stops a slave the normal way and reads its recording and summary.
@@ -394,7 +389,7 @@ fn the_slave_killed_and_restarted() {
     let mut s1 = slave(d, "slave1", &ep, &[]);
     let (_n, via, _c) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=50"]);
     let mut m = master(d, "master", &via, 14, &[]);
-    wait_task(d, "master", 2.0);
+    wait_task(d, &mut m, 2.0);
     s1.kill();
     std::thread::sleep(Duration::from_millis(1000));
     let mut s2 = slave(d, "slave2", &ep, &[]);
@@ -438,7 +433,7 @@ fn the_master_killed_and_restarted() {
     let mut s = slave(d, "slave", &ep, &[]);
     let (_n, via, _c) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=50"]);
     let mut m1 = master(d, "master1", &via, 60, &[]);
-    wait_task(d, "master1", 2.0);
+    wait_task(d, &mut m1, 2.0);
     let killed = mono_s();
     m1.kill();
     std::thread::sleep(Duration::from_millis(1000));
@@ -487,7 +482,7 @@ fn netem_killed_and_restarted_on_its_port() {
     let port = free_port(false).unwrap();
     let (mut n1, via, _c) = netem(d, "netem1", "tcp", port, &ep, &["delay_ms=50"]);
     let mut m = master(d, "master", &via, 14, &[]);
-    wait_task(d, "master", 2.0);
+    wait_task(d, &mut m, 2.0);
     n1.kill();
     std::thread::sleep(Duration::from_millis(1000));
     let (_n2, _, _) = netem(d, "netem2", "tcp", port, &ep, &["delay_ms=50"]);
@@ -508,7 +503,7 @@ fn a_two_second_partition_each_way() {
     let mut s = slave(d, "slave", &ep, &[]);
     let (_n, via, control) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=50"]);
     let mut m = master(d, "master", &via, 20, &[]);
-    wait_task(d, "master", 2.0);
+    wait_task(d, &mut m, 2.0);
     // Each cut's moment on the host's monotonic clock (the nodes' rows count from their own
     // `clock_origin_ns` on it).
     let mut cuts = Vec::new();
@@ -658,7 +653,7 @@ fn impaired_udp(row: &str, base: &[&str], sets: &[&str], delay_max_s: f64) -> Im
     let mut s = slave(d, "slave", &ep, &[]);
     let (_n, via, control) = netem(d, "netem", "udp", 0, &ep, base);
     let mut m = master(d, "master", &via, 10, &[]);
-    wait_task(d, "master", 0.0);
+    wait_task(d, &mut m, 0.0);
     let before = netem_stats(&control);
     ctl(&control, sets);
     let ms = finish_master(&mut m, TASK_WITHIN);
@@ -826,7 +821,7 @@ fn a_delay_step_past_what_the_gains_pass_for() {
     let mut s = slave(d, "slave", &ep, &[]);
     let (_n, via, control) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=100"]);
     let mut m = master(d, "master", &via, 24, &[]);
-    wait_task(d, "master", 2.0);
+    wait_task(d, &mut m, 2.0);
     ctl(&control, &["delay_ms=1500"]);
     let ms = finish_master(&mut m, TASK_WITHIN);
     let inc = finish_slave(d, &mut s);
@@ -885,7 +880,7 @@ fn a_delay_that_falls_drains_a_backlog_the_slave_does_not_replay() {
     // at 10 ms, then let the delay grow.
     let (_n, via, control) = netem(d, "netem", "tcp", 0, &ep, &["delay_ms=10"]);
     let mut m = master(d, "master", &via, 16, &[]);
-    wait_task(d, "master", 2.0);
+    wait_task(d, &mut m, 2.0);
     ctl(&control, &["delay_ms=1500"]);
     std::thread::sleep(Duration::from_secs(5));
     ctl(&control, &["delay_ms=5"]);
