@@ -336,6 +336,48 @@ mod tests {
         assert_eq!(MasterSensorPacket::decode(&m), Err(PacketError::NonFinite));
     }
 
+    /// The command packets: finite values decode; a non-finite one in either field is refused.
+    #[test]
+    fn command_packets_refuse_each_non_finite_field() {
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            for field in 0..2 {
+                let v = |i: usize| if i == field { bad } else { 1.5 };
+                let mut b = [0u8; SLAVE_COMMAND_LEN];
+                let ok = SlaveCommandPacket {
+                    seq: 1,
+                    voltage_v: 1.5,
+                    period_s: 1e-4,
+                    ..Default::default()
+                };
+                ok.encode(&mut b);
+                assert_eq!(SlaveCommandPacket::decode(&b), Ok(ok));
+                SlaveCommandPacket {
+                    voltage_v: v(0),
+                    period_s: v(1),
+                    ..ok
+                }
+                .encode(&mut b);
+                assert_eq!(SlaveCommandPacket::decode(&b), Err(PacketError::NonFinite));
+                let mut m = [0u8; MASTER_COMMAND_LEN];
+                let ok = MasterCommandPacket {
+                    seq: 1,
+                    u_n_m: 1.5,
+                    period_s: 1e-3,
+                    ..Default::default()
+                };
+                ok.encode(&mut m);
+                assert_eq!(MasterCommandPacket::decode(&m), Ok(ok));
+                MasterCommandPacket {
+                    u_n_m: v(0),
+                    period_s: v(1),
+                    ..ok
+                }
+                .encode(&mut m);
+                assert_eq!(MasterCommandPacket::decode(&m), Err(PacketError::NonFinite));
+            }
+        }
+    }
+
     proptest! {
         #[test]
         fn round_trips(seq in any::<u64>(), t in any::<u64>(), a in -1e6f64..1e6, b in -1e6f64..1e6, c in -1e6f64..1e6) {
