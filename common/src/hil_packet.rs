@@ -378,6 +378,36 @@ mod tests {
         }
     }
 
+    /// A master reply with the operator's fields flagged needs both finite; unflagged, either
+    /// may be NaN.
+    #[test]
+    fn operator_fields_are_required_together_when_flagged() {
+        let mut m = [0u8; MASTER_SENSORS_LEN];
+        for (intended_um, task_s) in [(f64::NAN, 1.0), (1.0, f64::NAN), (f64::NAN, f64::NAN)] {
+            let p = MasterSensorPacket {
+                intended_um,
+                task_s,
+                ..Default::default()
+            };
+            p.encode(&mut m);
+            assert!(MasterSensorPacket::decode(&m).is_ok());
+            MasterSensorPacket {
+                flags: FLAG_HAS_OPERATOR,
+                ..p
+            }
+            .encode(&mut m);
+            assert_eq!(MasterSensorPacket::decode(&m), Err(PacketError::NonFinite));
+        }
+        MasterSensorPacket {
+            flags: FLAG_HAS_OPERATOR,
+            intended_um: 2.0,
+            task_s: 1.0,
+            ..Default::default()
+        }
+        .encode(&mut m);
+        assert!(MasterSensorPacket::decode(&m).is_ok());
+    }
+
     proptest! {
         #[test]
         fn round_trips(seq in any::<u64>(), t in any::<u64>(), a in -1e6f64..1e6, b in -1e6f64..1e6, c in -1e6f64..1e6) {
