@@ -372,6 +372,20 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    /// The master's "I hear the slave" bit, whatever else is flagged (the E-stop bit beside it).
+    #[test]
+    fn slave_stream_live_reads_its_own_bit_only() {
+        let with = |flags: u8| MasterToSlave {
+            flags,
+            ..MasterToSlave::new(Stamp::default())
+        };
+        assert!(!with(0).slave_stream_live());
+        assert!(with(FLAG_SLAVE_STREAM_LIVE).slave_stream_live());
+        assert!(!with(FLAG_ESTOP).slave_stream_live());
+        assert!(with(FLAG_ESTOP | FLAG_SLAVE_STREAM_LIVE).slave_stream_live());
+        assert!(!with(!FLAG_SLAVE_STREAM_LIVE).slave_stream_live());
+    }
+
     fn m2s() -> MasterToSlave {
         MasterToSlave {
             theta_rad: 0.625,
