@@ -372,6 +372,27 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    /// What the link reads of any message (its stamp, session, version and kind) is what
+    /// `stamped` put there, for every kind.
+    #[test]
+    fn each_kind_reports_its_stamp_session_and_header() {
+        fn check<M: Message>() {
+            let stamp = Stamp {
+                seq: 7,
+                sent_ns: 11,
+                echo_ns: 13,
+                echo_hold_ns: 17,
+            };
+            let m = M::stamped(stamp, 0xABCD_0123);
+            assert_eq!(m.stamp(), stamp);
+            assert_eq!(m.session(), 0xABCD_0123);
+            assert_eq!(m.header(), (PROTOCOL_VERSION, M::KIND));
+        }
+        check::<MasterToSlave>();
+        check::<SlaveToMaster>();
+        check::<EstopCommand>();
+    }
+
     /// The master's "I hear the slave" bit, whatever else is flagged (the E-stop bit beside it).
     #[test]
     fn slave_stream_live_reads_its_own_bit_only() {
