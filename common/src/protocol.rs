@@ -393,6 +393,39 @@ mod tests {
         check::<EstopCommand>();
     }
 
+    /// A parameter slot past the last is refused from either side; an E-stop's action is stop
+    /// or release, nothing else.
+    #[test]
+    fn range_checks_of_each_kind() {
+        for index in [SHARED_PARAMS - 1, SHARED_PARAMS] {
+            let ok = index < SHARED_PARAMS;
+            let mut m = m2s();
+            m.param_index = index as u8;
+            assert_eq!(
+                MasterToSlave::decode(&m.encode()).is_ok(),
+                ok,
+                "slot {index}"
+            );
+            let s = SlaveToMaster {
+                param_index: index as u8,
+                ..SlaveToMaster::new(Stamp::default())
+            };
+            assert_eq!(
+                SlaveToMaster::decode(&s.encode()).is_ok(),
+                ok,
+                "slot {index}"
+            );
+        }
+        for (action, ok) in [(ESTOP_STOP, true), (ESTOP_RELEASE, true), (9, false)] {
+            let e = EstopCommand {
+                action,
+                ..EstopCommand::stamped(Stamp::default(), 1)
+            };
+            let got = EstopCommand::decode(&e.encode());
+            assert_eq!(got.is_ok(), ok, "action {action}: {got:?}");
+        }
+    }
+
     /// The master's "I hear the slave" bit, whatever else is flagged (the E-stop bit beside it).
     #[test]
     fn slave_stream_live_reads_its_own_bit_only() {
