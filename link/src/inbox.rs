@@ -225,7 +225,8 @@ mod tests {
         assert_eq!((got.msg.stamp.seq, got.rx_ns), (3, 30));
         assert!(r.take().is_none());
         // Short, with this version: a length error (another version is a version error).
-        assert!(w.deliver(&[3, 0, 1], 0).is_err());
+        let v = teleop_common::protocol::PROTOCOL_VERSION.to_le_bytes();
+        assert!(w.deliver(&[v[0], v[1], 1], 0).is_err());
         let mut b = MasterToSlave::new(Stamp::default()).encode();
         b[0] = 9;
         assert!(w.deliver(&b, 0).is_err());
